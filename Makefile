@@ -1,0 +1,28 @@
+# Two commands do all the set-up on a fresh machine (see README):
+#   make demo   closed-loop jinan_1 under Advanced-MaxPressure and FixedTime, metrics table
+#   make test   the test suite
+# Both create .venv on first use. torch==2.13.0 is installed first and on its own: its CPU
+# build is what this machine has, and a bare torch requirement would pull a CUDA build.
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.mdrc-installed
+
+.PHONY: demo test lint install
+
+$(STAMP): pyproject.toml
+	python3 -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet torch==2.13.0
+	$(PY) -m pip install --quiet -e ".[test]"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/mdrc compare --scenario jinan_1 --controllers advanced_max_pressure fixed_time --seeds 0
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check mdrc_rl tests benchmarks

@@ -1,0 +1,131 @@
+"""The ``mdrc`` command line.
+
+Commands:
+    mdrc scenarios                      list the bundled scenarios
+    mdrc simulate --scenario S --controller C --seed N [--out FILE] [key=value ...]
+    mdrc compare --scenario S --controllers A B ... --seeds 0 1 2 [--out FILE] [key=value ...]
+
+Trailing ``key=value`` arguments are Hydra overrides of ``configs/simulate.yaml``
+(for example ``env.episode_seconds=600``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+from collections.abc import Sequence
+
+
+def _scenarios(_args) -> int:
+    from mdrc_rl.scenarios import format_scenario_table
+
+    print(format_scenario_table())
+    return 0
+
+
+def _overrides(args, controller: str, seed: int) -> list[str]:
+    return [f"scenario={args.scenario}", f"controller={controller}", f"seed={seed}", *args.overrides]
+
+
+def _check_names(scenario: str, controllers: Sequence[str]) -> None:
+    from mdrc_rl.controllers import required_features
+    from mdrc_rl.scenarios import get_scenario
+
+    get_scenario(scenario)
+    for c in controllers:
+        required_features(c)
+
+
+def _run(args, controller: str, seed: int) -> dict:
+    from mdrc_rl.config import env_kwargs, load_config
+    from mdrc_rl.evaluation import run_episode
+
+    cfg = load_config("simulate", _overrides(args, controller, seed))
+    return run_episode(
+        cfg.scenario.name,
+        cfg.controller.name,
+        seed=int(cfg.seed),
+        progress=bool(cfg.progress) and not args.quiet,
+        **env_kwargs(cfg),
+    )
+
+
+def _simulate(args) -> int:
+    from mdrc_rl.evaluation import format_metrics_table
+    from mdrc_rl.io import write_json_atomic
+
+    _check_names(args.scenario, [args.controller])
+    result = _run(args, args.controller, args.seed)
+    print(format_metrics_table([result]))
+    if args.out:
+        write_json_atomic(args.out, result)
+        print(f"metrics written to {args.out}")
+    return 0
+
+
+def _mean_row(rows: list[dict]) -> dict:
+    out = dict(rows[0])
+    out["seed"] = "mean of " + ",".join(str(r["seed"]) for r in rows)
+    for key, value in rows[0].items():
+        if isinstance(value, (int, float)) and key != "seed":
+            out[key] = statistics.fmean(float(r[key]) for r in rows)
+    return out
+
+
+def _compare(args) -> int:
+    from mdrc_rl.evaluation import format_metrics_table
+    from mdrc_rl.io import write_json_atomic
+
+    _check_names(args.scenario, args.controllers)
+    results, table = [], []
+    for controller in args.controllers:
+        rows = [_run(args, controller, seed) for seed in args.seeds]
+        results += rows
+        table.append(_mean_row(rows) if len(rows) > 1 else rows[0])
+    print(format_metrics_table(table))
+    if args.out:
+        write_json_atomic(args.out, results)
+        print(f"metrics written to {args.out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mdrc", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("scenarios", help="list the bundled scenarios")
+    p.set_defaults(func=_scenarios)
+
+    p = sub.add_parser("simulate", help="one closed-loop episode, metrics printed")
+    p.add_argument("--scenario", default="jinan_1")
+    p.add_argument("--controller", default="advanced_max_pressure")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", help="write the metrics as JSON to this file")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("overrides", nargs="*", help="Hydra overrides, key=value")
+    p.set_defaults(func=_simulate)
+
+    p = sub.add_parser("compare", help="several controllers and seeds, one table")
+    p.add_argument("--scenario", default="jinan_1")
+    p.add_argument("--controllers", nargs="+", default=["advanced_max_pressure", "fixed_time"])
+    p.add_argument("--seeds", nargs="+", type=int, default=[0])
+    p.add_argument("--out", help="write every run's metrics as a JSON list to this file")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("overrides", nargs="*", help="Hydra overrides, key=value")
+    p.set_defaults(func=_compare)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``mdrc`` console script."""
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, TypeError) as err:
+        print(f"mdrc: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

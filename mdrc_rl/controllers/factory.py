@@ -1,0 +1,56 @@
+"""Build a controller for an env by name."""
+
+from __future__ import annotations
+
+from tensordict.nn import TensorDictModule
+
+from mdrc_rl import keys
+from mdrc_rl.controllers.rule_based import AdvancedMaxPressure, FixedTime, MaxPressure
+
+#: Controller name -> the observation features it reads.
+CONTROLLERS: dict[str, tuple[str, ...]] = {
+    "fixed_time": (),
+    "max_pressure": ("raw_pressure",),
+    "advanced_max_pressure": ("pressure", "running"),
+}
+
+
+def required_features(name: str) -> tuple[str, ...]:
+    """Features an env must observe for controller ``name``.
+
+    Examples:
+        >>> required_features("max_pressure")
+        ('raw_pressure',)
+    """
+    if name not in CONTROLLERS:
+        raise ValueError(f"unknown controller {name!r}; expected one of {sorted(CONTROLLERS)}")
+    return CONTROLLERS[name]
+
+
+def make_controller(name: str, env) -> TensorDictModule:
+    """A TensorDictModule controlling ``env`` (a :class:`TrafficSignalEnv`).
+
+    It reads ``("agents", "observation")`` (and the phase or clock where the rule needs
+    them) and writes ``("agents", "action_value")`` and ``("agents", "action")``.
+
+    Raises:
+        ValueError: the name is unknown or the env lacks a feature the controller reads.
+    """
+    needed = required_features(name)
+    missing = [f for f in needed if f not in env.features]
+    if missing:
+        raise ValueError(
+            f"controller {name!r} reads features {needed} but the env observes "
+            f"{env.features}; create the env with features including {missing}"
+        )
+    idx = {f: env.features.index(f) for f in env.features}
+    matrix, available = env.phase_matrix, env.phase_available
+    out_keys = [keys.ACTION_VALUE, keys.ACTION]
+    if name == "fixed_time":
+        module = FixedTime(matrix, env.decision_interval, yellow=env.yellow, phase_available=available)
+        return TensorDictModule(module, in_keys=[keys.OBSERVATION, keys.SIM_TIME], out_keys=out_keys)
+    if name == "max_pressure":
+        module = MaxPressure(matrix, idx["raw_pressure"], phase_available=available)
+        return TensorDictModule(module, in_keys=[keys.OBSERVATION], out_keys=out_keys)
+    module = AdvancedMaxPressure(matrix, idx["pressure"], idx["running"], phase_available=available)
+    return TensorDictModule(module, in_keys=[keys.OBSERVATION, keys.PHASE], out_keys=out_keys)

@@ -1,0 +1,19 @@
+"""SUMO environments: :class:`TrafficSignalEnv`, observation features and metrics."""
+
+from mdrc_rl.envs.features import DEFAULT_FEATURES, FEATURES
+from mdrc_rl.envs.metrics import EpisodeMetrics
+from mdrc_rl.envs.simulation import SumoError, active_simulation
+from mdrc_rl.envs.topology import CHANNEL_NAMES, PHASES_4, PHASES_8
+from mdrc_rl.envs.traffic_signal_env import TrafficSignalEnv
+
+__all__ = [
+    "CHANNEL_NAMES",
+    "DEFAULT_FEATURES",
+    "FEATURES",
+    "PHASES_4",
+    "PHASES_8",
+    "EpisodeMetrics",
+    "SumoError",
+    "TrafficSignalEnv",
+    "active_simulation",
+]

@@ -1,0 +1,263 @@
+"""Movement channels of a signalized intersection, found from geometry.
+
+Every intersection is described by 12 *movement channels* in the order W, E, N, S
+(approach) x L, T, R (turn): ``index = 3 * approach + turn``. The approach of an incoming
+edge is where its traffic comes *from*: traffic arriving from the west heads east. Which
+approach an edge is, and which turn a link makes, are read from lane headings, never from
+link order, so the same code serves the converted CityFlow grids, the Manhattan grid and
+Cologne's irregular junctions.
+
+This module is pure Python (no SUMO): the env feeds it headings read through libsumo.
+
+Examples:
+    >>> links = [
+    ...     LinkGeometry(0, "w_in_0", "e_out_0", "w_in", "e_out", 0.0, 0.0),    # W straight
+    ...     LinkGeometry(1, "w_in_0", "n_out_0", "w_in", "n_out", 0.0, 90.0),   # W left
+    ...     LinkGeometry(2, "n_in_0", "e_out_0", "n_in", "e_out", -90.0, 0.0),  # N left
+    ... ]
+    >>> topo = movement_topology("J", links)
+    >>> [CHANNEL_NAMES[c] for c in topo.link_channel]
+    ['W_T', 'W_L', 'N_L']
+    >>> topo.valid.nonzero()[0].tolist()
+    [0, 1, 6]
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+APPROACHES = ("W", "E", "N", "S")
+TURNS = ("L", "T", "R")
+N_CHANNELS = 12
+CHANNEL_NAMES = tuple(f"{a}_{t}" for a in APPROACHES for t in TURNS)
+
+#: Heading of travel (degrees, counter-clockwise from east) of traffic from each approach.
+_APPROACH_HEADING = {"W": 0.0, "E": 180.0, "N": -90.0, "S": 90.0}
+
+#: Phases as sets of movement channels, in the benchmarks' order. Right turns are not part
+#: of any phase: they are always allowed.
+PHASES_4 = ("WT_ET", "NT_ST", "WL_EL", "NL_SL")
+PHASES_8 = PHASES_4 + ("WL_WT", "EL_ET", "SL_ST", "NL_NT")
+MAX_PHASES = 8
+
+
+def channel_index(approach: str, turn: str) -> int:
+    """Index of a movement channel, ``3 * approach + turn``.
+
+    Examples:
+        >>> channel_index("E", "T")
+        4
+    """
+    if approach not in APPROACHES or turn not in TURNS:
+        raise ValueError(
+            f"unknown movement {approach!r}/{turn!r}; expected approach in {APPROACHES} "
+            f"and turn in {TURNS}"
+        )
+    return 3 * APPROACHES.index(approach) + TURNS.index(turn)
+
+
+def phase_channels(phase_name: str) -> tuple[int, ...]:
+    """Channels given green by a phase named like ``"WT_ET"``.
+
+    Examples:
+        >>> phase_channels("WL_EL")
+        (0, 3)
+    """
+    channels = []
+    for part in phase_name.split("_"):
+        if len(part) != 2:
+            raise ValueError(f"bad phase name {phase_name!r}; expected parts like 'WT'")
+        channels.append(channel_index(part[0], part[1]))
+    return tuple(channels)
+
+
+def phase_names(n_phases: int) -> tuple[str, ...]:
+    """The phase set for ``n_phases`` (4 or 8)."""
+    if n_phases == 4:
+        return PHASES_4
+    if n_phases == 8:
+        return PHASES_8
+    raise ValueError(f"n_phases must be 4 or 8, got {n_phases!r}")
+
+
+@dataclass(frozen=True)
+class LinkGeometry:
+    """One controlled link of a traffic light, as SUMO reports it.
+
+    Attributes:
+        index: The link's index in the traffic light's state string.
+        in_lane: Incoming lane id.
+        out_lane: Outgoing lane id.
+        in_edge: Incoming edge id.
+        out_edge: Outgoing edge id.
+        in_heading: Direction of travel at the end of the incoming lane, degrees CCW from east.
+        out_heading: Direction of travel at the start of the outgoing lane.
+    """
+
+    index: int
+    in_lane: str
+    out_lane: str
+    in_edge: str
+    out_edge: str
+    in_heading: float
+    out_heading: float
+
+
+@dataclass(frozen=True)
+class MovementTopology:
+    """Where each movement channel of one intersection reads and what each link is.
+
+    Attributes:
+        tls_id: Traffic light id.
+        n_links: Length of the traffic light's state string.
+        link_channel: Channel of each controlled link (-1 for a link we could not classify).
+        channel_in_lanes: Per channel, the incoming lanes that serve it.
+        channel_out_edges: Per channel, the outgoing edges it feeds.
+        valid: Boolean mask (12,) of channels that exist here.
+    """
+
+    tls_id: str
+    n_links: int
+    link_channel: tuple[int, ...]
+    channel_in_lanes: tuple[tuple[str, ...], ...]
+    channel_out_edges: tuple[tuple[str, ...], ...]
+    valid: np.ndarray
+
+    def green_state(self, phase_name: str) -> str:
+        """The SUMO state string while a phase is green.
+
+        ``G`` for the phase's movements, ``g`` (green, yield) for right turns, which are
+        always allowed, ``r`` otherwise.
+
+        Examples:
+            >>> links = [LinkGeometry(0, "a", "b", "w", "e", 0.0, 0.0),
+            ...          LinkGeometry(1, "c", "d", "n", "e", -90.0, 0.0),
+            ...          LinkGeometry(2, "a", "s", "w", "s", 0.0, -90.0)]
+            >>> movement_topology("J", links).green_state("WT_ET")
+            'Grg'
+        """
+        return self._state(set(phase_channels(phase_name)), set())
+
+    def yellow_state(self, old_phase: str, new_phase: str) -> str:
+        """The state string of the yellow between two greens.
+
+        Movements green in both phases stay green, those that lose green show ``y``, those
+        about to get green wait at red; right turns stay ``g``.
+
+        Examples:
+            >>> links = [LinkGeometry(0, "a", "b", "w", "e", 0.0, 0.0),
+            ...          LinkGeometry(1, "c", "d", "n", "e", -90.0, 0.0),
+            ...          LinkGeometry(2, "a", "s", "w", "s", 0.0, -90.0)]
+            >>> movement_topology("J", links).yellow_state("WT_ET", "NL_SL")
+            'yrg'
+        """
+        old, new = set(phase_channels(old_phase)), set(phase_channels(new_phase))
+        return self._state(old & new, old - new)
+
+    def _state(self, green: set[int], yellow: set[int]) -> str:
+        state = []
+        for channel in self.link_channel:
+            if channel >= 0 and TURNS[channel % 3] == "R":
+                state.append("g")
+            elif channel in green:
+                state.append("G")
+            elif channel in yellow:
+                state.append("y")
+            else:
+                state.append("r")
+        return "".join(state)
+
+
+def _angle_diff(a: float, b: float) -> float:
+    """Signed difference b - a wrapped into (-180, 180]."""
+    d = (b - a + 180.0) % 360.0 - 180.0
+    return 180.0 if d == -180.0 else d
+
+
+def classify_turn(in_heading: float, out_heading: float) -> str:
+    """``L``, ``T`` or ``R`` from the change of heading (u-turns count as left).
+
+    Examples:
+        >>> classify_turn(0.0, 90.0), classify_turn(0.0, 10.0), classify_turn(0.0, -80.0)
+        ('L', 'T', 'R')
+    """
+    d = _angle_diff(in_heading, out_heading)
+    if abs(d) <= 45.0:
+        return "T"
+    return "L" if d > 0 else "R"
+
+
+def assign_approaches(edge_headings: dict[str, float]) -> dict[str, str]:
+    """Give each incoming edge an approach, one edge per approach where possible.
+
+    Edges are matched to W/E/N/S minimising the summed angular error, so two roads that
+    both lean north-west at an irregular junction still get distinct approaches. Beyond
+    four incoming edges, the extra ones share the approach nearest to them.
+
+    Examples:
+        >>> assign_approaches({"a": 10.0, "b": 170.0, "c": 95.0})
+        {'a': 'W', 'b': 'E', 'c': 'S'}
+    """
+    edges = sorted(edge_headings)
+
+    def cost(edge: str, approach: str) -> float:
+        return abs(_angle_diff(_APPROACH_HEADING[approach], edge_headings[edge]))
+
+    best: tuple[float, tuple[str, ...]] = (math.inf, ())
+    primary = edges
+    if len(edges) > len(APPROACHES):
+        # The four edges closest to some cardinal direction get matched first.
+        primary = sorted(edges, key=lambda e: min(cost(e, a) for a in APPROACHES))[:4]
+    for perm in itertools.permutations(APPROACHES, len(primary)):
+        total = sum(cost(e, a) for e, a in zip(primary, perm, strict=True))
+        if total < best[0] - 1e-9:
+            best = (total, perm)
+    result = dict(zip(primary, best[1], strict=True))
+    for edge in edges:
+        if edge not in result:
+            result[edge] = min(APPROACHES, key=lambda a: cost(edge, a))
+    return dict(sorted(result.items()))
+
+
+def movement_topology(tls_id: str, links: list[LinkGeometry]) -> MovementTopology:
+    """Build the channel layout of one traffic light from its controlled links."""
+    if not links:
+        raise ValueError(f"traffic light {tls_id!r} controls no links")
+    n_links = max(link.index for link in links) + 1
+    in_headings: dict[str, float] = {}
+    for link in links:
+        in_headings.setdefault(link.in_edge, link.in_heading)
+    approach_of = assign_approaches(in_headings)
+
+    link_channel = [-1] * n_links
+    in_lanes: list[list[str]] = [[] for _ in range(N_CHANNELS)]
+    out_edges: list[list[str]] = [[] for _ in range(N_CHANNELS)]
+    for link in links:
+        turn = classify_turn(link.in_heading, link.out_heading)
+        channel = channel_index(approach_of[link.in_edge], turn)
+        link_channel[link.index] = channel
+        if link.in_lane not in in_lanes[channel]:
+            in_lanes[channel].append(link.in_lane)
+        if link.out_edge not in out_edges[channel]:
+            out_edges[channel].append(link.out_edge)
+    valid = np.array([bool(lanes) for lanes in in_lanes])
+    return MovementTopology(
+        tls_id=tls_id,
+        n_links=n_links,
+        link_channel=tuple(link_channel),
+        channel_in_lanes=tuple(tuple(x) for x in in_lanes),
+        channel_out_edges=tuple(tuple(x) for x in out_edges),
+        valid=valid,
+    )
+
+
+def heading_of(shape: list[tuple[float, float]], at_end: bool) -> float:
+    """Heading (degrees CCW from east) of a polyline's last or first segment."""
+    if len(shape) < 2:
+        raise ValueError(f"a lane shape needs two points, got {shape!r}")
+    (x0, y0), (x1, y1) = (shape[-2], shape[-1]) if at_end else (shape[0], shape[1])
+    return math.degrees(math.atan2(y1 - y0, x1 - x0))

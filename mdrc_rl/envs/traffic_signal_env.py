@@ -1,0 +1,365 @@
+"""``TrafficSignalEnv``: a TorchRL multi-agent env over one SUMO city (libsumo).
+
+One decision every ``decision_interval`` seconds (15 by default). When an intersection
+changes phase, the first ``yellow`` seconds (5) of the interval are its yellow; otherwise
+the current green goes on. A 3,600 s episode is 240 decisions. All intersections act at
+once; per-intersection tensors live in the ``"agents"`` group with leading dim N.
+
+Keys (see :mod:`mdrc_rl.keys`): ``("agents", "observation")`` (N, 12, F) sensor values,
+``("agents", "phase")`` (N, 8) one-hot current phase, ``("agents", "valid")`` (N, 12)
+existing channels, ``"sim_time"`` seconds since the episode began; action
+``("agents", "action")`` (N,) phase index; reward ``("agents", "reward")`` (N, 1);
+``done``/``terminated``/``truncated`` at the root. The episode ends by time (truncated).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Binary, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from mdrc_rl import keys
+from mdrc_rl.envs.features import DEFAULT_FEATURES, MovementSensors, check_features
+from mdrc_rl.envs.metrics import EMERGENCY_CLASS, EpisodeMetrics
+from mdrc_rl.envs.simulation import SumoSimulation
+from mdrc_rl.envs.topology import (
+    MAX_PHASES,
+    N_CHANNELS,
+    LinkGeometry,
+    MovementTopology,
+    heading_of,
+    movement_topology,
+    phase_channels,
+    phase_names,
+)
+
+REWARDS = ("queue", "pressure")
+
+
+class TrafficSignalEnv(EnvBase):
+    """Signal control of every traffic light of one SUMO scenario.
+
+    Creating the env opens the process's libsumo simulation (one per process: a second
+    env in the same process raises until the first is closed).
+
+    Args:
+        scenario: A registry name (see ``mdrc scenarios``) or a built scenario.
+        seed: SUMO's random seed for the first episode.
+        features: Per-channel sensor features, see :mod:`mdrc_rl.envs.features`.
+        n_phases: 4 (WT_ET, NT_ST, WL_EL, NL_SL) or 8.
+        decision_interval: Simulated seconds per decision.
+        yellow: Seconds of yellow when a phase changes (part of the interval).
+        episode_seconds: Episode length; defaults to the scenario's (3,600 s).
+        reward: ``"queue"`` (halting vehicles on the incoming lanes) or ``"pressure"``
+            (absolute summed movement pressure), each times ``-reward_scale``.
+        reward_scale: Scale of the negative reward (the benchmarks use 0.25).
+        time_to_teleport: SUMO's jam teleport threshold in s (-1 disables teleports);
+            teleports are counted in the metrics.
+        emergency_share: For Cologne8, the share of trips turned into emergency vehicles.
+        cache_dir: Where converted scenarios are built.
+        sumo_options: Extra SUMO command-line options.
+        device: Torch device of the output tensors.
+
+    Examples:
+        >>> from mdrc_rl.testing import make_tiny_env   # doctest: +SKIP
+    """
+
+    def __init__(
+        self,
+        scenario,
+        *,
+        seed: int = 0,
+        features: Sequence[str] = DEFAULT_FEATURES,
+        n_phases: int = 4,
+        decision_interval: int = 15,
+        yellow: int = 5,
+        episode_seconds: float | None = None,
+        reward: str = "queue",
+        reward_scale: float = 0.25,
+        time_to_teleport: float = 300.0,
+        emergency_share: float | None = None,
+        cache_dir=None,
+        sumo_options: Sequence[str] = (),
+        device: str | torch.device = "cpu",
+    ) -> None:
+        self.features = check_features(features)
+        self.phase_names = phase_names(n_phases)
+        if not 0 <= yellow < decision_interval:
+            raise ValueError(
+                f"yellow ({yellow} s) must be >= 0 and shorter than the decision interval "
+                f"({decision_interval} s)"
+            )
+        if reward not in REWARDS:
+            raise ValueError(f"unknown reward {reward!r}; expected one of {REWARDS}")
+        if isinstance(scenario, str):
+            from mdrc_rl.scenarios import build_scenario
+
+            scenario = build_scenario(
+                scenario, cache_dir, emergency_share=emergency_share, n_phases=n_phases
+            )
+        elif emergency_share is not None:
+            raise ValueError("emergency_share applies when the scenario is given by name")
+        self.scenario = scenario
+        self.decision_interval = int(decision_interval)
+        self.yellow = int(yellow)
+        self.episode_seconds = float(episode_seconds or scenario.duration)
+        if self.episode_seconds < self.decision_interval:
+            raise ValueError(
+                f"episode_seconds ({self.episode_seconds}) is shorter than one decision "
+                f"({self.decision_interval} s)"
+            )
+        self.reward_kind = reward
+        self.reward_scale = float(reward_scale)
+        self.time_to_teleport = float(time_to_teleport)
+        self.sumo_options = tuple(sumo_options)
+        self._seed = int(seed)
+        self._planned = scenario.planned_departures()
+        self._emergency = {v for v, _, c in self._planned if c == EMERGENCY_CLASS}
+
+        self._sim = SumoSimulation()
+        self._sim.start(self._sumo_args(), self._inputs)
+        self._fresh = True
+        try:
+            self._discover()
+        except Exception:
+            self._sim.close()
+            raise
+        super().__init__(device=device, batch_size=torch.Size(()))
+        self._make_spec()
+
+    # ------------------------------------------------------------------ set-up
+    @property
+    def _inputs(self) -> tuple:
+        return (self.scenario.net_file, self.scenario.route_file)
+
+    def _sumo_args(self) -> list[str]:
+        s = self.scenario
+        return [
+            "sumo",
+            "-n", str(s.net_file),
+            "-r", str(s.route_file),
+            "-b", str(int(s.begin)),
+            "--seed", str(self._seed),
+            "--step-length", "1",
+            "--time-to-teleport", str(self.time_to_teleport),
+            "--waiting-time-memory", str(int(self.episode_seconds) + 1),
+            "--no-step-log", "true",
+            "--no-warnings", "true",
+            "--duration-log.disable", "true",
+            *self.sumo_options,
+        ]  # fmt: skip
+
+    def _discover(self) -> None:
+        """Read every traffic light's links and lanes and build the channel layout."""
+        sumo = self._sim.sumo
+        self.tls_ids = tuple(sorted(sumo.trafficlight.getIDList()))
+        if not self.tls_ids:
+            raise ValueError(f"scenario {self.scenario.name!r} has no traffic lights")
+        topologies: list[MovementTopology] = []
+        lane_lengths: dict[str, float] = {}
+        edge_lanes: dict[str, tuple[str, ...]] = {}
+        for tls in self.tls_ids:
+            links = []
+            for index, group in enumerate(sumo.trafficlight.getControlledLinks(tls)):
+                for in_lane, out_lane, _via in group:
+                    for lane in (in_lane, out_lane):
+                        if lane not in lane_lengths:
+                            lane_lengths[lane] = sumo.lane.getLength(lane)
+                    out_edge = sumo.lane.getEdgeID(out_lane)
+                    if out_edge not in edge_lanes:
+                        n = sumo.edge.getLaneNumber(out_edge)
+                        edge_lanes[out_edge] = tuple(f"{out_edge}_{i}" for i in range(n))
+                    links.append(
+                        LinkGeometry(
+                            index=index,
+                            in_lane=in_lane,
+                            out_lane=out_lane,
+                            in_edge=sumo.lane.getEdgeID(in_lane),
+                            out_edge=out_edge,
+                            in_heading=heading_of(sumo.lane.getShape(in_lane), at_end=True),
+                            out_heading=heading_of(sumo.lane.getShape(out_lane), at_end=False),
+                        )
+                    )
+            topologies.append(movement_topology(tls, links))
+        self.topologies = tuple(topologies)
+        self.n_agents = len(topologies)
+        self.sensors = MovementSensors(topologies, self.features, lane_lengths, edge_lanes)
+        self.valid = torch.tensor(np.stack([t.valid for t in topologies]), dtype=torch.bool)
+        self._green = [[t.green_state(p) for p in self.phase_names] for t in topologies]
+        self._incoming_edges = tuple(sorted({lane.rsplit("_", 1)[0] for lane in self.sensors.in_lanes}))
+        self._all_edges = tuple(sumo.edge.getIDList())
+        # Rows: phases, columns: channels; 1 where the phase gives the channel green.
+        matrix = torch.zeros(len(self.phase_names), N_CHANNELS)
+        for p, name in enumerate(self.phase_names):
+            matrix[p, list(phase_channels(name))] = 1.0
+        self.phase_matrix = matrix
+        # A phase is available where it gives green to at least one existing movement.
+        self.phase_available = (self.valid.float() @ matrix.T) > 0
+
+    def _make_spec(self) -> None:
+        n, f = self.n_agents, len(self.features)
+        self.observation_spec = Composite(
+            agents=Composite(
+                observation=Unbounded((n, N_CHANNELS, f), dtype=torch.float32),
+                phase=Binary(n=MAX_PHASES, shape=(n, MAX_PHASES), dtype=torch.float32),
+                valid=Binary(n=N_CHANNELS, shape=(n, N_CHANNELS), dtype=torch.bool),
+                shape=(n,),
+            ),
+            sim_time=Unbounded((), dtype=torch.int64),
+        )
+        self.action_spec = Composite(
+            agents=Composite(
+                action=Categorical(len(self.phase_names), shape=(n,), dtype=torch.int64),
+                shape=(n,),
+            )
+        )
+        self.reward_spec = Composite(
+            agents=Composite(reward=Unbounded((n, 1), dtype=torch.float32), shape=(n,))
+        )
+        self.done_spec = Composite(
+            done=Categorical(2, shape=(1,), dtype=torch.bool),
+            terminated=Categorical(2, shape=(1,), dtype=torch.bool),
+            truncated=Categorical(2, shape=(1,), dtype=torch.bool),
+        )
+
+    def _set_seed(self, seed: int | None) -> None:
+        # SUMO draws its randomness from --seed; it takes effect at the next reset.
+        if seed is not None:
+            self._seed = int(seed)
+
+    # ------------------------------------------------------------------ dynamics
+    @property
+    def sim_time(self) -> float:
+        """Seconds since the episode began."""
+        return self._sim.sumo.simulation.getTime() - self.scenario.begin
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        if not self._sim.is_open:
+            raise RuntimeError("this env has been closed; create a new one")
+        if not self._fresh:
+            self._sim.start(self._sumo_args(), self._inputs)
+        self._fresh = False
+        sumo = self._sim.sumo
+        self.metrics = EpisodeMetrics(
+            self._planned, self.scenario.begin, self.scenario.begin + self.episode_seconds
+        )
+        self._phase = np.zeros(self.n_agents, dtype=np.int64)
+        try:
+            for i, tls in enumerate(self.tls_ids):
+                sumo.trafficlight.setRedYellowGreenState(tls, self._green[i][0])
+            values = self.sensors.read(sumo)
+        except self._sim.errors as err:
+            raise self._sim.guard(err, "reset") from err
+        return self._observation(values, reward=None)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get(keys.ACTION)
+        action = np.asarray(action.detach().cpu().reshape(-1), dtype=np.int64)
+        if action.shape != (self.n_agents,):
+            raise ValueError(
+                f"action must hold one phase per intersection, shape ({self.n_agents},), "
+                f"got {tuple(action.shape)}"
+            )
+        if (action < 0).any() or (action >= len(self.phase_names)).any():
+            raise ValueError(
+                f"actions must be phase indices in [0, {len(self.phase_names)}), got "
+                f"{sorted(set(action.tolist()))}"
+            )
+        sumo = self._sim.sumo
+        try:
+            changing = np.flatnonzero(action != self._phase)
+            green_seconds = self.decision_interval
+            if changing.size and self.yellow:
+                for i in changing:
+                    old, new = self.phase_names[self._phase[i]], self.phase_names[action[i]]
+                    state = self.topologies[i].yellow_state(old, new)
+                    sumo.trafficlight.setRedYellowGreenState(self.tls_ids[i], state)
+                self._simulate(self.yellow)
+                green_seconds -= self.yellow
+            for i in changing:
+                sumo.trafficlight.setRedYellowGreenState(self.tls_ids[i], self._green[i][action[i]])
+            self._phase = action
+            self._simulate(green_seconds)
+            values = self.sensors.read(sumo)
+        except self._sim.errors as err:
+            raise self._sim.guard(err, f"step at t={self.metrics.time}") from err
+        return self._observation(values, reward=self._reward(values))
+
+    def _simulate(self, seconds: int) -> None:
+        sumo = self._sim.sumo
+        edge = sumo.edge
+        simulation = sumo.simulation
+        for _ in range(int(seconds)):
+            sumo.simulationStep()
+            # SUMO stamps a step's departures and arrivals with the time the step began.
+            self.metrics.record_step(
+                simulation.getTime() - 1.0,
+                simulation.getDepartedIDList(),
+                simulation.getArrivedIDList(),
+                halting=sum(map(edge.getLastStepHaltingNumber, self._all_edges)),
+                on_incoming=sum(map(edge.getLastStepVehicleNumber, self._incoming_edges)),
+                teleports=simulation.getStartingTeleportNumber(),
+            )
+            if self._emergency:
+                self._track_emergency()
+
+    def _track_emergency(self) -> None:
+        vehicle = self._sim.sumo.vehicle
+        present = [v for v in vehicle.getIDList() if v in self._emergency]
+        self.metrics.record_emergency_waiting(
+            {v: vehicle.getAccumulatedWaitingTime(v) for v in present}
+        )
+
+    def _reward(self, values: dict[str, np.ndarray]) -> np.ndarray:
+        if self.reward_kind == "queue":
+            per_agent = values["queue"].sum(axis=1)
+        else:
+            per_agent = np.abs(values["raw_pressure"].sum(axis=1))
+        return -self.reward_scale * per_agent
+
+    def _observation(self, values: dict[str, np.ndarray], reward) -> TensorDictBase:
+        self.metrics.record_decision(float(values["queue"].sum()))
+        phase = torch.zeros(self.n_agents, MAX_PHASES)
+        phase[torch.arange(self.n_agents), torch.as_tensor(self._phase)] = 1.0
+        sim_time = self.sim_time
+        done = torch.tensor([sim_time >= self.episode_seconds - 1e-6])
+        agents = {
+            "observation": torch.as_tensor(self.sensors.stack(values), dtype=torch.float32),
+            "phase": phase,
+            "valid": self.valid.clone(),
+        }
+        if reward is not None:
+            agents["reward"] = torch.as_tensor(reward, dtype=torch.float32).unsqueeze(-1)
+        out = TensorDict(
+            {
+                keys.AGENTS: TensorDict(agents, batch_size=(self.n_agents,)),
+                keys.SIM_TIME: torch.tensor(int(round(sim_time))),
+                keys.DONE: done,
+                keys.TERMINATED: torch.zeros(1, dtype=torch.bool),
+                keys.TRUNCATED: done.clone(),
+            },
+            batch_size=(),
+            device=self.device,
+        )
+        return out
+
+    # ------------------------------------------------------------------ results
+    def episode_metrics(self) -> dict:
+        """Metrics of the current (or just finished) episode, see :mod:`.metrics`."""
+        return self.metrics.summary()
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        self._sim.close()
+        try:
+            super().close(raise_if_closed=raise_if_closed)
+        except TypeError:
+            super().close()
+
+    def __del__(self) -> None:  # pragma: no cover - interpreter shutdown order varies
+        sim = self.__dict__.get("_sim")
+        if sim is not None:
+            sim.close()

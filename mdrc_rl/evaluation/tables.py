@@ -1,0 +1,49 @@
+"""Plain-text and Markdown tables of episode metrics."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+#: (metric key, column header) of the standard table.
+COLUMNS = (
+    ("att", "ATT (s)"),
+    ("att_bench", "ATT bench (s)"),
+    ("sumo_duration_arrived", "SUMO dur. arrived (s)"),
+    ("throughput", "throughput"),
+    ("mean_waiting_vehicles", "waiting veh."),
+    ("awt", "AWT (s)"),
+    ("teleports", "teleports"),
+)
+
+
+def _fmt(value) -> str:
+    if isinstance(value, float):
+        return f"{value:.1f}"
+    return str(value)
+
+
+def format_metrics_table(rows: Sequence[dict], markdown: bool = False) -> str:
+    """A table with one row per result dict (scenario, controller, seed, metrics).
+
+    Examples:
+        >>> print(format_metrics_table([{"scenario": "s", "controller": "c", "seed": 0,
+        ...     "att": 1.0, "att_bench": 0.5, "sumo_duration_arrived": 0.9, "throughput": 3,
+        ...     "mean_waiting_vehicles": 0.0, "awt": 0.0, "teleports": 0}], markdown=True))
+        | scenario | controller | seed | ATT (s) | ATT bench (s) | SUMO dur. arrived (s) | throughput | waiting veh. | AWT (s) | teleports |
+        |---|---|---|---|---|---|---|---|---|---|
+        | s | c | 0 | 1.0 | 0.5 | 0.9 | 3 | 0.0 | 0.0 | 0 |
+    """
+    header = ["scenario", "controller", "seed"] + [h for _, h in COLUMNS]
+    body = [
+        [str(r.get("scenario")), str(r.get("controller")), str(r.get("seed"))]
+        + [_fmt(r.get(k, "")) for k, _ in COLUMNS]
+        for r in rows
+    ]
+    if markdown:
+        lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        lines += ["| " + " | ".join(row) + " |" for row in body]
+        return "\n".join(lines)
+    widths = [max(len(h), *(len(row[i]) for row in body)) for i, h in enumerate(header)]
+    lines = ["  ".join(h.rjust(w) for h, w in zip(header, widths, strict=True))]
+    lines += ["  ".join(c.rjust(w) for c, w in zip(row, widths, strict=True)) for row in body]
+    return "\n".join(lines)

@@ -1,0 +1,42 @@
+"""Every TensorDict key used by mdrc_rl, in one place.
+
+The env has ``batch_size=()``; per-intersection tensors live in the ``"agents"`` group
+with a leading dimension N (number of signalized intersections); ``done`` flags sit at the
+root because all intersections end together.
+
+Examples:
+    >>> from mdrc_rl import keys
+    >>> keys.OBSERVATION
+    ('agents', 'observation')
+"""
+
+from __future__ import annotations
+
+AGENTS = "agents"
+
+#: Sensor values only, float (N, 12, F). The one thing attacks corrupt and recovery restores.
+OBSERVATION = (AGENTS, "observation")
+#: The current phase, one-hot over at most 8 phases, (N, 8). Controller state, not a sensor.
+PHASE = (AGENTS, "phase")
+#: Which of the 12 movement channels exist at each intersection, bool (N, 12).
+VALID = (AGENTS, "valid")
+#: The true sensor values, written by the first attack in a pipeline.
+OBSERVATION_CLEAN = (AGENTS, "observation_clean")
+#: Sensor health, 1 = trusted, (N, 12).
+SENSOR_MASK = (AGENTS, "sensor_mask")
+#: The chosen phase per intersection, one-hot (N, n_phases).
+ACTION = (AGENTS, "action")
+#: Q-values or phase scores per intersection, (N, n_phases).
+ACTION_VALUE = (AGENTS, "action_value")
+#: Per-intersection reward, (N, 1).
+REWARD = (AGENTS, "reward")
+#: Per-intersection termination flags, mirrored from the root, (N, 1).
+AGENT_DONE = (AGENTS, "done")
+AGENT_TERMINATED = (AGENTS, "terminated")
+AGENT_TRUNCATED = (AGENTS, "truncated")
+
+DONE = "done"
+TERMINATED = "terminated"
+TRUNCATED = "truncated"
+#: Simulated seconds since the episode began, int64 scalar.
+SIM_TIME = "sim_time"
