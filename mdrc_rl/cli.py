@@ -4,6 +4,7 @@ Commands:
     mdrc scenarios                      list the bundled scenarios
     mdrc simulate --scenario S --controller C --seed N [--out FILE] [key=value ...]
     mdrc compare --scenario S --controllers A B ... --seeds 0 1 2 [--out FILE] [key=value ...]
+    mdrc baselines [--scenarios ...] [--controllers ...] [--seeds ...]   resumable grid + report
 
 Trailing ``key=value`` arguments are Hydra overrides of ``configs/simulate.yaml``
 (for example ``env.episode_seconds=600``).
@@ -90,6 +91,23 @@ def _compare(args) -> int:
     return 0
 
 
+def _baselines(args) -> int:
+    from mdrc_rl.evaluation.baselines_report import render
+    from mdrc_rl.evaluation.grid import load_results, run_grid
+    from mdrc_rl.io import write_text_atomic
+
+    for scenario in args.scenarios:
+        _check_names(scenario, args.controllers)
+    for scenario in args.scenarios:
+        seeds = args.seeds_large if scenario in args.large else args.seeds
+        run_grid([scenario], args.controllers, seeds, args.results_dir, progress=not args.quiet)
+    command = "mdrc baselines " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["baselines"] else "mdrc baselines"
+    report = render(load_results(args.results_dir), command.strip(), args.scenarios, args.controllers)
+    write_text_atomic(args.report, report)
+    print(report)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mdrc", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -114,6 +132,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("overrides", nargs="*", help="Hydra overrides, key=value")
     p.set_defaults(func=_compare)
+
+    from mdrc_rl.controllers import CONTROLLERS
+
+    p = sub.add_parser("baselines", help="rule-based controllers on many scenarios (resumable)")
+    p.add_argument("--scenarios", nargs="+", default=[
+        "jinan_1", "jinan_2", "jinan_3", "hangzhou_1", "hangzhou_2", "newyork_1", "newyork_2", "cologne8"])
+    p.add_argument("--controllers", nargs="+", default=list(CONTROLLERS))
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    p.add_argument("--large", nargs="*", default=["newyork_1", "newyork_2"],
+                   help="scenarios run with --seeds-large only (196 intersections, minutes each)")
+    p.add_argument("--seeds-large", nargs="+", type=int, default=[0])
+    p.add_argument("--results-dir", default="docs/results/baselines")
+    p.add_argument("--report", default="docs/results/baselines.md")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_baselines)
     return parser
 
 

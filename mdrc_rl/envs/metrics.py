@@ -66,6 +66,7 @@ class EpisodeMetrics:
         self.incoming_seconds = 0.0
         self.decision_queues: list[float] = []
         self.teleports = 0
+        self.steps = 0
         self.time = self.begin
 
     def record_step(
@@ -89,6 +90,7 @@ class EpisodeMetrics:
             teleports: Vehicles SUMO teleported in this step (jam resolution).
         """
         self.time = float(time)
+        self.steps += 1
         for vid in departed:
             self.departed[vid] = self.time
         for vid in arrived:
@@ -143,6 +145,6 @@ class EpisodeMetrics:
             "vehicles_planned": n_planned,
             "vehicles_entered": n_entered,
             "teleports": self.teleports,
-            "sim_seconds": self.time - self.begin,
+            "sim_seconds": self.steps * self.step_length,
             "per_class": per_class,
         }

@@ -65,7 +65,13 @@ class TrafficSignalEnv(EnvBase):
         device: Torch device of the output tensors.
 
     Examples:
-        >>> from mdrc_rl.testing import make_tiny_env   # doctest: +SKIP
+        >>> env = TrafficSignalEnv("grid2x2", episode_seconds=60)
+        >>> td = env.rollout(10)
+        >>> td["agents", "observation"].shape     # 4 decisions, 4 junctions, 12 channels, 2 features
+        torch.Size([4, 4, 12, 2])
+        >>> env.episode_metrics()["sim_seconds"]
+        60.0
+        >>> env.close()
     """
 
     def __init__(

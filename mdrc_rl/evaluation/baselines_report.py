@@ -1,0 +1,89 @@
+"""``docs/results/baselines.md``: rule-based controllers on every scenario."""
+
+from __future__ import annotations
+
+import platform
+from collections.abc import Sequence
+
+from mdrc_rl.evaluation.grid import summarize
+
+#: The paper's FixedTime figures (CityFlow, benchmark ATT convention), DESIGN.md.
+PAPER_FIXED_TIME_BENCH = {
+    "jinan_1": 428.11,
+    "jinan_2": 368.76,
+    "jinan_3": 383.01,
+    "hangzhou_1": 495.57,
+    "hangzhou_2": 406.65,
+}
+#: CityFlow's own ATT of FixedTime and MaxPressure's benchmark ATT there (DESIGN.md).
+CITYFLOW_FIXED_TIME_ATT = {
+    "jinan_1": 499.8,
+    "jinan_2": 412.6,
+    "jinan_3": 445.6,
+    "hangzhou_1": 567.2,
+    "hangzhou_2": 558.5,
+}
+CITYFLOW_MAX_PRESSURE_BENCH = {
+    "jinan_1": 273.96,
+    "jinan_2": 245.38,
+    "jinan_3": 243.81,
+    "hangzhou_1": 288.54,
+    "hangzhou_2": 348.98,
+}
+
+METRICS = ("att", "att_bench", "throughput", "mean_waiting_vehicles", "awt", "teleports")
+
+
+def render(results: Sequence[dict], command: str, scenarios: Sequence[str], controllers: Sequence[str]) -> str:
+    """The Markdown report of a baselines grid."""
+    table = summarize(results, METRICS)
+    lines = [
+        "# Rule-based baselines on every scenario (SUMO)",
+        "",
+        "Closed-loop episodes of 3,600 s (240 decisions of 15 s, 5 s yellow on a phase change),",
+        "default env settings. Values are mean ± sample std over the seeds listed (SUMO's",
+        "`--seed`; vehicles have no driver imperfection, so seeds differ only through SUMO's",
+        "speed factors and insertion).",
+        "",
+        f"Made by: `{command}` (resumable: finished runs are kept in `docs/results/baselines/`).",
+        f"Machine: {platform.machine()}, {platform.system()} {platform.release()}, Python "
+        f"{platform.python_version()}; wall time per episode in the last column.",
+        "",
+        "Metrics (see `mdrc_rl/envs/metrics.py`): **ATT** counts insertion delay and",
+        "unfinished vehicles to the episode end; **ATT bench** is the benchmark convention of",
+        "the paper's tables (time on incoming lanes of signalized intersections); waiting",
+        "vehicles are halting vehicles on those lanes averaged over decisions; AWT is the mean",
+        "waiting time (speed < 0.1 m/s) per vehicle that entered; teleports are SUMO's",
+        "jam resolutions (300 s threshold).",
+        "",
+        "| scenario | controller | seeds | ATT (s) | ATT bench (s) | throughput | waiting veh. | AWT (s) | teleports | s / episode |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for scenario in scenarios:
+        for controller in controllers:
+            row = table.get((scenario, controller))
+            if row is None:
+                lines.append(f"| {scenario} | {controller} | not run | | | | | | | |")
+                continue
+            seeds = ",".join(map(str, row["seeds"]))
+            cells = " | ".join(row[m] for m in METRICS)
+            lines.append(f"| {scenario} | {controller} | {seeds} | {cells} | {row['wall_seconds']:.0f} |")
+    lines += [
+        "",
+        "## Beside the paper's CityFlow figures",
+        "",
+        "The paper ran CityFlow; we run SUMO, which models car following, lane changes and",
+        "junction conflicts in more detail, so absolute seconds differ: compare ratios.",
+        "",
+        "| scenario | FixedTime ATT bench, ours (SUMO) | FixedTime, paper (CityFlow) | FixedTime ATT, ours | FixedTime ATT, CityFlow's own | MaxPressure ATT bench, ours | MaxPressure, CityFlow |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for scenario, paper in PAPER_FIXED_TIME_BENCH.items():
+        ft = table.get((scenario, "fixed_time"), {})
+        mp = table.get((scenario, "max_pressure"), {})
+        lines.append(
+            f"| {scenario} | {ft.get('att_bench', '-')} | {paper:.2f} | {ft.get('att', '-')} | "
+            f"{CITYFLOW_FIXED_TIME_ATT[scenario]:.1f} | {mp.get('att_bench', '-')} | "
+            f"{CITYFLOW_MAX_PRESSURE_BENCH[scenario]:.2f} |"
+        )
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,205 @@
+"""``grid2x2``: a tiny synthetic CityFlow scenario for fast tests.
+
+Four signalized intersections on a 2x2 grid, 300 m apart and centred on the origin (so
+half the coordinates are negative), with a virtual border node 300 m beyond each of the 8
+grid ends. Every road has 3 lanes (CityFlow order: left, straight, right) of 4 m at
+11.111 m/s, and every movement connects its lane to all 3 lanes of the outgoing road, as in
+the JiNan/Hangzhou benchmark files. Names follow CityFlow: ``intersection_{x}_{y}`` and
+``road_{x}_{y}_{heading}`` with heading 0 = east, 1 = north, 2 = west, 3 = south.
+
+Demand (fixed, no randomness), within 0..3599 s:
+- the 8 straight routes across the grid, one vehicle every 120 s each (repeated entries:
+  ``interval=120``, ``endTime > startTime``), 30 vehicles per route;
+- 8 routes that turn once (left at the first intersection from each border), one vehicle
+  every 240 s each, 15 per route;
+- 10 single vehicles (``startTime == endTime``) of a longer, slower type on the straight
+  routes, so the routes file has two vTypes.
+
+Examples:
+    >>> roadnet = grid_roadnet()
+    >>> sum(not i["virtual"] for i in roadnet["intersections"]), len(roadnet["roads"])
+    (4, 24)
+    >>> from mdrc_rl.scenarios.cityflow_flow import expand_flow
+    >>> len(expand_flow(grid_flow()))
+    370
+"""
+
+from __future__ import annotations
+
+from itertools import product
+
+SPACING = 300.0
+_STEP = {0: (1, 0), 1: (0, 1), 2: (-1, 0), 3: (0, -1)}
+_CAR = {
+    "length": 5.0,
+    "width": 2.0,
+    "maxPosAcc": 2.0,
+    "maxNegAcc": 4.5,
+    "usualPosAcc": 2.0,
+    "usualNegAcc": 4.5,
+    "minGap": 2.5,
+    "maxSpeed": 11.111,
+    "headwayTime": 2,
+}
+_BUS = {**_CAR, "length": 12.0, "maxPosAcc": 1.2, "maxSpeed": 8.333}
+# Green movements of CityFlow phases 1..8, as (heading of the incoming road, turn).
+_PHASES = (
+    {(0, "go_straight"), (2, "go_straight")},  # WT_ET
+    {(1, "go_straight"), (3, "go_straight")},  # NT_ST
+    {(0, "turn_left"), (2, "turn_left")},  # WL_EL
+    {(1, "turn_left"), (3, "turn_left")},  # NL_SL
+    {(0, "go_straight"), (0, "turn_left")},  # WT_WL
+    {(2, "go_straight"), (2, "turn_left")},  # ET_EL
+    {(1, "go_straight"), (1, "turn_left")},  # ST_SL
+    {(3, "go_straight"), (3, "turn_left")},  # NT_NL
+)
+
+
+def _nodes() -> dict[tuple[int, int], bool]:
+    """Grid position -> virtual, for interior (1..2) and border (0 or 3) positions."""
+    nodes = {(x, y): False for x, y in product((1, 2), repeat=2)}
+    for k in (1, 2):
+        nodes.update({(0, k): True, (3, k): True, (k, 0): True, (k, 3): True})
+    return nodes
+
+
+def _point(x: int, y: int) -> dict[str, float]:
+    return {"x": (x - 1.5) * SPACING, "y": (y - 1.5) * SPACING}
+
+
+def _road_id(x: int, y: int, heading: int) -> str:
+    return f"road_{x}_{y}_{heading}"
+
+
+def _road_links(x: int, y: int) -> list[dict]:
+    links = []
+    for heading in range(4):
+        dx, dy = _STEP[heading]
+        incoming = _road_id(x - dx, y - dy, heading)
+        # Lane 0 turns left, 1 goes straight, 2 turns right (CityFlow's inner-to-outer order).
+        for lane, (turn, out_heading) in enumerate(
+            (
+                ("turn_left", (heading + 1) % 4),
+                ("go_straight", heading),
+                ("turn_right", (heading + 3) % 4),
+            )
+        ):
+            outgoing = _road_id(x, y, out_heading)
+            links.append(
+                {
+                    "type": turn,
+                    "startRoad": incoming,
+                    "endRoad": outgoing,
+                    "direction": heading,
+                    "laneLinks": [
+                        {
+                            "startLaneIndex": lane,
+                            "endLaneIndex": end,
+                            "points": [_point(x, y), _point(x, y)],
+                        }
+                        for end in range(3)
+                    ],
+                }
+            )
+    return links
+
+
+def _light_phases(links: list[dict]) -> list[dict]:
+    rights = [i for i, link in enumerate(links) if link["type"] == "turn_right"]
+    phases = [{"time": 5, "availableRoadLinks": rights}]
+    for movements in _PHASES:
+        green = [
+            i for i, link in enumerate(links) if (link["direction"], link["type"]) in movements
+        ]
+        phases.append({"time": 30, "availableRoadLinks": sorted(green + rights)})
+    return phases
+
+
+def grid_roadnet() -> dict:
+    """The CityFlow roadnet JSON (as a dict) of the 2x2 grid."""
+    nodes = _nodes()
+    roads = []
+    for (x, y), virtual in nodes.items():
+        for heading, (dx, dy) in _STEP.items():
+            target = (x + dx, y + dy)
+            if target in nodes and not (virtual and nodes[target]):
+                roads.append(
+                    {
+                        "id": _road_id(x, y, heading),
+                        "points": [_point(x, y), _point(*target)],
+                        "lanes": [{"width": 4, "maxSpeed": 11.111}] * 3,
+                        "startIntersection": f"intersection_{x}_{y}",
+                        "endIntersection": f"intersection_{target[0]}_{target[1]}",
+                    }
+                )
+    intersections = []
+    for (x, y), virtual in nodes.items():
+        node_id = f"intersection_{x}_{y}"
+        links = [] if virtual else _road_links(x, y)
+        intersections.append(
+            {
+                "id": node_id,
+                "point": _point(x, y),
+                "width": 0 if virtual else 15,
+                "roads": [
+                    r["id"]
+                    for r in roads
+                    if node_id in (r["startIntersection"], r["endIntersection"])
+                ],
+                "roadLinks": links,
+                "trafficLight": {
+                    "roadLinkIndices": list(range(len(links))),
+                    "lightphases": [] if virtual else _light_phases(links),
+                },
+                "virtual": virtual,
+            }
+        )
+    return {"intersections": intersections, "roads": roads}
+
+
+def _straight_routes() -> list[list[str]]:
+    routes = []
+    for k in (1, 2):
+        routes.append([_road_id(x, k, 0) for x in (0, 1, 2)])  # eastbound on row k
+        routes.append([_road_id(x, k, 2) for x in (3, 2, 1)])  # westbound
+        routes.append([_road_id(k, y, 1) for y in (0, 1, 2)])  # northbound on column k
+        routes.append([_road_id(k, y, 3) for y in (3, 2, 1)])  # southbound
+    return routes
+
+
+def _turning_routes() -> list[list[str]]:
+    """From every border road, left at the first intersection, then on to the border."""
+    nodes = _nodes()
+    routes = []
+    for route in _straight_routes():
+        first = route[0]
+        x, y, heading = (int(part) for part in first.split("_")[1:])
+        dx, dy = _STEP[heading]
+        x, y = x + dx, y + dy  # the first intersection
+        heading = (heading + 1) % 4
+        path = [first]
+        while not nodes[(x, y)]:
+            path.append(_road_id(x, y, heading))
+            dx, dy = _STEP[heading]
+            x, y = x + dx, y + dy
+        routes.append(path)
+    return routes
+
+
+def _entry(vehicle: dict, route: list[str], start: float, end: float, interval: float) -> dict:
+    return {
+        "vehicle": dict(vehicle),
+        "route": route,
+        "interval": interval,
+        "startTime": start,
+        "endTime": end,
+    }
+
+
+def grid_flow() -> list[dict]:
+    """The CityFlow flow JSON (as a list) of the 2x2 grid."""
+    flow = [_entry(_CAR, r, 7 * j, 3599, 120) for j, r in enumerate(_straight_routes())]
+    flow += [_entry(_CAR, r, 60 + 11 * j, 3599, 240) for j, r in enumerate(_turning_routes())]
+    singles = _straight_routes()
+    flow += [_entry(_BUS, singles[j % 8], 300 * j + 45, 300 * j + 45, 1.0) for j in range(10)]
+    return flow
