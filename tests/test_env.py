@@ -142,3 +142,13 @@ def test_metrics_match_sumo_tripinfo(grid2x2, tmp_path):
     assert ours["awt"] == pytest.approx(sum(waiting) / 5)
     # FixedTime holds red for someone: the test must exercise waiting, not just driving.
     assert ours["awt"] > 0 and not math.isnan(ours["att_bench"])
+
+
+def test_cologne8_emergency_vehicles_are_reported_per_class():
+    env = TrafficSignalEnv("cologne8", emergency_share=0.1, episode_seconds=600)
+    assert env.n_agents == 8 and not env.valid.all()  # T-junctions have missing approaches
+    env.rollout(100, make_controller("advanced_max_pressure", env))
+    per_class = env.episode_metrics()["per_class"]
+    env.close()
+    assert per_class["emergency"]["n"] > 0 and per_class["regular"]["n"] > per_class["emergency"]["n"]
+    assert per_class["emergency"]["att"] > 0
