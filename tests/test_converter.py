@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 import sumolib
 
+from mdrc_rl.envs.simulation import sumo_binary
 from mdrc_rl.scenarios.cityflow import PlainFiles, build_net, convert_roadnet, write_plain_xml
 from mdrc_rl.scenarios.cityflow_flow import expand_flow, write_routes
 from mdrc_rl.scenarios.cityflow_signals import signal_program
@@ -336,7 +337,7 @@ def test_grid_runs_in_sumo_without_errors(tmp_path):
     net = convert_roadnet(grid_roadnet(), tmp_path, "grid")
     routes = write_routes(expand_flow(grid_flow()), tmp_path / "grid.rou.xml")
     proc = subprocess.run(
-        ["sumo", "-n", str(net), "-r", str(routes), "-e", "600", "--no-step-log"],
+        [sumo_binary(), "-n", str(net), "-r", str(routes), "-e", "600", "--no-step-log"],
         capture_output=True,
         text=True,
         check=False,

@@ -12,6 +12,7 @@ import xml.etree.ElementTree as ET
 
 import pytest
 
+from mdrc_rl.envs.simulation import sumo_binary
 from mdrc_rl.scenarios import (
     BuiltScenario,
     ScenarioInfo,
@@ -252,7 +253,7 @@ def test_emergency_cologne8_runs_in_sumo(cache):
     built = build_scenario("cologne8", cache, emergency_share=0.1)
     proc = subprocess.run(
         [
-            "sumo",
+            sumo_binary(),
             "-n",
             str(built.net_file),
             "-r",
