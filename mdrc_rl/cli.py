@@ -5,6 +5,7 @@ Commands:
     mdrc simulate --scenario S --controller C --seed N [--out FILE] [key=value ...]
     mdrc compare --scenario S --controllers A B ... --seeds 0 1 2 [--out FILE] [key=value ...]
     mdrc baselines [--scenarios ...] [--controllers ...] [--seeds ...]   resumable grid + report
+    mdrc train-controller --scenario S --controller C [--resume] [--ship] [key=value ...]
 
 Trailing ``key=value`` arguments are Hydra overrides of ``configs/simulate.yaml``
 (for example ``env.episode_seconds=600``).
@@ -13,6 +14,7 @@ Trailing ``key=value`` arguments are Hydra overrides of ``configs/simulate.yaml`
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
 import sys
 from collections.abc import Sequence
@@ -108,6 +110,17 @@ def _baselines(args) -> int:
     return 0
 
 
+def _train_controller(args) -> int:
+    from mdrc_rl.trainers.controller_run import train_controller
+
+    overrides = [f"scenario={args.scenario}", f"controller={args.controller}", *args.overrides]
+    if args.ship:
+        overrides.append("ship=true")
+    result = train_controller(overrides, resume=args.resume)
+    print(json.dumps(result, indent=2))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mdrc", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -133,12 +146,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("overrides", nargs="*", help="Hydra overrides, key=value")
     p.set_defaults(func=_compare)
 
-    from mdrc_rl.controllers import CONTROLLERS
+    from mdrc_rl.controllers import RULE_BASED
 
     p = sub.add_parser("baselines", help="rule-based controllers on many scenarios (resumable)")
     p.add_argument("--scenarios", nargs="+", default=[
         "jinan_1", "jinan_2", "jinan_3", "hangzhou_1", "hangzhou_2", "newyork_1", "newyork_2", "cologne8"])
-    p.add_argument("--controllers", nargs="+", default=list(CONTROLLERS))
+    p.add_argument("--controllers", nargs="+", default=list(RULE_BASED))
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     p.add_argument("--large", nargs="*", default=["newyork_1", "newyork_2"],
                    help="scenarios run with --seeds-large only (196 intersections, minutes each)")
@@ -147,6 +160,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--report", default="docs/results/baselines.md")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_baselines)
+
+    p = sub.add_parser("train-controller", help="train Advanced-MPLight or Advanced-CoLight (DQN)")
+    p.add_argument("--scenario", default="jinan_1")
+    p.add_argument("--controller", default="advanced_mplight")
+    p.add_argument("--resume", action="store_true", help="continue a killed run where it stopped")
+    p.add_argument("--ship", action="store_true", help="copy the result into the package's checkpoints")
+    p.add_argument("overrides", nargs="*", help="Hydra overrides of configs/train_controller.yaml")
+    p.set_defaults(func=_train_controller)
     return parser
 
 

@@ -24,7 +24,7 @@ VALID = (AGENTS, "valid")
 OBSERVATION_CLEAN = (AGENTS, "observation_clean")
 #: Sensor health, 1 = trusted, (N, 12).
 SENSOR_MASK = (AGENTS, "sensor_mask")
-#: The chosen phase per intersection, one-hot (N, n_phases).
+#: The chosen phase per intersection, an index in [0, n_phases), int64 (N,).
 ACTION = (AGENTS, "action")
 #: Q-values or phase scores per intersection, (N, n_phases).
 ACTION_VALUE = (AGENTS, "action_value")
@@ -40,3 +40,6 @@ TERMINATED = "terminated"
 TRUNCATED = "truncated"
 #: Simulated seconds since the episode began, int64 scalar.
 SIM_TIME = "sim_time"
+#: Q-value of the chosen action, (N,), written by TorchRL's QValueModule.
+CHOSEN_ACTION_VALUE = (AGENTS, "chosen_action_value")
+NEXT = "next"

@@ -2,14 +2,22 @@
 
 Examples:
     >>> sorted(CONTROLLERS)
-    ['advanced_max_pressure', 'fixed_time', 'max_pressure']
+    ['advanced_colight', 'advanced_max_pressure', 'advanced_mplight', 'fixed_time', 'max_pressure']
 """
 
-from mdrc_rl.controllers.factory import CONTROLLERS, make_controller, required_features
+from mdrc_rl.controllers.colight import CoLightQNet
+from mdrc_rl.controllers.factory import CONTROLLERS, RULE_BASED, make_controller, required_features
+from mdrc_rl.controllers.learned import LEARNED, load_controller
+from mdrc_rl.controllers.mplight import FRAPQNet
 from mdrc_rl.controllers.rule_based import AdvancedMaxPressure, FixedTime, MaxPressure
 
 __all__ = [
     "CONTROLLERS",
+    "LEARNED",
+    "RULE_BASED",
+    "CoLightQNet",
+    "FRAPQNet",
+    "load_controller",
     "AdvancedMaxPressure",
     "FixedTime",
     "MaxPressure",

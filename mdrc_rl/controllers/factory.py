@@ -5,13 +5,19 @@ from __future__ import annotations
 from tensordict.nn import TensorDictModule
 
 from mdrc_rl import keys
+from mdrc_rl.controllers.learned import LEARNED, load_controller
 from mdrc_rl.controllers.rule_based import AdvancedMaxPressure, FixedTime, MaxPressure
 
-#: Controller name -> the observation features it reads.
-CONTROLLERS: dict[str, tuple[str, ...]] = {
+#: Rule-based controller name -> the observation features it reads.
+RULE_BASED: dict[str, tuple[str, ...]] = {
     "fixed_time": (),
     "max_pressure": ("raw_pressure",),
     "advanced_max_pressure": ("pressure", "running"),
+}
+#: Every controller name -> the observation features it reads.
+CONTROLLERS: dict[str, tuple[str, ...]] = {
+    **RULE_BASED,
+    **{name: features for name, (features, _reward) in LEARNED.items()},
 }
 
 
@@ -33,10 +39,15 @@ def make_controller(name: str, env) -> TensorDictModule:
     It reads ``("agents", "observation")`` (and the phase or clock where the rule needs
     them) and writes ``("agents", "action_value")`` and ``("agents", "action")``.
 
+    Learned controllers (``advanced_mplight``, ``advanced_colight``) load the checkpoint
+    shipped for the env's scenario and must match its layout exactly.
+
     Raises:
         ValueError: the name is unknown or the env lacks a feature the controller reads.
     """
     needed = required_features(name)
+    if name in LEARNED:
+        return load_controller(name, env.scenario.name, env=env)
     missing = [f for f in needed if f not in env.features]
     if missing:
         raise ValueError(

@@ -129,6 +129,7 @@ class TrafficSignalEnv(EnvBase):
         self._sim = SumoSimulation()
         self._sim.start(self._sumo_args(), self._inputs)
         self._fresh = True
+        self.last_episode_metrics: dict | None = None
         try:
             self._discover()
         except Exception:
@@ -192,6 +193,13 @@ class TrafficSignalEnv(EnvBase):
                     )
             topologies.append(movement_topology(tls, links))
         self.topologies = tuple(topologies)
+        # Where each intersection is: the mean stop-line point of its incoming lanes
+        # (a joined traffic light spans several junctions, so no single node position).
+        ends = [
+            [sumo.lane.getShape(lane)[-1] for lanes in t.channel_in_lanes for lane in lanes]
+            for t in topologies
+        ]
+        self.positions = torch.tensor(np.array([np.mean(e, axis=0) for e in ends]), dtype=torch.float32)
         self.n_agents = len(topologies)
         self.sensors = MovementSensors(topologies, self.features, lane_lengths, edge_lanes)
         self.valid = torch.tensor(np.stack([t.valid for t in topologies]), dtype=torch.bool)
@@ -333,6 +341,9 @@ class TrafficSignalEnv(EnvBase):
         phase[torch.arange(self.n_agents), torch.as_tensor(self._phase)] = 1.0
         sim_time = self.sim_time
         done = torch.tensor([sim_time >= self.episode_seconds - 1e-6])
+        if done.item():
+            # Kept past the next reset, which a collector performs right away.
+            self.last_episode_metrics = self.metrics.summary()
         agents = {
             "observation": torch.as_tensor(self.sensors.stack(values), dtype=torch.float32),
             "phase": phase,
@@ -355,7 +366,10 @@ class TrafficSignalEnv(EnvBase):
 
     # ------------------------------------------------------------------ results
     def episode_metrics(self) -> dict:
-        """Metrics of the current (or just finished) episode, see :mod:`.metrics`."""
+        """Metrics of the current (or just finished) episode, see :mod:`.metrics`.
+
+        ``last_episode_metrics`` keeps those of the last finished episode after a reset.
+        """
         return self.metrics.summary()
 
     def close(self, *, raise_if_closed: bool = True) -> None:
@@ -368,4 +382,7 @@ class TrafficSignalEnv(EnvBase):
     def __del__(self) -> None:  # pragma: no cover - interpreter shutdown order varies
         sim = self.__dict__.get("_sim")
         if sim is not None:
-            sim.close()
+            try:
+                sim.close()
+            except Exception:
+                pass

@@ -1,0 +1,292 @@
+"""DQN training of Advanced-MPLight / Advanced-CoLight, the Advanced-XLight way.
+
+One *round* is one episode collected with an epsilon-greedy policy (epsilon 0.8, times
+0.95 per round, floor 0.2) into a replay buffer, then ``updates_per_round`` gradient steps
+of TorchRL's ``DQNLoss`` (gamma 0.8, Adam lr 1e-3, batches of 20) and, every 5 rounds, a
+hard update of the target network. 80 rounds by default.
+
+The replay buffer holds whole-network transitions (all N intersections of one decision),
+so CoLight sees its neighbours; its capacity is ``buffer_size`` *intersection* transitions
+(12,000 as in the paper), i.e. ``buffer_size // N`` decisions. A batch of 20 decisions is
+20 x N intersection samples for the shared network.
+
+Every round ends with an atomic checkpoint (networks, optimiser, replay buffer, round,
+logger run id). Each round's randomness is seeded from (seed, round) and SUMO gets
+``seed + round``, so a run killed after round k and resumed with ``--resume`` ends with
+exactly the parameters of an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictSequential
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.modules import EGreedyModule
+from torchrl.objectives import DQNLoss, HardUpdate
+from tqdm.auto import tqdm
+
+from mdrc_rl import keys
+from mdrc_rl.controllers.learned import LEARNED, checkpoint_dict, q_network_for_env, q_policy
+from mdrc_rl.envs import TrafficSignalEnv
+from mdrc_rl.io import write_json_atomic
+from mdrc_rl.trainers.checkpointing import load_training_state, torch_save_atomic
+from mdrc_rl.trainers.loggers import make_logger
+
+
+@dataclass
+class ControllerTrainConfig:
+    """Settings of one controller training run (defaults: the paper's table)."""
+
+    scenario: str = "jinan_1"
+    """Scenario to train on."""
+    controller: str = "advanced_mplight"
+    """advanced_mplight or advanced_colight."""
+    rounds: int = 80
+    """Episodes of collection + training."""
+    seed: int = 0
+    """Base seed: SUMO gets seed + round, torch is seeded from (seed, round)."""
+    gamma: float = 0.8
+    """Discount."""
+    lr: float = 1e-3
+    """Adam learning rate."""
+    batch_size: int = 20
+    """Decisions (whole-network transitions) per gradient step."""
+    buffer_size: int = 12000
+    """Replay capacity in intersection transitions."""
+    updates_per_round: int = 100
+    """Gradient steps after each collected episode."""
+    target_update_rounds: int = 5
+    """Rounds between hard target-network updates."""
+    eps_init: float = 0.8
+    """Exploration at round 0."""
+    eps_decay: float = 0.95
+    """Exploration multiplier per round."""
+    eps_min: float = 0.2
+    """Exploration floor."""
+    episode_seconds: float | None = None
+    """Episode length (None: the scenario's 3,600 s)."""
+    out_dir: str = "runs/controllers"
+    """Checkpoints and logs go to out_dir/<scenario>/<controller>/."""
+    logger: str = "wandb"
+    """wandb (offline by default), csv or none."""
+    progress: bool = True
+    """Show a progress bar over rounds."""
+
+    def __post_init__(self) -> None:
+        if self.controller not in LEARNED:
+            raise ValueError(f"unknown learned controller {self.controller!r}; expected one of {sorted(LEARNED)}")
+        for name in ("rounds", "batch_size", "buffer_size", "target_update_rounds"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.updates_per_round < 0:
+            raise ValueError(f"updates_per_round must be >= 0, got {self.updates_per_round}")
+        if not 0.0 <= self.eps_min <= self.eps_init <= 1.0:
+            raise ValueError(f"need 0 <= eps_min <= eps_init <= 1, got {self.eps_min}, {self.eps_init}")
+
+    def epsilon(self, round_index: int) -> float:
+        """Exploration rate of a round.
+
+        Examples:
+            >>> ControllerTrainConfig().epsilon(0), round(ControllerTrainConfig().epsilon(2), 4)
+            (0.8, 0.722)
+        """
+        return max(self.eps_min, self.eps_init * self.eps_decay**round_index)
+
+    @property
+    def run_dir(self) -> Path:
+        return Path(self.out_dir) / self.scenario / self.controller
+
+
+def _add_agent_done(td: TensorDictBase) -> TensorDictBase:
+    """Copy the root done flags into the agents group, where DQNLoss reads them."""
+    for nested in (td, td.get(keys.NEXT)):
+        n_agents = nested.get(keys.AGENTS).shape[-1]
+        for root, agent in (
+            (keys.DONE, keys.AGENT_DONE),
+            (keys.TERMINATED, keys.AGENT_TERMINATED),
+            (keys.TRUNCATED, keys.AGENT_TRUNCATED),
+        ):
+            flag = nested.get(root)
+            nested.set(agent, flag.unsqueeze(-2).expand(*flag.shape[:-1], n_agents, 1).clone())
+    return td
+
+
+class ControllerTrainer:
+    """Explicit DQN loop; ``train()`` runs (or resumes) until ``rounds`` are done.
+
+    Args:
+        config: The run's settings.
+        env: Optionally an already open env (tests); by default one is made per config.
+    """
+
+    def __init__(self, config: ControllerTrainConfig, env: TrafficSignalEnv | None = None) -> None:
+        self.config = config
+        features, reward = LEARNED[config.controller]
+        self.env = env or TrafficSignalEnv(
+            config.scenario, features=features, reward=reward, episode_seconds=config.episode_seconds
+        )
+        if tuple(self.env.features) != features or self.env.reward_kind != reward:
+            raise ValueError(
+                f"{config.controller} trains on features {features} with reward {reward!r}; the env "
+                f"has {self.env.features} and {self.env.reward_kind!r}"
+            )
+        torch.manual_seed(config.seed)
+        self.q_net = q_network_for_env(config.controller, self.env)
+        self.policy = q_policy(self.q_net, self.env.n_agents, len(self.env.phase_names))
+        self.loss = DQNLoss(self.policy, action_space=self.env.full_action_spec[keys.ACTION], delay_value=True)
+        self.loss.set_keys(
+            action_value=keys.ACTION_VALUE,
+            action=keys.ACTION,
+            value=keys.CHOSEN_ACTION_VALUE,
+            reward=keys.REWARD,
+            done=keys.AGENT_DONE,
+            terminated=keys.AGENT_TERMINATED,
+        )
+        self.loss.make_value_estimator(gamma=config.gamma)
+        self.target_updater = HardUpdate(self.loss, value_network_update_interval=config.target_update_rounds)
+        self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=config.lr)
+        self.explore = EGreedyModule(
+            self.env.full_action_spec[keys.ACTION],
+            eps_init=config.eps_init,
+            eps_end=config.eps_min,
+            action_key=keys.ACTION,
+        )
+        capacity = max(1, config.buffer_size // self.env.n_agents)
+        self.buffer = ReplayBuffer(storage=LazyTensorStorage(capacity), batch_size=config.batch_size)
+        self.round = 0
+        self.history: list[dict] = []
+        self.run_id: str | None = None
+        self.train_seconds = 0.0
+
+    # ----------------------------------------------------------- state
+    def state_dict(self) -> dict:
+        """Everything a resumed run needs, as plain data (safe to load weights-only)."""
+        return {
+            "round": self.round,
+            "q_net": self.q_net.state_dict(),
+            "loss": self.loss.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "buffer": self.buffer.state_dict(),
+            "history": json.dumps(self.history),
+            "run_id": self.run_id,
+            "train_seconds": self.train_seconds,
+            "config": dataclasses.asdict(self.config),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        saved = {k: v for k, v in state["config"].items() if k not in ("rounds", "progress", "logger", "out_dir")}
+        current = {k: v for k, v in dataclasses.asdict(self.config).items() if k in saved}
+        if saved != current:
+            diff = {k: (saved[k], current[k]) for k in saved if saved[k] != current[k]}
+            raise ValueError(f"cannot resume: the checkpoint was made with other settings {diff}")
+        self.q_net.load_state_dict(state["q_net"])
+        self.loss.load_state_dict(state["loss"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.buffer.load_state_dict(state["buffer"])
+        self.round = int(state["round"])
+        self.history = json.loads(state["history"])
+        self.run_id = state["run_id"]
+        self.train_seconds = float(state["train_seconds"])
+        # HardUpdate counts rounds since the last sync; it restarts in step with them.
+        self.target_updater._steps = self.round % self.config.target_update_rounds
+
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.config.run_dir / "training_state.pt"
+
+    # ----------------------------------------------------------- loop
+    def train(self, resume: bool = False) -> list[dict]:
+        cfg = self.config
+        if resume and self.checkpoint_path.exists():
+            self.load_state_dict(load_training_state(self.checkpoint_path))
+        elif self.checkpoint_path.exists() and not resume:
+            raise ValueError(
+                f"{self.checkpoint_path} exists: pass resume=True (--resume) to continue it, or "
+                f"choose another out_dir"
+            )
+        if self.run_id is None:
+            self.run_id = f"{cfg.scenario}-{cfg.controller}-s{cfg.seed}-{int(time.time())}"
+        logger = make_logger(cfg.logger, f"{cfg.scenario}-{cfg.controller}", cfg.run_dir / "logs", self.run_id)
+        n_decisions = int(self.env.episode_seconds // self.env.decision_interval)
+        explore_policy = TensorDictSequential(self.policy, self.explore)
+        collector = Collector(
+            self.env,
+            explore_policy,
+            frames_per_batch=n_decisions,
+            total_frames=-1,
+            reset_at_each_iter=True,
+            auto_register_policy_transforms=False,
+        )
+        bar = tqdm(total=cfg.rounds, initial=self.round, desc=f"{cfg.scenario} {cfg.controller}", disable=not cfg.progress)
+        iterator = iter(collector)
+        try:
+            while self.round < cfg.rounds:
+                start = time.perf_counter()
+                r = self.round
+                torch.manual_seed(cfg.seed * 1_000_003 + r)
+                self.env.set_seed(cfg.seed + r)
+                self.explore.eps.fill_(cfg.epsilon(r))
+                data = next(iterator)
+                metrics = self.env.last_episode_metrics or self.env.episode_metrics()
+                self.buffer.extend(_add_agent_done(data.exclude("collector").clone()))
+                loss_value = self._update()
+                self.target_updater.step()
+                self.round += 1
+                self.train_seconds += time.perf_counter() - start
+                row = {
+                    "round": r,
+                    "epsilon": cfg.epsilon(r),
+                    "att": metrics["att"],
+                    "att_bench": metrics["att_bench"],
+                    "throughput": metrics["throughput"],
+                    "mean_reward": float(data[keys.NEXT, keys.REWARD].mean()),
+                    "loss": loss_value,
+                    "train_seconds": self.train_seconds,
+                }
+                self.history.append(row)
+                if logger is not None:
+                    for key, value in row.items():
+                        if key != "round":
+                            logger.log_scalar(f"train/{key}", value, step=r)
+                torch_save_atomic(self.state_dict(), self.checkpoint_path)
+                bar.update(1)
+                bar.set_postfix(att=f"{metrics['att']:.0f}", eps=f"{cfg.epsilon(r):.2f}")
+        finally:
+            bar.close()
+            collector.shutdown(close_env=False) if hasattr(collector, "shutdown") else None
+            if logger is not None and hasattr(logger, "experiment") and cfg.logger == "wandb":
+                logger.experiment.finish()
+        write_json_atomic(cfg.run_dir / "history.json", self.history)
+        return self.history
+
+    def _update(self) -> float:
+        if len(self.buffer) < 1 or self.config.updates_per_round == 0:
+            return float("nan")
+        total = 0.0
+        for _ in range(self.config.updates_per_round):
+            batch = self.buffer.sample()
+            loss = self.loss(batch)["loss"]
+            self.optimizer.zero_grad()
+            loss.backward()
+            self.optimizer.step()
+            total += float(loss.detach())
+        return total / self.config.updates_per_round
+
+    def controller_checkpoint(self) -> dict:
+        """The trained controller as a shippable checkpoint dict."""
+        config = {k: v for k, v in dataclasses.asdict(self.config).items() if k != "progress"}
+        config["rounds_trained"] = self.round
+        config["train_seconds"] = self.train_seconds
+        config["history"] = json.dumps(self.history)
+        return checkpoint_dict(self.config.controller, self.env, self.q_net, config, model_kwargs={})
+
+    def close(self) -> None:
+        self.env.close()
