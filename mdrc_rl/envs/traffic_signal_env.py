@@ -14,6 +14,7 @@ existing channels, ``"sim_time"`` seconds since the episode began; action
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Sequence
 
 import numpy as np
@@ -382,7 +383,5 @@ class TrafficSignalEnv(EnvBase):
     def __del__(self) -> None:  # pragma: no cover - interpreter shutdown order varies
         sim = self.__dict__.get("_sim")
         if sim is not None:
-            try:
+            with contextlib.suppress(Exception):
                 sim.close()
-            except Exception:
-                pass
