@@ -6,6 +6,7 @@ Commands:
     mdrc compare --scenario S --controllers A B ... --seeds 0 1 2 [--out FILE] [key=value ...]
     mdrc baselines [--scenarios ...] [--controllers ...] [--seeds ...]   resumable grid + report
     mdrc train-controller --scenario S --controller C [--resume] [--ship] [key=value ...]
+    mdrc controllers-report [--seeds 0 1 2]     evaluate shipped controllers, write the report
 
 Trailing ``key=value`` arguments are Hydra overrides of ``configs/simulate.yaml``
 (for example ``env.episode_seconds=600``).
@@ -121,6 +122,17 @@ def _train_controller(args) -> int:
     return 0
 
 
+def _controllers_report(args) -> int:
+    from mdrc_rl.evaluation.controllers_report import render
+    from mdrc_rl.io import write_text_atomic
+
+    command = "mdrc controllers-report" + (" --seeds " + " ".join(map(str, args.seeds)) if args.seeds != [0, 1, 2] else "")
+    report = render(args.seeds, args.results_dir, args.baselines_dir, args.figures_dir, command, not args.quiet)
+    write_text_atomic(args.report, report)
+    print(report)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mdrc", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -168,6 +180,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ship", action="store_true", help="copy the result into the package's checkpoints")
     p.add_argument("overrides", nargs="*", help="Hydra overrides of configs/train_controller.yaml")
     p.set_defaults(func=_train_controller)
+
+    p = sub.add_parser("controllers-report", help="evaluate the shipped controllers and write the report")
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    p.add_argument("--results-dir", default="docs/results/controllers")
+    p.add_argument("--baselines-dir", default="docs/results/baselines")
+    p.add_argument("--figures-dir", default="docs/results/figures")
+    p.add_argument("--report", default="docs/results/controllers.md")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_controllers_report)
     return parser
 
 

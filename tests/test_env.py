@@ -152,3 +152,13 @@ def test_cologne8_emergency_vehicles_are_reported_per_class():
     env.close()
     assert per_class["emergency"]["n"] > 0 and per_class["regular"]["n"] > per_class["emergency"]["n"]
     assert per_class["emergency"]["att"] > 0
+
+
+def test_pressure_reward_is_the_intersection_pressure(grid2x2):
+    env = TrafficSignalEnv(grid2x2, episode_seconds=150, reward="pressure", features=("queue",))
+    try:
+        td = env.rollout(10, make_controller("fixed_time", env))
+        reward = td["next", keys.REWARD].squeeze(-1)
+        assert (reward <= 0).all() and (reward < 0).any()
+    finally:
+        env.close()

@@ -40,6 +40,9 @@ def test_shared_lane_is_split_and_pressures_follow_definitions():
     assert values["raw_pressure"][0, wt] == pytest.approx(4.0 - 4.0)
     assert values["raw_pressure"][0, wr] == pytest.approx(2.0 - 5.0)
     assert values["count"][0].sum() == pytest.approx(in_halting.sum() + 2)
+    # Intersection totals count every lane once: in 4 + 2, out 1 + 3 + 5.
+    assert values["intersection_queue"].tolist() == [6.0]
+    assert values["intersection_pressure"].tolist() == [6.0 - 9.0]
     obs = sensors.stack(values)
     assert obs.shape == (1, 12, 4)
     assert obs[0, wt, 1] == values["pressure"][0, wt]

@@ -87,6 +87,9 @@ class MovementSensors:
         rows = self.n_agents * N_CHANNELS
         # How many channels of the same intersection each incoming lane serves.
         self.w_in = np.zeros((rows, len(in_lanes)))
+        # Each intersection's incoming and outgoing lanes, every lane once.
+        self.a_in = np.zeros((self.n_agents, len(in_lanes)))
+        self.a_out = np.zeros((self.n_agents, len(out_lanes)))
         self.w_out_mean = np.zeros((rows, len(out_lanes)))
         self.w_out_sum = np.zeros((rows, len(out_lanes)))
         for a, topo in enumerate(topologies):
@@ -94,6 +97,10 @@ class MovementSensors:
             for lanes in topo.channel_in_lanes:
                 for lane in lanes:
                     share[lane] = share.get(lane, 0) + 1
+                    self.a_in[a, in_pos[lane]] = 1.0
+            for edges in topo.channel_out_edges:
+                for lane in (x for e in edges for x in edge_lanes[e]):
+                    self.a_out[a, out_pos[lane]] = 1.0
             for c in range(N_CHANNELS):
                 row = a * N_CHANNELS + c
                 for lane in topo.channel_in_lanes[c]:
@@ -114,6 +121,11 @@ class MovementSensors:
     ) -> dict[str, np.ndarray]:
         """Mix per-lane readings into every feature, each of shape (N, 12).
 
+        Two per-intersection totals, shape (N,), come along for rewards:
+        ``intersection_queue`` (halting vehicles on its incoming lanes) and
+        ``intersection_pressure`` (halting on its incoming lanes minus halting on its
+        outgoing lanes, each lane counted once: MPLight's pressure).
+
         Args:
             in_halting: Halting vehicles per incoming lane, in ``self.in_lanes`` order.
             in_count: Vehicles per incoming lane.
@@ -130,7 +142,10 @@ class MovementSensors:
             "raw_pressure": queue - self.w_out_sum @ out_halting,
             "outgoing_queue": out_mean,
         }
-        return {k: v.reshape(self.n_agents, N_CHANNELS) for k, v in values.items()}
+        out = {k: v.reshape(self.n_agents, N_CHANNELS) for k, v in values.items()}
+        out["intersection_queue"] = self.a_in @ in_halting
+        out["intersection_pressure"] = self.a_in @ in_halting - self.a_out @ out_halting
+        return out
 
     def stack(self, values: dict[str, np.ndarray]) -> np.ndarray:
         """The observation (N, 12, F) of the configured features."""

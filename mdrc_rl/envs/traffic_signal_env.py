@@ -56,7 +56,8 @@ class TrafficSignalEnv(EnvBase):
         yellow: Seconds of yellow when a phase changes (part of the interval).
         episode_seconds: Episode length; defaults to the scenario's (3,600 s).
         reward: ``"queue"`` (halting vehicles on the incoming lanes) or ``"pressure"``
-            (absolute summed movement pressure), each times ``-reward_scale``.
+            (absolute intersection pressure: halting vehicles on the incoming lanes minus
+            those on the outgoing lanes, each lane once), each times ``-reward_scale``.
         reward_scale: Scale of the negative reward (the benchmarks use 0.25).
         time_to_teleport: SUMO's jam teleport threshold in s (-1 disables teleports);
             teleports are counted in the metrics.
@@ -331,13 +332,13 @@ class TrafficSignalEnv(EnvBase):
 
     def _reward(self, values: dict[str, np.ndarray]) -> np.ndarray:
         if self.reward_kind == "queue":
-            per_agent = values["queue"].sum(axis=1)
+            per_agent = values["intersection_queue"]
         else:
-            per_agent = np.abs(values["raw_pressure"].sum(axis=1))
+            per_agent = np.abs(values["intersection_pressure"])
         return -self.reward_scale * per_agent
 
     def _observation(self, values: dict[str, np.ndarray], reward) -> TensorDictBase:
-        self.metrics.record_decision(float(values["queue"].sum()))
+        self.metrics.record_decision(float(values["intersection_queue"].sum()))
         phase = torch.zeros(self.n_agents, MAX_PHASES)
         phase[torch.arange(self.n_agents), torch.as_tensor(self._phase)] = 1.0
         sim_time = self.sim_time

@@ -33,9 +33,16 @@ def config_from_overrides(overrides: Sequence[str]) -> tuple[ControllerTrainConf
     return ControllerTrainConfig(**raw), ship
 
 
-def train_controller(overrides: Sequence[str], resume: bool = False) -> dict:
-    """Train (or resume) a controller; write its checkpoint; return a summary."""
-    config, ship = config_from_overrides(overrides)
+def train_controller(overrides: Sequence[str], resume: bool = False, ship: bool | None = None) -> dict:
+    """Train (or resume) a controller; write its checkpoint; return a summary.
+
+    Args:
+        overrides: Hydra overrides of ``configs/train_controller.yaml``.
+        resume: Continue the run in ``out_dir`` where it stopped.
+        ship: Copy the result into the package's checkpoints (default: the config's).
+    """
+    config, ship_cfg = config_from_overrides(overrides)
+    ship = ship_cfg if ship is None else ship
     torch.set_num_threads(1)  # small networks: one thread each lets two runs share 2 cores
     trainer = ControllerTrainer(config)
     try:

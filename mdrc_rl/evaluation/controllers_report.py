@@ -1,0 +1,113 @@
+"""``docs/results/controllers.md``: trained controllers beside the rule-based ones.
+
+For every shipped checkpoint, greedy evaluation episodes (resumable, one JSON per run) are
+run next to FixedTime and Advanced-MaxPressure on the same seeds; the training history
+kept in each checkpoint gives the learning curves (PNG, one per scenario).
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import statistics
+from collections.abc import Sequence
+from pathlib import Path
+
+from mdrc_rl.controllers import learned
+from mdrc_rl.evaluation.grid import load_results, mean_std, run_grid
+
+METRICS = ("att", "att_bench", "throughput", "mean_waiting_vehicles")
+REFERENCE = ("fixed_time", "advanced_max_pressure")
+
+
+def shipped_runs() -> list[tuple[str, str, Path]]:
+    """(scenario, controller, path) of every shipped controller checkpoint."""
+    out = []
+    for path in sorted(learned.CHECKPOINT_DIR.glob("*__*.pt")):
+        controller, scenario = path.stem.split("__", 1)
+        out.append((scenario, controller, path))
+    return out
+
+
+def plot_learning_curves(scenario: str, histories: dict[str, list[dict]], references: dict[str, float], path: Path) -> Path:
+    """ATT per training round (epsilon-greedy episodes) with reference lines."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for controller, history in histories.items():
+        ax.plot([r["round"] for r in history], [r["att"] for r in history], label=f"{controller} (training, ε-greedy)")
+    for name, value in references.items():
+        ax.axhline(value, linestyle="--", linewidth=1, color="gray" if name == "fixed_time" else "black", label=f"{name} (greedy eval)")
+    ax.set_xlabel("training round (one 3,600 s episode each)")
+    ax.set_ylabel("ATT (s)")
+    ax.set_title(f"{scenario}: learning curves")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def render(
+    seeds: Sequence[int],
+    results_dir: str | Path,
+    baselines_dir: str | Path,
+    figures_dir: str | Path,
+    command: str,
+    progress: bool = True,
+) -> str:
+    """Evaluate what is missing, draw the curves, and return the Markdown report."""
+    runs = shipped_runs()
+    scenarios = sorted({s for s, _, _ in runs})
+    for scenario in scenarios:
+        names = [c for s, c, _ in runs if s == scenario]
+        run_grid([scenario], names, seeds, results_dir, progress=progress)
+        run_grid([scenario], REFERENCE, seeds, baselines_dir, progress=progress)
+    results = [r for r in load_results(results_dir) + load_results(baselines_dir) if r["seed"] in seeds]
+    lines = [
+        "# Trained controllers (Advanced-MPLight, Advanced-CoLight) on SUMO",
+        "",
+        f"Made by: `{command}`; training by `mdrc train-controller --scenario S --controller C --ship`",
+        "(80 rounds, the paper's DQN settings, `configs/train_controller.yaml`).",
+        f"Evaluation: greedy policy, seeds {', '.join(map(str, seeds))}, mean ± sample std;",
+        "FixedTime and Advanced-MaxPressure on the same seeds (from `docs/results/baselines/`).",
+        f"Machine: {platform.machine()}, 2 vCPUs, Python {platform.python_version()}; training",
+        "wall-clock is for the whole run on this machine (two runs shared its two cores).",
+        "",
+    ]
+    for scenario in scenarios:
+        rows = {}
+        for r in results:
+            if r["scenario"] == scenario:
+                rows.setdefault(r["controller"], []).append(r)
+        amp = rows.get("advanced_max_pressure")
+        amp_att = statistics.fmean(r["att"] for r in amp) if amp else float("nan")
+        lines += [
+            f"## {scenario}",
+            "",
+            "| controller | ATT (s) | ATT bench (s) | throughput | waiting veh. | ATT / Adv-MP | rounds | training wall-clock |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        histories, references = {}, {}
+        for controller in (*REFERENCE, *[c for s, c, _ in runs if s == scenario]):
+            if controller not in rows:
+                continue
+            cells = [mean_std([float(r[m]) for r in rows[controller]]) for m in METRICS]
+            ratio = statistics.fmean(r["att"] for r in rows[controller]) / amp_att
+            rounds = wall = "-"
+            path = learned.shipped_checkpoint(controller, scenario)
+            if path.exists():
+                config = learned.read_checkpoint(path)["config"]
+                rounds = str(config["rounds_trained"])
+                wall = f"{config['train_seconds'] / 60:.0f} min"
+                histories[controller] = json.loads(config.get("history", "[]"))
+            else:
+                references[controller] = statistics.fmean(r["att"] for r in rows[controller])
+            lines.append(f"| {controller} | {' | '.join(cells)} | {ratio:.3f} | {rounds} | {wall} |")
+        figure = plot_learning_curves(scenario, histories, references, Path(figures_dir) / f"learning_{scenario}.png")
+        lines += ["", f"![learning curves]({Path(figure).relative_to(Path(figures_dir).parent).as_posix()})", ""]
+    return "\n".join(lines) + "\n"
