@@ -11,7 +11,7 @@ gamma: 0.8
 lr: 0.001
 batch_size: 20           # decisions (whole-network transitions) per gradient step
 buffer_size: 12000       # replay capacity in intersection transitions
-updates_per_round: 100
+updates_per_round: 400      # gradient steps per round; 100 left CoLight far behind (see docs)
 target_update_rounds: 5
 eps_init: 0.8
 eps_decay: 0.95

@@ -101,3 +101,20 @@ def test_phase_channels_cover_all_non_right_movements():
         covered |= set(phase_channels(name))
     assert covered == {i for i in range(12) if i % 3 != 2}
     assert np.unique([len(phase_channels(p)) for p in phase_names(8)]).tolist() == [2]
+
+
+def test_shared_lane_movements_get_permissive_green_not_red():
+    # One lane "w_0" carries W left, straight and right (as at Cologne's junctions): a
+    # red left arrow there would stop the straight traffic behind a waiting left-turner.
+    links = [
+        LinkGeometry(0, "w_0", "to_n_0", "w", "to_n", 0.0, 90.0),
+        LinkGeometry(1, "w_0", "to_e_0", "w", "to_e", 0.0, 0.0),
+        LinkGeometry(2, "w_0", "to_s_0", "w", "to_s", 0.0, -90.0),
+        LinkGeometry(3, "n_0", "to_s_0", "n", "to_s", -90.0, -90.0),
+    ]
+    topo = movement_topology("J", links)
+    assert topo.green_state("WT_ET") == "gGgr"
+    assert topo.green_state("WL_EL") == "Gggr"
+    assert topo.green_state("NT_ST") == "rrgG"
+    assert topo.yellow_state("WT_ET", "NT_ST") == "yygr"
+    assert topo.yellow_state("WT_ET", "WL_EL") == "Gggr"  # the lane keeps its green, no yellow

@@ -115,6 +115,7 @@ class MovementTopology:
         tls_id: Traffic light id.
         n_links: Length of the traffic light's state string.
         link_channel: Channel of each controlled link (-1 for a link we could not classify).
+        link_in_lane: Incoming lane of each controlled link ("" where the index is unused).
         channel_in_lanes: Per channel, the incoming lanes that serve it.
         channel_out_edges: Per channel, the outgoing edges it feeds.
         valid: Boolean mask (12,) of channels that exist here.
@@ -123,6 +124,7 @@ class MovementTopology:
     tls_id: str
     n_links: int
     link_channel: tuple[int, ...]
+    link_in_lane: tuple[str, ...]
     channel_in_lanes: tuple[tuple[str, ...], ...]
     channel_out_edges: tuple[tuple[str, ...], ...]
     valid: np.ndarray
@@ -131,22 +133,25 @@ class MovementTopology:
         """The SUMO state string while a phase is green.
 
         ``G`` for the phase's movements, ``g`` (green, yield) for right turns, which are
-        always allowed, ``r`` otherwise.
+        always allowed, and for the other movements of a *shared* lane that carries a
+        phase movement (a vehicle waiting to turn would otherwise block the lane for the
+        movement that has green), ``r`` otherwise.
 
         Examples:
             >>> links = [LinkGeometry(0, "a", "b", "w", "e", 0.0, 0.0),
             ...          LinkGeometry(1, "c", "d", "n", "e", -90.0, 0.0),
-            ...          LinkGeometry(2, "a", "s", "w", "s", 0.0, -90.0)]
-            >>> movement_topology("J", links).green_state("WT_ET")
-            'Grg'
+            ...          LinkGeometry(2, "a", "s", "w", "s", 0.0, -90.0),
+            ...          LinkGeometry(3, "a", "n", "w", "n", 0.0, 90.0)]
+            >>> movement_topology("J", links).green_state("WT_ET")   # lane a also turns left
+            'Grgg'
         """
-        return self._state(set(phase_channels(phase_name)), set())
+        return "".join(self._green_links(phase_name))
 
     def yellow_state(self, old_phase: str, new_phase: str) -> str:
         """The state string of the yellow between two greens.
 
-        Movements green in both phases stay green, those that lose green show ``y``, those
-        about to get green wait at red; right turns stay ``g``.
+        Links green in both phases keep their green, those that lose green show ``y``,
+        those about to get green wait at red; right turns stay ``g``.
 
         Examples:
             >>> links = [LinkGeometry(0, "a", "b", "w", "e", 0.0, 0.0),
@@ -155,21 +160,28 @@ class MovementTopology:
             >>> movement_topology("J", links).yellow_state("WT_ET", "NL_SL")
             'yrg'
         """
-        old, new = set(phase_channels(old_phase)), set(phase_channels(new_phase))
-        return self._state(old & new, old - new)
+        old, new = self._green_links(old_phase), self._green_links(new_phase)
+        return "".join(
+            n if n != "r" and o != "r" else ("y" if o != "r" else "r")
+            for o, n in zip(old, new, strict=True)
+        )
 
-    def _state(self, green: set[int], yellow: set[int]) -> str:
-        state = []
-        for channel in self.link_channel:
-            if channel >= 0 and TURNS[channel % 3] == "R":
-                state.append("g")
+    def _green_links(self, phase_name: str) -> list[str]:
+        green = set(phase_channels(phase_name))
+        state = ["r"] * self.n_links
+        served_lanes = set()
+        for i, channel in enumerate(self.link_channel):
+            if channel < 0:
+                continue
+            if TURNS[channel % 3] == "R":
+                state[i] = "g"
             elif channel in green:
-                state.append("G")
-            elif channel in yellow:
-                state.append("y")
-            else:
-                state.append("r")
-        return "".join(state)
+                state[i] = "G"
+                served_lanes.add(self.link_in_lane[i])
+        for i, lane in enumerate(self.link_in_lane):
+            if state[i] == "r" and lane in served_lanes and self.link_channel[i] >= 0:
+                state[i] = "g"
+        return state
 
 
 def _angle_diff(a: float, b: float) -> float:
@@ -234,12 +246,14 @@ def movement_topology(tls_id: str, links: list[LinkGeometry]) -> MovementTopolog
     approach_of = assign_approaches(in_headings)
 
     link_channel = [-1] * n_links
+    link_in_lane = [""] * n_links
     in_lanes: list[list[str]] = [[] for _ in range(N_CHANNELS)]
     out_edges: list[list[str]] = [[] for _ in range(N_CHANNELS)]
     for link in links:
         turn = classify_turn(link.in_heading, link.out_heading)
         channel = channel_index(approach_of[link.in_edge], turn)
         link_channel[link.index] = channel
+        link_in_lane[link.index] = link.in_lane
         if link.in_lane not in in_lanes[channel]:
             in_lanes[channel].append(link.in_lane)
         if link.out_edge not in out_edges[channel]:
@@ -249,6 +263,7 @@ def movement_topology(tls_id: str, links: list[LinkGeometry]) -> MovementTopolog
         tls_id=tls_id,
         n_links=n_links,
         link_channel=tuple(link_channel),
+        link_in_lane=tuple(link_in_lane),
         channel_in_lanes=tuple(tuple(x) for x in in_lanes),
         channel_out_edges=tuple(tuple(x) for x in out_edges),
         valid=valid,

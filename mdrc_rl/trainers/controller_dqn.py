@@ -61,7 +61,7 @@ class ControllerTrainConfig:
     """Decisions (whole-network transitions) per gradient step."""
     buffer_size: int = 12000
     """Replay capacity in intersection transitions."""
-    updates_per_round: int = 100
+    updates_per_round: int = 400
     """Gradient steps after each collected episode."""
     target_update_rounds: int = 5
     """Rounds between hard target-network updates."""
