@@ -75,8 +75,10 @@ def render(
         "(80 rounds, the paper's DQN settings, `configs/train_controller.yaml`).",
         f"Evaluation: greedy policy, seeds {', '.join(map(str, seeds))}, mean ± sample std;",
         "FixedTime and Advanced-MaxPressure on the same seeds (from `docs/results/baselines/`).",
-        f"Machine: {platform.machine()}, 2 vCPUs, Python {platform.python_version()}; training",
-        "wall-clock is for the whole run on this machine (two runs shared its two cores).",
+        f"Machine: {platform.machine()}, 2 vCPUs, Python {platform.python_version()}. Training",
+        "wall-clock is the whole run's, measured while several training and evaluation jobs",
+        "shared the two cores (a run alone is faster); `updates_per_round` and every other",
+        "setting a checkpoint was trained with are stored in it (`read_checkpoint(p)['config']`).",
         "",
     ]
     for scenario in scenarios:
@@ -89,7 +91,7 @@ def render(
         lines += [
             f"## {scenario}",
             "",
-            "| controller | ATT (s) | ATT bench (s) | throughput | waiting veh. | ATT / Adv-MP | rounds | training wall-clock |",
+            "| controller | ATT (s) | ATT bench (s) | throughput | waiting veh. | ATT / Adv-MP | rounds × updates | training wall-clock |",
             "|---|---|---|---|---|---|---|---|",
         ]
         histories, references = {}, {}
@@ -102,12 +104,13 @@ def render(
             path = learned.shipped_checkpoint(controller, scenario)
             if path.exists():
                 config = learned.read_checkpoint(path)["config"]
-                rounds = str(config["rounds_trained"])
+                rounds = f"{config['rounds_trained']} × {config['updates_per_round']}"
                 wall = f"{config['train_seconds'] / 60:.0f} min"
                 histories[controller] = json.loads(config.get("history", "[]"))
             else:
                 references[controller] = statistics.fmean(r["att"] for r in rows[controller])
             lines.append(f"| {controller} | {' | '.join(cells)} | {ratio:.3f} | {rounds} | {wall} |")
         figure = plot_learning_curves(scenario, histories, references, Path(figures_dir) / f"learning_{scenario}.png")
-        lines += ["", f"![learning curves]({Path(figure).relative_to(Path(figures_dir).parent).as_posix()})", ""]
+        lines += ["", "Training curves are ATT of the epsilon-greedy training episodes (epsilon >= 0.2), so",
+                  "they sit above the greedy evaluation in the table.", f"![learning curves]({Path(figure).relative_to(Path(figures_dir).parent).as_posix()})", ""]
     return "\n".join(lines) + "\n"
