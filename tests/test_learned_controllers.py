@@ -160,7 +160,9 @@ class NotPlainData:
 
 
 @pytest.mark.sumo
-def test_checkpoint_error_paths(tmp_path):
+def test_checkpoint_error_paths(tmp_path, monkeypatch):
+    from mdrc_rl.controllers import learned
+
     trainer = ControllerTrainer(small_config(tmp_path, rounds=1, updates_per_round=1))
     try:
         trainer.train()
@@ -189,6 +191,7 @@ def test_checkpoint_error_paths(tmp_path):
     try:
         with pytest.raises(ValueError, match="does not fit this env"):
             load_controller("advanced_mplight", path=path, env=env)
+        monkeypatch.setattr(learned, "CHECKPOINT_DIR", tmp_path / "nothing_shipped")
         with pytest.raises(ValueError, match="no shipped advanced_mplight checkpoint"):
             make_controller("advanced_mplight", env)
     finally:
@@ -218,3 +221,18 @@ def test_train_ship_and_report(tmp_path, monkeypatch):
     report = render([0], tmp_path / "eval", tmp_path / "base", tmp_path / "figures", "cmd", progress=False)
     assert "| advanced_colight |" in report and "| advanced_max_pressure |" in report
     assert (tmp_path / "figures" / "learning_grid2x2.png").stat().st_size > 1000
+
+
+@pytest.mark.sumo
+def test_shipped_checkpoints_load_into_their_scenario():
+    from mdrc_rl.evaluation.controllers_report import shipped_runs
+
+    runs = shipped_runs()
+    assert {(s, c) for s, c, _ in runs} >= {("jinan_1", "advanced_mplight"), ("hangzhou_1", "advanced_colight")}
+    env = TrafficSignalEnv("cologne8", episode_seconds=30)
+    try:
+        for controller in ("advanced_mplight", "advanced_colight"):
+            td = env.rollout(2, make_controller(controller, env))
+            assert td[keys.ACTION].shape == (2, 8)
+    finally:
+        env.close()
