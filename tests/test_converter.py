@@ -15,21 +15,10 @@ from mdrc_rl.envs.simulation import sumo_binary
 from mdrc_rl.scenarios.cityflow import PlainFiles, build_net, convert_roadnet, write_plain_xml
 from mdrc_rl.scenarios.cityflow_flow import expand_flow, write_routes
 from mdrc_rl.scenarios.cityflow_signals import signal_program
-from mdrc_rl.scenarios.synthetic import grid_flow, grid_roadnet
+from mdrc_rl.scenarios.synthetic import CAR, grid_flow, grid_roadnet
 from mdrc_rl.scenarios.vendored import read_vendored
 
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-CAR = {
-    "length": 5.0,
-    "width": 2.0,
-    "maxPosAcc": 2.0,
-    "maxNegAcc": 4.5,
-    "usualPosAcc": 2.0,
-    "usualNegAcc": 4.5,
-    "minGap": 2.5,
-    "maxSpeed": 11.111,
-    "headwayTime": 2,
-}
 # Heading of a road: 0 east, 1 north, 2 west, 3 south; arm k lies in direction k from the centre.
 ARM_XY = {0: (300, 0), 1: (0, 300), 2: (-300, 0), 3: (0, -300)}
 TURNS = (("turn_left", 1), ("go_straight", 0), ("turn_right", 3))

@@ -30,7 +30,8 @@ from itertools import product
 
 SPACING = 300.0
 _STEP = {0: (1, 0), 1: (0, 1), 2: (-1, 0), 3: (0, -1)}
-_CAR = {
+#: The benchmarks' passenger car as a CityFlow vehicle (also used by the converter tests).
+CAR = {
     "length": 5.0,
     "width": 2.0,
     "maxPosAcc": 2.0,
@@ -41,7 +42,7 @@ _CAR = {
     "maxSpeed": 11.111,
     "headwayTime": 2,
 }
-_BUS = {**_CAR, "length": 12.0, "maxPosAcc": 1.2, "maxSpeed": 8.333}
+_BUS = {**CAR, "length": 12.0, "maxPosAcc": 1.2, "maxSpeed": 8.333}
 # Green movements of CityFlow phases 1..8, as (heading of the incoming road, turn).
 _PHASES = (
     {(0, "go_straight"), (2, "go_straight")},  # WT_ET
@@ -198,8 +199,8 @@ def _entry(vehicle: dict, route: list[str], start: float, end: float, interval: 
 
 def grid_flow() -> list[dict]:
     """The CityFlow flow JSON (as a list) of the 2x2 grid."""
-    flow = [_entry(_CAR, r, 7 * j, 3599, 120) for j, r in enumerate(_straight_routes())]
-    flow += [_entry(_CAR, r, 60 + 11 * j, 3599, 240) for j, r in enumerate(_turning_routes())]
+    flow = [_entry(CAR, r, 7 * j, 3599, 120) for j, r in enumerate(_straight_routes())]
+    flow += [_entry(CAR, r, 60 + 11 * j, 3599, 240) for j, r in enumerate(_turning_routes())]
     singles = _straight_routes()
     flow += [_entry(_BUS, singles[j % 8], 300 * j + 45, 300 * j + 45, 1.0) for j in range(10)]
     return flow
