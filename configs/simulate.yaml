@@ -1,8 +1,11 @@
-# `mdrc simulate` / `mdrc compare`: closed-loop episodes of a rule-based controller.
+# `mdrc simulate` / `mdrc compare`: closed-loop episodes of a controller, optionally attacked.
 # Any value can be overridden on the command line, e.g. `env.episode_seconds=600`.
 defaults:
   - scenario: jinan_1
   - controller: advanced_max_pressure
+  # Between sensors and controller: none, gaussian, uniform, mad, minq, mask_25, mask_50,
+  # kriging, random_missing (configs/attack/); e.g. `attack=mad attack.scale=4.0`.
+  - attack: none
   - _self_
 
 seed: 0

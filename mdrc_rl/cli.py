@@ -7,6 +7,7 @@ Commands:
     mdrc baselines [--scenarios ...] [--controllers ...] [--seeds ...]   resumable grid + report
     mdrc train-controller --scenario S --controller C [--resume] [--ship] [key=value ...]
     mdrc controllers-report [--seeds 0 1 2]     evaluate shipped controllers, write the report
+    mdrc attacks-report [--scenarios ...] [--controllers ...] [--attacks name:key=value ...]
 
 Trailing ``key=value`` arguments are Hydra overrides of ``configs/simulate.yaml``
 (for example ``env.episode_seconds=600``).
@@ -50,6 +51,7 @@ def _run(args, controller: str, seed: int) -> dict:
         cfg.scenario.name,
         cfg.controller.name,
         seed=int(cfg.seed),
+        attack=cfg.attack,
         progress=bool(cfg.progress) and not args.quiet,
         **env_kwargs(cfg),
     )
@@ -133,6 +135,30 @@ def _controllers_report(args) -> int:
     return 0
 
 
+def _attacks_report(args) -> int:
+    from mdrc_rl.evaluation import attacks_report
+    from mdrc_rl.io import write_text_atomic
+
+    for scenario in args.scenarios:
+        _check_names(scenario, args.controllers)
+    command = "mdrc attacks-report " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["attacks-report"] else "mdrc attacks-report"
+    clean_dirs = (args.baselines_dir, args.controllers_dir)
+    if args.render_only:
+        attacks = [attacks_report.parse_attack_spec(s) for s in args.attacks]
+        text = attacks_report.render(
+            args.scenarios, args.controllers, attacks, args.seeds, args.results_dir,
+            args.figures_dir, command.strip(), clean_dirs,
+        )
+    else:
+        text = attacks_report.report(
+            args.scenarios, args.controllers, args.attacks, args.seeds, args.results_dir,
+            args.figures_dir, command.strip(), clean_dirs, progress=not args.quiet,
+        )
+    write_text_atomic(args.report, text)
+    print(text)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mdrc", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -189,6 +215,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--report", default="docs/results/controllers.md")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_controllers_report)
+
+    from mdrc_rl.evaluation import attacks_report
+
+    p = sub.add_parser("attacks-report", help="controllers under every attack, no defense (resumable)")
+    p.add_argument("--scenarios", nargs="+", default=["jinan_1", "hangzhou_1"])
+    p.add_argument("--controllers", nargs="+", default=list(attacks_report.DEFAULT_CONTROLLERS))
+    p.add_argument("--attacks", nargs="+", default=list(attacks_report.DEFAULT_ATTACKS),
+                   help="configs/attack/<name>.yaml, with changes as name:key=value,key=value")
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    p.add_argument("--results-dir", default="docs/results/attacks")
+    p.add_argument("--baselines-dir", default=attacks_report.RULE_BASED_DIR, help="clean runs of rule-based controllers")
+    p.add_argument("--controllers-dir", default=attacks_report.LEARNED_DIR, help="clean runs of learned controllers")
+    p.add_argument("--figures-dir", default="docs/results/figures")
+    p.add_argument("--report", default="docs/results/attacks.md")
+    p.add_argument("--render-only", action="store_true", help="write the report from the results so far")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_attacks_report)
     return parser
 
 

@@ -22,8 +22,11 @@ PHASE = (AGENTS, "phase")
 VALID = (AGENTS, "valid")
 #: The true sensor values, written by the first attack in a pipeline.
 OBSERVATION_CLEAN = (AGENTS, "observation_clean")
-#: Sensor health, 1 = trusted, (N, 12).
+#: Sensor health as the defense sees it, True = trusted, bool (N, 12).
 SENSOR_MASK = (AGENTS, "sensor_mask")
+#: Ground truth of sensor failures, True = failed, bool (N, 12); written by failure attacks
+#: and read by the fault detector, never by a defense.
+SENSOR_FAILED = (AGENTS, "sensor_failed")
 #: The chosen phase per intersection, an index in [0, n_phases), int64 (N,).
 ACTION = (AGENTS, "action")
 #: Q-values or phase scores per intersection, (N, n_phases).

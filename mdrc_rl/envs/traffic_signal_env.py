@@ -20,13 +20,13 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Binary, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from mdrc_rl import keys
 from mdrc_rl.envs.features import DEFAULT_FEATURES, MovementSensors, check_features
 from mdrc_rl.envs.metrics import EMERGENCY_CLASS, EpisodeMetrics
 from mdrc_rl.envs.simulation import SumoSimulation
+from mdrc_rl.envs.specs import assign_specs
 from mdrc_rl.envs.topology import (
     MAX_PHASES,
     N_CHANNELS,
@@ -217,30 +217,7 @@ class TrafficSignalEnv(EnvBase):
         self.phase_available = (self.valid.float() @ matrix.T) > 0
 
     def _make_spec(self) -> None:
-        n, f = self.n_agents, len(self.features)
-        self.observation_spec = Composite(
-            agents=Composite(
-                observation=Unbounded((n, N_CHANNELS, f), dtype=torch.float32),
-                phase=Binary(n=MAX_PHASES, shape=(n, MAX_PHASES), dtype=torch.float32),
-                valid=Binary(n=N_CHANNELS, shape=(n, N_CHANNELS), dtype=torch.bool),
-                shape=(n,),
-            ),
-            sim_time=Unbounded((), dtype=torch.int64),
-        )
-        self.action_spec = Composite(
-            agents=Composite(
-                action=Categorical(len(self.phase_names), shape=(n,), dtype=torch.int64),
-                shape=(n,),
-            )
-        )
-        self.reward_spec = Composite(
-            agents=Composite(reward=Unbounded((n, 1), dtype=torch.float32), shape=(n,))
-        )
-        self.done_spec = Composite(
-            done=Categorical(2, shape=(1,), dtype=torch.bool),
-            terminated=Categorical(2, shape=(1,), dtype=torch.bool),
-            truncated=Categorical(2, shape=(1,), dtype=torch.bool),
-        )
+        assign_specs(self, self.n_agents, len(self.features), len(self.phase_names))
 
     def _set_seed(self, seed: int | None) -> None:
         # SUMO draws its randomness from --seed; it takes effect at the next reset.

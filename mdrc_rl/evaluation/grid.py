@@ -1,4 +1,4 @@
-"""A resumable grid of closed-loop episodes (scenarios x controllers x seeds).
+"""A resumable grid of closed-loop episodes (scenarios x controllers x attacks x seeds).
 
 Every finished episode is written at once to its own JSON file (atomically), so a killed
 grid resumes where it stopped: a run whose file exists is not run again.
@@ -6,6 +6,8 @@ grid resumes where it stopped: a run whose file exists is not run again.
 Examples:
     >>> result_path("out", "jinan_1", "fixed_time", 2).as_posix()
     'out/jinan_1__fixed_time__seed2.json'
+    >>> result_path("out", "jinan_1", "fixed_time", 2, attack="gaussian_3.5").as_posix()
+    'out/jinan_1__fixed_time__gaussian_3.5__seed2.json'
 """
 
 from __future__ import annotations
@@ -21,9 +23,12 @@ from mdrc_rl.evaluation.closed_loop import run_episode
 from mdrc_rl.io import write_json_atomic
 
 
-def result_path(results_dir: str | Path, scenario: str, controller: str, seed: int) -> Path:
-    """Where the result of one episode is kept."""
-    return Path(results_dir) / f"{scenario}__{controller}__seed{seed}.json"
+def result_path(
+    results_dir: str | Path, scenario: str, controller: str, seed: int, attack: str = "none"
+) -> Path:
+    """Where the result of one episode is kept (``attack`` is an attack label)."""
+    middle = "" if attack == "none" else f"__{attack}"
+    return Path(results_dir) / f"{scenario}__{controller}{middle}__seed{seed}.json"
 
 
 def run_grid(
@@ -32,19 +37,26 @@ def run_grid(
     seeds: Sequence[int],
     results_dir: str | Path,
     progress: bool = True,
+    attacks: Sequence = (None,),
     **env_cfg,
 ) -> list[dict]:
-    """Run every missing episode of the grid; return all results, finished ones included."""
-    jobs = [(s, c, seed) for s in scenarios for c in controllers for seed in seeds]
+    """Run every missing episode of the grid; return all results, finished ones included.
+
+    ``attacks`` are attack configs (``None``: clean), see :func:`mdrc_rl.transforms.make_attack`.
+    """
+    from mdrc_rl.transforms import attack_label
+
+    jobs = [(s, c, a, seed) for s in scenarios for c in controllers for a in attacks for seed in seeds]
     results = []
     bar = tqdm(jobs, desc="grid", unit="episode", disable=not progress)
-    for scenario, controller, seed in bar:
-        path = result_path(results_dir, scenario, controller, seed)
+    for scenario, controller, attack, seed in bar:
+        label = attack_label(attack)
+        path = result_path(results_dir, scenario, controller, seed, label)
         if path.exists():
             results.append(json.loads(path.read_text()))
             continue
-        bar.set_postfix_str(f"{scenario} {controller} seed {seed}")
-        result = run_episode(scenario, controller, seed, progress=False, **env_cfg)
+        bar.set_postfix_str(f"{scenario} {controller} {label} seed {seed}")
+        result = run_episode(scenario, controller, seed, attack=attack, progress=False, **env_cfg)
         write_json_atomic(path, result)
         results.append(result)
     return results

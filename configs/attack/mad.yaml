@@ -1,0 +1,11 @@
+# Maximal action difference within |delta| <= scale.
+name: mad
+scale: 3.5
+# Candidates evaluated per decision (the query budget), spent over this many rounds.
+queries: 32
+rounds: 4
+# query: black box (query access only); pgd: white box, gradients through the policy.
+method: query
+pgd_steps: 10
+# Best candidate per intersection (true) or one for the whole network (false).
+per_intersection: true

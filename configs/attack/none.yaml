@@ -1,0 +1,2 @@
+# No attack: the clean state.
+name: none

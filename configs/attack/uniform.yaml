@@ -1,0 +1,3 @@
+# s + scale * U(-1, 1) on every existing channel.
+name: uniform
+scale: 3.5

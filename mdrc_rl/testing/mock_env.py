@@ -1,0 +1,104 @@
+"""``MockSignalEnv``: the observation layout of :class:`TrafficSignalEnv` without SUMO.
+
+Queues grow by random arrivals and shrink on the movements the chosen phase serves, so a
+policy's actions matter and observations are non-negative counts. It opens no simulation,
+so any number of them can live in one process (serial and parallel envs in tests).
+
+Examples:
+    >>> env = MockSignalEnv(n_agents=3, seed=0)
+    >>> td = env.rollout(4)
+    >>> td["agents", "observation"].shape
+    torch.Size([4, 3, 12, 2])
+    >>> bool(td["agents", "valid"][0, 0, :3].any())   # intersection 0 has no west approach
+    False
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.envs import EnvBase
+
+from mdrc_rl import keys
+from mdrc_rl.envs.specs import assign_specs
+from mdrc_rl.envs.topology import MAX_PHASES, N_CHANNELS, phase_channels, phase_names
+
+
+class MockSignalEnv(EnvBase):
+    """N intersections, 12 channels, F features (pressure-like, running-like), 4 phases.
+
+    Args:
+        n_agents: Number of intersections.
+        n_features: Features per channel.
+        episode_decisions: Decisions per episode.
+        decision_interval: Seconds per decision (for ``sim_time``).
+        seed: Seed of the arrivals.
+    """
+
+    def __init__(
+        self,
+        n_agents: int = 4,
+        n_features: int = 2,
+        episode_decisions: int = 20,
+        decision_interval: int = 15,
+        seed: int = 0,
+    ) -> None:
+        super().__init__(batch_size=torch.Size(()))
+        self.n_agents, self.n_features = int(n_agents), int(n_features)
+        self.episode_decisions, self.decision_interval = int(episode_decisions), int(decision_interval)
+        self.phase_names = phase_names(4)
+        self.features = ("pressure", "running", "queue", "count")[: self.n_features]
+        matrix = torch.zeros(len(self.phase_names), N_CHANNELS)
+        for p, name in enumerate(self.phase_names):
+            matrix[p, list(phase_channels(name))] = 1.0
+        self.phase_matrix = matrix
+        self.valid = torch.ones(self.n_agents, N_CHANNELS, dtype=torch.bool)
+        self.valid[0, :3] = False  # a T-junction: no west approach
+        self.phase_available = (self.valid.float() @ matrix.T) > 0
+        self.generator = torch.Generator().manual_seed(int(seed))
+        self._make_spec()
+
+    def _make_spec(self) -> None:
+        assign_specs(self, self.n_agents, self.n_features, len(self.phase_names))
+
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is not None:
+            self.generator.manual_seed(int(seed))
+
+    def _arrivals(self) -> torch.Tensor:
+        rate = torch.full((self.n_agents, N_CHANNELS), 1.5)
+        return torch.poisson(rate, generator=self.generator) * self.valid
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        self._queue = self._arrivals() * 2
+        self._phase = torch.zeros(self.n_agents, dtype=torch.int64)
+        self._decision = 0
+        return self._observation(reward=None)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get(keys.ACTION).reshape(self.n_agents).long()
+        served = self.phase_matrix[action]  # (N, 12)
+        self._queue = (self._queue - 4.0 * served).clamp(min=0.0) + self._arrivals()
+        self._phase = action
+        self._decision += 1
+        return self._observation(reward=-0.25 * self._queue.sum(-1, keepdim=True))
+
+    def _observation(self, reward) -> TensorDictBase:
+        running = (self._queue * 0.5).round()
+        columns = [self._queue - self._queue.mean(-1, keepdim=True).clamp(min=0), running, self._queue, self._queue + running]
+        obs = torch.stack(columns[: self.n_features], dim=-1) * self.valid.unsqueeze(-1)
+        phase = torch.nn.functional.one_hot(self._phase, MAX_PHASES).float()
+        agents = {"observation": obs, "phase": phase, "valid": self.valid.clone()}
+        if reward is not None:
+            agents["reward"] = reward
+        done = torch.tensor([self._decision >= self.episode_decisions])
+        return TensorDict(
+            {
+                keys.AGENTS: TensorDict(agents, batch_size=(self.n_agents,)),
+                keys.SIM_TIME: torch.tensor(self._decision * self.decision_interval),
+                keys.DONE: done,
+                keys.TERMINATED: torch.zeros(1, dtype=torch.bool),
+                keys.TRUNCATED: done.clone(),
+            },
+            batch_size=(),
+        )

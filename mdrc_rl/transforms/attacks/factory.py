@@ -1,0 +1,137 @@
+"""Attacks from config (``configs/attack/*.yaml``): :func:`make_attack` and :func:`attack_label`.
+
+A config is a mapping with ``name`` and the attack's arguments; failure attacks may carry a
+``detector`` mapping (``recall``, ``precision``) that puts a :class:`FaultDetector` after
+them. ``name: none`` means no attack.
+
+Examples:
+    >>> make_attack({"name": "gaussian", "scale": 3.5}, seed=0)
+    GaussianNoiseAttack(scale=3.5)
+    >>> attack_label({"name": "sensor_failure", "directions": ["W", "E"]})
+    'sensor_failure_WE'
+    >>> make_attack({"name": "gaussian", "sigma": 1})
+    Traceback (most recent call last):
+    ...
+    ValueError: attack 'gaussian' takes ['scale'], got unknown ['sigma']
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+from torchrl.envs import Compose
+
+from mdrc_rl.transforms.attacks.detector import FaultDetector
+from mdrc_rl.transforms.attacks.failures import (
+    IntersectionFailureAttack,
+    RandomChannelFailureAttack,
+    SensorFailureAttack,
+)
+from mdrc_rl.transforms.attacks.noise import GaussianNoiseAttack, UniformNoiseAttack
+from mdrc_rl.transforms.attacks.policy_aware import MADAttack, MinQAttack
+
+_POLICY = ("scale", "queries", "rounds", "method", "pgd_steps", "per_intersection", "objective")
+#: Attack name -> (class, its config arguments, whether it queries the policy, seeded).
+ATTACKS: dict[str, tuple[type, tuple[str, ...], bool, bool]] = {
+    "gaussian": (GaussianNoiseAttack, ("scale",), False, True),
+    "uniform": (UniformNoiseAttack, ("scale",), False, True),
+    "mad": (MADAttack, _POLICY, True, True),
+    "minq": (MinQAttack, _POLICY, True, True),
+    "sensor_failure": (SensorFailureAttack, ("directions",), False, False),
+    "intersection_failure": (IntersectionFailureAttack, ("rate", "resample"), False, True),
+    "random_missing": (RandomChannelFailureAttack, ("rate",), False, True),
+}
+
+
+def _plain(cfg) -> dict:
+    if cfg is None:
+        return {"name": "none"}
+    if not isinstance(cfg, Mapping):
+        try:
+            from omegaconf import OmegaConf
+
+            cfg = OmegaConf.to_container(cfg, resolve=True)
+        except Exception as err:
+            raise TypeError(f"an attack config must be a mapping, got {type(cfg).__name__}") from err
+    cfg = dict(cfg)
+    if "name" not in cfg:
+        raise ValueError(f"an attack config needs a 'name' (one of {['none', *ATTACKS]}), got {cfg}")
+    return cfg
+
+
+def make_attack(cfg, policy=None, seed: int | None = None):
+    """The transform an attack config describes (``None`` for ``name: none``).
+
+    Args:
+        cfg: Mapping (or OmegaConf node) with ``name`` and the attack's arguments.
+        policy: What the policy-aware attacks (``mad``, ``minq``) query: the controller,
+            or a defense followed by the controller.
+        seed: Seed of the attack's draws (and of its detector's, offset by one).
+
+    Raises:
+        ValueError: Unknown name or argument, or a policy-aware attack without a policy.
+    """
+    cfg = _plain(cfg)
+    name = cfg.pop("name")
+    detector = cfg.pop("detector", None)
+    if name == "none":
+        return None
+    if name not in ATTACKS:
+        raise ValueError(f"unknown attack {name!r}; expected one of {['none', *ATTACKS]}")
+    cls, arguments, needs_policy, seeded = ATTACKS[name]
+    unknown = sorted(set(cfg) - set(arguments))
+    if unknown:
+        raise ValueError(f"attack {name!r} takes {list(arguments)}, got unknown {unknown}")
+    if "directions" in cfg:
+        cfg["directions"] = tuple(cfg["directions"])
+    if seeded:
+        cfg["seed"] = seed
+    if needs_policy:
+        if policy is None:
+            raise ValueError(f"attack {name!r} queries the policy: pass policy=<controller module>")
+        attack = cls(policy, **cfg)
+    else:
+        attack = cls(**cfg)
+    if detector is None:
+        return attack
+    if name not in ("sensor_failure", "intersection_failure", "random_missing"):
+        raise ValueError(f"a detector applies to sensor failures, not to attack {name!r}")
+    detector = dict(detector)
+    extra = sorted(set(detector) - {"recall", "precision"})
+    if extra:
+        raise ValueError(f"detector takes recall and precision, got unknown {extra}")
+    return Compose(attack, FaultDetector(**detector, seed=None if seed is None else seed + 1))
+
+
+def attack_label(cfg) -> str:
+    """A short, file-name-safe label of an attack config (``none`` for no attack).
+
+    Examples:
+        >>> attack_label({"name": "mad", "scale": 4.0, "queries": 64, "rounds": 4})
+        'mad_4.0_q64r4'
+        >>> attack_label(None)
+        'none'
+    """
+    cfg = _plain(cfg)
+    name = cfg["name"]
+    if name == "none":
+        return "none"
+    if name == "sensor_failure":
+        label = "sensor_failure_" + "".join(cfg.get("directions", ("W",)))
+    elif name in ("intersection_failure", "random_missing"):
+        label = f"{name}_{float(cfg.get('rate', 0.125)):g}"
+    else:
+        label = f"{name}_{float(cfg.get('scale')):.1f}"
+        if cfg.get("method", "query") != "query":
+            label += f"_{cfg['method']}{int(cfg.get('pgd_steps', 10))}"
+        else:
+            if "queries" in cfg:
+                label += f"_q{int(cfg['queries'])}"
+            if "rounds" in cfg:
+                label += f"r{int(cfg['rounds'])}"
+        if not cfg.get("per_intersection", True):
+            label += "_joint"
+    detector = cfg.get("detector")
+    if detector:
+        label += f"_det_r{float(detector.get('recall', 1.0)):g}_p{float(detector.get('precision', 1.0)):g}"
+    return label

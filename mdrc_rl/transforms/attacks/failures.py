@@ -1,0 +1,183 @@
+"""Sensor failures: failed channels read 0 and are marked in the sensor-health mask.
+
+Three settings of the paper:
+
+- :class:`SensorFailureAttack` — directional sensors fail. A directional sensor covers the
+  three channels of one approach: ``("W",)`` is the 25% mask, ``("W", "E")`` the 50% one.
+- :class:`IntersectionFailureAttack` — every sensor of a random subset of intersections
+  fails ("kriging missing", 12.5% in the paper).
+- :class:`RandomChannelFailureAttack` — channels drop out independently ("random missing").
+
+Each writes the true failures to ``("agents", "sensor_failed")`` and the health mask the
+defense reads to ``("agents", "sensor_mask")`` (True = trusted), as a perfect monitor would
+report it; put a :class:`~mdrc_rl.transforms.attacks.FaultDetector` after them for an
+imperfect one. Channels that do not exist are never marked failed (there is no sensor).
+Failures compose: a second failure attack adds its channels to the first one's.
+
+Examples:
+    >>> from mdrc_rl.testing import MockSignalEnv
+    >>> from torchrl.envs import TransformedEnv
+    >>> env = TransformedEnv(MockSignalEnv(n_agents=2), SensorFailureAttack(("W", "E")))
+    >>> td = env.reset()
+    >>> td["agents", "sensor_mask"][1].int().tolist()
+    [0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1]
+    >>> float(td["agents", "observation"][1, :6].abs().sum())
+    0.0
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import Binary, Composite
+
+from mdrc_rl import keys
+from mdrc_rl.envs.topology import APPROACHES, N_CHANNELS
+from mdrc_rl.transforms.attacks.base import ObservationAttack
+
+RESAMPLE = ("episode", "step")
+
+
+def check_rate(rate) -> float:
+    """A failure rate in [0, 1]."""
+    rate = float(rate)
+    if not 0.0 <= rate <= 1.0:
+        raise ValueError(f"failure rate must be in [0, 1], got {rate}")
+    return rate
+
+
+def failure_count(rate: float, n: int) -> int:
+    """How many of ``n`` items fail at ``rate``: rounded half up, at least 1 if rate > 0.
+
+    Examples:
+        >>> failure_count(0.125, 12), failure_count(0.125, 16), failure_count(0.0, 12)
+        (2, 2, 0)
+    """
+    if rate <= 0:
+        return 0
+    return min(n, max(1, int(rate * n + 0.5)))
+
+
+class _FailureAttack(ObservationAttack):
+    def failed_channels(self, observation: torch.Tensor) -> torch.Tensor:  # pragma: no cover
+        """bool (…, N, 12): channels whose sensor fails in this observation."""
+        raise NotImplementedError
+
+    def corrupt(self, td: TensorDictBase) -> TensorDictBase:
+        observation = td.get(keys.OBSERVATION)
+        failed = self.failed_channels(observation)
+        valid = td.get(keys.VALID, None)
+        if valid is not None:
+            failed = failed & valid.bool()
+        previous = td.get(keys.SENSOR_FAILED, None)
+        if previous is not None:
+            failed = failed | previous.bool()
+        mask = td.get(keys.SENSOR_MASK, None)
+        trusted = ~failed if mask is None else mask.bool() & ~failed
+        td.set(keys.OBSERVATION, observation.masked_fill(failed.unsqueeze(-1), 0.0))
+        td.set(keys.SENSOR_FAILED, failed)
+        td.set(keys.SENSOR_MASK, trusted)
+        return td
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        observation_spec = super().transform_observation_spec(observation_spec)
+        shape = observation_spec[keys.OBSERVATION].shape[:-1]
+        for key in (keys.SENSOR_FAILED, keys.SENSOR_MASK):
+            observation_spec[key] = Binary(n=N_CHANNELS, shape=shape, dtype=torch.bool)
+        return observation_spec
+
+
+class SensorFailureAttack(_FailureAttack):
+    """The directional sensors of the named approaches fail at every intersection.
+
+    Args:
+        directions: Approaches whose sensor fails, from ``("W", "E", "N", "S")``.
+    """
+
+    def __init__(self, directions: Sequence[str] = ("W",)) -> None:
+        super().__init__(seed=0)
+        if isinstance(directions, str):
+            directions = (directions,)
+        unknown = [d for d in directions if d not in APPROACHES]
+        if unknown or not directions:
+            raise ValueError(f"directions must be a non-empty subset of {APPROACHES}, got {tuple(directions)}")
+        self.directions = tuple(dict.fromkeys(directions))
+        channels = torch.zeros(N_CHANNELS, dtype=torch.bool)
+        for d in self.directions:
+            a = APPROACHES.index(d)
+            channels[3 * a : 3 * a + 3] = True
+        self.register_buffer("channels", channels)
+
+    def failed_channels(self, observation: torch.Tensor) -> torch.Tensor:
+        return self.channels.to(observation.device).expand(observation.shape[:-1])
+
+    def __repr__(self) -> str:
+        return f"SensorFailureAttack(directions={self.directions})"
+
+
+class IntersectionFailureAttack(_FailureAttack):
+    """All sensors of ``round(rate * N)`` random intersections fail (at least one if rate > 0).
+
+    Args:
+        rate: Share of intersections that fail.
+        resample: ``"episode"`` (the same intersections fail until the next reset, the
+            kriging setting) or ``"step"`` (a new subset every decision).
+        seed: Seed of the draw.
+        generator: A ``torch.Generator`` instead of a seed.
+    """
+
+    def __init__(self, rate: float = 0.125, resample: str = "episode", seed=None, generator=None):
+        super().__init__(seed=seed, generator=generator)
+        self.rate = check_rate(rate)
+        if resample not in RESAMPLE:
+            raise ValueError(f"resample must be one of {RESAMPLE}, got {resample!r}")
+        self.resample = resample
+        self._agents: torch.Tensor | None = None
+
+    def _draw_agents(self, batch: torch.Size, n: int) -> torch.Tensor:
+        k = failure_count(self.rate, n)
+        scores = torch.rand((*batch, n), generator=self.generator)
+        chosen = torch.zeros((*batch, n), dtype=torch.bool)
+        if k:
+            chosen.scatter_(-1, scores.topk(k, dim=-1).indices, True)
+        return chosen
+
+    def _reset(self, tensordict, tensordict_reset):
+        self._agents = None  # a new episode, new failed intersections
+        return super()._reset(tensordict, tensordict_reset)
+
+    def failed_channels(self, observation: torch.Tensor) -> torch.Tensor:
+        batch, n = observation.shape[:-3], observation.shape[-3]
+        if self.resample == "step" or batch:
+            agents = self._draw_agents(batch, n)
+        else:
+            if self._agents is None or self._agents.shape[-1] != n:
+                self._agents = self._draw_agents(torch.Size(), n)
+            agents = self._agents
+        agents = agents.to(observation.device)
+        return agents.unsqueeze(-1).expand(observation.shape[:-1])
+
+    def __repr__(self) -> str:
+        return f"IntersectionFailureAttack(rate={self.rate}, resample={self.resample!r})"
+
+
+class RandomChannelFailureAttack(_FailureAttack):
+    """Every existing channel fails independently with probability ``rate`` at each decision.
+
+    Args:
+        rate: Failure probability per channel.
+        seed: Seed of the draw.
+        generator: A ``torch.Generator`` instead of a seed.
+    """
+
+    def __init__(self, rate: float = 0.125, seed=None, generator=None):
+        super().__init__(seed=seed, generator=generator)
+        self.rate = check_rate(rate)
+
+    def failed_channels(self, observation: torch.Tensor) -> torch.Tensor:
+        return self.draw("uniform", observation.shape[:-1], observation) < self.rate
+
+    def __repr__(self) -> str:
+        return f"RandomChannelFailureAttack(rate={self.rate})"
