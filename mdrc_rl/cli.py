@@ -7,6 +7,8 @@ Commands:
     mdrc baselines [--scenarios ...] [--controllers ...] [--seeds ...]   resumable grid + report
     mdrc train-controller --scenario S --controller C [--resume] [--ship] [key=value ...]
     mdrc controllers-report [--seeds 0 1 2]     evaluate shipped controllers, write the report
+    mdrc defense-demo [--retrain]       MDRC on jinan_1 under Gaussian 3.5 (the README's main job)
+    mdrc train-recovery --scenario S [--resume] [--ship] [key=value ...]   MDRC denoiser, one city
     mdrc attacks-report [--scenarios ...] [--controllers ...] [--attacks name:key=value ...]
 
 Trailing ``key=value`` arguments are Hydra overrides of ``configs/simulate.yaml``
@@ -124,6 +126,23 @@ def _train_controller(args) -> int:
     return 0
 
 
+def _defense_demo(args) -> int:
+    from mdrc_rl.evaluation.defense_demo import run_demo
+
+    print(run_demo(args.scenario, args.train_scenario, args.seed, args.scale, args.retrain, args.out_dir, not args.quiet))
+    return 0
+
+
+def _train_recovery(args) -> int:
+    from mdrc_rl.trainers.recovery_run import train_recovery
+
+    overrides = [f"scenario={args.scenario}", *args.overrides]
+    if args.ship:
+        overrides.append("ship=true")
+    print(json.dumps(train_recovery(overrides, resume=args.resume), indent=2))
+    return 0
+
+
 def _controllers_report(args) -> int:
     from mdrc_rl.evaluation.controllers_report import render
     from mdrc_rl.io import write_text_atomic
@@ -207,6 +226,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("overrides", nargs="*", help="Hydra overrides of configs/train_controller.yaml")
     p.set_defaults(func=_train_controller)
 
+    p = sub.add_parser("defense-demo", help="clean / attacked / attacked + MDRC on an unseen city")
+    p.add_argument("--scenario", default="jinan_1")
+    p.add_argument("--train-scenario", default="jinan_2")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--scale", type=float, default=3.5, help="Gaussian noise scale")
+    p.add_argument("--retrain", action="store_true", help="train the recovery model instead of loading the shipped one")
+    p.add_argument("--out-dir", default="docs/results/demo")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_defense_demo)
+
+    p = sub.add_parser("train-recovery", help="train the MDRC denoiser on one city's offline data")
+    p.add_argument("--scenario", default="jinan_2")
+    p.add_argument("--resume", action="store_true", help="continue a killed run where it stopped")
+    p.add_argument("--ship", action="store_true", help="copy the result into the package's checkpoints")
+    p.add_argument("overrides", nargs="*", help="Hydra overrides of configs/train_recovery.yaml")
+    p.set_defaults(func=_train_recovery)
+
     p = sub.add_parser("controllers-report", help="evaluate the shipped controllers and write the report")
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     p.add_argument("--results-dir", default="docs/results/controllers")
@@ -235,9 +271,23 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _set_torch_threads() -> None:
+    """One torch thread unless MDRC_TORCH_THREADS says otherwise.
+
+    The networks are small and SUMO runs beside them: measured on this 2-core machine, a
+    jinan_1 recovery step took 4.6 ms with one thread and 24 ms with two under load.
+    """
+    import os
+
+    import torch
+
+    torch.set_num_threads(int(os.environ.get("MDRC_TORCH_THREADS", "1")))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``mdrc`` console script."""
     args = build_parser().parse_args(argv)
+    _set_torch_threads()
     try:
         return args.func(args)
     except (ValueError, TypeError) as err:

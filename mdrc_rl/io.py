@@ -33,3 +33,24 @@ def write_json_atomic(path: str | Path, data) -> Path:
         '{\\n  "att": 1.5\\n}\\n'
     """
     return write_text_atomic(path, json.dumps(data, indent=2) + "\n")
+
+
+def load_plain(path: str | Path, fmt: str, what: str) -> dict:
+    """Load a file of ours (``{"format": fmt, ...}``) with ``weights_only=True``.
+
+    Raises:
+        ValueError: the file is missing, corrupt, holds anything but plain data, or is not
+            a ``fmt`` file; ``what`` names the kind of file in the message.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"no {what} at {path}")
+    import torch
+
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # corrupt zip, pickled code, truncated file, ...
+        raise ValueError(f"{path} is not a loadable {what}: {err}") from err
+    if not isinstance(data, dict) or data.get("format") != fmt:
+        raise ValueError(f"{path} is not an mdrc_rl {what} (format {fmt!r} expected)")
+    return data

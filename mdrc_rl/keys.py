@@ -27,6 +27,10 @@ SENSOR_MASK = (AGENTS, "sensor_mask")
 #: Ground truth of sensor failures, True = failed, bool (N, 12); written by failure attacks
 #: and read by the fault detector, never by a defense.
 SENSOR_FAILED = (AGENTS, "sensor_failed")
+#: What the sensors delivered before recovery (kept by the recovery transform), (N, 12, F).
+OBSERVATION_RECEIVED = (AGENTS, "observation_received")
+#: The recovered states a recovery step was conditioned on, oldest first, (N, H, 12, F).
+RECOVERY_HISTORY = (AGENTS, "recovery_history")
 #: The chosen phase per intersection, an index in [0, n_phases), int64 (N,).
 ACTION = (AGENTS, "action")
 #: Q-values or phase scores per intersection, (N, n_phases).

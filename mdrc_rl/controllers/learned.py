@@ -26,6 +26,7 @@ from mdrc_rl import keys
 from mdrc_rl.controllers.colight import CoLightQNet, nearest_neighbours
 from mdrc_rl.controllers.mplight import FRAPQNet
 from mdrc_rl.envs.topology import N_CHANNELS
+from mdrc_rl.io import load_plain
 
 FORMAT = "mdrc_rl.controller"
 FORMAT_VERSION = 1
@@ -102,15 +103,7 @@ def read_checkpoint(path: str | Path) -> dict:
         ValueError: the file is missing, corrupt, not a torch file, holds objects that are
             not plain data, or is not an mdrc_rl controller checkpoint.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"no controller checkpoint at {path}")
-    try:
-        data = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # corrupt zip, pickled code, truncated file, ...
-        raise ValueError(f"{path} is not a loadable controller checkpoint: {err}") from err
-    if not isinstance(data, dict) or data.get("format") != FORMAT:
-        raise ValueError(f"{path} is not an mdrc_rl controller checkpoint (format {FORMAT!r} expected)")
+    data = load_plain(path, FORMAT, "controller checkpoint")
     if data.get("format_version") != FORMAT_VERSION:
         raise ValueError(
             f"{path} has checkpoint format version {data.get('format_version')!r}; this "

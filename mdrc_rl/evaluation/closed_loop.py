@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 import torch
 from torchrl.envs import Compose, TransformedEnv
@@ -32,6 +34,8 @@ def run_episode(
     seed: int = 0,
     *,
     attack=None,
+    defense=None,
+    on_step=None,
     progress: bool = True,
     **env_cfg,
 ) -> dict:
@@ -43,39 +47,58 @@ def run_episode(
     Args:
         scenario: Registry name or built scenario.
         controller: A name from :data:`mdrc_rl.controllers.CONTROLLERS`.
-        seed: SUMO seed; the attack's draws are seeded with it too.
+        seed: SUMO seed; the attack's and the defense's draws are seeded with it too.
         attack: An attack config (see :func:`mdrc_rl.transforms.make_attack`) put between
             the sensors and the controller; policy-aware attacks query the controller.
+        defense: A defense config (see :func:`mdrc_rl.transforms.defense_factory.make_defense`)
+            put after the attack, in front of the controller.
+        on_step: Called with every TensorDict the controller sees (reset included).
         progress: Show a progress bar over decisions.
         **env_cfg: Keyword arguments of :class:`TrafficSignalEnv`.
 
     Returns:
         The metrics dict of :mod:`mdrc_rl.envs.metrics` plus ``scenario``, ``controller``,
-        ``attack`` (its label), ``seed``, ``decisions``, ``wall_seconds`` and, under an
-        attack, ``attack_seconds_per_decision``.
+        ``attack`` (its label), ``defense``, ``seed``, ``decisions``, ``wall_seconds``;
+        under an attack or defense, ``attack_seconds_per_decision`` /
+        ``defense_seconds_per_decision`` and the fidelity of what the controller saw
+        (``observed_*``) and of what the sensors delivered (``received_*``) against the
+        clean state (:class:`Fidelity`).
     """
     from mdrc_rl.transforms import attack_label, make_attack
+    from mdrc_rl.transforms.attacks.factory import _plain
+    from mdrc_rl.transforms.defense_factory import make_defense
 
     label = attack_label(attack)
+    defense_cfg = _plain(defense)
     features = episode_features(controller, env_cfg.pop("features", DEFAULT_FEATURES))
     base_env = TrafficSignalEnv(scenario, seed=seed, features=features, **env_cfg)
     env = base_env
     try:
         policy = make_controller(controller, base_env)
-        transform = make_attack(attack, policy=policy, seed=seed)
-        timer = None
-        if transform is not None:
-            timer = _TimedTransform(transform)
-            env = TransformedEnv(base_env, timer)
+        timers = {}
+        for role, transform in (
+            ("attack", make_attack(attack, policy=policy, seed=seed)),
+            ("defense", make_defense(defense_cfg, features, attack=_plain(attack), seed=seed)),
+        ):
+            if transform is not None:
+                timers[role] = _TimedTransform(transform)
+        if timers:
+            env = TransformedEnv(base_env, Compose(*timers.values()))
+        fidelity = Fidelity() if timers else None
         n_decisions = int(base_env.episode_seconds // base_env.decision_interval)
         start = time.perf_counter()
         td = env.reset()
         name = getattr(base_env.scenario, "name", str(scenario))
         desc = f"{name} {controller}" + ("" if label == "none" else f" {label}")
+        desc += "" if defense_cfg["name"] == "none" else f" +{defense_cfg['name']}"
         bar = tqdm(total=n_decisions, desc=desc, disable=not progress, unit="dec")
         decisions = 0
         with torch.no_grad():
             while True:
+                if fidelity is not None:
+                    fidelity.update(td)
+                if on_step is not None:
+                    on_step(td)
                 td = env.step(policy(td))
                 decisions += 1
                 bar.update(1)
@@ -91,14 +114,74 @@ def run_episode(
         "scenario": name,
         "controller": controller,
         "attack": label,
+        "defense": defense_label(defense_cfg),
         "seed": seed,
         "decisions": decisions,
         "wall_seconds": wall,
         **metrics,
     }
-    if timer is not None:
-        out["attack_seconds_per_decision"] = timer.seconds / max(timer.calls, 1)
+    for role, timer in timers.items():
+        out[f"{role}_seconds_per_decision"] = timer.seconds / max(timer.calls, 1)
+    if fidelity is not None:
+        out.update(fidelity.summary())
     return out
+
+
+def defense_label(cfg: dict) -> str:
+    """A short label of a defense config.
+
+    Examples:
+        >>> defense_label({"name": "mdrc", "model": "jinan_2", "noise_std": "estimate"})
+        'mdrc_jinan_2_estimate'
+        >>> defense_label({"name": "none"})
+        'none'
+    """
+    if cfg.get("name", "none") == "none":
+        return "none"
+    model = Path(str(cfg.get("model", ""))).stem
+    noise = cfg.get("noise_std", "from_attack")
+    return f"{cfg['name']}_{model}" + ("" if noise == "from_attack" else f"_{noise}")
+
+
+class Fidelity:
+    """MAE, RMSE and PSNR against the clean state, over existing channels and all features.
+
+    PSNR = 10 log10(peak^2 / MSE) with peak the largest absolute clean value of the episode.
+    Reads ``observation`` (what the controller sees), ``observation_received`` (what the
+    sensors delivered, before recovery; the observation itself when there is no recovery)
+    and ``observation_clean``.
+    """
+
+    def __init__(self) -> None:
+        self.abs = {"observed": 0.0, "received": 0.0}
+        self.sq = {"observed": 0.0, "received": 0.0}
+        self.count, self.peak = 0, 0.0
+
+    def update(self, td) -> None:
+        clean = td.get(keys.OBSERVATION_CLEAN, None)
+        if clean is None:  # no attack: what the sensors delivered is the true state
+            clean = td.get(keys.OBSERVATION_RECEIVED, None)
+        if clean is None:
+            return
+        valid = td.get(keys.VALID).unsqueeze(-1).expand_as(clean)
+        observed = td.get(keys.OBSERVATION)
+        received = td.get(keys.OBSERVATION_RECEIVED, observed)
+        for role, value in (("observed", observed), ("received", received)):
+            err = (value - clean)[valid]
+            self.abs[role] += float(err.abs().sum())
+            self.sq[role] += float((err**2).sum())
+        self.count += int(valid.sum())
+        self.peak = max(self.peak, float(clean[valid].abs().max()) if valid.any() else 0.0)
+
+    def summary(self) -> dict:
+        out = {}
+        n = max(self.count, 1)
+        for role in ("observed", "received"):
+            mse = self.sq[role] / n
+            out[f"{role}_mae"] = self.abs[role] / n
+            out[f"{role}_rmse"] = math.sqrt(mse)
+            out[f"{role}_psnr"] = 10 * math.log10(self.peak**2 / mse) if mse > 0 and self.peak > 0 else float("inf")
+        return out
 
 
 class _TimedTransform(Compose):

@@ -45,3 +45,4 @@ def load_training_state(path: str | Path) -> dict:
     if not isinstance(state, dict) or "round" not in state:
         raise ValueError(f"{path} is not an mdrc_rl training checkpoint")
     return state
+

@@ -1,4 +1,4 @@
-"""Transforms on the sensed state: attacks and sensor faults (recovery joins them later).
+"""Transforms on the sensed state: attacks, sensor faults and the MDRC recovery.
 
 Examples:
     >>> from mdrc_rl.transforms import GaussianNoiseAttack
@@ -8,5 +8,7 @@ Examples:
 
 from mdrc_rl.transforms import attacks
 from mdrc_rl.transforms.attacks import *  # noqa: F403 - the attacks are this package's API
+from mdrc_rl.transforms.recovery import MDRCRecovery
+from mdrc_rl.transforms.recovery_checkpoint import load_recovery, save_recovery
 
-__all__ = list(attacks.__all__)
+__all__ = [*attacks.__all__, "MDRCRecovery", "load_recovery", "save_recovery"]

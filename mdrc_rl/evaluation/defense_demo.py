@@ -1,0 +1,120 @@
+"""The README's main job: MDRC at work on an unseen city.
+
+A recovery model trained on offline data of ``train_scenario`` (jinan_2, collected with
+Advanced-MaxPressure; the shipped model, or retrained with ``retrain=True``) is put in
+front of Advanced-MaxPressure on ``scenario`` (jinan_1) under Gaussian noise of scale 3.5.
+Three closed-loop episodes on the same seed: clean, attacked, attacked + MDRC. The ATTs go
+in a table; one intersection's sensor values over time (clean, received, recovered) in a
+PNG.
+"""
+
+from __future__ import annotations
+
+import platform
+from pathlib import Path
+
+import torch
+
+from mdrc_rl import keys
+from mdrc_rl.evaluation.closed_loop import run_episode
+from mdrc_rl.io import write_json_atomic, write_text_atomic
+
+CONTROLLER = "advanced_max_pressure"
+
+
+class TraceRecorder:
+    """Keeps one intersection's clean, received and observed values at every decision."""
+
+    def __init__(self, agent: int = 0) -> None:
+        self.agent = agent
+        self.rows: dict[str, list[torch.Tensor]] = {"clean": [], "received": [], "observed": []}
+
+    def __call__(self, td) -> None:
+        observed = td.get(keys.OBSERVATION)[self.agent]
+        self.rows["observed"].append(observed.clone())
+        self.rows["received"].append(td.get(keys.OBSERVATION_RECEIVED, observed)[self.agent].clone())
+        self.rows["clean"].append(td.get(keys.OBSERVATION_CLEAN, observed)[self.agent].clone())
+
+    def stacked(self) -> dict[str, torch.Tensor]:
+        return {k: torch.stack(v) for k, v in self.rows.items()}  # (T, 12, F)
+
+
+def plot_traces(traces: dict[str, torch.Tensor], features, valid: torch.Tensor, path: Path, title: str) -> Path:
+    """Clean vs received vs recovered, for the two busiest existing channels of each feature."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mdrc_rl.envs.topology import CHANNEL_NAMES
+
+    clean = traces["clean"]
+    busy = clean.abs().mean(dim=(0, 2)) * valid.float()
+    channels = busy.argsort(descending=True)[:2].tolist()
+    fig, axes = plt.subplots(len(features), len(channels), figsize=(12, 3.2 * len(features)), squeeze=False)
+    minutes = torch.arange(clean.shape[0]) * 15 / 60
+    for f, feature in enumerate(features):
+        for c, channel in enumerate(channels):
+            ax = axes[f, c]
+            ax.plot(minutes, traces["received"][:, channel, f], color="tab:red", alpha=0.35, linewidth=0.8, label="received (attacked)")
+            ax.plot(minutes, clean[:, channel, f], color="black", linewidth=1.2, label="clean")
+            ax.plot(minutes, traces["observed"][:, channel, f], color="tab:blue", linewidth=1.0, label="recovered (MDRC)")
+            ax.set_title(f"{feature}, channel {CHANNEL_NAMES[channel]}", fontsize=9)
+            ax.set_xlabel("minutes")
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def run_demo(
+    scenario: str = "jinan_1",
+    train_scenario: str = "jinan_2",
+    seed: int = 0,
+    scale: float = 3.5,
+    retrain: bool = False,
+    out_dir: str | Path = "docs/results/demo",
+    progress: bool = True,
+) -> str:
+    """Run the three episodes, write ``out_dir``/demo.md, .json and .png; return the table."""
+    from mdrc_rl.trainers.recovery_run import shipped_recovery, train_recovery
+
+    out_dir = Path(out_dir)
+    model = shipped_recovery(train_scenario)
+    if retrain or not model.exists():
+        summary = train_recovery([f"scenario={train_scenario}", f"progress={str(progress).lower()}"], resume=True)
+        model = Path(summary["checkpoint"])
+    attack = {"name": "gaussian", "scale": scale}
+    defense = {"name": "mdrc", "model": str(model), "noise_std": "from_attack"}
+    recorder = TraceRecorder()
+    runs = [
+        ("clean", run_episode(scenario, CONTROLLER, seed, progress=progress)),
+        (f"Gaussian {scale}", run_episode(scenario, CONTROLLER, seed, attack=attack, progress=progress)),
+        (f"Gaussian {scale} + MDRC", run_episode(scenario, CONTROLLER, seed, attack=attack, defense=defense, on_step=recorder, progress=progress)),
+    ]
+
+    valid = recorder.stacked()["clean"].abs().sum(dim=(0, 2)) > 0
+    figure = plot_traces(recorder.stacked(), ("pressure", "running"), valid, out_dir / "demo_recovery.png",
+                         f"{scenario}, intersection 0, Gaussian {scale}: model trained on {train_scenario} only")  # fmt: skip
+    clean_att = runs[0][1]["att"]
+    lines = [
+        f"# MDRC demo: {CONTROLLER} on {scenario}, recovery trained on {train_scenario}",
+        "",
+        f"Made by: `mdrc defense-demo` (seed {seed}; recovery model `{model.name}`, "
+        f"{'retrained' if retrain else 'shipped'}). Machine: {platform.machine()}, 2 vCPUs.",
+        "",
+        "| run | ATT (s) | ATT bench (s) | throughput | ATT / clean | sensor MAE seen by the controller | recovery ms / decision |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for label, r in runs:
+        mae = f"{r['observed_mae']:.2f}" if "observed_mae" in r else "0"
+        ms = f"{1e3 * r['defense_seconds_per_decision']:.1f}" if "defense_seconds_per_decision" in r else "–"
+        lines.append(f"| {label} | {r['att']:.1f} | {r['att_bench']:.1f} | {r['throughput']} | {r['att'] / clean_att:.3f} | {mae} | {ms} |")
+    lines += ["", f"![recovered vs clean vs received]({figure.name})", ""]
+    text = "\n".join(lines) + "\n"
+    write_json_atomic(out_dir / "demo.json", [dict(r, run=label) for label, r in runs])
+    write_text_atomic(out_dir / "demo.md", text)
+    return text

@@ -1,0 +1,236 @@
+"""Single-city training of the MDRC denoiser on offline trajectories (explicit loop).
+
+Data: the clean trajectories of one city (:mod:`mdrc_rl.collectors`), the last
+``buffer_per_intersection`` decisions of every intersection (240 = one episode, the
+paper's buffer), cut into windows of ``history + window`` consecutive decisions that never
+cross an episode boundary. Scaling (per-feature mean, one common scale) and the mean
+square of the clean change between decisions come from the same data.
+
+Loop: each epoch shuffles the windows (seeded from (seed, epoch)) and takes Adam steps on
+the non-Markovian loss over batches of ``batch_size`` windows; an exponential moving
+average of the weights is what gets saved. Every epoch ends with an atomic training
+checkpoint, so ``resume=True`` continues a killed run and ends with exactly the
+parameters of an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from tqdm.auto import tqdm
+
+from mdrc_rl.collectors import load_trajectories
+from mdrc_rl.diffusion import ConditionalDenoiser, make_schedule, non_markovian_loss
+from mdrc_rl.diffusion.recovery import DiffusionRecovery
+from mdrc_rl.trainers.checkpointing import torch_save_atomic
+from mdrc_rl.trainers.loggers import make_logger
+
+
+@dataclass
+class RecoveryTrainConfig:
+    """Settings of one single-city recovery training run (defaults: the paper's table)."""
+
+    data: str = "runs/trajectories/jinan_2.pt"
+    """Trajectory file to train on."""
+    epochs: int = 90
+    """Passes over the windows."""
+    batch_size: int = 16
+    """Windows per gradient step."""
+    lr: float = 3e-4
+    """Adam learning rate."""
+    ema_decay: float = 0.995
+    """Decay of the weight average that is saved."""
+    buffer_per_intersection: int = 240
+    """Most recent decisions kept per intersection."""
+    history: int = 4
+    """Condition states."""
+    window: int = 6
+    """Future steps of the non-Markovian loss."""
+    schedule: str = "paper"
+    """paper, linear or cosine."""
+    diffusion_steps: int = 100
+    """T."""
+    embed_dim: int = 64
+    """State / step / phase embedding width."""
+    hidden_dim: int = 256
+    """MLP width."""
+    attention_dim: int = 64
+    """Attention width."""
+    heads: int = 4
+    """Attention heads."""
+    seed: int = 0
+    """Seed of initialisation, shuffling, steps and noise."""
+    out_dir: str = "runs/recovery"
+    """Checkpoints and logs go to out_dir/<name>/."""
+    name: str = "jinan_2"
+    """Run name (the city by default)."""
+    logger: str = "wandb"
+    """wandb (offline by default), csv or none."""
+    progress: bool = True
+    """Show a progress bar."""
+
+    @property
+    def run_dir(self) -> Path:
+        return Path(self.out_dir) / self.name
+
+
+def training_windows(data: dict, history: int, window: int, buffer: int) -> dict[str, torch.Tensor]:
+    """Windows (M, L, 12, F) of the last ``buffer`` decisions per intersection, with phases and valid."""
+    states, phases, valid = data["states"], data["phases"], data["valid"]  # (E, T, N, ...)
+    episodes, steps = states.shape[:2]
+    length = history + window
+    keep = min(buffer, episodes * steps)
+    out_s, out_p = [], []
+    remaining, e = keep, episodes - 1
+    while remaining > 0 and e >= 0:
+        take = min(remaining, steps)
+        s, p = states[e, steps - take :], phases[e, steps - take :]  # (take, N, ...)
+        for start in range(0, take - length + 1):
+            out_s.append(s[start : start + length].transpose(0, 1))  # (N, L, 12, F)
+            out_p.append(p[start : start + length].transpose(0, 1))
+        remaining -= take
+        e -= 1
+    if not out_s:
+        raise ValueError(f"no window of {length} decisions fits in {keep} buffered decisions")
+    # Each element of out_s is (N, L, ...): the valid table repeats once per element.
+    return {"states": torch.cat(out_s), "phases": torch.cat(out_p), "valid": valid.bool().repeat(len(out_s), 1)}
+
+
+def data_scaling(states: torch.Tensor, valid: torch.Tensor) -> dict[str, torch.Tensor | float]:
+    """Per-feature mean, common scale and clean change mean square of windows (M, L, 12, F)."""
+    mask = valid.view(-1, 1, 12, 1).expand_as(states)
+    per_feature = torch.stack([states[..., f][mask[..., f]] for f in range(states.shape[-1])], dim=-1)
+    mean = per_feature.mean(0)
+    scale = float((per_feature - mean).std().clamp(min=1e-3))
+    z = (states - mean) / scale * mask
+    change = (z[:, 1:] - z[:, :-1]) ** 2
+    clean_change_ms = float(change.sum() / mask[:, 1:].sum().clamp(min=1))
+    return {"mean": mean, "scale": scale, "clean_change_ms": clean_change_ms}
+
+
+class RecoveryTrainer:
+    """Trains a :class:`DiffusionRecovery` model on one city's trajectories."""
+
+    def __init__(self, config: RecoveryTrainConfig) -> None:
+        self.config = config
+        data = load_trajectories(config.data)
+        self.features = tuple(data["features"])
+        self.source = {k: data[k] for k in ("scenario", "controller", "seeds")}
+        self.windows = training_windows(data, config.history, config.window, config.buffer_per_intersection)
+        scaling = data_scaling(self.windows["states"], self.windows["valid"])
+        torch.manual_seed(config.seed)
+        denoiser = ConditionalDenoiser(
+            n_features=len(self.features), history=config.history, embed_dim=config.embed_dim,
+            hidden_dim=config.hidden_dim, attention_dim=config.attention_dim, heads=config.heads,
+        )  # fmt: skip
+        self.model = DiffusionRecovery(
+            denoiser, self.features, config.schedule, config.diffusion_steps,
+            scaling["mean"], scaling["scale"], scaling["clean_change_ms"],
+        )  # fmt: skip
+        self.ema = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
+        self.schedule = make_schedule(config.schedule, config.diffusion_steps)
+        self.optimizer = torch.optim.Adam(self.model.denoiser.parameters(), lr=config.lr)
+        self.epoch, self.history, self.train_seconds, self.logger_id = 0, [], 0.0, None
+        self._scaled = (self.windows["states"] - scaling["mean"]) / scaling["scale"]
+        self._scaled = self._scaled * self.windows["valid"].view(-1, 1, 12, 1)
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict:
+        return {
+            "round": self.epoch,  # the key checkpointing.load_training_state checks
+            "config": dataclasses.asdict(self.config),
+            "model": self.model.state_dict(),
+            "ema": self.ema,
+            "optimizer": self.optimizer.state_dict(),
+            "history": list(self.history),
+            "train_seconds": self.train_seconds,
+            "logger_id": self.logger_id,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        saved = dict(state["config"])
+        mine = dataclasses.asdict(self.config)
+        changed = sorted(k for k in mine if k not in ("epochs", "progress", "logger") and saved.get(k) != mine[k])
+        if changed:
+            raise ValueError(f"cannot resume: settings changed since the checkpoint: {changed}")
+        self.model.load_state_dict(state["model"])
+        self.ema = {k: v.clone() for k, v in state["ema"].items()}
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.epoch, self.history = int(state["round"]), list(state["history"])
+        self.train_seconds, self.logger_id = float(state["train_seconds"]), state["logger_id"]
+
+    @property
+    def state_path(self) -> Path:
+        return self.config.run_dir / "training_state.pt"
+
+    # ------------------------------------------------------------------ loop
+    def train(self, resume: bool = False) -> list[dict]:
+        from mdrc_rl.trainers.checkpointing import load_training_state
+
+        cfg = self.config
+        if resume and self.state_path.exists():
+            self.load_state_dict(load_training_state(self.state_path))
+        elif self.state_path.exists() and not resume:
+            raise ValueError(f"{self.state_path} exists: pass resume=True (--resume) or choose another out_dir/name")
+        logger = make_logger(cfg.logger, f"recovery_{cfg.name}", cfg.run_dir / "logs", run_id=self.logger_id)
+        if logger is not None and getattr(logger, "experiment", None) is not None:
+            self.logger_id = getattr(logger.experiment, "id", None)
+        n = self._scaled.shape[0]
+        bar = tqdm(total=cfg.epochs, initial=self.epoch, desc=f"recovery {cfg.name}", disable=not cfg.progress, unit="epoch")
+        while self.epoch < cfg.epochs:
+            start = time.perf_counter()
+            g = torch.Generator().manual_seed(cfg.seed * 100_003 + self.epoch)
+            order = torch.randperm(n, generator=g)
+            total, batches = 0.0, 0
+            self.model.train()
+            for i in range(0, n, cfg.batch_size):
+                idx = order[i : i + cfg.batch_size]
+                loss = non_markovian_loss(
+                    self.model.denoiser, self._scaled[idx], self.windows["phases"][idx],
+                    self.windows["valid"][idx], self.schedule, cfg.history, g,
+                )  # fmt: skip
+                self.optimizer.zero_grad()
+                loss.backward()
+                self.optimizer.step()
+                with torch.no_grad():
+                    for k, v in self.model.state_dict().items():
+                        if v.is_floating_point():
+                            self.ema[k].lerp_(v, 1.0 - cfg.ema_decay)
+                        else:
+                            self.ema[k].copy_(v)
+                total, batches = total + loss.item(), batches + 1
+            self.epoch += 1
+            self.train_seconds += time.perf_counter() - start
+            row = {"epoch": self.epoch, "loss": total / batches, "seconds": self.train_seconds}
+            self.history.append(row)
+            if logger is not None:
+                logger.log_scalar("loss", row["loss"], step=self.epoch)
+            torch_save_atomic(self.state_dict(), self.state_path)
+            bar.update(1)
+            bar.set_postfix(loss=f"{row['loss']:.4f}")
+        bar.close()
+        return self.history
+
+    def trained_model(self) -> DiffusionRecovery:
+        """The EMA weights in a fresh model (eval mode)."""
+        model = DiffusionRecovery(
+            ConditionalDenoiser(**self.model.config()["denoiser"]), self.features,
+            self.config.schedule, self.config.diffusion_steps,
+        )  # fmt: skip
+        model.load_state_dict(self.ema)
+        return model.eval()
+
+    def provenance(self) -> dict:
+        """What a shipped checkpoint records about its training."""
+        return {
+            "source": self.source,
+            "config": dataclasses.asdict(self.config),
+            "epochs_trained": self.epoch,
+            "train_seconds": self.train_seconds,
+            "history": list(self.history),
+            "windows": int(self._scaled.shape[0]),
+        }

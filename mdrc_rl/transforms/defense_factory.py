@@ -1,0 +1,76 @@
+"""Defenses from config (``configs/defense/*.yaml``): :func:`make_defense`.
+
+``name: none`` is no defense; ``name: mdrc`` is :class:`MDRCRecovery` with a model given
+by ``model``: a shipped model's city (``jinan_2``) or a checkpoint path. ``noise_std:
+from_attack`` takes the std of the configured attack's noise (Gaussian: its scale;
+uniform: scale / sqrt 3; MAD / MinQ: the scale, their corruptions sit on the ball's
+vertices; failures: 0), ``estimate`` estimates it every step, a number fixes it.
+
+Examples:
+    >>> round(noise_std_of({"name": "uniform", "scale": 3.0}), 4)
+    1.7321
+    >>> make_defense({"name": "none"}, ("pressure", "running")) is None
+    True
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+from mdrc_rl.transforms.recovery import MDRCRecovery
+from mdrc_rl.transforms.recovery_checkpoint import load_recovery
+
+_OPTIONS = ("mode", "steps", "repaint_steps", "resamples", "eta", "repaint_eta", "ensemble", "when", "seed")
+
+
+def noise_std_of(attack: Mapping | None) -> float:
+    """The std of the noise an attack config adds (0 for no attack or failures)."""
+    if not attack or attack.get("name", "none") == "none":
+        return 0.0
+    name = attack["name"]
+    if name == "uniform":
+        return float(attack["scale"]) / math.sqrt(3.0)
+    if name in ("gaussian", "mad", "minq"):
+        return float(attack["scale"])
+    return 0.0
+
+
+def recovery_path(model: str) -> Path:
+    """A shipped model's file for a city name, or the path itself."""
+    from mdrc_rl.trainers.recovery_run import shipped_recovery
+
+    candidate = Path(model)
+    if candidate.suffix == ".pt" or candidate.exists():
+        return candidate
+    return shipped_recovery(model)
+
+
+def make_defense(cfg, features: Sequence[str], attack: Mapping | None = None, seed: int | None = 0):
+    """The recovery transform a defense config describes (None for ``name: none``).
+
+    Raises:
+        ValueError: unknown name or option, or a model trained on other features.
+    """
+    from mdrc_rl.transforms.attacks.factory import _plain
+
+    cfg = _plain(cfg)
+    name = cfg.pop("name")
+    if name == "none":
+        return None
+    if name != "mdrc":
+        raise ValueError(f"unknown defense {name!r}; expected 'none' or 'mdrc'")
+    model = load_recovery(recovery_path(str(cfg.pop("model"))), features=features)
+    noise = cfg.pop("noise_std", "from_attack")
+    unknown = sorted(set(cfg) - set(_OPTIONS))
+    if unknown:
+        raise ValueError(f"defense 'mdrc' takes model, noise_std and {list(_OPTIONS)}, got unknown {unknown}")
+    if noise == "from_attack":
+        noise_std = noise_std_of(attack)
+    elif noise == "estimate":
+        noise_std = None
+    else:
+        noise_std = float(noise)
+    cfg.setdefault("seed", seed)
+    return MDRCRecovery(model, noise_std=noise_std, **cfg)

@@ -1,0 +1,252 @@
+"""MDRCRecovery as a transform, its checkpoints, and the single-city trainer."""
+
+from __future__ import annotations
+
+import argparse
+
+import pytest
+import torch
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.envs import Compose, SerialEnv, TransformedEnv, check_env_specs
+
+from mdrc_rl import keys
+from mdrc_rl.collectors import load_trajectories, save_trajectories
+from mdrc_rl.collectors.trajectories import FORMAT
+from mdrc_rl.controllers.rule_based import MaxPressure
+from mdrc_rl.diffusion import ConditionalDenoiser
+from mdrc_rl.diffusion.recovery import DiffusionRecovery
+from mdrc_rl.testing import MockSignalEnv
+from mdrc_rl.trainers.recovery_trainer import RecoveryTrainConfig, RecoveryTrainer
+from mdrc_rl.transforms import (
+    GaussianNoiseAttack,
+    MADAttack,
+    MDRCRecovery,
+    SensorFailureAttack,
+    load_recovery,
+    save_recovery,
+)
+
+SMALL = {"embed_dim": 16, "hidden_dim": 32, "attention_dim": 16, "heads": 2}
+
+
+def small_model(features=("pressure", "running")) -> DiffusionRecovery:
+    torch.manual_seed(0)
+    return DiffusionRecovery(ConditionalDenoiser(n_features=len(features), **SMALL), features, scale=3.0)
+
+
+def controller(env):
+    return TensorDictModule(
+        MaxPressure(env.phase_matrix, 0, env.phase_available), in_keys=[keys.OBSERVATION], out_keys=[keys.ACTION_VALUE, keys.ACTION]
+    )
+
+
+# ------------------------------------------------------------------ the transform contract
+@pytest.mark.parametrize("mode", ["auto", "denoise", "inpaint", "both"])
+def test_recovery_in_env_compose_serial_and_replay_buffer(mode):
+    make = lambda: MDRCRecovery(small_model(), mode=mode, noise_std=3.5)  # noqa: E731
+    attacks = lambda: Compose(GaussianNoiseAttack(3.5, seed=0), SensorFailureAttack(("W",)))  # noqa: E731
+    env = TransformedEnv(MockSignalEnv(), Compose(attacks(), make()))
+    check_env_specs(env)
+    rollout = env.rollout(6)
+    for key in (keys.OBSERVATION_RECEIVED, keys.RECOVERY_HISTORY):
+        assert key in rollout.keys(True)
+    assert rollout["agents", "recovery_history"].shape == (6, 4, 4, 12, 2)
+    serial = TransformedEnv(SerialEnv(2, MockSignalEnv), Compose(attacks(), make()))
+    check_env_specs(serial)
+    assert serial.rollout(3)["agents", "observation"].shape == (2, 3, 4, 12, 2)
+    # Replay buffer: recovery of stored transitions uses their stored histories.
+    data = env.rollout(8)
+    recovery = make()
+    buffer = ReplayBuffer(storage=LazyTensorStorage(20), transform=recovery, batch_size=5)
+    buffer.extend(data)
+    sample = buffer.sample()
+    assert sample["agents", "observation"].shape == (5, 4, 12, 2)
+    assert recovery._fifo is None  # direct calls never touch the FIFO
+
+
+def test_recovery_never_touches_phase_and_keeps_trusted_and_missing_channels():
+    env = TransformedEnv(MockSignalEnv(), Compose(SensorFailureAttack(("W", "E")), MDRCRecovery(small_model(), mode="inpaint")))
+    td = env.rollout(5)
+    obs, received = td["agents", "observation"], td["agents", "observation_received"]
+    trusted = td["agents", "sensor_mask"]
+    assert torch.equal(obs[trusted], received[trusted])
+    assert not torch.equal(obs[~trusted & td["agents", "valid"]], received[~trusted & td["agents", "valid"]])
+    assert obs[~td["agents", "valid"]].abs().sum() == 0  # missing approaches stay zero
+    assert (obs[..., 1] >= 0).all()  # running vehicles are counts
+    # The phase bits are the env's: the one-hot of the action taken before.
+    expected = torch.nn.functional.one_hot(td["agents", "action"][:-1], 8).float()
+    assert torch.equal(td["agents", "phase"][1:], expected)
+
+
+def test_fifo_warm_start_and_reset():
+    recovery = MDRCRecovery(small_model(), mode="denoise", noise_std=1.0)
+    env = TransformedEnv(MockSignalEnv(), recovery)
+    td = env.reset()
+    hist = td["agents", "recovery_history"]
+    assert torch.equal(hist, td["agents", "observation_received"].unsqueeze(-3).expand_as(hist))  # warm start
+    td = env.rollout(3, auto_reset=False, tensordict=td)
+    assert recovery._fifo is not None
+    last = td["next", "agents", "observation"][-1]
+    assert torch.equal(recovery._fifo[:, -1], last)
+    again = env.reset()  # the FIFO is cleared: a warm start again
+    hist = again["agents", "recovery_history"]
+    assert torch.equal(hist, again["agents", "observation_received"].unsqueeze(-3).expand_as(hist))
+    assert torch.equal(recovery._fifo[:, -1], again["agents", "observation"])
+
+
+def test_flagged_mode_passes_unflagged_intersections_through():
+    from mdrc_rl.transforms import IntersectionFailureAttack
+
+    env = TransformedEnv(
+        MockSignalEnv(n_agents=8),
+        Compose(GaussianNoiseAttack(2.0, seed=0), IntersectionFailureAttack(0.25, seed=0), MDRCRecovery(small_model(), noise_std=2.0, when="flagged")),
+    )
+    td = env.rollout(3)
+    flagged = (~td["agents", "sensor_mask"]).any(-1)
+    same = (td["agents", "observation"] == td["agents", "observation_received"]).flatten(-2).all(-1)
+    assert same[~flagged].all() and not same[flagged].any()
+
+
+def test_attacking_through_the_defense_does_not_disturb_its_state():
+    base = MockSignalEnv()
+    recovery = MDRCRecovery(small_model(), noise_std=3.5)
+    pipeline = TensorDictSequential(MDRCRecovery(small_model(), noise_std=3.5), controller(base))
+    pipeline[0]._fifo = None
+    env = TransformedEnv(base, Compose(MADAttack(pipeline, 3.5, queries=8, seed=0), recovery))
+    env.rollout(4, controller(base))
+    assert recovery._fifo.shape == (4, 4, 12, 2)
+    assert pipeline[0]._fifo is None
+
+
+def test_recovery_errors():
+    with pytest.raises(TypeError, match="DiffusionRecovery"):
+        MDRCRecovery(ConditionalDenoiser())
+    with pytest.raises(ValueError, match="unknown mode"):
+        MDRCRecovery(small_model(), mode="magic")
+    with pytest.raises(ValueError, match="when must be"):
+        MDRCRecovery(small_model(), when="sometimes")
+    with pytest.raises(ValueError, match="noise_std"):
+        MDRCRecovery(small_model(), noise_std=-1.0)
+    env = TransformedEnv(MockSignalEnv(n_features=3), MDRCRecovery(small_model()))
+    with pytest.raises(ValueError, match="trained on 2"):
+        env.reset()
+
+
+# ------------------------------------------------------------------ checkpoints
+def test_checkpoint_round_trip_and_refusals(tmp_path):
+    model = small_model()
+    path = save_recovery(model, tmp_path / "m.pt", {"note": "test"})
+    loaded = load_recovery(path, features=("pressure", "running"))
+    x, h, p = torch.rand(3, 12, 2), torch.rand(3, 4, 12, 2), torch.zeros(3, 8)
+    assert torch.equal(loaded.denoise(x, h, p, noise_std=2.0), model.denoise(x, h, p, noise_std=2.0))
+    with pytest.raises(ValueError, match="trained on features"):
+        load_recovery(path, features=("queue",))
+    (tmp_path / "bad.pt").write_bytes(b"not a torch file")
+    with pytest.raises(ValueError, match="not a loadable recovery checkpoint"):
+        load_recovery(tmp_path / "bad.pt")
+    torch.save({"format": "something else"}, tmp_path / "foreign.pt")
+    with pytest.raises(ValueError, match="not an mdrc_rl recovery checkpoint"):
+        load_recovery(tmp_path / "foreign.pt")
+    torch.save({"format": "mdrc_rl.recovery", "obj": argparse.Namespace(code="x")}, tmp_path / "pickled.pt")
+    with pytest.raises(ValueError, match="not a loadable"):
+        load_recovery(tmp_path / "pickled.pt")
+    with pytest.raises(ValueError, match="no recovery checkpoint"):
+        load_recovery(tmp_path / "missing.pt")
+
+
+# ------------------------------------------------------------------ trainer
+def mock_trajectories(path, episodes=1, steps=40):
+    env = MockSignalEnv(n_agents=3, episode_decisions=steps)
+    states, phases = [], []
+    for e in range(episodes):
+        env.set_seed(e)
+        r = env.rollout(steps, break_when_any_done=False)
+        states.append(r["agents", "observation"])
+        phases.append(r["agents", "phase"])
+    data = {"format": FORMAT, "scenario": "mock", "controller": "random", "seeds": list(range(episodes)),
+            "features": ["pressure", "running"], "states": torch.stack(states), "phases": torch.stack(phases),
+            "valid": env.valid.clone()}  # fmt: skip
+    save_trajectories(data, path)
+    return path
+
+
+def test_trainer_resume_reproduces_the_uninterrupted_run(tmp_path):
+    data = mock_trajectories(tmp_path / "traj.pt")
+    common = {"data": str(data), "logger": "none", "progress": False, "buffer_per_intersection": 40, **SMALL}
+    full = RecoveryTrainer(RecoveryTrainConfig(epochs=3, out_dir=str(tmp_path / "a"), **common))
+    full.train()
+    first = RecoveryTrainer(RecoveryTrainConfig(epochs=1, out_dir=str(tmp_path / "b"), **common))
+    first.train()
+    resumed = RecoveryTrainer(RecoveryTrainConfig(epochs=3, out_dir=str(tmp_path / "b"), **common))
+    resumed.train(resume=True)
+    for k, v in full.ema.items():
+        assert torch.equal(v, resumed.ema[k]), k
+    assert [r["epoch"] for r in resumed.history] == [1, 2, 3]
+    with pytest.raises(ValueError, match="exists"):
+        RecoveryTrainer(RecoveryTrainConfig(epochs=3, out_dir=str(tmp_path / "b"), **common)).train()
+    changed = RecoveryTrainer(RecoveryTrainConfig(epochs=4, out_dir=str(tmp_path / "b"), **{**common, "lr": 1e-2}))
+    with pytest.raises(ValueError, match="settings changed"):
+        changed.train(resume=True)
+    model = resumed.trained_model()
+    assert model.scale > 0 and model.clean_change_ms > 0
+
+
+def test_trajectory_files_are_checked(tmp_path):
+    path = mock_trajectories(tmp_path / "t.pt", steps=12)
+    data = load_trajectories(path)
+    data["states"][0, 0, 0, 0, 0] = float("nan")
+    save_trajectories(data, tmp_path / "nan.pt")
+    with pytest.raises(ValueError, match="NaN"):
+        load_trajectories(tmp_path / "nan.pt")
+    data = load_trajectories(path)
+    data["valid"] = data["valid"][:, :6]
+    save_trajectories(data, tmp_path / "shape.pt")
+    with pytest.raises(ValueError, match="inconsistent shapes"):
+        load_trajectories(tmp_path / "shape.pt")
+
+
+@pytest.mark.sumo
+def test_train_recovery_command_end_to_end(tmp_path, capsys):
+    from mdrc_rl.cli import main
+
+    code = main(["train-recovery", "--scenario", "grid2x2", "epochs=1", "logger=none", "progress=false",
+                 f"out_dir={tmp_path}", f"data={tmp_path / 'traj.pt'}", "embed_dim=16", "hidden_dim=32",
+                 "attention_dim=16", "heads=2"])  # fmt: skip
+    assert code == 0
+    model = load_recovery(tmp_path / "grid2x2" / "mdrc__grid2x2.pt", features=("pressure", "running"))
+    assert model.denoiser.embed_dim == 16
+    assert load_trajectories(tmp_path / "traj.pt")["states"].shape[:3] == (1, 240, 4)
+
+
+# ------------------------------------------------------------------ defense configs and closed loop
+def test_defense_factory(tmp_path):
+    from mdrc_rl.transforms.defense_factory import make_defense, noise_std_of
+
+    path = save_recovery(small_model(), tmp_path / "m.pt")
+    assert noise_std_of({"name": "gaussian", "scale": 3.5}) == 3.5
+    assert noise_std_of({"name": "sensor_failure", "directions": ["W"]}) == 0.0
+    d = make_defense({"name": "mdrc", "model": str(path), "steps": 2}, ("pressure", "running"), attack={"name": "mad", "scale": 4.0})
+    assert d.noise_std == 4.0 and d.steps == 2
+    assert make_defense({"name": "mdrc", "model": str(path), "noise_std": "estimate"}, ("pressure", "running")).noise_std is None
+    with pytest.raises(ValueError, match="unknown defense"):
+        make_defense({"name": "robustlight"}, ("pressure", "running"))
+    with pytest.raises(ValueError, match="got unknown"):
+        make_defense({"name": "mdrc", "model": str(path), "temperature": 2}, ("pressure", "running"))
+    with pytest.raises(ValueError, match="trained on features"):
+        make_defense({"name": "mdrc", "model": str(path)}, ("queue",))
+
+
+@pytest.mark.sumo
+def test_closed_loop_with_attack_and_defense_reports_fidelity(grid2x2, tmp_path):
+    from mdrc_rl.evaluation import run_episode
+
+    path = save_recovery(small_model(), tmp_path / "m.pt")
+    seen = []
+    r = run_episode(grid2x2, "advanced_max_pressure", 0, attack={"name": "gaussian", "scale": 3.5},
+                    defense={"name": "mdrc", "model": str(path)}, on_step=seen.append, progress=False,
+                    episode_seconds=300)  # fmt: skip
+    assert r["defense"] == "mdrc_m" and r["attack"] == "gaussian_3.5"
+    assert r["received_mae"] == pytest.approx(3.5 * (2 / torch.pi) ** 0.5, rel=0.15)  # E|N(0, 3.5^2)|
+    assert r["observed_mae"] > 0 and r["defense_seconds_per_decision"] > 0
+    assert len(seen) == 20 and keys.RECOVERY_HISTORY in seen[0].keys(True)
