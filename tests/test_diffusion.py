@@ -218,3 +218,16 @@ def test_loss_falls_and_recovery_beats_the_corrupted_input():
 def test_loss_needs_a_future():
     with pytest.raises(ValueError, match="no future step"):
         non_markovian_loss(ConditionalDenoiser(), torch.zeros(2, 4, 12, 2), torch.zeros(2, 4, 8), torch.ones(2, 12), make_schedule())
+
+
+def test_ddpm_step_with_the_exact_noise_walks_to_the_clean_sample():
+    from mdrc_rl.diffusion import ddpm_step
+
+    s = make_schedule("paper")
+    c = torch.randn(3, 12, 2, generator=torch.Generator().manual_seed(0))
+    x = q_sample(c, s.alphas_cumprod[30], torch.randn(3, 12, 2))
+    eps = oracle_eps(c, s)
+    g = torch.Generator().manual_seed(1)
+    for t in range(30, 0, -1):
+        x = ddpm_step(eps(x, torch.full((3,), t)), x, t, s, torch.randn(x.shape, generator=g))
+    assert torch.allclose(x, c, atol=1e-3)

@@ -6,6 +6,7 @@ import argparse
 
 import pytest
 import torch
+from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.envs import Compose, SerialEnv, TransformedEnv, check_env_specs
@@ -235,6 +236,9 @@ def test_defense_factory(tmp_path):
         make_defense({"name": "mdrc", "model": str(path), "temperature": 2}, ("pressure", "running"))
     with pytest.raises(ValueError, match="trained on features"):
         make_defense({"name": "mdrc", "model": str(path)}, ("queue",))
+    kalman = make_defense({"name": "kalman", "model": str(path)}, ("pressure", "running"), attack={"name": "gaussian", "scale": 2.0})
+    assert kalman.r == 4.0
+    assert repr(make_defense({"name": "last_value"}, ("pressure", "running"))) == "LastValueHold()"
 
 
 @pytest.mark.sumo
@@ -250,3 +254,32 @@ def test_closed_loop_with_attack_and_defense_reports_fidelity(grid2x2, tmp_path)
     assert r["received_mae"] == pytest.approx(3.5 * (2 / torch.pi) ** 0.5, rel=0.15)  # E|N(0, 3.5^2)|
     assert r["observed_mae"] > 0 and r["defense_seconds_per_decision"] > 0
     assert len(seen) == 20 and keys.RECOVERY_HISTORY in seen[0].keys(True)
+
+
+# ------------------------------------------------------------------ baselines
+def test_last_value_hold_and_kalman_baselines():
+    from mdrc_rl.transforms.recovery_baselines import KalmanRecovery, LastValueHold
+
+    hold = LastValueHold()
+    env = TransformedEnv(MockSignalEnv(n_agents=2), hold)
+    first = env.reset()
+    assert torch.equal(first["agents", "observation"], first["agents", "observation_received"])
+    # Mark channel 5 untrusted: it holds the value of the decision before.
+    td = first.clone()
+    td["agents", "sensor_mask"] = torch.ones(2, 12, dtype=torch.bool)
+    td["agents", "sensor_mask"][:, 5] = False
+    td["agents", "observation"] = td["agents", "observation"] + 100.0
+    out = hold._call(td)
+    assert torch.equal(out["agents", "observation"][:, 5], first["agents", "observation"][:, 5])
+    assert torch.equal(out["agents", "observation"][:, 4], td["agents", "observation_received"][:, 4])
+
+    # Kalman: on a constant signal with noise, the estimate converges to the constant.
+    g = torch.Generator().manual_seed(0)
+    kalman = KalmanRecovery(process_var=0.0, noise_var=4.0)
+    truth = torch.full((3, 12, 2), 5.0)
+    for _ in range(200):
+        noisy = TensorDict({"agents": {"observation": truth + 2.0 * torch.randn(3, 12, 2, generator=g)}}, batch_size=())
+        est = kalman._call(noisy)["agents", "observation"]
+    assert (est - truth).abs().mean() < 0.3
+    with pytest.raises(ValueError, match="noise_var > 0"):
+        KalmanRecovery(0.1, 0.0)

@@ -15,6 +15,7 @@ from mdrc_rl.diffusion.noise_level import estimate_noise_level
 from mdrc_rl.diffusion.samplers import (
     ddim_sample,
     ddim_step,
+    ddpm_step,
     forward_jump,
     q_sample,
     repaint,
@@ -33,6 +34,7 @@ __all__ = [
     "NoiseSchedule",
     "ddim_sample",
     "ddim_step",
+    "ddpm_step",
     "estimate_noise_level",
     "forward_jump",
     "make_schedule",

@@ -76,6 +76,19 @@ def ddim_step(
     return prev_sample
 
 
+def ddpm_step(
+    pred_epsilon: torch.Tensor, sample: torch.Tensor, t: int, schedule: NoiseSchedule, noise: torch.Tensor
+) -> torch.Tensor:
+    """One ancestral DDPM step from t to t - 1 (Ho et al. 2020, eq. 11, sigma_t^2 = beta_t).
+
+    Only here to run a sampler "the reference way" (every step, no striding) for comparison.
+    """
+    ab = schedule.alphas_cumprod
+    beta_t, alpha_prod_t = schedule.betas[t], ab[t]
+    mean = (sample - beta_t / (1 - alpha_prod_t).sqrt() * pred_epsilon) / (1 - beta_t).sqrt()
+    return mean + (beta_t.sqrt() * noise if t > 1 else 0.0)
+
+
 def strided_timesteps(start: int, steps: int) -> list[int]:
     """``steps`` evenly strided steps from ``start`` down to 0 (both ends included).
 

@@ -9,6 +9,7 @@ Examples:
 from mdrc_rl.transforms import attacks
 from mdrc_rl.transforms.attacks import *  # noqa: F403 - the attacks are this package's API
 from mdrc_rl.transforms.recovery import MDRCRecovery
+from mdrc_rl.transforms.recovery_baselines import KalmanRecovery, LastValueHold
 from mdrc_rl.transforms.recovery_checkpoint import load_recovery, save_recovery
 
-__all__ = [*attacks.__all__, "MDRCRecovery", "load_recovery", "save_recovery"]
+__all__ = [*attacks.__all__, "KalmanRecovery", "LastValueHold", "MDRCRecovery", "load_recovery", "save_recovery"]

@@ -1,7 +1,10 @@
 """Defenses from config (``configs/defense/*.yaml``): :func:`make_defense`.
 
 ``name: none`` is no defense; ``name: mdrc`` is :class:`MDRCRecovery` with a model given
-by ``model``: a shipped model's city (``jinan_2``) or a checkpoint path. ``noise_std:
+by ``model``: a shipped model's city (``jinan_2``) or a checkpoint path. The baselines:
+``name: last_value`` (:class:`LastValueHold`) and ``name: kalman``
+(:class:`KalmanRecovery`, its process variance from ``model``'s training data, its noise
+variance ``noise_std`` squared, at least 1e-2). ``noise_std:
 from_attack`` takes the std of the configured attack's noise (Gaussian: its scale;
 uniform: scale / sqrt 3; MAD / MinQ: the scale, their corruptions sit on the ball's
 vertices; failures: 0), ``estimate`` estimates it every step, a number fixes it.
@@ -54,15 +57,21 @@ def make_defense(cfg, features: Sequence[str], attack: Mapping | None = None, se
         ValueError: unknown name or option, or a model trained on other features.
     """
     from mdrc_rl.transforms.attacks.factory import _plain
+    from mdrc_rl.transforms.recovery_baselines import KalmanRecovery, LastValueHold
 
     cfg = _plain(cfg)
     name = cfg.pop("name")
     if name == "none":
         return None
-    if name != "mdrc":
-        raise ValueError(f"unknown defense {name!r}; expected 'none' or 'mdrc'")
+    if name == "last_value":
+        return LastValueHold()
+    if name not in ("mdrc", "kalman"):
+        raise ValueError(f"unknown defense {name!r}; expected one of ['none', 'mdrc', 'last_value', 'kalman']")
     model = load_recovery(recovery_path(str(cfg.pop("model"))), features=features)
     noise = cfg.pop("noise_std", "from_attack")
+    if name == "kalman":
+        std = noise_std_of(attack) if noise in ("from_attack", "estimate") else float(noise)
+        return KalmanRecovery(float(model.clean_change_ms) * float(model.scale) ** 2, max(std**2, 1e-2))
     unknown = sorted(set(cfg) - set(_OPTIONS))
     if unknown:
         raise ValueError(f"defense 'mdrc' takes model, noise_std and {list(_OPTIONS)}, got unknown {unknown}")

@@ -1,0 +1,2 @@
+# Baseline: untrusted channels hold their last trusted value.
+name: last_value
