@@ -90,7 +90,7 @@ def bench(scenario: str, decisions: int, repeats: int, steps: int, model_path: P
         f"DDPM reference ({k} steps x 50 copies)": (lambda td: ddpm_reference(model, td, k), noisy[:2]),
     }
     times = {name: [] for name in methods}
-    for name, (fn, data) in methods.items():  # warm-up
+    for fn, data in methods.values():  # warm-up
         timed(fn, data[:1])
     for _ in range(repeats):
         for name, (fn, data) in methods.items():
