@@ -133,6 +133,21 @@ def _defense_demo(args) -> int:
     return 0
 
 
+def _recovery_report(args) -> int:
+    from mdrc_rl.evaluation import recovery_report
+    from mdrc_rl.io import write_text_atomic
+
+    command = "mdrc recovery-report " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["recovery-report"] else "mdrc recovery-report"
+    text = recovery_report.report(
+        args.scenarios, args.attacks, args.controllers, args.seeds, args.fidelity_dir, args.results_dir,
+        (args.baselines_dir, args.controllers_dir), args.attacks_dir, command.strip(), not args.quiet,
+        closed_loop=not args.fidelity_only,
+    )
+    write_text_atomic(args.report, text)
+    print(text)
+    return 0
+
+
 def _train_recovery(args) -> int:
     from mdrc_rl.trainers.recovery_run import train_recovery
 
@@ -235,6 +250,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out-dir", default="docs/results/demo")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_defense_demo)
+
+    from mdrc_rl.evaluation import recovery_report
+
+    p = sub.add_parser("recovery-report", help="recovery fidelity and closed-loop ATT with MDRC (resumable)")
+    p.add_argument("--scenarios", nargs="+", default=["jinan_1", "hangzhou_1"])
+    p.add_argument("--attacks", nargs="+", default=list(recovery_report.ATTACKS))
+    p.add_argument("--controllers", nargs="+", default=list(recovery_report.CONTROLLERS))
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    p.add_argument("--fidelity-only", action="store_true", help="skip the closed-loop episodes")
+    p.add_argument("--fidelity-dir", default="docs/results/recovery/fidelity")
+    p.add_argument("--results-dir", default="docs/results/recovery/closed_loop")
+    p.add_argument("--attacks-dir", default="docs/results/attacks")
+    p.add_argument("--baselines-dir", default="docs/results/baselines")
+    p.add_argument("--controllers-dir", default="docs/results/controllers")
+    p.add_argument("--report", default="docs/results/recovery.md")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_recovery_report)
 
     p = sub.add_parser("train-recovery", help="train the MDRC denoiser on one city's offline data")
     p.add_argument("--scenario", default="jinan_2")

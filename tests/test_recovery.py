@@ -283,3 +283,23 @@ def test_last_value_hold_and_kalman_baselines():
     assert (est - truth).abs().mean() < 0.3
     with pytest.raises(ValueError, match="noise_var > 0"):
         KalmanRecovery(0.1, 0.0)
+
+
+def test_open_loop_fidelity_on_a_replayed_episode(tmp_path):
+    from mdrc_rl.collectors import load_trajectories
+    from mdrc_rl.evaluation.recovery_report import fidelity_run
+
+    data = load_trajectories(mock_trajectories(tmp_path / "t.pt", steps=60))
+    recovery = small_model()
+    states = data["states"][0]
+    change = ((states[1:] - states[:-1]) ** 2)[:, data["valid"]].mean()
+    recovery.clean_change_ms.fill_(float(change) / float(recovery.scale) ** 2)  # as the trainer measures it
+    model = save_recovery(recovery, tmp_path / "m.pt")
+    attack = {"name": "gaussian", "scale": 2.0}
+    none = fidelity_run(data, attack, {"name": "none"})
+    assert none["observed_mae"] == pytest.approx(2.0 * (2 / torch.pi) ** 0.5, rel=0.1)
+    kalman = fidelity_run(data, attack, {"name": "kalman", "model": str(model)})
+    assert kalman["observed_mae"] < none["observed_mae"]
+    assert kalman["received_mae"] == pytest.approx(none["observed_mae"])  # same recording, same noise
+    masked = fidelity_run(data, {"name": "sensor_failure", "directions": ["N"]}, {"name": "last_value"})
+    assert masked["observed_mae"] > 0

@@ -24,10 +24,11 @@ from mdrc_rl.io import write_json_atomic
 
 
 def result_path(
-    results_dir: str | Path, scenario: str, controller: str, seed: int, attack: str = "none"
+    results_dir: str | Path, scenario: str, controller: str, seed: int, attack: str = "none", defense: str = "none"
 ) -> Path:
-    """Where the result of one episode is kept (``attack`` is an attack label)."""
+    """Where the result of one episode is kept (``attack``/``defense`` are labels)."""
     middle = "" if attack == "none" else f"__{attack}"
+    middle += "" if defense == "none" else f"__{defense}"
     return Path(results_dir) / f"{scenario}__{controller}{middle}__seed{seed}.json"
 
 
@@ -38,25 +39,29 @@ def run_grid(
     results_dir: str | Path,
     progress: bool = True,
     attacks: Sequence = (None,),
+    defenses: Sequence = (None,),
     **env_cfg,
 ) -> list[dict]:
     """Run every missing episode of the grid; return all results, finished ones included.
 
-    ``attacks`` are attack configs (``None``: clean), see :func:`mdrc_rl.transforms.make_attack`.
+    ``attacks`` are attack configs (``None``: clean), see :func:`mdrc_rl.transforms.make_attack`;
+    ``defenses`` defense configs (``None``: none), see :mod:`mdrc_rl.transforms.defense_factory`.
     """
+    from mdrc_rl.evaluation.closed_loop import defense_label
     from mdrc_rl.transforms import attack_label
+    from mdrc_rl.transforms.attacks.factory import _plain
 
-    jobs = [(s, c, a, seed) for s in scenarios for c in controllers for a in attacks for seed in seeds]
+    jobs = [(s, c, a, d, seed) for s in scenarios for c in controllers for a in attacks for d in defenses for seed in seeds]
     results = []
     bar = tqdm(jobs, desc="grid", unit="episode", disable=not progress)
-    for scenario, controller, attack, seed in bar:
-        label = attack_label(attack)
-        path = result_path(results_dir, scenario, controller, seed, label)
+    for scenario, controller, attack, defense, seed in bar:
+        label, d_label = attack_label(attack), defense_label(_plain(defense))
+        path = result_path(results_dir, scenario, controller, seed, label, d_label)
         if path.exists():
             results.append(json.loads(path.read_text()))
             continue
-        bar.set_postfix_str(f"{scenario} {controller} {label} seed {seed}")
-        result = run_episode(scenario, controller, seed, attack=attack, progress=False, **env_cfg)
+        bar.set_postfix_str(f"{scenario} {controller} {label} {d_label} seed {seed}")
+        result = run_episode(scenario, controller, seed, attack=attack, defense=defense, progress=False, **env_cfg)
         write_json_atomic(path, result)
         results.append(result)
     return results
