@@ -231,3 +231,13 @@ def test_ddpm_step_with_the_exact_noise_walks_to_the_clean_sample():
     for t in range(30, 0, -1):
         x = ddpm_step(eps(x, torch.full((3,), t)), x, t, s, torch.randn(x.shape, generator=g))
     assert torch.allclose(x, c, atol=1e-3)
+
+
+def test_ddim_clip_bounds_the_clean_estimate():
+    x, eps = torch.tensor([10.0, -1.0]), torch.tensor([0.0, 0.0])
+    assert torch.allclose(ddim_step(eps, x, 0.25, 1.0), torch.tensor([20.0, -2.0]))
+    assert torch.allclose(ddim_step(eps, x, 0.25, 1.0, clip=5.0), torch.tensor([5.0, -2.0]))
+    # Partway (t_prev > 0), the step stays consistent with the clipped estimate.
+    prev = ddim_step(eps, x, 0.25, 0.64, clip=5.0)
+    implied_eps = (10.0 - 0.5 * 5.0) / 0.75**0.5
+    assert prev[0].item() == pytest.approx(0.8 * 5.0 + 0.6 * implied_eps, rel=1e-5)

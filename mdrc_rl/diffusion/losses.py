@@ -14,8 +14,9 @@ import torch
 from mdrc_rl.diffusion.samplers import q_sample
 from mdrc_rl.diffusion.schedules import NoiseSchedule
 
-#: Reconstructions fed back as history are clipped to this range (normalised units):
-#: an x_0 estimate from a step near T can be far off, and the history should stay plausible.
+#: Default bound of reconstructions fed back as history (normalised units): an x_0 estimate
+#: from a step near T can be far off, and the history should stay plausible. The trainer
+#: passes a bound from the data instead (1.5 x the largest scaled value).
 RECONSTRUCTION_CLIP = 6.0
 
 
@@ -27,6 +28,7 @@ def non_markovian_loss(
     schedule: NoiseSchedule,
     history: int = 4,
     generator: torch.Generator | None = None,
+    clip: float = RECONSTRUCTION_CLIP,
 ) -> torch.Tensor:
     """Mean noise-prediction MSE over the W = L - H future steps of each window.
 
@@ -38,6 +40,7 @@ def non_markovian_loss(
         schedule: Noise schedule.
         history: H.
         generator: Random source for steps and noise.
+        clip: Bound of the reconstructions fed back as history.
     """
     batch, length = states.shape[:2]
     if length <= history:
@@ -54,6 +57,6 @@ def non_markovian_loss(
         pred_epsilon = model(x_t, t, hist, phases[:, j], valid)
         total = total + (((pred_epsilon - noise) * mask) ** 2).sum() / (mask.sum() * x0.shape[-1]).clamp(min=1)
         a = ab[t].view(-1, 1, 1)
-        reconstruction = ((x_t - (1 - a).sqrt() * pred_epsilon) / a.sqrt()).clamp(-RECONSTRUCTION_CLIP, RECONSTRUCTION_CLIP)
+        reconstruction = ((x_t - (1 - a).sqrt() * pred_epsilon) / a.sqrt()).clamp(-clip, clip)
         hist = torch.cat([hist[:, 1:], (reconstruction * mask).unsqueeze(1)], dim=1)
     return total / (length - history)

@@ -48,6 +48,10 @@ class DiffusionRecovery(nn.Module):
         scale: Common scale of all features.
         clean_change_ms: Mean square of the scaled clean change between decisions (for
             the noise-level estimate).
+        sample_clip: Bound of the sampler's x_0 estimates in scaled units (the trainer sets
+            1.5 x the largest scaled training value). Without it, an x_0 estimate from a
+            step near T on an unseen city can run away and, fed back as history, grow
+            without bound (measured: hangzhou_1 under Gaussian 4.0 before the bound).
     """
 
     def __init__(
@@ -59,6 +63,7 @@ class DiffusionRecovery(nn.Module):
         feature_mean: torch.Tensor | None = None,
         scale: float = 1.0,
         clean_change_ms: float = 0.0,
+        sample_clip: float = float("inf"),
     ) -> None:
         super().__init__()
         self.denoiser = denoiser
@@ -71,6 +76,7 @@ class DiffusionRecovery(nn.Module):
         self.register_buffer("feature_mean", mean.reshape(len(self.features)))
         self.register_buffer("scale", torch.tensor(float(scale)))
         self.register_buffer("clean_change_ms", torch.tensor(float(clean_change_ms)))
+        self.register_buffer("sample_clip", torch.tensor(float(sample_clip)))
         self.register_buffer("counts", torch.tensor([f in COUNT_FEATURES for f in self.features]))
 
     @property
@@ -131,7 +137,7 @@ class DiffusionRecovery(nn.Module):
             z, hist = z * mask, hist * mask.unsqueeze(1)
         z, hist, phase, valid_e = _repeat(ensemble, z, hist, phase, valid)
         a = self.schedule.alphas_cumprod[k].to(z.device)
-        out = ddim_sample(self._eps_fn(hist, phase, valid_e), a.sqrt() * z, k, self.schedule, steps, eta, generator)
+        out = ddim_sample(self._eps_fn(hist, phase, valid_e), a.sqrt() * z, k, self.schedule, steps, eta, generator, self._clip())
         out = out.view(ensemble, -1, *out.shape[1:]).mean(0)
         return self._keep_missing_zero(self.from_model(out), valid)
 
@@ -162,11 +168,15 @@ class DiffusionRecovery(nn.Module):
         T = self.schedule.steps
         noise = torch.randn(fill.shape, generator=generator).to(fill.device)
         x_start = q_sample(fill, self.schedule.alphas_cumprod[T], noise)
-        out = repaint(self._eps_fn(hist, phase, valid_e), z, known_mask, self.schedule, T, steps, resamples, eta, x_start, generator)
+        out = repaint(self._eps_fn(hist, phase, valid_e), z, known_mask, self.schedule, T, steps, resamples, eta, x_start, generator, self._clip())
         out = out.view(ensemble, -1, *out.shape[1:]).mean(0)
         recovered = self._keep_missing_zero(self.from_model(out), valid)
         keep = trusted.unsqueeze(-1)
         return torch.where(keep, observation, recovered)
+
+    def _clip(self) -> float | None:
+        bound = float(self.sample_clip)
+        return None if bound == float("inf") else bound
 
     @staticmethod
     def _keep_missing_zero(x, valid):

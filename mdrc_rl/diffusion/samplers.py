@@ -47,10 +47,13 @@ def ddim_step(
     alpha_prod_t_prev,
     eta: float = 0.0,
     noise: torch.Tensor | None = None,
+    clip: float | None = None,
 ) -> torch.Tensor:
     """One DDIM update from step t to any earlier step t_prev (strided), DDIM eq. 12.
 
-    1. pred_original_sample = (x_t - sqrt(1 - alpha_prod_t) * eps) / sqrt(alpha_prod_t)
+    1. pred_original_sample = (x_t - sqrt(1 - alpha_prod_t) * eps) / sqrt(alpha_prod_t),
+       clipped to [-clip, clip] when ``clip`` is given (diffusers' ``clip_sample``); with
+       the eps implied by the clipped x_0 used below, so the step stays consistent
     2. std_dev_t = eta * sqrt((1 - a_prev) / (1 - a_t)) * sqrt(1 - a_t / a_prev)   (eq. 16)
     3. direction = sqrt(1 - a_prev - std_dev_t^2) * eps                           ("pointing to x_t")
     4. prev_sample = sqrt(a_prev) * pred_original_sample + direction + std_dev_t * noise
@@ -66,6 +69,9 @@ def ddim_step(
     a_t = _per_sample(alpha_prod_t, sample)
     a_prev = _per_sample(alpha_prod_t_prev, sample)
     pred_original_sample = (sample - (1 - a_t).sqrt() * pred_epsilon) / a_t.sqrt()
+    if clip is not None:
+        pred_original_sample = pred_original_sample.clamp(-clip, clip)
+        pred_epsilon = (sample - a_t.sqrt() * pred_original_sample) / (1 - a_t).sqrt()
     std_dev_t = eta * ((1 - a_prev) / (1 - a_t)).sqrt() * (1 - a_t / a_prev).sqrt()
     direction = (1 - a_prev - std_dev_t**2).clamp(min=0).sqrt() * pred_epsilon
     prev_sample = a_prev.sqrt() * pred_original_sample + direction
@@ -116,10 +122,11 @@ def ddim_sample(
     steps: int,
     eta: float = 0.0,
     generator: torch.Generator | None = None,
+    clip: float | None = None,
 ) -> torch.Tensor:
     """Partial denoising: ``sample`` is x_start; ``steps`` strided DDIM steps to x_0.
 
-    ``start = 0`` returns ``sample`` unchanged.
+    ``start = 0`` returns ``sample`` unchanged; ``clip`` bounds every x_0 estimate.
     """
     ab = schedule.alphas_cumprod.to(sample.device)
     times = strided_timesteps(start, steps)
@@ -127,7 +134,7 @@ def ddim_sample(
     for t, t_prev in zip(times[:-1], times[1:], strict=True):
         pred_epsilon = eps_fn(sample, torch.full((batch,), t, dtype=torch.long, device=sample.device))
         noise = _randn(sample, generator) if eta > 0 else None
-        sample = ddim_step(pred_epsilon, sample, ab[t], ab[t_prev], eta, noise)
+        sample = ddim_step(pred_epsilon, sample, ab[t], ab[t_prev], eta, noise, clip)
     return sample
 
 
@@ -142,6 +149,7 @@ def repaint(
     eta: float = 1.0,
     x_start: torch.Tensor | None = None,
     generator: torch.Generator | None = None,
+    clip: float | None = None,
 ) -> torch.Tensor:
     """RePaint: inpaint the unknown entries of ``known`` (``mask`` 1 = known) from x_start.
 
@@ -164,6 +172,7 @@ def repaint(
         x_start: x_start; by default ``known`` forward-noised to ``start`` (unknown
             entries then start from whatever ``known`` holds there, e.g. a held value).
         generator: Random source.
+        clip: Bound of every x_0 estimate (None: none).
     """
     if resamples < 1:
         raise ValueError(f"resamples must be >= 1, got {resamples}")
@@ -177,7 +186,7 @@ def repaint(
             t_batch = torch.full((batch,), t, dtype=torch.long, device=known.device)
             prev_known = q_sample(known, ab[t_prev], _randn(known, generator)) if t_prev > 0 else known
             noise = _randn(known, generator) if eta > 0 else None
-            prev_unknown = ddim_step(eps_fn(sample, t_batch), sample, ab[t], ab[t_prev], eta, noise)
+            prev_unknown = ddim_step(eps_fn(sample, t_batch), sample, ab[t], ab[t_prev], eta, noise, clip)
             prev = mask * prev_known + (1 - mask) * prev_unknown
             if u < resamples - 1:
                 sample = forward_jump(prev, ab[t_prev], ab[t], _randn(known, generator))

@@ -109,7 +109,7 @@ def data_scaling(states: torch.Tensor, valid: torch.Tensor) -> dict[str, torch.T
     z = (states - mean) / scale * mask
     change = (z[:, 1:] - z[:, :-1]) ** 2
     clean_change_ms = float(change.sum() / mask[:, 1:].sum().clamp(min=1))
-    return {"mean": mean, "scale": scale, "clean_change_ms": clean_change_ms}
+    return {"mean": mean, "scale": scale, "clean_change_ms": clean_change_ms, "sample_clip": 1.5 * float(z.abs().max())}
 
 
 class RecoveryTrainer:
@@ -129,8 +129,9 @@ class RecoveryTrainer:
         )  # fmt: skip
         self.model = DiffusionRecovery(
             denoiser, self.features, config.schedule, config.diffusion_steps,
-            scaling["mean"], scaling["scale"], scaling["clean_change_ms"],
+            scaling["mean"], scaling["scale"], scaling["clean_change_ms"], scaling["sample_clip"],
         )  # fmt: skip
+        self._clip = scaling["sample_clip"]
         self.ema = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
         self.schedule = make_schedule(config.schedule, config.diffusion_steps)
         self.optimizer = torch.optim.Adam(self.model.denoiser.parameters(), lr=config.lr)
@@ -191,7 +192,7 @@ class RecoveryTrainer:
                 idx = order[i : i + cfg.batch_size]
                 loss = non_markovian_loss(
                     self.model.denoiser, self._scaled[idx], self.windows["phases"][idx],
-                    self.windows["valid"][idx], self.schedule, cfg.history, g,
+                    self.windows["valid"][idx], self.schedule, cfg.history, g, self._clip,
                 )  # fmt: skip
                 self.optimizer.zero_grad()
                 loss.backward()
