@@ -80,6 +80,38 @@ class ConditionalDenoiser(nn.Module):
             nn.Linear(hidden_dim, width),
         )
 
+    def condition(self, history: torch.Tensor, phase: torch.Tensor, valid: torch.Tensor | None = None) -> dict:
+        """Everything that depends on the condition only, computed once per recovery.
+
+        A sampler calls the network at many steps with the same history and phase; the
+        attention keys and values and the phase embedding are the same at every step.
+        """
+        batch = history.shape[0]
+        if history.shape[1:] != (self.history, N_CHANNELS, self.n_features):
+            raise ValueError(
+                f"expected history (B, {self.history}, 12, {self.n_features}), got {tuple(history.shape)}"
+            )
+        if valid is None:
+            valid = torch.ones(batch, N_CHANNELS, dtype=history.dtype, device=history.device)
+        memory = self.history_in(history.flatten(2)) + self.lag  # (B, H, E)
+        k = self.to_key(memory).view(batch, self.history, self.heads, -1).transpose(1, 2)
+        v = self.to_value(memory).view(batch, self.history, self.heads, -1).transpose(1, 2)
+        phase = self.phase_in(phase[..., : self.n_phases].to(history.dtype))
+        return {"k": k, "v": v, "phase": phase, "valid": valid.to(history.dtype)}
+
+    def forward_conditioned(self, x_t: torch.Tensor, t: torch.Tensor, context: dict) -> torch.Tensor:
+        """Predicted noise of x_t (B, 12, F) at steps t (B,) given :meth:`condition`'s output."""
+        batch = x_t.shape[0]
+        if x_t.shape[1:] != (N_CHANNELS, self.n_features):
+            raise ValueError(f"expected x_t (B, 12, {self.n_features}), got {tuple(x_t.shape)}")
+        valid = context["valid"]
+        state = self.state_in(torch.cat([x_t.flatten(1), valid], dim=-1))  # (B, E)
+        time = self.time_in(timestep_embedding(t, self.embed_dim))
+        q = self.to_query(state + time).view(batch, self.heads, 1, -1)
+        attended = torch.nn.functional.scaled_dot_product_attention(q, context["k"], context["v"]).reshape(batch, -1)
+        out = self.head(torch.cat([state, attended, time, context["phase"]], dim=-1))
+        return out.view(batch, N_CHANNELS, self.n_features) * valid.unsqueeze(-1)
+
     def forward(
         self,
         x_t: torch.Tensor,
@@ -90,22 +122,9 @@ class ConditionalDenoiser(nn.Module):
     ) -> torch.Tensor:
         """Predicted noise (B, 12, F) of x_t (B, 12, F) at steps t (B,), given the history
         (B, H, 12, F), the one-hot previous phase (B, n_phases) and valid channels (B, 12)."""
-        batch = x_t.shape[0]
         if x_t.shape[1:] != (N_CHANNELS, self.n_features) or history.shape[1:] != (self.history, N_CHANNELS, self.n_features):
             raise ValueError(
                 f"expected x_t (B, 12, {self.n_features}) and history (B, {self.history}, 12, "
                 f"{self.n_features}), got {tuple(x_t.shape)} and {tuple(history.shape)}"
             )
-        if valid is None:
-            valid = torch.ones(batch, N_CHANNELS, dtype=x_t.dtype, device=x_t.device)
-        valid = valid.to(x_t.dtype)
-        state = self.state_in(torch.cat([x_t.flatten(1), valid], dim=-1))  # (B, E)
-        time = self.time_in(timestep_embedding(t, self.embed_dim))
-        memory = self.history_in(history.flatten(2)) + self.lag  # (B, H, E)
-        q = self.to_query(state + time).view(batch, self.heads, 1, -1)
-        k = self.to_key(memory).view(batch, self.history, self.heads, -1).transpose(1, 2)
-        v = self.to_value(memory).view(batch, self.history, self.heads, -1).transpose(1, 2)
-        attended = torch.nn.functional.scaled_dot_product_attention(q, k, v).reshape(batch, -1)
-        phase = phase[..., : self.n_phases].to(x_t.dtype)
-        out = self.head(torch.cat([state, attended, time, self.phase_in(phase)], dim=-1))
-        return out.view(batch, N_CHANNELS, self.n_features) * valid.unsqueeze(-1)
+        return self.forward_conditioned(x_t, t, self.condition(history, phase, valid))

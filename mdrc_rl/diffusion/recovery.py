@@ -92,8 +92,10 @@ class DiffusionRecovery(nn.Module):
         return torch.where(self.counts, x.clamp(min=0.0), x)
 
     def _eps_fn(self, history, phase, valid):
+        context = self.denoiser.condition(history, phase, valid)  # once for all sampler steps
+
         def eps(x_t, t):
-            return self.denoiser(x_t, t, history, phase, valid)
+            return self.denoiser.forward_conditioned(x_t, t, context)
 
         return eps
 
@@ -138,7 +140,8 @@ class DiffusionRecovery(nn.Module):
         z, hist, phase, valid_e = _repeat(ensemble, z, hist, phase, valid)
         a = self.schedule.alphas_cumprod[k].to(z.device)
         out = ddim_sample(self._eps_fn(hist, phase, valid_e), a.sqrt() * z, k, self.schedule, steps, eta, generator, self._clip())
-        out = out.view(ensemble, -1, *out.shape[1:]).mean(0)
+        if ensemble > 1:
+            out = out.view(ensemble, -1, *out.shape[1:]).mean(0)
         return self._keep_missing_zero(self.from_model(out), valid)
 
     @torch.no_grad()
@@ -169,7 +172,8 @@ class DiffusionRecovery(nn.Module):
         noise = torch.randn(fill.shape, generator=generator).to(fill.device)
         x_start = q_sample(fill, self.schedule.alphas_cumprod[T], noise)
         out = repaint(self._eps_fn(hist, phase, valid_e), z, known_mask, self.schedule, T, steps, resamples, eta, x_start, generator, self._clip())
-        out = out.view(ensemble, -1, *out.shape[1:]).mean(0)
+        if ensemble > 1:
+            out = out.view(ensemble, -1, *out.shape[1:]).mean(0)
         recovered = self._keep_missing_zero(self.from_model(out), valid)
         keep = trusted.unsqueeze(-1)
         return torch.where(keep, observation, recovered)
@@ -201,4 +205,6 @@ def _repeat(n: int, *tensors):
     """Repeat each tensor ``n`` times along the batch dim (ensemble), None passes through."""
     if n < 1:
         raise ValueError(f"ensemble must be >= 1, got {n}")
+    if n == 1:
+        return tensors
     return tuple(None if t is None else t.repeat(n, *([1] * (t.dim() - 1))) for t in tensors)

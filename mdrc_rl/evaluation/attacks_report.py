@@ -127,8 +127,9 @@ def render(scenarios, controllers, attacks, seeds, results_dir, figures_dir, com
         "are those of `docs/results/baselines/` and `docs/results/controllers/`. MAD and MinQ",
         "query the controller they attack, black box, with the budget of `configs/attack/mad.yaml`",
         "and `minq.yaml` unless the row says otherwise (32 candidates in 4 rounds per decision).",
-        "FixedTime never reads its sensors, so every attack leaves it exactly at its clean ATT:",
-        "its rows check that the attack changes nothing but the observation.",
+        "FixedTime never reads its sensors, so every attack must leave it exactly at its clean ATT",
+        "of the same seed: its column checks that an attack changes nothing but the observation",
+        "(where it ran with fewer seeds, the ratio is to the mean clean ATT of seeds 0-2).",
         f"Machine: {platform.machine()}, 2 vCPUs, Python {platform.python_version()}.",
         "",
     ]

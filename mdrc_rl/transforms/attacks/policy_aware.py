@@ -53,6 +53,11 @@ from mdrc_rl import keys
 from mdrc_rl.transforms.attacks.base import ObservationAttack, check_scale, valid_channels
 
 METHODS = ("query", "pgd")
+#: The keys a queried policy may read: the sensed state, clock, health mask and, for a
+#: defense in the policy, its stored history.
+_POLICY_INPUTS = (
+    keys.OBSERVATION, keys.PHASE, keys.VALID, keys.SIM_TIME, keys.SENSOR_MASK, keys.RECOVERY_HISTORY,
+)  # fmt: skip
 OBJECTIVES = ("auto", "q_values", "action")
 
 
@@ -114,7 +119,7 @@ class _PolicyAttack(ObservationAttack):
     def _query(self, base: TensorDictBase, observation: torch.Tensor):
         """Action values and actions of the policy on candidate observations (m, …)."""
         m = observation.shape[0]
-        cand = base.expand(m, *base.batch_size).clone()
+        cand = base.expand(m, *base.batch_size)  # views: no copy of the state per candidate
         cand.set(keys.OBSERVATION, observation)
         out = self.policy(cand)
         return out.get(keys.ACTION_VALUE), out.get(keys.ACTION)
@@ -127,7 +132,8 @@ class _PolicyAttack(ObservationAttack):
     def corrupt(self, td: TensorDictBase) -> TensorDictBase:
         observation = td.get(keys.OBSERVATION)
         valid = valid_channels(td, observation)
-        base = td.exclude(keys.NEXT, keys.OBSERVATION_CLEAN)
+        # What a policy (controller, or defense + controller) reads; nothing else is copied.
+        base = td.select(*_POLICY_INPUTS, strict=False)
         with torch.no_grad():
             clean = self.policy(base.clone())
         q0, a0 = finite(clean.get(keys.ACTION_VALUE)), clean.get(keys.ACTION)
