@@ -303,3 +303,22 @@ def test_open_loop_fidelity_on_a_replayed_episode(tmp_path):
     assert kalman["received_mae"] == pytest.approx(none["observed_mae"])  # same recording, same noise
     masked = fidelity_run(data, {"name": "sensor_failure", "directions": ["N"]}, {"name": "last_value"})
     assert masked["observed_mae"] > 0
+
+
+def test_recovery_behind_attacks_in_a_torchrl_collector():
+    from torchrl.collectors import Collector
+
+    base = MockSignalEnv(episode_decisions=6)
+    recovery = MDRCRecovery(small_model(), noise_std=3.5)
+    env = TransformedEnv(base, Compose(GaussianNoiseAttack(3.5, seed=0), SensorFailureAttack(("S",)), recovery))
+    collector = Collector(env, controller(base), frames_per_batch=8, total_frames=16, auto_register_policy_transforms=False)
+    try:
+        batches = list(collector)
+    finally:
+        collector.shutdown()
+    assert len(batches) == 2
+    batch = batches[1]
+    assert batch["agents", "observation"].shape == (8, 4, 12, 2)
+    for key in (keys.OBSERVATION_CLEAN, keys.OBSERVATION_RECEIVED, keys.RECOVERY_HISTORY, keys.SENSOR_MASK):
+        assert key in batch.keys(True)
+    assert not torch.equal(batch["agents", "observation"], batch["agents", "observation_received"])
