@@ -7,7 +7,8 @@ MAE / RMSE / PSNR of what the controller would see against the clean state. Repl
 same recording makes the defenses directly comparable.
 
 ATT (closed loop): Advanced-MaxPressure and Advanced-MPLight with MDRC in front under each
-attack, next to their clean and undefended ATTs (the latter from ``docs/results/attacks/``).
+attack, MAD and MinQ included, next to their clean and undefended ATTs (the latter from
+``docs/results/attacks/``).
 """
 
 from __future__ import annotations
@@ -28,6 +29,8 @@ from mdrc_rl.io import write_json_atomic
 from mdrc_rl.transforms import attack_label, make_attack
 
 ATTACKS = ("gaussian:scale=3.5", "gaussian:scale=4.0", "uniform:scale=3.5", "uniform:scale=4.0", "mask_25", "mask_50")
+#: Closed loop adds the policy-aware attacks (they query the controller, not the defense).
+POLICY_AWARE = ("mad:scale=3.5", "mad:scale=4.0", "minq:scale=3.5", "minq:scale=4.0")
 DEFENSES = {
     "none": {"name": "none"},
     "last_value": {"name": "last_value"},
@@ -80,10 +83,11 @@ def run_fidelity(scenarios, attack_specs, results_dir, progress=True) -> list[di
     return out
 
 
-def render(fidelity: list[dict], scenarios, attack_specs, controllers, seeds, closed_dirs, command) -> str:
+def render(fidelity: list[dict], scenarios, attack_specs, controllers, seeds, closed_dirs, command, closed_specs=None) -> str:
     from mdrc_rl.evaluation.attacks_report import describe
 
     attacks = [parse_attack_spec(s) for s in attack_specs]
+    closed_attacks = [parse_attack_spec(s) for s in (closed_specs or attack_specs)]
     lines = [
         "# State recovery: fidelity and closed-loop ATT",
         "",
@@ -118,13 +122,14 @@ def render(fidelity: list[dict], scenarios, attack_specs, controllers, seeds, cl
         "## Closed loop: ATT (s) with MDRC in front",
         "",
         f"Seeds {', '.join(map(str, seeds))}, mean ± sample std; in brackets the ratio to the clean ATT.",
+        "MAD and MinQ query the controller (the attacker does not know the defense).",
         "",
     ]
     mdrc = defense_label(dict(DEFENSES["mdrc"]))
     for scenario in scenarios:
         lines += [f"### {scenario}", "", "| attack | " + " | ".join(f"{c} no defense | {c} + MDRC" for c in controllers) + " |",
                   "|---|" + "---|---|" * len(controllers)]  # fmt: skip
-        for a in attacks:
+        for a in closed_attacks:
             cells = []
             for c in controllers:
                 clean = groups.get((scenario, c, "none", "none"))
@@ -143,8 +148,9 @@ def report(scenarios: Sequence[str], attack_specs: Sequence[str], controllers: S
            fidelity_dir, closed_dir, clean_dirs, attacks_dir, command, progress=True, closed_loop=True) -> str:  # fmt: skip
     """Run the missing fidelity runs and closed-loop episodes, then render."""
     fidelity = run_fidelity(scenarios, attack_specs, fidelity_dir, progress)
+    closed_specs = [*attack_specs, *POLICY_AWARE]
     if closed_loop:
-        attacks = [parse_attack_spec(s) for s in attack_specs]
+        attacks = [parse_attack_spec(s) for s in closed_specs]
         for controller in controllers:
             run_grid(scenarios, [controller], seeds, closed_dir, progress=progress, attacks=attacks, defenses=[DEFENSES["mdrc"]])
-    return render(fidelity, scenarios, attack_specs, controllers, seeds, [closed_dir, attacks_dir, *clean_dirs], command)
+    return render(fidelity, scenarios, attack_specs, controllers, seeds, [closed_dir, attacks_dir, *clean_dirs], command, closed_specs)
