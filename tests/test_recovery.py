@@ -322,3 +322,26 @@ def test_recovery_behind_attacks_in_a_torchrl_collector():
     for key in (keys.OBSERVATION_CLEAN, keys.OBSERVATION_RECEIVED, keys.RECOVERY_HISTORY, keys.SENSOR_MASK):
         assert key in batch.keys(True)
     assert not torch.equal(batch["agents", "observation"], batch["agents", "observation_received"])
+
+
+@pytest.mark.sumo
+def test_an_attacker_that_knows_the_defense_queries_it(grid2x2, tmp_path, monkeypatch):
+    from mdrc_rl.evaluation import run_episode
+
+    path = save_recovery(small_model(), tmp_path / "m.pt")
+    calls = []
+    original = MDRCRecovery.apply
+
+    def spy(self, td):
+        calls.append(td.batch_size)
+        return original(self, td)
+
+    monkeypatch.setattr(MDRCRecovery, "apply", spy)
+    r = run_episode(grid2x2, "advanced_max_pressure", 0, progress=False, episode_seconds=150,
+                    attack={"name": "mad", "scale": 4.0, "queries": 8, "rounds": 2, "knows_defense": True},
+                    defense={"name": "mdrc", "model": str(path)})  # fmt: skip
+    assert r["attack"] == "mad_4.0_q8r2_aware"
+    assert torch.Size([4]) in calls  # candidate batches went through the defense
+    with pytest.raises(ValueError, match="needs a defense"):
+        run_episode(grid2x2, "advanced_max_pressure", 0, progress=False, episode_seconds=60,
+                    attack={"name": "mad", "scale": 4.0, "knows_defense": True})  # fmt: skip

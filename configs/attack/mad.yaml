@@ -9,3 +9,6 @@ method: query
 pgd_steps: 10
 # Best candidate per intersection (true) or one for the whole network (false).
 per_intersection: true
+
+# true: query the defense followed by the controller (an attacker who knows the defense).
+knows_defense: false

@@ -52,6 +52,8 @@ def describe(cfg: dict) -> str:
     text = f"{title} {float(cfg['scale']):.1f}"
     if name in ("mad", "minq"):
         how = f"{cfg.get('queries', 32)} queries" if cfg.get("method", "query") == "query" else "white-box PGD"
+        if cfg.get("knows_defense"):
+            how += ", knows the defense"
         text += f" ({how})"
     return text
 

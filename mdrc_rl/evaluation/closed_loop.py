@@ -8,6 +8,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import torch
+from tensordict.nn import TensorDictSequential
 from torchrl.envs import Compose, TransformedEnv
 from tqdm.auto import tqdm
 
@@ -49,7 +50,8 @@ def run_episode(
         controller: A name from :data:`mdrc_rl.controllers.CONTROLLERS`.
         seed: SUMO seed; the attack's and the defense's draws are seeded with it too.
         attack: An attack config (see :func:`mdrc_rl.transforms.make_attack`) put between
-            the sensors and the controller; policy-aware attacks query the controller.
+            the sensors and the controller; policy-aware attacks query the controller, or the
+            defense followed by the controller when the config says ``knows_defense: true``.
         defense: A defense config (see :func:`mdrc_rl.transforms.defense_factory.make_defense`)
             put after the attack, in front of the controller.
         on_step: Called with every TensorDict the controller sees (reset included).
@@ -75,11 +77,16 @@ def run_episode(
     env = base_env
     try:
         policy = make_controller(controller, base_env)
+        attack_cfg = _plain(attack)
+        defense_t = make_defense(defense_cfg, features, attack=attack_cfg, seed=seed)
+        queried = policy
+        if attack_cfg.get("knows_defense"):
+            if defense_t is None:
+                raise ValueError("an attack that knows the defense needs a defense")
+            # The same recovery instance: its direct calls read the live history, never change it.
+            queried = TensorDictSequential(defense_t, policy)
         timers = {}
-        for role, transform in (
-            ("attack", make_attack(attack, policy=policy, seed=seed)),
-            ("defense", make_defense(defense_cfg, features, attack=_plain(attack), seed=seed)),
-        ):
+        for role, transform in (("attack", make_attack(attack_cfg, policy=queried, seed=seed)), ("defense", defense_t)):
             if transform is not None:
                 timers[role] = _TimedTransform(transform)
         if timers:

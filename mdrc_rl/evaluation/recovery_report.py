@@ -31,6 +31,8 @@ from mdrc_rl.transforms import attack_label, make_attack
 ATTACKS = ("gaussian:scale=3.5", "gaussian:scale=4.0", "uniform:scale=3.5", "uniform:scale=4.0", "mask_25", "mask_50")
 #: Closed loop adds the policy-aware attacks (they query the controller, not the defense).
 POLICY_AWARE = ("mad:scale=3.5", "mad:scale=4.0", "minq:scale=3.5", "minq:scale=4.0")
+#: The same attacker querying defense + controller (its undefended column stays empty).
+DEFENSE_AWARE = ("mad:scale=4.0,knows_defense=true", "minq:scale=4.0,knows_defense=true")
 DEFENSES = {
     "none": {"name": "none"},
     "last_value": {"name": "last_value"},
@@ -122,7 +124,8 @@ def render(fidelity: list[dict], scenarios, attack_specs, controllers, seeds, cl
         "## Closed loop: ATT (s) with MDRC in front",
         "",
         f"Seeds {', '.join(map(str, seeds))}, mean ± sample std; in brackets the ratio to the clean ATT.",
-        "MAD and MinQ query the controller (the attacker does not know the defense).",
+        "MAD and MinQ query the controller (the attacker does not know the defense), except in",
+        "the rows marked \"knows the defense\", where they query MDRC followed by the controller.",
         "",
     ]
     mdrc = defense_label(dict(DEFENSES["mdrc"]))
@@ -148,7 +151,7 @@ def report(scenarios: Sequence[str], attack_specs: Sequence[str], controllers: S
            fidelity_dir, closed_dir, clean_dirs, attacks_dir, command, progress=True, closed_loop=True) -> str:  # fmt: skip
     """Run the missing fidelity runs and closed-loop episodes, then render."""
     fidelity = run_fidelity(scenarios, attack_specs, fidelity_dir, progress)
-    closed_specs = [*attack_specs, *POLICY_AWARE]
+    closed_specs = [*attack_specs, *POLICY_AWARE, *DEFENSE_AWARE]
     if closed_loop:
         attacks = [parse_attack_spec(s) for s in closed_specs]
         for controller in controllers:

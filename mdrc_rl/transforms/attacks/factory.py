@@ -2,7 +2,9 @@
 
 A config is a mapping with ``name`` and the attack's arguments; failure attacks may carry a
 ``detector`` mapping (``recall``, ``precision``) that puts a :class:`FaultDetector` after
-them. ``name: none`` means no attack.
+them; MAD and MinQ may carry ``knows_defense: true``, which tells the caller to pass the
+defense followed by the controller as the policy (see ``run_episode``). ``name: none``
+means no attack.
 
 Examples:
     >>> make_attack({"name": "gaussian", "scale": 3.5}, seed=0)
@@ -74,6 +76,10 @@ def make_attack(cfg, policy=None, seed: int | None = None):
     cfg = _plain(cfg)
     name = cfg.pop("name")
     detector = cfg.pop("detector", None)
+    # Whether the policy queried includes the defense is the caller's choice of `policy`.
+    knows_defense = bool(cfg.pop("knows_defense", False))
+    if knows_defense and name not in ("mad", "minq"):
+        raise ValueError(f"knows_defense applies to the policy-aware attacks (mad, minq), not {name!r}")
     if name == "none":
         return None
     if name not in ATTACKS:
@@ -131,6 +137,8 @@ def attack_label(cfg) -> str:
                 label += f"r{int(cfg['rounds'])}"
         if not cfg.get("per_intersection", True):
             label += "_joint"
+        if cfg.get("knows_defense"):
+            label += "_aware"
     detector = cfg.get("detector")
     if detector:
         label += f"_det_r{float(detector.get('recall', 1.0)):g}_p{float(detector.get('precision', 1.0)):g}"
