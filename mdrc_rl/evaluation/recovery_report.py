@@ -22,6 +22,7 @@ from pathlib import Path
 from torchrl.envs import Compose, TransformedEnv
 from tqdm.auto import tqdm
 
+from mdrc_rl import keys
 from mdrc_rl.config import parse_attack_spec
 from mdrc_rl.evaluation.closed_loop import Fidelity, defense_label
 from mdrc_rl.evaluation.grid import load_results, mean_std, run_grid
@@ -64,8 +65,9 @@ def fidelity_run(data: dict, attack: dict, defense: dict, seed: int = 0) -> dict
     td = env.reset()
     while True:
         fidelity.update(td)
-        td = env.step(td.set(("agents", "action"), td["agents", "phase"][..., :4].argmax(-1)))["next"]
-        if bool(td["done"].all()):
+        # The recording ignores actions; keep the phase it shows.
+        td = env.step(td.set(keys.ACTION, td.get(keys.PHASE)[..., :4].argmax(-1)))[keys.NEXT]
+        if bool(td.get(keys.DONE).all()):
             fidelity.update(td)
             break
     return fidelity.summary()
