@@ -24,6 +24,13 @@ import sys
 from collections.abc import Sequence
 
 
+def _command_line(name: str) -> str:
+    """The command as typed, for a report's "Made by" line (just the name when called from code)."""
+    if sys.argv[1:2] == [name]:
+        return " ".join(["mdrc", name, *sys.argv[2:]])
+    return f"mdrc {name}"
+
+
 def _scenarios(_args) -> int:
     from mdrc_rl.scenarios import format_scenario_table
 
@@ -108,8 +115,8 @@ def _baselines(args) -> int:
     for scenario in args.scenarios:
         seeds = args.seeds_large if scenario in args.large else args.seeds
         run_grid([scenario], args.controllers, seeds, args.results_dir, progress=not args.quiet)
-    command = "mdrc baselines " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["baselines"] else "mdrc baselines"
-    report = render(load_results(args.results_dir), command.strip(), args.scenarios, args.controllers)
+    command = _command_line("baselines")
+    report = render(load_results(args.results_dir), command, args.scenarios, args.controllers)
     write_text_atomic(args.report, report)
     print(report)
     return 0
@@ -137,10 +144,10 @@ def _recovery_report(args) -> int:
     from mdrc_rl.evaluation import recovery_report
     from mdrc_rl.io import write_text_atomic
 
-    command = "mdrc recovery-report " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["recovery-report"] else "mdrc recovery-report"
+    command = _command_line("recovery-report")
     text = recovery_report.report(
         args.scenarios, args.attacks, args.controllers, args.seeds, args.fidelity_dir, args.results_dir,
-        (args.baselines_dir, args.controllers_dir), args.attacks_dir, command.strip(), not args.quiet,
+        (args.baselines_dir, args.controllers_dir), args.attacks_dir, command, not args.quiet,
         closed_loop=not args.fidelity_only,
     )
     write_text_atomic(args.report, text)
@@ -175,18 +182,18 @@ def _attacks_report(args) -> int:
 
     for scenario in args.scenarios:
         _check_names(scenario, args.controllers)
-    command = "mdrc attacks-report " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["attacks-report"] else "mdrc attacks-report"
+    command = _command_line("attacks-report")
     clean_dirs = (args.baselines_dir, args.controllers_dir)
     if args.render_only:
         attacks = [attacks_report.parse_attack_spec(s) for s in args.attacks]
         text = attacks_report.render(
             args.scenarios, args.controllers, attacks, args.seeds, args.results_dir,
-            args.figures_dir, command.strip(), clean_dirs,
+            args.figures_dir, command, clean_dirs,
         )
     else:
         text = attacks_report.report(
             args.scenarios, args.controllers, args.attacks, args.seeds, args.results_dir,
-            args.figures_dir, command.strip(), clean_dirs, progress=not args.quiet,
+            args.figures_dir, command, clean_dirs, progress=not args.quiet,
         )
     write_text_atomic(args.report, text)
     print(text)

@@ -449,16 +449,12 @@ def test_transform_contract_env_compose_serial_and_replay_buffer(index):
 
 
 def _parallel_factory(kind: str):
-    env = MockSignalEnv()
-    if kind == "gaussian":
-        return TransformedEnvFactory(env, GaussianNoiseAttack(3.5, seed=0))
-    return TransformedEnvFactory(env, MADAttack(max_pressure_policy(env), 3.5, queries=8, seed=0))
-
-
-def TransformedEnvFactory(env, transform):  # noqa: N802 - reads like the class it builds
     from torchrl.envs import TransformedEnv
 
-    return TransformedEnv(env, transform)
+    env = MockSignalEnv()
+    if kind == "gaussian":
+        return TransformedEnv(env, GaussianNoiseAttack(3.5, seed=0))
+    return TransformedEnv(env, MADAttack(max_pressure_policy(env), 3.5, queries=8, seed=0))
 
 
 @pytest.mark.slow

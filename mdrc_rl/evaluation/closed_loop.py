@@ -67,17 +67,17 @@ def run_episode(
         clean state (:class:`Fidelity`).
     """
     from mdrc_rl.transforms import attack_label, make_attack
-    from mdrc_rl.transforms.attacks.factory import _plain
+    from mdrc_rl.transforms.attacks.factory import as_config_dict
     from mdrc_rl.transforms.defense_factory import make_defense
 
     label = attack_label(attack)
-    defense_cfg = _plain(defense)
+    defense_cfg = as_config_dict(defense)
     features = episode_features(controller, env_cfg.pop("features", DEFAULT_FEATURES))
     base_env = TrafficSignalEnv(scenario, seed=seed, features=features, **env_cfg)
     env = base_env
     try:
         policy = make_controller(controller, base_env)
-        attack_cfg = _plain(attack)
+        attack_cfg = as_config_dict(attack)
         defense_t = make_defense(defense_cfg, features, attack=attack_cfg, seed=seed)
         queried = policy
         if attack_cfg.get("knows_defense"):
@@ -198,16 +198,15 @@ class _TimedTransform(Compose):
         super().__init__(transform)
         self.seconds, self.calls = 0.0, 0
 
-    def _step(self, tensordict, next_tensordict):
+    def _timed(self, fn, *args):
         start = time.perf_counter()
-        out = super()._step(tensordict, next_tensordict)
+        out = fn(*args)
         self.seconds += time.perf_counter() - start
         self.calls += 1
         return out
 
+    def _step(self, tensordict, next_tensordict):
+        return self._timed(super()._step, tensordict, next_tensordict)
+
     def _reset(self, tensordict, tensordict_reset):
-        start = time.perf_counter()
-        out = super()._reset(tensordict, tensordict_reset)
-        self.seconds += time.perf_counter() - start
-        self.calls += 1
-        return out
+        return self._timed(super()._reset, tensordict, tensordict_reset)

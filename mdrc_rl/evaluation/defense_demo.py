@@ -96,8 +96,9 @@ def run_demo(
         (f"Gaussian {scale} + MDRC", run_episode(scenario, CONTROLLER, seed, attack=attack, defense=defense, on_step=recorder, progress=progress)),
     ]
 
-    valid = recorder.stacked()["clean"].abs().sum(dim=(0, 2)) > 0
-    figure = plot_traces(recorder.stacked(), ("pressure", "running"), valid, out_dir / "demo_recovery.png",
+    traces = recorder.stacked()
+    valid = traces["clean"].abs().sum(dim=(0, 2)) > 0
+    figure = plot_traces(traces, ("pressure", "running"), valid, out_dir / "demo_recovery.png",
                          f"{scenario}, intersection 0, Gaussian {scale}: model trained on {train_scenario} only")  # fmt: skip
     clean_att = runs[0][1]["att"]
     lines = [

@@ -49,13 +49,13 @@ def run_grid(
     """
     from mdrc_rl.evaluation.closed_loop import defense_label
     from mdrc_rl.transforms import attack_label
-    from mdrc_rl.transforms.attacks.factory import _plain
+    from mdrc_rl.transforms.attacks.factory import as_config_dict
 
     jobs = [(s, c, a, d, seed) for s in scenarios for c in controllers for a in attacks for d in defenses for seed in seeds]
     results = []
     bar = tqdm(jobs, desc="grid", unit="episode", disable=not progress)
     for scenario, controller, attack, defense, seed in bar:
-        label, d_label = attack_label(attack), defense_label(_plain(defense))
+        label, d_label = attack_label(attack), defense_label(as_config_dict(defense))
         path = result_path(results_dir, scenario, controller, seed, label, d_label)
         if path.exists():
             results.append(json.loads(path.read_text()))

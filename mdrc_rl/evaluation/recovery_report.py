@@ -75,13 +75,15 @@ def fidelity_run(data: dict, attack: dict, defense: dict, seed: int = 0) -> dict
 
 def run_fidelity(scenarios, attack_specs, results_dir, progress=True) -> list[dict]:
     """Every missing (scenario, attack, defense) fidelity run, one JSON each."""
-    out = []
+    out, recordings = [], {}
     jobs = [(s, a, d) for s in scenarios for a in attack_specs for d in DEFENSES]
     for scenario, spec, name in tqdm(jobs, desc="fidelity", disable=not progress):
         attack = parse_attack_spec(spec)
         path = Path(results_dir) / f"{scenario}__{attack_label(attack)}__{name}.json"
         if not path.exists():
-            metrics = fidelity_run(trajectory(scenario, progress=progress), attack, DEFENSES[name])
+            if scenario not in recordings:  # read (or collect) each city's recording once
+                recordings[scenario] = trajectory(scenario, progress=progress)
+            metrics = fidelity_run(recordings[scenario], attack, DEFENSES[name])
             write_json_atomic(path, {"scenario": scenario, "attack": attack_label(attack), "defense": name, **metrics})
         out.append(json.loads(path.read_text()))
     return out

@@ -56,10 +56,10 @@ def make_defense(cfg, features: Sequence[str], attack: Mapping | None = None, se
     Raises:
         ValueError: unknown name or option, or a model trained on other features.
     """
-    from mdrc_rl.transforms.attacks.factory import _plain
+    from mdrc_rl.transforms.attacks.factory import as_config_dict
     from mdrc_rl.transforms.recovery_baselines import KalmanRecovery, LastValueHold
 
-    cfg = _plain(cfg)
+    cfg = as_config_dict(cfg)
     name = cfg.pop("name")
     if name == "none":
         return None

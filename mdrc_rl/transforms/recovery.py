@@ -32,13 +32,13 @@ from torchrl.data import Composite, Unbounded
 from mdrc_rl import keys
 from mdrc_rl.diffusion.recovery import DiffusionRecovery
 from mdrc_rl.transforms.attacks.base import make_generator
-from mdrc_rl.transforms.state_transform import StateTransform
+from mdrc_rl.transforms.state_transform import StatefulStateTransform
 
 MODES = ("auto", "denoise", "inpaint", "both")
 WHEN = ("always", "flagged")
 
 
-class MDRCRecovery(StateTransform):
+class MDRCRecovery(StatefulStateTransform):
     """Recover the sensor state with a trained :class:`DiffusionRecovery` model.
 
     Args:
@@ -88,15 +88,8 @@ class MDRCRecovery(StateTransform):
         self._fifo: torch.Tensor | None = None
 
     # ------------------------------------------------------------------ state
-    def _reset(self, tensordict, tensordict_reset):
+    def clear_state(self) -> None:
         self._fifo = None
-        return super()._reset(tensordict, tensordict_reset)
-
-    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        return self._recover(next_tensordict, update=True)
-
-    def apply(self, td: TensorDictBase) -> TensorDictBase:
-        return self._recover(td, update=False)
 
     def _history(self, td, received, trusted) -> torch.Tensor:
         stored = td.get(keys.RECOVERY_HISTORY, None)
@@ -112,7 +105,7 @@ class MDRCRecovery(StateTransform):
         return warm.unsqueeze(-3).expand(*lead, H, *received.shape[-2:]).clone()
 
     # ------------------------------------------------------------------ recovery
-    def _recover(self, td: TensorDictBase, update: bool) -> TensorDictBase:
+    def recover(self, td: TensorDictBase, update: bool) -> TensorDictBase:
         received = td.get(keys.OBSERVATION, None)
         if received is None:
             if self.missing_tolerance:

@@ -28,29 +28,22 @@ import torch
 from tensordict import TensorDictBase
 
 from mdrc_rl import keys
-from mdrc_rl.transforms.state_transform import StateTransform
+from mdrc_rl.transforms.state_transform import StatefulStateTransform
 
 
-class _StatefulRecovery(StateTransform):
+class _StatefulRecovery(StatefulStateTransform):
     def __init__(self) -> None:
         super().__init__(in_keys=[keys.OBSERVATION], out_keys=[keys.OBSERVATION])
         self._state: dict[str, torch.Tensor] | None = None
 
-    def _reset(self, tensordict, tensordict_reset):
+    def clear_state(self) -> None:
         self._state = None
-        return super()._reset(tensordict, tensordict_reset)
-
-    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        return self._recover(next_tensordict, update=True)
-
-    def apply(self, td: TensorDictBase) -> TensorDictBase:
-        return self._recover(td, update=False)
 
     def step(self, received, trusted, state):  # pragma: no cover - abstract
         """(recovered, new state) from the received values, trust mask and state (or None)."""
         raise NotImplementedError
 
-    def _recover(self, td: TensorDictBase, update: bool) -> TensorDictBase:
+    def recover(self, td: TensorDictBase, update: bool) -> TensorDictBase:
         received = td.get(keys.OBSERVATION, None)
         if received is None:
             if self.missing_tolerance:

@@ -36,3 +36,29 @@ class StateTransform(Transform):
         if isinstance(nxt, TensorDictBase) and nxt.get(keys.OBSERVATION, None) is not None:
             tensordict.set(keys.NEXT, self.apply(nxt))
         return tensordict
+
+
+class StatefulStateTransform(StateTransform):
+    """A state transform with per-episode state (a recovery's history).
+
+    Inside an env the state is cleared on reset and updated on every step; direct calls
+    (replay-buffer samples, an attacker querying defense + controller) read it and never
+    change it. Subclasses implement :meth:`clear_state` and :meth:`recover`.
+    """
+
+    def clear_state(self) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def recover(self, td: TensorDictBase, update: bool) -> TensorDictBase:  # pragma: no cover
+        """Transform ``td``; with ``update``, advance the per-episode state."""
+        raise NotImplementedError
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        self.clear_state()
+        return super()._reset(tensordict, tensordict_reset)
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return self.recover(next_tensordict, update=True)
+
+    def apply(self, td: TensorDictBase) -> TensorDictBase:
+        return self.recover(td, update=False)

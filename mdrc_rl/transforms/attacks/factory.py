@@ -45,7 +45,8 @@ ATTACKS: dict[str, tuple[type, tuple[str, ...], bool, bool]] = {
 }
 
 
-def _plain(cfg) -> dict:
+def as_config_dict(cfg) -> dict:
+    """A plain dict of a config mapping or OmegaConf node (``None``: no attack / defense)."""
     if cfg is None:
         return {"name": "none"}
     if not isinstance(cfg, Mapping):
@@ -73,7 +74,7 @@ def make_attack(cfg, policy=None, seed: int | None = None):
     Raises:
         ValueError: Unknown name or argument, or a policy-aware attack without a policy.
     """
-    cfg = _plain(cfg)
+    cfg = as_config_dict(cfg)
     name = cfg.pop("name")
     detector = cfg.pop("detector", None)
     # Whether the policy queried includes the defense is the caller's choice of `policy`.
@@ -118,7 +119,7 @@ def attack_label(cfg) -> str:
         >>> attack_label(None)
         'none'
     """
-    cfg = _plain(cfg)
+    cfg = as_config_dict(cfg)
     name = cfg["name"]
     if name == "none":
         return "none"
