@@ -80,7 +80,8 @@ def run_demo(
     progress: bool = True,
 ) -> str:
     """Run the three episodes, write ``out_dir``/demo.md, .json and .png; return the table."""
-    from mdrc_rl.trainers.recovery_run import shipped_recovery, train_recovery
+    from mdrc_rl.trainers.recovery_run import train_recovery
+    from mdrc_rl.transforms.recovery_checkpoint import shipped_recovery
 
     out_dir = Path(out_dir)
     model = shipped_recovery(train_scenario)

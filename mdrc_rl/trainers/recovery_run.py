@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
-from importlib import resources
 from pathlib import Path
 
 import torch
@@ -13,18 +12,11 @@ from omegaconf import OmegaConf
 from mdrc_rl.config import load_config
 from mdrc_rl.trainers.recovery_trainer import RecoveryTrainConfig, RecoveryTrainer
 
-RECOVERY_CHECKPOINT_DIR = Path(str(resources.files("mdrc_rl.transforms") / "checkpoints"))
-
-
-def shipped_recovery(scenario: str) -> Path:
-    """Where the shipped recovery model trained on ``scenario`` lives."""
-    return RECOVERY_CHECKPOINT_DIR / f"mdrc__{scenario}.pt"
-
 
 def train_recovery(overrides: Sequence[str], resume: bool = False) -> dict:
     """Train (or resume) a single-city recovery model; return a summary."""
     from mdrc_rl.collectors import collect_trajectories, save_trajectories
-    from mdrc_rl.transforms.recovery_checkpoint import save_recovery
+    from mdrc_rl.transforms.recovery_checkpoint import save_recovery, shipped_recovery
 
     raw = OmegaConf.to_container(load_config("train_recovery", overrides), resolve=True)
     scenario, ship = raw.pop("scenario")["name"], bool(raw.pop("ship"))

@@ -20,10 +20,9 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from pathlib import Path
 
 from mdrc_rl.transforms.recovery import MDRCRecovery
-from mdrc_rl.transforms.recovery_checkpoint import load_recovery
+from mdrc_rl.transforms.recovery_checkpoint import load_recovery, recovery_path
 
 _OPTIONS = ("mode", "steps", "repaint_steps", "resamples", "eta", "repaint_eta", "ensemble", "when", "seed")
 
@@ -38,16 +37,6 @@ def noise_std_of(attack: Mapping | None) -> float:
     if name in ("gaussian", "mad", "minq"):
         return float(attack["scale"])
     return 0.0
-
-
-def recovery_path(model: str) -> Path:
-    """A shipped model's file for a city name, or the path itself."""
-    from mdrc_rl.trainers.recovery_run import shipped_recovery
-
-    candidate = Path(model)
-    if candidate.suffix == ".pt" or candidate.exists():
-        return candidate
-    return shipped_recovery(model)
 
 
 def make_defense(cfg, features: Sequence[str], attack: Mapping | None = None, seed: int | None = 0):

@@ -17,6 +17,7 @@ Examples:
 from __future__ import annotations
 
 from collections.abc import Sequence
+from importlib import resources
 from pathlib import Path
 
 from mdrc_rl.diffusion.denoiser import ConditionalDenoiser
@@ -26,6 +27,28 @@ from mdrc_rl.trainers.checkpointing import torch_save_atomic
 
 FORMAT = "mdrc_rl.recovery"
 FORMAT_VERSION = 1
+#: The recovery models that ship in the package, ``mdrc__<training city>.pt``.
+RECOVERY_CHECKPOINT_DIR = Path(str(resources.files("mdrc_rl.transforms") / "checkpoints"))
+
+
+def shipped_recovery(scenario: str) -> Path:
+    """Where the shipped recovery model trained on ``scenario`` lives (it may not exist)."""
+    return RECOVERY_CHECKPOINT_DIR / f"mdrc__{scenario}.pt"
+
+
+def recovery_path(model: str) -> Path:
+    """A shipped model's file for a city name, or the path itself.
+
+    Examples:
+        >>> recovery_path("jinan_2").name
+        'mdrc__jinan_2.pt'
+        >>> recovery_path("runs/recovery/x.pt").as_posix()
+        'runs/recovery/x.pt'
+    """
+    candidate = Path(model)
+    if candidate.suffix == ".pt" or candidate.exists():
+        return candidate
+    return shipped_recovery(model)
 
 
 def recovery_dict(model: DiffusionRecovery, extra: dict | None = None) -> dict:
