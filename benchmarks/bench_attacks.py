@@ -5,7 +5,7 @@ closed, so SUMO does not share the timing). Each attack then corrupts one decisi
 (all intersections at once, as in closed loop) and its time is measured beside the time of
 the controller's forward pass on the same state, alternating the two so machine load hits
 both alike. Policy-aware attacks query the controller they attack at their default budget
-(``configs/attack/mad.yaml``). Learned controllers use the scenario's shipped checkpoint,
+(the ``mad`` option of the attack group). Learned controllers use the scenario's shipped checkpoint,
 or, where none is shipped (newyork_1), a freshly initialised network of the same size:
 the cost does not depend on the weights.
 
@@ -22,7 +22,7 @@ import time
 
 import torch
 
-from mdrc_rl.config import parse_attack_spec
+from mdrc_rl.configs import option_from_spec
 from mdrc_rl.controllers import LEARNED, make_controller
 from mdrc_rl.controllers.learned import q_network_for_env, q_policy, shipped_checkpoint
 from mdrc_rl.envs import TrafficSignalEnv
@@ -74,7 +74,7 @@ def bench(scenario: str, decisions: int, repeats: int) -> list[dict]:
     rows = []
     for controller, (policy, kind) in policies.items():
         for spec in ATTACKS:
-            cfg = parse_attack_spec(spec)
+            cfg = option_from_spec("attack", spec)
             attack = make_attack(cfg, policy=policy, seed=0)
             # A few warm-up calls, then attack and controller alternately.
             time_per_call(attack, states[:3], 1)

@@ -1,27 +1,155 @@
 """The ``mdrc`` command line.
 
+Every command has a config (``mdrc_rl/configs``: dataclasses registered with Hydra, report
+grids as experiments). ``key=value`` arguments anywhere on the line are Hydra overrides of
+it (``attack=mad attack.scale=4.0 defense=mdrc env.episode_seconds=600``); the ``--flags``
+are shorthands that become the same overrides (``--seed 3`` is ``seed=3``). An unknown key,
+group option or flag is an error.
+
 Commands:
     mdrc scenarios                      list the bundled scenarios
-    mdrc simulate --scenario S --controller C --seed N [--out FILE] [key=value ...]
-    mdrc compare --scenario S --controllers A B ... --seeds 0 1 2 [--out FILE] [key=value ...]
-    mdrc baselines [--scenarios ...] [--controllers ...] [--seeds ...]   resumable grid + report
-    mdrc train-controller --scenario S --controller C [--resume] [--ship] [key=value ...]
+    mdrc simulate [--scenario S] [--controller C] [--seed N] [--out FILE] [key=value ...]
+    mdrc compare [--scenario S] [--controllers A B ...] [--seeds 0 1 2] [key=value ...]
+    mdrc baselines [--scenarios ...] [--controllers ...] [--seeds ...]     resumable grid + report
+    mdrc train-controller [--scenario S] [--controller C] [--resume] [--ship] [key=value ...]
     mdrc controllers-report [--seeds 0 1 2]     evaluate shipped controllers, write the report
     mdrc defense-demo [--retrain]       MDRC on jinan_1 under Gaussian 3.5 (the README's main job)
-    mdrc train-recovery --scenario S [--resume] [--ship] [key=value ...]   MDRC denoiser, one city
+    mdrc train-recovery [--scenario S] [--resume] [--ship] [key=value ...]  MDRC denoiser, one city
     mdrc attacks-report [--scenarios ...] [--controllers ...] [--attacks name:key=value ...]
-
-Trailing ``key=value`` arguments are Hydra overrides of ``configs/simulate.yaml``
-(for example ``env.episode_seconds=600``).
+    mdrc recovery-report [--scenarios ...] [--attacks ...] [--fidelity-only]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import re
 import statistics
 import sys
 from collections.abc import Sequence
+
+#: An override token: a Hydra key (dotted, maybe with + or ~) followed by '='.
+_OVERRIDE = re.compile(r"^(\+{1,2}|~)?[A-Za-z_][\w.]*=")
+
+# Flag -> (config key, kind); kind: "value", "list", "int", "ints", or "true" / "false" for switches.
+_COMMON = {"--quiet": ("progress", "false")}
+FLAGS: dict[str, dict[str, tuple[str, str]]] = {
+    "scenarios": {},
+    "simulate": {"--scenario": ("scenario", "value"), "--controller": ("controller", "value"),
+                 "--seed": ("seed", "int"), "--out": ("out", "value"), **_COMMON},
+    "compare": {"--scenario": ("scenario", "value"), "--controllers": ("controllers", "list"),
+                "--seeds": ("seeds", "ints"), "--out": ("out", "value"), **_COMMON},
+    "baselines": {"--scenarios": ("scenarios", "list"), "--controllers": ("controllers", "list"),
+                  "--seeds": ("seeds", "ints"), "--large": ("large", "list"), "--seeds-large": ("seeds_large", "ints"),
+                  "--store": ("store", "value"), "--report": ("report", "value"), **_COMMON},
+    "train-controller": {"--scenario": ("scenario", "value"), "--controller": ("controller", "value"),
+                         "--resume": ("resume", "true"), "--ship": ("ship", "true"), **_COMMON},
+    "controllers-report": {"--seeds": ("seeds", "ints"), "--store": ("store", "value"),
+                           "--figures-dir": ("figures_dir", "value"), "--report": ("report", "value"), **_COMMON},
+    "defense-demo": {"--scenario": ("scenario", "value"), "--seed": ("seed", "int"), "--scale": ("attack.scale", "value"),
+                     "--train-scenario": ("defense.model", "value"), "--retrain": ("retrain", "true"),
+                     "--out-dir": ("out_dir", "value"), **_COMMON},
+    "train-recovery": {"--scenario": ("scenario", "value"), "--resume": ("resume", "true"), "--ship": ("ship", "true"), **_COMMON},
+    "attacks-report": {"--scenarios": ("scenarios", "list"), "--controllers": ("controllers", "list"),
+                       "--attacks": ("attacks", "list"), "--seeds": ("seeds", "ints"), "--store": ("store", "value"),
+                       "--figures-dir": ("figures_dir", "value"), "--report": ("report", "value"),
+                       "--render-only": ("render_only", "true"), **_COMMON},
+    "recovery-report": {"--scenarios": ("scenarios", "list"), "--attacks": ("attacks", "list"),
+                        "--controllers": ("controllers", "list"), "--seeds": ("seeds", "ints"),
+                        "--fidelity-only": ("fidelity_only", "true"), "--store": ("store", "value"),
+                        "--report": ("report", "value"), **_COMMON},
+}  # fmt: skip
+HELP = {
+    "scenarios": "list the bundled scenarios",
+    "simulate": "one closed-loop episode, metrics printed",
+    "compare": "several controllers and seeds, one table",
+    "baselines": "rule-based controllers on many scenarios (resumable)",
+    "train-controller": "train Advanced-MPLight or Advanced-CoLight (DQN)",
+    "controllers-report": "evaluate the shipped controllers and write the report",
+    "defense-demo": "clean / attacked / attacked + MDRC on an unseen city",
+    "train-recovery": "train the MDRC denoiser on one city's offline data",
+    "attacks-report": "controllers under every attack, no defense (resumable)",
+    "recovery-report": "recovery fidelity and closed-loop ATT with MDRC (resumable)",
+}
+
+
+def _quote(value: str) -> str:
+    """A value as a quoted Hydra string (attack specs hold ':', '=' and ',')."""
+    return "'" + str(value).replace("\\", "\\\\").replace("'", "\\'") + "'"
+
+
+def flag_overrides(command: str, args: argparse.Namespace) -> list[str]:
+    """The Hydra overrides the ``--flags`` given stand for.
+
+    Examples:
+        >>> ns = argparse.Namespace(scenarios=["jinan_1"], attacks=["mad:scale=4.0,queries=64"], seeds=None)
+        >>> flag_overrides("attacks-report", ns)
+        ["scenarios=['jinan_1']", "attacks=['mad:scale=4.0,queries=64']"]
+    """
+    out = []
+    for flag, (key, kind) in FLAGS[command].items():
+        value = getattr(args, flag.lstrip("-").replace("-", "_"), None)
+        if value is None or value is False:
+            continue
+        if kind in ("true", "false"):
+            out.append(f"{key}={kind}")
+        elif kind == "list":
+            out.append(f"{key}=[{','.join(_quote(v) for v in value)}]")
+        elif kind == "ints":
+            out.append(f"{key}=[{','.join(str(v) for v in value)}]")
+        elif kind == "int":
+            out.append(f"{key}={value}")
+        else:
+            out.append(f"{key}={_quote(value) if key not in ('scenario', 'controller') else value}")
+    return out
+
+
+def split_overrides(tokens: Sequence[str]) -> tuple[list[str], list[str]]:
+    """(flags and their values, ``key=value`` overrides), wherever the overrides stand.
+
+    Examples:
+        >>> split_overrides(["seed=2", "--scenario", "grid2x2", "attack=mad", "--quiet"])
+        (['--scenario', 'grid2x2', '--quiet'], ['seed=2', 'attack=mad'])
+    """
+    rest, overrides = [], []
+    for token in tokens:
+        (overrides if _OVERRIDE.match(token) else rest).append(token)
+    return rest, overrides
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser (flags only: overrides are taken out before it runs)."""
+    parser = argparse.ArgumentParser(prog="mdrc", description=__doc__.split("\n")[0],
+                                     epilog="key=value overrides of the command's config may stand anywhere after the command.")  # fmt: skip
+    sub = parser.add_subparsers(dest="command", required=True)
+    for command, flags in FLAGS.items():
+        p = sub.add_parser(command, help=HELP[command], description=f"{HELP[command]}; config `{command.replace('-', '_')}`")
+        for flag, (key, kind) in flags.items():
+            if kind in ("true", "false"):
+                p.add_argument(flag, action="store_true", help=f"{key}={kind}")
+            elif kind in ("list", "ints"):
+                p.add_argument(flag, nargs="+", type=int if kind == "ints" else str, help=f"sets {key}")
+            else:
+                p.add_argument(flag, type=int if kind == "int" else str, help=f"sets {key}")
+    return parser
+
+
+def parse(argv: Sequence[str]) -> tuple[str, object]:
+    """The command name and its composed, checked config."""
+    from mdrc_rl.configs import load_config
+    from mdrc_rl.configs.checks import check_command
+
+    argv = list(argv)
+    rest, overrides = split_overrides(argv[1:]) if argv and not argv[0].startswith("-") else (argv[1:], [])
+    args = build_parser().parse_args(argv[:1] + rest)
+    command = args.command
+    from_flags = flag_overrides(command, args)
+    keys = {o.split("=", 1)[0].lstrip("+~") for o in overrides}
+    both = sorted(k for k in (f.split("=", 1)[0] for f in from_flags) if k in keys)
+    if both:
+        raise ValueError(f"{both} given both as a flag and as key=value; give each setting once")
+    cfg = load_config(command.replace("-", "_"), [*from_flags, *overrides])
+    return command, check_command(command.replace("-", "_"), cfg)
 
 
 def _command_line(name: str) -> str:
@@ -31,51 +159,42 @@ def _command_line(name: str) -> str:
     return f"mdrc {name}"
 
 
-def _scenarios(_args) -> int:
+def _store(cfg):
+    from mdrc_rl.evaluation.store import ResultStore
+
+    return ResultStore(cfg.store)
+
+
+def _plain(node) -> dict:
+    from omegaconf import OmegaConf
+
+    return OmegaConf.to_container(node, resolve=True)
+
+
+# ------------------------------------------------------------------------------ commands
+def _scenarios(cfg) -> int:
     from mdrc_rl.scenarios import format_scenario_table
 
     print(format_scenario_table())
     return 0
 
 
-def _overrides(args, controller: str, seed: int) -> list[str]:
-    return [f"scenario={args.scenario}", f"controller={controller}", f"seed={seed}", *args.overrides]
+def _episode(cfg, controller: str, seed: int) -> dict:
+    from mdrc_rl.evaluation.grid import episode_config, run_config
+
+    config = episode_config(_plain(cfg.scenario), controller, seed, _plain(cfg.attack), _plain(cfg.defense), _plain(cfg.env))
+    return run_config(config, progress=bool(cfg.progress))
 
 
-def _check_names(scenario: str, controllers: Sequence[str]) -> None:
-    from mdrc_rl.controllers import required_features
-    from mdrc_rl.scenarios import get_scenario
-
-    get_scenario(scenario)
-    for c in controllers:
-        required_features(c)
-
-
-def _run(args, controller: str, seed: int) -> dict:
-    from mdrc_rl.config import env_kwargs, load_config
-    from mdrc_rl.evaluation import run_episode
-
-    cfg = load_config("simulate", _overrides(args, controller, seed))
-    return run_episode(
-        cfg.scenario.name,
-        cfg.controller.name,
-        seed=int(cfg.seed),
-        attack=cfg.attack,
-        progress=bool(cfg.progress) and not args.quiet,
-        **env_kwargs(cfg),
-    )
-
-
-def _simulate(args) -> int:
+def _simulate(cfg) -> int:
     from mdrc_rl.evaluation import format_metrics_table
     from mdrc_rl.io import write_json_atomic
 
-    _check_names(args.scenario, [args.controller])
-    result = _run(args, args.controller, args.seed)
+    result = _episode(cfg, cfg.controller.name, cfg.seed)
     print(format_metrics_table([result]))
-    if args.out:
-        write_json_atomic(args.out, result)
-        print(f"metrics written to {args.out}")
+    if cfg.out:
+        write_json_atomic(cfg.out, result)
+        print(f"metrics written to {cfg.out}")
     return 0
 
 
@@ -83,231 +202,107 @@ def _mean_row(rows: list[dict]) -> dict:
     out = dict(rows[0])
     out["seed"] = "mean of " + ",".join(str(r["seed"]) for r in rows)
     for key, value in rows[0].items():
-        if isinstance(value, (int, float)) and key != "seed":
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and key != "seed":
             out[key] = statistics.fmean(float(r[key]) for r in rows)
     return out
 
 
-def _compare(args) -> int:
+def _compare(cfg) -> int:
+    from mdrc_rl.controllers import required_features
     from mdrc_rl.evaluation import format_metrics_table
     from mdrc_rl.io import write_json_atomic
 
-    _check_names(args.scenario, args.controllers)
+    for c in cfg.controllers:
+        required_features(c)
     results, table = [], []
-    for controller in args.controllers:
-        rows = [_run(args, controller, seed) for seed in args.seeds]
+    for controller in cfg.controllers:
+        rows = [_episode(cfg, controller, seed) for seed in cfg.seeds]
         results += rows
         table.append(_mean_row(rows) if len(rows) > 1 else rows[0])
     print(format_metrics_table(table))
-    if args.out:
-        write_json_atomic(args.out, results)
-        print(f"metrics written to {args.out}")
+    if cfg.out:
+        write_json_atomic(cfg.out, results)
+        print(f"metrics written to {cfg.out}")
     return 0
 
 
-def _baselines(args) -> int:
+def _baselines(cfg) -> int:
     from mdrc_rl.evaluation.baselines_report import render
-    from mdrc_rl.evaluation.grid import load_results, run_grid
+    from mdrc_rl.evaluation.grid import run_grid
     from mdrc_rl.io import write_text_atomic
 
-    for scenario in args.scenarios:
-        _check_names(scenario, args.controllers)
-    for scenario in args.scenarios:
-        seeds = args.seeds_large if scenario in args.large else args.seeds
-        run_grid([scenario], args.controllers, seeds, args.results_dir, progress=not args.quiet)
-    command = _command_line("baselines")
-    report = render(load_results(args.results_dir), command, args.scenarios, args.controllers)
-    write_text_atomic(args.report, report)
+    store, results = _store(cfg), []
+    for scenario in cfg.scenarios:
+        seeds = cfg.seeds_large if scenario in cfg.large else cfg.seeds
+        results += run_grid(store, [scenario], list(cfg.controllers), list(seeds), env=_plain(cfg.env), progress=cfg.progress)
+    report = render(results, _command_line("baselines"), cfg.scenarios, cfg.controllers)
+    write_text_atomic(cfg.report, report)
     print(report)
     return 0
 
 
-def _train_controller(args) -> int:
+def _train_controller(cfg) -> int:
     from mdrc_rl.trainers.controller_run import train_controller
 
-    overrides = [f"scenario={args.scenario}", f"controller={args.controller}", *args.overrides]
-    if args.ship:
-        overrides.append("ship=true")
-    result = train_controller(overrides, resume=args.resume)
-    print(json.dumps(result, indent=2))
+    print(json.dumps(train_controller(cfg), indent=2))
     return 0
 
 
-def _defense_demo(args) -> int:
+def _defense_demo(cfg) -> int:
     from mdrc_rl.evaluation.defense_demo import run_demo
 
-    print(run_demo(args.scenario, args.train_scenario, args.seed, args.scale, args.retrain, args.out_dir, not args.quiet))
+    print(run_demo(cfg, _command_line("defense-demo")))
     return 0
 
 
-def _recovery_report(args) -> int:
+def _recovery_report(cfg) -> int:
     from mdrc_rl.evaluation import recovery_report
     from mdrc_rl.io import write_text_atomic
 
-    command = _command_line("recovery-report")
-    text = recovery_report.report(
-        args.scenarios, args.attacks, args.controllers, args.seeds, args.fidelity_dir, args.results_dir,
-        (args.baselines_dir, args.controllers_dir), args.attacks_dir, command, not args.quiet,
-        closed_loop=not args.fidelity_only,
-    )
-    write_text_atomic(args.report, text)
+    text = recovery_report.report(_store(cfg), cfg, _command_line("recovery-report"))
+    write_text_atomic(cfg.report, text)
     print(text)
     return 0
 
 
-def _train_recovery(args) -> int:
+def _train_recovery(cfg) -> int:
     from mdrc_rl.trainers.recovery_run import train_recovery
 
-    overrides = [f"scenario={args.scenario}", *args.overrides]
-    if args.ship:
-        overrides.append("ship=true")
-    print(json.dumps(train_recovery(overrides, resume=args.resume), indent=2))
+    print(json.dumps(train_recovery(cfg), indent=2))
     return 0
 
 
-def _controllers_report(args) -> int:
+def _controllers_report(cfg) -> int:
     from mdrc_rl.evaluation.controllers_report import render
     from mdrc_rl.io import write_text_atomic
 
-    command = "mdrc controllers-report" + (" --seeds " + " ".join(map(str, args.seeds)) if args.seeds != [0, 1, 2] else "")
-    report = render(args.seeds, args.results_dir, args.baselines_dir, args.figures_dir, command, not args.quiet)
-    write_text_atomic(args.report, report)
+    report = render(_store(cfg), list(cfg.seeds), list(cfg.reference), cfg.figures_dir, _command_line("controllers-report"),
+                    env=_plain(cfg.env), progress=cfg.progress)  # fmt: skip
+    write_text_atomic(cfg.report, report)
     print(report)
     return 0
 
 
-def _attacks_report(args) -> int:
+def _attacks_report(cfg) -> int:
+    from mdrc_rl.controllers import required_features
     from mdrc_rl.evaluation import attacks_report
     from mdrc_rl.io import write_text_atomic
 
-    for scenario in args.scenarios:
-        _check_names(scenario, args.controllers)
-    command = _command_line("attacks-report")
-    clean_dirs = (args.baselines_dir, args.controllers_dir)
-    if args.render_only:
-        attacks = [attacks_report.parse_attack_spec(s) for s in args.attacks]
-        text = attacks_report.render(
-            args.scenarios, args.controllers, attacks, args.seeds, args.results_dir,
-            args.figures_dir, command, clean_dirs,
-        )
-    else:
-        text = attacks_report.report(
-            args.scenarios, args.controllers, args.attacks, args.seeds, args.results_dir,
-            args.figures_dir, command, clean_dirs, progress=not args.quiet,
-        )
-    write_text_atomic(args.report, text)
+    for c in cfg.controllers:
+        required_features(c)
+    text = attacks_report.report(_store(cfg), list(cfg.scenarios), list(cfg.controllers), list(cfg.attacks), list(cfg.seeds),
+                                 cfg.figures_dir, _command_line("attacks-report"), env=_plain(cfg.env),
+                                 progress=cfg.progress, compute=not cfg.render_only)  # fmt: skip
+    write_text_atomic(cfg.report, text)
     print(text)
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="mdrc", description=__doc__.split("\n")[0])
-    sub = parser.add_subparsers(dest="command", required=True)
-
-    p = sub.add_parser("scenarios", help="list the bundled scenarios")
-    p.set_defaults(func=_scenarios)
-
-    p = sub.add_parser("simulate", help="one closed-loop episode, metrics printed")
-    p.add_argument("--scenario", default="jinan_1")
-    p.add_argument("--controller", default="advanced_max_pressure")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", help="write the metrics as JSON to this file")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("overrides", nargs="*", help="Hydra overrides, key=value")
-    p.set_defaults(func=_simulate)
-
-    p = sub.add_parser("compare", help="several controllers and seeds, one table")
-    p.add_argument("--scenario", default="jinan_1")
-    p.add_argument("--controllers", nargs="+", default=["advanced_max_pressure", "fixed_time"])
-    p.add_argument("--seeds", nargs="+", type=int, default=[0])
-    p.add_argument("--out", help="write every run's metrics as a JSON list to this file")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("overrides", nargs="*", help="Hydra overrides, key=value")
-    p.set_defaults(func=_compare)
-
-    from mdrc_rl.controllers import RULE_BASED
-
-    p = sub.add_parser("baselines", help="rule-based controllers on many scenarios (resumable)")
-    p.add_argument("--scenarios", nargs="+", default=[
-        "jinan_1", "jinan_2", "jinan_3", "hangzhou_1", "hangzhou_2", "newyork_1", "newyork_2", "cologne8"])
-    p.add_argument("--controllers", nargs="+", default=list(RULE_BASED))
-    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    p.add_argument("--large", nargs="*", default=["newyork_1", "newyork_2"],
-                   help="scenarios run with --seeds-large only (196 intersections, minutes each)")
-    p.add_argument("--seeds-large", nargs="+", type=int, default=[0])
-    p.add_argument("--results-dir", default="docs/results/baselines")
-    p.add_argument("--report", default="docs/results/baselines.md")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=_baselines)
-
-    p = sub.add_parser("train-controller", help="train Advanced-MPLight or Advanced-CoLight (DQN)")
-    p.add_argument("--scenario", default="jinan_1")
-    p.add_argument("--controller", default="advanced_mplight")
-    p.add_argument("--resume", action="store_true", help="continue a killed run where it stopped")
-    p.add_argument("--ship", action="store_true", help="copy the result into the package's checkpoints")
-    p.add_argument("overrides", nargs="*", help="Hydra overrides of configs/train_controller.yaml")
-    p.set_defaults(func=_train_controller)
-
-    p = sub.add_parser("defense-demo", help="clean / attacked / attacked + MDRC on an unseen city")
-    p.add_argument("--scenario", default="jinan_1")
-    p.add_argument("--train-scenario", default="jinan_2")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--scale", type=float, default=3.5, help="Gaussian noise scale")
-    p.add_argument("--retrain", action="store_true", help="train the recovery model instead of loading the shipped one")
-    p.add_argument("--out-dir", default="docs/results/demo")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=_defense_demo)
-
-    from mdrc_rl.evaluation import recovery_report
-
-    p = sub.add_parser("recovery-report", help="recovery fidelity and closed-loop ATT with MDRC (resumable)")
-    p.add_argument("--scenarios", nargs="+", default=["jinan_1", "hangzhou_1"])
-    p.add_argument("--attacks", nargs="+", default=list(recovery_report.ATTACKS))
-    p.add_argument("--controllers", nargs="+", default=list(recovery_report.CONTROLLERS))
-    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    p.add_argument("--fidelity-only", action="store_true", help="skip the closed-loop episodes")
-    p.add_argument("--fidelity-dir", default="docs/results/recovery/fidelity")
-    p.add_argument("--results-dir", default="docs/results/recovery/closed_loop")
-    p.add_argument("--attacks-dir", default="docs/results/attacks")
-    p.add_argument("--baselines-dir", default="docs/results/baselines")
-    p.add_argument("--controllers-dir", default="docs/results/controllers")
-    p.add_argument("--report", default="docs/results/recovery.md")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=_recovery_report)
-
-    p = sub.add_parser("train-recovery", help="train the MDRC denoiser on one city's offline data")
-    p.add_argument("--scenario", default="jinan_2")
-    p.add_argument("--resume", action="store_true", help="continue a killed run where it stopped")
-    p.add_argument("--ship", action="store_true", help="copy the result into the package's checkpoints")
-    p.add_argument("overrides", nargs="*", help="Hydra overrides of configs/train_recovery.yaml")
-    p.set_defaults(func=_train_recovery)
-
-    p = sub.add_parser("controllers-report", help="evaluate the shipped controllers and write the report")
-    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    p.add_argument("--results-dir", default="docs/results/controllers")
-    p.add_argument("--baselines-dir", default="docs/results/baselines")
-    p.add_argument("--figures-dir", default="docs/results/figures")
-    p.add_argument("--report", default="docs/results/controllers.md")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=_controllers_report)
-
-    from mdrc_rl.evaluation import attacks_report
-
-    p = sub.add_parser("attacks-report", help="controllers under every attack, no defense (resumable)")
-    p.add_argument("--scenarios", nargs="+", default=["jinan_1", "hangzhou_1"])
-    p.add_argument("--controllers", nargs="+", default=list(attacks_report.DEFAULT_CONTROLLERS))
-    p.add_argument("--attacks", nargs="+", default=list(attacks_report.DEFAULT_ATTACKS),
-                   help="configs/attack/<name>.yaml, with changes as name:key=value,key=value")
-    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    p.add_argument("--results-dir", default="docs/results/attacks")
-    p.add_argument("--baselines-dir", default=attacks_report.RULE_BASED_DIR, help="clean runs of rule-based controllers")
-    p.add_argument("--controllers-dir", default=attacks_report.LEARNED_DIR, help="clean runs of learned controllers")
-    p.add_argument("--figures-dir", default="docs/results/figures")
-    p.add_argument("--report", default="docs/results/attacks.md")
-    p.add_argument("--render-only", action="store_true", help="write the report from the results so far")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=_attacks_report)
-    return parser
+COMMANDS = {
+    "scenarios": _scenarios, "simulate": _simulate, "compare": _compare, "baselines": _baselines,
+    "train-controller": _train_controller, "controllers-report": _controllers_report, "defense-demo": _defense_demo,
+    "train-recovery": _train_recovery, "attacks-report": _attacks_report, "recovery-report": _recovery_report,
+}  # fmt: skip
 
 
 def _set_torch_threads() -> None:
@@ -325,13 +320,17 @@ def _set_torch_threads() -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``mdrc`` console script."""
-    args = build_parser().parse_args(argv)
-    _set_torch_threads()
+    argv = sys.argv[1:] if argv is None else list(argv)
     try:
-        return args.func(args)
+        command, cfg = parse(argv)
+        _set_torch_threads()
+        return COMMANDS[command](cfg)
     except (ValueError, TypeError) as err:
         print(f"mdrc: error: {err}", file=sys.stderr)
         return 2
+    except OSError as err:  # a file system that changed under a run (disk full, permissions)
+        print(f"mdrc: error: {err.strerror or err}: {err.filename or ''}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,21 +1,64 @@
-"""Atomic file writes: a crash never leaves a half-written result."""
+"""Atomic file writes and safe loads: a crash never leaves a half-written result.
+
+Every write goes to a temporary file in the target's directory, is flushed to disk, given
+the permissions a plain ``open()`` would give (``0o666`` minus the umask; the temporary
+file itself is private) and moved over the target with ``os.replace``. If anything fails
+on the way, the temporary file is removed and the old file is left as it was.
+
+Examples:
+    >>> import tempfile, pathlib, torch
+    >>> folder = pathlib.Path(tempfile.mkdtemp())
+    >>> write_text_atomic(folder / "a.md", "# done\\n").read_text()
+    '# done\\n'
+    >>> torch.load(torch_save_atomic({"w": torch.ones(2)}, folder / "s.pt"))["w"].tolist()
+    [1.0, 1.0]
+"""
 
 from __future__ import annotations
 
 import json
 import os
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
+from typing import BinaryIO
 
 
-def write_text_atomic(path: str | Path, text: str) -> Path:
-    """Write ``text`` to ``path`` through a temporary file and ``os.replace``."""
+def current_umask() -> int:
+    """The process umask, read without changing it where the OS allows (Linux ``/proc``)."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    # No read-only query elsewhere: set and restore at once. The umask is process-global,
+    # so a file another thread creates in between gets mode 0o666 / 0o777.
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def replace_atomic(path: str | Path, write: Callable[[BinaryIO], object]) -> Path:
+    """Create ``path`` with ``write(fh)`` on a temporary binary file, then ``os.replace``.
+
+    Args:
+        path: The file to create or replace (parent folders are created).
+        write: Writes the content to the open binary file it is given.
+
+    Returns:
+        ``path`` as a :class:`~pathlib.Path`.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
+        with os.fdopen(fd, "wb") as fh:
+            write(fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.chmod(tmp, 0o666 & ~current_umask())  # mkstemp creates 0o600
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -23,8 +66,13 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
     return path
 
 
+def write_text_atomic(path: str | Path, text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` atomically."""
+    return replace_atomic(path, lambda fh: fh.write(text.encode("utf-8")))
+
+
 def write_json_atomic(path: str | Path, data) -> Path:
-    """Write ``data`` as JSON to ``path`` through a temporary file and ``os.replace``.
+    """Write ``data`` as JSON to ``path`` atomically.
 
     Examples:
         >>> import tempfile, pathlib
@@ -33,6 +81,13 @@ def write_json_atomic(path: str | Path, data) -> Path:
         '{\\n  "att": 1.5\\n}\\n'
     """
     return write_text_atomic(path, json.dumps(data, indent=2) + "\n")
+
+
+def torch_save_atomic(state, path: str | Path) -> Path:
+    """``torch.save(state)`` to ``path`` atomically (checkpoints, trajectory files)."""
+    import torch
+
+    return replace_atomic(path, lambda fh: torch.save(state, fh))
 
 
 def load_plain(path: str | Path, fmt: str, what: str) -> dict:

@@ -50,3 +50,5 @@ SIM_TIME = "sim_time"
 #: Q-value of the chosen action, (N,), written by TorchRL's QValueModule.
 CHOSEN_ACTION_VALUE = (AGENTS, "chosen_action_value")
 NEXT = "next"
+#: TorchRL's partial-reset mask of a batched env: True for the sub-envs being reset.
+RESET = "_reset"

@@ -9,7 +9,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from mdrc_rl import keys
-from mdrc_rl.config import CONFIG_DIR
+from mdrc_rl.configs import ATTACK_OPTIONS
 from mdrc_rl.controllers.rule_based import FixedTime, MaxPressure
 from mdrc_rl.testing import MockSignalEnv
 from mdrc_rl.transforms import (
@@ -381,11 +381,11 @@ def test_bad_types_and_inputs():
 
 
 # ------------------------------------------------------------------ factory and configs
-@pytest.mark.parametrize("path", sorted((CONFIG_DIR / "attack").glob("*.yaml")), ids=lambda p: p.stem)
-def test_every_attack_config_builds(path):
+@pytest.mark.parametrize("option", sorted(ATTACK_OPTIONS))
+def test_every_attack_config_builds(option):
     from omegaconf import OmegaConf
 
-    cfg = OmegaConf.load(path)
+    cfg = OmegaConf.structured(ATTACK_OPTIONS[option]())
     env = MockSignalEnv()
     attack = make_attack(cfg, policy=max_pressure_policy(env), seed=0)
     assert (attack is None) == (cfg.name == "none")

@@ -59,22 +59,23 @@ def test_simulate_takes_an_attack_override(tmp_path, capsys):
 
 
 def test_attacks_report_runs_resumes_and_plots(tmp_path, capsys):
+    store = tmp_path / "store"
     args = ["attacks-report", "--scenarios", "grid2x2", "--controllers", "advanced_max_pressure",
-            "--attacks", "uniform:scale=4.0", "mask_25", "--seeds", "0",
-            "--results-dir", str(tmp_path / "r"), "--baselines-dir", str(tmp_path / "b"),
-            "--controllers-dir", str(tmp_path / "c"), "--figures-dir", str(tmp_path / "f"),
-            "--report", str(tmp_path / "attacks.md"), "--quiet"]  # fmt: skip
+            "--attacks", "uniform:scale=4.0", "mask_25", "--seeds", "0", "--store", str(store),
+            f"figures_dir={tmp_path / 'f'}", "--report", str(tmp_path / "attacks.md"), "--quiet",
+            "env.episode_seconds=300"]  # fmt: skip
     assert main(args) == 0
     report = (tmp_path / "attacks.md").read_text()
     assert "| uniform 4.0 |" in report and "| mask 25% (W) |" in report
     assert (tmp_path / "f" / "attacks_ratio.png").stat().st_size > 1000
-    files = sorted(p.name for p in (tmp_path / "r").iterdir())
-    assert files == ["grid2x2__advanced_max_pressure__sensor_failure_W__seed0.json",
-                     "grid2x2__advanced_max_pressure__uniform_4.0__seed0.json"]  # fmt: skip
-    stamp = (tmp_path / "r" / files[0]).stat().st_mtime_ns
+    files = sorted(p.name.split("--")[0] for p in (store / "episode").iterdir())
+    assert files == ["grid2x2__advanced_max_pressure__seed0",
+                     "grid2x2__advanced_max_pressure__sensor_failure_W__seed0",
+                     "grid2x2__advanced_max_pressure__uniform_4.0__seed0"]  # fmt: skip
+    stamps = {p: p.stat().st_mtime_ns for p in (store / "episode").iterdir()}
     assert main(args) == 0  # resumes: nothing is run again
-    assert (tmp_path / "r" / files[0]).stat().st_mtime_ns == stamp
-    assert main([*args[:-1], "--attacks", "gaussian:sigma=2"]) == 2
+    assert {p: p.stat().st_mtime_ns for p in (store / "episode").iterdir()} == stamps
+    assert main([*args[:6], "gaussian:sigma=2", *args[8:]]) == 2
     assert "bad change 'sigma=2'" in capsys.readouterr().err
 
 

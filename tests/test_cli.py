@@ -1,13 +1,15 @@
-"""The mdrc command line, run in-process on the synthetic grid."""
+"""The mdrc command line, run in-process on the synthetic grid (and once as an installed script)."""
 
 from __future__ import annotations
 
 import json
+import shutil
+import subprocess
+from pathlib import Path
 
 import pytest
 
-from mdrc_rl.cli import main
-from mdrc_rl.evaluation.grid import result_path, run_grid
+from mdrc_rl.cli import main, split_overrides
 
 pytestmark = pytest.mark.sumo
 
@@ -21,10 +23,9 @@ def test_scenarios_lists_every_registered_name(capsys):
 
 def test_simulate_prints_and_writes_metrics(tmp_path, capsys):
     out = tmp_path / "m.json"
-    code = main([
-        "simulate", "--scenario", "grid2x2", "--controller", "max_pressure", "--seed", "1",
-        "--out", str(out), "--quiet", "env.episode_seconds=150",
-    ])  # fmt: skip
+    # Overrides may stand anywhere on the line, before and between flags.
+    code = main(["simulate", "env.episode_seconds=150", "--scenario", "grid2x2", "--controller", "max_pressure",
+                 "seed=1", "--out", str(out), "--quiet"])  # fmt: skip
     assert code == 0
     result = json.loads(out.read_text())
     assert result["decisions"] == 10 and result["seed"] == 1
@@ -32,17 +33,69 @@ def test_simulate_prints_and_writes_metrics(tmp_path, capsys):
     assert "ATT (s)" in capsys.readouterr().out
 
 
-def test_unknown_names_are_clear_errors(capsys):
-    assert main(["simulate", "--scenario", "atlantis"]) == 2
-    assert "jinan_1" in capsys.readouterr().err
-    assert main(["simulate", "--scenario", "grid2x2", "--controller", "colight"]) == 2
-    assert "max_pressure" in capsys.readouterr().err
+def test_simulate_runs_the_defense_group(tmp_path):
+    out = tmp_path / "m.json"
+    assert main(["simulate", "--scenario", "grid2x2", "attack=mask_50", "defense=mdrc", "env.episode_seconds=60",
+                 "--quiet", "--out", str(out)]) == 0  # fmt: skip
+    result = json.loads(out.read_text())
+    assert result["defense"] == "mdrc_jinan_2" and result["attack"] == "sensor_failure_WE"
+    assert result["defense_seconds_per_decision"] > 0
 
 
-def test_grid_resumes_without_rerunning(tmp_path):
-    run_grid(["grid2x2"], ["fixed_time"], [0], tmp_path, progress=False, episode_seconds=60)
-    path = result_path(tmp_path, "grid2x2", "fixed_time", 0)
-    first = path.stat().st_mtime_ns
-    results = run_grid(["grid2x2"], ["fixed_time"], [0], tmp_path, progress=False, episode_seconds=60)
-    assert path.stat().st_mtime_ns == first
-    assert results[0]["decisions"] == 4
+def test_unknown_names_and_bad_values_are_clear_errors(capsys, tmp_path, monkeypatch):
+    from mdrc_rl.evaluation import grid
+
+    monkeypatch.setattr(grid, "run_config", lambda *a, **k: pytest.fail("ran before checking its input"))
+    cases = [
+        (["simulate", "--scenario", "atlantis"], "jinan_1"),
+        (["simulate", "--controller", "colight"], "max_pressure"),
+        (["simulate", "+defense=mdrc"], "defense"),
+        (["simulate", "--seed", "99999999999"], "seed must be an integer"),
+        (["simulate", "env.episode_seconds=0"], "episode_seconds"),
+        (["simulate", "env.episode_seconds=1e12"], "episode_seconds"),
+        (["simulate", "--out", str(tmp_path)], "is a directory"),
+        (["simulate", "--seed", "1", "seed=2"], "both as a flag and as key=value"),
+        (["simulate", "attack=mad", "attack.knows_defense=true", "--scenario", "grid2x2"], "no defense"),
+        (["train-recovery", "history=0"], "history"),
+        (["train-recovery", "epochs=-1"], "epochs"),
+        (["train-recovery", "batch_size=0"], "batch_size"),
+        (["train-recovery", "seed=abc"], "seed=abc"),
+        (["train-controller", "rounds=0"], "rounds"),
+    ]
+    for argv, message in cases:
+        assert main(argv) == 2, argv
+        assert message in capsys.readouterr().err, argv
+
+
+def test_split_overrides_keeps_attack_specs_as_flag_values():
+    rest, overrides = split_overrides(["--attacks", "mad:scale=4.0,queries=8", "mask_25", "seeds=[0]"])
+    assert rest == ["--attacks", "mad:scale=4.0,queries=8", "mask_25"] and overrides == ["seeds=[0]"]
+
+
+def test_train_recovery_refuses_data_of_another_city(tmp_path, capsys):
+    from mdrc_rl.collectors import collect_trajectories, save_trajectories
+
+    data = save_trajectories(collect_trajectories("grid2x2", seeds=(0,), episode_seconds=150, progress=False), tmp_path / "g.pt")
+    assert main(["train-recovery", "--scenario", "jinan_2", f"data={data}", "--ship", f"out_dir={tmp_path}"]) == 2
+    assert "holds trajectories of 'grid2x2', not of scenario 'jinan_2'" in capsys.readouterr().err
+
+
+def test_defense_demo_smoke(tmp_path):
+    out = tmp_path / "demo"
+    assert main(["defense-demo", "--scenario", "grid2x2", "env.episode_seconds=90", f"out_dir={out}",
+                 f"store={tmp_path / 'store'}", "--quiet"]) == 0  # fmt: skip
+    text = (out / "demo.md").read_text()
+    assert "| clean |" in text and "| Gaussian 3.5 |" in text and "| Gaussian 3.5 + MDRC |" in text
+    assert (out / "demo_recovery.png").stat().st_size > 1000
+    assert len(json.loads((out / "demo.json").read_text())) == 3
+    assert len(list((tmp_path / "store" / "episode").glob("*.json"))) == 3
+
+
+def test_installed_mdrc_runs_outside_the_repo(tmp_path):
+    """The console script from another directory: configs come from the package, not the cwd."""
+    mdrc = shutil.which("mdrc") or str(Path(__file__).resolve().parents[1] / ".venv" / "bin" / "mdrc")
+    out = tmp_path / "m.json"
+    proc = subprocess.run([mdrc, "simulate", "--scenario", "grid2x2", "env.episode_seconds=60", "--quiet",
+                           "--out", str(out)], cwd=tmp_path, capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(out.read_text())["decisions"] == 4

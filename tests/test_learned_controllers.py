@@ -208,6 +208,7 @@ def test_checkpoint_error_paths(tmp_path, monkeypatch):
 def test_train_ship_and_report(tmp_path, monkeypatch):
     from mdrc_rl.controllers import learned
     from mdrc_rl.evaluation.controllers_report import render
+    from mdrc_rl.evaluation.store import ResultStore
     from mdrc_rl.trainers.controller_run import train_controller
 
     monkeypatch.setattr(learned, "CHECKPOINT_DIR", tmp_path / "shipped")
@@ -218,7 +219,8 @@ def test_train_ship_and_report(tmp_path, monkeypatch):
     )  # fmt: skip
     assert summary["rounds"] == 2 and summary["shipped"].endswith("advanced_colight__grid2x2.pt")
     assert list((tmp_path / "runs").rglob("offline-run-*")), "W&B should log offline"
-    report = render([0], tmp_path / "eval", tmp_path / "base", tmp_path / "figures", "cmd", progress=False)
+    store = ResultStore(tmp_path / "store")
+    report = render(store, [0], ["advanced_max_pressure"], tmp_path / "figures", "cmd", env={"episode_seconds": 150}, progress=False)
     assert "| advanced_colight |" in report and "| advanced_max_pressure |" in report
     assert (tmp_path / "figures" / "learning_grid2x2.png").stat().st_size > 1000
 

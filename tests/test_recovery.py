@@ -211,13 +211,20 @@ def test_trajectory_files_are_checked(tmp_path):
 def test_train_recovery_command_end_to_end(tmp_path, capsys):
     from mdrc_rl.cli import main
 
-    code = main(["train-recovery", "--scenario", "grid2x2", "epochs=1", "logger=none", "progress=false",
-                 f"out_dir={tmp_path}", f"data={tmp_path / 'traj.pt'}", "embed_dim=16", "hidden_dim=32",
-                 "attention_dim=16", "heads=2"])  # fmt: skip
-    assert code == 0
+    args = ["train-recovery", "--scenario", "grid2x2", "epochs=1", "logger=none", "progress=false",
+            f"out_dir={tmp_path}", f"store={tmp_path / 'store'}", "embed_dim=16", "hidden_dim=32",
+            "attention_dim=16", "heads=2"]  # fmt: skip
+    assert main(args) == 0
     model = load_recovery(tmp_path / "grid2x2" / "mdrc__grid2x2.pt", features=("pressure", "running"))
     assert model.denoiser.embed_dim == 16
-    assert load_trajectories(tmp_path / "traj.pt")["states"].shape[:3] == (1, 240, 4)
+    (recorded,) = (tmp_path / "store" / "trajectories").glob("*.pt")
+    assert load_trajectories(recorded)["states"].shape[:3] == (1, 240, 4)
+    assert recorded.name.startswith("grid2x2__advanced_max_pressure__seeds0--")
+    stamp = recorded.stat().st_mtime_ns
+    # The same recording settings reuse it; other seeds are another recording, never the old one.
+    assert main([*args, "resume=true"]) == 0 and recorded.stat().st_mtime_ns == stamp
+    assert main([*args, "collect_seeds=[1]", f"out_dir={tmp_path / 'other'}"]) == 0
+    assert len(list((tmp_path / "store" / "trajectories").glob("*.pt"))) == 2
 
 
 # ------------------------------------------------------------------ defense configs and closed loop
@@ -330,18 +337,18 @@ def test_an_attacker_that_knows_the_defense_queries_it(grid2x2, tmp_path, monkey
 
     path = save_recovery(small_model(), tmp_path / "m.pt")
     calls = []
-    original = MDRCRecovery.apply
+    original = MDRCRecovery.transform_state
 
     def spy(self, td):
         calls.append(td.batch_size)
         return original(self, td)
 
-    monkeypatch.setattr(MDRCRecovery, "apply", spy)
+    monkeypatch.setattr(MDRCRecovery, "transform_state", spy)
     r = run_episode(grid2x2, "advanced_max_pressure", 0, progress=False, episode_seconds=150,
                     attack={"name": "mad", "scale": 4.0, "queries": 8, "rounds": 2, "knows_defense": True},
                     defense={"name": "mdrc", "model": str(path)})  # fmt: skip
     assert r["attack"] == "mad_4.0_q8r2_aware"
     assert torch.Size([4]) in calls  # candidate batches went through the defense
-    with pytest.raises(ValueError, match="needs a defense"):
+    with pytest.raises(ValueError, match="no defense was given"):
         run_episode(grid2x2, "advanced_max_pressure", 0, progress=False, episode_seconds=60,
                     attack={"name": "mad", "scale": 4.0, "knows_defense": True})  # fmt: skip

@@ -17,8 +17,7 @@ from tqdm.auto import tqdm
 
 from mdrc_rl import keys
 from mdrc_rl.envs import DEFAULT_FEATURES
-from mdrc_rl.io import load_plain
-from mdrc_rl.trainers.checkpointing import torch_save_atomic
+from mdrc_rl.io import load_plain, torch_save_atomic
 
 FORMAT = "mdrc_rl.trajectories"
 

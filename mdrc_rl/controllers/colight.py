@@ -21,7 +21,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from mdrc_rl.envs.topology import MAX_PHASES, N_CHANNELS
+from mdrc_rl.layout import MAX_PHASES, N_CHANNELS
 
 
 def nearest_neighbours(positions: torch.Tensor, k: int = 5) -> torch.Tensor:

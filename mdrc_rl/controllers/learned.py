@@ -6,6 +6,12 @@ network needs to be rebuilt and checked: the controller name, the scenario it wa
 on, the intersection count, the observation layout (features, phases, channels) and the
 training config. Loading it into another scenario or layout is a ``ValueError``.
 
+A checkpoint file is untrusted input: its sizes (intersections, phases, features, network
+widths in ``model_kwargs``, CoLight's neighbour table) are checked against sane bounds
+before the network is built, and its weights must have exactly the network's keys and
+shapes and be finite; anything else is a ``ValueError`` naming the file and the field or
+parameter at fault.
+
 Examples:
     >>> sorted(LEARNED)
     ['advanced_colight', 'advanced_mplight']
@@ -13,6 +19,8 @@ Examples:
 
 from __future__ import annotations
 
+import math
+import numbers
 from importlib import resources
 from pathlib import Path
 
@@ -23,10 +31,10 @@ from torchrl.data import Categorical
 from torchrl.modules import QValueModule
 
 from mdrc_rl import keys
+from mdrc_rl.checkpoint_checks import check_keys, check_size, load_weights, read_checkpoint_file
 from mdrc_rl.controllers.colight import CoLightQNet, nearest_neighbours
 from mdrc_rl.controllers.mplight import FRAPQNet
-from mdrc_rl.envs.topology import N_CHANNELS
-from mdrc_rl.io import load_plain
+from mdrc_rl.layout import MAX_PHASES, N_CHANNELS, phase_channels
 
 FORMAT = "mdrc_rl.controller"
 FORMAT_VERSION = 1
@@ -36,6 +44,23 @@ LEARNED: dict[str, tuple[tuple[str, ...], str]] = {
     "advanced_colight": (("pressure", "running"), "queue"),
 }
 CHECKPOINT_DIR = Path(str(resources.files("mdrc_rl.controllers") / "checkpoints"))
+#: The command that writes controller checkpoints (named in load errors).
+WRITTEN_BY = "mdrc train-controller"
+#: Most intersections a checkpoint may declare.
+MAX_AGENTS = 4096
+#: Most features per channel a layout may declare.
+MAX_FEATURES = 64
+#: Size settings each network accepts in ``model_kwargs`` and their allowed ranges; both
+#: also take a positive finite float ``obs_scale``.
+MODEL_SIZE_LIMITS: dict[str, dict[str, tuple[int, int]]] = {
+    "advanced_mplight": {"embed_dim": (1, 4096), "hidden_dim": (1, 4096)},
+    "advanced_colight": {"embed_dim": (1, 4096), "n_heads": (1, 64), "head_dim": (1, 4096)},
+}
+#: Keys every controller checkpoint has.
+REQUIRED_KEYS = (
+    "format", "format_version", "controller", "scenario", "n_agents", "layout", "model_kwargs",
+    "neighbours", "state_dict",
+)  # fmt: skip
 
 
 def layout_of(env) -> dict:
@@ -97,19 +122,96 @@ def checkpoint_dict(controller: str, env, q_network: nn.Module, config: dict, mo
 
 
 def read_checkpoint(path: str | Path) -> dict:
-    """Load a controller checkpoint safely (``weights_only=True``) and check its format.
+    """Load a controller checkpoint safely (``weights_only=True``) and check its settings.
 
     Raises:
-        ValueError: the file is missing, corrupt, not a torch file, holds objects that are
-            not plain data, or is not an mdrc_rl controller checkpoint.
+        ValueError: the file is missing, empty, truncated, not a torch file, holds objects
+            that are not plain data, is not an mdrc_rl controller checkpoint, has another
+            format version, or has settings out of range (see :func:`check_checkpoint_settings`).
     """
-    data = load_plain(path, FORMAT, "controller checkpoint")
+    data = read_checkpoint_file(path, FORMAT, "controller checkpoint", WRITTEN_BY)
     if data.get("format_version") != FORMAT_VERSION:
         raise ValueError(
             f"{path} has checkpoint format version {data.get('format_version')!r}; this "
             f"version of mdrc_rl reads {FORMAT_VERSION}"
         )
+    check_checkpoint_settings(data, str(path))
     return data
+
+
+def check_checkpoint_settings(data: dict, source: str = "controller checkpoint") -> None:
+    """Check a checkpoint dict's sizes before a network is built from them.
+
+    Args:
+        data: The checkpoint dict (see :func:`checkpoint_dict`).
+        source: Where it was read (the file), for messages.
+
+    Raises:
+        ValueError: a missing key; an unknown controller; ``n_agents`` not an int in [1,
+            :data:`MAX_AGENTS`]; a layout with other keys, ``n_channels`` not 12, 1 to
+            :data:`MAX_FEATURES` feature names or 1 to 8 valid phase names; unknown or out
+            of range ``model_kwargs`` (:data:`MODEL_SIZE_LIMITS`); a CoLight neighbour
+            table that is not an (n_agents, k) integer tensor of indices in [0, n_agents).
+
+    Examples:
+        >>> layout = {"features": ["pressure", "running"], "phase_names": ["WT_ET", "NT_ST"], "n_channels": 12}
+        >>> data = dict.fromkeys(REQUIRED_KEYS)
+        >>> data.update(controller="advanced_mplight", n_agents=4, layout=layout, model_kwargs={"hidden_dim": 10**9})
+        >>> check_checkpoint_settings(data, "c.pt")
+        Traceback (most recent call last):
+        ...
+        ValueError: c.pt: model_kwargs hidden_dim=1000000000 is out of range: expected an int in [1, 4096]
+    """
+    missing = [k for k in REQUIRED_KEYS if k not in data]
+    if missing:
+        raise ValueError(f"{source} lacks the controller checkpoint keys {missing}; it has {sorted(data)}")
+    controller = data["controller"]
+    if controller not in LEARNED:
+        raise ValueError(f"{source} controller={controller!r}: expected one of {sorted(LEARNED)}")
+    n_agents = check_size(data["n_agents"], "n_agents", 1, MAX_AGENTS, source)
+    layout = data["layout"]
+    check_keys(layout, ("features", "phase_names", "n_channels"), f"{source}: layout")
+    if layout["n_channels"] != N_CHANNELS:
+        raise ValueError(f"{source}: layout n_channels={layout['n_channels']!r}; expected {N_CHANNELS}")
+    _check_names(layout["features"], "features", MAX_FEATURES, source)
+    _check_names(layout["phase_names"], "phase_names", MAX_PHASES, source)
+    for name in layout["phase_names"]:
+        try:
+            phase_channels(name)
+        except ValueError as err:
+            raise ValueError(f"{source}: layout phase_names holds {name!r}, not a phase: {err}") from err
+    limits = MODEL_SIZE_LIMITS[controller]
+    kwargs = data["model_kwargs"]
+    check_keys(kwargs, (), f"{source}: model_kwargs of {controller}", optional=(*limits, "obs_scale"))
+    for field, (low, high) in limits.items():
+        if field in kwargs:
+            check_size(kwargs[field], field, low, high, f"{source}: model_kwargs")
+    scale = kwargs.get("obs_scale", 1.0)
+    if isinstance(scale, bool) or not isinstance(scale, numbers.Real) or not (math.isfinite(scale) and scale > 0):
+        raise ValueError(f"{source}: model_kwargs obs_scale={scale!r}: expected a positive finite float")
+    _check_neighbours(data["neighbours"], controller, n_agents, source)
+
+
+def _check_names(names: object, field: str, most: int, source: str) -> None:
+    if not isinstance(names, list | tuple) or not 1 <= len(names) <= most or not all(isinstance(n, str) for n in names):
+        raise ValueError(f"{source}: layout {field}={names!r}: expected a list of 1 to {most} names")
+
+
+def _check_neighbours(neighbours: object, controller: str, n_agents: int, source: str) -> None:
+    """CoLight gathers rows by these indices: a bad table would index out of the batch."""
+    if controller != "advanced_colight":
+        if neighbours is not None:
+            raise ValueError(f"{source}: a {controller} checkpoint has no neighbour table, got {type(neighbours).__name__}")
+        return
+    if not isinstance(neighbours, torch.Tensor) or neighbours.is_floating_point() or neighbours.dtype == torch.bool:
+        raise ValueError(f"{source}: neighbours must be an integer tensor, got {neighbours!r:.80}")
+    if neighbours.dim() != 2 or neighbours.shape[0] != n_agents or not 1 <= neighbours.shape[1] <= n_agents:
+        raise ValueError(
+            f"{source}: neighbours has shape {tuple(neighbours.shape)}; expected ({n_agents}, k) "
+            f"with 1 <= k <= {n_agents} for its {n_agents} intersections"
+        )
+    if bool(((neighbours < 0) | (neighbours >= n_agents)).any()):
+        raise ValueError(f"{source}: neighbours holds indices outside [0, {n_agents}) for its {n_agents} intersections")
 
 
 def check_matches(data: dict, env, source: str) -> None:
@@ -125,15 +227,26 @@ def check_matches(data: dict, env, source: str) -> None:
         raise ValueError(f"controller checkpoint {source} does not fit this env: " + "; ".join(problems))
 
 
-def policy_from_checkpoint(data: dict) -> TensorDictSequential:
-    """The greedy policy of a checkpoint dict."""
+def policy_from_checkpoint(data: dict, source: str = "controller checkpoint") -> TensorDictSequential:
+    """The greedy policy of a checkpoint dict.
+
+    Args:
+        data: The checkpoint dict (see :func:`checkpoint_dict`).
+        source: Where it was read (the file), for messages.
+
+    Raises:
+        ValueError: settings out of range (see :func:`check_checkpoint_settings`, checked
+            before the network is built); weights with missing or unknown entries, another
+            shape than the network's, or NaN / infinite values; a CoLight state_dict whose
+            neighbour table differs from the checkpoint's.
+    """
+    check_checkpoint_settings(data, source)
     net = build_q_network(
         data["controller"], data["layout"], data["n_agents"], data.get("neighbours"), **data["model_kwargs"]
     )
-    try:
-        net.load_state_dict(data["state_dict"])
-    except RuntimeError as err:
-        raise ValueError(f"checkpoint weights do not fit the {data['controller']} network: {err}") from err
+    load_weights(net, data["state_dict"], source)
+    if data["neighbours"] is not None and not torch.equal(net.neighbours, data["neighbours"].long()):
+        raise ValueError(f"{source}: state_dict 'neighbours' differs from the checkpoint's neighbour table")
     net.eval()
     return q_policy(net, data["n_agents"], len(data["layout"]["phase_names"]))
 
@@ -175,4 +288,4 @@ def load_controller(name: str, scenario: str | None = None, *, path: str | Path 
         raise ValueError(f"{path} was trained on {data['scenario']!r}, not {scenario!r}")
     if env is not None:
         check_matches(data, env, str(path))
-    return policy_from_checkpoint(data)
+    return policy_from_checkpoint(data, str(path))

@@ -28,7 +28,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from mdrc_rl.envs.topology import N_CHANNELS, TURNS, phase_channels
+from mdrc_rl.layout import N_CHANNELS, TURNS, phase_channels
 
 #: The 8 movements that phases switch (right turns are always green).
 MOVEMENTS = tuple(c for c in range(N_CHANNELS) if TURNS[c % 3] != "R")

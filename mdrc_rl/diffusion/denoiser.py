@@ -19,11 +19,57 @@ Examples:
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 
 import torch
 from torch import nn
 
+from mdrc_rl.checkpoint_checks import check_keys, check_size
+
 N_CHANNELS = 12
+#: Allowed range of each size setting. Checked before any layer is built, so settings read
+#: from a checkpoint cannot make the loader allocate an enormous network.
+SIZE_LIMITS: dict[str, tuple[int, int]] = {
+    "n_features": (1, 64),
+    "history": (1, 256),
+    "n_phases": (1, 64),
+    "embed_dim": (2, 4096),
+    "hidden_dim": (1, 4096),
+    "attention_dim": (1, 4096),
+    "heads": (1, 64),
+}
+
+
+def check_denoiser_settings(settings: Mapping, source: str = "ConditionalDenoiser") -> dict[str, int]:
+    """Check a full set of :class:`ConditionalDenoiser` settings against :data:`SIZE_LIMITS`.
+
+    Args:
+        settings: One value per key of :data:`SIZE_LIMITS`, no other key.
+        source: Where the settings come from (a checkpoint file), for messages.
+
+    Returns:
+        The settings as ints.
+
+    Raises:
+        ValueError: a missing or unknown key, a value that is not an int or is out of
+            range, an odd ``embed_dim`` or an ``attention_dim`` not divisible by ``heads``.
+
+    Examples:
+        >>> check_denoiser_settings({**dict.fromkeys(SIZE_LIMITS, 4), "hidden_dim": 10**9}, "m.pt")
+        Traceback (most recent call last):
+        ...
+        ValueError: m.pt hidden_dim=1000000000 is out of range: expected an int in [1, 4096]
+    """
+    check_keys(settings, SIZE_LIMITS, source)
+    sizes = {k: check_size(settings[k], k, *SIZE_LIMITS[k], source) for k in SIZE_LIMITS}
+    if sizes["embed_dim"] % 2:
+        # The sinusoidal step embedding has an even width.
+        raise ValueError(f"{source} embed_dim={sizes['embed_dim']} must be even")
+    if sizes["attention_dim"] % sizes["heads"]:
+        raise ValueError(
+            f"{source} attention_dim ({sizes['attention_dim']}) must be divisible by heads ({sizes['heads']})"
+        )
+    return sizes
 
 
 def timestep_embedding(t: torch.Tensor, dim: int, max_period: float = 10_000.0) -> torch.Tensor:
@@ -45,6 +91,9 @@ class ConditionalDenoiser(nn.Module):
         hidden_dim: MLP width (paper: 256).
         attention_dim: Attention width (paper: 64).
         heads: Attention heads.
+
+    Raises:
+        ValueError: a size out of :data:`SIZE_LIMITS` (see :func:`check_denoiser_settings`).
     """
 
     def __init__(
@@ -58,8 +107,13 @@ class ConditionalDenoiser(nn.Module):
         heads: int = 4,
     ) -> None:
         super().__init__()
-        self.n_features, self.history, self.n_phases = int(n_features), int(history), int(n_phases)
-        self.embed_dim = int(embed_dim)
+        sizes = check_denoiser_settings(
+            {"n_features": n_features, "history": history, "n_phases": n_phases, "embed_dim": embed_dim,
+             "hidden_dim": hidden_dim, "attention_dim": attention_dim, "heads": heads}
+        )  # fmt: skip
+        n_features, history, n_phases, embed_dim, hidden_dim, attention_dim, heads = sizes.values()
+        self.n_features, self.history, self.n_phases = n_features, history, n_phases
+        self.embed_dim = embed_dim
         width = N_CHANNELS * self.n_features
         self.state_in = nn.Sequential(nn.Linear(width + N_CHANNELS, embed_dim), nn.SiLU(), nn.Linear(embed_dim, embed_dim))
         self.history_in = nn.Sequential(nn.Linear(width, embed_dim), nn.SiLU(), nn.Linear(embed_dim, embed_dim))
@@ -69,9 +123,7 @@ class ConditionalDenoiser(nn.Module):
         self.to_query = nn.Linear(embed_dim, attention_dim)
         self.to_key = nn.Linear(embed_dim, attention_dim)
         self.to_value = nn.Linear(embed_dim, attention_dim)
-        self.heads = int(heads)
-        if attention_dim % self.heads:
-            raise ValueError(f"attention_dim ({attention_dim}) must be divisible by heads ({heads})")
+        self.heads = heads
         self.head = nn.Sequential(
             nn.Linear(2 * embed_dim + attention_dim + embed_dim, hidden_dim),
             nn.SiLU(),

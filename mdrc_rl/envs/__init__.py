@@ -3,8 +3,8 @@
 from mdrc_rl.envs.features import DEFAULT_FEATURES, FEATURES
 from mdrc_rl.envs.metrics import EpisodeMetrics
 from mdrc_rl.envs.simulation import SumoError, active_simulation
-from mdrc_rl.envs.topology import CHANNEL_NAMES, PHASES_4, PHASES_8
 from mdrc_rl.envs.traffic_signal_env import TrafficSignalEnv
+from mdrc_rl.layout import CHANNEL_NAMES, PHASES_4, PHASES_8
 
 __all__ = [
     "CHANNEL_NAMES",

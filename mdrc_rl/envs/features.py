@@ -29,7 +29,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from mdrc_rl.envs.topology import N_CHANNELS, MovementTopology
+from mdrc_rl.envs.topology import MovementTopology
+from mdrc_rl.layout import N_CHANNELS
 
 FEATURES = ("pressure", "running", "queue", "count", "raw_pressure", "outgoing_queue")
 DEFAULT_FEATURES = ("pressure", "running")

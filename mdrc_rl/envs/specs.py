@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 from torchrl.data import Binary, Categorical, Composite, Unbounded
 
-from mdrc_rl.envs.topology import MAX_PHASES, N_CHANNELS
+from mdrc_rl.layout import MAX_PHASES, N_CHANNELS
 
 
 def signal_specs(n_agents: int, n_features: int, n_phases: int) -> dict[str, Composite]:

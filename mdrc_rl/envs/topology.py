@@ -7,7 +7,8 @@ approach an edge is, and which turn a link makes, are read from lane headings, n
 link order, so the same code serves the converted CityFlow grids, the Manhattan grid and
 Cologne's irregular junctions.
 
-This module is pure Python (no SUMO): the env feeds it headings read through libsumo.
+This module is pure Python (no SUMO): the env feeds it headings read through libsumo. The
+layout itself (channel names, phase sets) lives in :mod:`mdrc_rl.layout`.
 
 Examples:
     >>> links = [
@@ -30,58 +31,41 @@ from dataclasses import dataclass
 
 import numpy as np
 
-APPROACHES = ("W", "E", "N", "S")
-TURNS = ("L", "T", "R")
-N_CHANNELS = 12
-CHANNEL_NAMES = tuple(f"{a}_{t}" for a in APPROACHES for t in TURNS)
+from mdrc_rl.layout import (
+    APPROACHES,
+    CHANNEL_NAMES,
+    MAX_PHASES,
+    N_CHANNELS,
+    PHASES_4,
+    PHASES_8,
+    TURNS,
+    channel_index,
+    phase_channels,
+    phase_names,
+)
+
+#: The layout names are re-exported for older imports; they are defined in mdrc_rl.layout.
+__all__ = [
+    "APPROACHES",
+    "CHANNEL_NAMES",
+    "MAX_PHASES",
+    "N_CHANNELS",
+    "PHASES_4",
+    "PHASES_8",
+    "TURNS",
+    "LinkGeometry",
+    "MovementTopology",
+    "assign_approaches",
+    "channel_index",
+    "classify_turn",
+    "heading_of",
+    "movement_topology",
+    "phase_channels",
+    "phase_names",
+]
 
 #: Heading of travel (degrees, counter-clockwise from east) of traffic from each approach.
 _APPROACH_HEADING = {"W": 0.0, "E": 180.0, "N": -90.0, "S": 90.0}
-
-#: Phases as sets of movement channels, in the benchmarks' order. Right turns are not part
-#: of any phase: they are always allowed.
-PHASES_4 = ("WT_ET", "NT_ST", "WL_EL", "NL_SL")
-PHASES_8 = PHASES_4 + ("WL_WT", "EL_ET", "SL_ST", "NL_NT")
-MAX_PHASES = 8
-
-
-def channel_index(approach: str, turn: str) -> int:
-    """Index of a movement channel, ``3 * approach + turn``.
-
-    Examples:
-        >>> channel_index("E", "T")
-        4
-    """
-    if approach not in APPROACHES or turn not in TURNS:
-        raise ValueError(
-            f"unknown movement {approach!r}/{turn!r}; expected approach in {APPROACHES} "
-            f"and turn in {TURNS}"
-        )
-    return 3 * APPROACHES.index(approach) + TURNS.index(turn)
-
-
-def phase_channels(phase_name: str) -> tuple[int, ...]:
-    """Channels given green by a phase named like ``"WT_ET"``.
-
-    Examples:
-        >>> phase_channels("WL_EL")
-        (0, 3)
-    """
-    channels = []
-    for part in phase_name.split("_"):
-        if len(part) != 2:
-            raise ValueError(f"bad phase name {phase_name!r}; expected parts like 'WT'")
-        channels.append(channel_index(part[0], part[1]))
-    return tuple(channels)
-
-
-def phase_names(n_phases: int) -> tuple[str, ...]:
-    """The phase set for ``n_phases`` (4 or 8)."""
-    if n_phases == 4:
-        return PHASES_4
-    if n_phases == 8:
-        return PHASES_8
-    raise ValueError(f"n_phases must be 4 or 8, got {n_phases!r}")
 
 
 @dataclass(frozen=True)

@@ -23,20 +23,13 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import EnvBase
 
 from mdrc_rl import keys
+from mdrc_rl.configs.checks import MAX_EPISODE_SECONDS, MAX_SEED
 from mdrc_rl.envs.features import DEFAULT_FEATURES, MovementSensors, check_features
 from mdrc_rl.envs.metrics import EMERGENCY_CLASS, EpisodeMetrics
 from mdrc_rl.envs.simulation import SumoSimulation
 from mdrc_rl.envs.specs import assign_specs
-from mdrc_rl.envs.topology import (
-    MAX_PHASES,
-    N_CHANNELS,
-    LinkGeometry,
-    MovementTopology,
-    heading_of,
-    movement_topology,
-    phase_channels,
-    phase_names,
-)
+from mdrc_rl.envs.topology import LinkGeometry, MovementTopology, heading_of, movement_topology
+from mdrc_rl.layout import MAX_PHASES, N_CHANNELS, phase_channels, phase_names
 
 REWARDS = ("queue", "pressure")
 
@@ -114,12 +107,15 @@ class TrafficSignalEnv(EnvBase):
         self.scenario = scenario
         self.decision_interval = int(decision_interval)
         self.yellow = int(yellow)
-        self.episode_seconds = float(episode_seconds or scenario.duration)
-        if self.episode_seconds < self.decision_interval:
+        # `0` is a value (refused below), not "the scenario's length".
+        self.episode_seconds = float(scenario.duration if episode_seconds is None else episode_seconds)
+        if not self.decision_interval <= self.episode_seconds <= MAX_EPISODE_SECONDS:
             raise ValueError(
-                f"episode_seconds ({self.episode_seconds}) is shorter than one decision "
-                f"({self.decision_interval} s)"
+                f"episode_seconds must be between one decision ({self.decision_interval} s) and "
+                f"{MAX_EPISODE_SECONDS} s (a week), got {self.episode_seconds}"
             )
+        if isinstance(seed, bool) or not 0 <= int(seed) <= MAX_SEED:
+            raise ValueError(f"seed must be an integer in [0, {MAX_SEED}] (SUMO's seed range), got {seed}")
         self.reward_kind = reward
         self.reward_scale = float(reward_scale)
         self.time_to_teleport = float(time_to_teleport)

@@ -1,8 +1,9 @@
 """``docs/results/attacks.md``: controllers under every attack, with no defense.
 
-The "base" column of the paper's tables. Episodes are a resumable grid (one JSON per run
-in ``docs/results/attacks/``); the clean runs are the ones already in the baselines and
-controllers result folders (same seeds, same settings), run there if missing.
+The "base" column of the paper's tables. Every episode (clean ones included) is a record of
+the result store, keyed by its full config, so the clean runs are shared with the baselines
+and controllers reports when their settings agree, and run here when missing. The grid is
+the ``attacks`` experiment (``mdrc_rl/configs/experiment/attacks.yaml``).
 """
 
 from __future__ import annotations
@@ -12,21 +13,9 @@ import statistics
 from collections.abc import Sequence
 from pathlib import Path
 
-from mdrc_rl.config import parse_attack_spec
-from mdrc_rl.evaluation.grid import load_results, mean_std, run_grid
-from mdrc_rl.transforms import attack_label
-
-#: The default grid: every attack at the paper's scales, masks and missing rates.
-DEFAULT_ATTACKS = (
-    "gaussian:scale=3.5", "gaussian:scale=4.0",
-    "uniform:scale=3.5", "uniform:scale=4.0",
-    "mad:scale=3.5", "mad:scale=4.0",
-    "minq:scale=3.5", "minq:scale=4.0",
-    "mask_25", "mask_50", "kriging", "random_missing",
-)  # fmt: skip
-DEFAULT_CONTROLLERS = ("advanced_max_pressure", "advanced_mplight", "advanced_colight", "fixed_time")
-RULE_BASED_DIR = "docs/results/baselines"
-LEARNED_DIR = "docs/results/controllers"
+from mdrc_rl.configs import option_from_spec
+from mdrc_rl.evaluation.grid import mean_std, run_grid
+from mdrc_rl.evaluation.store import ResultStore, canonical
 
 
 def describe(cfg: dict) -> str:
@@ -49,7 +38,7 @@ def describe(cfg: dict) -> str:
     if name == "random_missing":
         return f"random missing {100 * cfg['rate']:g}%"
     title = {"gaussian": "Gaussian", "uniform": "uniform", "mad": "MAD", "minq": "MinQ"}[name]
-    text = f"{title} {float(cfg['scale']):.1f}"
+    text = f"{title} {float(cfg['scale'])!r}"
     if name in ("mad", "minq"):
         how = f"{cfg.get('queries', 32)} queries" if cfg.get("method", "query") == "query" else "white-box PGD"
         if cfg.get("knows_defense"):
@@ -58,22 +47,14 @@ def describe(cfg: dict) -> str:
     return text
 
 
-def clean_dir(controller: str, clean_dirs: Sequence[str]) -> str:
-    """Where a controller's clean runs live: ``clean_dirs`` = (rule-based, learned)."""
-    from mdrc_rl.controllers import LEARNED
-
-    return clean_dirs[1] if controller in LEARNED else clean_dirs[0]
-
-
-def run(scenarios, controllers, attack_specs, seeds, results_dir, clean_dirs=(RULE_BASED_DIR, LEARNED_DIR), progress=True) -> list[dict]:
-    """Run what is missing: clean runs into their folders, attacked runs into ``results_dir``."""
-    attacks = [parse_attack_spec(s) for s in attack_specs]
-    for scenario in scenarios:
-        for controller in controllers:
-            run_grid([scenario], [controller], seeds, clean_dir(controller, clean_dirs), progress=progress)
+def run(store: ResultStore, scenarios, controllers, attack_specs, seeds, env=None, progress=True, compute=True) -> tuple[list, list[dict]]:
+    """The attack configs and every result of the grid (clean included), running what is missing."""
+    attacks = [option_from_spec("attack", s) for s in attack_specs]
+    results = []
     for controller in controllers:  # controller by controller: the first ones finish first
-        run_grid(scenarios, [controller], seeds, results_dir, progress=progress, attacks=attacks)
-    return attacks
+        results += run_grid(store, scenarios, [controller], seeds, attacks=[None, *attacks], env=env,
+                            progress=progress, run=compute)  # fmt: skip
+    return attacks, results
 
 
 def plot_ratios(table: dict, scenarios, controllers, attacks, path: Path) -> Path:
@@ -89,10 +70,10 @@ def plot_ratios(table: dict, scenarios, controllers, attacks, path: Path) -> Pat
     width = 0.8 / max(len(controllers), 1)
     for ax, scenario in zip(axes[:, 0], scenarios, strict=True):
         for i, controller in enumerate(controllers):
-            clean = table.get((scenario, controller, "none"))
+            clean = table.get((scenario, controller, canonical({"name": "none"})))
             values = []
             for a in attacks:
-                att = table.get((scenario, controller, attack_label(a)))
+                att = table.get((scenario, controller, canonical(a)))
                 values.append(att / clean if att is not None and clean else np.nan)
             ax.bar(np.arange(len(attacks)) + i * width, values, width, label=controller)
         ax.axhline(1.0, color="black", linewidth=0.8)
@@ -108,48 +89,44 @@ def plot_ratios(table: dict, scenarios, controllers, attacks, path: Path) -> Pat
     return path
 
 
-def render(scenarios, controllers, attacks, seeds, results_dir, figures_dir, command, clean_dirs=(RULE_BASED_DIR, LEARNED_DIR)) -> str:
-    """The Markdown report from the result files (run :func:`run` first)."""
-    results = [
-        r
-        for d in dict.fromkeys([results_dir, *clean_dirs])
-        for r in load_results(d)
-        if r["seed"] in seeds and r["scenario"] in scenarios and r["controller"] in controllers
-    ]
+def render(scenarios, controllers, attacks, seeds, results, figures_dir, command) -> str:
+    """The Markdown report from the grid's results (:func:`run`)."""
     groups: dict[tuple[str, str, str], list[dict]] = {}
     for r in results:
-        groups.setdefault((r["scenario"], r["controller"], r.get("attack", "none")), []).append(r)
+        if r["seed"] in seeds:
+            groups.setdefault((r["scenario"], r["controller"], canonical(r["config"]["attack"])), []).append(r)
     means = {k: statistics.fmean(r["att"] for r in rows) for k, rows in groups.items()}
     lines = [
         "# Controllers under attack, no defense (the paper's \"base\" column)",
         "",
-        f"Made by: `{command}`.",
+        f"Made by: `{command}` (the `attacks` experiment; every episode a record of the result",
+        "store `docs/results/store/`, keyed by its full config).",
         f"ATT in s, mean ± sample std over seeds {', '.join(map(str, seeds))} (SUMO seed and attack",
-        "seed alike), and in brackets the ratio to the same controller's clean ATT. Clean runs",
-        "are those of `docs/results/baselines/` and `docs/results/controllers/`. MAD and MinQ",
-        "query the controller they attack, black box, with the budget of `configs/attack/mad.yaml`",
-        "and `minq.yaml` unless the row says otherwise (32 candidates in 4 rounds per decision).",
+        "seed alike), and in brackets the ratio to the same controller's clean ATT on the same",
+        "seeds. MAD and MinQ query the controller they attack, black box, with the budget of the",
+        "`mad` and `minq` options of the attack group unless the row says otherwise (32",
+        "candidates in 4 rounds per decision).",
         "FixedTime never reads its sensors, so every attack must leave it exactly at its clean ATT",
-        "of the same seed: its column checks that an attack changes nothing but the observation",
-        "(where it ran with fewer seeds, the ratio is to the mean clean ATT of seeds 0-2).",
+        "of the same seed: its column checks that an attack changes nothing but the observation.",
         f"Machine: {platform.machine()}, 2 vCPUs, Python {platform.python_version()}.",
         "",
     ]
+    clean_key = canonical({"name": "none"})
     order = [{"name": "none"}, *attacks]
     for scenario in scenarios:
-        present = [c for c in controllers if (scenario, c, "none") in groups]
+        present = [c for c in controllers if (scenario, c, clean_key) in groups]
         lines += [f"## {scenario}", "", "| attack | " + " | ".join(present) + " |", "|---|" + "---|" * len(present)]
         for a in order:
-            label = attack_label(a)
+            key = canonical(a)
             cells = []
             for c in present:
-                rows = groups.get((scenario, c, label))
+                rows = groups.get((scenario, c, key))
                 if not rows:
                     cells.append("–")
                     continue
                 cell = mean_std([r["att"] for r in rows])
-                if label != "none":
-                    cell += f" ({means[(scenario, c, label)] / means[(scenario, c, 'none')]:.2f}×)"
+                if key != clean_key:
+                    cell += f" ({means[(scenario, c, key)] / means[(scenario, c, clean_key)]:.2f}×)"
                 if len(rows) < len(seeds):
                     cell += f" [{len(rows)} seed{'s' if len(rows) > 1 else ''}]"
                 cells.append(cell)
@@ -160,17 +137,9 @@ def render(scenarios, controllers, attacks, seeds, results_dir, figures_dir, com
     return "\n".join(lines) + "\n"
 
 
-def report(
-    scenarios: Sequence[str],
-    controllers: Sequence[str],
-    attack_specs: Sequence[str],
-    seeds: Sequence[int],
-    results_dir: str | Path,
-    figures_dir: str | Path,
-    command: str,
-    clean_dirs: Sequence[str] = (RULE_BASED_DIR, LEARNED_DIR),
-    progress: bool = True,
-) -> str:
-    """Run the missing episodes, then render the report."""
-    attacks = run(scenarios, controllers, attack_specs, seeds, results_dir, clean_dirs, progress)
-    return render(scenarios, controllers, attacks, seeds, results_dir, figures_dir, command, clean_dirs)
+def report(store: ResultStore, scenarios: Sequence[str], controllers: Sequence[str], attack_specs: Sequence[str],
+           seeds: Sequence[int], figures_dir: str | Path, command: str, env=None, progress: bool = True,
+           compute: bool = True) -> str:  # fmt: skip
+    """Run the missing episodes (unless ``compute=False``), then render the report."""
+    attacks, results = run(store, scenarios, controllers, attack_specs, seeds, env, progress, compute)
+    return render(scenarios, controllers, attacks, seeds, results, figures_dir, command)

@@ -8,7 +8,6 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import torch
-from tensordict.nn import TensorDictSequential
 from torchrl.envs import Compose, TransformedEnv
 from tqdm.auto import tqdm
 
@@ -79,14 +78,9 @@ def run_episode(
         policy = make_controller(controller, base_env)
         attack_cfg = as_config_dict(attack)
         defense_t = make_defense(defense_cfg, features, attack=attack_cfg, seed=seed)
-        queried = policy
-        if attack_cfg.get("knows_defense"):
-            if defense_t is None:
-                raise ValueError("an attack that knows the defense needs a defense")
-            # The same recovery instance: its direct calls read the live history, never change it.
-            queried = TensorDictSequential(defense_t, policy)
+        attack_t = make_attack(attack_cfg, policy=policy, seed=seed, defense=defense_t)
         timers = {}
-        for role, transform in (("attack", make_attack(attack_cfg, policy=queried, seed=seed)), ("defense", defense_t)):
+        for role, transform in (("attack", attack_t), ("defense", defense_t)):
             if transform is not None:
                 timers[role] = _TimedTransform(transform)
         if timers:

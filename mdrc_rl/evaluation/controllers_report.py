@@ -1,7 +1,8 @@
 """``docs/results/controllers.md``: trained controllers beside the rule-based ones.
 
-For every shipped checkpoint, greedy evaluation episodes (resumable, one JSON per run) are
-run next to FixedTime and Advanced-MaxPressure on the same seeds; the training history
+For every shipped checkpoint, greedy evaluation episodes (records of the result store,
+resumable) are run next to the reference controllers (FixedTime and Advanced-MaxPressure,
+the ``controllers`` experiment) on the same seeds; the training history
 kept in each checkpoint gives the learning curves (PNG, one per scenario).
 """
 
@@ -14,10 +15,10 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from mdrc_rl.controllers import learned
-from mdrc_rl.evaluation.grid import load_results, mean_std, run_grid
+from mdrc_rl.evaluation.grid import mean_std, run_grid
+from mdrc_rl.evaluation.store import ResultStore
 
 METRICS = ("att", "att_bench", "throughput", "mean_waiting_vehicles")
-REFERENCE = ("fixed_time", "advanced_max_pressure")
 
 
 def shipped_runs() -> list[tuple[str, str, Path]]:
@@ -53,28 +54,28 @@ def plot_learning_curves(scenario: str, histories: dict[str, list[dict]], refere
 
 
 def render(
+    store: ResultStore,
     seeds: Sequence[int],
-    results_dir: str | Path,
-    baselines_dir: str | Path,
+    reference: Sequence[str],
     figures_dir: str | Path,
     command: str,
+    env=None,
     progress: bool = True,
 ) -> str:
     """Evaluate what is missing, draw the curves, and return the Markdown report."""
     runs = shipped_runs()
     scenarios = sorted({s for s, _, _ in runs})
+    results = []
     for scenario in scenarios:
         names = [c for s, c, _ in runs if s == scenario]
-        run_grid([scenario], names, seeds, results_dir, progress=progress)
-        run_grid([scenario], REFERENCE, seeds, baselines_dir, progress=progress)
-    results = [r for r in load_results(results_dir) + load_results(baselines_dir) if r["seed"] in seeds]
+        results += run_grid(store, [scenario], [*reference, *names], seeds, env=env, progress=progress)
     lines = [
         "# Trained controllers (Advanced-MPLight, Advanced-CoLight) on SUMO",
         "",
         f"Made by: `{command}`; training by `mdrc train-controller --scenario S --controller C --ship`",
-        "(80 rounds, the paper's DQN settings, `configs/train_controller.yaml`).",
+        "(80 rounds, the paper's DQN settings, `mdrc_rl/configs`, config `train_controller`).",
         f"Evaluation: greedy policy, seeds {', '.join(map(str, seeds))}, mean ± sample std;",
-        "FixedTime and Advanced-MaxPressure on the same seeds (from `docs/results/baselines/`).",
+        f"{', '.join(reference)} on the same seeds (records of the result store `docs/results/store/`).",
         f"Machine: {platform.machine()}, 2 vCPUs, Python {platform.python_version()}. Training",
         "wall-clock is the whole run's, measured while several training and evaluation jobs",
         "shared the two cores (a run alone is faster); `updates_per_round` and every other",
@@ -95,7 +96,7 @@ def render(
             "|---|---|---|---|---|---|---|---|",
         ]
         histories, references = {}, {}
-        for controller in (*REFERENCE, *[c for s, c, _ in runs if s == scenario]):
+        for controller in (*reference, *[c for s, c, _ in runs if s == scenario]):
             if controller not in rows:
                 continue
             cells = [mean_std([float(r[m]) for r in rows[controller]]) for m in METRICS]

@@ -1,8 +1,9 @@
 """The README's main job: MDRC at work on an unseen city.
 
-A recovery model trained on offline data of ``train_scenario`` (jinan_2, collected with
-Advanced-MaxPressure; the shipped model, or retrained with ``retrain=True``) is put in
-front of Advanced-MaxPressure on ``scenario`` (jinan_1) under Gaussian noise of scale 3.5.
+A recovery model trained on offline data of the city ``defense.model`` names (jinan_2,
+collected with Advanced-MaxPressure; the shipped model, or retrained with ``retrain=true``)
+is put in front of Advanced-MaxPressure on ``scenario`` (jinan_1) under the configured
+attack (Gaussian noise of scale 3.5 by default).
 Three closed-loop episodes on the same seed: clean, attacked, attacked + MDRC. The ATTs go
 in a table; one intersection's sensor values over time (clean, received, recovered) in a
 PNG.
@@ -46,7 +47,7 @@ def plot_traces(traces: dict[str, torch.Tensor], features, valid: torch.Tensor, 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from mdrc_rl.envs.topology import CHANNEL_NAMES
+    from mdrc_rl.layout import CHANNEL_NAMES
 
     clean = traces["clean"]
     busy = clean.abs().mean(dim=(0, 2)) * valid.float()
@@ -70,43 +71,55 @@ def plot_traces(traces: dict[str, torch.Tensor], features, valid: torch.Tensor, 
     return path
 
 
-def run_demo(
-    scenario: str = "jinan_1",
-    train_scenario: str = "jinan_2",
-    seed: int = 0,
-    scale: float = 3.5,
-    retrain: bool = False,
-    out_dir: str | Path = "docs/results/demo",
-    progress: bool = True,
-) -> str:
-    """Run the three episodes, write ``out_dir``/demo.md, .json and .png; return the table."""
-    from mdrc_rl.trainers.recovery_run import train_recovery
-    from mdrc_rl.transforms.recovery_checkpoint import shipped_recovery
+def run_demo(cfg, command: str = "mdrc defense-demo") -> str:
+    """Run the three episodes of a ``defense_demo`` config; write ``out_dir``/demo.md, .json and .png.
 
-    out_dir = Path(out_dir)
-    model = shipped_recovery(train_scenario)
-    if retrain or not model.exists():
-        summary = train_recovery([f"scenario={train_scenario}", f"progress={str(progress).lower()}"], resume=True)
-        model = Path(summary["checkpoint"])
-    attack = {"name": "gaussian", "scale": scale}
-    defense = {"name": "mdrc", "model": str(model), "noise_std": "from_attack"}
+    The episodes always run (this is the demonstration, and it times the recovery); their
+    records are written to the result store, replacing older ones of the same config.
+    """
+    from omegaconf import OmegaConf
+
+    from mdrc_rl.evaluation.grid import episode_config, episode_label
+    from mdrc_rl.evaluation.store import ResultStore
+    from mdrc_rl.trainers.recovery_run import train_recovery
+    from mdrc_rl.transforms.recovery_checkpoint import recovery_path
+
+    c = OmegaConf.to_container(cfg, resolve=True)
+    progress, out_dir, store = bool(c["progress"]), Path(c["out_dir"]), ResultStore(c["store"])
+    scenario, controller, seed = c["scenario"]["name"], c["controller"]["name"], c["seed"]
+    defense, attack = dict(c["defense"]), dict(c["attack"])
+    train_scenario = str(defense.get("model", "-"))
+    if "model" in defense and (c["retrain"] or not recovery_path(train_scenario).exists()):
+        # defense.model names the training city: train there (resuming a killed run).
+        summary = train_recovery([f"scenario={train_scenario}", f"progress={str(progress).lower()}", "resume=true"])
+        defense["model"] = summary["checkpoint"]
+    model = recovery_path(str(defense.get("model", "-")))
     recorder = TraceRecorder()
-    runs = [
-        ("clean", run_episode(scenario, CONTROLLER, seed, progress=progress)),
-        (f"Gaussian {scale}", run_episode(scenario, CONTROLLER, seed, attack=attack, progress=progress)),
-        (f"Gaussian {scale} + MDRC", run_episode(scenario, CONTROLLER, seed, attack=attack, defense=defense, on_step=recorder, progress=progress)),
-    ]
+    runs = []
+    for label, a, d, hook in (("clean", None, None, None), (describe_attack(attack), attack, None, None),
+                              (f"{describe_attack(attack)} + {defense['name'].upper()}", attack, defense, recorder)):  # fmt: skip
+        config = episode_config(c["scenario"], controller, seed, a, d, c["env"])
+        env = dict(config["env"])
+        if config["scenario"]["emergency_share"] is not None:
+            env["emergency_share"] = config["scenario"]["emergency_share"]
+        plain = {k: v for k, v in config["defense"].items() if k != "checkpoint_sha256"}
+        result = run_episode(scenario, controller, seed, attack=config["attack"], defense=plain, on_step=hook,
+                             progress=progress, **env)  # fmt: skip
+        store.put("episode", config, result, episode_label(config))
+        runs.append((label, result))
 
     traces = recorder.stacked()
     valid = traces["clean"].abs().sum(dim=(0, 2)) > 0
-    figure = plot_traces(traces, ("pressure", "running"), valid, out_dir / "demo_recovery.png",
-                         f"{scenario}, intersection 0, Gaussian {scale}: model trained on {train_scenario} only")  # fmt: skip
+    features = tuple(runs[0][1].get("features", c["env"]["features"]))[:2]
+    figure = plot_traces(traces, features, valid, out_dir / "demo_recovery.png",
+                         f"{scenario}, intersection 0, {describe_attack(attack)}: model trained on {train_scenario} only")  # fmt: skip
     clean_att = runs[0][1]["att"]
     lines = [
-        f"# MDRC demo: {CONTROLLER} on {scenario}, recovery trained on {train_scenario}",
+        f"# MDRC demo: {controller} on {scenario}, recovery trained on {train_scenario}",
         "",
-        f"Made by: `mdrc defense-demo` (seed {seed}; recovery model `{model.name}`, "
-        f"{'retrained' if retrain else 'shipped'}). Machine: {platform.machine()}, 2 vCPUs.",
+        f"Made by: `{command}` (seed {seed}; recovery model `{model.name}`, "
+        f"{'retrained' if c['retrain'] else 'shipped'}). Machine: {platform.machine()}, 2 vCPUs.",
+        f"Defense settings: {_settings(defense)}. The records are in the result store `{c['store']}`.",
         "",
         "| run | ATT (s) | ATT bench (s) | throughput | ATT / clean | sensor MAE seen by the controller | recovery ms / decision |",
         "|---|---|---|---|---|---|---|",
@@ -120,3 +133,19 @@ def run_demo(
     write_json_atomic(out_dir / "demo.json", [dict(r, run=label) for label, r in runs])
     write_text_atomic(out_dir / "demo.md", text)
     return text
+
+
+def describe_attack(attack: dict) -> str:
+    """The attack's name in the demo's table.
+
+    Examples:
+        >>> describe_attack({"name": "gaussian", "scale": 3.5})
+        'Gaussian 3.5'
+    """
+    from mdrc_rl.evaluation.attacks_report import describe
+
+    return describe(attack)
+
+
+def _settings(defense: dict) -> str:
+    return ", ".join(f"{k}={v}" for k, v in defense.items() if k != "name")

@@ -1,75 +1,150 @@
-"""A resumable grid of closed-loop episodes (scenarios x controllers x attacks x seeds).
+"""A resumable grid of closed-loop episodes (scenarios x controllers x attacks x defenses x seeds).
 
-Every finished episode is written at once to its own JSON file (atomically), so a killed
-grid resumes where it stopped: a run whose file exists is not run again.
+Each episode's fully resolved config (:func:`episode_config`: scenario, env settings,
+controller and its checkpoint's sha256, attack and defense with every parameter and the
+defense checkpoint's sha256, seed) keys its record in the :class:`ResultStore`; a finished
+episode is written at once, so a killed grid resumes where it stopped, and an episode whose
+settings differ in any way from a stored one is run again.
 
 Examples:
-    >>> result_path("out", "jinan_1", "fixed_time", 2).as_posix()
-    'out/jinan_1__fixed_time__seed2.json'
-    >>> result_path("out", "jinan_1", "fixed_time", 2, attack="gaussian_3.5").as_posix()
-    'out/jinan_1__fixed_time__gaussian_3.5__seed2.json'
+    >>> cfg = episode_config("grid2x2", "fixed_time", 2, attack={"name": "gaussian", "scale": 3.54})
+    >>> cfg["attack"], cfg["env"]["decision_interval"], cfg["controller"]
+    ({'name': 'gaussian', 'scale': 3.54}, 15, {'name': 'fixed_time', 'checkpoint_sha256': None})
+    >>> episode_label(cfg)
+    'grid2x2__fixed_time__gaussian_3.54__seed2'
 """
 
 from __future__ import annotations
 
-import json
 import statistics
-from collections.abc import Sequence
-from pathlib import Path
+from collections.abc import Mapping, Sequence
 
+from omegaconf import OmegaConf
 from tqdm.auto import tqdm
 
-from mdrc_rl.evaluation.closed_loop import run_episode
-from mdrc_rl.io import write_json_atomic
+from mdrc_rl.configs import resolve_option
+from mdrc_rl.configs.groups import EnvConfig, ScenarioConfig
+from mdrc_rl.evaluation.closed_loop import defense_label, episode_features, run_episode
+from mdrc_rl.evaluation.store import ResultStore, checkpoint_sha256
+
+KIND = "episode"
 
 
-def result_path(
-    results_dir: str | Path, scenario: str, controller: str, seed: int, attack: str = "none", defense: str = "none"
-) -> Path:
-    """Where the result of one episode is kept (``attack``/``defense`` are labels)."""
-    middle = "" if attack == "none" else f"__{attack}"
-    middle += "" if defense == "none" else f"__{defense}"
-    return Path(results_dir) / f"{scenario}__{controller}{middle}__seed{seed}.json"
+def resolve_env(env: Mapping | None = None) -> dict:
+    """Every env setting, defaults filled in and types checked (``ValueError`` otherwise)."""
+    from omegaconf.errors import OmegaConfBaseException
+
+    env = dict(env or {})
+    unknown = sorted(set(env) - set(OmegaConf.structured(EnvConfig)))
+    if unknown:
+        raise ValueError(f"unknown env settings {unknown}; expected some of {sorted(OmegaConf.structured(EnvConfig))}")
+    if "features" in env:
+        env["features"] = list(env["features"])
+    try:
+        return OmegaConf.to_container(OmegaConf.merge(OmegaConf.structured(EnvConfig), env), resolve=True)
+    except OmegaConfBaseException as err:
+        raise ValueError(f"bad env settings {env}: {err}") from err
+
+
+def resolve_scenario(scenario) -> dict:
+    """A scenario config dict from a name or a mapping (``name``, ``emergency_share``)."""
+    if isinstance(scenario, str):
+        scenario = {"name": scenario}
+    if OmegaConf.is_config(scenario):
+        scenario = OmegaConf.to_container(scenario, resolve=True)
+    return OmegaConf.to_container(OmegaConf.merge(OmegaConf.structured(ScenarioConfig), dict(scenario)), resolve=True)
+
+
+def controller_identity(controller: str, scenario: str) -> dict:
+    """A controller's name and, for a learned one, the sha256 of the checkpoint it loads."""
+    from mdrc_rl.controllers import LEARNED, required_features
+    from mdrc_rl.controllers.learned import shipped_checkpoint
+
+    required_features(controller)  # unknown names fail here
+    sha = checkpoint_sha256(shipped_checkpoint(controller, scenario)) if controller in LEARNED else None
+    return {"name": controller, "checkpoint_sha256": sha}
+
+
+def defense_identity(defense) -> dict:
+    """A defense config with every parameter and the sha256 of the model it loads."""
+    from mdrc_rl.transforms.recovery_checkpoint import recovery_path
+
+    cfg = resolve_option("defense", defense)
+    if "model" in cfg:
+        cfg["checkpoint_sha256"] = checkpoint_sha256(recovery_path(str(cfg["model"])))
+    return cfg
+
+
+def episode_config(scenario, controller: str, seed: int, attack=None, defense=None, env: Mapping | None = None) -> dict:
+    """The fully resolved config of one closed-loop episode: what its record is keyed by."""
+    scen = resolve_scenario(scenario)
+    env_cfg = resolve_env(env)
+    env_cfg["features"] = list(episode_features(controller, env_cfg["features"]))
+    attack_cfg = resolve_option("attack", attack)
+    defense_cfg = defense_identity(defense)
+    if attack_cfg.get("knows_defense") and defense_cfg["name"] == "none":
+        raise ValueError(f"attack {attack_cfg['name']!r} has knows_defense: true but no defense was given to query")
+    return {
+        "scenario": scen,
+        "env": env_cfg,
+        "controller": controller_identity(controller, scen["name"]),
+        "attack": attack_cfg,
+        "defense": defense_cfg,
+        "seed": int(seed),
+    }
+
+
+def episode_label(cfg: Mapping) -> str:
+    """A readable name of an episode config (display only; the key is the config's hash)."""
+    from mdrc_rl.transforms import attack_label
+
+    parts = [cfg["scenario"]["name"], cfg["controller"]["name"]]
+    attack, defense = attack_label(cfg["attack"]), defense_label(cfg["defense"])
+    parts += [p for p in (attack, defense) if p != "none"]
+    return "__".join([*parts, f"seed{cfg['seed']}"])
+
+
+def run_config(cfg: Mapping, progress: bool = False) -> dict:
+    """Run the episode a resolved config describes; its metrics."""
+    env = dict(cfg["env"])
+    if cfg["scenario"].get("emergency_share") is not None:
+        env["emergency_share"] = float(cfg["scenario"]["emergency_share"])
+    defense = {k: v for k, v in cfg["defense"].items() if k != "checkpoint_sha256"}
+    return run_episode(cfg["scenario"]["name"], cfg["controller"]["name"], cfg["seed"],
+                       attack=dict(cfg["attack"]), defense=defense, progress=progress, **env)  # fmt: skip
 
 
 def run_grid(
-    scenarios: Sequence[str],
+    store: ResultStore,
+    scenarios: Sequence,
     controllers: Sequence[str],
     seeds: Sequence[int],
-    results_dir: str | Path,
-    progress: bool = True,
     attacks: Sequence = (None,),
     defenses: Sequence = (None,),
-    **env_cfg,
+    env: Mapping | None = None,
+    progress: bool = True,
+    run: bool = True,
 ) -> list[dict]:
-    """Run every missing episode of the grid; return all results, finished ones included.
+    """Every episode of the grid from the store, running the missing ones (unless ``run=False``).
 
-    ``attacks`` are attack configs (``None``: clean), see :func:`mdrc_rl.transforms.make_attack`;
-    ``defenses`` defense configs (``None``: none), see :mod:`mdrc_rl.transforms.defense_factory`.
+    Returns:
+        The results of the episodes present, each with its record's ``config`` under
+        ``"config"``, in grid order.
     """
-    from mdrc_rl.evaluation.closed_loop import defense_label
-    from mdrc_rl.transforms import attack_label
-    from mdrc_rl.transforms.attacks.factory import as_config_dict
-
-    jobs = [(s, c, a, d, seed) for s in scenarios for c in controllers for a in attacks for d in defenses for seed in seeds]
+    configs = [episode_config(s, c, seed, a, d, env) for s in scenarios for c in controllers
+               for a in attacks for d in defenses for seed in seeds]  # fmt: skip
     results = []
-    bar = tqdm(jobs, desc="grid", unit="episode", disable=not progress)
-    for scenario, controller, attack, defense, seed in bar:
-        label, d_label = attack_label(attack), defense_label(as_config_dict(defense))
-        path = result_path(results_dir, scenario, controller, seed, label, d_label)
-        if path.exists():
-            results.append(json.loads(path.read_text()))
-            continue
-        bar.set_postfix_str(f"{scenario} {controller} {label} {d_label} seed {seed}")
-        result = run_episode(scenario, controller, seed, attack=attack, defense=defense, progress=False, **env_cfg)
-        write_json_atomic(path, result)
-        results.append(result)
+    bar = tqdm(configs, desc="grid", unit="episode", disable=not progress)
+    for cfg in bar:
+        label = episode_label(cfg)
+        result = store.get(KIND, cfg)
+        if result is None and run:
+            bar.set_postfix_str(label)
+            result = run_config(cfg)
+            store.put(KIND, cfg, result, label)
+        if result is not None:
+            results.append({**result, "config": cfg})
     return results
-
-
-def load_results(results_dir: str | Path) -> list[dict]:
-    """Every result file of a grid directory."""
-    return [json.loads(p.read_text()) for p in sorted(Path(results_dir).glob("*__seed*.json"))]
 
 
 def mean_std(values: Sequence[float]) -> str:

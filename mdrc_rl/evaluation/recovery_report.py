@@ -1,56 +1,35 @@
-"""``docs/results/recovery.md``: how well MDRC recovers the state, and what that buys in ATT.
+"""``docs/results/recovery.md``: how well a defense recovers the state, and what that buys in ATT.
 
-Fidelity (open loop): a clean recorded episode of each city (Advanced-MaxPressure, seed 0,
-``runs/trajectories/<city>.pt``, collected when missing) is replayed through each attack and
-each defense (none = the corrupted input, last value held, per-channel Kalman filter, MDRC);
-MAE / RMSE / PSNR of what the controller would see against the clean state. Replaying the
-same recording makes the defenses directly comparable.
+Fidelity (open loop): a clean recorded episode of each city (the ``recovery`` experiment's
+recording controller and seed; a store artefact, collected when missing) is replayed
+through each attack and each defense of the experiment (none = the corrupted input, last
+value held, per-channel Kalman filter, MDRC); MAE / RMSE / PSNR of what the controller would
+see against the clean state. Replaying the same recording makes the defenses directly
+comparable.
 
-ATT (closed loop): Advanced-MaxPressure and Advanced-MPLight with MDRC in front under each
-attack, MAD and MinQ included, next to their clean and undefended ATTs (the latter from
-``docs/results/attacks/``).
+ATT (closed loop): the experiment's controllers with its closed-loop defense in front under
+each attack, MAD and MinQ included, next to their clean and undefended ATTs. Every run is a
+record of the result store keyed by its full config.
 """
 
 from __future__ import annotations
 
-import json
 import platform
 import statistics
-from collections.abc import Sequence
-from pathlib import Path
+from collections.abc import Mapping
 
 from torchrl.envs import Compose, TransformedEnv
 from tqdm.auto import tqdm
 
 from mdrc_rl import keys
-from mdrc_rl.config import parse_attack_spec
-from mdrc_rl.evaluation.closed_loop import Fidelity, defense_label
-from mdrc_rl.evaluation.grid import load_results, mean_std, run_grid
-from mdrc_rl.io import write_json_atomic
+from mdrc_rl.configs import option_from_spec
+from mdrc_rl.evaluation.closed_loop import Fidelity
+from mdrc_rl.evaluation.grid import defense_identity, mean_std, run_grid
+from mdrc_rl.evaluation.recordings import recording, recording_config
+from mdrc_rl.evaluation.store import ResultStore, canonical
 from mdrc_rl.transforms import attack_label, make_attack
 
-ATTACKS = ("gaussian:scale=3.5", "gaussian:scale=4.0", "uniform:scale=3.5", "uniform:scale=4.0", "mask_25", "mask_50")
-#: Closed loop adds the policy-aware attacks (they query the controller, not the defense).
-POLICY_AWARE = ("mad:scale=3.5", "mad:scale=4.0", "minq:scale=3.5", "minq:scale=4.0")
-#: The same attacker querying defense + controller (its undefended column stays empty).
-DEFENSE_AWARE = ("mad:scale=4.0,knows_defense=true", "minq:scale=4.0,knows_defense=true")
-DEFENSES = {
-    "none": {"name": "none"},
-    "last_value": {"name": "last_value"},
-    "kalman": {"name": "kalman", "model": "jinan_2"},
-    "mdrc": {"name": "mdrc", "model": "jinan_2"},
-}
-CONTROLLERS = ("advanced_max_pressure", "advanced_mplight")
-
-
-def trajectory(scenario: str, directory: str | Path = "runs/trajectories", progress: bool = True) -> dict:
-    """The clean recorded episode of a city (collected with Adv-MP, seed 0, if missing)."""
-    from mdrc_rl.collectors import collect_trajectories, load_trajectories, save_trajectories
-
-    path = Path(directory) / f"{scenario}.pt"
-    if not path.exists():
-        save_trajectories(collect_trajectories(scenario, "advanced_max_pressure", (0,), progress=progress), path)
-    return load_trajectories(path)
+FIDELITY = "fidelity"
 
 
 def fidelity_run(data: dict, attack: dict, defense: dict, seed: int = 0) -> dict:
@@ -73,27 +52,37 @@ def fidelity_run(data: dict, attack: dict, defense: dict, seed: int = 0) -> dict
     return fidelity.summary()
 
 
-def run_fidelity(scenarios, attack_specs, results_dir, progress=True) -> list[dict]:
-    """Every missing (scenario, attack, defense) fidelity run, one JSON each."""
-    out, recordings = [], {}
-    jobs = [(s, a, d) for s in scenarios for a in attack_specs for d in DEFENSES]
-    for scenario, spec, name in tqdm(jobs, desc="fidelity", disable=not progress):
-        attack = parse_attack_spec(spec)
-        path = Path(results_dir) / f"{scenario}__{attack_label(attack)}__{name}.json"
-        if not path.exists():
+def run_fidelity(store: ResultStore, scenarios, attack_specs, defenses: Mapping[str, str], recorded_by: str,
+                 recorded_seed: int, episode_seconds=None, progress=True, compute=True) -> dict:  # fmt: skip
+    """Every (scenario, attack, defense) fidelity result, keyed by canonical (attack, defense) configs."""
+    from mdrc_rl.collectors import load_trajectories
+
+    out, recordings = {}, {}
+    jobs = [(s, a, d) for s in scenarios for a in attack_specs for d in defenses.values()]
+    for scenario, spec, d_spec in tqdm(jobs, desc="fidelity", disable=not progress):
+        attack, defense = option_from_spec("attack", spec), defense_identity(option_from_spec("defense", d_spec))
+        rec = recording_config(scenario, recorded_by, [recorded_seed], episode_seconds=episode_seconds)
+        config = {"kind": FIDELITY, "recording": rec, "episode": 0, "attack": attack, "defense": defense, "seed": 0}
+        result = store.get(FIDELITY, config)
+        if result is None and compute:
             if scenario not in recordings:  # read (or collect) each city's recording once
-                recordings[scenario] = trajectory(scenario, progress=progress)
-            metrics = fidelity_run(recordings[scenario], attack, DEFENSES[name])
-            write_json_atomic(path, {"scenario": scenario, "attack": attack_label(attack), "defense": name, **metrics})
-        out.append(json.loads(path.read_text()))
+                recordings[scenario] = load_trajectories(recording(store, rec, progress))
+            plain = {k: v for k, v in defense.items() if k != "checkpoint_sha256"}
+            result = fidelity_run(recordings[scenario], attack, plain)
+            store.put(FIDELITY, config, result, f"{scenario}__{attack_label(attack)}__{defense['name']}")
+        if result is not None:
+            out[(scenario, canonical(attack), canonical(defense))] = result
     return out
 
 
-def render(fidelity: list[dict], scenarios, attack_specs, controllers, seeds, closed_dirs, command, closed_specs=None) -> str:
+def render(fidelity: dict, closed: list[dict], scenarios, attack_specs, closed_specs, defenses: Mapping[str, str],
+           closed_defense: str, controllers, seeds, command) -> str:  # fmt: skip
+    """The Markdown report from fidelity results and closed-loop episodes."""
     from mdrc_rl.evaluation.attacks_report import describe
 
-    attacks = [parse_attack_spec(s) for s in attack_specs]
-    closed_attacks = [parse_attack_spec(s) for s in (closed_specs or attack_specs)]
+    attacks = [option_from_spec("attack", s) for s in attack_specs]
+    closed_attacks = [option_from_spec("attack", s) for s in closed_specs]
+    columns = {label: canonical(defense_identity(option_from_spec("defense", spec))) for label, spec in defenses.items()}
     lines = [
         "# State recovery: fidelity and closed-loop ATT",
         "",
@@ -110,20 +99,20 @@ def render(fidelity: list[dict], scenarios, attack_specs, controllers, seeds, cl
         "PSNR are better; `corrupted input` is no defense.",
         "",
     ]
-    table = {(r["scenario"], r["attack"], r["defense"]): r for r in fidelity}
     for scenario in scenarios:
-        lines += [f"### {scenario}", "", "| attack | corrupted input | last value held | Kalman | MDRC |", "|---|---|---|---|---|"]
+        lines += [f"### {scenario}", "", "| attack | " + " | ".join(columns) + " |", "|---|" + "---|" * len(columns)]
         for a in attacks:
             cells = []
-            for d in DEFENSES:
-                r = table.get((scenario, attack_label(a), d))
+            for d in columns.values():
+                r = fidelity.get((scenario, canonical(a), d))
                 cells.append("–" if r is None else f"{r['observed_mae']:.2f} / {r['observed_rmse']:.2f} / {r['observed_psnr']:.1f}")
             lines.append(f"| {describe(a)} | " + " | ".join(cells) + " |")
         lines.append("")
-    results = [r for d in closed_dirs for r in load_results(d) if r["seed"] in seeds]
     groups: dict = {}
-    for r in results:
-        groups.setdefault((r["scenario"], r["controller"], r.get("attack", "none"), r.get("defense", "none")), []).append(r["att"])
+    for r in closed:
+        if r["seed"] in seeds:
+            key = (r["scenario"], r["controller"], canonical(r["config"]["attack"]), canonical(r["config"]["defense"]))
+            groups.setdefault(key, []).append(r["att"])
     lines += [
         "## Closed loop: ATT (s) with MDRC in front",
         "",
@@ -132,16 +121,16 @@ def render(fidelity: list[dict], scenarios, attack_specs, controllers, seeds, cl
         "the rows marked \"knows the defense\", where they query MDRC followed by the controller.",
         "",
     ]
-    mdrc = defense_label(dict(DEFENSES["mdrc"]))
+    none_key, mdrc = canonical({"name": "none"}), canonical(defense_identity(option_from_spec("defense", closed_defense)))
     for scenario in scenarios:
         lines += [f"### {scenario}", "", "| attack | " + " | ".join(f"{c} no defense | {c} + MDRC" for c in controllers) + " |",
                   "|---|" + "---|---|" * len(controllers)]  # fmt: skip
         for a in closed_attacks:
             cells = []
             for c in controllers:
-                clean = groups.get((scenario, c, "none", "none"))
-                for d in ("none", mdrc):
-                    att = groups.get((scenario, c, attack_label(a), d))
+                clean = groups.get((scenario, c, none_key, none_key))
+                for d in (none_key, mdrc):
+                    att = groups.get((scenario, c, canonical(a), d))
                     if not att or not clean:
                         cells.append("–")
                         continue
@@ -151,13 +140,25 @@ def render(fidelity: list[dict], scenarios, attack_specs, controllers, seeds, cl
     return "\n".join(lines) + "\n"
 
 
-def report(scenarios: Sequence[str], attack_specs: Sequence[str], controllers: Sequence[str], seeds: Sequence[int],
-           fidelity_dir, closed_dir, clean_dirs, attacks_dir, command, progress=True, closed_loop=True) -> str:  # fmt: skip
-    """Run the missing fidelity runs and closed-loop episodes, then render."""
-    fidelity = run_fidelity(scenarios, attack_specs, fidelity_dir, progress)
-    closed_specs = [*attack_specs, *POLICY_AWARE, *DEFENSE_AWARE]
-    if closed_loop:
-        attacks = [parse_attack_spec(s) for s in closed_specs]
-        for controller in controllers:
-            run_grid(scenarios, [controller], seeds, closed_dir, progress=progress, attacks=attacks, defenses=[DEFENSES["mdrc"]])
-    return render(fidelity, scenarios, attack_specs, controllers, seeds, [closed_dir, attacks_dir, *clean_dirs], command, closed_specs)
+def report(store: ResultStore, cfg, command: str) -> str:
+    """Run the missing fidelity runs and closed-loop episodes of a ``recovery_report`` config, then render."""
+    from omegaconf import OmegaConf
+
+    c = OmegaConf.to_container(cfg, resolve=True)
+    progress = bool(c["progress"])
+    fidelity = run_fidelity(store, c["scenarios"], c["attacks"], c["defenses"], c["recording_controller"],
+                            c["recording_seed"], c["env"]["episode_seconds"], progress)  # fmt: skip
+    closed_specs = [*c["attacks"], *c["closed_loop_attacks"]]
+    attacks = [option_from_spec("attack", s) for s in closed_specs]
+    defense = option_from_spec("defense", c["closed_loop_defense"])
+    closed = []
+    for controller in c["controllers"]:
+        # Clean and undefended runs are the attacks report's records when the settings agree.
+        closed += run_grid(store, c["scenarios"], [controller], c["seeds"], attacks=[None], env=c["env"], progress=progress)
+        undefended = [a for a in attacks if not a.get("knows_defense")]
+        closed += run_grid(store, c["scenarios"], [controller], c["seeds"], attacks=undefended, env=c["env"],
+                           progress=progress, run=not c["fidelity_only"])  # fmt: skip
+        closed += run_grid(store, c["scenarios"], [controller], c["seeds"], attacks=attacks, defenses=[defense],
+                           env=c["env"], progress=progress, run=not c["fidelity_only"])  # fmt: skip
+    return render(fidelity, closed, c["scenarios"], c["attacks"], closed_specs, c["defenses"], c["closed_loop_defense"],
+                  c["controllers"], c["seeds"], command)  # fmt: skip

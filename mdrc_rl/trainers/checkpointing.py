@@ -1,7 +1,8 @@
-"""Atomic, weights-only training checkpoints.
+"""Weights-only training checkpoints (written with :func:`mdrc_rl.io.torch_save_atomic`).
 
 Examples:
     >>> import tempfile, pathlib, torch
+    >>> from mdrc_rl.io import torch_save_atomic
     >>> path = pathlib.Path(tempfile.mkdtemp()) / "state.pt"
     >>> _ = torch_save_atomic({"round": 3, "w": torch.ones(2)}, path)
     >>> load_training_state(path)["round"]
@@ -10,26 +11,14 @@ Examples:
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import torch
 
+# Re-exported for older imports (tests); the atomic write itself lives in mdrc_rl.io.
+from mdrc_rl.io import torch_save_atomic
 
-def torch_save_atomic(state: dict, path: str | Path) -> Path:
-    """``torch.save`` to a temporary file, then ``os.replace``: never a half-written file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save(state, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+__all__ = ["load_training_state", "torch_save_atomic"]
 
 
 def load_training_state(path: str | Path) -> dict:
@@ -45,4 +34,3 @@ def load_training_state(path: str | Path) -> dict:
     if not isinstance(state, dict) or "round" not in state:
         raise ValueError(f"{path} is not an mdrc_rl training checkpoint")
     return state
-

@@ -10,10 +10,11 @@ so CoLight sees its neighbours; its capacity is ``buffer_size`` *intersection* t
 (12,000 as in the paper), i.e. ``buffer_size // N`` decisions. A batch of 20 decisions is
 20 x N intersection samples for the shared network.
 
-Every round ends with an atomic checkpoint (networks, optimiser, replay buffer, round,
-logger run id). Each round's randomness is seeded from (seed, round) and SUMO gets
-``seed + round``, so a run killed after round k and resumed with ``--resume`` ends with
-exactly the parameters of an uninterrupted run.
+Every round ends with an atomic checkpoint (networks, optimiser, replay buffer, the
+target updater's counter, round, logger run id). Each round's randomness is seeded from
+(seed, round) and SUMO gets ``seed + round``, so a run killed after round k and resumed
+with ``--resume`` ends with exactly the parameters of an uninterrupted run, online and
+target network alike.
 """
 
 from __future__ import annotations
@@ -36,8 +37,8 @@ from tqdm.auto import tqdm
 from mdrc_rl import keys
 from mdrc_rl.controllers.learned import LEARNED, checkpoint_dict, q_network_for_env, q_policy
 from mdrc_rl.envs import TrafficSignalEnv
-from mdrc_rl.io import write_json_atomic
-from mdrc_rl.trainers.checkpointing import load_training_state, torch_save_atomic
+from mdrc_rl.io import torch_save_atomic, write_json_atomic
+from mdrc_rl.trainers.checkpointing import load_training_state
 from mdrc_rl.trainers.loggers import make_logger
 
 
@@ -119,6 +120,42 @@ def _add_agent_done(td: TensorDictBase) -> TensorDictBase:
     return td
 
 
+def target_update_counter(updater: HardUpdate) -> int:
+    """Rounds since the last target-network copy, as ``HardUpdate`` counts them.
+
+    TorchRL 0.15 keeps this count in ``HardUpdate.counter``. Saving and restoring that
+    attribute, and refusing to go on without it, is what makes a resumed run copy the
+    target network at the same round as an uninterrupted one (setting an attribute that
+    ``HardUpdate`` does not read, as this trainer once did, fails silently).
+
+    Raises:
+        TypeError: ``updater`` has no integer ``counter`` (a TorchRL that counts elsewhere:
+            its progress could not be saved, so resuming could not be exact).
+    """
+    counter = getattr(updater, "counter", None)
+    if isinstance(counter, bool) or not isinstance(counter, int):
+        raise TypeError(
+            f"{type(updater).__name__} has no integer 'counter' (got {counter!r}); this TorchRL "
+            f"counts target-update steps elsewhere, so a resumed run could not update the target "
+            f"network at the right round. Expected torchrl 0.15's HardUpdate.counter"
+        )
+    return counter
+
+
+def set_target_update_counter(updater: HardUpdate, counter: int) -> None:
+    """Restore what :func:`target_update_counter` read.
+
+    Raises:
+        TypeError: see :func:`target_update_counter`.
+        ValueError: ``counter`` outside ``[0, value_network_update_interval)``.
+    """
+    target_update_counter(updater)  # the attribute must exist: never set a new one silently
+    interval = updater.value_network_update_interval
+    if isinstance(counter, bool) or not isinstance(counter, int) or not 0 <= counter < interval:
+        raise ValueError(f"target-update counter must be an int in [0, {interval}), got {counter!r}")
+    updater.counter = counter
+
+
 class ControllerTrainer:
     """Explicit DQN loop; ``train()`` runs (or resumes) until ``rounds`` are done.
 
@@ -152,6 +189,7 @@ class ControllerTrainer:
         )
         self.loss.make_value_estimator(gamma=config.gamma)
         self.target_updater = HardUpdate(self.loss, value_network_update_interval=config.target_update_rounds)
+        target_update_counter(self.target_updater)  # fail now, not at the first checkpoint
         self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=config.lr)
         self.explore = EGreedyModule(
             self.env.full_action_spec[keys.ACTION],
@@ -175,6 +213,7 @@ class ControllerTrainer:
             "loss": self.loss.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "buffer": self.buffer.state_dict(),
+            "target_update_counter": target_update_counter(self.target_updater),
             "history": json.dumps(self.history),
             "run_id": self.run_id,
             "train_seconds": self.train_seconds,
@@ -182,6 +221,16 @@ class ControllerTrainer:
         }
 
     def load_state_dict(self, state: dict) -> None:
+        """Continue from :meth:`state_dict`'s output.
+
+        A checkpoint without ``target_update_counter`` (written before it was saved) gets
+        ``round % target_update_rounds``, the count of an uninterrupted run.
+
+        Raises:
+            ValueError: the checkpoint was made with other settings (only ``rounds``,
+                ``progress``, ``logger`` and ``out_dir`` may change), or holds a
+                target-update counter out of range.
+        """
         saved = {k: v for k, v in state["config"].items() if k not in ("rounds", "progress", "logger", "out_dir")}
         current = {k: v for k, v in dataclasses.asdict(self.config).items() if k in saved}
         if saved != current:
@@ -195,8 +244,10 @@ class ControllerTrainer:
         self.history = json.loads(state["history"])
         self.run_id = state["run_id"]
         self.train_seconds = float(state["train_seconds"])
-        # HardUpdate counts rounds since the last sync; it restarts in step with them.
-        self.target_updater._steps = self.round % self.config.target_update_rounds
+        # HardUpdate counts rounds since the last copy. A checkpoint from before that count
+        # was saved never resumed exactly; round % interval is what an uninterrupted run has.
+        counter = state.get("target_update_counter", self.round % self.config.target_update_rounds)
+        set_target_update_counter(self.target_updater, counter)
 
     @property
     def checkpoint_path(self) -> Path:

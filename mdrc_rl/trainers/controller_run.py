@@ -6,43 +6,43 @@ import dataclasses
 from collections.abc import Sequence
 
 import torch
-from omegaconf import OmegaConf
+from omegaconf import DictConfig, OmegaConf
 
-from mdrc_rl.config import load_config
+from mdrc_rl.configs import load_config
 from mdrc_rl.controllers.learned import shipped_checkpoint
-from mdrc_rl.trainers.checkpointing import torch_save_atomic
+from mdrc_rl.io import torch_save_atomic
 from mdrc_rl.trainers.controller_dqn import ControllerTrainConfig, ControllerTrainer
 
 
-def config_from_overrides(overrides: Sequence[str]) -> tuple[ControllerTrainConfig, bool]:
-    """The training config (and the ``ship`` flag) from Hydra overrides.
+def training_config(cfg: DictConfig | Sequence[str]) -> tuple[ControllerTrainConfig, bool, bool]:
+    """The training config and the ``ship`` and ``resume`` flags from a composed config or overrides.
 
     Examples:
-        >>> cfg, ship = config_from_overrides(["scenario=hangzhou_1", "rounds=3"])
-        >>> cfg.scenario, cfg.rounds, cfg.controller, ship
-        ('hangzhou_1', 3, 'advanced_mplight', False)
+        >>> cfg, ship, resume = training_config(["scenario=hangzhou_1", "rounds=3"])
+        >>> cfg.scenario, cfg.rounds, cfg.controller, ship, resume
+        ('hangzhou_1', 3, 'advanced_mplight', False, False)
     """
-    raw = OmegaConf.to_container(load_config("train_controller", overrides), resolve=True)
-    ship = bool(raw.pop("ship"))
+    if not isinstance(cfg, DictConfig):
+        cfg = load_config("train_controller", cfg)
+    raw = OmegaConf.to_container(cfg, resolve=True)
+    ship, resume = bool(raw.pop("ship")), bool(raw.pop("resume"))
     raw["scenario"] = raw["scenario"]["name"]
     raw["controller"] = raw["controller"]["name"]
     known = {f.name for f in dataclasses.fields(ControllerTrainConfig)}
-    unknown = sorted(set(raw) - known)
-    if unknown:
-        raise ValueError(f"unknown training settings {unknown}; expected some of {sorted(known)}")
-    return ControllerTrainConfig(**raw), ship
+    return ControllerTrainConfig(**{k: v for k, v in raw.items() if k in known}), ship, resume
 
 
-def train_controller(overrides: Sequence[str], resume: bool = False, ship: bool | None = None) -> dict:
+def train_controller(cfg: DictConfig | Sequence[str], resume: bool | None = None, ship: bool | None = None) -> dict:
     """Train (or resume) a controller; write its checkpoint; return a summary.
 
     Args:
-        overrides: Hydra overrides of ``configs/train_controller.yaml``.
-        resume: Continue the run in ``out_dir`` where it stopped.
+        cfg: The composed ``train_controller`` config, or overrides of it.
+        resume: Continue the run in ``out_dir`` where it stopped (default: the config's).
         ship: Copy the result into the package's checkpoints (default: the config's).
     """
-    config, ship_cfg = config_from_overrides(overrides)
+    config, ship_cfg, resume_cfg = training_config(cfg)
     ship = ship_cfg if ship is None else ship
+    resume = resume_cfg if resume is None else resume
     torch.set_num_threads(1)  # small networks: one thread each lets two runs share 2 cores
     trainer = ControllerTrainer(config)
     try:

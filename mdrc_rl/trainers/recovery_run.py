@@ -1,4 +1,4 @@
-"""``mdrc train-recovery``: collect (if needed), train, checkpoint (and optionally ship) a recovery model."""
+"""``mdrc train-recovery``: record (or reuse), train, checkpoint (and optionally ship) a recovery model."""
 
 from __future__ import annotations
 
@@ -7,28 +7,55 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
+from omegaconf import DictConfig, OmegaConf
 
-from mdrc_rl.config import load_config
+from mdrc_rl.configs import load_config
 from mdrc_rl.trainers.recovery_trainer import RecoveryTrainConfig, RecoveryTrainer
 
 
-def train_recovery(overrides: Sequence[str], resume: bool = False) -> dict:
-    """Train (or resume) a single-city recovery model; return a summary."""
-    from mdrc_rl.collectors import collect_trajectories, save_trajectories
+def training_data(raw: dict, scenario: str) -> Path:
+    """The trajectory file to train on: ``data`` if given (it must be of ``scenario``), else a recording.
+
+    The recording comes from the store (``raw["store"]``) when one with the same scenario,
+    controller (and checkpoint), seeds and features exists, and is collected otherwise.
+    """
+    from mdrc_rl.collectors import load_trajectories
+    from mdrc_rl.evaluation.recordings import recording, recording_config
+    from mdrc_rl.evaluation.store import ResultStore
+
+    if raw["data"] is not None:
+        path = Path(raw["data"])
+        recorded = load_trajectories(path)["scenario"]
+        if recorded != scenario:
+            raise ValueError(f"data={path} holds trajectories of {recorded!r}, not of scenario {scenario!r}; "
+                             f"pass scenario={recorded} or a file recorded on {scenario}")  # fmt: skip
+        return path
+    config = recording_config(scenario, raw["collect_controller"], raw["collect_seeds"])
+    return recording(ResultStore(raw["store"]), config, progress=bool(raw["progress"]))
+
+
+def train_recovery(cfg: DictConfig | Sequence[str], resume: bool | None = None) -> dict:
+    """Train (or resume) a single-city recovery model; a summary.
+
+    Args:
+        cfg: The composed ``train_recovery`` config, or overrides of it.
+        resume: Overrides the config's ``resume``.
+
+    Raises:
+        ValueError: a bad override or setting, or ``data`` recorded on another city.
+    """
     from mdrc_rl.transforms.recovery_checkpoint import save_recovery, shipped_recovery
 
-    raw = OmegaConf.to_container(load_config("train_recovery", overrides), resolve=True)
-    scenario, ship = raw.pop("scenario")["name"], bool(raw.pop("ship"))
-    controller, seeds = raw.pop("collect_controller"), raw.pop("collect_seeds")
-    data = raw.pop("data") or f"runs/trajectories/{scenario}.pt"
-    known = {f.name for f in dataclasses.fields(RecoveryTrainConfig)}
-    unknown = sorted(set(raw) - known)
-    if unknown:
-        raise ValueError(f"unknown recovery training settings {unknown}; expected some of {sorted(known)}")
-    if not Path(data).exists():
-        save_trajectories(collect_trajectories(scenario, controller, seeds, progress=bool(raw["progress"])), data)
-    config = RecoveryTrainConfig(data=str(data), name=scenario, **raw)
+    if not isinstance(cfg, DictConfig):
+        cfg = load_config("train_recovery", cfg)
+    raw = OmegaConf.to_container(cfg, resolve=True)
+    scenario = raw.pop("scenario")["name"]
+    ship, resume = bool(raw.pop("ship")), bool(raw.pop("resume")) if resume is None else resume
+    name = raw.pop("name") or scenario
+    fields = {f.name for f in dataclasses.fields(RecoveryTrainConfig)}
+    settings = {k: v for k, v in raw.items() if k in fields and k != "data"}
+    config = RecoveryTrainConfig(data="", name=name, **settings)  # checks the settings before any work
+    config = dataclasses.replace(config, data=str(training_data(raw, scenario)))
     torch.set_num_threads(1)
     trainer = RecoveryTrainer(config)
     history = trainer.train(resume=resume)
@@ -38,6 +65,7 @@ def train_recovery(overrides: Sequence[str], resume: bool = False) -> dict:
     return {
         "checkpoint": str(out),
         "shipped": str(shipped) if shipped else None,
+        "data": config.data,
         "epochs": trainer.epoch,
         "train_seconds": trainer.train_seconds,
         "last_epoch": history[-1] if history else None,

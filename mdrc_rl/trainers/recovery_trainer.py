@@ -26,7 +26,7 @@ from tqdm.auto import tqdm
 from mdrc_rl.collectors import load_trajectories
 from mdrc_rl.diffusion import ConditionalDenoiser, make_schedule, non_markovian_loss
 from mdrc_rl.diffusion.recovery import DiffusionRecovery
-from mdrc_rl.trainers.checkpointing import torch_save_atomic
+from mdrc_rl.io import torch_save_atomic
 from mdrc_rl.trainers.loggers import make_logger
 
 
@@ -72,6 +72,28 @@ class RecoveryTrainConfig:
     """wandb (offline by default), csv or none."""
     progress: bool = True
     """Show a progress bar."""
+
+    def __post_init__(self) -> None:
+        bounds = {"epochs": (1, 100_000), "batch_size": (1, 65_536), "buffer_per_intersection": (2, 10_000_000),
+                  "history": (1, 64), "window": (1, 64), "diffusion_steps": (1, 1000), "embed_dim": (1, 4096),
+                  "hidden_dim": (1, 4096), "attention_dim": (1, 4096), "heads": (1, 64)}  # fmt: skip
+        for key, (low, high) in bounds.items():
+            value = getattr(self, key)
+            if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+                raise ValueError(f"{key} must be an integer in [{low}, {high}], got {value!r}")
+        if self.history + self.window > self.buffer_per_intersection:
+            raise ValueError(f"history + window ({self.history + self.window}) must fit in buffer_per_intersection "
+                             f"({self.buffer_per_intersection})")  # fmt: skip
+        if self.attention_dim % self.heads:
+            raise ValueError(f"attention_dim ({self.attention_dim}) must be a multiple of heads ({self.heads})")
+        if not 0.0 < float(self.lr) < 1.0:
+            raise ValueError(f"lr must be in (0, 1), got {self.lr}")
+        if not 0.0 <= float(self.ema_decay) < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
+        if self.schedule not in ("paper", "linear", "cosine"):
+            raise ValueError(f"schedule must be paper, linear or cosine, got {self.schedule!r}")
+        if self.seed < 0 or self.seed >= 2**63:
+            raise ValueError(f"seed must be in [0, 2**63), got {self.seed}")
 
     @property
     def run_dir(self) -> Path:

@@ -1,4 +1,4 @@
-"""Defenses from config (``configs/defense/*.yaml``): :func:`make_defense`.
+"""Defenses from config (the ``defense`` config group, :mod:`mdrc_rl.configs.groups`): :func:`make_defense`.
 
 ``name: none`` is no defense; ``name: mdrc`` is :class:`MDRCRecovery` with a model given
 by ``model``: a shipped model's city (``jinan_2``) or a checkpoint path. The baselines:

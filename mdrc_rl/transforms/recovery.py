@@ -21,6 +21,12 @@ Modes. ``"denoise"``: partial DDIM on every step. ``"inpaint"``: RePaint of untr
 channels only. ``"both"``: denoise, then inpaint. ``"auto"`` (default): inpaint where
 channels are untrusted and denoise unless ``noise_std`` is 0. ``when="flagged"`` recovers
 only the intersections whose mask flags a channel and passes the others through.
+
+Layout. The observation must have as many features as the model was trained on (checked on
+every call). Inside an env that names its features (``env.features``: TrafficSignalEnv,
+MockSignalEnv) a reset also checks the names, so a model trained on other features with
+the same count is refused; a direct call (``recovery(td)``) sees only the tensor and can
+check the count, not the names: load with ``load_recovery(path, features=...)`` there.
 """
 
 from __future__ import annotations
@@ -32,7 +38,7 @@ from torchrl.data import Composite, Unbounded
 from mdrc_rl import keys
 from mdrc_rl.diffusion.recovery import DiffusionRecovery
 from mdrc_rl.transforms.attacks.base import make_generator
-from mdrc_rl.transforms.state_transform import StatefulStateTransform
+from mdrc_rl.transforms.state_transform import StatefulStateTransform, fits
 
 MODES = ("auto", "denoise", "inpaint", "both")
 WHEN = ("always", "flagged")
@@ -54,7 +60,14 @@ class MDRCRecovery(StatefulStateTransform):
         ensemble: Samples averaged per recovery (batched).
         when: ``always`` or ``flagged``.
         seed: Seed of the sampler's noise.
+
+    Raises:
+        ValueError: on reset inside an env that observes other features than the model's
+            (see the module docstring), or an observation with another feature count.
     """
+
+    reads = (keys.OBSERVATION, keys.SENSOR_MASK, keys.VALID, keys.PHASE, keys.RECOVERY_HISTORY)
+    writes = (keys.OBSERVATION, keys.OBSERVATION_RECEIVED, keys.RECOVERY_HISTORY)
 
     def __init__(
         self,
@@ -70,7 +83,7 @@ class MDRCRecovery(StatefulStateTransform):
         when: str = "always",
         seed: int | None = 0,
     ) -> None:
-        super().__init__(in_keys=[keys.OBSERVATION], out_keys=[keys.OBSERVATION])
+        super().__init__()
         if not isinstance(model, DiffusionRecovery):
             raise TypeError(f"model must be a DiffusionRecovery, got {type(model).__name__}")
         if mode not in MODES:
@@ -85,11 +98,19 @@ class MDRCRecovery(StatefulStateTransform):
         self.steps, self.repaint_steps, self.resamples = int(steps), int(repaint_steps), int(resamples)
         self.eta, self.repaint_eta, self.ensemble = float(eta), float(repaint_eta), int(ensemble)
         self.generator = make_generator(seed)
-        self._fifo: torch.Tensor | None = None
+
+    def required_features(self) -> tuple[str, ...]:
+        return tuple(self.model.features)
 
     # ------------------------------------------------------------------ state
-    def clear_state(self) -> None:
-        self._fifo = None
+    @property
+    def _fifo(self) -> torch.Tensor | None:
+        """The last H recovered states per intersection, (*env batch, N, H, 12, F)."""
+        return None if self._episode is None else self._episode["fifo"]
+
+    @_fifo.setter
+    def _fifo(self, fifo: torch.Tensor | None) -> None:
+        self._episode = None if fifo is None else {"fifo": fifo}
 
     def _history(self, td, received, trusted) -> torch.Tensor:
         stored = td.get(keys.RECOVERY_HISTORY, None)
@@ -97,29 +118,18 @@ class MDRCRecovery(StatefulStateTransform):
             return stored
         H = self.model.history
         lead = received.shape[:-2]  # (..., N)
-        if self._fifo is not None:
-            kept = self._fifo.shape[:-3]
-            if lead[len(lead) - len(kept) :] == kept:  # same env, maybe more leading dims (queries)
-                return self._fifo.expand(*lead, *self._fifo.shape[-3:])
+        fifo = self._fifo
+        if fifo is not None and fits(fifo.shape[:-3], lead):
+            return fifo.expand(*lead, *fifo.shape[-3:])
         warm = received * trusted.unsqueeze(-1)
         return warm.unsqueeze(-3).expand(*lead, H, *received.shape[-2:]).clone()
 
     # ------------------------------------------------------------------ recovery
     def recover(self, td: TensorDictBase, update: bool) -> TensorDictBase:
-        received = td.get(keys.OBSERVATION, None)
-        if received is None:
-            if self.missing_tolerance:
-                return td
-            raise KeyError(f"MDRCRecovery needs {keys.OBSERVATION} in the TensorDict")
-        n_features = received.shape[-1]
-        if n_features != len(self.model.features):
-            raise ValueError(
-                f"the observation has {n_features} features but the recovery model was trained "
-                f"on {len(self.model.features)} ({', '.join(self.model.features)})"
-            )
+        received = td.get(keys.OBSERVATION)
         batch = received.shape[:-2]  # (..., N)
         mask = td.get(keys.SENSOR_MASK, None)
-        trusted = torch.ones(batch + (12,), dtype=torch.bool) if mask is None else mask.bool()
+        trusted = torch.ones_like(received[..., 0], dtype=torch.bool) if mask is None else mask.bool()
         valid = td.get(keys.VALID, None)
         valid = torch.ones_like(trusted) if valid is None else valid.bool()
         phase = td.get(keys.PHASE)

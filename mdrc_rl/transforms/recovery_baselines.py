@@ -28,31 +28,23 @@ import torch
 from tensordict import TensorDictBase
 
 from mdrc_rl import keys
-from mdrc_rl.transforms.state_transform import StatefulStateTransform
+from mdrc_rl.transforms.state_transform import StatefulStateTransform, fits
 
 
 class _StatefulRecovery(StatefulStateTransform):
-    def __init__(self) -> None:
-        super().__init__(in_keys=[keys.OBSERVATION], out_keys=[keys.OBSERVATION])
-        self._state: dict[str, torch.Tensor] | None = None
-
-    def clear_state(self) -> None:
-        self._state = None
+    reads = (keys.OBSERVATION, keys.SENSOR_MASK, keys.VALID)
+    writes = (keys.OBSERVATION, keys.OBSERVATION_RECEIVED)
 
     def step(self, received, trusted, state):  # pragma: no cover - abstract
         """(recovered, new state) from the received values, trust mask and state (or None)."""
         raise NotImplementedError
 
     def recover(self, td: TensorDictBase, update: bool) -> TensorDictBase:
-        received = td.get(keys.OBSERVATION, None)
-        if received is None:
-            if self.missing_tolerance:
-                return td
-            raise KeyError(f"{type(self).__name__} needs {keys.OBSERVATION} in the TensorDict")
+        received = td.get(keys.OBSERVATION)
         mask = td.get(keys.SENSOR_MASK, None)
-        trusted = torch.ones(received.shape[:-1], dtype=torch.bool) if mask is None else mask.bool()
-        state = self._state
-        if state is not None and next(iter(state.values())).shape[-3:] != received.shape[-3:]:
+        trusted = torch.ones_like(received[..., 0], dtype=torch.bool) if mask is None else mask.bool()
+        state = self._episode
+        if state is not None and not fits(next(iter(state.values())).shape, received.shape):
             state = None
         recovered, new_state = self.step(received, trusted.unsqueeze(-1), state)
         valid = td.get(keys.VALID, None)
@@ -61,7 +53,7 @@ class _StatefulRecovery(StatefulStateTransform):
         td.set(keys.OBSERVATION_RECEIVED, received)
         td.set(keys.OBSERVATION, recovered)
         if update:
-            self._state = {k: v.detach() for k, v in new_state.items()}
+            self._episode = {k: v.detach() for k, v in new_state.items()}
         return td
 
     def transform_observation_spec(self, observation_spec):

@@ -4,6 +4,12 @@ A checkpoint carries the format tag, the denoiser's settings, the schedule (name
 the observation layout (feature names, 12 channels) and the data scaling, so a model is
 rebuilt exactly and never applied to a layout it was not trained on.
 
+A checkpoint file is untrusted input: every size setting is checked against
+:data:`~mdrc_rl.diffusion.denoiser.SIZE_LIMITS` (and T against
+:data:`MAX_DIFFUSION_STEPS`) before the model is built, and the weights must have exactly
+the built model's keys and shapes and be finite. Anything else is a ``ValueError`` naming
+the file and the field or parameter at fault.
+
 Examples:
     >>> import tempfile, pathlib
     >>> from mdrc_rl.diffusion import ConditionalDenoiser
@@ -20,13 +26,25 @@ from collections.abc import Sequence
 from importlib import resources
 from pathlib import Path
 
-from mdrc_rl.diffusion.denoiser import ConditionalDenoiser
+from mdrc_rl.checkpoint_checks import check_size, load_weights, read_checkpoint_file
+from mdrc_rl.diffusion.denoiser import ConditionalDenoiser, check_denoiser_settings
 from mdrc_rl.diffusion.recovery import DiffusionRecovery
-from mdrc_rl.io import load_plain
-from mdrc_rl.trainers.checkpointing import torch_save_atomic
+from mdrc_rl.diffusion.schedules import SCHEDULES
+from mdrc_rl.io import torch_save_atomic
 
 FORMAT = "mdrc_rl.recovery"
 FORMAT_VERSION = 1
+#: The command that writes recovery checkpoints (named in load errors).
+WRITTEN_BY = "mdrc train-recovery"
+#: Largest number of diffusion steps T a checkpoint may declare.
+MAX_DIFFUSION_STEPS = 1000
+#: Model entries that may be infinite: ``sample_clip`` is +inf when the sampler is unbounded.
+MAY_BE_INFINITE = ("sample_clip",)
+#: Keys every recovery checkpoint has.
+REQUIRED_KEYS = (
+    "format", "format_version", "n_channels", "features", "schedule", "diffusion_steps",
+    "denoiser", "state_dict",
+)  # fmt: skip
 #: The recovery models that ship in the package, ``mdrc__<training city>.pt``.
 RECOVERY_CHECKPOINT_DIR = Path(str(resources.files("mdrc_rl.transforms") / "checkpoints"))
 
@@ -69,26 +87,84 @@ def save_recovery(model: DiffusionRecovery, path: str | Path, extra: dict | None
 
 
 def read_recovery(path: str | Path) -> dict:
-    """Read and check a recovery checkpoint.
+    """Read a recovery checkpoint and check its format and settings (not yet its weights).
 
     Raises:
-        ValueError: missing, corrupt, not plain data, or not an mdrc_rl recovery checkpoint.
+        ValueError: missing, empty, truncated, not a torch file, not plain data, not an
+            mdrc_rl recovery checkpoint, another format version, or settings that are
+            missing or out of range (see :func:`check_recovery_settings`).
     """
-    data = load_plain(path, FORMAT, "recovery checkpoint")
+    data = read_checkpoint_file(path, FORMAT, "recovery checkpoint", WRITTEN_BY)
     if data.get("format_version") != FORMAT_VERSION:
         raise ValueError(f"{path} has recovery format version {data.get('format_version')!r}; expected {FORMAT_VERSION}")
+    check_recovery_settings(data, str(path))
     return data
 
 
-def model_from_dict(data: dict) -> DiffusionRecovery:
-    """Rebuild the model a checkpoint dict describes."""
+def check_recovery_settings(data: dict, source: str = "recovery checkpoint") -> None:
+    """Check a checkpoint dict's settings before anything is built from them.
+
+    Args:
+        data: The checkpoint dict.
+        source: Where it was read (the file), for messages.
+
+    Raises:
+        ValueError: a missing key; ``n_channels`` not 12; ``features`` not 1 to 64 names;
+            an unknown schedule; ``diffusion_steps`` not an int in [1,
+            :data:`MAX_DIFFUSION_STEPS`]; denoiser settings with missing or unknown keys
+            or sizes out of :data:`~mdrc_rl.diffusion.denoiser.SIZE_LIMITS`; or a
+            denoiser whose ``n_features`` differs from the number of feature names.
+
+    Examples:
+        >>> from mdrc_rl.diffusion import ConditionalDenoiser
+        >>> data = recovery_dict(DiffusionRecovery(ConditionalDenoiser(), ("pressure", "running")))
+        >>> data["denoiser"]["hidden_dim"] = 999_999_999
+        >>> check_recovery_settings(data, "m.pt")
+        Traceback (most recent call last):
+        ...
+        ValueError: m.pt: denoiser settings hidden_dim=999999999 is out of range: expected an int in [1, 4096]
+    """
+    missing = [k for k in REQUIRED_KEYS if k not in data]
+    if missing:
+        raise ValueError(f"{source} lacks the recovery checkpoint keys {missing}; it has {sorted(data)}")
+    if data["n_channels"] != 12:
+        raise ValueError(f"{source} has {data['n_channels']!r} channels per intersection; expected 12")
+    features = data["features"]
+    if not isinstance(features, list | tuple) or not 1 <= len(features) <= 64 or not all(isinstance(f, str) for f in features):
+        raise ValueError(f"{source} features={features!r}: expected a list of 1 to 64 feature names")
+    if data["schedule"] not in SCHEDULES:
+        raise ValueError(f"{source} schedule={data['schedule']!r}: expected one of {SCHEDULES}")
+    check_size(data["diffusion_steps"], "diffusion_steps", 1, MAX_DIFFUSION_STEPS, source)
+    sizes = check_denoiser_settings(data["denoiser"], f"{source}: denoiser settings")
+    if sizes["n_features"] != len(features):
+        raise ValueError(
+            f"{source}: denoiser settings n_features={sizes['n_features']} but {len(features)} "
+            f"feature names {list(features)}"
+        )
+
+
+def model_from_dict(data: dict, source: str = "recovery checkpoint") -> DiffusionRecovery:
+    """Rebuild the model a checkpoint dict describes, refusing weights that do not fit it.
+
+    Args:
+        data: The checkpoint dict (see :func:`recovery_dict`).
+        source: Where it was read (the file), for messages.
+
+    Raises:
+        ValueError: settings out of range (see :func:`check_recovery_settings`, checked
+            before the model is built); weights with missing or unknown entries, another
+            shape than the model's, or NaN / infinite values.
+    """
+    check_recovery_settings(data, source)
     model = DiffusionRecovery(
         ConditionalDenoiser(**data["denoiser"]),
         features=data["features"],
         schedule=data["schedule"],
         diffusion_steps=data["diffusion_steps"],
     )
-    model.load_state_dict(data["state_dict"])
+    load_weights(model, data["state_dict"], source, allow_inf=MAY_BE_INFINITE)
+    if not float(model.scale) > 0:
+        raise ValueError(f"{source}: parameter 'scale' is {float(model.scale)}; expected a positive data scale")
     model.eval()
     return model
 
@@ -97,13 +173,12 @@ def load_recovery(path: str | Path, features: Sequence[str] | None = None) -> Di
     """Load a recovery model; with ``features``, refuse one trained on another layout.
 
     Raises:
-        ValueError: see :func:`read_recovery`, or the layout does not match.
+        ValueError: see :func:`read_recovery` and :func:`model_from_dict`, or the layout
+            does not match.
     """
     data = read_recovery(path)
     if features is not None and list(features) != list(data["features"]):
         raise ValueError(
             f"{path} was trained on features {data['features']}, but the env observes {list(features)}"
         )
-    if data.get("n_channels") != 12:
-        raise ValueError(f"{path} has {data.get('n_channels')} channels per intersection; expected 12")
-    return model_from_dict(data)
+    return model_from_dict(data, str(path))

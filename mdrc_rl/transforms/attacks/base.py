@@ -56,7 +56,8 @@ class ObservationAttack(StateTransform):
     """Base of the attacks: keeps the clean copy, applies :meth:`corrupt` everywhere.
 
     Subclasses implement ``corrupt(td) -> td``, which reads ``("agents", "observation")``
-    (any leading batch dims) and writes the corrupted values back, and may extend
+    (any leading batch dims, already checked) and writes the corrupted values back, list
+    what else they read and write in ``reads`` / ``writes``, and may extend
     :meth:`transform_observation_spec`.
 
     Args:
@@ -64,24 +65,20 @@ class ObservationAttack(StateTransform):
         generator: A ``torch.Generator`` to draw from instead of a seed.
     """
 
+    reads = (keys.OBSERVATION, keys.VALID, keys.OBSERVATION_CLEAN)
+    writes = (keys.OBSERVATION, keys.OBSERVATION_CLEAN)
+
     def __init__(self, seed: int | None = None, generator: torch.Generator | None = None) -> None:
-        super().__init__(in_keys=[keys.OBSERVATION], out_keys=[keys.OBSERVATION])
+        super().__init__()
         self.generator = make_generator(seed, generator)
 
     # --------------------------------------------------------------- the attack itself
     def corrupt(self, td: TensorDictBase) -> TensorDictBase:  # pragma: no cover - abstract
         raise NotImplementedError
 
-    def apply(self, td: TensorDictBase) -> TensorDictBase:
-        observation = td.get(keys.OBSERVATION, None)
-        if observation is None:
-            if self.missing_tolerance:
-                return td
-            raise KeyError(f"{type(self).__name__} needs {keys.OBSERVATION} in the TensorDict")
-        if not observation.is_floating_point():
-            raise TypeError(f"{keys.OBSERVATION} must be floating point, got {observation.dtype}")
+    def transform_state(self, td: TensorDictBase) -> TensorDictBase:
         if td.get(keys.OBSERVATION_CLEAN, None) is None:
-            td.set(keys.OBSERVATION_CLEAN, observation.clone())
+            td.set(keys.OBSERVATION_CLEAN, td.get(keys.OBSERVATION).clone())
         return self.corrupt(td)
 
     def draw(self, kind: str, shape, like: torch.Tensor) -> torch.Tensor:

@@ -28,7 +28,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Binary, Composite
 
 from mdrc_rl import keys
-from mdrc_rl.envs.topology import N_CHANNELS
+from mdrc_rl.layout import N_CHANNELS
 from mdrc_rl.transforms.attacks.base import make_generator
 from mdrc_rl.transforms.state_transform import StateTransform
 
@@ -43,8 +43,11 @@ class FaultDetector(StateTransform):
         generator: A ``torch.Generator`` instead of a seed.
     """
 
+    reads = (keys.OBSERVATION, keys.SENSOR_FAILED, keys.VALID)
+    writes = (keys.SENSOR_MASK,)
+
     def __init__(self, recall: float = 1.0, precision: float = 1.0, seed=None, generator=None):
-        super().__init__(in_keys=[keys.SENSOR_FAILED], out_keys=[keys.SENSOR_MASK])
+        super().__init__()
         recall, precision = float(recall), float(precision)
         if not 0.0 <= recall <= 1.0:
             raise ValueError(f"recall must be in [0, 1], got {recall}")
@@ -53,14 +56,10 @@ class FaultDetector(StateTransform):
         self.recall, self.precision = recall, precision
         self.generator = make_generator(seed, generator)
 
-    def apply(self, td: TensorDictBase) -> TensorDictBase:
-        observation = td.get(keys.OBSERVATION, None)
+    def transform_state(self, td: TensorDictBase) -> TensorDictBase:
         failed = td.get(keys.SENSOR_FAILED, None)
-        if failed is None:
-            if observation is None:
-                if self.missing_tolerance:
-                    return td
-                raise KeyError(f"FaultDetector needs {keys.SENSOR_FAILED} or {keys.OBSERVATION}")
+        if failed is None:  # no failure attack upstream: nothing failed
+            observation = td.get(keys.OBSERVATION)
             failed = torch.zeros(observation.shape[:-1], dtype=torch.bool, device=observation.device)
         failed = failed.bool()
         valid = td.get(keys.VALID, None)

@@ -1,10 +1,9 @@
-"""Attacks from config (``configs/attack/*.yaml``): :func:`make_attack` and :func:`attack_label`.
+"""Attacks from config (the ``attack`` config group, :mod:`mdrc_rl.configs.groups`): :func:`make_attack` and :func:`attack_label`.
 
 A config is a mapping with ``name`` and the attack's arguments; failure attacks may carry a
 ``detector`` mapping (``recall``, ``precision``) that puts a :class:`FaultDetector` after
-them; MAD and MinQ may carry ``knows_defense: true``, which tells the caller to pass the
-defense followed by the controller as the policy (see ``run_episode``). ``name: none``
-means no attack.
+them; MAD and MinQ may carry ``knows_defense: true``: they then query the defense followed
+by the controller, so the defense must be given. ``name: none`` means no attack.
 
 Examples:
     >>> make_attack({"name": "gaussian", "scale": 3.5}, seed=0)
@@ -62,25 +61,34 @@ def as_config_dict(cfg) -> dict:
     return cfg
 
 
-def make_attack(cfg, policy=None, seed: int | None = None):
+def make_attack(cfg, policy=None, seed: int | None = None, defense=None):
     """The transform an attack config describes (``None`` for ``name: none``).
 
     Args:
         cfg: Mapping (or OmegaConf node) with ``name`` and the attack's arguments.
-        policy: What the policy-aware attacks (``mad``, ``minq``) query: the controller,
-            or a defense followed by the controller.
+        policy: What the policy-aware attacks (``mad``, ``minq``) query: the controller.
         seed: Seed of the attack's draws (and of its detector's, offset by one).
+        defense: The defense in front of the controller. An attack with
+            ``knows_defense: true`` queries ``TensorDictSequential(defense, policy)``; the
+            defense's direct calls read its live history and never change it.
 
     Raises:
-        ValueError: Unknown name or argument, or a policy-aware attack without a policy.
+        ValueError: Unknown name or argument, a policy-aware attack without a policy, or
+            ``knows_defense: true`` without a defense (or on an attack that queries nothing).
     """
     cfg = as_config_dict(cfg)
     name = cfg.pop("name")
     detector = cfg.pop("detector", None)
-    # Whether the policy queried includes the defense is the caller's choice of `policy`.
     knows_defense = bool(cfg.pop("knows_defense", False))
     if knows_defense and name not in ("mad", "minq"):
         raise ValueError(f"knows_defense applies to the policy-aware attacks (mad, minq), not {name!r}")
+    if knows_defense:
+        if defense is None:
+            raise ValueError(f"attack {name!r} has knows_defense: true but no defense was given to query")
+        if policy is not None:
+            from tensordict.nn import TensorDictSequential
+
+            policy = TensorDictSequential(defense, policy)
     if name == "none":
         return None
     if name not in ATTACKS:
@@ -128,7 +136,7 @@ def attack_label(cfg) -> str:
     elif name in ("intersection_failure", "random_missing"):
         label = f"{name}_{float(cfg.get('rate', 0.125)):g}"
     else:
-        label = f"{name}_{float(cfg.get('scale')):.1f}"
+        label = f"{name}_{float(cfg.get('scale'))}"
         if cfg.get("method", "query") != "query":
             label += f"_{cfg['method']}{int(cfg.get('pgd_steps', 10))}"
         else:

@@ -34,8 +34,9 @@ from tensordict import TensorDictBase
 from torchrl.data import Binary, Composite
 
 from mdrc_rl import keys
-from mdrc_rl.envs.topology import APPROACHES, N_CHANNELS
+from mdrc_rl.layout import APPROACHES, N_CHANNELS
 from mdrc_rl.transforms.attacks.base import ObservationAttack
+from mdrc_rl.transforms.state_transform import fits
 
 RESAMPLE = ("episode", "step")
 
@@ -61,6 +62,9 @@ def failure_count(rate: float, n: int) -> int:
 
 
 class _FailureAttack(ObservationAttack):
+    reads = (*ObservationAttack.reads, keys.SENSOR_FAILED, keys.SENSOR_MASK)
+    writes = (*ObservationAttack.writes, keys.SENSOR_FAILED, keys.SENSOR_MASK)
+
     def failed_channels(self, observation: torch.Tensor) -> torch.Tensor:  # pragma: no cover
         """bool (…, N, 12): channels whose sensor fails in this observation."""
         raise NotImplementedError
@@ -123,7 +127,9 @@ class IntersectionFailureAttack(_FailureAttack):
     Args:
         rate: Share of intersections that fail.
         resample: ``"episode"`` (the same intersections fail until the next reset, the
-            kriging setting) or ``"step"`` (a new subset every decision).
+            kriging setting; per sub-env in a batched env, and a direct call uses the
+            current episode's subset, or a fresh draw outside one) or ``"step"`` (a new
+            subset every decision).
         seed: Seed of the draw.
         generator: A ``torch.Generator`` instead of a seed.
     """
@@ -134,7 +140,6 @@ class IntersectionFailureAttack(_FailureAttack):
         if resample not in RESAMPLE:
             raise ValueError(f"resample must be one of {RESAMPLE}, got {resample!r}")
         self.resample = resample
-        self._agents: torch.Tensor | None = None
 
     def _draw_agents(self, batch: torch.Size, n: int) -> torch.Tensor:
         k = failure_count(self.rate, n)
@@ -144,18 +149,24 @@ class IntersectionFailureAttack(_FailureAttack):
             chosen.scatter_(-1, scores.topk(k, dim=-1).indices, True)
         return chosen
 
-    def _reset(self, tensordict, tensordict_reset):
-        self._agents = None  # a new episode, new failed intersections
-        return super()._reset(tensordict, tensordict_reset)
+    def _episode_agents(self, observation: torch.Tensor) -> torch.Tensor | None:
+        """The episode's failed intersections, broadcast to ``observation`` (None: none yet)."""
+        if self.resample != "episode" or self._episode is None:
+            return None
+        agents, lead = self._episode["agents"], observation.shape[:-2]
+        return agents.expand(lead) if fits(agents.shape, lead) else None
+
+    def advance(self, td: TensorDictBase) -> TensorDictBase:
+        observation = td.get(keys.OBSERVATION)
+        if self.resample == "episode" and self._episode_agents(observation) is None:
+            # A new episode (or a new layout): draw its failed intersections once.
+            self._episode = {"agents": self._draw_agents(observation.shape[:-3], observation.shape[-3])}
+        return self.transform_state(td)
 
     def failed_channels(self, observation: torch.Tensor) -> torch.Tensor:
-        batch, n = observation.shape[:-3], observation.shape[-3]
-        if self.resample == "step" or batch:
-            agents = self._draw_agents(batch, n)
-        else:
-            if self._agents is None or self._agents.shape[-1] != n:
-                self._agents = self._draw_agents(torch.Size(), n)
-            agents = self._agents
+        agents = self._episode_agents(observation)
+        if agents is None:  # step mode, or a direct call outside an episode: a fresh draw
+            agents = self._draw_agents(observation.shape[:-3], observation.shape[-3])
         agents = agents.to(observation.device)
         return agents.unsqueeze(-1).expand(observation.shape[:-1])
 

@@ -77,6 +77,8 @@ def round_sizes(queries: int, rounds: int) -> list[int]:
 
 
 class _PolicyAttack(ObservationAttack):
+    reads = tuple(dict.fromkeys((*ObservationAttack.reads, *_POLICY_INPUTS)))
+
     def __init__(
         self,
         policy,

@@ -1,2 +1,0 @@
-# No attack: the clean state.
-name: none

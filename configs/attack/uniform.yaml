@@ -1,3 +1,0 @@
-# s + scale * U(-1, 1) on every existing channel.
-name: uniform
-scale: 3.5

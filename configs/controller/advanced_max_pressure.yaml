@@ -1,1 +1,0 @@
-name: advanced_max_pressure

@@ -1,2 +1,0 @@
-# Baseline: untrusted channels hold their last trusted value.
-name: last_value

@@ -1,4 +1,0 @@
-# Scenario hangzhou_1; see `mdrc scenarios`.
-name: hangzhou_1
-# Share of trips turned into emergency vehicles (Cologne8 only); null = none.
-emergency_share: null

@@ -1,4 +1,0 @@
-# Scenario newyork_2; see `mdrc scenarios`.
-name: newyork_2
-# Share of trips turned into emergency vehicles (Cologne8 only); null = none.
-emergency_share: null

@@ -1,0 +1,93 @@
+"""Checks of a composed command config that a type alone cannot express, run before any work.
+
+Examples:
+    >>> from mdrc_rl.configs import load_config
+    >>> check_command("simulate", load_config("simulate", ["env.episode_seconds=0"]))
+    Traceback (most recent call last):
+    ...
+    ValueError: env.episode_seconds must be null (the scenario's length) or between 15 and 604800 s, got 0.0
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+from omegaconf import DictConfig
+
+#: Longest episode accepted, in simulated seconds (a week); the env refuses longer ones too.
+MAX_EPISODE_SECONDS = 7 * 24 * 3600
+#: SUMO's ``--seed`` is a signed 32-bit integer.
+MAX_SEED = 2**31 - 1
+_OUTPUT_FILES = ("out", "report")
+_OUTPUT_DIRS = ("store", "figures_dir", "out_dir")
+
+
+def check_seed(key: str, value) -> None:
+    """A seed SUMO and torch accept."""
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= MAX_SEED:
+        raise ValueError(f"{key} must be an integer in [0, {MAX_SEED}] (SUMO's seed range), got {value!r}")
+
+
+def check_env(env) -> None:
+    """Env settings in their ranges (decision interval, yellow, phases, episode length, features)."""
+    if not 1 <= env.decision_interval <= 3600:
+        raise ValueError(f"env.decision_interval must be in [1, 3600] s, got {env.decision_interval}")
+    if not 0 <= env.yellow < env.decision_interval:
+        raise ValueError(f"env.yellow must be >= 0 and below env.decision_interval ({env.decision_interval}), got {env.yellow}")
+    if not 2 <= env.n_phases <= 8:
+        raise ValueError(f"env.n_phases must be in [2, 8], got {env.n_phases}")
+    seconds = env.episode_seconds
+    if seconds is not None and not env.decision_interval <= seconds <= MAX_EPISODE_SECONDS:
+        raise ValueError(f"env.episode_seconds must be null (the scenario's length) or between "
+                         f"{env.decision_interval} and {MAX_EPISODE_SECONDS} s, got {seconds}")  # fmt: skip
+    if not env.features:
+        raise ValueError("env.features must name at least one feature")
+
+
+def check_writable(key: str, path: str | None, directory: bool = False) -> None:
+    """``path`` (a file, or a directory) can be written: checked before a long run, not after."""
+    if path is None:
+        return
+    target = Path(path)
+    if not directory and target.is_dir():
+        raise ValueError(f"{key}={path} is a directory; expected a file path")
+    if directory and target.exists() and not target.is_dir():
+        raise ValueError(f"{key}={path} is a file; expected a directory")
+    parent = target if directory else target.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    try:  # a real write: os.access says yes to root on read-only and virtual file systems
+        with tempfile.TemporaryFile(dir=parent):
+            pass
+    except OSError as err:
+        raise ValueError(f"{key}={path} cannot be written: {parent} refuses new files ({err.strerror})") from err
+    if not directory and target.exists() and not os.access(target, os.W_OK):
+        raise ValueError(f"{key}={path} cannot be written (the file is read-only)")
+
+
+def check_command(command: str, cfg: DictConfig) -> DictConfig:
+    """Every check that applies to the command's config; returns it unchanged."""
+    if "env" in cfg:
+        check_env(cfg.env)
+    for key in ("seed", "recording_seed"):
+        if key in cfg:
+            check_seed(key, cfg[key])
+    for key in ("seeds", "seeds_large", "collect_seeds"):
+        if key in cfg:
+            if not cfg[key]:
+                raise ValueError(f"{key} must list at least one seed")
+            for s in cfg[key]:
+                check_seed(key, s)
+    for key in _OUTPUT_FILES:
+        if key in cfg:
+            check_writable(key, cfg[key])
+    for key in _OUTPUT_DIRS:
+        if key in cfg:
+            check_writable(key, cfg[key], directory=True)
+    if command in ("train_controller", "train_recovery") and "episode_seconds" in cfg:
+        seconds = cfg.episode_seconds
+        if seconds is not None and not 15 <= seconds <= MAX_EPISODE_SECONDS:
+            raise ValueError(f"episode_seconds must be null or between 15 and {MAX_EPISODE_SECONDS} s, got {seconds}")
+    return cfg

@@ -1,0 +1,215 @@
+"""One config per ``mdrc`` command, as dataclasses (the defaults of every setting).
+
+A command's config names its groups in ``defaults`` (scenario, controller, attack, defense,
+experiment) and holds its own settings; ``mdrc <command> key=value`` changes any of them
+and an unknown key is an error. The report grids are experiments
+(``mdrc_rl/configs/experiment/<name>.yaml``) that set a report's lists.
+
+The training commands extend the trainers' own config dataclasses, so a training default
+is written once (:class:`~mdrc_rl.trainers.controller_dqn.ControllerTrainConfig`,
+:class:`~mdrc_rl.trainers.recovery_trainer.RecoveryTrainConfig`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from omegaconf import MISSING
+
+from mdrc_rl.configs.groups import ControllerConfig, EnvConfig, ScenarioConfig
+
+STORE = "docs/results/store"
+
+
+def _defaults(*groups) -> Any:
+    return field(default_factory=lambda: [*({g: o} for g, o in groups), "_self_"])
+
+
+@dataclass
+class ScenariosCommand:
+    """``mdrc scenarios``: list the bundled scenarios (no settings)."""
+
+
+@dataclass
+class SimulateCommand:
+    """``mdrc simulate``: one closed-loop episode, metrics printed (and written to ``out``)."""
+
+    defaults: list[Any] = _defaults(("scenario", "jinan_1"), ("controller", "advanced_max_pressure"),
+                                    ("attack", "none"), ("defense", "none"))  # fmt: skip
+    scenario: ScenarioConfig = MISSING
+    controller: ControllerConfig = MISSING
+    attack: Any = MISSING
+    defense: Any = MISSING
+    env: EnvConfig = field(default_factory=EnvConfig)
+    seed: int = 0
+    """SUMO seed; the attack's and the defense's draws are seeded with it too."""
+    progress: bool = True
+    """Show a progress bar."""
+    out: str | None = None
+    """Write the metrics as JSON here (None: print only)."""
+
+
+@dataclass
+class CompareCommand:
+    """``mdrc compare``: several controllers and seeds, one table."""
+
+    defaults: list[Any] = _defaults(("scenario", "jinan_1"), ("attack", "none"), ("defense", "none"))
+    scenario: ScenarioConfig = MISSING
+    attack: Any = MISSING
+    defense: Any = MISSING
+    env: EnvConfig = field(default_factory=EnvConfig)
+    controllers: list[str] = field(default_factory=lambda: ["advanced_max_pressure", "fixed_time"])
+    seeds: list[int] = field(default_factory=lambda: [0])
+    progress: bool = True
+    out: str | None = None
+    """Write every run's metrics as a JSON list here."""
+
+
+@dataclass
+class BaselinesCommand:
+    """``mdrc baselines``: rule-based controllers on many scenarios (resumable, through the store)."""
+
+    defaults: list[Any] = _defaults(("experiment", "baselines"))
+    env: EnvConfig = field(default_factory=EnvConfig)
+    scenarios: list[str] = MISSING
+    controllers: list[str] = MISSING
+    seeds: list[int] = MISSING
+    large: list[str] = field(default_factory=list)
+    """Scenarios run with ``seeds_large`` only (196 intersections, minutes per episode)."""
+    seeds_large: list[int] = field(default_factory=lambda: [0])
+    store: str = STORE
+    """The result store's directory."""
+    report: str = "docs/results/baselines.md"
+    progress: bool = True
+
+
+@dataclass
+class ControllersReportCommand:
+    """``mdrc controllers-report``: evaluate the shipped controllers, learning curves as PNG."""
+
+    defaults: list[Any] = _defaults(("experiment", "controllers"))
+    env: EnvConfig = field(default_factory=EnvConfig)
+    seeds: list[int] = MISSING
+    reference: list[str] = MISSING
+    """Rule-based controllers evaluated beside the learned ones."""
+    store: str = STORE
+    figures_dir: str = "docs/results/figures"
+    report: str = "docs/results/controllers.md"
+    progress: bool = True
+
+
+@dataclass
+class AttacksReportCommand:
+    """``mdrc attacks-report``: controllers under every attack, no defense."""
+
+    defaults: list[Any] = _defaults(("experiment", "attacks"))
+    env: EnvConfig = field(default_factory=EnvConfig)
+    scenarios: list[str] = MISSING
+    controllers: list[str] = MISSING
+    attacks: list[str] = MISSING
+    """Attack specs: an option of the attack group with changes, ``name:key=value,key=value``."""
+    seeds: list[int] = MISSING
+    store: str = STORE
+    figures_dir: str = "docs/results/figures"
+    report: str = "docs/results/attacks.md"
+    render_only: bool = False
+    """Write the report from the records so far; run nothing."""
+    progress: bool = True
+
+
+@dataclass
+class RecoveryReportCommand:
+    """``mdrc recovery-report``: recovery fidelity and closed-loop ATT with a defense."""
+
+    defaults: list[Any] = _defaults(("experiment", "recovery"))
+    env: EnvConfig = field(default_factory=EnvConfig)
+    scenarios: list[str] = MISSING
+    attacks: list[str] = MISSING
+    """Attack specs of the fidelity tables and the closed loop."""
+    closed_loop_attacks: list[str] = MISSING
+    """Attack specs run in closed loop only (policy-aware ones query a live controller)."""
+    defenses: dict[str, str] = MISSING
+    """Fidelity columns: label -> defense spec (``name:key=value,...`` of the defense group)."""
+    closed_loop_defense: str = MISSING
+    """The defense spec in front of the controllers in closed loop."""
+    controllers: list[str] = MISSING
+    seeds: list[int] = MISSING
+    recording_controller: str = "advanced_max_pressure"
+    """Controller of the clean recorded episode the fidelity runs replay."""
+    recording_seed: int = 0
+    fidelity_only: bool = False
+    """Skip the closed-loop episodes."""
+    store: str = STORE
+    report: str = "docs/results/recovery.md"
+    progress: bool = True
+
+
+@dataclass
+class DefenseDemoCommand:
+    """``mdrc defense-demo``: clean / attacked / attacked + defense on a city the model never saw."""
+
+    defaults: list[Any] = _defaults(("scenario", "jinan_1"), ("controller", "advanced_max_pressure"),
+                                    ("attack", "gaussian"), ("defense", "mdrc"))  # fmt: skip
+    scenario: ScenarioConfig = MISSING
+    controller: ControllerConfig = MISSING
+    attack: Any = MISSING
+    defense: Any = MISSING
+    env: EnvConfig = field(default_factory=EnvConfig)
+    seed: int = 0
+    retrain: bool = False
+    """Train the recovery model on the city ``defense.model`` names instead of loading the shipped one."""
+    store: str = STORE
+    out_dir: str = "docs/results/demo"
+    progress: bool = True
+
+
+def training_commands() -> dict[str, type]:
+    """The training commands' configs (built on the trainers' dataclasses, imported here)."""
+    from mdrc_rl.trainers.controller_dqn import ControllerTrainConfig
+    from mdrc_rl.trainers.recovery_trainer import RecoveryTrainConfig
+
+    @dataclass
+    class TrainControllerCommand(ControllerTrainConfig):
+        """``mdrc train-controller``: DQN training of a learned controller (the paper's settings)."""
+
+        defaults: list[Any] = _defaults(("scenario", "jinan_1"), ("controller", "advanced_mplight"))
+        scenario: Any = MISSING
+        controller: Any = MISSING
+        resume: bool = False
+        """Continue the run in out_dir where it stopped."""
+        ship: bool = False
+        """Copy the result into the package's shipped checkpoints."""
+
+    @dataclass
+    class TrainRecoveryCommand(RecoveryTrainConfig):
+        """``mdrc train-recovery``: single-city training of the MDRC denoiser."""
+
+        defaults: list[Any] = _defaults(("scenario", "jinan_2"))
+        scenario: Any = MISSING
+        data: Any = None
+        """A trajectory file to train on; None: collected (or reused from the store)."""
+        name: Any = None
+        """Run name; None: the scenario's name."""
+        collect_controller: str = "advanced_max_pressure"
+        """Controller of the offline episodes."""
+        collect_seeds: list[int] = field(default_factory=lambda: [0])
+        """Seeds of the offline episodes (one episode each)."""
+        store: str = "runs/store"
+        """Where collected trajectories are kept, keyed by their settings."""
+        resume: bool = False
+        ship: bool = False
+
+    return {"train_controller": TrainControllerCommand, "train_recovery": TrainRecoveryCommand}
+
+
+COMMANDS: dict[str, type] = {
+    "scenarios": ScenariosCommand,
+    "simulate": SimulateCommand,
+    "compare": CompareCommand,
+    "baselines": BaselinesCommand,
+    "controllers_report": ControllersReportCommand,
+    "attacks_report": AttacksReportCommand,
+    "recovery_report": RecoveryReportCommand,
+    "defense_demo": DefenseDemoCommand,
+}

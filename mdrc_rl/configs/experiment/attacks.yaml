@@ -1,0 +1,19 @@
+# @package _global_
+# `mdrc attacks-report`: controllers under every attack with no defense, the paper's "base"
+# column (docs/results/attacks.md). An attack is an option of the attack group with changes.
+scenarios: [jinan_1, hangzhou_1]
+controllers: [advanced_max_pressure, advanced_mplight, advanced_colight, fixed_time]
+seeds: [0, 1, 2]
+attacks:
+  - "gaussian:scale=3.5"
+  - "gaussian:scale=4.0"
+  - "uniform:scale=3.5"
+  - "uniform:scale=4.0"
+  - "mad:scale=3.5"
+  - "mad:scale=4.0"
+  - "minq:scale=3.5"
+  - "minq:scale=4.0"
+  - mask_25
+  - mask_50
+  - kriging
+  - random_missing

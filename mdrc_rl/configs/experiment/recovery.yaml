@@ -1,0 +1,27 @@
+# @package _global_
+# `mdrc recovery-report`: recovery fidelity on a replayed clean episode, and closed-loop ATT
+# with MDRC in front (docs/results/recovery.md). Defenses are options of the defense group.
+scenarios: [jinan_1, hangzhou_1]
+controllers: [advanced_max_pressure, advanced_mplight]
+seeds: [0, 1, 2]
+attacks:
+  - "gaussian:scale=3.5"
+  - "gaussian:scale=4.0"
+  - "uniform:scale=3.5"
+  - "uniform:scale=4.0"
+  - mask_25
+  - mask_50
+# Closed loop only: they query a live controller (the last two query MDRC + controller).
+closed_loop_attacks:
+  - "mad:scale=3.5"
+  - "mad:scale=4.0"
+  - "minq:scale=3.5"
+  - "minq:scale=4.0"
+  - "mad:scale=4.0,knows_defense=true"
+  - "minq:scale=4.0,knows_defense=true"
+defenses:
+  corrupted input: none
+  last value held: last_value
+  Kalman: kalman
+  MDRC: mdrc
+closed_loop_defense: mdrc

@@ -1,0 +1,216 @@
+"""The config groups: scenario, env, controller, attack and defense, as dataclasses.
+
+These dataclasses are the one source of every default. They are registered as Hydra
+structured configs (:mod:`mdrc_rl.configs.store`), so ``attack=mad attack.scale=4.0`` picks
+the ``mad`` option of the ``attack`` group and changes one of its fields; a field that does
+not exist is an error. The same options build the configs of a report grid from specs such
+as ``"mad:scale=4.0,queries=64"`` (:func:`mdrc_rl.configs.option_from_spec`).
+
+Examples:
+    >>> ATTACK_OPTIONS["mask_50"]().directions
+    ['W', 'E']
+    >>> DEFENSE_OPTIONS["mdrc"]().steps
+    4
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass
+class ScenarioConfig:
+    """Which city runs."""
+
+    name: str = "jinan_1"
+    """A bundled scenario (``mdrc scenarios`` lists them)."""
+    emergency_share: float | None = None
+    """Share of trips turned into emergency vehicles (Cologne8 only); None = none."""
+
+
+@dataclass
+class EnvConfig:
+    """Settings of :class:`~mdrc_rl.envs.TrafficSignalEnv` (the controller's features are added)."""
+
+    features: list[str] = field(default_factory=lambda: ["pressure", "running"])
+    """Per-channel sensor features: pressure, running, queue, count, raw_pressure, outgoing_queue."""
+    n_phases: int = 4
+    """Phases per intersection."""
+    decision_interval: int = 15
+    """Seconds between decisions."""
+    yellow: int = 5
+    """Yellow seconds on a phase change (part of the decision interval)."""
+    episode_seconds: float | None = None
+    """Simulated seconds per episode; None: the scenario's length (3,600 s)."""
+    reward: str = "queue"
+    """queue or pressure."""
+    reward_scale: float = 0.25
+    """Factor on the reward."""
+    time_to_teleport: float = 300.0
+    """SUMO's jam teleport threshold in s; -1 disables teleports."""
+
+
+@dataclass
+class ControllerConfig:
+    """The signal controller (learned ones load the checkpoint shipped for the scenario)."""
+
+    name: str = "advanced_max_pressure"
+    """fixed_time, max_pressure, advanced_max_pressure, advanced_mplight, advanced_colight."""
+
+
+CONTROLLER_NAMES = ("fixed_time", "max_pressure", "advanced_max_pressure", "advanced_mplight", "advanced_colight")
+
+
+# ----------------------------------------------------------------------------- attacks
+@dataclass
+class NoAttackConfig:
+    """No attack: the clean state."""
+
+    name: str = "none"
+
+
+@dataclass
+class NoiseAttackConfig:
+    """``gaussian``: s + scale * N(0, 1); ``uniform``: s + scale * U(-1, 1), on existing channels."""
+
+    name: str = "gaussian"
+    scale: float = 3.5
+    """Noise scale in sensor units."""
+
+
+@dataclass
+class PolicyAwareAttackConfig:
+    """``mad`` (largest action difference) or ``minq`` (lowest clean Q) within |delta| <= scale."""
+
+    name: str = "mad"
+    scale: float = 3.5
+    """Radius of the l-infinity ball."""
+    queries: int = 32
+    """Candidates evaluated per decision (the query budget)."""
+    rounds: int = 4
+    """Rounds the budget is spent over."""
+    method: str = "query"
+    """query (black box) or pgd (white box, gradients through the queried policy)."""
+    pgd_steps: int = 10
+    """PGD steps (method pgd)."""
+    per_intersection: bool = True
+    """Best candidate per intersection (true) or one for the whole network (false)."""
+    objective: str = "auto"
+    """What MinQ minimises: auto, q_values or scores (see MinQAttack)."""
+    knows_defense: bool = False
+    """Query the defense followed by the controller (needs a defense)."""
+
+
+@dataclass
+class DetectorConfig:
+    """An imperfect fault detector after a sensor failure."""
+
+    recall: float = 1.0
+    precision: float = 1.0
+
+
+@dataclass
+class SensorFailureConfig:
+    """Directional sensors fail: [W] is the 25% mask, [W, E] the 50% mask."""
+
+    name: str = "sensor_failure"
+    directions: list[str] = field(default_factory=lambda: ["W"])
+    detector: DetectorConfig | None = None
+    """None: a perfect detector (the failure mask itself)."""
+
+
+@dataclass
+class IntersectionFailureConfig:
+    """All sensors of round(rate * N) random intersections fail ("kriging missing")."""
+
+    name: str = "intersection_failure"
+    rate: float = 0.125
+    resample: str = "episode"
+    """episode: the same intersections all episode; step: new ones every decision."""
+    detector: DetectorConfig | None = None
+
+
+@dataclass
+class RandomMissingConfig:
+    """Channels drop out independently at every decision ("random missing")."""
+
+    name: str = "random_missing"
+    rate: float = 0.125
+    detector: DetectorConfig | None = None
+
+
+#: Option name of the ``attack`` group -> its config.
+ATTACK_OPTIONS: dict[str, Any] = {
+    "none": NoAttackConfig,
+    "gaussian": NoiseAttackConfig,
+    "uniform": lambda: NoiseAttackConfig(name="uniform"),
+    "mad": PolicyAwareAttackConfig,
+    "minq": lambda: PolicyAwareAttackConfig(name="minq"),
+    "mask_25": SensorFailureConfig,
+    "mask_50": lambda: SensorFailureConfig(directions=["W", "E"]),
+    "kriging": IntersectionFailureConfig,
+    "random_missing": RandomMissingConfig,
+}
+
+
+# ----------------------------------------------------------------------------- defenses
+@dataclass
+class NoDefenseConfig:
+    """No defense: the controller sees what the sensors (or the attacker) deliver."""
+
+    name: str = "none"
+
+
+@dataclass
+class LastValueConfig:
+    """Baseline: untrusted channels hold their last trusted value."""
+
+    name: str = "last_value"
+
+
+@dataclass
+class KalmanConfig:
+    """Baseline: a scalar Kalman filter per channel (random walk)."""
+
+    name: str = "kalman"
+    model: str = "jinan_2"
+    """Recovery checkpoint whose training data gives the process variance (city or path)."""
+    noise_std: Any = "from_attack"
+    """from_attack (oracle: the attack's noise std) or a number."""
+
+
+@dataclass
+class MDRCConfig:
+    """MDRC state recovery in front of the controller."""
+
+    name: str = "mdrc"
+    model: str = "jinan_2"
+    """A shipped model's training city (transforms/checkpoints/mdrc__<city>.pt) or a path."""
+    noise_std: Any = "from_attack"
+    """from_attack (oracle), estimate (blind, every step) or a number."""
+    mode: str = "auto"
+    """auto: inpaint untrusted channels, denoise unless noise_std is 0; or denoise, inpaint, both."""
+    steps: int = 4
+    """Strided DDIM steps of the partial denoising."""
+    repaint_steps: int = 10
+    """Strided reverse steps of RePaint, from T."""
+    resamples: int = 2
+    """RePaint's U."""
+    eta: float = 0.0
+    """0: deterministic DDIM."""
+    repaint_eta: float = 1.0
+    """Stochasticity of RePaint's reverse steps."""
+    ensemble: int = 1
+    """Samples averaged per recovery (batched)."""
+    when: str = "always"
+    """always, or flagged: only intersections whose sensor mask flags a channel."""
+
+
+#: Option name of the ``defense`` group -> its config.
+DEFENSE_OPTIONS: dict[str, Any] = {
+    "none": NoDefenseConfig,
+    "last_value": LastValueConfig,
+    "kalman": KalmanConfig,
+    "mdrc": MDRCConfig,
+}

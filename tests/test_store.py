@@ -1,0 +1,118 @@
+"""The result store: a record is reused only under exactly the config that made it."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from mdrc_rl.evaluation import grid
+from mdrc_rl.evaluation.grid import episode_config, run_grid
+from mdrc_rl.evaluation.store import ResultStore, canonical, config_key
+
+SHORT = {"episode_seconds": 30}
+
+
+@pytest.fixture
+def counted(monkeypatch):
+    """Counts the episodes that really run (they still run)."""
+    calls = []
+    real = grid.run_config
+
+    def run(cfg, progress=False):
+        calls.append(cfg)
+        return real(cfg, progress)
+
+    monkeypatch.setattr(grid, "run_config", run)
+    return calls
+
+
+def small_checkpoint(path, seed):
+    import torch
+
+    from mdrc_rl.diffusion import ConditionalDenoiser
+    from mdrc_rl.diffusion.recovery import DiffusionRecovery
+    from mdrc_rl.transforms.recovery_checkpoint import save_recovery
+
+    torch.manual_seed(seed)
+    den = ConditionalDenoiser(embed_dim=8, hidden_dim=16, attention_dim=8, heads=2)
+    return save_recovery(DiffusionRecovery(den, ("pressure", "running"), diffusion_steps=20), path)
+
+
+def test_canonical_form_and_key_ignore_order_not_values():
+    a = {"attack": {"name": "gaussian", "scale": 3.5}, "seed": 0}
+    b = {"seed": 0, "attack": {"scale": 3.5, "name": "gaussian"}}
+    assert canonical(a) == canonical(b) and config_key(a) == config_key(b)
+    assert config_key(a) != config_key({**a, "attack": {"name": "gaussian", "scale": 3.504}})
+    with pytest.raises(ValueError, match="finite"):
+        canonical({"x": float("nan")})
+    with pytest.raises(TypeError, match="plain values"):
+        canonical({"x": object()})
+
+
+def test_record_holds_config_version_commit_and_is_refused_if_edited(tmp_path):
+    store = ResultStore(tmp_path)
+    cfg = {"scenario": "grid2x2", "seed": 1}
+    record = store.put("episode", cfg, {"att": 1.0}, label="x")
+    assert record["config"] == cfg and record["mdrc_rl_version"] and "git_commit" in record
+    path = next((tmp_path / "episode").iterdir())
+    assert path.name.startswith("x--") and store.get("episode", cfg) == {"att": 1.0}
+    # A record whose stored config is not the requested one is never reused.
+    data = json.loads(path.read_text())
+    data["config"]["seed"] = 2
+    path.write_text(json.dumps(data))
+    assert store.get("episode", cfg) is None
+    path.write_text("{ truncated")
+    assert store.get("episode", cfg) is None
+
+
+def test_artefact_is_refused_when_its_bytes_change(tmp_path):
+    store = ResultStore(tmp_path)
+    cfg = {"kind": "trajectories", "seeds": [0]}
+    path = store.put_artefact("trajectories", cfg, lambda p: p.write_bytes(b"abc") and p, label="t")
+    assert store.artefact("trajectories", cfg) == path
+    path.write_bytes(b"abd")
+    assert store.artefact("trajectories", cfg) is None
+
+
+def test_labels_do_not_key_results():
+    a = episode_config("grid2x2", "fixed_time", 0, attack={"name": "gaussian", "scale": 3.5})
+    b = episode_config("grid2x2", "fixed_time", 0, attack={"name": "gaussian", "scale": 3.504})
+    assert grid.episode_label(a) != grid.episode_label(b) and config_key(a) != config_key(b)
+    # Defaults are filled in: a partial and a full config of the same run are one record.
+    full = episode_config("grid2x2", "fixed_time", 0, attack={"name": "mad", "scale": 4.0, "queries": 32, "rounds": 4})
+    assert config_key(full) == config_key(episode_config("grid2x2", "fixed_time", 0, attack={"name": "mad", "scale": 4.0}))
+
+
+@pytest.mark.sumo
+def test_every_kind_of_setting_change_recomputes(tmp_path, counted):
+    """Attack scale (third decimal), an MDRC option, the checkpoint's content, an env setting."""
+    store = ResultStore(tmp_path / "store")
+    model = small_checkpoint(tmp_path / "m.pt", seed=0)
+    base = dict(scenarios=["grid2x2"], controllers=["advanced_max_pressure"], seeds=[0], progress=False)
+    attack = {"name": "gaussian", "scale": 3.5}
+    mdrc = {"name": "mdrc", "model": str(model), "noise_std": 3.5}
+
+    run_grid(store, attacks=[attack], defenses=[mdrc], env=SHORT, **base)
+    assert len(counted) == 1
+    run_grid(store, attacks=[attack], defenses=[mdrc], env=SHORT, **base)
+    assert len(counted) == 1  # same settings: reused
+    run_grid(store, attacks=[{**attack, "scale": 3.504}], defenses=[mdrc], env=SHORT, **base)
+    assert len(counted) == 2  # attack scale in the third decimal
+    run_grid(store, attacks=[attack], defenses=[{**mdrc, "steps": 3}], env=SHORT, **base)
+    assert len(counted) == 3  # an MDRC option
+    small_checkpoint(model, seed=1)  # same path, other weights
+    run_grid(store, attacks=[attack], defenses=[mdrc], env=SHORT, **base)
+    assert len(counted) == 4  # another checkpoint file content
+    run_grid(store, attacks=[attack], defenses=[mdrc], env={**SHORT, "time_to_teleport": 120}, **base)
+    assert len(counted) == 5  # an env setting
+    results = run_grid(store, attacks=[attack], defenses=[mdrc], env={**SHORT, "time_to_teleport": 120}, **base)
+    assert len(counted) == 5 and results[0]["config"]["env"]["time_to_teleport"] == 120.0
+    assert len(list((tmp_path / "store" / "episode").glob("*.json"))) == 5
+
+
+@pytest.mark.sumo
+def test_run_false_reads_only(tmp_path, counted):
+    store = ResultStore(tmp_path)
+    assert run_grid(store, ["grid2x2"], ["fixed_time"], [0], env=SHORT, progress=False, run=False) == []
+    assert not counted
