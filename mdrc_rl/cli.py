@@ -4,7 +4,7 @@ Every command has a config (``mdrc_rl/configs``: dataclasses registered with Hyd
 grids as experiments). ``key=value`` arguments anywhere on the line are Hydra overrides of
 it (``attack=mad attack.scale=4.0 defense=mdrc env.episode_seconds=600``); the ``--flags``
 are shorthands that become the same overrides (``--seed 3`` is ``seed=3``). An unknown key,
-group option or flag is an error.
+group option or flag is an error. ``--show-config`` prints the composed config and exits.
 
 Commands:
     mdrc scenarios                      list the bundled scenarios
@@ -124,6 +124,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     for command, flags in FLAGS.items():
         p = sub.add_parser(command, help=HELP[command], description=f"{HELP[command]}; config `{command.replace('-', '_')}`")
+        p.add_argument("--show-config", action="store_true", help="print the composed config (YAML) and exit")
         for flag, (key, kind) in flags.items():
             if kind in ("true", "false"):
                 p.add_argument(flag, action="store_true", help=f"{key}={kind}")
@@ -149,6 +150,11 @@ def parse(argv: Sequence[str]) -> tuple[str, object]:
     if both:
         raise ValueError(f"{both} given both as a flag and as key=value; give each setting once")
     cfg = load_config(command.replace("-", "_"), [*from_flags, *overrides])
+    if args.show_config:
+        from omegaconf import OmegaConf
+
+        print(OmegaConf.to_yaml(cfg), end="")
+        return "show-config", cfg
     return command, check_command(command.replace("-", "_"), cfg)
 
 
@@ -323,6 +329,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     try:
         command, cfg = parse(argv)
+        if command == "show-config":
+            return 0
         _set_torch_threads()
         return COMMANDS[command](cfg)
     except (ValueError, TypeError) as err:

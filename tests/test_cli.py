@@ -67,6 +67,12 @@ def test_unknown_names_and_bad_values_are_clear_errors(capsys, tmp_path, monkeyp
         assert message in capsys.readouterr().err, argv
 
 
+def test_show_config_prints_the_composed_config(capsys):
+    assert main(["simulate", "defense=mdrc", "defense.steps=8", "--show-config", "--seed", "4"]) == 0
+    out = capsys.readouterr().out
+    assert "steps: 8" in out and "seed: 4" in out and "name: mdrc" in out
+
+
 def test_split_overrides_keeps_attack_specs_as_flag_values():
     rest, overrides = split_overrides(["--attacks", "mad:scale=4.0,queries=8", "mask_25", "seeds=[0]"])
     assert rest == ["--attacks", "mad:scale=4.0,queries=8", "mask_25"] and overrides == ["seeds=[0]"]
