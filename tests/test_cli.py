@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -99,7 +99,7 @@ def test_defense_demo_smoke(tmp_path):
 
 def test_installed_mdrc_runs_outside_the_repo(tmp_path):
     """The console script from another directory: configs come from the package, not the cwd."""
-    mdrc = shutil.which("mdrc") or str(Path(__file__).resolve().parents[1] / ".venv" / "bin" / "mdrc")
+    mdrc = Path(sys.executable).parent / "mdrc"  # the console script of the interpreter running the tests
     out = tmp_path / "m.json"
     proc = subprocess.run([mdrc, "simulate", "--scenario", "grid2x2", "env.episode_seconds=60", "--quiet",
                            "--out", str(out)], cwd=tmp_path, capture_output=True, text=True, timeout=300)  # fmt: skip
