@@ -45,7 +45,8 @@ def render(results: Sequence[dict], command: str, scenarios: Sequence[str], cont
         "`--seed`; vehicles have no driver imperfection, so seeds differ only through SUMO's",
         "speed factors and insertion).",
         "",
-        f"Made by: `{command}` (resumable: finished runs are kept in `docs/results/baselines/`).",
+        f"Made by: `{command}` (the `baselines` experiment; resumable: every episode is a record of",
+        "the result store `docs/results/store/`, keyed by its full config).",
         f"Machine: {platform.machine()}, {platform.system()} {platform.release()}, Python "
         f"{platform.python_version()}; wall time per episode in the last column.",
         "",
