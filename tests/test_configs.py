@@ -36,6 +36,19 @@ def test_every_command_has_a_config_that_composes():
         assert OmegaConf.missing_keys(cfg) == set(), name
 
 
+def test_an_experiment_sets_every_value_it_names():
+    """Each key of an experiment YAML reaches the composed config (the dataclass default must not win)."""
+    import yaml
+
+    for path in sorted((PACKAGE / "configs" / "experiment").glob("*.yaml")):
+        command = {"baselines": "baselines", "controllers": "controllers_report", "attacks": "attacks_report",
+                   "recovery": "recovery_report"}[path.stem]  # fmt: skip
+        cfg = OmegaConf.to_container(load_config(command), resolve=True)
+        for key, value in yaml.safe_load(path.read_text()).items():
+            assert cfg[key] == value, (path.name, key)
+    assert load_config("baselines", ["large=[]"]).large == []
+
+
 def test_configs_ship_inside_the_package_not_the_repo_root():
     assert not (REPO / "configs").exists(), "configs live in mdrc_rl/configs (package data), not the repo root"
     experiments = sorted(p.name for p in (PACKAGE / "configs" / "experiment").glob("*.yaml"))

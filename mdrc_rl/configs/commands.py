@@ -23,7 +23,9 @@ STORE = "docs/results/store"
 
 
 def _defaults(*groups) -> Any:
-    return field(default_factory=lambda: [*({g: o} for g, o in groups), "_self_"])
+    # `_self_` first: a group option (an experiment's lists) overrides the dataclass's own
+    # defaults, and the command line overrides both.
+    return field(default_factory=lambda: ["_self_", *({g: o} for g, o in groups)])
 
 
 @dataclass
