@@ -66,7 +66,7 @@ HELP = {
     "baselines": "rule-based controllers on many scenarios (resumable)",
     "train-controller": "train Advanced-MPLight or Advanced-CoLight (DQN)",
     "controllers-report": "evaluate the shipped controllers and write the report",
-    "defense-demo": "clean / attacked / attacked + MDRC on an unseen city",
+    "defense-demo": "clean / attacked / attacked + MDRC on demand the model never saw",
     "train-recovery": "train the MDRC denoiser on one city's offline data",
     "attacks-report": "controllers under every attack, no defense (resumable)",
     "recovery-report": "recovery fidelity and closed-loop ATT with MDRC (resumable)",

@@ -149,7 +149,7 @@ class RecoveryReportCommand:
 
 @dataclass
 class DefenseDemoCommand:
-    """``mdrc defense-demo``: clean / attacked / attacked + defense on a city the model never saw."""
+    """``mdrc defense-demo``: clean / attacked / attacked + defense on traffic the model never saw."""
 
     defaults: list[Any] = _defaults(("scenario", "jinan_1"), ("controller", "advanced_max_pressure"),
                                     ("attack", "gaussian"), ("defense", "mdrc"))  # fmt: skip

@@ -1,9 +1,10 @@
-"""The README's main job: MDRC at work on an unseen city.
+"""The README's main job: MDRC at work on traffic its model never saw.
 
 A recovery model trained on offline data of the city ``defense.model`` names (jinan_2,
 collected with Advanced-MaxPressure; the shipped model, or retrained with ``retrain=true``)
 is put in front of Advanced-MaxPressure on ``scenario`` (jinan_1) under the configured
-attack (Gaussian noise of scale 3.5 by default).
+attack (Gaussian noise of scale 3.5 by default). jinan_1 and jinan_2 share one road
+network, so this shows a new demand, not a new city.
 Three closed-loop episodes on the same seed: clean, attacked, attacked + MDRC. The ATTs go
 in a table; one intersection's sensor values over time (clean, received, recovered) in a
 PNG.
