@@ -270,3 +270,15 @@ def test_emergency_cologne8_runs_in_sumo(cache):
     )
     assert proc.returncode == 0, proc.stderr
     assert "Error" not in proc.stderr
+
+
+def test_scenarios_name_their_road_network():
+    """jinan_1/2/3 are one network with three demands: a transfer means another network."""
+    from mdrc_rl.scenarios import get_scenario
+
+    networks = {name: get_scenario(name).network for name in ("jinan_1", "jinan_2", "jinan_3", "hangzhou_1",
+                                                              "hangzhou_2", "newyork_1", "newyork_2", "cologne8")}  # fmt: skip
+    assert len({networks[n] for n in ("jinan_1", "jinan_2", "jinan_3")}) == 1
+    assert networks["hangzhou_1"] == networks["hangzhou_2"] != networks["jinan_1"]
+    assert networks["newyork_1"] == networks["newyork_2"]
+    assert len(set(networks.values())) == 4

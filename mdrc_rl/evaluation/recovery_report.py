@@ -75,6 +75,31 @@ def run_fidelity(store: ResultStore, scenarios, attack_specs, defenses: Mapping[
     return out
 
 
+def trained_on(defense_spec: str, scenarios) -> list[str]:
+    """Report lines: which city the defense's model learned from, and which rows are a transfer.
+
+    Examples:
+        >>> trained_on("mdrc", ["jinan_1", "hangzhou_1"])[1]
+        'so hangzhou_1 is a road network it never saw; jinan_1 shares its road network (another demand, not another city).'
+    """
+    from mdrc_rl.scenarios import get_scenario, list_scenarios
+
+    model = str(option_from_spec("defense", defense_spec).get("model", ""))
+    known = {info.name for info in list_scenarios()}
+    if model not in known:
+        return [f"The defense's model is `{model}`."]
+    network = get_scenario(model).network
+    same = [s for s in scenarios if s in known and get_scenario(s).network == network]
+    other = [s for s in scenarios if s not in same]
+    parts = []
+    if other:
+        parts.append(f"{', '.join(other)} {'is a road network' if len(other) == 1 else 'are road networks'} it never saw")
+    if same:
+        parts.append(f"{', '.join(same)} {'shares' if len(same) == 1 else 'share'} its road network (another demand, not another city)")
+    return [f"The defense's model was trained on {model} only (`mdrc train-recovery --scenario {model}`),",
+            "so " + "; ".join(parts) + "."]
+
+
 def render(fidelity: dict, closed: list[dict], scenarios, attack_specs, closed_specs, defenses: Mapping[str, str],
            closed_defense: str, controllers, seeds, command) -> str:  # fmt: skip
     """The Markdown report from fidelity results and closed-loop episodes."""
@@ -87,10 +112,10 @@ def render(fidelity: dict, closed: list[dict], scenarios, attack_specs, closed_s
         "# State recovery: fidelity and closed-loop ATT",
         "",
         f"Made by: `{command}`. Machine: {platform.machine()}, 2 vCPUs, Python {platform.python_version()}.",
-        "MDRC here is the single-city model trained on jinan_2 only (`mdrc train-recovery --scenario",
-        "jinan_2`), so every city below is unseen by it. Kalman: process variance from the same",
-        "training data, noise variance from the attack. Defenders are told the attack's noise std",
-        "(`noise_std: from_attack`); masks come from a perfect fault detector.",
+        *trained_on(closed_defense, scenarios),
+        "Kalman: process variance from the same training data, noise variance from the attack.",
+        "**Oracle settings**: the defenders are told the attack's noise std (`noise_std:",
+        "from_attack`) and masks come from a perfect fault detector; a blind defense estimates both.",
         "",
         "## Fidelity (open loop, one clean recorded episode per city replayed through attack and defense)",
         "",

@@ -31,6 +31,8 @@ class ScenarioInfo:
         description: One sentence about the scenario.
         begin: Simulation begin time (s).
         duration: Episode length (s).
+        network: The road network; scenarios that share one differ only in demand, so a
+            transfer to another city means another ``network``.
     """
 
     name: str
@@ -40,6 +42,11 @@ class ScenarioInfo:
     description: str
     begin: float = 0.0
     duration: float = 3600.0
+    network: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.network:  # a scenario of its own network unless said otherwise
+            object.__setattr__(self, "network", self.name)
 
 
 _JINAN = "JiNan 3x4 grid, real-world demand (CityFlow roadnet_3_4), converted to SUMO"
@@ -47,17 +54,18 @@ _HANGZHOU = "Hangzhou 4x4 grid, real-world demand (CityFlow roadnet_4_4), conver
 _NEWYORK = "Manhattan 28x7 grid from SUMO plain files"
 
 _REGISTRY = (
-    ScenarioInfo("jinan_1", 12, 6295, "CityFlow anon_3_4_jinan_real", _JINAN),
-    ScenarioInfo("jinan_2", 12, 4365, "CityFlow anon_3_4_jinan_real_2000", _JINAN),
-    ScenarioInfo("jinan_3", 12, 5494, "CityFlow anon_3_4_jinan_real_2500", _JINAN),
-    ScenarioInfo("hangzhou_1", 16, 2983, "CityFlow anon_4_4_hangzhou_real", _HANGZHOU),
-    ScenarioInfo("hangzhou_2", 16, 6984, "CityFlow anon_4_4_hangzhou_real_5816", _HANGZHOU),
+    ScenarioInfo("jinan_1", 12, 6295, "CityFlow anon_3_4_jinan_real", _JINAN, network="jinan"),
+    ScenarioInfo("jinan_2", 12, 4365, "CityFlow anon_3_4_jinan_real_2000", _JINAN, network="jinan"),
+    ScenarioInfo("jinan_3", 12, 5494, "CityFlow anon_3_4_jinan_real_2500", _JINAN, network="jinan"),
+    ScenarioInfo("hangzhou_1", 16, 2983, "CityFlow anon_4_4_hangzhou_real", _HANGZHOU, network="hangzhou"),
+    ScenarioInfo("hangzhou_2", 16, 6984, "CityFlow anon_4_4_hangzhou_real_5816", _HANGZHOU, network="hangzhou"),
     ScenarioInfo(
         "newyork_1",
         196,
         15841,
         "LibSignal manhattan_28x7 (SUMO)",
         f"{_NEWYORK}, its full route file (16317 vehicles, 15841 in the hour)",
+        network="newyork",
     ),
     ScenarioInfo(
         "newyork_2",
@@ -65,6 +73,7 @@ _REGISTRY = (
         10627,
         "LibSignal manhattan_28x7, 2/3 by id hash",
         f"{_NEWYORK}, the vehicles whose id hash falls in a fixed 2/3",
+        network="newyork",
     ),
     ScenarioInfo(
         "cologne8",
