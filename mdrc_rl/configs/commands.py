@@ -69,63 +69,64 @@ class CompareCommand:
 
 
 @dataclass
-class BaselinesCommand:
+class _ReportCommand:
+    """What every report shares: env settings, the result store, the report file, progress."""
+
+    env: EnvConfig = field(default_factory=EnvConfig)
+    store: str = STORE
+    """The result store's directory."""
+    report: str = MISSING
+    """The Markdown report written."""
+    progress: bool = True
+
+
+@dataclass
+class BaselinesCommand(_ReportCommand):
     """``mdrc baselines``: rule-based controllers on many scenarios (resumable, through the store)."""
 
     defaults: list[Any] = _defaults(("experiment", "baselines"))
-    env: EnvConfig = field(default_factory=EnvConfig)
     scenarios: list[str] = MISSING
     controllers: list[str] = MISSING
     seeds: list[int] = MISSING
     large: list[str] = field(default_factory=list)
     """Scenarios run with ``seeds_large`` only (196 intersections, minutes per episode)."""
     seeds_large: list[int] = field(default_factory=lambda: [0])
-    store: str = STORE
-    """The result store's directory."""
     report: str = "docs/results/baselines.md"
-    progress: bool = True
 
 
 @dataclass
-class ControllersReportCommand:
+class ControllersReportCommand(_ReportCommand):
     """``mdrc controllers-report``: evaluate the shipped controllers, learning curves as PNG."""
 
     defaults: list[Any] = _defaults(("experiment", "controllers"))
-    env: EnvConfig = field(default_factory=EnvConfig)
     seeds: list[int] = MISSING
     reference: list[str] = MISSING
     """Rule-based controllers evaluated beside the learned ones."""
-    store: str = STORE
     figures_dir: str = "docs/results/figures"
     report: str = "docs/results/controllers.md"
-    progress: bool = True
 
 
 @dataclass
-class AttacksReportCommand:
+class AttacksReportCommand(_ReportCommand):
     """``mdrc attacks-report``: controllers under every attack, no defense."""
 
     defaults: list[Any] = _defaults(("experiment", "attacks"))
-    env: EnvConfig = field(default_factory=EnvConfig)
     scenarios: list[str] = MISSING
     controllers: list[str] = MISSING
     attacks: list[str] = MISSING
     """Attack specs: an option of the attack group with changes, ``name:key=value,key=value``."""
     seeds: list[int] = MISSING
-    store: str = STORE
     figures_dir: str = "docs/results/figures"
     report: str = "docs/results/attacks.md"
     render_only: bool = False
     """Write the report from the records so far; run nothing."""
-    progress: bool = True
 
 
 @dataclass
-class RecoveryReportCommand:
+class RecoveryReportCommand(_ReportCommand):
     """``mdrc recovery-report``: recovery fidelity and closed-loop ATT with a defense."""
 
     defaults: list[Any] = _defaults(("experiment", "recovery"))
-    env: EnvConfig = field(default_factory=EnvConfig)
     scenarios: list[str] = MISSING
     attacks: list[str] = MISSING
     """Attack specs of the fidelity tables and the closed loop."""
@@ -142,9 +143,7 @@ class RecoveryReportCommand:
     recording_seed: int = 0
     fidelity_only: bool = False
     """Skip the closed-loop episodes."""
-    store: str = STORE
     report: str = "docs/results/recovery.md"
-    progress: bool = True
 
 
 @dataclass
