@@ -8,6 +8,7 @@ group option or flag is an error. ``--show-config`` prints the composed config a
 
 Commands:
     mdrc scenarios                      list the bundled scenarios
+    mdrc scenarios inspect S            each signal's movement channels, lanes and phases
     mdrc simulate [--scenario S] [--controller C] [--seed N] [--out FILE] [key=value ...]
     mdrc compare [--scenario S] [--controllers A B ...] [--seeds 0 1 2] [key=value ...]
     mdrc baselines [--scenarios ...] [--controllers ...] [--seeds ...]     resumable grid + report
@@ -34,7 +35,7 @@ _OVERRIDE = re.compile(r"^(\+{1,2}|~)?[A-Za-z_][\w.]*=")
 # Flag -> (config key, kind); kind: "value", "list", "int", "ints", or "true" / "false" for switches.
 _COMMON = {"--quiet": ("progress", "false")}
 FLAGS: dict[str, dict[str, tuple[str, str]]] = {
-    "scenarios": {},
+    "scenarios": {"--inspect": ("inspect", "value")},
     "simulate": {"--scenario": ("scenario", "value"), "--controller": ("controller", "value"),
                  "--seed": ("seed", "int"), "--out": ("out", "value"), **_COMMON},
     "compare": {"--scenario": ("scenario", "value"), "--controllers": ("controllers", "list"),
@@ -141,6 +142,8 @@ def parse(argv: Sequence[str]) -> tuple[str, object]:
     from mdrc_rl.configs.checks import check_command
 
     argv = list(argv)
+    if argv[:2] == ["scenarios", "inspect"]:  # `mdrc scenarios inspect NAME` reads as --inspect NAME
+        argv = ["scenarios", "--inspect", *argv[2:]]
     rest, overrides = split_overrides(argv[1:]) if argv and not argv[0].startswith("-") else (argv[1:], [])
     args = build_parser().parse_args(argv[:1] + rest)
     command = args.command
@@ -179,9 +182,20 @@ def _plain(node) -> dict:
 
 # ------------------------------------------------------------------------------ commands
 def _scenarios(cfg) -> int:
-    from mdrc_rl.scenarios import format_scenario_table
+    from mdrc_rl.scenarios import format_scenario_table, get_scenario
 
-    print(format_scenario_table())
+    if cfg.inspect is None:
+        print(format_scenario_table())
+        return 0
+    from mdrc_rl.envs import TrafficSignalEnv
+    from mdrc_rl.envs.inspect import describe_signals, format_signals
+
+    get_scenario(cfg.inspect)  # an unknown name fails before SUMO starts
+    env = TrafficSignalEnv(cfg.inspect)
+    try:
+        print(format_signals(describe_signals(env)))
+    finally:
+        env.close()
     return 0
 
 

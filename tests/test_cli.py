@@ -105,3 +105,24 @@ def test_installed_mdrc_runs_outside_the_repo(tmp_path):
                            "--out", str(out)], cwd=tmp_path, capture_output=True, text=True, timeout=300)  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     assert json.loads(out.read_text())["decisions"] == 4
+
+
+def test_scenarios_inspect_shows_every_signal_with_its_channels_and_phases(capsys):
+    """Cologne8 has irregular junctions: missing approaches and phases with no movement."""
+    from mdrc_rl.envs import TrafficSignalEnv
+    from mdrc_rl.envs.inspect import describe_signals
+
+    assert main(["scenarios", "inspect", "cologne8"]) == 0
+    out = capsys.readouterr().out
+    env = TrafficSignalEnv("cologne8", episode_seconds=30)
+    try:
+        rows = describe_signals(env)
+        valid = env.valid
+    finally:
+        env.close()
+    assert [r["tls"] for r in rows] == list(env.tls_ids) and out.count("signal ") == len(rows) == 8
+    for row, mask in zip(rows, valid, strict=True):
+        assert len(row["channels"]) == int(mask.sum())
+        assert f"signal {row['tls']}: {int(mask.sum())} of 12 channels" in out
+    assert any(len(r["channels"]) < 12 for r in rows) and "(unavailable)" in out
+    assert main(["scenarios", "inspect", "atlantis"]) == 2

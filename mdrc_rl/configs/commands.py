@@ -30,7 +30,10 @@ def _defaults(*groups) -> Any:
 
 @dataclass
 class ScenariosCommand:
-    """``mdrc scenarios``: list the bundled scenarios (no settings)."""
+    """``mdrc scenarios``: list the bundled scenarios, or inspect one's signals."""
+
+    inspect: str | None = None
+    """A scenario whose signals to print: each one's movement channels, lanes and phases."""
 
 
 @dataclass

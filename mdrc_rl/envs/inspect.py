@@ -1,0 +1,50 @@
+"""What the env made of a city's signals: each signal's 12 movement channels and its phases.
+
+The layout (``mdrc_rl/layout.py``): per intersection, channels W, E, N, S (the approach, found
+from the incoming lane's compass heading) x L, T, R (the turn, from the change of heading
+between incoming and outgoing lane); a channel exists where a controlled link serves that
+movement. A link that fits no channel is listed under ``unmapped`` with its lanes, so nothing
+is dropped silently. Phases are the benchmark phases (``WT_ET`` = W and E straight, ...); a
+phase that gives green to no existing channel is unavailable at that signal.
+
+Examples:
+    >>> row = {"tls": "J1", "channels": {"W_T": ["w_0"], "E_T": ["e_0"]}, "unmapped": [],
+    ...        "phases": {"WT_ET": ["W_T", "E_T"], "NT_ST": []}}
+    >>> print(format_signals([row]))
+    signal J1: 2 of 12 channels
+      W_T  w_0
+      E_T  e_0
+      phases: WT_ET -> W_T E_T | NT_ST -> (unavailable)
+"""
+
+from __future__ import annotations
+
+from mdrc_rl.layout import CHANNEL_NAMES, phase_channels
+
+
+def describe_signals(env) -> list[dict]:
+    """Per signal of a :class:`~mdrc_rl.envs.TrafficSignalEnv`: channels and lanes, unmapped links, phases."""
+    rows = []
+    for topology in env.topologies:
+        channels = {CHANNEL_NAMES[c]: list(topology.channel_in_lanes[c]) for c in range(len(CHANNEL_NAMES))
+                    if topology.valid[c]}  # fmt: skip
+        unmapped = sorted({f"link {i}: {lane}" for i, (lane, channel) in
+                           enumerate(zip(topology.link_in_lane, topology.link_channel, strict=True))
+                           if lane and channel < 0})  # fmt: skip
+        phases = {name: [CHANNEL_NAMES[c] for c in phase_channels(name) if topology.valid[c]] for name in env.phase_names}
+        rows.append({"tls": topology.tls_id, "channels": channels, "unmapped": unmapped, "phases": phases})
+    return rows
+
+
+def format_signals(rows: list[dict]) -> str:
+    """The rows of :func:`describe_signals` as text, one block per signal."""
+    lines = []
+    for row in rows:
+        lines.append(f"signal {row['tls']}: {len(row['channels'])} of {len(CHANNEL_NAMES)} channels")
+        for name, lanes in row["channels"].items():
+            lines.append(f"  {name:<4} {' '.join(lanes)}")
+        for link in row["unmapped"]:
+            lines.append(f"  unmapped {link} (no movement channel fits its headings)")
+        phases = " | ".join(f"{p} -> {' '.join(c) if c else '(unavailable)'}" for p, c in row["phases"].items())
+        lines.append(f"  phases: {phases}")
+    return "\n".join(lines)
