@@ -37,36 +37,37 @@ class ScenariosCommand:
 
 
 @dataclass
-class SimulateCommand:
+class _EpisodesCommand:
+    """What every command that runs episodes shares: a scenario, attack and defense, env, progress."""
+
+    scenario: ScenarioConfig = MISSING
+    attack: Any = MISSING
+    defense: Any = MISSING
+    env: EnvConfig = field(default_factory=EnvConfig)
+    progress: bool = True
+    """Show a progress bar."""
+
+
+@dataclass
+class SimulateCommand(_EpisodesCommand):
     """``mdrc simulate``: one closed-loop episode, metrics printed (and written to ``out``)."""
 
     defaults: list[Any] = _defaults(("scenario", "jinan_1"), ("controller", "advanced_max_pressure"),
                                     ("attack", "none"), ("defense", "none"))  # fmt: skip
-    scenario: ScenarioConfig = MISSING
     controller: ControllerConfig = MISSING
-    attack: Any = MISSING
-    defense: Any = MISSING
-    env: EnvConfig = field(default_factory=EnvConfig)
     seed: int = 0
     """SUMO seed; the attack's and the defense's draws are seeded with it too."""
-    progress: bool = True
-    """Show a progress bar."""
     out: str | None = None
     """Write the metrics as JSON here (None: print only)."""
 
 
 @dataclass
-class CompareCommand:
+class CompareCommand(_EpisodesCommand):
     """``mdrc compare``: several controllers and seeds, one table."""
 
     defaults: list[Any] = _defaults(("scenario", "jinan_1"), ("attack", "none"), ("defense", "none"))
-    scenario: ScenarioConfig = MISSING
-    attack: Any = MISSING
-    defense: Any = MISSING
-    env: EnvConfig = field(default_factory=EnvConfig)
     controllers: list[str] = field(default_factory=lambda: ["advanced_max_pressure", "fixed_time"])
     seeds: list[int] = field(default_factory=lambda: [0])
-    progress: bool = True
     out: str | None = None
     """Write every run's metrics as a JSON list here."""
 
@@ -150,22 +151,17 @@ class RecoveryReportCommand(_ReportCommand):
 
 
 @dataclass
-class DefenseDemoCommand:
+class DefenseDemoCommand(_EpisodesCommand):
     """``mdrc defense-demo``: clean / attacked / attacked + defense on traffic the model never saw."""
 
     defaults: list[Any] = _defaults(("scenario", "jinan_1"), ("controller", "advanced_max_pressure"),
                                     ("attack", "gaussian"), ("defense", "mdrc"))  # fmt: skip
-    scenario: ScenarioConfig = MISSING
     controller: ControllerConfig = MISSING
-    attack: Any = MISSING
-    defense: Any = MISSING
-    env: EnvConfig = field(default_factory=EnvConfig)
     seed: int = 0
     retrain: bool = False
     """Train the recovery model on the city ``defense.model`` names instead of loading the shipped one."""
     store: str = STORE
     out_dir: str = "docs/results/demo"
-    progress: bool = True
 
 
 def training_commands() -> dict[str, type]:

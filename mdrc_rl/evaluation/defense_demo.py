@@ -18,7 +18,6 @@ from pathlib import Path
 import torch
 
 from mdrc_rl import keys
-from mdrc_rl.evaluation.closed_loop import run_episode
 from mdrc_rl.io import write_json_atomic, write_text_atomic
 
 CONTROLLER = "advanced_max_pressure"
@@ -80,7 +79,7 @@ def run_demo(cfg, command: str = "mdrc defense-demo") -> str:
     """
     from omegaconf import OmegaConf
 
-    from mdrc_rl.evaluation.grid import episode_config, episode_label
+    from mdrc_rl.evaluation.grid import episode_config, episode_label, run_config
     from mdrc_rl.evaluation.store import ResultStore
     from mdrc_rl.trainers.recovery_run import train_recovery
     from mdrc_rl.transforms.recovery_checkpoint import recovery_path
@@ -100,12 +99,7 @@ def run_demo(cfg, command: str = "mdrc defense-demo") -> str:
     for label, a, d, hook in (("clean", None, None, None), (describe_attack(attack), attack, None, None),
                               (f"{describe_attack(attack)} + {defense['name'].upper()}", attack, defense, recorder)):  # fmt: skip
         config = episode_config(c["scenario"], controller, seed, a, d, c["env"])
-        env = dict(config["env"])
-        if config["scenario"]["emergency_share"] is not None:
-            env["emergency_share"] = config["scenario"]["emergency_share"]
-        plain = {k: v for k, v in config["defense"].items() if k != "checkpoint_sha256"}
-        result = run_episode(scenario, controller, seed, attack=config["attack"], defense=plain, on_step=hook,
-                             progress=progress, **env)  # fmt: skip
+        result = run_config(config, progress=progress, on_step=hook)
         store.put("episode", config, result, episode_label(config))
         runs.append((label, result))
 
@@ -120,7 +114,8 @@ def run_demo(cfg, command: str = "mdrc defense-demo") -> str:
         "",
         f"Made by: `{command}` (seed {seed}; recovery model `{model.name}`, "
         f"{'retrained' if c['retrain'] else 'shipped'}). Machine: {platform.machine()}, 2 vCPUs.",
-        f"Defense settings: {_settings(defense)}. The records are in the result store `{c['store']}`.",
+        f"Defense settings: {_settings(defense)}{_oracle_note(defense)}",
+        f"The records are in the result store `{c['store']}`.",
         "",
         "| run | ATT (s) | ATT bench (s) | throughput | ATT / clean | sensor MAE seen by the controller | recovery ms / decision |",
         "|---|---|---|---|---|---|---|",
@@ -146,6 +141,23 @@ def describe_attack(attack: dict) -> str:
     from mdrc_rl.evaluation.attacks_report import describe
 
     return describe(attack)
+
+
+def _oracle_note(defense: dict) -> str:
+    """Says so when the defense is told the attack's noise level (an oracle setting).
+
+    Examples:
+        >>> print(_oracle_note({"name": "mdrc", "noise_std": "from_attack"}))
+         (oracle: the defense is told the attack's noise level; `defense.noise_std=estimate` is the blind setting).
+        >>> print(_oracle_note({"name": "mdrc", "noise_std": "estimate"}))
+         (blind: the noise level is estimated every step).
+    """
+    noise = defense.get("noise_std")
+    if noise == "from_attack":
+        return " (oracle: the defense is told the attack's noise level; `defense.noise_std=estimate` is the blind setting)."
+    if noise == "estimate":
+        return " (blind: the noise level is estimated every step)."
+    return "."
 
 
 def _settings(defense: dict) -> str:

@@ -104,14 +104,14 @@ def episode_label(cfg: Mapping) -> str:
     return "__".join([*parts, f"seed{cfg['seed']}"])
 
 
-def run_config(cfg: Mapping, progress: bool = False) -> dict:
-    """Run the episode a resolved config describes; its metrics."""
+def run_config(cfg: Mapping, progress: bool = False, on_step=None) -> dict:
+    """Run the episode a resolved config describes; its metrics (``on_step``: see ``run_episode``)."""
     env = dict(cfg["env"])
     if cfg["scenario"].get("emergency_share") is not None:
         env["emergency_share"] = float(cfg["scenario"]["emergency_share"])
     defense = {k: v for k, v in cfg["defense"].items() if k != "checkpoint_sha256"}
     return run_episode(cfg["scenario"]["name"], cfg["controller"]["name"], cfg["seed"],
-                       attack=dict(cfg["attack"]), defense=defense, progress=progress, **env)  # fmt: skip
+                       attack=dict(cfg["attack"]), defense=defense, on_step=on_step, progress=progress, **env)  # fmt: skip
 
 
 def run_grid(
