@@ -8,7 +8,7 @@ group option or flag is an error. ``--show-config`` prints the composed config a
 
 Commands:
     mdrc scenarios                      list the bundled scenarios
-    mdrc scenarios inspect S            each signal's movement channels, lanes and phases
+    mdrc scenarios inspect S            each signal's movement channels, lanes and phases (S: a name or a .sumocfg)
     mdrc simulate [--scenario S] [--controller C] [--seed N] [--out FILE] [key=value ...]
     mdrc compare [--scenario S] [--controllers A B ...] [--seeds 0 1 2] [key=value ...]
     mdrc baselines [--scenarios ...] [--controllers ...] [--seeds ...]     resumable grid + report
@@ -18,6 +18,7 @@ Commands:
     mdrc train-recovery [--scenario S] [--resume] [--ship] [key=value ...]  MDRC denoiser, one city
     mdrc attacks-report [--scenarios ...] [--controllers ...] [--attacks name:key=value ...]
     mdrc recovery-report [--scenarios ...] [--attacks ...] [--fidelity-only]
+    mdrc any-city-report [--cities a.sumocfg ...] [--seeds ...] [--render-only]  cities by file
 """
 
 from __future__ import annotations
@@ -59,6 +60,9 @@ FLAGS: dict[str, dict[str, tuple[str, str]]] = {
                         "--controllers": ("controllers", "list"), "--seeds": ("seeds", "ints"),
                         "--fidelity-only": ("fidelity_only", "true"), "--store": ("store", "value"),
                         "--report": ("report", "value"), **_COMMON},
+    "any-city-report": {"--cities": ("cities", "list"), "--seeds": ("seeds", "ints"), "--store": ("store", "value"),
+                        "--figures-dir": ("figures_dir", "value"), "--report": ("report", "value"),
+                        "--render-only": ("render_only", "true"), **_COMMON},
 }  # fmt: skip
 HELP = {
     "scenarios": "list the bundled scenarios",
@@ -71,6 +75,7 @@ HELP = {
     "train-recovery": "train the MDRC denoiser on one city's offline data",
     "attacks-report": "controllers under every attack, no defense (resumable)",
     "recovery-report": "recovery fidelity and closed-loop ATT with MDRC (resumable)",
+    "any-city-report": "controllers, attacks and MDRC on cities given by their SUMO files (resumable)",
 }
 
 
@@ -182,16 +187,20 @@ def _plain(node) -> dict:
 
 # ------------------------------------------------------------------------------ commands
 def _scenarios(cfg) -> int:
-    from mdrc_rl.scenarios import format_scenario_table, get_scenario
+    from mdrc_rl.scenarios import format_scenario_table, load_scenario
 
     if cfg.inspect is None:
         print(format_scenario_table())
         return 0
+    import warnings
+
     from mdrc_rl.envs import TrafficSignalEnv
     from mdrc_rl.envs.inspect import describe_signals, format_signals
 
-    get_scenario(cfg.inspect)  # an unknown name fails before SUMO starts
-    env = TrafficSignalEnv(cfg.inspect)
+    built = load_scenario(cfg.inspect)  # unknown names and missing files fail before SUMO starts
+    with warnings.catch_warnings():  # the signals that cannot be mapped are printed with their reason
+        warnings.simplefilter("ignore")
+        env = TrafficSignalEnv(built, unmappable="skip")
     try:
         print(format_signals(describe_signals(env)))
     finally:
@@ -303,6 +312,16 @@ def _controllers_report(cfg) -> int:
     return 0
 
 
+def _any_city_report(cfg) -> int:
+    from mdrc_rl.evaluation import any_city_report
+    from mdrc_rl.io import write_text_atomic
+
+    text = any_city_report.report(_store(cfg), cfg, _command_line("any-city-report"))
+    write_text_atomic(cfg.report, text)
+    print(text)
+    return 0
+
+
 def _attacks_report(cfg) -> int:
     from mdrc_rl.controllers import required_features
     from mdrc_rl.evaluation import attacks_report
@@ -319,7 +338,7 @@ def _attacks_report(cfg) -> int:
 
 
 COMMANDS = {
-    "scenarios": _scenarios, "simulate": _simulate, "compare": _compare, "baselines": _baselines,
+    "scenarios": _scenarios, "any-city-report": _any_city_report, "simulate": _simulate, "compare": _compare, "baselines": _baselines,
     "train-controller": _train_controller, "controllers-report": _controllers_report, "defense-demo": _defense_demo,
     "train-recovery": _train_recovery, "attacks-report": _attacks_report, "recovery-report": _recovery_report,
 }  # fmt: skip

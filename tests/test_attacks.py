@@ -233,7 +233,16 @@ def test_sensor_failure_hits_exactly_the_named_approaches(directions):
         expected[3 * a : 3 * a + 3] = True
     failed, mask = out["agents", "sensor_failed"], out["agents", "sensor_mask"]
     assert torch.equal(failed[1], expected) and torch.equal(failed[2], expected)
-    assert torch.equal(failed[0], expected & out["agents", "valid"][0])  # no west sensor at 0
+    # Intersection 0 has no west approach: a missing named approach is replaced by the next
+    # present one (W -> E -> N -> S), so the share failed stays near the nominal one.
+    substitutes = {("W",): "E", ("W", "E"): "EN"}
+    expected0 = torch.zeros(12, dtype=torch.bool)
+    for d in substitutes.get(tuple(directions), "".join(directions)):
+        a = "WENS".index(d)
+        expected0[3 * a : 3 * a + 3] = True
+    assert torch.equal(failed[0], expected0 & out["agents", "valid"][0])
+    plain = SensorFailureAttack(directions, substitute=False)(state(n_agents=3))["agents", "sensor_failed"]
+    assert torch.equal(plain[0], expected & out["agents", "valid"][0])  # without substitutes: only what exists
     assert torch.equal(mask, ~failed)
     assert out["agents", "observation"][failed].abs().sum() == 0
     untouched = ~failed

@@ -29,7 +29,7 @@ PACKAGE = Path(mdrc_rl.__file__).resolve().parent
 def test_every_command_has_a_config_that_composes():
     assert set(command_names()) == {
         "scenarios", "simulate", "compare", "baselines", "train_controller", "controllers_report",
-        "defense_demo", "train_recovery", "attacks_report", "recovery_report",
+        "defense_demo", "train_recovery", "attacks_report", "recovery_report", "any_city_report",
     }  # fmt: skip
     for name in command_names():
         cfg = load_config(name)
@@ -42,17 +42,26 @@ def test_an_experiment_sets_every_value_it_names():
 
     for path in sorted((PACKAGE / "configs" / "experiment").glob("*.yaml")):
         command = {"baselines": "baselines", "controllers": "controllers_report", "attacks": "attacks_report",
-                   "recovery": "recovery_report"}[path.stem]  # fmt: skip
+                   "recovery": "recovery_report", "any_city": "any_city_report"}[path.stem]  # fmt: skip
         cfg = OmegaConf.to_container(load_config(command), resolve=True)
-        for key, value in yaml.safe_load(path.read_text()).items():
+        expected = OmegaConf.to_container(OmegaConf.create(yaml.safe_load(path.read_text())), resolve=True)  # ${sumo_rl:...}
+        for key, value in expected.items():
             assert cfg[key] == value, (path.name, key)
     assert load_config("baselines", ["large=[]"]).large == []
+
+
+def test_sumo_rl_files_resolve_to_the_installed_package():
+    cities = load_config("any_city_report").cities
+    assert [Path(c).name for c in cities] == ["grid4x4.sumocfg", "ingolstadt7.sumocfg"]
+    assert all(Path(c).is_file() for c in cities)
+    with pytest.raises(ValueError, match="the installed sumo-rl has no"):
+        load_config("any_city_report", ["cities=[${sumo_rl:nets/nowhere.sumocfg}]"])
 
 
 def test_configs_ship_inside_the_package_not_the_repo_root():
     assert not (REPO / "configs").exists(), "configs live in mdrc_rl/configs (package data), not the repo root"
     experiments = sorted(p.name for p in (PACKAGE / "configs" / "experiment").glob("*.yaml"))
-    assert experiments == ["attacks.yaml", "baselines.yaml", "controllers.yaml", "recovery.yaml"]
+    assert experiments == ["any_city.yaml", "attacks.yaml", "baselines.yaml", "controllers.yaml", "recovery.yaml"]
     # Every non-Python file under mdrc_rl/configs is declared package data, so a wheel has it.
     patterns = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]["mdrc_rl"]
     for path in (PACKAGE / "configs").rglob("*"):

@@ -9,6 +9,7 @@ from mdrc_rl.envs.topology import (
     assign_approaches,
     channel_index,
     classify_turn,
+    mapping_problem,
     movement_topology,
     phase_channels,
     phase_names,
@@ -91,8 +92,8 @@ def test_turn_classification_and_errors():
         channel_index("X", "L")
     with pytest.raises(ValueError, match="n_phases must be 4 or 8"):
         phase_names(5)
-    with pytest.raises(ValueError, match="controls no links"):
-        movement_topology("J", [])
+    empty = movement_topology("J", [])  # no error: mapping_problem reports it
+    assert empty.n_links == 0 and not empty.valid.any()
 
 
 def test_phase_channels_cover_all_non_right_movements():
@@ -118,3 +119,19 @@ def test_shared_lane_movements_get_permissive_green_not_red():
     assert topo.green_state("NT_ST") == "rrgG"
     assert topo.yellow_state("WT_ET", "NT_ST") == "yygr"
     assert topo.yellow_state("WT_ET", "WL_EL") == "Gggr"  # the lane keeps its green, no yellow
+
+
+def test_mapping_problem_names_each_reason():
+    assert mapping_problem(movement_topology("J", four_arm_links())) is None
+    t_junction = [x for x in four_arm_links() if x.in_edge != "w"]
+    assert mapping_problem(movement_topology("T", t_junction)) is None  # some phases masked
+    assert mapping_problem(movement_topology("J", [])) == "it controls no links"
+    rights = [x for x in four_arm_links() if x.in_lane.endswith("_0")]  # lane 0 turns right
+    reason = mapping_problem(movement_topology("J", rights), n_phases=8)
+    assert "no benchmark phase (WT_ET" in reason and "NL_NT" in reason
+    assert "only right turns (W_R, E_R, N_R, S_R)" in reason
+    # One state index for the whole west approach: its channels cannot be switched apart.
+    shared = [x if x.in_edge != "w" else LinkGeometry(9, *list(vars(x).values())[1:]) for x in four_arm_links()]
+    topo = movement_topology("J", shared)
+    assert topo.index_channels[9] == (0, 1, 2)
+    assert mapping_problem(topo).endswith("switch separately: index 9 (W_L W_T W_R)")

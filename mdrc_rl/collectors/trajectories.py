@@ -23,14 +23,18 @@ FORMAT = "mdrc_rl.trajectories"
 
 
 def collect_trajectories(
-    scenario: str,
+    scenario,
     controller: str = "advanced_max_pressure",
     seeds: Sequence[int] = (0,),
     features: Sequence[str] = DEFAULT_FEATURES,
     episode_seconds: float | None = None,
     progress: bool = True,
 ) -> dict:
-    """Run ``controller`` on ``scenario`` for one episode per seed and keep the clean states."""
+    """Run ``controller`` on ``scenario`` for one episode per seed and keep the clean states.
+
+    ``scenario`` is anything :func:`mdrc_rl.scenarios.load_scenario` takes; the data records
+    its short name (a city given by files: its file's stem).
+    """
     from mdrc_rl.controllers import make_controller, required_features
     from mdrc_rl.envs import TrafficSignalEnv
 
@@ -45,7 +49,7 @@ def collect_trajectories(
             n = int(env.episode_seconds // env.decision_interval)
             td, obs, ph = env.reset(), [], []
             with torch.no_grad():
-                for _ in tqdm(range(n), desc=f"collect {scenario} seed {seed}", disable=not progress, unit="dec"):
+                for _ in tqdm(range(n), desc=f"collect {env.scenario.name} seed {seed}", disable=not progress, unit="dec"):
                     obs.append(td.get(keys.OBSERVATION))
                     ph.append(td.get(keys.PHASE))
                     td = env.step(policy(td))["next"]
@@ -56,7 +60,7 @@ def collect_trajectories(
             env.close()
     return {
         "format": FORMAT,
-        "scenario": scenario,
+        "scenario": env.scenario.name,
         "controller": controller,
         "seeds": [int(s) for s in seeds],
         "features": list(features),

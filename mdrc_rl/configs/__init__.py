@@ -19,7 +19,9 @@ Examples:
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
+from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
@@ -33,6 +35,8 @@ from mdrc_rl.configs.groups import (
 
 __all__ = ["ATTACK_OPTIONS", "DEFENSE_OPTIONS", "command_names", "env_kwargs", "load_config", "option_from_spec", "resolve_option"]
 
+#: Environment variable with extra config folders (e.g. holding ``scenario/my_city.yaml``).
+CONFIG_PATH_ENV = "MDRC_CONFIG_PATH"
 _GROUPS = {"attack": ATTACK_OPTIONS, "defense": DEFENSE_OPTIONS}
 _registered = False
 
@@ -47,6 +51,7 @@ def _register() -> None:
     from mdrc_rl.configs.commands import COMMANDS, training_commands
     from mdrc_rl.scenarios.registry import list_scenarios
 
+    OmegaConf.register_new_resolver("sumo_rl", sumo_rl_file, replace=True)
     cs = ConfigStore.instance()
     for info in list_scenarios():
         cs.store(group="scenario", name=info.name, node=ScenarioConfig(name=info.name))
@@ -58,6 +63,23 @@ def _register() -> None:
     for name, node in {**COMMANDS, **training_commands()}.items():
         cs.store(name=name, node=node)
     _registered = True
+
+
+def sumo_rl_file(relpath: str) -> str:
+    """``${sumo_rl:nets/RESCO/grid4x4/grid4x4.sumocfg}``: a file of the installed sumo-rl package.
+
+    Relative to the working directory when the package lies below it (a checkout's ``.venv``),
+    so the configs that name it, and the store keys made from them, are the same in every clone.
+    """
+    from mdrc_rl.scenarios.vendored import sumo_rl_dir
+
+    path = sumo_rl_dir() / relpath
+    if not path.is_file():
+        raise ValueError(f"${{sumo_rl:{relpath}}}: the installed sumo-rl has no {path}")
+    try:
+        return os.path.relpath(path) if path.resolve().is_relative_to(Path.cwd().resolve()) else str(path)
+    except ValueError:  # another drive
+        return str(path)
 
 
 def command_names() -> list[str]:
@@ -93,17 +115,49 @@ def load_config(command: str, overrides: Sequence[str] = ()) -> DictConfig:
     _register()
     if command not in command_names():
         raise ValueError(f"no config for command {command!r}; expected one of {command_names()}")
-    overrides = list(overrides)
+    overrides = _with_search_path([_scenario_file_override(o) for o in overrides])
     GlobalHydra.instance().clear()
     with initialize_config_module(config_module="mdrc_rl.configs", version_base="1.3"):
         try:
             cfg = compose(config_name=command, overrides=overrides)
+            OmegaConf.resolve(cfg)  # interpolations such as ${sumo_rl:...} fail here, not midway through a run
         except (HydraException, OmegaConfBaseException) as err:
             bad = _culprit(err, overrides)
             where = f"override {bad!r}" if bad else f"overrides {overrides}"
             raise ValueError(f"bad {where} of `mdrc {command.replace('_', '-')}`: {_reason(err)}") from err
     OmegaConf.set_readonly(cfg, False)
     return cfg
+
+
+def _scenario_file_override(override: str) -> str:
+    """``scenario=city.sumocfg`` means the city's files, not an option of the scenario group.
+
+    Examples:
+        >>> _scenario_file_override("scenario=nets/grid.sumocfg"), _scenario_file_override("scenario=jinan_1")
+        ('scenario.name=nets/grid.sumocfg', 'scenario=jinan_1')
+    """
+    from mdrc_rl.scenarios.files import is_scenario_file
+
+    key, eq, value = override.partition("=")
+    if eq and key == "scenario" and is_scenario_file(value.strip("'\"")):
+        return f"scenario.name={value}"
+    return override
+
+
+def _with_search_path(overrides: list[str]) -> list[str]:
+    """Add the folders of ``$MDRC_CONFIG_PATH`` (``os.pathsep``-separated) to Hydra's search path.
+
+    A folder holding ``scenario/my_city.yaml`` makes ``scenario=my_city`` work. An explicit
+    ``hydra.searchpath=[...]`` override wins over the variable.
+    """
+    value = os.environ.get(CONFIG_PATH_ENV, "")
+    if not value or any(o.startswith("hydra.searchpath") for o in overrides):
+        return overrides
+    folders = [Path(d).expanduser().resolve() for d in value.split(os.pathsep) if d]
+    for folder in folders:
+        if not folder.is_dir():
+            raise ValueError(f"${CONFIG_PATH_ENV} names {folder}, which is not a folder; expected config folders")
+    return [*overrides, "hydra.searchpath=[" + ",".join(f"'file://{f}'" for f in folders) + "]"]
 
 
 def _culprit(err: BaseException, overrides: Sequence[str]) -> str | None:

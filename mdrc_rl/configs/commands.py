@@ -151,6 +151,27 @@ class RecoveryReportCommand(_ReportCommand):
 
 
 @dataclass
+class AnyCityReportCommand(_ReportCommand):
+    """``mdrc any-city-report``: controllers, attacks and MDRC on cities given by their SUMO files."""
+
+    defaults: list[Any] = _defaults(("experiment", "any_city"))
+    cities: list[str] = MISSING
+    """Cities by file (``.sumocfg``); ``${sumo_rl:nets/...}`` is a file of the installed sumo-rl."""
+    controllers: list[str] = MISSING
+    """Clean runs: ``name`` or ``name:transfer_from=<city>`` (a learned one, zero-shot)."""
+    attack_controllers: list[str] = MISSING
+    """Controllers run under every attack, undefended and with ``defense``."""
+    attacks: list[str] = MISSING
+    defense: str = MISSING
+    """A defense spec of the defense group (``name:key=value,...``)."""
+    seeds: list[int] = MISSING
+    figures_dir: str = "docs/results/figures"
+    report: str = "docs/results/any_city.md"
+    render_only: bool = False
+    """Write the report from the records so far; run nothing."""
+
+
+@dataclass
 class DefenseDemoCommand(_EpisodesCommand):
     """``mdrc defense-demo``: clean / attacked / attacked + defense on traffic the model never saw."""
 
@@ -205,6 +226,7 @@ def training_commands() -> dict[str, type]:
 
 COMMANDS: dict[str, type] = {
     "scenarios": ScenariosCommand,
+    "any_city_report": AnyCityReportCommand,
     "simulate": SimulateCommand,
     "compare": CompareCommand,
     "baselines": BaselinesCommand,

@@ -24,9 +24,17 @@ class ScenarioConfig:
     """Which city runs."""
 
     name: str = "jinan_1"
-    """A bundled scenario (``mdrc scenarios`` lists them)."""
+    """A bundled scenario (``mdrc scenarios`` lists them), or a city's files: a .sumocfg, or a .net.xml with routes."""
     emergency_share: float | None = None
     """Share of trips turned into emergency vehicles (Cologne8 only); None = none."""
+    routes: list[str] = field(default_factory=list)
+    """Demand files (routes, trips, flows) of a city given by files; replace a .sumocfg's."""
+    begin: float | None = None
+    """Simulation begin (s) of a city given by files; None: its .sumocfg's, else 0."""
+    duration: float | None = None
+    """Episode length (s) of a city given by files; None: end - begin of its .sumocfg, else 3,600."""
+    unmappable: str = "error"
+    """Signals the 12-channel layout cannot map: error (refuse the city) or skip (they keep their own program)."""
 
 
 @dataclass
@@ -57,6 +65,10 @@ class ControllerConfig:
 
     name: str = "advanced_max_pressure"
     """fixed_time, max_pressure, advanced_max_pressure, advanced_mplight, advanced_colight."""
+    checkpoint: str | None = None
+    """A learned controller's checkpoint file (e.g. from train-controller on this city); None: the shipped one."""
+    transfer_from: str | None = None
+    """Run the checkpoint shipped for this other city zero-shot (learned controllers; layout checks still apply)."""
 
 
 CONTROLLER_NAMES = ("fixed_time", "max_pressure", "advanced_max_pressure", "advanced_mplight", "advanced_colight")

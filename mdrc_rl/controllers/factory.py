@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from tensordict.nn import TensorDictModule
 
 from mdrc_rl import keys
-from mdrc_rl.controllers.learned import LEARNED, load_controller
+from mdrc_rl.controllers.learned import LEARNED, controller_checkpoint, load_controller
 from mdrc_rl.controllers.rule_based import AdvancedMaxPressure, FixedTime, MaxPressure
 
 #: Rule-based controller name -> the observation features it reads.
@@ -33,21 +35,25 @@ def required_features(name: str) -> tuple[str, ...]:
     return CONTROLLERS[name]
 
 
-def make_controller(name: str, env) -> TensorDictModule:
+def make_controller(name: str, env, transfer_from: str | Path | None = None) -> TensorDictModule:
     """A TensorDictModule controlling ``env`` (a :class:`TrafficSignalEnv`).
 
     It reads ``("agents", "observation")`` (and the phase or clock where the rule needs
     them) and writes ``("agents", "action_value")`` and ``("agents", "action")``.
 
     Learned controllers (``advanced_mplight``, ``advanced_colight``) load the checkpoint
-    shipped for the env's scenario and must match its layout exactly.
+    shipped for the env's scenario and must match its layout exactly; with
+    ``transfer_from`` (a city with a shipped checkpoint, or a checkpoint file) they run
+    that checkpoint zero-shot on this city (see :func:`~mdrc_rl.controllers.load_controller`).
 
     Raises:
-        ValueError: the name is unknown or the env lacks a feature the controller reads.
+        ValueError: the name is unknown, the env lacks a feature the controller reads, or
+            ``transfer_from`` is given for a rule-based controller or cannot transfer.
     """
     needed = required_features(name)
     if name in LEARNED:
-        return load_controller(name, env.scenario.name, env=env)
+        return load_controller(name, env.scenario.name, env=env, transfer_from=transfer_from)
+    controller_checkpoint(name, env.scenario.name, transfer_from)  # refuses transfer_from here
     missing = [f for f in needed if f not in env.features]
     if missing:
         raise ValueError(

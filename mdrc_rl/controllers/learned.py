@@ -4,7 +4,10 @@ A controller checkpoint is a plain dict of tensors and primitives, read with
 ``torch.load(..., weights_only=True)`` (nothing in it is executed). It carries what the
 network needs to be rebuilt and checked: the controller name, the scenario it was trained
 on, the intersection count, the observation layout (features, phases, channels) and the
-training config. Loading it into another scenario or layout is a ``ValueError``.
+training config. Loading it into another scenario or layout is a ``ValueError``, unless
+a zero-shot transfer is asked for explicitly (``transfer_from``, see :func:`load_controller`):
+then only the layout must match, and CoLight's neighbour table is recomputed for the new
+city (its weights do not depend on the number of intersections, only on the layout).
 
 A checkpoint file is untrusted input: its sizes (intersections, phases, features, network
 widths in ``model_kwargs``, CoLight's neighbour table) are checked against sane bounds
@@ -56,6 +59,8 @@ MODEL_SIZE_LIMITS: dict[str, dict[str, tuple[int, int]]] = {
     "advanced_mplight": {"embed_dim": (1, 4096), "hidden_dim": (1, 4096)},
     "advanced_colight": {"embed_dim": (1, 4096), "n_heads": (1, 64), "head_dim": (1, 4096)},
 }
+#: Neighbours each CoLight intersection attends over (itself included).
+COLIGHT_NEIGHBOURS = 5
 #: Keys every controller checkpoint has.
 REQUIRED_KEYS = (
     "format", "format_version", "controller", "scenario", "n_agents", "layout", "model_kwargs",
@@ -84,9 +89,9 @@ def build_q_network(controller: str, layout: dict, n_agents: int, neighbours=Non
     raise ValueError(f"unknown learned controller {controller!r}; expected one of {sorted(LEARNED)}")
 
 
-def q_network_for_env(controller: str, env, **model_kwargs) -> nn.Module:
-    """A fresh Q-network for ``env`` (CoLight's neighbours from the env's positions)."""
-    neighbours = nearest_neighbours(env.positions, k=5) if controller == "advanced_colight" else None
+def q_network_for_env(controller: str, env, n_neighbours: int = COLIGHT_NEIGHBOURS, **model_kwargs) -> nn.Module:
+    """A fresh Q-network for ``env`` (CoLight's ``n_neighbours`` nearest from the env's positions)."""
+    neighbours = nearest_neighbours(env.positions, k=n_neighbours) if controller == "advanced_colight" else None
     return build_q_network(controller, layout_of(env), env.n_agents, neighbours, **model_kwargs)
 
 
@@ -227,8 +232,8 @@ def check_matches(data: dict, env, source: str) -> None:
         raise ValueError(f"controller checkpoint {source} does not fit this env: " + "; ".join(problems))
 
 
-def policy_from_checkpoint(data: dict, source: str = "controller checkpoint") -> TensorDictSequential:
-    """The greedy policy of a checkpoint dict.
+def q_network_from_checkpoint(data: dict, source: str = "controller checkpoint") -> nn.Module:
+    """The Q-network of a checkpoint dict, with its weights, in eval mode.
 
     Args:
         data: The checkpoint dict (see :func:`checkpoint_dict`).
@@ -247,8 +252,69 @@ def policy_from_checkpoint(data: dict, source: str = "controller checkpoint") ->
     load_weights(net, data["state_dict"], source)
     if data["neighbours"] is not None and not torch.equal(net.neighbours, data["neighbours"].long()):
         raise ValueError(f"{source}: state_dict 'neighbours' differs from the checkpoint's neighbour table")
-    net.eval()
+    return net.eval()
+
+
+def policy_from_checkpoint(data: dict, source: str = "controller checkpoint") -> TensorDictSequential:
+    """The greedy policy of a checkpoint dict (errors: see :func:`q_network_from_checkpoint`)."""
+    net = q_network_from_checkpoint(data, source)
     return q_policy(net, data["n_agents"], len(data["layout"]["phase_names"]))
+
+
+def check_layout(data: dict, env, source: str) -> None:
+    """Refuse a checkpoint whose observation layout (features, phases, channels) is not the env's."""
+    want = layout_of(env)
+    diff = [f"{k} {data['layout'].get(k)!r} != env's {want[k]!r}" for k in want if data["layout"].get(k) != want[k]]
+    if diff:
+        raise ValueError(
+            f"controller checkpoint {source} has another observation layout than this env, so it "
+            f"cannot run here (not even zero-shot): " + "; ".join(diff)
+        )
+
+
+def transfer_q_network(data: dict, env, source: str = "controller checkpoint") -> nn.Module:
+    """A checkpoint's Q-network moved, with the same weights, onto another city's ``env``.
+
+    Advanced-MPLight's FRAP net is shared by all intersections: it is rebuilt as is.
+    Advanced-CoLight's weights are shared by all intersections and neighbours too (the
+    attention runs over a fixed k); only its neighbour table belongs to a city, so it is
+    recomputed from ``env.positions`` with the checkpoint's k. A weight whose shape
+    changes with the intersection count refuses the transfer (none does today).
+
+    Args:
+        data: The checkpoint dict (see :func:`checkpoint_dict`), of any scenario.
+        env: The target env; it must have the checkpoint's layout (:func:`check_layout`).
+        source: Where it was read (the file), for messages.
+
+    Raises:
+        ValueError: the checkpoint is invalid (see :func:`q_network_from_checkpoint`); its
+            layout differs from the env's; a CoLight checkpoint on a city with fewer than k
+            intersections; a weight whose shape depends on the intersection count.
+    """
+    source_net = q_network_from_checkpoint(data, source)
+    check_layout(data, env, source)
+    controller, kwargs = data["controller"], data["model_kwargs"]
+    if controller != "advanced_colight":
+        return source_net
+    k = source_net.neighbours.shape[1]
+    if env.n_agents < k:
+        raise ValueError(
+            f"{source}: advanced_colight attends over each intersection's {k} nearest, so it needs "
+            f"at least {k} intersections for a zero-shot transfer; this city ({env.scenario.name!r}) "
+            f"has {env.n_agents}. Use advanced_mplight (any number of intersections) or train "
+            f"advanced_colight on this city"
+        )
+    target = q_network_for_env(controller, env, n_neighbours=k, **kwargs)
+    weights = {name: t for name, t in source_net.state_dict().items() if name != "neighbours"}
+    own = target.state_dict()
+    sized = [f"{n} {tuple(t.shape)} -> {tuple(own[n].shape)}" for n, t in weights.items() if t.shape != own[n].shape]
+    if sized:
+        raise ValueError(
+            f"{source}: {controller} cannot transfer from {data['n_agents']} to {env.n_agents} "
+            f"intersections: the weights {sized} depend on the intersection count"
+        )
+    target.load_state_dict({**own, **weights})
+    return target.eval()
 
 
 def shipped_checkpoint(controller: str, scenario: str) -> Path:
@@ -256,21 +322,100 @@ def shipped_checkpoint(controller: str, scenario: str) -> Path:
     return CHECKPOINT_DIR / f"{controller}__{scenario}.pt"
 
 
-def load_controller(name: str, scenario: str | None = None, *, path: str | Path | None = None, env=None):
+def transfer_checkpoint(name: str, transfer_from: str | Path) -> Path:
+    """The checkpoint file ``transfer_from`` names: an existing file, or a city's shipped one.
+
+    Raises:
+        ValueError: it is neither an existing file nor a scenario with a shipped ``name``
+            checkpoint (the shipped ones are listed).
+    """
+    if Path(transfer_from).is_file():
+        return Path(transfer_from)
+    path = shipped_checkpoint(name, str(transfer_from))
+    if not path.is_file():
+        raise ValueError(
+            f"transfer_from={str(transfer_from)!r} is neither a checkpoint file nor a city with a "
+            f"shipped {name} checkpoint; shipped for: {_shipped_cities(name)}"
+        )
+    return path
+
+
+def controller_checkpoint(name: str, scenario: str, transfer_from: str | Path | None = None) -> Path | None:
+    """The checkpoint file a controller loads on ``scenario`` (``None`` for a rule-based one).
+
+    Args:
+        name: A controller name (see ``mdrc_rl.controllers.CONTROLLERS``).
+        scenario: The city it runs on.
+        transfer_from: A city or checkpoint file to run zero-shot (see :func:`load_controller`).
+
+    Raises:
+        ValueError: an unknown name; ``transfer_from`` for a rule-based controller or
+            naming no checkpoint (see :func:`transfer_checkpoint`).
+
+    Examples:
+        >>> controller_checkpoint("advanced_mplight", "grid2x2", transfer_from="jinan_1").name
+        'advanced_mplight__jinan_1.pt'
+        >>> controller_checkpoint("max_pressure", "grid2x2") is None
+        True
+    """
+    from mdrc_rl.controllers.factory import required_features  # factory imports this module
+
+    required_features(name)
+    if name not in LEARNED:
+        if transfer_from is not None:
+            raise ValueError(
+                f"transfer_from={str(transfer_from)!r} applies only to learned controllers "
+                f"{sorted(LEARNED)}; {name!r} is rule-based and has no checkpoint"
+            )
+        return None
+    if transfer_from is not None:
+        return transfer_checkpoint(name, transfer_from)
+    return shipped_checkpoint(name, scenario)
+
+
+def _shipped_cities(name: str) -> list[str]:
+    return sorted(p.stem.split("__", 1)[1] for p in CHECKPOINT_DIR.glob(f"{name}__*.pt"))
+
+
+def load_controller(
+    name: str,
+    scenario: str | None = None,
+    *,
+    path: str | Path | None = None,
+    env=None,
+    transfer_from: str | Path | None = None,
+):
     """A trained controller as a greedy TensorDict policy.
 
     Args:
         name: ``"advanced_mplight"`` or ``"advanced_colight"``.
-        scenario: Load the checkpoint shipped for this scenario.
+        scenario: Load the checkpoint shipped for this scenario (with ``transfer_from``:
+            the env's scenario, checked against it).
         path: Or load this checkpoint file.
         env: If given, the checkpoint must fit it (scenario, intersections, layout).
+        transfer_from: Run a checkpoint of another city zero-shot on ``env`` (required):
+            a scenario with a shipped checkpoint, or a checkpoint file. Its scenario and
+            intersection count may differ from the env's; its layout may not (see
+            :func:`transfer_q_network`).
 
     Raises:
         ValueError: unknown name, no shipped checkpoint for the scenario, or a checkpoint
-            that is corrupt, not ours, or made for another scenario or layout.
+            that is corrupt, not ours, or made for another scenario or layout; with
+            ``transfer_from``: no env, a ``path`` too, another layout, or a CoLight
+            checkpoint on a city with fewer intersections than its neighbour count.
+
+    Examples:
+        >>> import mdrc_rl
+        >>> env = mdrc_rl.make_env("grid2x2", episode_seconds=60)
+        >>> policy = load_controller("advanced_mplight", env=env, transfer_from="jinan_1")
+        >>> env.rollout(2, policy)["agents", "action"].shape
+        torch.Size([2, 4])
+        >>> env.close()
     """
     if name not in LEARNED:
         raise ValueError(f"unknown learned controller {name!r}; expected one of {sorted(LEARNED)}")
+    if transfer_from is not None:
+        return _load_transferred(name, scenario, path, env, transfer_from)
     if path is None:
         if scenario is None:
             raise ValueError("give a scenario (shipped checkpoint) or a checkpoint path")
@@ -279,13 +424,36 @@ def load_controller(name: str, scenario: str | None = None, *, path: str | Path 
             shipped = sorted(p.stem for p in CHECKPOINT_DIR.glob(f"{name}__*.pt"))
             raise ValueError(
                 f"no shipped {name} checkpoint for scenario {scenario!r}; shipped: {shipped}. "
-                f"Train one with `mdrc train-controller --scenario {scenario} --controller {name}`"
+                f"Train one with `mdrc train-controller --scenario {scenario} --controller {name}`, "
+                f"or run a checkpoint of another city zero-shot with transfer_from=<city> "
+                f"(config: controller.transfer_from=<city>)"
             )
-    data = read_checkpoint(path)
-    if data["controller"] != name:
-        raise ValueError(f"{path} holds a {data['controller']} controller, not {name}")
+    data = _read_named(name, path)
     if scenario is not None and data["scenario"] != scenario:
         raise ValueError(f"{path} was trained on {data['scenario']!r}, not {scenario!r}")
     if env is not None:
         check_matches(data, env, str(path))
     return policy_from_checkpoint(data, str(path))
+
+
+def _read_named(name: str, path: str | Path) -> dict:
+    data = read_checkpoint(path)
+    if data["controller"] != name:
+        raise ValueError(f"{path} holds a {data['controller']} controller, not {name}")
+    return data
+
+
+def _load_transferred(name: str, scenario, path, env, transfer_from) -> TensorDictSequential:
+    if env is None:
+        raise ValueError(f"transfer_from={str(transfer_from)!r} needs the env the checkpoint is to run on (env=...)")
+    if path is not None:
+        raise ValueError(f"give either path={str(path)!r} or transfer_from={str(transfer_from)!r}, not both")
+    if scenario is not None and scenario != env.scenario.name:
+        raise ValueError(f"scenario {scenario!r} is not the env's {env.scenario.name!r}")
+    by_city = not Path(transfer_from).is_file()
+    source = transfer_checkpoint(name, transfer_from)
+    data = _read_named(name, source)
+    if by_city and data["scenario"] != transfer_from:
+        raise ValueError(f"{source} was trained on {data['scenario']!r}, not {transfer_from!r}")
+    net = transfer_q_network(data, env, str(source))
+    return q_policy(net, env.n_agents, len(env.phase_names))

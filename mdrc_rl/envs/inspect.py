@@ -5,13 +5,21 @@ from the incoming lane's compass heading) x L, T, R (the turn, from the change o
 between incoming and outgoing lane); a channel exists where a controlled link serves that
 movement. A link that fits no channel is listed under ``unmapped`` with its lanes, so nothing
 is dropped silently. Phases are the benchmark phases (``WT_ET`` = W and E straight, ...); a
-phase that gives green to no existing channel is unavailable at that signal.
+phase that gives green to no existing channel is unavailable at that signal. A signal the
+env cannot control (``env.unmapped_signals``, see
+:func:`~mdrc_rl.envs.topology.mapping_problem`) carries its reason under ``problem`` and is
+shown as ``not mapped``. ``docs/channel_mapping.md`` explains the mapping.
 
 Examples:
     >>> row = {"tls": "J1", "channels": {"W_T": ["w_0"], "E_T": ["e_0"]}, "unmapped": [],
     ...        "phases": {"WT_ET": ["W_T", "E_T"], "NT_ST": []}}
     >>> print(format_signals([row]))
     signal J1: 2 of 12 channels
+      W_T  w_0
+      E_T  e_0
+      phases: WT_ET -> W_T E_T | NT_ST -> (unavailable)
+    >>> print(format_signals([{**row, "tls": "J2", "problem": "it controls no links"}]))
+    signal J2: not mapped: it controls no links
       W_T  w_0
       E_T  e_0
       phases: WT_ET -> W_T E_T | NT_ST -> (unavailable)
@@ -23,7 +31,13 @@ from mdrc_rl.layout import CHANNEL_NAMES, phase_channels
 
 
 def describe_signals(env) -> list[dict]:
-    """Per signal of a :class:`~mdrc_rl.envs.TrafficSignalEnv`: channels and lanes, unmapped links, phases."""
+    """Per signal of a :class:`~mdrc_rl.envs.TrafficSignalEnv`: channels and lanes, unmapped links, phases.
+
+    Each row is ``{"tls", "channels", "unmapped", "phases"}``, plus ``"problem"`` (the
+    reason) for a signal listed in ``env.unmapped_signals``; a listed signal that has no
+    topology in ``env.topologies`` gets a row with just its reason.
+    """
+    problems = dict(getattr(env, "unmapped_signals", None) or {})
     rows = []
     for topology in env.topologies:
         channels = {CHANNEL_NAMES[c]: list(topology.channel_in_lanes[c]) for c in range(len(CHANNEL_NAMES))
@@ -32,7 +46,12 @@ def describe_signals(env) -> list[dict]:
                            enumerate(zip(topology.link_in_lane, topology.link_channel, strict=True))
                            if lane and channel < 0})  # fmt: skip
         phases = {name: [CHANNEL_NAMES[c] for c in phase_channels(name) if topology.valid[c]] for name in env.phase_names}
-        rows.append({"tls": topology.tls_id, "channels": channels, "unmapped": unmapped, "phases": phases})
+        row = {"tls": topology.tls_id, "channels": channels, "unmapped": unmapped, "phases": phases}
+        if topology.tls_id in problems:
+            row["problem"] = problems.pop(topology.tls_id)
+        rows.append(row)
+    for tls, reason in sorted(problems.items()):
+        rows.append({"tls": tls, "channels": {}, "unmapped": [], "phases": {}, "problem": reason})
     return rows
 
 
@@ -40,11 +59,15 @@ def format_signals(rows: list[dict]) -> str:
     """The rows of :func:`describe_signals` as text, one block per signal."""
     lines = []
     for row in rows:
-        lines.append(f"signal {row['tls']}: {len(row['channels'])} of {len(CHANNEL_NAMES)} channels")
+        if row.get("problem"):
+            lines.append(f"signal {row['tls']}: not mapped: {row['problem']}")
+        else:
+            lines.append(f"signal {row['tls']}: {len(row['channels'])} of {len(CHANNEL_NAMES)} channels")
         for name, lanes in row["channels"].items():
             lines.append(f"  {name:<4} {' '.join(lanes)}")
         for link in row["unmapped"]:
             lines.append(f"  unmapped {link} (no movement channel fits its headings)")
         phases = " | ".join(f"{p} -> {' '.join(c) if c else '(unavailable)'}" for p, c in row["phases"].items())
-        lines.append(f"  phases: {phases}")
+        if phases:
+            lines.append(f"  phases: {phases}")
     return "\n".join(lines)

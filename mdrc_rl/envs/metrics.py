@@ -99,6 +99,15 @@ class EpisodeMetrics:
         self.incoming_seconds += on_incoming * self.step_length
         self.teleports += int(teleports)
 
+    def plan(self, vid: str, depart: float, vclass: str) -> None:
+        """Add a vehicle to the plan once its departure is known (a random flow's vehicle).
+
+        It counts only if ``depart`` falls in the episode, like the vehicles planned upfront.
+        """
+        self.vclass[vid] = vclass
+        if self.begin <= depart < self.end:
+            self.planned[vid] = float(depart)
+
     def record_emergency_waiting(self, waiting: dict[str, float]) -> None:
         """Latest accumulated waiting time of emergency vehicles still in the network."""
         self.emergency_waiting.update(waiting)

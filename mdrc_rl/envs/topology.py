@@ -59,6 +59,7 @@ __all__ = [
     "channel_index",
     "classify_turn",
     "heading_of",
+    "mapping_problem",
     "movement_topology",
     "phase_channels",
     "phase_names",
@@ -103,6 +104,10 @@ class MovementTopology:
         channel_in_lanes: Per channel, the incoming lanes that serve it.
         channel_out_edges: Per channel, the outgoing edges it feeds.
         valid: Boolean mask (12,) of channels that exist here.
+        index_channels: Per state index, every channel its links serve (sorted; empty
+            where the index is unused). More than one where SUMO drives several
+            movements with one signal; ``link_channel`` then holds only the last one,
+            and :func:`mapping_problem` reports the signal.
     """
 
     tls_id: str
@@ -112,6 +117,7 @@ class MovementTopology:
     channel_in_lanes: tuple[tuple[str, ...], ...]
     channel_out_edges: tuple[tuple[str, ...], ...]
     valid: np.ndarray
+    index_channels: tuple[tuple[int, ...], ...] = ()
 
     def green_state(self, phase_name: str) -> str:
         """The SUMO state string while a phase is green.
@@ -220,10 +226,12 @@ def assign_approaches(edge_headings: dict[str, float]) -> dict[str, str]:
 
 
 def movement_topology(tls_id: str, links: list[LinkGeometry]) -> MovementTopology:
-    """Build the channel layout of one traffic light from its controlled links."""
-    if not links:
-        raise ValueError(f"traffic light {tls_id!r} controls no links")
-    n_links = max(link.index for link in links) + 1
+    """Build the channel layout of one traffic light from its controlled links.
+
+    A traffic light without links gets an empty layout (no channel exists), which
+    :func:`mapping_problem` reports, so a caller can list every unmappable signal at once.
+    """
+    n_links = max((link.index for link in links), default=-1) + 1
     in_headings: dict[str, float] = {}
     for link in links:
         in_headings.setdefault(link.in_edge, link.in_heading)
@@ -233,10 +241,12 @@ def movement_topology(tls_id: str, links: list[LinkGeometry]) -> MovementTopolog
     link_in_lane = [""] * n_links
     in_lanes: list[list[str]] = [[] for _ in range(N_CHANNELS)]
     out_edges: list[list[str]] = [[] for _ in range(N_CHANNELS)]
+    index_channels: list[set[int]] = [set() for _ in range(n_links)]
     for link in links:
         turn = classify_turn(link.in_heading, link.out_heading)
         channel = channel_index(approach_of[link.in_edge], turn)
         link_channel[link.index] = channel
+        index_channels[link.index].add(channel)
         link_in_lane[link.index] = link.in_lane
         if link.in_lane not in in_lanes[channel]:
             in_lanes[channel].append(link.in_lane)
@@ -251,7 +261,56 @@ def movement_topology(tls_id: str, links: list[LinkGeometry]) -> MovementTopolog
         channel_in_lanes=tuple(tuple(x) for x in in_lanes),
         channel_out_edges=tuple(tuple(x) for x in out_edges),
         valid=valid,
+        index_channels=tuple(tuple(sorted(x)) for x in index_channels),
     )
+
+
+def mapping_problem(topology: MovementTopology, n_phases: int = 4) -> str | None:
+    """Why a signal cannot be run with the benchmark phases, or ``None`` where it can.
+
+    The reasons, checked in this order:
+
+    - it controls no links (nothing to switch);
+    - none of the phases of :func:`phase_names` gives green to an existing movement: its
+      links are all right turns (always ``g``, so there is nothing to decide);
+    - one index of its state string drives links of several channels (one signal head
+      for, say, a whole approach): the benchmark phases switch those channels separately,
+      and no state string can give one of them green and keep another red.
+
+    A signal where only some phases are available (a T-junction has no ``NT_ST`` without
+    a north or south through movement) is mappable: the unavailable phases are masked.
+
+    Examples:
+        >>> right_only = [LinkGeometry(0, "w_0", "s_0", "w", "s", 0.0, -90.0)]
+        >>> mapping_problem(movement_topology("J", right_only))
+        'no benchmark phase (WT_ET, NT_ST, WL_EL, NL_SL) gives green to an existing movement; it controls only right turns (W_R)'
+        >>> mapping_problem(movement_topology("J", []))
+        'it controls no links'
+        >>> straight = [LinkGeometry(0, "w_0", "e_0", "w", "e", 0.0, 0.0)]
+        >>> mapping_problem(movement_topology("J", straight)) is None
+        True
+    """
+    names = phase_names(n_phases)
+    if not topology.valid.any():
+        return "it controls no links"
+    green = {c for name in names for c in phase_channels(name)}
+    if not any(topology.valid[c] for c in green):
+        present = ", ".join(CHANNEL_NAMES[c] for c in np.flatnonzero(topology.valid))
+        return (
+            f"no benchmark phase ({', '.join(names)}) gives green to an existing movement; "
+            f"it controls only right turns ({present})"
+        )
+    shared = [
+        f"index {index} ({' '.join(CHANNEL_NAMES[c] for c in channels)})"
+        for index, channels in enumerate(topology.index_channels)
+        if len(channels) > 1
+    ]
+    if shared:
+        return (
+            "one state index drives several movements, which the benchmark phases "
+            f"switch separately: {', '.join(shared)}"
+        )
+    return None
 
 
 def heading_of(shape: list[tuple[float, float]], at_end: bool) -> float:

@@ -15,6 +15,7 @@ existing channels, ``"sim_time"`` seconds since the episode began; action
 from __future__ import annotations
 
 import contextlib
+import warnings
 from collections.abc import Sequence
 
 import numpy as np
@@ -28,10 +29,18 @@ from mdrc_rl.envs.features import DEFAULT_FEATURES, MovementSensors, check_featu
 from mdrc_rl.envs.metrics import EMERGENCY_CLASS, EpisodeMetrics
 from mdrc_rl.envs.simulation import SumoSimulation
 from mdrc_rl.envs.specs import assign_specs
-from mdrc_rl.envs.topology import LinkGeometry, MovementTopology, heading_of, movement_topology
+from mdrc_rl.envs.topology import (
+    LinkGeometry,
+    MovementTopology,
+    heading_of,
+    mapping_problem,
+    movement_topology,
+)
 from mdrc_rl.layout import MAX_PHASES, N_CHANNELS, phase_channels, phase_names
 
 REWARDS = ("queue", "pressure")
+#: What to do with signals the layout cannot map; the first is the default.
+UNMAPPABLE = ("error", "skip")
 
 
 class TrafficSignalEnv(EnvBase):
@@ -41,7 +50,9 @@ class TrafficSignalEnv(EnvBase):
     env in the same process raises until the first is closed).
 
     Args:
-        scenario: A registry name (see ``mdrc scenarios``) or a built scenario.
+        scenario: A registry name (see ``mdrc scenarios``), a city's files (a ``.sumocfg``
+            path, or a mapping ``{"name": "city.net.xml", "routes": [...]}``), or a
+            built scenario; see :func:`mdrc_rl.scenarios.load_scenario`.
         seed: SUMO's random seed for the first episode.
         features: Per-channel sensor features, see :mod:`mdrc_rl.envs.features`.
         n_phases: 4 (WT_ET, NT_ST, WL_EL, NL_SL) or 8.
@@ -55,6 +66,10 @@ class TrafficSignalEnv(EnvBase):
         time_to_teleport: SUMO's jam teleport threshold in s (-1 disables teleports);
             teleports are counted in the metrics.
         emergency_share: For Cologne8, the share of trips turned into emergency vehicles.
+        unmappable: What to do with signals that cannot be mapped to the 12 movement
+            channels and the benchmark phases (see ``docs/channel_mapping.md``): ``"error"``
+            refuses the city and names each signal with its reason; ``"skip"`` leaves them
+            on the network's own program, listed in ``unmapped_signals``.
         cache_dir: Where converted scenarios are built.
         sumo_options: Extra SUMO command-line options.
         device: Torch device of the output tensors.
@@ -83,6 +98,7 @@ class TrafficSignalEnv(EnvBase):
         reward_scale: float = 0.25,
         time_to_teleport: float = 300.0,
         emergency_share: float | None = None,
+        unmappable: str = "error",
         cache_dir=None,
         sumo_options: Sequence[str] = (),
         device: str | torch.device = "cpu",
@@ -94,16 +110,14 @@ class TrafficSignalEnv(EnvBase):
                 f"yellow ({yellow} s) must be >= 0 and shorter than the decision interval "
                 f"({decision_interval} s)"
             )
+        if unmappable not in UNMAPPABLE:
+            raise ValueError(f"unmappable must be one of {UNMAPPABLE}, got {unmappable!r}")
+        self.unmappable = unmappable
         if reward not in REWARDS:
             raise ValueError(f"unknown reward {reward!r}; expected one of {REWARDS}")
-        if isinstance(scenario, str):
-            from mdrc_rl.scenarios import build_scenario
+        from mdrc_rl.scenarios import load_scenario
 
-            scenario = build_scenario(
-                scenario, cache_dir, emergency_share=emergency_share, n_phases=n_phases
-            )
-        elif emergency_share is not None:
-            raise ValueError("emergency_share applies when the scenario is given by name")
+        scenario = load_scenario(scenario, cache_dir, emergency_share=emergency_share, n_phases=n_phases)
         self.scenario = scenario
         self.decision_interval = int(decision_interval)
         self.yellow = int(yellow)
@@ -123,6 +137,7 @@ class TrafficSignalEnv(EnvBase):
         self._seed = int(seed)
         self._planned = scenario.planned_departures()
         self._emergency = {v for v, _, c in self._planned if c == EMERGENCY_CLASS}
+        self._random_flows = dict(scenario.random_flows)
 
         self._sim = SumoSimulation()
         self._sim.start(self._sumo_args(), self._inputs)
@@ -139,14 +154,16 @@ class TrafficSignalEnv(EnvBase):
     # ------------------------------------------------------------------ set-up
     @property
     def _inputs(self) -> tuple:
-        return (self.scenario.net_file, self.scenario.route_file)
+        return self.scenario.input_files
 
     def _sumo_args(self) -> list[str]:
         s = self.scenario
         return [
             "sumo",
             "-n", str(s.net_file),
-            "-r", str(s.route_file),
+            "-r", ",".join(map(str, s.route_files)),
+            *(["-a", ",".join(map(str, s.additional_files))] if s.additional_files else []),
+            *(["--route-steps", "0"] if s.load_all_routes else []),
             "-b", str(int(s.begin)),
             "--seed", str(self._seed),
             "--step-length", "1",
@@ -163,7 +180,10 @@ class TrafficSignalEnv(EnvBase):
         sumo = self._sim.sumo
         self.tls_ids = tuple(sorted(sumo.trafficlight.getIDList()))
         if not self.tls_ids:
-            raise ValueError(f"scenario {self.scenario.name!r} has no traffic lights")
+            raise ValueError(
+                f"scenario {self.scenario.name!r} has no traffic lights in {self.scenario.net_file}; "
+                "expected a network with at least one <tlLogic>"
+            )
         topologies: list[MovementTopology] = []
         lane_lengths: dict[str, float] = {}
         edge_lanes: dict[str, tuple[str, ...]] = {}
@@ -190,6 +210,8 @@ class TrafficSignalEnv(EnvBase):
                         )
                     )
             topologies.append(movement_topology(tls, links))
+        topologies = self._drop_unmappable(topologies)
+        self.tls_ids = tuple(t.tls_id for t in topologies)
         self.topologies = tuple(topologies)
         # Where each intersection is: the mean stop-line point of its incoming lanes
         # (a joined traffic light spans several junctions, so no single node position).
@@ -211,6 +233,27 @@ class TrafficSignalEnv(EnvBase):
         self.phase_matrix = matrix
         # A phase is available where it gives green to at least one existing movement.
         self.phase_available = (self.valid.float() @ matrix.T) > 0
+
+    def _drop_unmappable(self, topologies: list[MovementTopology]) -> list[MovementTopology]:
+        """Refuse (``unmappable="error"``) or set aside (``"skip"``) the signals the layout cannot map.
+
+        A skipped signal keeps the program of the network file, is not observed or
+        controlled, and is listed in ``unmapped_signals`` (id -> reason) and in a warning.
+        """
+        problems = {t.tls_id: mapping_problem(t, len(self.phase_names)) for t in topologies}
+        self.unmapped_signals = {tls: why for tls, why in problems.items() if why is not None}
+        if not self.unmapped_signals:
+            return topologies
+        listing = "; ".join(f"signal {tls!r}: {why}" for tls, why in self.unmapped_signals.items())
+        where = f"scenario {self.scenario.name!r} ({self.scenario.net_file})"
+        kept = [t for t in topologies if t.tls_id not in self.unmapped_signals]
+        if self.unmappable == "error" or not kept:
+            hint = ("leave them on their own program with unmappable='skip' (config: scenario.unmappable=skip)"
+                    if kept else "no signal of this network can be mapped")  # fmt: skip
+            raise ValueError(f"{where}: {len(self.unmapped_signals)} signal(s) cannot be mapped to the 12 movement "
+                             f"channels and benchmark phases: {listing}; {hint}")  # fmt: skip
+        warnings.warn(f"{where}: these signals keep their own program and are not controlled: {listing}", stacklevel=3)
+        return kept
 
     def _make_spec(self) -> None:
         assign_specs(self, self.n_agents, len(self.features), len(self.phase_names))
@@ -293,8 +336,19 @@ class TrafficSignalEnv(EnvBase):
                 on_incoming=sum(map(edge.getLastStepVehicleNumber, self._incoming_edges)),
                 teleports=simulation.getStartingTeleportNumber(),
             )
+            if self._random_flows:
+                self._plan_random_flows(simulation.getTime() - 1.0, simulation.getLoadedIDList())
             if self._emergency:
                 self._track_emergency()
+
+    def _plan_random_flows(self, time: float, loaded) -> None:
+        """Add the vehicles SUMO just created for a random flow to the plan (see :mod:`.demand`)."""
+        for vid in loaded:
+            vclass = self._random_flows.get(vid.rpartition(".")[0])
+            if vclass is not None:
+                self.metrics.plan(vid, time, vclass)
+                if vclass == EMERGENCY_CLASS:
+                    self._emergency.add(vid)
 
     def _track_emergency(self) -> None:
         vehicle = self._sim.sumo.vehicle

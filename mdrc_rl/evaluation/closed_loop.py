@@ -30,7 +30,7 @@ def episode_features(controller: str, features: Sequence[str] = DEFAULT_FEATURES
 
 def run_episode(
     scenario,
-    controller: str,
+    controller,
     seed: int = 0,
     *,
     attack=None,
@@ -45,8 +45,11 @@ def run_episode(
     episodes can run one after another in a process.
 
     Args:
-        scenario: Registry name or built scenario.
-        controller: A name from :data:`mdrc_rl.controllers.CONTROLLERS`.
+        scenario: Anything :func:`mdrc_rl.scenarios.load_scenario` takes: a registry name,
+            a city's files, a mapping of those, or a built scenario.
+        controller: A name from :data:`mdrc_rl.controllers.CONTROLLERS`, or a mapping with
+            that ``name`` and a learned controller's ``checkpoint`` file or ``transfer_from``
+            city (see :func:`mdrc_rl.controllers.learned.load_controller`).
         seed: SUMO seed; the attack's and the defense's draws are seeded with it too.
         attack: An attack config (see :func:`mdrc_rl.transforms.make_attack`) put between
             the sensors and the controller; policy-aware attacks query the controller, or the
@@ -71,11 +74,13 @@ def run_episode(
 
     label = attack_label(attack)
     defense_cfg = as_config_dict(defense)
+    controller_cfg = {"name": controller} if isinstance(controller, str) else dict(controller)
+    controller = controller_cfg["name"]
     features = episode_features(controller, env_cfg.pop("features", DEFAULT_FEATURES))
     base_env = TrafficSignalEnv(scenario, seed=seed, features=features, **env_cfg)
     env = base_env
     try:
-        policy = make_controller(controller, base_env)
+        policy = _controller(controller_cfg, base_env)
         attack_cfg = as_config_dict(attack)
         defense_t = make_defense(defense_cfg, features, attack=attack_cfg, seed=seed)
         attack_t = make_attack(attack_cfg, policy=policy, seed=seed, defense=defense_t)
@@ -126,6 +131,17 @@ def run_episode(
     if fidelity is not None:
         out.update(fidelity.summary())
     return out
+
+
+def _controller(cfg: dict, env):
+    """The policy a controller config asks for: shipped, from a checkpoint file, or transferred."""
+    from mdrc_rl.controllers.learned import load_controller
+
+    if cfg.get("checkpoint"):
+        return load_controller(cfg["name"], path=cfg["checkpoint"], env=env)
+    if cfg.get("transfer_from"):
+        return make_controller(cfg["name"], env, transfer_from=cfg["transfer_from"])
+    return make_controller(cfg["name"], env)
 
 
 def defense_label(cfg: dict) -> str:

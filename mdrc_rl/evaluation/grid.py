@@ -16,18 +16,24 @@ Examples:
 
 from __future__ import annotations
 
+import functools
+import json
 import statistics
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 
 from omegaconf import OmegaConf
 from tqdm.auto import tqdm
 
 from mdrc_rl.configs import resolve_option
-from mdrc_rl.configs.groups import EnvConfig, ScenarioConfig
+from mdrc_rl.configs.groups import ControllerConfig, EnvConfig, ScenarioConfig
+from mdrc_rl.envs.traffic_signal_env import UNMAPPABLE
 from mdrc_rl.evaluation.closed_loop import defense_label, episode_features, run_episode
-from mdrc_rl.evaluation.store import ResultStore, checkpoint_sha256
+from mdrc_rl.evaluation.store import ResultStore, canonical, checkpoint_sha256, file_sha256
+from mdrc_rl.scenarios.load import scenario_label
 
 KIND = "episode"
+_FILE_SETTINGS = ("routes", "begin", "duration")
 
 
 def resolve_env(env: Mapping | None = None) -> dict:
@@ -47,22 +53,73 @@ def resolve_env(env: Mapping | None = None) -> dict:
 
 
 def resolve_scenario(scenario) -> dict:
-    """A scenario config dict from a name or a mapping (``name``, ``emergency_share``)."""
-    if isinstance(scenario, str):
-        scenario = {"name": scenario}
+    """A scenario's identity: its config with defaults filled in, and for a city given by files their sha256.
+
+    ``scenario`` is a name, a ``.sumocfg``/``.net.xml`` path or a mapping (``name``,
+    ``emergency_share``, ``routes``, ``begin``, ``duration``, ``unmappable``). Settings at
+    their defaults are left out, so a bundled scenario's identity is what it was before
+    cities could be given by files; a city given by files adds ``files_sha256``, so an
+    edited file never reuses a stored result.
+    """
+    from mdrc_rl.scenarios import is_scenario_file
+
+    if isinstance(scenario, (str, Path)):
+        scenario = {"name": str(scenario)}
     if OmegaConf.is_config(scenario):
         scenario = OmegaConf.to_container(scenario, resolve=True)
-    return OmegaConf.to_container(OmegaConf.merge(OmegaConf.structured(ScenarioConfig), dict(scenario)), resolve=True)
+    full = OmegaConf.to_container(OmegaConf.merge(OmegaConf.structured(ScenarioConfig), dict(scenario)), resolve=True)
+    if full["unmappable"] not in UNMAPPABLE:
+        raise ValueError(f"scenario.unmappable must be one of {UNMAPPABLE}, got {full['unmappable']!r}")
+    out = {"name": full["name"], "emergency_share": full["emergency_share"]}
+    out.update({k: full[k] for k in _FILE_SETTINGS if full[k] not in (None, [])})
+    if full["unmappable"] != UNMAPPABLE[0]:
+        out["unmappable"] = full["unmappable"]
+    if is_scenario_file(full["name"]):
+        files = _input_files(canonical(scenario_spec(out)))
+        out["files_sha256"] = {f.name: file_sha256(str(f.resolve()), f.stat().st_mtime_ns) for f in files}
+    return out
 
 
-def controller_identity(controller: str, scenario: str) -> dict:
-    """A controller's name and, for a learned one, the sha256 of the checkpoint it loads."""
-    from mdrc_rl.controllers import LEARNED, required_features
-    from mdrc_rl.controllers.learned import shipped_checkpoint
+@functools.lru_cache(maxsize=64)
+def _input_files(spec_json: str) -> tuple[Path, ...]:
+    """The files SUMO reads for a city given by files (read once per process; hashed on each call)."""
+    from mdrc_rl.scenarios import load_scenario
 
-    required_features(controller)  # unknown names fail here
-    sha = checkpoint_sha256(shipped_checkpoint(controller, scenario)) if controller in LEARNED else None
-    return {"name": controller, "checkpoint_sha256": sha}
+    return load_scenario(json.loads(spec_json)).input_files
+
+
+def scenario_spec(scenario: Mapping) -> dict:
+    """What :func:`~mdrc_rl.scenarios.load_scenario` takes from a resolved scenario (no hashes)."""
+    return {k: v for k, v in scenario.items() if k not in ("files_sha256", "unmappable")}
+
+
+def resolve_controller(controller) -> dict:
+    """A controller config (name, and optional ``checkpoint`` / ``transfer_from``) from a name or mapping."""
+    if isinstance(controller, str):
+        controller = {"name": controller}
+    if OmegaConf.is_config(controller):
+        controller = OmegaConf.to_container(controller, resolve=True)
+    return OmegaConf.to_container(OmegaConf.merge(OmegaConf.structured(ControllerConfig), dict(controller)), resolve=True)
+
+
+def controller_identity(controller, scenario: str) -> dict:
+    """A controller's name and, for a learned one, the sha256 of the checkpoint it loads.
+
+    ``controller`` is a name or a mapping with ``checkpoint`` (a file trained on this city)
+    or ``transfer_from`` (another city's checkpoint, run zero-shot); those appear in the
+    identity only when set.
+    """
+    from mdrc_rl.controllers import required_features
+    from mdrc_rl.controllers.learned import controller_checkpoint
+
+    cfg = resolve_controller(controller)
+    required_features(cfg["name"])  # unknown names fail here
+    if cfg["checkpoint"] is not None and cfg["transfer_from"] is not None:
+        raise ValueError("give controller.checkpoint or controller.transfer_from, not both")
+    path = cfg["checkpoint"] or controller_checkpoint(cfg["name"], scenario, transfer_from=cfg["transfer_from"])
+    out = {"name": cfg["name"], "checkpoint_sha256": None if path is None else checkpoint_sha256(path)}
+    out.update({k: cfg[k] for k in ("checkpoint", "transfer_from") if cfg[k] is not None})
+    return out
 
 
 def defense_identity(defense) -> dict:
@@ -79,7 +136,8 @@ def episode_config(scenario, controller: str, seed: int, attack=None, defense=No
     """The fully resolved config of one closed-loop episode: what its record is keyed by."""
     scen = resolve_scenario(scenario)
     env_cfg = resolve_env(env)
-    env_cfg["features"] = list(episode_features(controller, env_cfg["features"]))
+    controller_cfg = controller_identity(controller, scenario_label(scen))
+    env_cfg["features"] = list(episode_features(controller_cfg["name"], env_cfg["features"]))
     attack_cfg = resolve_option("attack", attack)
     defense_cfg = defense_identity(defense)
     if attack_cfg.get("knows_defense") and defense_cfg["name"] == "none":
@@ -87,7 +145,7 @@ def episode_config(scenario, controller: str, seed: int, attack=None, defense=No
     return {
         "scenario": scen,
         "env": env_cfg,
-        "controller": controller_identity(controller, scen["name"]),
+        "controller": controller_cfg,
         "attack": attack_cfg,
         "defense": defense_cfg,
         "seed": int(seed),
@@ -98,7 +156,9 @@ def episode_label(cfg: Mapping) -> str:
     """A readable name of an episode config (display only; the key is the config's hash)."""
     from mdrc_rl.transforms import attack_label
 
-    parts = [cfg["scenario"]["name"], cfg["controller"]["name"]]
+    parts = [scenario_label(cfg["scenario"]), cfg["controller"]["name"]]
+    if cfg["controller"].get("transfer_from"):
+        parts[-1] += f"_from_{scenario_label(cfg['controller']['transfer_from'])}"
     attack, defense = attack_label(cfg["attack"]), defense_label(cfg["defense"])
     parts += [p for p in (attack, defense) if p != "none"]
     return "__".join([*parts, f"seed{cfg['seed']}"])
@@ -107,10 +167,11 @@ def episode_label(cfg: Mapping) -> str:
 def run_config(cfg: Mapping, progress: bool = False, on_step=None) -> dict:
     """Run the episode a resolved config describes; its metrics (``on_step``: see ``run_episode``)."""
     env = dict(cfg["env"])
-    if cfg["scenario"].get("emergency_share") is not None:
-        env["emergency_share"] = float(cfg["scenario"]["emergency_share"])
+    if "unmappable" in cfg["scenario"]:
+        env["unmappable"] = cfg["scenario"]["unmappable"]
     defense = {k: v for k, v in cfg["defense"].items() if k != "checkpoint_sha256"}
-    return run_episode(cfg["scenario"]["name"], cfg["controller"]["name"], cfg["seed"],
+    controller = {k: v for k, v in cfg["controller"].items() if k != "checkpoint_sha256"}
+    return run_episode(scenario_spec(cfg["scenario"]), controller, cfg["seed"],
                        attack=dict(cfg["attack"]), defense=defense, on_step=on_step, progress=progress, **env)  # fmt: skip
 
 

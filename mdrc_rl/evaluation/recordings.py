@@ -16,13 +16,19 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-from mdrc_rl.evaluation.grid import controller_identity, resolve_env, resolve_scenario
+from mdrc_rl.evaluation.grid import (
+    controller_identity,
+    resolve_env,
+    resolve_scenario,
+    scenario_spec,
+)
 from mdrc_rl.evaluation.store import ResultStore
+from mdrc_rl.scenarios.load import scenario_label
 
 KIND = "trajectories"
 
 
-def recording_config(scenario: str, controller: str, seeds: Sequence[int], features: Sequence[str] = ("pressure", "running"),
+def recording_config(scenario, controller: str, seeds: Sequence[int], features: Sequence[str] = ("pressure", "running"),
                      episode_seconds: float | None = None) -> dict:  # fmt: skip
     """The full config of a recording: what its record is keyed by."""
     from mdrc_rl.controllers import required_features
@@ -37,7 +43,7 @@ def recording_config(scenario: str, controller: str, seeds: Sequence[int], featu
         "kind": KIND,
         "scenario": resolve_scenario(scenario),
         "env": env,
-        "controller": controller_identity(controller, scenario),
+        "controller": controller_identity(controller, scenario_label(scenario)),
         "seeds": [int(s) for s in seeds],
     }
 
@@ -50,8 +56,8 @@ def recording(store: ResultStore, config: dict, progress: bool = True) -> Path:
     if found is not None:
         return found
     env = config["env"]
-    data = collect_trajectories(config["scenario"]["name"], config["controller"]["name"], config["seeds"],
+    data = collect_trajectories(scenario_spec(config["scenario"]), config["controller"]["name"], config["seeds"],
                                 features=env["features"], episode_seconds=env["episode_seconds"], progress=progress)  # fmt: skip
-    label = f"{config['scenario']['name']}__{config['controller']['name']}__seeds{'_'.join(map(str, config['seeds']))}"
+    label = f"{scenario_label(config['scenario'])}__{config['controller']['name']}__seeds{'_'.join(map(str, config['seeds']))}"
     summary = {"shape": list(data["states"].shape), "max": float(data["states"].max()), "min": float(data["states"].min())}
     return store.put_artefact(KIND, config, lambda p: save_trajectories(data, p), label, summary)

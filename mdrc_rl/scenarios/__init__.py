@@ -10,6 +10,8 @@ Examples:
 
 from mdrc_rl.scenarios.build import build_scenario
 from mdrc_rl.scenarios.built import BuiltScenario
+from mdrc_rl.scenarios.files import is_scenario_file, scenario_from_files
+from mdrc_rl.scenarios.load import load_scenario
 from mdrc_rl.scenarios.registry import (
     ScenarioInfo,
     format_scenario_table,
@@ -23,5 +25,8 @@ __all__ = [
     "build_scenario",
     "format_scenario_table",
     "get_scenario",
+    "is_scenario_file",
     "list_scenarios",
+    "load_scenario",
+    "scenario_from_files",
 ]

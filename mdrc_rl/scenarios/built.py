@@ -19,13 +19,13 @@ Examples:
 from __future__ import annotations
 
 import csv
-import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
 
+from mdrc_rl.scenarios.demand import DEFAULT_VCLASS, planned_vehicles
+
 VEHICLES_HEADER = ("id", "depart", "vclass")
-#: SUMO's vClass when a vType sets none.
-DEFAULT_VCLASS = "passenger"
+__all__ = ["DEFAULT_VCLASS", "VEHICLES_HEADER", "BuiltScenario", "episode_vehicles", "read_vehicles_csv", "write_vehicles_csv"]
 
 
 @dataclass(frozen=True)
@@ -39,6 +39,13 @@ class BuiltScenario:
         begin: Simulation begin time (s).
         duration: Episode length (s); the episode is ``[begin, begin + duration)``.
         vehicles_file: The planned-vehicles CSV (see the module docstring).
+        more_route_files: Further demand files after ``route_file`` (a city given by files).
+        additional_files: SUMO additional files (``-a``), e.g. vTypes, detectors, programs.
+        random_flows: ``(flow id, vclass)`` of flows whose vehicles depend on SUMO's seed;
+            the env adds their vehicles to the plan as SUMO creates them.
+        load_all_routes: Read the demand files whole at the start (``--route-steps 0``), so
+            a file not sorted by departure loses nothing (cities given by files).
+        source: The file the city was given by (``.sumocfg`` or ``.net.xml``), if any.
     """
 
     name: str
@@ -47,6 +54,21 @@ class BuiltScenario:
     begin: float
     duration: float
     vehicles_file: Path
+    more_route_files: tuple[Path, ...] = ()
+    additional_files: tuple[Path, ...] = ()
+    random_flows: tuple[tuple[str, str], ...] = ()
+    load_all_routes: bool = False
+    source: Path | None = None
+
+    @property
+    def route_files(self) -> tuple[Path, ...]:
+        """Every demand file, ``route_file`` first."""
+        return (self.route_file, *self.more_route_files)
+
+    @property
+    def input_files(self) -> tuple[Path, ...]:
+        """Every file SUMO reads: the network, the demand and the additional files."""
+        return (self.net_file, *self.route_files, *self.additional_files)
 
     @property
     def end(self) -> float:
@@ -61,37 +83,22 @@ class BuiltScenario:
 def episode_vehicles(
     route_file: str | Path, begin: float, end: float
 ) -> list[tuple[str, str, str]]:
-    """``(id, depart text, vclass)`` of the ``<vehicle>``/``<trip>`` elements departing in ``[begin, end)``.
+    """``(id, depart text, vclass)`` of the vehicles of one routes file departing in ``[begin, end)``.
+
+    See :func:`mdrc_rl.scenarios.demand.planned_vehicles`, which this reads one file with.
 
     Raises:
         ValueError: If a vehicle has a non-numeric departure (e.g. ``triggered``) or
-            names an unknown vType, or the file holds ``<flow>`` elements (not supported).
+            names an unknown vType, or the file holds flows whose vehicles depend on
+            SUMO's seed (``probability``), which one file's plan cannot list.
     """
-    root = ET.parse(route_file).getroot()
-    vclass = {"DEFAULT_VEHTYPE": DEFAULT_VCLASS}
-    vclass.update({t.get("id"): t.get("vClass", DEFAULT_VCLASS) for t in root.iter("vType")})
-    if root.find("flow") is not None:
+    plan = planned_vehicles([route_file], begin, end)
+    if plan.random_flows:
         raise ValueError(
-            f"{route_file}: <flow> elements are not supported; expected vehicles or trips"
+            f"{route_file}: flows {sorted(plan.random_flows)} are random (their vehicles depend "
+            "on SUMO's seed); load the files with scenario_from_files, which tracks them"
         )
-    rows = []
-    for element in root:
-        if element.tag not in ("vehicle", "trip"):
-            continue
-        vid, depart_text = element.get("id"), element.get("depart", "")
-        try:
-            depart = float(depart_text)
-        except ValueError:
-            raise ValueError(
-                f"{route_file}: vehicle {vid!r} has depart {depart_text!r}; expected seconds"
-            ) from None
-        type_id = element.get("type", "DEFAULT_VEHTYPE")
-        if type_id not in vclass:
-            raise ValueError(f"{route_file}: vehicle {vid!r} has unknown type {type_id!r}")
-        if begin <= depart < end:
-            rows.append((depart, vid, depart_text, vclass[type_id]))
-    rows.sort(key=lambda row: row[0])
-    return [(vid, text, cls) for _, vid, text, cls in rows]
+    return plan.vehicles
 
 
 def write_vehicles_csv(rows: list[tuple[str, str, str]], path: str | Path) -> Path:

@@ -109,7 +109,10 @@ def get_scenario(name: str) -> ScenarioInfo:
     if not isinstance(name, str):
         raise TypeError(f"scenario name must be a str, got {type(name).__name__} {name!r}")
     if name not in _BY_NAME:
-        raise ValueError(f"unknown scenario {name!r}; expected one of {list(_BY_NAME)}")
+        raise ValueError(
+            f"unknown scenario {name!r}; expected one of {list(_BY_NAME)}, or a city's files "
+            "(a path ending in .sumocfg, or .net.xml with routes)"
+        )
     return _BY_NAME[name]
 
 

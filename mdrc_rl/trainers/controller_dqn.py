@@ -24,6 +24,7 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -38,6 +39,7 @@ from mdrc_rl import keys
 from mdrc_rl.controllers.learned import LEARNED, checkpoint_dict, q_network_for_env, q_policy
 from mdrc_rl.envs import TrafficSignalEnv
 from mdrc_rl.io import torch_save_atomic, write_json_atomic
+from mdrc_rl.scenarios.load import scenario_label
 from mdrc_rl.trainers.checkpointing import load_training_state
 from mdrc_rl.trainers.loggers import make_logger
 
@@ -46,8 +48,8 @@ from mdrc_rl.trainers.loggers import make_logger
 class ControllerTrainConfig:
     """Settings of one controller training run (defaults: the paper's table)."""
 
-    scenario: str = "jinan_1"
-    """Scenario to train on."""
+    scenario: Any = "jinan_1"
+    """Scenario to train on: a bundled name, a city's .sumocfg, or a mapping (name, routes, begin, duration)."""
     controller: str = "advanced_mplight"
     """advanced_mplight or advanced_colight."""
     rounds: int = 80
@@ -103,7 +105,12 @@ class ControllerTrainConfig:
 
     @property
     def run_dir(self) -> Path:
-        return Path(self.out_dir) / self.scenario / self.controller
+        return Path(self.out_dir) / self.scenario_name / self.controller
+
+    @property
+    def scenario_name(self) -> str:
+        """The scenario's short name (a city given by files: its file's stem)."""
+        return scenario_label(self.scenario)
 
 
 def _add_agent_done(td: TensorDictBase) -> TensorDictBase:
@@ -264,8 +271,8 @@ class ControllerTrainer:
                 f"choose another out_dir"
             )
         if self.run_id is None:
-            self.run_id = f"{cfg.scenario}-{cfg.controller}-s{cfg.seed}-{int(time.time())}"
-        logger = make_logger(cfg.logger, f"{cfg.scenario}-{cfg.controller}", cfg.run_dir / "logs", self.run_id)
+            self.run_id = f"{cfg.scenario_name}-{cfg.controller}-s{cfg.seed}-{int(time.time())}"
+        logger = make_logger(cfg.logger, f"{cfg.scenario_name}-{cfg.controller}", cfg.run_dir / "logs", self.run_id)
         n_decisions = int(self.env.episode_seconds // self.env.decision_interval)
         explore_policy = TensorDictSequential(self.policy, self.explore)
         collector = Collector(
@@ -276,7 +283,7 @@ class ControllerTrainer:
             reset_at_each_iter=True,
             auto_register_policy_transforms=False,
         )
-        bar = tqdm(total=cfg.rounds, initial=self.round, desc=f"{cfg.scenario} {cfg.controller}", disable=not cfg.progress)
+        bar = tqdm(total=cfg.rounds, initial=self.round, desc=f"{cfg.scenario_name} {cfg.controller}", disable=not cfg.progress)
         iterator = iter(collector)
         try:
             while self.round < cfg.rounds:

@@ -11,6 +11,7 @@ from omegaconf import DictConfig, OmegaConf
 from mdrc_rl.configs import load_config
 from mdrc_rl.controllers.learned import shipped_checkpoint
 from mdrc_rl.io import torch_save_atomic
+from mdrc_rl.scenarios.load import scenario_setting
 from mdrc_rl.trainers.controller_dqn import ControllerTrainConfig, ControllerTrainer
 
 
@@ -26,7 +27,7 @@ def training_config(cfg: DictConfig | Sequence[str]) -> tuple[ControllerTrainCon
         cfg = load_config("train_controller", cfg)
     raw = OmegaConf.to_container(cfg, resolve=True)
     ship, resume = bool(raw.pop("ship")), bool(raw.pop("resume"))
-    raw["scenario"] = raw["scenario"]["name"]
+    raw["scenario"] = scenario_setting(raw["scenario"])
     raw["controller"] = raw["controller"]["name"]
     known = {f.name for f in dataclasses.fields(ControllerTrainConfig)}
     return ControllerTrainConfig(**{k: v for k, v in raw.items() if k in known}), ship, resume
@@ -43,6 +44,9 @@ def train_controller(cfg: DictConfig | Sequence[str], resume: bool | None = None
     config, ship_cfg, resume_cfg = training_config(cfg)
     ship = ship_cfg if ship is None else ship
     resume = resume_cfg if resume is None else resume
+    if ship and not isinstance(config.scenario, str):
+        raise ValueError("--ship copies a controller into the package for a bundled scenario; a city given by "
+                         "files keeps its checkpoint in out_dir (run it with controller.checkpoint=<file>)")
     torch.set_num_threads(1)  # small networks: one thread each lets two runs share 2 cores
     trainer = ControllerTrainer(config)
     try:
@@ -50,7 +54,7 @@ def train_controller(cfg: DictConfig | Sequence[str], resume: bool | None = None
         checkpoint = trainer.controller_checkpoint()
     finally:
         trainer.close()
-    out = torch_save_atomic(checkpoint, config.run_dir / f"{config.controller}__{config.scenario}.pt")
+    out = torch_save_atomic(checkpoint, config.run_dir / f"{config.controller}__{config.scenario_name}.pt")
     shipped = None
     if ship:
         shipped = torch_save_atomic(checkpoint, shipped_checkpoint(config.controller, config.scenario))

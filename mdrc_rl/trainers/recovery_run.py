@@ -10,10 +10,11 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from mdrc_rl.configs import load_config
+from mdrc_rl.scenarios.load import scenario_label, scenario_setting
 from mdrc_rl.trainers.recovery_trainer import RecoveryTrainConfig, RecoveryTrainer
 
 
-def training_data(raw: dict, scenario: str) -> Path:
+def training_data(raw: dict, scenario) -> Path:
     """The trajectory file to train on: ``data`` if given (it must be of ``scenario``), else a recording.
 
     The recording comes from the store (``raw["store"]``) when one with the same scenario,
@@ -24,11 +25,11 @@ def training_data(raw: dict, scenario: str) -> Path:
     from mdrc_rl.evaluation.store import ResultStore
 
     if raw["data"] is not None:
-        path = Path(raw["data"])
+        path, label = Path(raw["data"]), scenario_label(scenario)
         recorded = load_trajectories(path)["scenario"]
-        if recorded != scenario:
-            raise ValueError(f"data={path} holds trajectories of {recorded!r}, not of scenario {scenario!r}; "
-                             f"pass scenario={recorded} or a file recorded on {scenario}")  # fmt: skip
+        if recorded != label:
+            raise ValueError(f"data={path} holds trajectories of {recorded!r}, not of scenario {label!r}; "
+                             f"pass scenario={recorded} or a file recorded on {label}")  # fmt: skip
         return path
     config = recording_config(scenario, raw["collect_controller"], raw["collect_seeds"])
     return recording(ResultStore(raw["store"]), config, progress=bool(raw["progress"]))
@@ -49,9 +50,13 @@ def train_recovery(cfg: DictConfig | Sequence[str], resume: bool | None = None) 
     if not isinstance(cfg, DictConfig):
         cfg = load_config("train_recovery", cfg)
     raw = OmegaConf.to_container(cfg, resolve=True)
-    scenario = raw.pop("scenario")["name"]
+    spec = raw.pop("scenario")
+    scenario = scenario_setting(spec)
+    label = scenario_label(scenario)
     ship, resume = bool(raw.pop("ship")), bool(raw.pop("resume")) if resume is None else resume
-    name = raw.pop("name") or scenario
+    if ship and not isinstance(scenario, str):
+        raise ValueError("--ship replaces a bundled scenario's shipped model; a city given by files keeps its model in out_dir")
+    name = raw.pop("name") or label
     fields = {f.name for f in dataclasses.fields(RecoveryTrainConfig)}
     settings = {k: v for k, v in raw.items() if k in fields and k != "data"}
     config = RecoveryTrainConfig(data="", name=name, **settings)  # checks the settings before any work
@@ -60,8 +65,8 @@ def train_recovery(cfg: DictConfig | Sequence[str], resume: bool | None = None) 
     trainer = RecoveryTrainer(config)
     history = trainer.train(resume=resume)
     model, extra = trainer.trained_model(), trainer.provenance()
-    out = save_recovery(model, config.run_dir / f"mdrc__{scenario}.pt", extra)
-    shipped = save_recovery(model, shipped_recovery(scenario), extra) if ship else None
+    out = save_recovery(model, config.run_dir / f"mdrc__{label}.pt", extra)
+    shipped = save_recovery(model, shipped_recovery(label), extra) if ship else None
     return {
         "checkpoint": str(out),
         "shipped": str(shipped) if shipped else None,

@@ -1,0 +1,241 @@
+"""``docs/results/any_city.md``: controllers, attacks and MDRC on cities given only by their SUMO files.
+
+The cities are RESCO networks shipped in the installed ``sumo-rl`` package, read from their
+``.sumocfg`` as a user would give them (``${sumo_rl:...}`` in the ``any_city`` experiment
+resolves to the package's folder). Learned controllers run **zero-shot** with a checkpoint
+of another city (``transfer_from``); MDRC is the shipped model (trained on jinan_2). Every
+episode is a record of the result store, keyed by its full config including the files'
+sha256. The grid is the ``any_city`` experiment (``mdrc_rl/configs/experiment/any_city.yaml``).
+"""
+
+from __future__ import annotations
+
+import platform
+import statistics
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+from mdrc_rl.configs import option_from_spec
+from mdrc_rl.evaluation.attacks_report import describe
+from mdrc_rl.evaluation.grid import mean_std, run_grid, scenario_spec
+from mdrc_rl.evaluation.store import ResultStore, canonical
+from mdrc_rl.scenarios.load import scenario_label
+
+
+def controller_from_spec(spec: str) -> dict:
+    """A controller config from ``name`` or ``name:key=value,...`` (``transfer_from``, ``checkpoint``).
+
+    Examples:
+        >>> controller_from_spec("advanced_mplight:transfer_from=hangzhou_1")
+        {'name': 'advanced_mplight', 'transfer_from': 'hangzhou_1'}
+        >>> controller_from_spec("fixed_time")
+        {'name': 'fixed_time'}
+    """
+    name, _, changes = str(spec).partition(":")
+    out = {"name": name}
+    for change in filter(None, changes.split(",")):
+        key, eq, value = change.partition("=")
+        if not eq or key not in ("transfer_from", "checkpoint"):
+            raise ValueError(f"bad controller change {change!r} in {spec!r}; expected transfer_from=... or checkpoint=...")
+        out[key] = value
+    return out
+
+
+def controller_title(cfg: dict) -> str:
+    """``advanced_mplight (zero-shot from hangzhou_1)`` for a transferred controller."""
+    return cfg["name"] + (f" (zero-shot from {cfg['transfer_from']})" if cfg.get("transfer_from") else "")
+
+
+def describe_city(city: str) -> dict:
+    """Signals, channels and the time to build a city and open its env (measured now, fresh cache)."""
+    from mdrc_rl.envs import TrafficSignalEnv
+    from mdrc_rl.scenarios import load_scenario
+
+    with tempfile.TemporaryDirectory() as cache, warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        start = time.perf_counter()
+        built = load_scenario(scenario_spec({"name": city}), cache)
+        build_seconds = time.perf_counter() - start
+        start = time.perf_counter()
+        env = TrafficSignalEnv(built, unmappable="skip")
+        open_seconds = time.perf_counter() - start
+        try:
+            valid = env.valid
+            info = {
+                "name": built.name,
+                "files": [p.name for p in built.input_files],
+                "signals": env.n_agents,
+                "unmapped": dict(env.unmapped_signals),
+                "channels": int(valid.sum()),
+                "channel_share": float(valid.float().mean()),
+                "partial": int((valid.view(-1, 4, 3).any(-1).sum(-1) < 4).sum()),
+                "phases_missing": int((~env.phase_available).sum()),
+                "vehicles": len(built.planned_departures()),
+                "random_flows": len(built.random_flows),
+                "window": (built.begin, built.end),
+                "build_seconds": build_seconds,
+                "open_seconds": open_seconds,
+            }
+        finally:
+            env.close()
+    return info
+
+
+def run(store: ResultStore, cities, controllers, attack_controllers, attack_specs, defense_spec, seeds, env=None,
+        progress=True, compute=True) -> list[dict]:  # fmt: skip
+    """Every episode of the grid (clean, attacked, attacked + defense), running what is missing."""
+    attacks = [option_from_spec("attack", s) for s in attack_specs]
+    defense = option_from_spec("defense", defense_spec)
+    results = run_grid(store, cities, controllers, seeds, env=env, progress=progress, run=compute)
+    results += run_grid(store, cities, attack_controllers, seeds, attacks=[None, *attacks], defenses=[defense],
+                        env=env, progress=progress, run=compute)  # fmt: skip
+    results += run_grid(store, cities, attack_controllers, seeds, attacks=attacks, env=env, progress=progress,
+                        run=compute)  # fmt: skip
+    return results
+
+
+def _key(r: dict) -> tuple:
+    cfg = r["config"]
+    controller = {k: v for k, v in cfg["controller"].items() if k != "checkpoint_sha256"}
+    return (scenario_label(cfg["scenario"]), canonical(controller), canonical(cfg["attack"]), cfg["defense"]["name"])
+
+
+def plot(ratios: dict, path: Path) -> Path:
+    """Bars of ATT / clean ATT per attack, undefended and with MDRC, one panel per (city, controller)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = sorted({(city, ctrl) for city, ctrl, _ in ratios})
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.6), squeeze=False, sharey=True)
+    for ax, (city, ctrl) in zip(axes[0], panels, strict=True):
+        attacks = [a for c, k, a in ratios if (c, k) == (city, ctrl)]
+        x = range(len(attacks))
+        for offset, (label, index) in zip((-0.2, 0.2), (("undefended", 0), ("+ MDRC", 1)), strict=True):
+            ax.bar([i + offset for i in x], [ratios[(city, ctrl, a)][index] for a in attacks], width=0.4, label=label)
+        ax.axhline(1.0, color="black", linewidth=0.8)
+        ax.set_xticks(list(x), attacks, rotation=40, ha="right", fontsize=8)
+        ax.set_title(f"{city}\n{ctrl}", fontsize=9)
+    axes[0][0].set_ylabel("ATT / clean ATT")
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def render(cities_info, controllers, attack_controllers, attacks, seeds, results, figures_dir, command) -> str:
+    """The Markdown report."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in results:
+        if r["seed"] in seeds:
+            groups.setdefault(_key(r), []).append(r)
+    clean, lines = canonical({"name": "none"}), []
+    lines += [
+        "# Any SUMO city: bundled controllers, attacks and MDRC on cities given by their files",
+        "",
+        f"Made by: `{command}` (the `any_city` experiment; every episode is a record of the result",
+        "store `docs/results/store/`, keyed by its full config, the sha256 of every file SUMO reads included).",
+        "The cities are RESCO networks shipped in the installed `sumo-rl` package, given by their",
+        "`.sumocfg` and nothing else: no code, no conversion, no registry entry.",
+        f"ATT in s, mean ± sample std over seeds {', '.join(map(str, seeds))}. Learned controllers run",
+        "**zero-shot** with the checkpoint of another city (`controller.transfer_from=<city>`); the",
+        "layout checks (features, phases, 12 channels) still apply. MDRC is the shipped model, trained",
+        "on jinan_2 only, and runs with the **oracle** noise level (`noise_std: from_attack`, the attack's",
+        "scale), as in `recovery.md`; a blind setting is issue 12's work.",
+        f"Machine: {platform.machine()}, 2 vCPUs, Python {platform.python_version()}.",
+        "",
+        "## The cities",
+        "",
+        "| city | files | signals | existing channels | signals missing an approach | (signal, phase) pairs unavailable |"
+        " vehicles planned | build (s) | open env (s) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for c in cities_info:
+        lines.append(
+            f"| {c['name']} | {', '.join(c['files'])} | {c['signals']} | {c['channels']} of {12 * c['signals']}"
+            f" ({100 * c['channel_share']:.0f}%) | {c['partial']} | {c['phases_missing']} of {4 * c['signals']} |"
+            f" {c['vehicles']} | {c['build_seconds']:.2f} | {c['open_seconds']:.2f} |"
+        )
+        if c["unmapped"]:
+            lines.append(f"|  | not mapped: {c['unmapped']} | | | | | | | |")
+    lines += [
+        "",
+        "Build = reading the files and writing the plan of vehicles into a fresh cache; open env =",
+        "SUMO's check of the inputs in a subprocess, libsumo start and reading every signal's links.",
+        "A phase is unavailable at a signal where it gives green to no existing movement (a T-junction",
+        "has no through pair on its stem); the controllers never choose it. Each signal's channels:",
+        "`mdrc scenarios inspect <city>.sumocfg`; the rules: `docs/channel_mapping.md`.",
+        "",
+        "## Clean ATT",
+        "",
+        "| controller | " + " | ".join(c["name"] for c in cities_info) + " |",
+        "|---|" + "---|" * len(cities_info),
+    ]
+    for ctrl in controllers:
+        cells = []
+        for c in cities_info:
+            rows = groups.get((c["name"], canonical(ctrl), clean, "none"), [])
+            wall = statistics.fmean(r["wall_seconds"] for r in rows) if rows else None
+            cells.append(f"{mean_std([r['att'] for r in rows])} ({wall:.1f} s/episode)" if rows else "–")
+        lines.append(f"| {controller_title(ctrl)} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "The time in brackets is the wall clock of one 3,600 s episode (240 decisions) on this machine.",
+        "",
+        "In the attack tables the ratio is to the same controller's clean ATT over the same seeds. With",
+        "the oracle noise level, MDRC on a clean run starts at step 0 and changes nothing, so its clean",
+        "row equals the undefended one. The 50% mask fails the W and E sensors; where an approach is",
+        "missing, the next present one fails instead (W -> E -> N -> S), so about half of the *existing*",
+        "channels fail (`docs/channel_mapping.md`).",
+        "",
+    ]
+    ratios = {}
+    for c in cities_info:
+        for ctrl in attack_controllers:
+            base = groups.get((c["name"], canonical(ctrl), clean, "none"))
+            if not base:
+                continue
+            base_att = statistics.fmean(r["att"] for r in base)
+            lines += [f"## {c['name']}, {controller_title(ctrl)}: attacks, undefended and with MDRC", "",
+                      "| attack | undefended | + MDRC (oracle noise level) |", "|---|---|---|"]  # fmt: skip
+
+            for a in [{"name": "none"}, *attacks]:
+                cells = []
+                for defense in ("none", "mdrc"):
+                    rows = groups.get((c["name"], canonical(ctrl), canonical(a), defense))
+                    if not rows:
+                        cells.append("–")
+                        continue
+                    mean = statistics.fmean(r["att"] for r in rows)
+                    cells.append(f"{mean_std([r['att'] for r in rows])} ({mean / base_att:.2f}×)")
+                    if a["name"] != "none":
+                        ratios.setdefault((c["name"], controller_title(ctrl), describe(a)), [None, None])[
+                            defense == "mdrc"] = mean / base_att  # fmt: skip
+                lines.append(f"| {describe(a)} | " + " | ".join(cells) + " |")
+            lines.append("")
+    ratios = {k: v for k, v in ratios.items() if None not in v}
+    if ratios:
+        figure = plot(ratios, Path(figures_dir) / "any_city_ratio.png")
+        lines += [f"![ATT / clean ATT, undefended and with MDRC]({figure.relative_to(Path(figures_dir).parent).as_posix()})", ""]
+    return "\n".join(lines) + "\n"
+
+
+def report(store: ResultStore, cfg, command: str) -> str:
+    """Describe the cities, run the missing episodes (unless ``render_only``), render the report."""
+    from omegaconf import OmegaConf
+
+    env = OmegaConf.to_container(cfg.env, resolve=True)
+    cities = [str(c) for c in cfg.cities]
+    controllers = [controller_from_spec(s) for s in cfg.controllers]
+    attack_controllers = [controller_from_spec(s) for s in cfg.attack_controllers]
+    info = [describe_city(c) for c in cities]
+    results = run(store, cities, controllers, attack_controllers, list(cfg.attacks), cfg.defense, list(cfg.seeds),
+                  env, cfg.progress, not cfg.render_only)  # fmt: skip
+    attacks = [option_from_spec("attack", s) for s in cfg.attacks]
+    return render(info, controllers, attack_controllers, attacks, list(cfg.seeds), results, cfg.figures_dir, command)
+
