@@ -205,3 +205,18 @@ def test_hand_made_junction_bookkeeping_matches_tripinfo(shape, tmp_path):
     assert metrics["vehicles_entered"] < metrics["vehicles_planned"]  # one lane per 2 s flow: a queue outside
     att = sum(arrival - depart for depart, arrival in sumo.values()) / len(sumo)
     assert metrics["att"] == pytest.approx(att, abs=1e-6)
+
+
+def test_a_report_takes_a_city_by_file(city, tmp_path):
+    from mdrc_rl.cli import main
+
+    report = tmp_path / "baselines.md"
+    code = main(["baselines", "--scenarios", str(city / "city.net.xml"), "--controllers", "fixed_time", "--seeds", "0",
+                 "env.episode_seconds=60",
+                 "--store", str(tmp_path / "store"), "--report", str(report), "--quiet"])  # fmt: skip
+    assert code == 2  # a bare .net.xml has no demand: refused with the reason, nothing written
+    assert not report.exists()
+    with pytest.warns(UserWarning):
+        code = main(["baselines", "--scenarios", str(city / "city.sumocfg"), "--controllers", "fixed_time", "--seeds", "0",
+                     "env.episode_seconds=60", "--store", str(tmp_path / "store"), "--report", str(report), "--quiet"])  # fmt: skip
+    assert code == 0 and "| city | fixed_time | 0 |" in report.read_text()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import shutil
 
+import pytest
 import torch
 
 from mdrc_rl.controllers.learned import read_checkpoint
@@ -30,3 +31,17 @@ def test_train_controller_on_a_city_file_then_run_it(grid2x2, tmp_path):
     transferred = episode_config(cfg, {"name": "advanced_mplight", "transfer_from": "hangzhou_1"}, 0, env={"episode_seconds": 60})
     assert transferred["controller"]["checkpoint_sha256"] != config["controller"]["checkpoint_sha256"]
     assert torch.isfinite(torch.tensor(run_config(transferred)["att"]))
+
+
+def test_train_recovery_on_a_city_file(grid2x2, tmp_path):
+    from mdrc_rl.trainers.recovery_run import train_recovery
+
+    shutil.copy(grid2x2.net_file, tmp_path / "town.net.xml")
+    shutil.copy(grid2x2.route_file, tmp_path / "town.rou.xml")
+    net = str(tmp_path / "town.net.xml")
+    summary = train_recovery([f"scenario={net}", f"scenario.routes=[{tmp_path / 'town.rou.xml'}]", "scenario.duration=300",
+                              "epochs=1", "buffer_per_intersection=20", f"out_dir={tmp_path / 'runs'}",
+                              f"store={tmp_path / 'store'}", "progress=false", "logger=none"])  # fmt: skip
+    assert summary["checkpoint"].endswith("mdrc__town.pt") and summary["epochs"] == 1
+    with pytest.raises(ValueError, match="replaces a bundled scenario's shipped model"):
+        train_recovery([f"scenario={net}", f"scenario.routes=[{tmp_path / 'town.rou.xml'}]", "ship=true"])

@@ -16,6 +16,7 @@ from pathlib import Path
 from mdrc_rl.configs import option_from_spec
 from mdrc_rl.evaluation.grid import mean_std, run_grid
 from mdrc_rl.evaluation.store import ResultStore, canonical
+from mdrc_rl.scenarios.load import scenario_label
 
 
 def describe(cfg: dict) -> str:
@@ -91,6 +92,7 @@ def plot_ratios(table: dict, scenarios, controllers, attacks, path: Path) -> Pat
 
 def render(scenarios, controllers, attacks, seeds, results, figures_dir, command) -> str:
     """The Markdown report from the grid's results (:func:`run`)."""
+    scenarios = [scenario_label(s) for s in scenarios]  # results name a city given by files by its stem
     groups: dict[tuple[str, str, str], list[dict]] = {}
     for r in results:
         if r["seed"] in seeds:

@@ -6,6 +6,7 @@ import platform
 from collections.abc import Sequence
 
 from mdrc_rl.evaluation.grid import summarize
+from mdrc_rl.scenarios.load import scenario_label
 
 #: The paper's FixedTime figures (CityFlow, benchmark ATT convention), DESIGN.md.
 PAPER_FIXED_TIME_BENCH = {
@@ -36,6 +37,7 @@ METRICS = ("att", "att_bench", "throughput", "mean_waiting_vehicles", "awt", "te
 
 def render(results: Sequence[dict], command: str, scenarios: Sequence[str], controllers: Sequence[str]) -> str:
     """The Markdown report of a baselines grid."""
+    scenarios = [scenario_label(s) for s in scenarios]  # results name a city given by files by its stem
     table = summarize(results, METRICS)
     lines = [
         "# Rule-based baselines on every scenario (SUMO)",

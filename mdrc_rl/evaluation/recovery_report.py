@@ -27,6 +27,7 @@ from mdrc_rl.evaluation.closed_loop import Fidelity
 from mdrc_rl.evaluation.grid import defense_identity, mean_std, run_grid
 from mdrc_rl.evaluation.recordings import recording, recording_config
 from mdrc_rl.evaluation.store import ResultStore, canonical
+from mdrc_rl.scenarios.load import scenario_label
 from mdrc_rl.transforms import attack_label, make_attack
 
 FIDELITY = "fidelity"
@@ -69,9 +70,9 @@ def run_fidelity(store: ResultStore, scenarios, attack_specs, defenses: Mapping[
                 recordings[scenario] = load_trajectories(recording(store, rec, progress))
             plain = {k: v for k, v in defense.items() if k != "checkpoint_sha256"}
             result = fidelity_run(recordings[scenario], attack, plain)
-            store.put(FIDELITY, config, result, f"{scenario}__{attack_label(attack)}__{defense['name']}")
+            store.put(FIDELITY, config, result, f"{scenario_label(scenario)}__{attack_label(attack)}__{defense['name']}")
         if result is not None:
-            out[(scenario, canonical(attack), canonical(defense))] = result
+            out[(scenario_label(scenario), canonical(attack), canonical(defense))] = result
     return out
 
 
@@ -103,6 +104,7 @@ def trained_on(defense_spec: str, scenarios) -> list[str]:
 def render(fidelity: dict, closed: list[dict], scenarios, attack_specs, closed_specs, defenses: Mapping[str, str],
            closed_defense: str, controllers, seeds, command) -> str:  # fmt: skip
     """The Markdown report from fidelity results and closed-loop episodes."""
+    scenarios = [scenario_label(s) for s in scenarios]  # results name a city given by files by its stem
     from mdrc_rl.evaluation.attacks_report import describe
 
     attacks = [option_from_spec("attack", s) for s in attack_specs]
