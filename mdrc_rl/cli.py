@@ -208,7 +208,7 @@ def _scenarios(cfg) -> int:
     return 0
 
 
-def _episode(cfg, controller: str, seed: int) -> dict:
+def _episode(cfg, controller, seed: int) -> dict:
     from mdrc_rl.evaluation.grid import episode_config, run_config
 
     config = episode_config(_plain(cfg.scenario), controller, seed, _plain(cfg.attack), _plain(cfg.defense), _plain(cfg.env))
@@ -219,7 +219,7 @@ def _simulate(cfg) -> int:
     from mdrc_rl.evaluation import format_metrics_table
     from mdrc_rl.io import write_json_atomic
 
-    result = _episode(cfg, cfg.controller.name, cfg.seed)
+    result = _episode(cfg, _plain(cfg.controller), cfg.seed)
     print(format_metrics_table([result]))
     if cfg.out:
         write_json_atomic(cfg.out, result)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import shutil
 import subprocess
+import warnings
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -220,3 +221,19 @@ def test_a_report_takes_a_city_by_file(city, tmp_path):
         code = main(["baselines", "--scenarios", str(city / "city.sumocfg"), "--controllers", "fixed_time", "--seeds", "0",
                      "env.episode_seconds=60", "--store", str(tmp_path / "store"), "--report", str(report), "--quiet"])  # fmt: skip
     assert code == 0 and "| city | fixed_time | 0 |" in report.read_text()
+
+
+def test_simulate_runs_a_learned_controller_zero_shot_only_when_asked(city, tmp_path, capsys):
+    from mdrc_rl.cli import main
+
+    args = ["simulate", "--scenario", str(city / "city.sumocfg"), "--controller", "advanced_mplight",
+            "env.episode_seconds=60", "--quiet"]  # fmt: skip
+    with warnings.catch_warnings():  # the .sumocfg's unused option
+        warnings.simplefilter("ignore")
+        assert main(args) == 2
+    assert "controller.transfer_from=<city>" in capsys.readouterr().err
+    out = tmp_path / "m.json"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert main([*args, "controller.transfer_from=hangzhou_1", "--out", str(out)]) == 0
+    assert '"controller": "advanced_mplight"' in out.read_text()

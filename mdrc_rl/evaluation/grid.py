@@ -117,6 +117,12 @@ def controller_identity(controller, scenario: str) -> dict:
     if cfg["checkpoint"] is not None and cfg["transfer_from"] is not None:
         raise ValueError("give controller.checkpoint or controller.transfer_from, not both")
     path = cfg["checkpoint"] or controller_checkpoint(cfg["name"], scenario, transfer_from=cfg["transfer_from"])
+    if path is not None and cfg["checkpoint"] is None and cfg["transfer_from"] is None and not Path(path).is_file():
+        raise ValueError(
+            f"no shipped {cfg['name']} checkpoint for scenario {scenario!r}; run another city's zero-shot with "
+            f"controller.transfer_from=<city> (e.g. hangzhou_1), train one with `mdrc train-controller --scenario "
+            f"<its files> --controller {cfg['name']}` and run it with controller.checkpoint=<file>, or pick a rule-based controller"
+        )
     out = {"name": cfg["name"], "checkpoint_sha256": None if path is None else checkpoint_sha256(path)}
     out.update({k: cfg[k] for k in ("checkpoint", "transfer_from") if cfg[k] is not None})
     return out
