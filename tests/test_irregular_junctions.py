@@ -219,3 +219,38 @@ def test_substitution_never_changes_full_junctions_and_stays_near_the_share():
                     assert failed == directions
                 assert len(failed) <= k and all(counts["WENS".index(a)] > 0 for a in failed)
                 assert len(set(failed)) == len(failed)
+
+
+# ------------------------------------------------------------------ the env's answer to unmappable signals
+def _ingolstadt21() -> str:
+    from mdrc_rl.scenarios.vendored import sumo_rl_dir
+
+    return str(sumo_rl_dir() / "nets" / "RESCO" / "ingolstadt21" / "ingolstadt21.sumocfg")
+
+
+def test_env_refuses_an_unmappable_signal_by_id_and_file(tmp_path):
+    import mdrc_rl
+
+    with pytest.raises(ValueError, match=r"ingolstadt21\.net\.xml.*signal '243641585': one state index drives"):
+        mdrc_rl.make_env(_ingolstadt21(), cache_dir=tmp_path)
+    right_only = build_junction(tmp_path, {"w": WEST, "s": SOUTH}, [C("w_in", "s_out")], name="right")
+    routes = write_routes(tmp_path / "r.rou.xml", [("w_in", "s_out")])
+    with pytest.raises(ValueError, match=r"right\.net\.xml.*only right turns.*no signal of this network can be mapped"):
+        mdrc_rl.make_env(right_only, routes=[routes], cache_dir=tmp_path, unmappable="skip")
+
+
+def test_skipped_signals_keep_their_program_and_are_listed(tmp_path):
+    import mdrc_rl
+    from mdrc_rl.cli import main
+
+    with pytest.warns(UserWarning, match="not controlled: signal '243641585'"):
+        env = mdrc_rl.make_env(_ingolstadt21(), cache_dir=tmp_path, unmappable="skip", episode_seconds=60)
+    try:
+        assert env.n_agents == 20 and "243641585" not in env.tls_ids
+        assert list(env.unmapped_signals) == ["243641585"]
+        assert "signal 243641585: not mapped" in format_signals(describe_signals(env))
+        assert env.rollout(10)["agents", "observation"].shape[1] == 20
+    finally:
+        env.close()
+    with pytest.warns(UserWarning):
+        assert main(["simulate", "--scenario", _ingolstadt21(), "scenario.unmappable=skip", "env.episode_seconds=60", "--quiet"]) == 0

@@ -65,6 +65,7 @@ def describe_city(city: str) -> dict:
             valid = env.valid
             info = {
                 "name": built.name,
+                "path": city,
                 "files": [p.name for p in built.input_files],
                 "signals": env.n_agents,
                 "unmapped": dict(env.unmapped_signals),
@@ -195,6 +196,19 @@ def render(cities_info, controllers, attack_controllers, attacks, seeds, results
         "row equals the undefended one. The 50% mask fails the W and E sensors; where an approach is",
         "missing, the next present one fails instead (W -> E -> N -> S), so about half of the *existing*",
         "channels fail (`docs/channel_mapping.md`).",
+        "",
+    ]
+    first = cities_info[0]["path"] if cities_info else "<city>.sumocfg"
+    lines += [
+        "## The commands",
+        "",
+        "```bash",
+        "mdrc any-city-report                          # this page: runs only what the store lacks, then renders",
+        *(f"mdrc scenarios inspect {c['path']}" for c in cities_info),
+        "# one cell by hand, e.g. zero-shot MPLight under MinQ 3.5 with MDRC, seed 0:",
+        f"mdrc simulate --scenario {first} --controller advanced_mplight controller.transfer_from=hangzhou_1 \\",
+        "    attack=minq attack.scale=3.5 defense=mdrc --seed 0",
+        "```",
         "",
     ]
     ratios = {}
