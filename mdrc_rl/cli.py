@@ -19,6 +19,11 @@ Commands:
     mdrc attacks-report [--scenarios ...] [--controllers ...] [--attacks name:key=value ...]
     mdrc recovery-report [--scenarios ...] [--attacks ...] [--fidelity-only]
     mdrc any-city-report [--cities a.sumocfg ...] [--seeds ...] [--render-only]  cities by file
+    mdrc collect [--scenarios jinan_1 city.sumocfg ...] [--controller C] [--epsilon 0.1] [--seeds 0 1 2]
+                 [--attack gaussian:scale=3.5] [--workers 2] [--backend process|ray] [--root runs/buffers]
+    mdrc meta-train --sources jinan_1 hangzhou_1 cologne8 [--held-out C] [--resume] [--ship]   Reptile
+    mdrc meta-report [--only hangzhou ...] [--render-only]             leave one network out
+    mdrc finetune --model M --scenario S [--samples 100] [--data-seed 100] [--out FILE]   few-shot
 """
 
 from __future__ import annotations
@@ -60,9 +65,18 @@ FLAGS: dict[str, dict[str, tuple[str, str]]] = {
                         "--controllers": ("controllers", "list"), "--seeds": ("seeds", "ints"),
                         "--fidelity-only": ("fidelity_only", "true"), "--store": ("store", "value"),
                         "--report": ("report", "value"), **_COMMON},
+    "meta-train": {"--sources": ("sources", "list"), "--held-out": ("held_out", "value"), "--name": ("name", "value"),
+                   "--resume": ("resume", "true"), "--ship": ("ship", "true"), **_COMMON},
+    "finetune": {"--model": ("model", "value"), "--scenario": ("scenario", "value"), "--samples": ("samples", "int"),
+                 "--data-seed": ("data_seed", "int"), "--out": ("out", "value"), **_COMMON},
+    "meta-report": {"--only": ("only", "list"), "--seeds": ("seeds", "ints"), "--store": ("store", "value"),
+                    "--report": ("report", "value"), "--render-only": ("render_only", "true"), **_COMMON},
     "any-city-report": {"--cities": ("cities", "list"), "--seeds": ("seeds", "ints"), "--store": ("store", "value"),
                         "--figures-dir": ("figures_dir", "value"), "--report": ("report", "value"),
                         "--render-only": ("render_only", "true"), **_COMMON},
+    "collect": {"--scenarios": ("scenarios", "list"), "--controller": ("controller", "value"), "--epsilon": ("epsilon", "value"),
+                "--seeds": ("seeds", "ints"), "--attack": ("attack_spec", "value"), "--workers": ("workers", "int"),
+                "--backend": ("backend", "value"), "--root": ("root", "value"), **_COMMON},
 }  # fmt: skip
 HELP = {
     "scenarios": "list the bundled scenarios",
@@ -76,6 +90,10 @@ HELP = {
     "attacks-report": "controllers under every attack, no defense (resumable)",
     "recovery-report": "recovery fidelity and closed-loop ATT with MDRC (resumable)",
     "any-city-report": "controllers, attacks and MDRC on cities given by their SUMO files (resumable)",
+    "meta-train": "Reptile meta-training of the MDRC denoiser across source cities (resumable)",
+    "meta-report": "leave one network out: Reptile vs pooled vs single-source vs target, zero- and few-shot",
+    "finetune": "adapt a recovery model to a target city on K clean samples",
+    "collect": "clean transitions of several cities into one on-disk replay buffer each (resumable)",
 }
 
 
@@ -294,6 +312,30 @@ def _recovery_report(cfg) -> int:
     return 0
 
 
+def _meta_report(cfg) -> int:
+    from mdrc_rl.evaluation import meta_report
+    from mdrc_rl.io import write_text_atomic
+
+    text = meta_report.report(_store(cfg), cfg, _command_line("meta-report"))
+    write_text_atomic(cfg.report, text)
+    print(text)
+    return 0
+
+
+def _meta_train(cfg) -> int:
+    from mdrc_rl.trainers.meta_run import meta_train
+
+    print(json.dumps(meta_train(cfg), indent=2))
+    return 0
+
+
+def _finetune(cfg) -> int:
+    from mdrc_rl.trainers.meta_run import finetune
+
+    print(json.dumps(finetune(cfg), indent=2))
+    return 0
+
+
 def _train_recovery(cfg) -> int:
     from mdrc_rl.trainers.recovery_run import train_recovery
 
@@ -337,10 +379,48 @@ def _attacks_report(cfg) -> int:
     return 0
 
 
+def _collect(cfg) -> int:
+    from mdrc_rl.collectors import collect
+    from mdrc_rl.configs.checks import check_writable
+
+    check_writable("root", cfg.root, directory=True)
+    env = _plain(cfg.env)
+    features = env.pop("features")
+    summaries = collect(list(cfg.scenarios), _plain(cfg.controller), list(cfg.seeds), epsilon=cfg.epsilon,
+                        attack=None if cfg.attack_spec == "none" else cfg.attack_spec, features=features, env=env, root=cfg.root,
+                        workers=cfg.workers, backend=cfg.backend, progress=cfg.progress)  # fmt: skip
+    print(format_buffer_summaries(summaries))
+    return 0
+
+
+def format_buffer_summaries(summaries: dict[str, dict]) -> str:
+    """Per city: the episodes present, transitions, and the range of every stored feature.
+
+    Examples:
+        >>> rng = {"pressure": {"min": -2.0, "p1": -1.0, "p50": 0.0, "p99": 5.5, "max": 9.0, "mean": 0.4}}
+        >>> print(format_buffer_summaries({"grid2x2": {"path": "runs/buffers/grid2x2", "episodes": 2,
+        ...                                            "transitions": 64, "state_range": rng}}))
+        city     episodes  transitions  feature   min   p1   p50   p99   max  mean  buffer
+        grid2x2         2           64  pressure  -2.0  -1.0  0.0  5.5  9.0  0.4  runs/buffers/grid2x2
+    """
+    head = ["city", "episodes", "transitions", "feature", "min", "p1", "p50", "p99", "max", "mean", "buffer"]
+    rows = []
+    for city, s in summaries.items():
+        for i, (feature, r) in enumerate(s["state_range"].items() or [("-", {})]):
+            first = [city, str(s["episodes"]), str(s["transitions"])] if i == 0 else ["", "", ""]
+            stats = [f"{r[k]:.1f}" if k in r else "-" for k in ("min", "p1", "p50", "p99", "max", "mean")]
+            rows.append([*first, feature, *stats, s["path"] if i == 0 else ""])
+    widths = [max(len(x) for x in col) for col in zip(head, *rows, strict=True)]
+    right = {1, 2, 4, 5, 6, 7, 8, 9}
+    return "\n".join("  ".join(c.rjust(w) if j in right else c.ljust(w) for j, (c, w) in enumerate(zip(r, widths, strict=True))).rstrip()
+                     for r in [head, *rows])
+
+
 COMMANDS = {
-    "scenarios": _scenarios, "any-city-report": _any_city_report, "simulate": _simulate, "compare": _compare, "baselines": _baselines,
+    "scenarios": _scenarios, "any-city-report": _any_city_report, "meta-train": _meta_train, "meta-report": _meta_report, "finetune": _finetune, "simulate": _simulate, "compare": _compare, "baselines": _baselines,
     "train-controller": _train_controller, "controllers-report": _controllers_report, "defense-demo": _defense_demo,
     "train-recovery": _train_recovery, "attacks-report": _attacks_report, "recovery-report": _recovery_report,
+    "collect": _collect,
 }  # fmt: skip
 
 

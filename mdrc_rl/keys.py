@@ -52,3 +52,30 @@ CHOSEN_ACTION_VALUE = (AGENTS, "chosen_action_value")
 NEXT = "next"
 #: TorchRL's partial-reset mask of a batched env: True for the sub-envs being reset.
 RESET = "_reset"
+#: Whether exploration replaced the controller's action, bool (N,) (collectors' epsilon).
+EXPLORED = (AGENTS, "explored")
+
+# Offline transitions in a city's on-disk buffer (:mod:`mdrc_rl.collectors.buffers`): one row
+# per (decision, intersection), so these have no "agents" group; an episode has batch (T, N).
+#: The clean sensor values of the intersection at the decision, float (12, F).
+BUFFER_STATE = "state"
+#: The clean sensor values at the next decision, float (12, F).
+BUFFER_NEXT_STATE = (NEXT, "state")
+#: The phase in force when the state was observed (the previous action), one-hot (8,).
+BUFFER_PHASE = "phase"
+#: The phase chosen at the decision (after exploration), int64 ().
+BUFFER_ACTION = "action"
+#: Whether exploration chose the action, bool ().
+BUFFER_EXPLORED = "explored"
+#: Which of the 12 channels exist at the intersection, bool (12,).
+BUFFER_VALID = "valid"
+#: The intersection's index in the env's (sorted) signal order, int64 ().
+BUFFER_INTERSECTION = "intersection"
+#: The episode's id (from its settings, the same in every run), int64 ().
+BUFFER_EPISODE = "episode"
+#: The decision's index in its episode, from 0, int64 ().
+BUFFER_DECISION = "decision"
+#: True on the episode's last decision, bool (1,) (TorchRL's trajectory boundary).
+BUFFER_NEXT_DONE = (NEXT, DONE)
+#: The city a replay-buffer sample comes from (its buffer's folder name), a string.
+BUFFER_CITY = "city"

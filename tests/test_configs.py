@@ -30,6 +30,7 @@ def test_every_command_has_a_config_that_composes():
     assert set(command_names()) == {
         "scenarios", "simulate", "compare", "baselines", "train_controller", "controllers_report",
         "defense_demo", "train_recovery", "attacks_report", "recovery_report", "any_city_report",
+        "collect", "meta_train", "finetune", "meta_report",
     }  # fmt: skip
     for name in command_names():
         cfg = load_config(name)
@@ -42,7 +43,8 @@ def test_an_experiment_sets_every_value_it_names():
 
     for path in sorted((PACKAGE / "configs" / "experiment").glob("*.yaml")):
         command = {"baselines": "baselines", "controllers": "controllers_report", "attacks": "attacks_report",
-                   "recovery": "recovery_report", "any_city": "any_city_report"}[path.stem]  # fmt: skip
+                   "recovery": "recovery_report", "any_city": "any_city_report",
+                   "meta": "meta_report"}[path.stem]  # fmt: skip
         cfg = OmegaConf.to_container(load_config(command), resolve=True)
         expected = OmegaConf.to_container(OmegaConf.create(yaml.safe_load(path.read_text())), resolve=True)  # ${sumo_rl:...}
         for key, value in expected.items():
@@ -61,7 +63,7 @@ def test_sumo_rl_files_resolve_to_the_installed_package():
 def test_configs_ship_inside_the_package_not_the_repo_root():
     assert not (REPO / "configs").exists(), "configs live in mdrc_rl/configs (package data), not the repo root"
     experiments = sorted(p.name for p in (PACKAGE / "configs" / "experiment").glob("*.yaml"))
-    assert experiments == ["any_city.yaml", "attacks.yaml", "baselines.yaml", "controllers.yaml", "recovery.yaml"]
+    assert experiments == ["any_city.yaml", "attacks.yaml", "baselines.yaml", "controllers.yaml", "meta.yaml", "recovery.yaml"]
     # Every non-Python file under mdrc_rl/configs is declared package data, so a wheel has it.
     patterns = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]["mdrc_rl"]
     for path in (PACKAGE / "configs").rglob("*"):

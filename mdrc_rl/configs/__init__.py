@@ -86,7 +86,7 @@ def command_names() -> list[str]:
     """The commands that have a config (``train_controller``, not ``train-controller``)."""
     from mdrc_rl.configs.commands import COMMANDS
 
-    return sorted([*COMMANDS, "train_controller", "train_recovery"])
+    return sorted([*COMMANDS, "train_controller", "train_recovery", "meta_train", "finetune"])
 
 
 def _reason(err: BaseException) -> str:

@@ -172,6 +172,42 @@ class AnyCityReportCommand(_ReportCommand):
 
 
 @dataclass
+class MetaReportCommand(_ReportCommand):
+    """``mdrc meta-report``: leave one network out; Reptile vs pooled vs single-source vs target, zero- and few-shot."""
+
+    defaults: list[Any] = _defaults(("experiment", "meta"))
+    held_out: dict[str, Any] = MISSING
+    """Name -> {target: a city, sources: cities of other networks}."""
+    only: list[str] = field(default_factory=list)
+    """Run only these held-out entries (the others render from the store); empty: all."""
+    fidelity_attacks: list[str] = MISSING
+    """Attack specs of the offline fidelity tables (no policy-aware ones: they need a live controller)."""
+    attacks: list[str] = MISSING
+    """Attack specs of the closed loop."""
+    controllers: list[str] = MISSING
+    seeds: list[int] = MISSING
+    """Evaluation seeds (never used for training or few-shot data)."""
+    closed_loop_models: list[str] = MISSING
+    """Model labels run in closed loop (single-source, reptile, pooled, target, few-shot K from reptile|pooled|scratch)."""
+    shots: list[int] = MISSING
+    """K of the few-shot models."""
+    single_source: str = "jinan_2"
+    """The shipped single-city model compared with."""
+    source_seed: int = 0
+    """Seed of the sources' recorded episodes."""
+    data_seed: int = 100
+    """Seed of the target's episode for the target-trained model and the few-shot samples."""
+    meta_epochs: int = 25
+    target_epochs: int = 90
+    fewshot_steps: int = 300
+    model_store: str = "runs/store"
+    """Where the trained models are kept (artefacts keyed by their training)."""
+    figures_dir: str = "docs/results/figures"
+    report: str = "docs/results/meta.md"
+    render_only: bool = False
+
+
+@dataclass
 class DefenseDemoCommand(_EpisodesCommand):
     """``mdrc defense-demo``: clean / attacked / attacked + defense on traffic the model never saw."""
 
@@ -183,6 +219,32 @@ class DefenseDemoCommand(_EpisodesCommand):
     """Train the recovery model on the city ``defense.model`` names instead of loading the shipped one."""
     store: str = STORE
     out_dir: str = "docs/results/demo"
+
+
+@dataclass
+class CollectCommand:
+    """``mdrc collect``: clean transitions of several cities, each into its own on-disk replay buffer."""
+
+    defaults: list[Any] = _defaults(("controller", "advanced_max_pressure"))
+    scenarios: list[str] = field(default_factory=lambda: ["jinan_1"])
+    """Cities: bundled names or files (``.sumocfg``); each is collected in its own process."""
+    controller: ControllerConfig = MISSING
+    epsilon: float = 0.0
+    """Probability that an intersection takes a random available phase at a decision."""
+    seeds: list[int] = field(default_factory=lambda: [0])
+    """One episode per seed and city (SUMO seed; attack and exploration draws too)."""
+    attack_spec: str = "none"
+    """An attack spec (``gaussian:scale=3.5``, an option of the attack group with changes): the
+    controller acts on the attacked observation, the buffer keeps the clean states."""
+    env: EnvConfig = field(default_factory=EnvConfig)
+    """Env settings; ``env.features`` are the features stored."""
+    workers: int = 2
+    """Cities collected at the same time (one process each)."""
+    backend: str = "process"
+    """process (a local process pool) or ray (one Ray task per city; pip install 'mdrc_rl[ray]')."""
+    root: str = "runs/buffers"
+    """One buffer per city under root/<city>/."""
+    progress: bool = True
 
 
 def training_commands() -> dict[str, type]:
@@ -221,12 +283,61 @@ def training_commands() -> dict[str, type]:
         resume: bool = False
         ship: bool = False
 
-    return {"train_controller": TrainControllerCommand, "train_recovery": TrainRecoveryCommand}
+    from mdrc_rl.trainers.fewshot import FewShotConfig
+    from mdrc_rl.trainers.reptile import ReptileConfig
+
+    @dataclass
+    class _CityData:
+        """Where a city's data comes from when it is named (not given as a file or folder)."""
+
+        buffers: str = "runs/buffers"
+        """Folder of the city buffers (mdrc collect); a city's buffer is used when it exists."""
+        store: str = "runs/store"
+        """Else a clean recording of collect_controller, kept in this store."""
+        collect_controller: str = "advanced_max_pressure"
+        """Controller of those recordings."""
+
+    @dataclass
+    class MetaTrainCommand(_CityData, ReptileConfig):
+        """``mdrc meta-train``: Reptile across source cities (the paper's settings)."""
+
+        sources: list[str] = field(default_factory=list)
+        """Source cities (bundled names or files) or their data (buffer folders, trajectory files)."""
+        held_out: Any = None
+        """A city (or its data) kept out, whose one-step fidelity is logged every meta-epoch."""
+        collect_seeds: list[int] = field(default_factory=lambda: [0])
+        """Seeds of the recordings of named cities without a buffer (one episode each)."""
+        resume: bool = False
+        """Continue the run in out_dir/name where it stopped."""
+        ship: bool = False
+        """Also write the model into the package as mdrc__<name>.pt (defense.model=<name>)."""
+
+    @dataclass
+    class FinetuneCommand(_CityData, FewShotConfig):
+        """``mdrc finetune``: adapt a recovery model to a target city on K clean samples."""
+
+        defaults: list[Any] = _defaults(("scenario", "jinan_1"))
+        scenario: Any = MISSING
+        model: str = "jinan_2"
+        """The model to adapt: a shipped name (jinan_2, meta names) or a checkpoint file."""
+        data: Any = None
+        """Target data (buffer folder or trajectory file); None: a recording with data_seed."""
+        data_seed: int = 100
+        """Seed of the target episode the samples come from (never an evaluation seed)."""
+        out: Any = None
+        """The adapted model's file; None: out_dir/<model>__<city>__k<samples>.pt."""
+        out_dir: str = "runs/finetune"
+        progress: bool = True
+        """Show progress bars (collecting target data)."""
+
+    return {"train_controller": TrainControllerCommand, "train_recovery": TrainRecoveryCommand,
+            "meta_train": MetaTrainCommand, "finetune": FinetuneCommand}  # fmt: skip
 
 
 COMMANDS: dict[str, type] = {
     "scenarios": ScenariosCommand,
     "any_city_report": AnyCityReportCommand,
+    "meta_report": MetaReportCommand,
     "simulate": SimulateCommand,
     "compare": CompareCommand,
     "baselines": BaselinesCommand,
@@ -234,4 +345,5 @@ COMMANDS: dict[str, type] = {
     "attacks_report": AttacksReportCommand,
     "recovery_report": RecoveryReportCommand,
     "defense_demo": DefenseDemoCommand,
+    "collect": CollectCommand,
 }

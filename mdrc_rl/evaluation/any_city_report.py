@@ -19,6 +19,7 @@ from pathlib import Path
 
 from mdrc_rl.configs import option_from_spec
 from mdrc_rl.evaluation.attacks_report import describe
+from mdrc_rl.evaluation.figures import save_figure
 from mdrc_rl.evaluation.grid import mean_std, run_grid, scenario_spec
 from mdrc_rl.evaluation.store import ResultStore, canonical
 from mdrc_rl.scenarios.load import scenario_label
@@ -122,11 +123,7 @@ def plot(ratios: dict, path: Path) -> Path:
         ax.set_title(f"{city}\n{ctrl}", fontsize=9)
     axes[0][0].set_ylabel("ATT / clean ATT")
     axes[0][0].legend(fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def render(cities_info, controllers, attack_controllers, attacks, seeds, results, figures_dir, command) -> str:

@@ -163,6 +163,9 @@ def defense_label(cfg: dict) -> str:
 class Fidelity:
     """MAE, RMSE and PSNR against the clean state, over existing channels and all features.
 
+    Under a sensor failure, ``masked_*`` are the same metrics of what the controller saw
+    over the failed channels alone (the part the recovery had to fill in).
+
     PSNR = 10 log10(peak^2 / MSE) with peak the largest absolute clean value of the episode.
     Reads ``observation`` (what the controller sees), ``observation_received`` (what the
     sensors delivered, before recovery; the observation itself when there is no recovery)
@@ -173,6 +176,7 @@ class Fidelity:
         self.abs = {"observed": 0.0, "received": 0.0}
         self.sq = {"observed": 0.0, "received": 0.0}
         self.count, self.peak = 0, 0.0
+        self.masked_abs, self.masked_sq, self.masked_count = 0.0, 0.0, 0
 
     def update(self, td) -> None:
         clean = td.get(keys.OBSERVATION_CLEAN, None)
@@ -189,6 +193,13 @@ class Fidelity:
             self.sq[role] += float((err**2).sum())
         self.count += int(valid.sum())
         self.peak = max(self.peak, float(clean[valid].abs().max()) if valid.any() else 0.0)
+        failed = td.get(keys.SENSOR_FAILED, None)
+        if failed is not None:  # the failed sensors alone: what RePaint had to fill in
+            failed = failed.bool().unsqueeze(-1).expand_as(clean) & valid
+            err = (observed - clean)[failed]
+            self.masked_abs += float(err.abs().sum())
+            self.masked_sq += float((err**2).sum())
+            self.masked_count += int(failed.sum())
 
     def summary(self) -> dict:
         out = {}
@@ -198,6 +209,10 @@ class Fidelity:
             out[f"{role}_mae"] = self.abs[role] / n
             out[f"{role}_rmse"] = math.sqrt(mse)
             out[f"{role}_psnr"] = 10 * math.log10(self.peak**2 / mse) if mse > 0 and self.peak > 0 else float("inf")
+        if self.masked_count:
+            mse = self.masked_sq / self.masked_count
+            out["masked_mae"], out["masked_rmse"] = self.masked_abs / self.masked_count, math.sqrt(mse)
+            out["masked_psnr"] = 10 * math.log10(self.peak**2 / mse) if mse > 0 and self.peak > 0 else float("inf")
         return out
 
 

@@ -18,7 +18,7 @@ import torch
 # Re-exported for older imports (tests); the atomic write itself lives in mdrc_rl.io.
 from mdrc_rl.io import torch_save_atomic
 
-__all__ = ["load_training_state", "torch_save_atomic"]
+__all__ = ["begin_run", "load_training_state", "torch_save_atomic"]
 
 
 def load_training_state(path: str | Path) -> dict:
@@ -34,3 +34,22 @@ def load_training_state(path: str | Path) -> dict:
     if not isinstance(state, dict) or "round" not in state:
         raise ValueError(f"{path} is not an mdrc_rl training checkpoint")
     return state
+
+
+def begin_run(trainer, resume: bool, exp_name: str):
+    """Resume ``trainer`` from its checkpoint, or refuse to overwrite one; the run's logger (or None).
+
+    ``trainer`` has ``config`` (with ``logger`` and ``run_dir``), ``state_path``,
+    ``load_state_dict`` and ``logger_id`` (kept so a resumed run logs into the same W&B run).
+    """
+    from mdrc_rl.trainers.loggers import make_logger
+
+    if resume and trainer.state_path.exists():
+        trainer.load_state_dict(load_training_state(trainer.state_path))
+    elif trainer.state_path.exists():
+        raise ValueError(f"{trainer.state_path} exists: pass resume=True (--resume) or choose another out_dir/name")
+    cfg = trainer.config
+    logger = make_logger(cfg.logger, exp_name, cfg.run_dir / "logs", run_id=trainer.logger_id)
+    if logger is not None and getattr(logger, "experiment", None) is not None:
+        trainer.logger_id = getattr(logger.experiment, "id", None)
+    return logger

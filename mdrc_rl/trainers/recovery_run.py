@@ -20,13 +20,13 @@ def training_data(raw: dict, scenario) -> Path:
     The recording comes from the store (``raw["store"]``) when one with the same scenario,
     controller (and checkpoint), seeds and features exists, and is collected otherwise.
     """
-    from mdrc_rl.collectors import load_trajectories
+    from mdrc_rl.collectors.buffers import load_training_data
     from mdrc_rl.evaluation.recordings import recording, recording_config
     from mdrc_rl.evaluation.store import ResultStore
 
     if raw["data"] is not None:
         path, label = Path(raw["data"]), scenario_label(scenario)
-        recorded = load_trajectories(path)["scenario"]
+        recorded = load_training_data(path)["scenario"]
         if recorded != label:
             raise ValueError(f"data={path} holds trajectories of {recorded!r}, not of scenario {label!r}; "
                              f"pass scenario={recorded} or a file recorded on {label}")  # fmt: skip

@@ -1,6 +1,8 @@
 """Single-city training of the MDRC denoiser on offline trajectories (explicit loop).
 
-Data: the clean trajectories of one city (:mod:`mdrc_rl.collectors`), the last
+Data: the clean trajectories of one city (:mod:`mdrc_rl.collectors`): a city buffer folder
+read through :class:`~mdrc_rl.collectors.CityBuffer`, or a trajectory file (the legacy
+format, read alongside; both give the same dict). The last
 ``buffer_per_intersection`` decisions of every intersection (240 = one episode, the
 paper's buffer), cut into windows of ``history + window`` consecutive decisions that never
 cross an episode boundary. Scaling (per-feature mean, one common scale) and the mean
@@ -23,77 +25,33 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
-from mdrc_rl.collectors import load_trajectories
+from mdrc_rl.collectors import load_training_data
 from mdrc_rl.diffusion import ConditionalDenoiser, make_schedule, non_markovian_loss
 from mdrc_rl.diffusion.recovery import DiffusionRecovery
 from mdrc_rl.io import torch_save_atomic
-from mdrc_rl.trainers.loggers import make_logger
+from mdrc_rl.trainers.denoiser_settings import DenoiserSettings, check_int
 
 
 @dataclass
-class RecoveryTrainConfig:
+class RecoveryTrainConfig(DenoiserSettings):
     """Settings of one single-city recovery training run (defaults: the paper's table)."""
 
     data: str = "runs/trajectories/jinan_2.pt"
-    """Trajectory file to train on."""
+    """A city buffer folder (``runs/buffers/<city>``, from ``mdrc collect``) or a legacy trajectory file."""
     epochs: int = 90
     """Passes over the windows."""
-    batch_size: int = 16
-    """Windows per gradient step."""
-    lr: float = 3e-4
-    """Adam learning rate."""
     ema_decay: float = 0.995
     """Decay of the weight average that is saved."""
-    buffer_per_intersection: int = 240
-    """Most recent decisions kept per intersection."""
-    history: int = 4
-    """Condition states."""
-    window: int = 6
-    """Future steps of the non-Markovian loss."""
-    schedule: str = "paper"
-    """paper, linear or cosine."""
-    diffusion_steps: int = 100
-    """T."""
-    embed_dim: int = 64
-    """State / step / phase embedding width."""
-    hidden_dim: int = 256
-    """MLP width."""
-    attention_dim: int = 64
-    """Attention width."""
-    heads: int = 4
-    """Attention heads."""
-    seed: int = 0
-    """Seed of initialisation, shuffling, steps and noise."""
     out_dir: str = "runs/recovery"
     """Checkpoints and logs go to out_dir/<name>/."""
     name: str = "jinan_2"
     """Run name (the city by default)."""
-    logger: str = "wandb"
-    """wandb (offline by default), csv or none."""
-    progress: bool = True
-    """Show a progress bar."""
 
     def __post_init__(self) -> None:
-        bounds = {"epochs": (1, 100_000), "batch_size": (1, 65_536), "buffer_per_intersection": (2, 10_000_000),
-                  "history": (1, 64), "window": (1, 64), "diffusion_steps": (1, 1000), "embed_dim": (1, 4096),
-                  "hidden_dim": (1, 4096), "attention_dim": (1, 4096), "heads": (1, 64)}  # fmt: skip
-        for key, (low, high) in bounds.items():
-            value = getattr(self, key)
-            if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
-                raise ValueError(f"{key} must be an integer in [{low}, {high}], got {value!r}")
-        if self.history + self.window > self.buffer_per_intersection:
-            raise ValueError(f"history + window ({self.history + self.window}) must fit in buffer_per_intersection "
-                             f"({self.buffer_per_intersection})")  # fmt: skip
-        if self.attention_dim % self.heads:
-            raise ValueError(f"attention_dim ({self.attention_dim}) must be a multiple of heads ({self.heads})")
-        if not 0.0 < float(self.lr) < 1.0:
-            raise ValueError(f"lr must be in (0, 1), got {self.lr}")
+        super().__post_init__()
+        check_int(self, "epochs", 1, 100_000)
         if not 0.0 <= float(self.ema_decay) < 1.0:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
-        if self.schedule not in ("paper", "linear", "cosine"):
-            raise ValueError(f"schedule must be paper, linear or cosine, got {self.schedule!r}")
-        if self.seed < 0 or self.seed >= 2**63:
-            raise ValueError(f"seed must be in [0, 2**63), got {self.seed}")
 
     @property
     def run_dir(self) -> Path:
@@ -139,20 +97,12 @@ class RecoveryTrainer:
 
     def __init__(self, config: RecoveryTrainConfig) -> None:
         self.config = config
-        data = load_trajectories(config.data)
+        data = load_training_data(config.data)  # a city buffer folder, or a (legacy) trajectory file
         self.features = tuple(data["features"])
         self.source = {k: data[k] for k in ("scenario", "controller", "seeds")}
         self.windows = training_windows(data, config.history, config.window, config.buffer_per_intersection)
         scaling = data_scaling(self.windows["states"], self.windows["valid"])
-        torch.manual_seed(config.seed)
-        denoiser = ConditionalDenoiser(
-            n_features=len(self.features), history=config.history, embed_dim=config.embed_dim,
-            hidden_dim=config.hidden_dim, attention_dim=config.attention_dim, heads=config.heads,
-        )  # fmt: skip
-        self.model = DiffusionRecovery(
-            denoiser, self.features, config.schedule, config.diffusion_steps,
-            scaling["mean"], scaling["scale"], scaling["clean_change_ms"], scaling["sample_clip"],
-        )  # fmt: skip
+        self.model = config.new_model(self.features, scaling)
         self._clip = scaling["sample_clip"]
         self.ema = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
         self.schedule = make_schedule(config.schedule, config.diffusion_steps)
@@ -192,16 +142,10 @@ class RecoveryTrainer:
 
     # ------------------------------------------------------------------ loop
     def train(self, resume: bool = False) -> list[dict]:
-        from mdrc_rl.trainers.checkpointing import load_training_state
+        from mdrc_rl.trainers.checkpointing import begin_run
 
         cfg = self.config
-        if resume and self.state_path.exists():
-            self.load_state_dict(load_training_state(self.state_path))
-        elif self.state_path.exists() and not resume:
-            raise ValueError(f"{self.state_path} exists: pass resume=True (--resume) or choose another out_dir/name")
-        logger = make_logger(cfg.logger, f"recovery_{cfg.name}", cfg.run_dir / "logs", run_id=self.logger_id)
-        if logger is not None and getattr(logger, "experiment", None) is not None:
-            self.logger_id = getattr(logger.experiment, "id", None)
+        logger = begin_run(self, resume, f"recovery_{cfg.name}")
         n = self._scaled.shape[0]
         bar = tqdm(total=cfg.epochs, initial=self.epoch, desc=f"recovery {cfg.name}", disable=not cfg.progress, unit="epoch")
         while self.epoch < cfg.epochs:

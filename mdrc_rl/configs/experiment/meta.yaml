@@ -1,0 +1,31 @@
+# @package _global_
+# `mdrc meta-report`: leave one network out (docs/results/meta.md). Each held-out target is
+# a network none of its sources shares; jinan_1/2/3 are one network, hangzhou_1/2 another.
+# NewYork (196 intersections) is left out of the sources: one pass over its windows costs
+# 17x a JiNan pass, and it does not fit this machine's time for the study.
+held_out:
+  hangzhou:
+    target: hangzhou_1
+    sources: [jinan_1, cologne8]
+  jinan:
+    target: jinan_1
+    sources: [hangzhou_1, cologne8]
+  cologne8:
+    target: cologne8
+    sources: [jinan_1, hangzhou_1]
+  grid4x4:
+    target: ${sumo_rl:nets/RESCO/grid4x4/grid4x4.sumocfg}
+    sources: [jinan_1, hangzhou_1, cologne8]
+fidelity_attacks:
+  - "gaussian:scale=3.5"
+  - "uniform:scale=3.5"
+  - mask_50
+attacks:
+  - "gaussian:scale=3.5"
+  - "uniform:scale=3.5"
+  - "minq:scale=4.0"
+  - mask_50
+controllers: [advanced_max_pressure]
+seeds: [0, 1, 2]
+closed_loop_models: [single-source, reptile, pooled, target, few-shot 100 from reptile, few-shot 100 from pooled]
+shots: [50, 100]

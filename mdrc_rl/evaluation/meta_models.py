@@ -1,0 +1,117 @@
+"""The recovery models of the meta-learning study, trained once and kept as store artefacts.
+
+Every model is an artefact of a result store (``runs/store`` by default), keyed by what it
+was trained on (the recordings' configs, which name city, controller with checkpoint hash,
+seeds and features) and how (every training setting), so a rerun of ``mdrc meta-report``
+trains nothing that exists, and a changed setting never reuses an old model.
+
+- ``reptile``: :class:`~mdrc_rl.trainers.reptile.ReptileTrainer` on the source cities.
+- ``pooled``: :class:`~mdrc_rl.trainers.pooled.PooledTrainer`, same sources and step budget.
+- ``target``: the single-city trainer on the target city's own data (the upper reference).
+- ``few-shot``: :class:`~mdrc_rl.trainers.fewshot.FewShotFinetuner` from a base model (or
+  from a fresh model scaled on the K samples: ``scratch``) on K target samples.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from mdrc_rl.evaluation.recordings import recording, recording_config
+from mdrc_rl.evaluation.store import ResultStore, checkpoint_sha256
+from mdrc_rl.scenarios.load import scenario_label
+
+KIND = "recovery_model"
+#: Controller of every recording the study trains on (clean, one episode per seed).
+RECORDED_BY = "advanced_max_pressure"
+
+
+def city_recording(store: ResultStore, city, seed: int, progress: bool = True) -> tuple[dict, Path]:
+    """A city's clean recording config and file (collected into ``store`` when missing)."""
+    config = recording_config(city, RECORDED_BY, [seed])
+    return config, recording(store, config, progress=progress)
+
+
+def _settings(config) -> dict:
+    return {k: v for k, v in dataclasses.asdict(config).items() if k not in ("data", "held_out", "out_dir", "name", "logger", "progress")}
+
+
+def _train(store: ResultStore, key: dict, label: str, fit) -> Path:
+    """The artefact of ``key``, trained with ``fit() -> (model, extra)`` when missing."""
+    from mdrc_rl.transforms.recovery_checkpoint import save_recovery
+
+    found = store.artefact(KIND, key)
+    if found is not None:
+        return found
+    model, extra = fit()
+    return store.put_artefact(KIND, key, lambda p: save_recovery(model, p, extra), label,
+                              {"train_seconds": extra.get("train_seconds")})  # fmt: skip
+
+
+def meta_model(store: ResultStore, method: str, sources: list, seed: int, config_kwargs: dict, progress: bool = True) -> Path:
+    """A Reptile (``method="reptile"``) or pooled (``"pooled"``) model of the source cities."""
+    import tempfile
+
+    from mdrc_rl.trainers.pooled import PooledTrainer
+    from mdrc_rl.trainers.reptile import ReptileConfig, ReptileTrainer
+
+    recordings = [city_recording(store, s, seed, progress) for s in sources]
+    probe = ReptileConfig(data=[str(p) for _, p in recordings], **config_kwargs)
+    key = {"method": method, "sources": [c for c, _ in recordings], "settings": _settings(probe)}
+    label = f"{method}__{'+'.join(scenario_label(s) for s in sources)}"
+
+    def fit():
+        with tempfile.TemporaryDirectory() as out:
+            cfg = dataclasses.replace(probe, out_dir=out, logger="none", progress=progress)
+            trainer = (ReptileTrainer if method == "reptile" else PooledTrainer)(cfg)
+            trainer.train()
+            return trainer.trained_model(), trainer.provenance()
+
+    return _train(store, key, label, fit)
+
+
+def target_model(store: ResultStore, target, seed: int, config_kwargs: dict, progress: bool = True) -> Path:
+    """The single-city model trained on the target's own recording of ``seed`` (the upper reference)."""
+    import tempfile
+
+    from mdrc_rl.trainers.recovery_trainer import RecoveryTrainConfig, RecoveryTrainer
+
+    rec, path = city_recording(store, target, seed, progress)
+    probe = RecoveryTrainConfig(data=str(path), **config_kwargs)
+    key = {"method": "target", "sources": [rec], "settings": _settings(probe)}
+
+    def fit():
+        with tempfile.TemporaryDirectory() as out:
+            trainer = RecoveryTrainer(dataclasses.replace(probe, out_dir=out, logger="none", progress=progress))
+            trainer.train()
+            return trainer.trained_model(), trainer.provenance()
+
+    return _train(store, key, f"target__{scenario_label(target)}", fit)
+
+
+def few_shot_model(store: ResultStore, base: Path | str, target, seed: int, fewshot_kwargs: dict, progress: bool = True) -> Path:
+    """``base`` adapted on K samples of the target's recording of ``seed``; ``base="scratch"``: from a fresh model."""
+    from mdrc_rl.trainers.denoiser_settings import DenoiserSettings
+    from mdrc_rl.trainers.fewshot import FewShotConfig, FewShotFinetuner, few_shot_samples
+    from mdrc_rl.trainers.recovery_trainer import data_scaling, training_windows
+    from mdrc_rl.trainers.windows import load_city_data
+    from mdrc_rl.transforms.recovery_checkpoint import load_recovery
+
+    rec, path = city_recording(store, target, seed, progress)
+    config = FewShotConfig(**fewshot_kwargs)
+    base_id = "scratch" if base == "scratch" else checkpoint_sha256(base)
+    key = {"method": "few_shot", "base": base_id, "target": rec, "settings": dataclasses.asdict(config)}
+    name = "scratch" if base == "scratch" else Path(base).stem.split("--")[0]
+
+    def fit():
+        data = load_city_data(path)
+        if base == "scratch":
+            windows = training_windows(few_shot_samples(data, config), config.history, config.window, config.samples)
+            model = DenoiserSettings(seed=config.seed).new_model(data["features"], data_scaling(windows["states"], windows["valid"]))
+        else:
+            model = load_recovery(base)
+        tuner = FewShotFinetuner(model, data, config)
+        adapted = tuner.finetune()
+        return adapted, {"adapted_from": base_id, **tuner.provenance()}
+
+    return _train(store, key, f"fewshot{config.samples}__{name}__{scenario_label(target)}", fit)

@@ -1,0 +1,222 @@
+"""``docs/results/meta.md``: is meta-learning worth it? Leave one network out, and compare.
+
+For each held-out city (a network none of its sources shares), the models of
+:mod:`mdrc_rl.evaluation.meta_models` are trained on one clean Advanced-MaxPressure episode
+(seed ``source_seed``) of each source city; the target's own episode of ``data_seed`` feeds
+the upper reference and the few-shot samples; evaluation uses seeds that never produced
+training or few-shot data. Then:
+
+- fidelity (MAE / RMSE / PSNR over all channels, and over the failed channels alone under a
+  mask) of a replayed clean target episode (seed 0) under each offline attack, for every model;
+- closed-loop ATT / clean of the controllers with each model of ``closed_loop_models`` in
+  front, under every attack, seeds ``seeds``.
+
+MDRC runs with the oracle noise level (the attack's scale, ``noise_std: from_attack``), as in
+``recovery.md``; that is labelled in the tables. Every fidelity and episode result is a record
+of the result store (``docs/results/store``), every model an artefact of ``model_store``.
+"""
+
+from __future__ import annotations
+
+import platform
+import statistics
+from pathlib import Path
+
+from mdrc_rl.configs import option_from_spec
+from mdrc_rl.evaluation.attacks_report import describe
+from mdrc_rl.evaluation.figures import save_figure
+from mdrc_rl.evaluation.grid import mean_std, run_grid
+from mdrc_rl.evaluation.meta_models import few_shot_model, meta_model, target_model
+from mdrc_rl.evaluation.recovery_report import run_fidelity
+from mdrc_rl.evaluation.store import ResultStore, canonical
+from mdrc_rl.scenarios.load import scenario_label
+
+
+def models(cfg, held: dict, model_store: ResultStore, progress: bool) -> dict[str, str]:
+    """Label -> checkpoint of every model of one held-out city (trained when missing)."""
+    target, sources = held["target"], list(held["sources"])
+    meta_kwargs = {"meta_epochs": int(cfg.meta_epochs)}
+    out = {"single-source": str(cfg.single_source)}
+    for method in ("reptile", "pooled"):
+        out[method] = str(meta_model(model_store, method, sources, int(cfg.source_seed), meta_kwargs, progress))
+    out["target"] = str(target_model(model_store, target, int(cfg.data_seed), {"epochs": int(cfg.target_epochs)}, progress))
+    for k in cfg.shots:
+        shot = {"samples": int(k), "steps": int(cfg.fewshot_steps), "eval_seeds": list(cfg.seeds)}
+        for base in ("reptile", "pooled", "scratch"):
+            source = "scratch" if base == "scratch" else out[base]
+            out[f"few-shot {k} from {base}"] = str(few_shot_model(model_store, source, target, int(cfg.data_seed), shot, progress))
+    return out
+
+
+def _defense(model: str) -> str:
+    return f"mdrc:model={model}"
+
+
+def run(cfg, store: ResultStore, model_store: ResultStore, only=None, compute: bool = True) -> dict:
+    """Train what is missing, then every fidelity and closed-loop result; per held-out city."""
+    from omegaconf import OmegaConf
+
+    env = OmegaConf.to_container(cfg.env, resolve=True)
+    out = {}
+    for name, held in cfg.held_out.items():
+        if only and name not in only:
+            continue
+        held = OmegaConf.to_container(held, resolve=True)
+        found = models(cfg, held, model_store, cfg.progress)
+        defenses = {"corrupted input": "none", **{label: _defense(path) for label, path in found.items()}}
+        fidelity = run_fidelity(store, [held["target"]], list(cfg.fidelity_attacks), defenses, "advanced_max_pressure", 0,
+                                progress=cfg.progress, compute=compute)  # fmt: skip
+        attacks = [option_from_spec("attack", s) for s in cfg.attacks]
+        closed = [option_from_spec("defense", _defense(found[m])) for m in cfg.closed_loop_models]
+        results = []
+        for controller in cfg.controllers:
+            results += run_grid(store, [held["target"]], [controller], list(cfg.seeds), attacks=[None, *attacks], env=env,
+                                progress=cfg.progress, run=compute)  # fmt: skip
+            results += run_grid(store, [held["target"]], [controller], list(cfg.seeds), attacks=attacks, defenses=closed,
+                                env=env, progress=cfg.progress, run=compute)  # fmt: skip
+        out[name] = {"held": held, "models": found, "defenses": defenses, "fidelity": fidelity, "closed": results}
+    return out
+
+
+def _fidelity_cell(r: dict | None, masked: bool) -> str:
+    if r is None:
+        return "–"
+    cell = f"{r['observed_mae']:.2f} / {r['observed_rmse']:.2f} / {r['observed_psnr']:.1f}"
+    return cell + (f" (failed: {r['masked_mae']:.2f})" if masked and "masked_mae" in r else "")
+
+
+def plot_shots(data: dict, shots, path: Path) -> Path:
+    """Fidelity MAE under the first fidelity attack vs K, from Reptile / pooled / scratch, per held-out city."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(data), figsize=(3.8 * len(data), 3.2), squeeze=False)
+    for ax, (name, points) in zip(axes[0], data.items(), strict=True):
+        for base, series in points.items():
+            xs = [k for k, v in series if v is not None]
+            ax.plot(xs, [v for _, v in series if v is not None], marker="o", label=base)
+        ax.set_title(name, fontsize=9)
+        ax.set_xlabel("K target samples")
+        ax.set_xticks([0, *shots])
+    axes[0][0].set_ylabel("MAE (sensor units)")
+    axes[0][0].legend(fontsize=8)
+    return save_figure(fig, path)
+
+
+def render(cfg, runs: dict, command: str) -> str:
+    """The Markdown report from :func:`run`'s results."""
+    seeds = list(cfg.seeds)
+    lines = [
+        "# Is meta-learning worth it? Leave one network out",
+        "",
+        f"Made by: `{command}` (the `meta` experiment; fidelity and episode results are records of",
+        "`docs/results/store/`, models artefacts of the model store `runs/store`, each keyed by what it was trained on).",
+        f"Sources: one clean Advanced-MaxPressure episode (seed {cfg.source_seed}) per source city. The target's own",
+        f"episode of seed {cfg.data_seed} feeds the target-trained model and the few-shot samples; fidelity replays the",
+        f"target's seed-0 episode and the closed loop runs seeds {', '.join(map(str, seeds))}, none of which produced",
+        "training data. A **sample** is one decision of the whole city (15 s): K = 100 is 25 minutes of target traffic,",
+        f"K = 50 is 12.5 minutes; few-shot takes {cfg.fewshot_steps} Adam steps on their windows. Reptile: the paper's",
+        f"settings ({cfg.meta_epochs} meta-epochs, mu = 0.1, one pass over each city's windows per meta-epoch); pooled:",
+        "the same sources, scaling, initial weights and number of gradient steps, plain Adam on the pooled windows.",
+        f"Single-source: the shipped model `{cfg.single_source}` (JiNan network).",
+        "MDRC runs with the **oracle** noise level (the attack's scale), as in `recovery.md`.",
+        f"Machine: {platform.machine()}, 2 vCPUs, Python {platform.python_version()}.",
+        "",
+    ]
+    shot_plot: dict = {}
+    for name, run_ in runs.items():
+        held = run_["held"]
+        target = scenario_label(held["target"])
+        same_network = _same_network(str(cfg.single_source), target)
+        lines += [f"## Held out: {name} (target {target}; sources {', '.join(scenario_label(s) for s in held['sources'])})", ""]
+        if same_network:
+            lines += [f"The single-source model `{cfg.single_source}` was trained on this target's network: not a transfer.", ""]
+        attacks = [option_from_spec("attack", s) for s in cfg.fidelity_attacks]
+        cols = " | ".join(describe(a) for a in attacks)
+        lines += ["### Fidelity (MAE / RMSE / PSNR against the clean state; lower MAE is better)", "",
+                  f"| model | {cols} |", "|---|" + "---|" * len(attacks)]  # fmt: skip
+        from mdrc_rl.evaluation.grid import defense_identity
+
+        ids = {label: canonical(defense_identity(option_from_spec("defense", spec))) for label, spec in run_["defenses"].items()}
+        for label in run_["defenses"]:
+            cells = [_fidelity_cell(run_["fidelity"].get((target, canonical(a), ids[label])), a["name"] == "sensor_failure")
+                     for a in attacks]  # fmt: skip
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        lines.append("")
+        first = canonical(attacks[0])
+        mae = {label: (run_["fidelity"].get((target, first, ids[label])) or {}).get("observed_mae") for label in ids}
+        shot_plot[name] = {base: [(0, mae.get(base) if base != "scratch" else None)] +
+                           [(k, mae.get(f"few-shot {k} from {base}")) for k in cfg.shots]
+                           for base in ("reptile", "pooled", "scratch")}  # fmt: skip
+        lines += _closed_loop(cfg, run_, target, seeds)
+        lines += _verdict(cfg, run_, target, ids, attacks)
+    if shot_plot:
+        figure = plot_shots(shot_plot, list(cfg.shots), Path(cfg.figures_dir) / "meta_fewshot.png")
+        lines += [f"![Fidelity MAE under {describe(option_from_spec('attack', cfg.fidelity_attacks[0]))} vs K]"
+                  f"({figure.relative_to(Path(cfg.figures_dir).parent).as_posix()})", ""]  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def _same_network(model: str, target: str) -> bool:
+    from mdrc_rl.scenarios import get_scenario, list_scenarios
+
+    known = {i.name for i in list_scenarios()}
+    return model in known and target in known and get_scenario(model).network == get_scenario(target).network
+
+
+def _closed_loop(cfg, run_: dict, target: str, seeds) -> list[str]:
+    groups: dict = {}
+    for r in run_["closed"]:
+        if r["seed"] in seeds:
+            model = r["config"]["defense"].get("model")
+            groups.setdefault((r["controller"], canonical(r["config"]["attack"]), model), []).append(r["att"])
+    labels = list(cfg.closed_loop_models)
+    paths = [run_["models"][m] for m in labels]
+    lines = []
+    for controller in cfg.controllers:
+        clean = groups.get((controller, canonical({"name": "none"}), None))
+        if not clean:
+            continue
+        base = statistics.fmean(clean)
+        lines += [f"### Closed loop, {controller}: ATT (s), and / clean", "",
+                  f"Clean: {mean_std(clean)} s.", "",
+                  "| attack | undefended | " + " | ".join(labels) + " |", "|---|---|" + "---|" * len(labels)]  # fmt: skip
+        for spec in cfg.attacks:
+            a = canonical(option_from_spec("attack", spec))
+            cells = []
+            for model in [None, *paths]:
+                att = groups.get((controller, a, model))
+                cells.append(f"{mean_std(att)} ({statistics.fmean(att) / base:.2f}×)" if att else "–")
+            lines.append(f"| {describe(option_from_spec('attack', spec))} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines
+
+
+def _verdict(cfg, run_: dict, target: str, ids: dict, attacks) -> list[str]:
+    """Where Reptile beats pooling, said plainly (fidelity MAE, zero-shot and few-shot)."""
+    pairs = [("reptile", "pooled")] + [(f"few-shot {k} from reptile", f"few-shot {k} from pooled") for k in cfg.shots]
+    wins, total, losses = 0, 0, []
+    for a in attacks:
+        for mine, theirs in pairs:
+            r1 = run_["fidelity"].get((target, canonical(a), ids[mine]))
+            r2 = run_["fidelity"].get((target, canonical(a), ids[theirs]))
+            if r1 and r2:
+                total += 1
+                if r1["observed_mae"] < r2["observed_mae"]:
+                    wins += 1
+                else:
+                    losses.append(f"{mine} under {describe(a)} ({r1['observed_mae']:.2f} vs {r2['observed_mae']:.2f})")
+    if not total:
+        return []
+    text = f"**Reptile vs pooled on {target}:** lower fidelity MAE in {wins} of {total} cells."
+    if losses:
+        text += " Pooling is as good or better for: " + "; ".join(losses) + "."
+    return [text, ""]
+
+
+def report(store: ResultStore, cfg, command: str) -> str:
+    """Run what is missing (unless ``render_only``), then render."""
+    runs = run(cfg, store, ResultStore(cfg.model_store), list(cfg.only) or None, compute=not cfg.render_only)
+    return render(cfg, runs, command)

@@ -1,0 +1,145 @@
+"""``FewShotFinetuner``: adapt a (meta-trained) recovery model to a target city on K clean samples.
+
+**A sample** is one control step of the whole target city: the clean state of every
+intersection at one decision, 15 simulated seconds apart. K samples are K consecutive
+decisions of one episode, so K = 100 is 25 minutes of the city's traffic (K = 50: 12.5
+minutes). The finetuner cuts them into every window of ``history + window`` consecutive
+decisions of each intersection ((K - 9) x N windows with the defaults) and takes
+``steps`` Adam steps of the same non-Markovian loss as training, from the given model and
+with its scaling unchanged (so it still runs with the recovery transform as before).
+
+The samples' episode must come from a seed that no evaluation uses: the finetuner refuses
+data whose seed is one of ``eval_seeds``. Zero-shot is the model as it is, with no steps.
+
+Examples:
+    >>> FewShotConfig(samples=5)
+    Traceback (most recent call last):
+    ...
+    ValueError: samples (5) must be at least history + window (10) decisions
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import time
+from dataclasses import dataclass, field
+
+import torch
+
+from mdrc_rl.diffusion import make_schedule, non_markovian_loss
+from mdrc_rl.diffusion.recovery import DiffusionRecovery
+from mdrc_rl.trainers.denoiser_settings import check_int
+from mdrc_rl.trainers.recovery_trainer import training_windows
+from mdrc_rl.trainers.windows import city_windows
+
+#: Simulated seconds per sample (one decision).
+SAMPLE_SECONDS = 15
+
+
+@dataclass
+class FewShotConfig:
+    """Settings of one few-shot adaptation."""
+
+    samples: int = 100
+    """K: consecutive decisions of the target city (see the module docstring)."""
+    start: int = 0
+    """First decision of the samples in the episode."""
+    episode: int = 0
+    """Which episode of the target data the samples come from."""
+    steps: int = 300
+    """Adam steps on the samples' windows."""
+    lr: float = 3e-4
+    batch_size: int = 16
+    history: int = 4
+    """Must be the model's."""
+    window: int = 6
+    seed: int = 0
+    """Seed of batches, steps and noise."""
+    eval_seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    """Seeds the adapted model will be evaluated on: the samples may not come from them."""
+
+    def __post_init__(self) -> None:
+        for key, (low, high) in {"samples": (1, 10_000_000), "start": (0, 10_000_000), "episode": (0, 100_000),
+                                 "steps": (0, 10_000_000), "batch_size": (1, 65_536), "history": (1, 64),
+                                 "window": (1, 64)}.items():  # fmt: skip
+            check_int(self, key, low, high)
+        if self.samples < self.history + self.window:
+            raise ValueError(f"samples ({self.samples}) must be at least history + window "
+                             f"({self.history + self.window}) decisions")  # fmt: skip
+        if not 0.0 < float(self.lr) < 1.0:
+            raise ValueError(f"lr must be in (0, 1), got {self.lr}")
+
+    @property
+    def minutes(self) -> float:
+        """The samples as minutes of target-city traffic."""
+        return self.samples * SAMPLE_SECONDS / 60.0
+
+
+def few_shot_samples(data: dict, config: FewShotConfig) -> dict:
+    """The K-decision slice of the target data the finetuner may see (a trajectory-format dict).
+
+    Raises:
+        ValueError: the episode's seed is an evaluation seed, or the slice does not fit.
+    """
+    episodes, steps = data["states"].shape[:2]
+    if config.episode >= episodes:
+        raise ValueError(f"episode {config.episode} requested, the target data holds {episodes}")
+    seed = int(data["seeds"][config.episode])
+    if seed in set(config.eval_seeds):
+        raise ValueError(f"the few-shot samples come from seed {seed}, an evaluation seed {sorted(config.eval_seeds)}; "
+                         "collect the target data with another seed")  # fmt: skip
+    if config.start + config.samples > steps:
+        raise ValueError(f"samples {config.start}..{config.start + config.samples} do not fit in an episode of {steps} decisions")
+    part = slice(config.start, config.start + config.samples)
+    return {**data, "seeds": [seed], "states": data["states"][config.episode : config.episode + 1, part],
+            "phases": data["phases"][config.episode : config.episode + 1, part]}  # fmt: skip
+
+
+class FewShotFinetuner:
+    """Adapts a copy of ``model`` to the samples of a target city."""
+
+    def __init__(self, model: DiffusionRecovery, data: dict, config: FewShotConfig) -> None:
+        if model.history != config.history:
+            raise ValueError(f"the model conditions on {model.history} states, the config on {config.history}")
+        if tuple(data["features"]) != tuple(model.features):
+            raise ValueError(f"the target data observes {data['features']}, the model {list(model.features)}")
+        self.config = config
+        self.samples = few_shot_samples(data, config)
+        windows = training_windows(self.samples, config.history, config.window, config.samples)
+        scaling = {"mean": model.feature_mean, "scale": float(model.scale)}
+        self._scaled, self._phases, self._valid = city_windows(windows, scaling)
+        self.model = copy.deepcopy(model)
+        self.schedule = make_schedule(model.schedule_name, model.diffusion_steps)
+        self.seconds, self.losses = 0.0, []
+
+    def finetune(self) -> DiffusionRecovery:
+        """Run the steps; the adapted model (eval mode)."""
+        cfg = self.config
+        start = time.perf_counter()
+        g = torch.Generator().manual_seed(cfg.seed)
+        optimizer = torch.optim.Adam(self.model.denoiser.parameters(), lr=cfg.lr)
+        clip = float(self.model.sample_clip) if torch.isfinite(self.model.sample_clip) else 6.0
+        n = self._scaled.shape[0]
+        self.model.train()
+        for _ in range(cfg.steps):
+            idx = torch.randint(n, (min(cfg.batch_size, n),), generator=g)
+            loss = non_markovian_loss(self.model.denoiser, self._scaled[idx], self._phases[idx], self._valid[idx],
+                                      self.schedule, cfg.history, g, clip)  # fmt: skip
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            self.losses.append(loss.item())
+        self.seconds = time.perf_counter() - start
+        return self.model.eval()
+
+    def provenance(self) -> dict:
+        """What an adapted model records: the samples' city, seed, span and the settings."""
+        return {
+            "few_shot": {"city": self.samples["scenario"], "seed": self.samples["seeds"][0],
+                         "decisions": [self.config.start, self.config.start + self.config.samples],
+                         "minutes": self.config.minutes, "windows": int(self._scaled.shape[0])},
+            "config": dataclasses.asdict(self.config),
+            "train_seconds": self.seconds,
+            "final_loss": self.losses[-1] if self.losses else None,
+        }  # fmt: skip

@@ -1,0 +1,70 @@
+"""``PooledTrainer``: the baseline Reptile must beat, plain training on the source cities' pooled windows.
+
+Same sources, shared scaling, architecture, initial weights, batch size, learning rate and
+**number of gradient steps** as :class:`~mdrc_rl.trainers.reptile.ReptileTrainer`: each
+epoch takes as many Adam steps as a Reptile meta-epoch takes inner steps over all its
+cities, on batches drawn uniformly from the pooled windows, with one optimiser kept
+across epochs. Checkpoints, resume and logging are Reptile's.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import torch
+
+from mdrc_rl.diffusion import non_markovian_loss
+from mdrc_rl.trainers.reptile import ReptileTrainer
+
+
+class PooledTrainer(ReptileTrainer):
+    """Trains on the pooled windows of ``config.data`` with Reptile's gradient-step budget."""
+
+    def __init__(self, config) -> None:
+        super().__init__(config)
+        self.pooled = tuple(torch.cat([part[i] for part in self._scaled]) for i in range(3))
+        self.optimizer = torch.optim.Adam(self.model.denoiser.parameters(), lr=config.lr)
+
+    @property
+    def steps_per_epoch(self) -> int:
+        """What one Reptile meta-epoch spends: the inner steps of every adapted city."""
+        cfg = self.config
+        per_city = [cfg.inner_steps or math.ceil(s[0].shape[0] / cfg.batch_size) for s in self._scaled]
+        if cfg.cities_per_step is not None:  # the expected budget of a random subset
+            return round(sum(per_city) * cfg.cities_per_step / len(per_city))
+        return sum(per_city)
+
+    def state_dict(self) -> dict:
+        return {**super().state_dict(), "optimizer": self.optimizer.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        super().load_state_dict(state)
+        self.optimizer.load_state_dict(state["optimizer"])
+
+    def meta_step(self) -> dict:
+        cfg = self.config
+        start = time.perf_counter()
+        scaled, phases, valid = self.pooled
+        g = self._generator(self.meta_epoch, 2 * 10**6)
+        self.model.train()
+        total, steps = 0.0, self.steps_per_epoch
+        for _ in range(steps):
+            idx = torch.randint(scaled.shape[0], (min(cfg.batch_size, scaled.shape[0]),), generator=g)
+            loss = non_markovian_loss(self.model.denoiser, scaled[idx], phases[idx], valid[idx], self.schedule,
+                                      cfg.history, g, self._clip)  # fmt: skip
+            self.optimizer.zero_grad()
+            loss.backward()
+            self.optimizer.step()
+            total += loss.item()
+        self.model.eval()
+        row = {"meta_epoch": self.meta_epoch + 1, "pooled_loss": total / steps, "meta_step_norm": 0.0, "steps": steps}
+        self.meta_epoch += 1
+        self.train_seconds += time.perf_counter() - start
+        row["seconds"] = self.train_seconds
+        return row
+
+    def provenance(self) -> dict:
+        out = super().provenance()
+        out["source"]["method"] = "pooled"
+        return out

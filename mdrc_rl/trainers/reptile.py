@@ -1,0 +1,255 @@
+"""``ReptileTrainer``: meta-learns the MDRC denoiser theta across source cities (explicit loop).
+
+Each meta-epoch visits the source cities (all of them, or ``cities_per_step`` drawn at
+random); for each city i, ``inner_steps`` Adam steps of the same non-Markovian loss as the
+single-city trainer, from theta and on batches drawn from **that city's windows only**,
+give phi_i; then theta <- theta + (mu / n) * sum_i (phi_i - theta). The inner optimiser is
+fresh for every (meta-epoch, city), so nothing of one city's adaptation leaks into
+another's except through theta. With ``inner_steps=None`` a city's inner loop is one pass
+over its windows (``ceil(windows / batch_size)`` steps): 25 meta-epochs then see each city's
+data 25 times, the paper's "25 meta epochs".
+
+**Scaling.** A model maps sensor values to its own units with one per-feature mean and one
+common scale. A meta-model's scaling is **shared over the source cities**: computed once from
+their pooled windows and stored in the model, as a single-city model's is, so the recovery
+transform, its noise-level estimate and the DDIM start step work unchanged in any city.
+The alternative (per city, from the received stream at run time) would make the start
+step depend on the attacker's own traffic; it is not implemented.
+
+Every meta-epoch ends with an atomic training checkpoint; ``train(resume=True)`` after a
+kill continues from the last one and ends with exactly the parameters of an uninterrupted
+run (all randomness is drawn from generators seeded by (seed, meta-epoch, city)).
+
+Examples:
+    >>> ReptileConfig(data=["a.pt"], meta_step=1.5)
+    Traceback (most recent call last):
+    ...
+    ValueError: meta_step (mu) must be in (0, 1], got 1.5
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from tqdm.auto import tqdm
+
+from mdrc_rl.diffusion import make_schedule, non_markovian_loss
+from mdrc_rl.diffusion.recovery import DiffusionRecovery
+from mdrc_rl.io import torch_save_atomic
+from mdrc_rl.trainers.denoiser_settings import DenoiserSettings, check_int
+from mdrc_rl.trainers.recovery_trainer import data_scaling, training_windows
+from mdrc_rl.trainers.windows import city_windows, held_out_fidelity, load_city_data
+
+
+@dataclass
+class ReptileConfig(DenoiserSettings):
+    """Settings of one Reptile meta-training run (defaults: the paper's table)."""
+
+    data: list[str] = field(default_factory=list)
+    """One source per city: a buffer folder (``runs/buffers/<city>``) or a trajectory file."""
+    held_out: str | None = None
+    """Data of a city kept out of training, for the per-meta-epoch fidelity log; None: none."""
+    meta_epochs: int = 25
+    """Outer iterations."""
+    inner_steps: int | None = None
+    """Adam steps per city per meta-epoch; None: one pass over that city's windows."""
+    meta_step: float = 0.1
+    """mu: theta moves mu times the mean of (phi_i - theta)."""
+    cities_per_step: int | None = None
+    """Cities adapted per meta-epoch, drawn without replacement; None: every source."""
+    out_dir: str = "runs/meta"
+    """Checkpoints and logs go to out_dir/<name>/."""
+    name: str = "meta"
+    """Run name."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_int(self, "meta_epochs", 1, 100_000)
+        if self.inner_steps is not None:
+            check_int(self, "inner_steps", 1, 10_000_000)
+        if not 0.0 < float(self.meta_step) <= 1.0:
+            raise ValueError(f"meta_step (mu) must be in (0, 1], got {self.meta_step}")
+        self.data = [str(d) for d in self.data]
+        if not self.data:
+            raise ValueError("data must name at least one source city (a buffer folder or trajectory file)")
+        if self.cities_per_step is not None:
+            check_int(self, "cities_per_step", 1, len(self.data))
+
+    @property
+    def run_dir(self) -> Path:
+        return Path(self.out_dir) / self.name
+
+
+def reptile_update(theta: dict[str, torch.Tensor], adapted: list[dict[str, torch.Tensor]], mu: float) -> dict[str, torch.Tensor]:
+    """theta + (mu / n) * sum_i (phi_i - theta) for every floating-point entry; the rest from theta.
+
+    Examples:
+        >>> theta = {"w": torch.zeros(2)}
+        >>> reptile_update(theta, [{"w": torch.tensor([1.0, 2.0])}, {"w": torch.tensor([3.0, 2.0])}], 0.5)["w"]
+        tensor([1., 1.])
+    """
+    if not adapted:
+        raise ValueError("a Reptile step needs at least one adapted copy")
+    out = {}
+    for key, value in theta.items():
+        if value.is_floating_point():
+            delta = torch.stack([phi[key] - value for phi in adapted]).mean(0)
+            out[key] = value + mu * delta
+        else:
+            out[key] = value.clone()
+    return out
+
+
+class ReptileTrainer:
+    """Meta-trains a :class:`DiffusionRecovery` model across the cities of ``config.data``."""
+
+    def __init__(self, config: ReptileConfig) -> None:
+        self.config = config
+        datasets = [load_city_data(path) for path in config.data]
+        features = {tuple(d["features"]) for d in datasets}
+        if len(features) != 1:
+            raise ValueError(f"every source must observe the same features, got {sorted(features)}")
+        self.features = features.pop()
+        self.cities = [str(d["scenario"]) for d in datasets]
+        if len(set(self.cities)) != len(self.cities):
+            raise ValueError(f"each source must be another city, got {self.cities}")
+        self.windows = [training_windows(d, config.history, config.window, config.buffer_per_intersection) for d in datasets]
+        pooled_states = torch.cat([w["states"] for w in self.windows])
+        pooled_valid = torch.cat([w["valid"] for w in self.windows])
+        scaling = data_scaling(pooled_states, pooled_valid)  # shared over the source cities
+        self.model = config.new_model(self.features, scaling)
+        self._clip = scaling["sample_clip"]
+        self._scaled = [city_windows(w, scaling) for w in self.windows]
+        self.schedule = make_schedule(config.schedule, config.diffusion_steps)
+        self.held_out = None
+        if config.held_out is not None:
+            held = load_city_data(config.held_out)
+            if tuple(held["features"]) != self.features:
+                raise ValueError(f"held_out observes {held['features']}, the sources {list(self.features)}")
+            if str(held["scenario"]) in self.cities:
+                raise ValueError(f"held_out city {held['scenario']!r} is also a source")
+            self.held_out = (str(held["scenario"]), training_windows(held, config.history, 1, config.buffer_per_intersection))
+        self.meta_epoch, self.history, self.train_seconds, self.logger_id = 0, [], 0.0, None
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict:
+        return {
+            "round": self.meta_epoch,  # the key checkpointing.load_training_state checks
+            "config": dataclasses.asdict(self.config),
+            "cities": list(self.cities),
+            "model": self.model.state_dict(),
+            "history": list(self.history),
+            "train_seconds": self.train_seconds,
+            "logger_id": self.logger_id,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        saved, mine = dict(state["config"]), dataclasses.asdict(self.config)
+        changed = sorted(k for k in mine if k not in ("meta_epochs", "progress", "logger") and saved.get(k) != mine[k])
+        if changed or list(state["cities"]) != self.cities:
+            raise ValueError(f"cannot resume: settings changed since the checkpoint: {changed or ['cities']}")
+        self.model.load_state_dict(state["model"])
+        self.meta_epoch, self.history = int(state["round"]), list(state["history"])
+        self.train_seconds, self.logger_id = float(state["train_seconds"]), state["logger_id"]
+
+    @property
+    def state_path(self) -> Path:
+        return self.config.run_dir / "training_state.pt"
+
+    # ------------------------------------------------------------------ loop
+    def _generator(self, *parts: int) -> torch.Generator:
+        seed = self.config.seed
+        for part in parts:
+            seed = (seed * 1_000_003 + part) % (2**63)
+        return torch.Generator().manual_seed(seed)
+
+    def inner_loop(self, city: int, theta: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], float]:
+        """Adapt a copy of theta to one city; its parameters and mean inner loss."""
+        cfg = self.config
+        scaled, phases, valid = self._scaled[city]
+        n = scaled.shape[0]
+        steps = cfg.inner_steps or math.ceil(n / cfg.batch_size)
+        self.model.load_state_dict(theta)
+        self.model.train()
+        optimizer = torch.optim.Adam(self.model.denoiser.parameters(), lr=cfg.lr)  # fresh for every city
+        g = self._generator(self.meta_epoch, city)
+        total = 0.0
+        for _ in range(steps):
+            idx = torch.randint(n, (min(cfg.batch_size, n),), generator=g)
+            loss = non_markovian_loss(self.model.denoiser, scaled[idx], phases[idx], valid[idx], self.schedule,
+                                      cfg.history, g, self._clip)  # fmt: skip
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            total += loss.item()
+        return {k: v.detach().clone() for k, v in self.model.state_dict().items()}, total / steps
+
+    def meta_step(self) -> dict:
+        """One meta-epoch: adapt to the sampled cities, move theta; the logged row."""
+        cfg = self.config
+        start = time.perf_counter()
+        theta = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
+        order = list(range(len(self.cities)))
+        if cfg.cities_per_step is not None:
+            order = torch.randperm(len(order), generator=self._generator(self.meta_epoch, 10**6))[: cfg.cities_per_step].tolist()
+        adapted, row = [], {"meta_epoch": self.meta_epoch + 1}
+        for city in order:
+            phi, loss = self.inner_loop(city, theta)
+            adapted.append(phi)
+            row[f"inner_loss/{self.cities[city]}"] = loss
+        new = reptile_update(theta, adapted, float(cfg.meta_step))
+        row["meta_step_norm"] = float(torch.sqrt(sum(((new[k] - theta[k]) ** 2).sum() for k in theta if theta[k].is_floating_point())))
+        self.model.load_state_dict(new)
+        self.model.eval()
+        if self.held_out is not None:
+            name, windows = self.held_out
+            row.update({f"held_out/{k}": v for k, v in held_out_fidelity(self.model, windows, generator=self._generator(0)).items()})
+            row["held_out/city"] = name
+        self.meta_epoch += 1
+        self.train_seconds += time.perf_counter() - start
+        row["seconds"] = self.train_seconds
+        return row
+
+    def train(self, resume: bool = False) -> list[dict]:
+        """Run (or resume) until ``meta_epochs``; the per-meta-epoch rows."""
+        from mdrc_rl.trainers.checkpointing import begin_run
+
+        cfg = self.config
+        logger = begin_run(self, resume, f"meta_{cfg.name}")
+        bar = tqdm(total=cfg.meta_epochs, initial=self.meta_epoch, desc=f"reptile {'+'.join(self.cities)}",
+                   disable=not cfg.progress, unit="meta-epoch")  # fmt: skip
+        while self.meta_epoch < cfg.meta_epochs:
+            row = self.meta_step()
+            self.history.append(row)
+            if logger is not None:
+                for key, value in row.items():
+                    if isinstance(value, float):
+                        logger.log_scalar(key, value, step=self.meta_epoch)
+            torch_save_atomic(self.state_dict(), self.state_path)
+            bar.update(1)
+            bar.set_postfix(step=f"{row['meta_step_norm']:.3g}")
+        bar.close()
+        return self.history
+
+    def trained_model(self) -> DiffusionRecovery:
+        """theta in a fresh model (eval mode), loadable with ``load_recovery`` once saved."""
+        model = DiffusionRecovery(type(self.model.denoiser)(**self.model.config()["denoiser"]), self.features,
+                                  self.config.schedule, self.config.diffusion_steps)  # fmt: skip
+        model.load_state_dict(self.model.state_dict())
+        return model.eval()
+
+    def provenance(self) -> dict:
+        """What a saved meta-model records about its training."""
+        return {
+            "source": {"cities": list(self.cities), "data": list(self.config.data), "method": "reptile"},
+            "config": dataclasses.asdict(self.config),
+            "meta_epochs_trained": self.meta_epoch,
+            "train_seconds": self.train_seconds,
+            "history": list(self.history),
+            "windows": {c: int(s[0].shape[0]) for c, s in zip(self.cities, self._scaled, strict=True)},
+        }
