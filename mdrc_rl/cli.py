@@ -69,6 +69,7 @@ FLAGS: dict[str, dict[str, tuple[str, str]]] = {
                    "--resume": ("resume", "true"), "--ship": ("ship", "true"), **_COMMON},
     "finetune": {"--model": ("model", "value"), "--scenario": ("scenario", "value"), "--samples": ("samples", "int"),
                  "--data-seed": ("data_seed", "int"), "--out": ("out", "value"), **_COMMON},
+    "demo": {"--target": ("target", "value"), "--sources": ("sources", "list"), "--out-dir": ("out_dir", "value"), **_COMMON},
     "meta-report": {"--only": ("only", "list"), "--seeds": ("seeds", "ints"), "--store": ("store", "value"),
                     "--report": ("report", "value"), "--render-only": ("render_only", "true"), **_COMMON},
     "any-city-report": {"--cities": ("cities", "list"), "--seeds": ("seeds", "ints"), "--store": ("store", "value"),
@@ -91,6 +92,7 @@ HELP = {
     "recovery-report": "recovery fidelity and closed-loop ATT with MDRC (resumable)",
     "any-city-report": "controllers, attacks and MDRC on cities given by their SUMO files (resumable)",
     "meta-train": "Reptile meta-training of the MDRC denoiser across source cities (resumable)",
+    "demo": "the whole pipeline: collect, meta-train, few-shot, defend an unseen network",
     "meta-report": "leave one network out: Reptile vs pooled vs single-source vs target, zero- and few-shot",
     "finetune": "adapt a recovery model to a target city on K clean samples",
     "collect": "clean transitions of several cities into one on-disk replay buffer each (resumable)",
@@ -312,6 +314,13 @@ def _recovery_report(cfg) -> int:
     return 0
 
 
+def _demo(cfg) -> int:
+    from mdrc_rl.evaluation.meta_demo import run_meta_demo
+
+    print(run_meta_demo(cfg, _command_line("demo")))
+    return 0
+
+
 def _meta_report(cfg) -> int:
     from mdrc_rl.evaluation import meta_report
     from mdrc_rl.io import write_text_atomic
@@ -417,7 +426,7 @@ def format_buffer_summaries(summaries: dict[str, dict]) -> str:
 
 
 COMMANDS = {
-    "scenarios": _scenarios, "any-city-report": _any_city_report, "meta-train": _meta_train, "meta-report": _meta_report, "finetune": _finetune, "simulate": _simulate, "compare": _compare, "baselines": _baselines,
+    "scenarios": _scenarios, "any-city-report": _any_city_report, "meta-train": _meta_train, "meta-report": _meta_report, "demo": _demo, "finetune": _finetune, "simulate": _simulate, "compare": _compare, "baselines": _baselines,
     "train-controller": _train_controller, "controllers-report": _controllers_report, "defense-demo": _defense_demo,
     "train-recovery": _train_recovery, "attacks-report": _attacks_report, "recovery-report": _recovery_report,
     "collect": _collect,

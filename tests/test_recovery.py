@@ -352,3 +352,20 @@ def test_an_attacker_that_knows_the_defense_queries_it(grid2x2, tmp_path, monkey
     with pytest.raises(ValueError, match="no defense was given"):
         run_episode(grid2x2, "advanced_max_pressure", 0, progress=False, episode_seconds=60,
                     attack={"name": "mad", "scale": 4.0, "knows_defense": True})  # fmt: skip
+
+
+def test_fidelity_scores_the_failed_channels_on_their_own():
+    from mdrc_rl.evaluation.closed_loop import Fidelity
+
+    clean = torch.ones(2, 12, 1)
+    seen = clean.clone()
+    seen[0, :3] = 3.0  # the failed sensors of intersection 0, filled in 2.0 off
+    failed = torch.zeros(2, 12, dtype=torch.bool)
+    failed[0, :3] = True
+    agents = {"observation": seen, "observation_clean": clean, "valid": torch.ones(2, 12, dtype=torch.bool),
+              "sensor_failed": failed}  # fmt: skip
+    fidelity = Fidelity()
+    fidelity.update(TensorDict({"agents": TensorDict(agents, batch_size=(2,))}, batch_size=()))
+    out = fidelity.summary()
+    assert out["masked_mae"] == pytest.approx(2.0) and out["observed_mae"] == pytest.approx(6.0 / 24)
+    assert "masked_mae" not in Fidelity().summary()

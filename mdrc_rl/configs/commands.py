@@ -208,6 +208,36 @@ class MetaReportCommand(_ReportCommand):
 
 
 @dataclass
+class DemoCommand:
+    """``mdrc demo``: collect, meta-train, adapt few-shot and defend a road network no model saw."""
+
+    env: EnvConfig = field(default_factory=EnvConfig)
+    sources: list[str] = field(default_factory=lambda: ["jinan_1", "jinan_2", "cologne8"])
+    """Source cities (two networks: JiNan and Cologne)."""
+    target: str = "hangzhou_1"
+    """The unseen city (another network)."""
+    source_seed: int = 0
+    """Seed of the sources' collected episodes."""
+    data_seed: int = 100
+    """Seed of the target episode the few-shot samples come from."""
+    seed: int = 0
+    """Seed of the closed-loop episodes (never used for data)."""
+    samples: int = 100
+    """K few-shot samples (decisions of the target city)."""
+    fewshot_steps: int = 300
+    meta_epochs: int = 10
+    """Reptile meta-epochs (the paper's 25 are meta-report's; 10 keep the demo under five minutes)."""
+    attacks: list[str] = field(default_factory=lambda: ["gaussian:scale=3.5", "mask_50"])
+    workers: int = 2
+    """Cities collected at once (one process each)."""
+    buffers: str = "runs/buffers"
+    store: str = STORE
+    model_store: str = "runs/store"
+    out_dir: str = "docs/results/demo"
+    progress: bool = True
+
+
+@dataclass
 class DefenseDemoCommand(_EpisodesCommand):
     """``mdrc defense-demo``: clean / attacked / attacked + defense on traffic the model never saw."""
 
@@ -338,6 +368,7 @@ COMMANDS: dict[str, type] = {
     "scenarios": ScenariosCommand,
     "any_city_report": AnyCityReportCommand,
     "meta_report": MetaReportCommand,
+    "demo": DemoCommand,
     "simulate": SimulateCommand,
     "compare": CompareCommand,
     "baselines": BaselinesCommand,

@@ -49,16 +49,22 @@ def _train(store: ResultStore, key: dict, label: str, fit) -> Path:
 
 
 def meta_model(store: ResultStore, method: str, sources: list, seed: int, config_kwargs: dict, progress: bool = True) -> Path:
-    """A Reptile (``method="reptile"``) or pooled (``"pooled"``) model of the source cities."""
+    """A Reptile (``method="reptile"``) or pooled (``"pooled"``) model of the source cities' recordings of ``seed``."""
+    recordings = [city_recording(store, s, seed, progress) for s in sources]
+    label = f"{method}__{'+'.join(scenario_label(s) for s in sources)}"
+    return meta_model_of(store, method, recordings, config_kwargs, label, progress)
+
+
+def meta_model_of(store: ResultStore, method: str, data: list[tuple[dict, Path]], config_kwargs: dict, label: str,
+                  progress: bool = True) -> Path:  # fmt: skip
+    """A Reptile or pooled model of prepared sources: ``(identity, path)`` per city (a recording or a buffer)."""
     import tempfile
 
     from mdrc_rl.trainers.pooled import PooledTrainer
     from mdrc_rl.trainers.reptile import ReptileConfig, ReptileTrainer
 
-    recordings = [city_recording(store, s, seed, progress) for s in sources]
-    probe = ReptileConfig(data=[str(p) for _, p in recordings], **config_kwargs)
-    key = {"method": method, "sources": [c for c, _ in recordings], "settings": _settings(probe)}
-    label = f"{method}__{'+'.join(scenario_label(s) for s in sources)}"
+    probe = ReptileConfig(data=[str(p) for _, p in data], **config_kwargs)
+    key = {"method": method, "sources": [identity for identity, _ in data], "settings": _settings(probe)}
 
     def fit():
         with tempfile.TemporaryDirectory() as out:
@@ -91,16 +97,21 @@ def target_model(store: ResultStore, target, seed: int, config_kwargs: dict, pro
 
 def few_shot_model(store: ResultStore, base: Path | str, target, seed: int, fewshot_kwargs: dict, progress: bool = True) -> Path:
     """``base`` adapted on K samples of the target's recording of ``seed``; ``base="scratch"``: from a fresh model."""
+    rec, path = city_recording(store, target, seed, progress)
+    return few_shot_model_of(store, base, rec, path, fewshot_kwargs, scenario_label(target))
+
+
+def few_shot_model_of(store: ResultStore, base: Path | str, identity: dict, path: Path, fewshot_kwargs: dict, city: str) -> Path:
+    """``base`` adapted on K samples of prepared target data (``identity`` keys it, ``path`` holds it)."""
     from mdrc_rl.trainers.denoiser_settings import DenoiserSettings
     from mdrc_rl.trainers.fewshot import FewShotConfig, FewShotFinetuner, few_shot_samples
     from mdrc_rl.trainers.recovery_trainer import data_scaling, training_windows
     from mdrc_rl.trainers.windows import load_city_data
     from mdrc_rl.transforms.recovery_checkpoint import load_recovery
 
-    rec, path = city_recording(store, target, seed, progress)
     config = FewShotConfig(**fewshot_kwargs)
     base_id = "scratch" if base == "scratch" else checkpoint_sha256(base)
-    key = {"method": "few_shot", "base": base_id, "target": rec, "settings": dataclasses.asdict(config)}
+    key = {"method": "few_shot", "base": base_id, "target": identity, "settings": dataclasses.asdict(config)}
     name = "scratch" if base == "scratch" else Path(base).stem.split("--")[0]
 
     def fit():
@@ -114,4 +125,4 @@ def few_shot_model(store: ResultStore, base: Path | str, target, seed: int, fews
         adapted = tuner.finetune()
         return adapted, {"adapted_from": base_id, **tuner.provenance()}
 
-    return _train(store, key, f"fewshot{config.samples}__{name}__{scenario_label(target)}", fit)
+    return _train(store, key, f"fewshot{config.samples}__{name}__{city}", fit)

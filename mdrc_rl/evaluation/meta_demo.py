@@ -1,0 +1,130 @@
+"""The README's main job: the whole MDRC pipeline, ending on a road network no model saw.
+
+1. **Collect** clean Advanced-MaxPressure episodes of three source cities on two networks
+   (jinan_1 and jinan_2: one network; cologne8: another) and the target's few-shot episode
+   (hangzhou_1, seed 100), each city in its own process, into ``runs/buffers/<city>/``.
+2. **Meta-train** the denoiser with Reptile across the sources.
+3. **Adapt** it on K = 100 target samples (25 minutes of hangzhou_1 traffic, seed 100).
+4. **Closed loop** on hangzhou_1 (seed 0: never seen in training) with Advanced-MaxPressure:
+   clean; Gaussian 3.5 and the 50% mask, each undefended, with the zero-shot model and with
+   the few-shot model. A table, and a PNG of one intersection's clean / received / recovered
+   sensor values under Gaussian 3.5 with the few-shot model.
+
+Reruns reuse everything: the buffers skip episodes they have, models are store artefacts
+keyed by their data and settings, episodes are store records.
+"""
+
+from __future__ import annotations
+
+import platform
+import time
+from pathlib import Path
+
+from mdrc_rl.io import write_json_atomic, write_text_atomic
+
+CONTROLLER = "advanced_max_pressure"
+
+
+def _buffer_identity(path: Path) -> dict:
+    from mdrc_rl.collectors.buffers import CityBuffer
+
+    buffer = CityBuffer.open(path)
+    return {"buffer": buffer.settings, "episodes": sorted(buffer.episodes())}
+
+
+def run_meta_demo(cfg, command: str = "mdrc demo") -> str:
+    """Run the pipeline of a ``demo`` config; write ``out_dir``/meta_demo.md, .json and .png; the table."""
+    from omegaconf import OmegaConf
+
+    from mdrc_rl.collectors.collect import collect
+    from mdrc_rl.configs import option_from_spec
+    from mdrc_rl.evaluation.attacks_report import describe
+    from mdrc_rl.evaluation.defense_demo import TraceRecorder, plot_traces
+    from mdrc_rl.evaluation.grid import episode_config, episode_label, run_config
+    from mdrc_rl.evaluation.meta_models import few_shot_model_of, meta_model_of
+    from mdrc_rl.evaluation.store import ResultStore
+    from mdrc_rl.scenarios.load import scenario_label
+
+    c = OmegaConf.to_container(cfg, resolve=True)
+    store, model_store, out_dir = ResultStore(c["store"]), ResultStore(c["model_store"]), Path(c["out_dir"])
+    timings, start = {}, time.perf_counter()
+    sources, target = list(c["sources"]), c["target"]
+    seconds = c["env"]["episode_seconds"]
+    collect(sources, CONTROLLER, [c["source_seed"]], episode_seconds=seconds, root=c["buffers"], workers=c["workers"],
+            progress=c["progress"])  # fmt: skip
+    collect([target], CONTROLLER, [c["data_seed"]], episode_seconds=seconds, root=c["buffers"], workers=1, progress=c["progress"])
+    timings["collect"] = time.perf_counter() - start
+
+    t = time.perf_counter()
+    paths = [Path(c["buffers"]) / scenario_label(s) for s in sources]
+    data = [(_buffer_identity(p), p) for p in paths]
+    meta = meta_model_of(model_store, "reptile", data, {"meta_epochs": c["meta_epochs"]},
+                         f"demo_reptile__{'+'.join(scenario_label(s) for s in sources)}", c["progress"])  # fmt: skip
+    timings["meta_train"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    target_path = Path(c["buffers"]) / scenario_label(target)
+    shot = {"samples": c["samples"], "steps": c["fewshot_steps"], "eval_seeds": [c["seed"]]}
+    adapted = few_shot_model_of(model_store, meta, _buffer_identity(target_path), target_path, shot, scenario_label(target))
+    timings["few_shot"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    models = {"zero-shot MDRC": str(meta), f"few-shot MDRC (K={c['samples']})": str(adapted)}
+    rows, traces = [], None
+    cells = [("clean", None, None)]
+    for spec in c["attacks"]:
+        cells += [(spec, None, "undefended"), *((spec, path, label) for label, path in models.items())]
+    for spec, model, label in cells:
+        attack = None if spec == "clean" else option_from_spec("attack", spec)
+        defense = None if model is None else option_from_spec("defense", f"mdrc:model={model}")
+        config = episode_config(target, CONTROLLER, c["seed"], attack, defense, c["env"])
+        recorder = TraceRecorder() if (traces is None and model == str(adapted) and attack and attack["name"] == "gaussian") else None
+        result = store.get("episode", config) if recorder is None else None
+        if result is None:
+            result = run_config(config, progress=c["progress"], on_step=recorder)
+            store.put("episode", config, result, episode_label(config))
+        if recorder is not None:
+            traces = (recorder.stacked(), result)
+        rows.append({"attack": "clean" if attack is None else describe(attack), "defense": label or "none",
+                     "att": result["att"], "recovery_ms": 1000 * result.get("defense_seconds_per_decision", 0.0)})  # fmt: skip
+    timings["closed_loop"] = time.perf_counter() - t
+    timings["total"] = time.perf_counter() - start
+
+    clean = rows[0]["att"]
+    figure = None
+    if traces is not None:
+        from mdrc_rl.envs import TrafficSignalEnv
+
+        env = TrafficSignalEnv(target, episode_seconds=15)
+        try:
+            valid = env.valid[0]
+        finally:
+            env.close()
+        figure = plot_traces(traces[0], c["env"]["features"], valid, out_dir / "meta_demo.png",
+                             f"{scenario_label(target)}, intersection 0, Gaussian 3.5, few-shot MDRC")  # fmt: skip
+    lines = [
+        f"# MDRC end to end: meta-trained on {', '.join(scenario_label(s) for s in sources)}; run on {scenario_label(target)}",
+        "",
+        f"Made by: `{command}`. Machine: {platform.machine()}, 2 vCPUs, Python {platform.python_version()}.",
+        f"Sources: one clean {CONTROLLER} episode each (seed {c['source_seed']}), two road networks; the target's",
+        f"network is in none of them. Reptile: {c['meta_epochs']} meta-epochs (the paper's 25 are `mdrc meta-report`'s;",
+        "fewer keep this demo under five minutes), mu = 0.1, one pass over each city's windows per meta-epoch.",
+        f"Few-shot: K = {c['samples']} samples = {c['samples'] * 15 / 60:g} minutes of the target (seed {c['data_seed']}),",
+        f"{c['fewshot_steps']} Adam steps. Closed loop: {CONTROLLER} on {scenario_label(target)}, seed {c['seed']}.",
+        "MDRC runs with the **oracle** noise level (the attack's scale); with it, MDRC on a clean run changes nothing,",
+        "so the clean row has no defended column.",
+        "",
+        "| attack | defense | ATT (s) | / clean | recovery (ms / decision) |",
+        "|---|---|---|---|---|",
+    ]
+    for r in rows:
+        ms = f"{r['recovery_ms']:.1f}" if r["defense"] not in ("none", "undefended") else "–"
+        lines.append(f"| {r['attack']} | {r['defense']} | {r['att']:.1f} | {r['att'] / clean:.2f} | {ms} |")
+    lines += ["", "Wall clock of this run (s; a rerun reuses collected buffers, trained models and stored episodes): "
+              + ", ".join(f"{k} {v:.0f}" for k, v in timings.items()) + ".", ""]  # fmt: skip
+    if figure is not None:
+        lines += [f"![clean / received / recovered]({figure.name})", ""]
+    text = "\n".join(lines) + "\n"
+    write_text_atomic(out_dir / "meta_demo.md", text)
+    write_json_atomic(out_dir / "meta_demo.json", {"rows": rows, "timings": timings, "models": models})
+    return text
