@@ -1,5 +1,5 @@
 # Two commands do all the set-up on a fresh machine (see README):
-#   make demo   MDRC at work: jinan_1 clean / Gaussian 3.5 / Gaussian 3.5 + MDRC (trained on jinan_2)
+#   make demo   MDRC end to end: collect 3 source cities, meta-train, few-shot, defend hangzhou_1 (unseen network)
 #   make test   the test suite
 # Both create .venv on first use. torch==2.13.0 is installed first and on its own: its CPU
 # build is what this machine has, and a bare torch requirement would pull a CUDA build.
@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/mdrc defense-demo
+	$(VENV)/bin/mdrc demo
 
 test: $(STAMP)
 	$(PY) -m pytest -q

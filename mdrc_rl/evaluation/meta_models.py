@@ -36,27 +36,30 @@ def _settings(config) -> dict:
     return {k: v for k, v in dataclasses.asdict(config).items() if k not in ("data", "held_out", "out_dir", "name", "logger", "progress")}
 
 
-def _train(store: ResultStore, key: dict, label: str, fit) -> Path:
-    """The artefact of ``key``, trained with ``fit() -> (model, extra)`` when missing."""
+def _train(store: ResultStore, key: dict, label: str, fit, train: bool = True) -> Path:
+    """The artefact of ``key``, trained with ``fit() -> (model, extra)`` when missing (unless ``train=False``)."""
     from mdrc_rl.transforms.recovery_checkpoint import save_recovery
 
     found = store.artefact(KIND, key)
     if found is not None:
         return found
+    if not train:
+        raise ValueError(f"model {label!r} is not in the model store {store.root}; run without render_only to train it")
     model, extra = fit()
     return store.put_artefact(KIND, key, lambda p: save_recovery(model, p, extra), label,
                               {"train_seconds": extra.get("train_seconds")})  # fmt: skip
 
 
-def meta_model(store: ResultStore, method: str, sources: list, seed: int, config_kwargs: dict, progress: bool = True) -> Path:
+def meta_model(store: ResultStore, method: str, sources: list, seed: int, config_kwargs: dict, progress: bool = True,
+               train: bool = True) -> Path:  # fmt: skip
     """A Reptile (``method="reptile"``) or pooled (``"pooled"``) model of the source cities' recordings of ``seed``."""
     recordings = [city_recording(store, s, seed, progress) for s in sources]
     label = f"{method}__{'+'.join(scenario_label(s) for s in sources)}"
-    return meta_model_of(store, method, recordings, config_kwargs, label, progress)
+    return meta_model_of(store, method, recordings, config_kwargs, label, progress, train)
 
 
 def meta_model_of(store: ResultStore, method: str, data: list[tuple[dict, Path]], config_kwargs: dict, label: str,
-                  progress: bool = True) -> Path:  # fmt: skip
+                  progress: bool = True, train: bool = True) -> Path:  # fmt: skip
     """A Reptile or pooled model of prepared sources: ``(identity, path)`` per city (a recording or a buffer)."""
     import tempfile
 
@@ -73,10 +76,10 @@ def meta_model_of(store: ResultStore, method: str, data: list[tuple[dict, Path]]
             trainer.train()
             return trainer.trained_model(), trainer.provenance()
 
-    return _train(store, key, label, fit)
+    return _train(store, key, label, fit, train)
 
 
-def target_model(store: ResultStore, target, seed: int, config_kwargs: dict, progress: bool = True) -> Path:
+def target_model(store: ResultStore, target, seed: int, config_kwargs: dict, progress: bool = True, train: bool = True) -> Path:
     """The single-city model trained on the target's own recording of ``seed`` (the upper reference)."""
     import tempfile
 
@@ -92,16 +95,18 @@ def target_model(store: ResultStore, target, seed: int, config_kwargs: dict, pro
             trainer.train()
             return trainer.trained_model(), trainer.provenance()
 
-    return _train(store, key, f"target__{scenario_label(target)}", fit)
+    return _train(store, key, f"target__{scenario_label(target)}", fit, train)
 
 
-def few_shot_model(store: ResultStore, base: Path | str, target, seed: int, fewshot_kwargs: dict, progress: bool = True) -> Path:
+def few_shot_model(store: ResultStore, base: Path | str, target, seed: int, fewshot_kwargs: dict, progress: bool = True,
+                   train: bool = True) -> Path:  # fmt: skip
     """``base`` adapted on K samples of the target's recording of ``seed``; ``base="scratch"``: from a fresh model."""
     rec, path = city_recording(store, target, seed, progress)
-    return few_shot_model_of(store, base, rec, path, fewshot_kwargs, scenario_label(target))
+    return few_shot_model_of(store, base, rec, path, fewshot_kwargs, scenario_label(target), train)
 
 
-def few_shot_model_of(store: ResultStore, base: Path | str, identity: dict, path: Path, fewshot_kwargs: dict, city: str) -> Path:
+def few_shot_model_of(store: ResultStore, base: Path | str, identity: dict, path: Path, fewshot_kwargs: dict, city: str,
+                      train: bool = True) -> Path:  # fmt: skip
     """``base`` adapted on K samples of prepared target data (``identity`` keys it, ``path`` holds it)."""
     from mdrc_rl.trainers.denoiser_settings import DenoiserSettings
     from mdrc_rl.trainers.fewshot import FewShotConfig, FewShotFinetuner, few_shot_samples
@@ -125,4 +130,4 @@ def few_shot_model_of(store: ResultStore, base: Path | str, identity: dict, path
         adapted = tuner.finetune()
         return adapted, {"adapted_from": base_id, **tuner.provenance()}
 
-    return _train(store, key, f"fewshot{config.samples}__{name}__{city}", fit)
+    return _train(store, key, f"fewshot{config.samples}__{name}__{city}", fit, train)

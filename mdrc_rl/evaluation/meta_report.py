@@ -32,19 +32,20 @@ from mdrc_rl.evaluation.store import ResultStore, canonical
 from mdrc_rl.scenarios.load import scenario_label
 
 
-def models(cfg, held: dict, model_store: ResultStore, progress: bool) -> dict[str, str]:
+def models(cfg, held: dict, model_store: ResultStore, progress: bool, train: bool = True) -> dict[str, str]:
     """Label -> checkpoint of every model of one held-out city (trained when missing)."""
     target, sources = held["target"], list(held["sources"])
     meta_kwargs = {"meta_epochs": int(cfg.meta_epochs)}
     out = {"single-source": str(cfg.single_source)}
     for method in ("reptile", "pooled"):
-        out[method] = str(meta_model(model_store, method, sources, int(cfg.source_seed), meta_kwargs, progress))
-    out["target"] = str(target_model(model_store, target, int(cfg.data_seed), {"epochs": int(cfg.target_epochs)}, progress))
+        out[method] = str(meta_model(model_store, method, sources, int(cfg.source_seed), meta_kwargs, progress, train))
+    out["target"] = str(target_model(model_store, target, int(cfg.data_seed), {"epochs": int(cfg.target_epochs)}, progress, train))
     for k in cfg.shots:
         shot = {"samples": int(k), "steps": int(cfg.fewshot_steps), "eval_seeds": list(cfg.seeds)}
         for base in ("reptile", "pooled", "scratch"):
             source = "scratch" if base == "scratch" else out[base]
-            out[f"few-shot {k} from {base}"] = str(few_shot_model(model_store, source, target, int(cfg.data_seed), shot, progress))
+            out[f"few-shot {k} from {base}"] = str(few_shot_model(model_store, source, target, int(cfg.data_seed), shot,
+                                                                  progress, train))  # fmt: skip
     return out
 
 
@@ -62,7 +63,7 @@ def run(cfg, store: ResultStore, model_store: ResultStore, only=None, compute: b
         if only and name not in only:
             continue
         held = OmegaConf.to_container(held, resolve=True)
-        found = models(cfg, held, model_store, cfg.progress)
+        found = models(cfg, held, model_store, cfg.progress, train=compute)
         defenses = {"corrupted input": "none", **{label: _defense(path) for label, path in found.items()}}
         fidelity = run_fidelity(store, [held["target"]], list(cfg.fidelity_attacks), defenses, "advanced_max_pressure", 0,
                                 progress=cfg.progress, compute=compute)  # fmt: skip
@@ -125,6 +126,7 @@ def render(cfg, runs: dict, command: str) -> str:
         f"Machine: {platform.machine()}, 2 vCPUs, Python {platform.python_version()}.",
         "",
     ]
+    lines += _summary(cfg, runs, seeds)
     shot_plot: dict = {}
     for name, run_ in runs.items():
         held = run_["held"]
@@ -157,6 +159,27 @@ def render(cfg, runs: dict, command: str) -> str:
         lines += [f"![Fidelity MAE under {describe(option_from_spec('attack', cfg.fidelity_attacks[0]))} vs K]"
                   f"({figure.relative_to(Path(cfg.figures_dir).parent).as_posix()})", ""]  # fmt: skip
     return "\n".join(lines) + "\n"
+
+
+def _summary(cfg, runs: dict, seeds) -> list[str]:
+    """Mean ATT / clean over the closed-loop attacks, per held-out city and model (first controller)."""
+    controller, labels = cfg.controllers[0], ["undefended", *cfg.closed_loop_models]
+    lines = [f"## Summary: mean ATT / clean over the {len(cfg.attacks)} closed-loop attacks ({controller}, seeds "
+             f"{', '.join(map(str, seeds))})", "", "| held out | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]  # fmt: skip
+    for name, run_ in runs.items():
+        groups: dict = {}
+        for r in run_["closed"]:
+            if r["seed"] in seeds and r["controller"] == controller:
+                key = (canonical(r["config"]["attack"]), r["config"]["defense"].get("model"))
+                groups.setdefault(key, []).append(r["att"])
+        clean = groups.get((canonical({"name": "none"}), None))
+        cells = []
+        for model in [None, *(run_["models"][m] for m in cfg.closed_loop_models)]:
+            ratios = [statistics.fmean(groups[(canonical(option_from_spec("attack", a)), model)]) / statistics.fmean(clean)
+                      for a in cfg.attacks if clean and (canonical(option_from_spec("attack", a)), model) in groups]  # fmt: skip
+            cells.append(f"{statistics.fmean(ratios):.2f}×" if len(ratios) == len(cfg.attacks) else "–")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return [*lines, "", "Per-attack cells, their spread over seeds and the fidelity tables follow.", ""]
 
 
 def _same_network(model: str, target: str) -> bool:
