@@ -23,6 +23,7 @@ import statistics
 from pathlib import Path
 
 from mdrc_rl.configs import option_from_spec
+from mdrc_rl.evaluation.any_city_report import controller_from_spec
 from mdrc_rl.evaluation.attacks_report import describe
 from mdrc_rl.evaluation.figures import save_figure
 from mdrc_rl.evaluation.grid import mean_std, run_grid
@@ -70,7 +71,7 @@ def run(cfg, store: ResultStore, model_store: ResultStore, only=None, compute: b
         attacks = [option_from_spec("attack", s) for s in cfg.attacks]
         closed = [option_from_spec("defense", _defense(found[m])) for m in cfg.closed_loop_models]
         results = []
-        for controller in cfg.controllers:
+        for controller in [controller_from_spec(c) for c in held.get("controllers", cfg.controllers)]:
             results += run_grid(store, [held["target"]], [controller], list(cfg.seeds), attacks=[None, *attacks], env=env,
                                 progress=cfg.progress, run=compute)  # fmt: skip
             results += run_grid(store, [held["target"]], [controller], list(cfg.seeds), attacks=attacks, defenses=closed,
@@ -163,7 +164,7 @@ def render(cfg, runs: dict, command: str) -> str:
 
 def _summary(cfg, runs: dict, seeds) -> list[str]:
     """Mean ATT / clean over the closed-loop attacks, per held-out city and model (first controller)."""
-    controller, labels = cfg.controllers[0], ["undefended", *cfg.closed_loop_models]
+    controller, labels = controller_from_spec(cfg.controllers[0])["name"], ["undefended", *cfg.closed_loop_models]
     lines = [f"## Summary: mean ATT / clean over the {len(cfg.attacks)} closed-loop attacks ({controller}, seeds "
              f"{', '.join(map(str, seeds))})", "", "| held out | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]  # fmt: skip
     for name, run_ in runs.items():
@@ -198,7 +199,7 @@ def _closed_loop(cfg, run_: dict, target: str, seeds) -> list[str]:
     labels = list(cfg.closed_loop_models)
     paths = [run_["models"][m] for m in labels]
     lines = []
-    for controller in cfg.controllers:
+    for controller in dict.fromkeys(r["controller"] for r in run_["closed"]):
         clean = groups.get((controller, canonical({"name": "none"}), None))
         if not clean:
             continue

@@ -16,6 +16,8 @@ held_out:
   grid4x4:
     target: ${sumo_rl:nets/RESCO/grid4x4/grid4x4.sumocfg}
     sources: [jinan_1, hangzhou_1, cologne8]
+    # No controller was trained on grid4x4: the learned one runs zero-shot (any_city.md).
+    controllers: [advanced_max_pressure, "advanced_mplight:transfer_from=hangzhou_1"]
 fidelity_attacks:
   - "gaussian:scale=3.5"
   - "uniform:scale=3.5"
@@ -25,7 +27,8 @@ attacks:
   - "uniform:scale=3.5"
   - "minq:scale=4.0"
   - mask_50
-controllers: [advanced_max_pressure]
+# The learned controller is the one shipped for each target (trained there); MDRC is what transfers.
+controllers: [advanced_max_pressure, advanced_mplight]
 seeds: [0, 1, 2]
 closed_loop_models: [single-source, reptile, pooled, target, few-shot 100 from reptile, few-shot 100 from pooled]
 shots: [50, 100]
