@@ -23,7 +23,7 @@ import statistics
 from pathlib import Path
 
 from mdrc_rl.configs import option_from_spec
-from mdrc_rl.evaluation.any_city_report import controller_from_spec
+from mdrc_rl.evaluation.any_city_report import controller_from_spec, controller_title
 from mdrc_rl.evaluation.attacks_report import describe
 from mdrc_rl.evaluation.figures import save_figure
 from mdrc_rl.evaluation.grid import mean_std, run_grid
@@ -163,24 +163,31 @@ def render(cfg, runs: dict, command: str) -> str:
 
 
 def _summary(cfg, runs: dict, seeds) -> list[str]:
-    """Mean ATT / clean over the closed-loop attacks, per held-out city and model (first controller)."""
-    controller, labels = controller_from_spec(cfg.controllers[0])["name"], ["undefended", *cfg.closed_loop_models]
-    lines = [f"## Summary: mean ATT / clean over the {len(cfg.attacks)} closed-loop attacks ({controller}, seeds "
-             f"{', '.join(map(str, seeds))})", "", "| held out | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]  # fmt: skip
-    for name, run_ in runs.items():
-        groups: dict = {}
-        for r in run_["closed"]:
-            if r["seed"] in seeds and r["controller"] == controller:
-                key = (canonical(r["config"]["attack"]), r["config"]["defense"].get("model"))
-                groups.setdefault(key, []).append(r["att"])
-        clean = groups.get((canonical({"name": "none"}), None))
-        cells = []
-        for model in [None, *(run_["models"][m] for m in cfg.closed_loop_models)]:
-            ratios = [statistics.fmean(groups[(canonical(option_from_spec("attack", a)), model)]) / statistics.fmean(clean)
-                      for a in cfg.attacks if clean and (canonical(option_from_spec("attack", a)), model) in groups]  # fmt: skip
-            cells.append(f"{statistics.fmean(ratios):.2f}×" if len(ratios) == len(cfg.attacks) else "–")
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    return [*lines, "", "Per-attack cells, their spread over seeds and the fidelity tables follow.", ""]
+    """Mean ATT / clean over the closed-loop attacks, per held-out city and model, one table per controller."""
+    labels, lines = ["undefended", *cfg.closed_loop_models], []
+    for controller in dict.fromkeys(controller_from_spec(c)["name"] for c in cfg.controllers):
+        lines += [f"## Summary, {controller}: mean ATT / clean over the {len(cfg.attacks)} closed-loop attacks (seeds "
+                  f"{', '.join(map(str, seeds))})", "", "| held out | " + " | ".join(labels) + " |",
+                  "|---|" + "---|" * len(labels)]  # fmt: skip
+        for name, run_ in runs.items():
+            groups: dict = {}
+            for r in run_["closed"]:
+                if r["seed"] in seeds and r["controller"] == controller:
+                    key = (canonical(r["config"]["attack"]), r["config"]["defense"].get("model"))
+                    groups.setdefault(key, []).append(r["att"])
+            clean = groups.get((canonical({"name": "none"}), None))
+            cells = []
+            for model in [None, *(run_["models"][m] for m in cfg.closed_loop_models)]:
+                keys_ = [(canonical(option_from_spec("attack", a)), model) for a in cfg.attacks]
+                ratios = [statistics.fmean(groups[k]) / statistics.fmean(clean) for k in keys_ if clean and k in groups]
+                cells.append(f"{statistics.fmean(ratios):.2f}×" if len(ratios) == len(keys_) else "–")
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        lines.append("")
+    transferred = [f"{name} ({controller_title(c)})" for name, run_ in runs.items()
+                   for c in (controller_from_spec(x) for x in run_["held"].get("controllers", []))
+                   if c.get("transfer_from")]  # fmt: skip
+    note = f"Zero-shot learned controllers: {', '.join(transferred)}; elsewhere the learned one is shipped for the target. " if transferred else ""
+    return [*lines, note + "Per-attack cells, their spread over seeds and the fidelity tables follow.", ""]
 
 
 def _same_network(model: str, target: str) -> bool:
@@ -199,12 +206,13 @@ def _closed_loop(cfg, run_: dict, target: str, seeds) -> list[str]:
     labels = list(cfg.closed_loop_models)
     paths = [run_["models"][m] for m in labels]
     lines = []
-    for controller in dict.fromkeys(r["controller"] for r in run_["closed"]):
+    titles = {r["controller"]: controller_title(r["config"]["controller"]) for r in run_["closed"]}
+    for controller in titles:
         clean = groups.get((controller, canonical({"name": "none"}), None))
         if not clean:
             continue
         base = statistics.fmean(clean)
-        lines += [f"### Closed loop, {controller}: ATT (s), and / clean", "",
+        lines += [f"### Closed loop, {titles[controller]}: ATT (s), and / clean", "",
                   f"Clean: {mean_std(clean)} s.", "",
                   "| attack | undefended | " + " | ".join(labels) + " |", "|---|---|" + "---|" * len(labels)]  # fmt: skip
         for spec in cfg.attacks:
