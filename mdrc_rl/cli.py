@@ -304,14 +304,20 @@ def _defense_demo(cfg) -> int:
     return 0
 
 
-def _recovery_report(cfg) -> int:
-    from mdrc_rl.evaluation import recovery_report
+def _write_report(cfg, module: str, command: str) -> int:
+    """Run ``mdrc_rl.evaluation.<module>.report(store, cfg, command line)``; write and print its Markdown."""
+    import importlib
+
     from mdrc_rl.io import write_text_atomic
 
-    text = recovery_report.report(_store(cfg), cfg, _command_line("recovery-report"))
+    text = importlib.import_module(f"mdrc_rl.evaluation.{module}").report(_store(cfg), cfg, _command_line(command))
     write_text_atomic(cfg.report, text)
     print(text)
     return 0
+
+
+def _recovery_report(cfg) -> int:
+    return _write_report(cfg, "recovery_report", "recovery-report")
 
 
 def _demo(cfg) -> int:
@@ -322,13 +328,7 @@ def _demo(cfg) -> int:
 
 
 def _meta_report(cfg) -> int:
-    from mdrc_rl.evaluation import meta_report
-    from mdrc_rl.io import write_text_atomic
-
-    text = meta_report.report(_store(cfg), cfg, _command_line("meta-report"))
-    write_text_atomic(cfg.report, text)
-    print(text)
-    return 0
+    return _write_report(cfg, "meta_report", "meta-report")
 
 
 def _meta_train(cfg) -> int:
@@ -364,13 +364,7 @@ def _controllers_report(cfg) -> int:
 
 
 def _any_city_report(cfg) -> int:
-    from mdrc_rl.evaluation import any_city_report
-    from mdrc_rl.io import write_text_atomic
-
-    text = any_city_report.report(_store(cfg), cfg, _command_line("any-city-report"))
-    write_text_atomic(cfg.report, text)
-    print(text)
-    return 0
+    return _write_report(cfg, "any_city_report", "any-city-report")
 
 
 def _attacks_report(cfg) -> int:

@@ -108,10 +108,10 @@ def few_shot_model(store: ResultStore, base: Path | str, target, seed: int, fews
 def few_shot_model_of(store: ResultStore, base: Path | str, identity: dict, path: Path, fewshot_kwargs: dict, city: str,
                       train: bool = True) -> Path:  # fmt: skip
     """``base`` adapted on K samples of prepared target data (``identity`` keys it, ``path`` holds it)."""
+    from mdrc_rl.collectors.buffers import load_training_data
     from mdrc_rl.trainers.denoiser_settings import DenoiserSettings
     from mdrc_rl.trainers.fewshot import FewShotConfig, FewShotFinetuner, few_shot_samples
     from mdrc_rl.trainers.recovery_trainer import data_scaling, training_windows
-    from mdrc_rl.trainers.windows import load_city_data
     from mdrc_rl.transforms.recovery_checkpoint import load_recovery
 
     config = FewShotConfig(**fewshot_kwargs)
@@ -120,7 +120,7 @@ def few_shot_model_of(store: ResultStore, base: Path | str, identity: dict, path
     name = "scratch" if base == "scratch" else Path(base).stem.split("--")[0]
 
     def fit():
-        data = load_city_data(path)
+        data = load_training_data(path)
         if base == "scratch":
             windows = training_windows(few_shot_samples(data, config), config.history, config.window, config.samples)
             model = DenoiserSettings(seed=config.seed).new_model(data["features"], data_scaling(windows["states"], windows["valid"]))

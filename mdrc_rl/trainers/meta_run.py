@@ -16,11 +16,11 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from mdrc_rl.collectors.buffers import load_training_data
 from mdrc_rl.configs import load_config
 from mdrc_rl.scenarios.load import scenario_label, scenario_setting
 from mdrc_rl.trainers.fewshot import FewShotConfig, FewShotFinetuner
 from mdrc_rl.trainers.reptile import ReptileConfig, ReptileTrainer
-from mdrc_rl.trainers.windows import load_city_data
 
 
 def source_data(spec, buffers: str | Path, store: str | Path, controller: str, seeds: Sequence[int],
@@ -83,7 +83,7 @@ def finetune(cfg: DictConfig | Sequence[str]) -> dict:
     data = raw.pop("data")
     if data is None:
         data = source_data(spec, raw["buffers"], raw["store"], raw["collect_controller"], [raw["data_seed"]], raw["progress"])
-    target = load_city_data(data)
+    target = load_training_data(data)
     if target["scenario"] != city:
         raise ValueError(f"data={data} holds {target['scenario']!r}, not the target {city!r}")
     model_path = recovery_path(str(raw["model"]))

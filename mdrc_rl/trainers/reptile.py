@@ -38,12 +38,13 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
+from mdrc_rl.collectors.buffers import load_training_data
 from mdrc_rl.diffusion import make_schedule, non_markovian_loss
 from mdrc_rl.diffusion.recovery import DiffusionRecovery
 from mdrc_rl.io import torch_save_atomic
 from mdrc_rl.trainers.denoiser_settings import DenoiserSettings, check_int
 from mdrc_rl.trainers.recovery_trainer import data_scaling, training_windows
-from mdrc_rl.trainers.windows import city_windows, held_out_fidelity, load_city_data
+from mdrc_rl.trainers.windows import city_windows, held_out_fidelity
 
 
 @dataclass
@@ -110,7 +111,7 @@ class ReptileTrainer:
 
     def __init__(self, config: ReptileConfig) -> None:
         self.config = config
-        datasets = [load_city_data(path) for path in config.data]
+        datasets = [load_training_data(path) for path in config.data]
         features = {tuple(d["features"]) for d in datasets}
         if len(features) != 1:
             raise ValueError(f"every source must observe the same features, got {sorted(features)}")
@@ -128,7 +129,7 @@ class ReptileTrainer:
         self.schedule = make_schedule(config.schedule, config.diffusion_steps)
         self.held_out = None
         if config.held_out is not None:
-            held = load_city_data(config.held_out)
+            held = load_training_data(config.held_out)
             if tuple(held["features"]) != self.features:
                 raise ValueError(f"held_out observes {held['features']}, the sources {list(self.features)}")
             if str(held["scenario"]) in self.cities:

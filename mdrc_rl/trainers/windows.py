@@ -1,18 +1,13 @@
-"""A city's training data for the recovery trainers: read, scaled, and scored.
+"""A city's training data for the recovery trainers: scaled, and scored.
 
-A source is a city's on-disk buffer (a folder with ``buffer.json``, :mod:`mdrc_rl.collectors`)
-or a trajectory file (the format :func:`mdrc_rl.collectors.load_trajectories` reads); both
-give the same dict (``scenario``, ``features``, ``states`` (E, T, N, 12, F), ``phases``,
+A source is read with :func:`mdrc_rl.collectors.buffers.load_training_data` (a city buffer
+folder or a trajectory file); both give the same dict (``scenario``, ``features``, ``states`` (E, T, N, 12, F), ``phases``,
 ``valid``), cut into windows by :func:`~mdrc_rl.trainers.recovery_trainer.training_windows`.
 """
 
 from __future__ import annotations
 
 import torch
-
-from mdrc_rl.collectors.buffers import load_training_data as load_city_data
-
-__all__ = ["HELD_OUT_NOISE", "city_windows", "held_out_fidelity", "load_city_data"]
 
 #: Noise of the held-out fidelity check (sensor units): the paper's attack scale.
 HELD_OUT_NOISE = 3.5
