@@ -23,6 +23,8 @@ Commands:
                  [--attack gaussian:scale=3.5] [--workers 2] [--backend process|ray] [--root runs/buffers]
     mdrc meta-train --sources jinan_1 hangzhou_1 cologne8 [--held-out C] [--resume] [--ship]   Reptile
     mdrc meta-report [--only hangzhou ...] [--render-only]             leave one network out
+    mdrc meta-data-report [--render-only]                              light vs wide data, shared vs per-city scaling
+    mdrc blind-report [--render-only]                                  MDRC without oracle noise level or detector
     mdrc finetune --model M --scenario S [--samples 100] [--data-seed 100] [--out FILE]   few-shot
 """
 
@@ -72,6 +74,10 @@ FLAGS: dict[str, dict[str, tuple[str, str]]] = {
     "demo": {"--target": ("target", "value"), "--sources": ("sources", "list"), "--out-dir": ("out_dir", "value"), **_COMMON},
     "meta-report": {"--only": ("only", "list"), "--seeds": ("seeds", "ints"), "--store": ("store", "value"),
                     "--report": ("report", "value"), "--render-only": ("render_only", "true"), **_COMMON},
+    "blind-report": {"--seeds": ("seeds", "ints"), "--store": ("store", "value"), "--report": ("report", "value"),
+                     "--render-only": ("render_only", "true"), **_COMMON},
+    "meta-data-report": {"--seeds": ("seeds", "ints"), "--store": ("store", "value"), "--report": ("report", "value"),
+                         "--render-only": ("render_only", "true"), **_COMMON},
     "any-city-report": {"--cities": ("cities", "list"), "--seeds": ("seeds", "ints"), "--store": ("store", "value"),
                         "--figures-dir": ("figures_dir", "value"), "--report": ("report", "value"),
                         "--render-only": ("render_only", "true"), **_COMMON},
@@ -94,6 +100,8 @@ HELP = {
     "meta-train": "Reptile meta-training of the MDRC denoiser across source cities (resumable)",
     "demo": "the whole pipeline: collect, meta-train, few-shot, defend an unseen network",
     "meta-report": "leave one network out: Reptile vs pooled vs single-source vs target, zero- and few-shot",
+    "blind-report": "MDRC with an estimated noise level and imperfect fault detectors, beside the oracle",
+    "meta-data-report": "what a meta-model learns from (light or wide data) and how it scales (shared or per city)",
     "finetune": "adapt a recovery model to a target city on K clean samples",
     "collect": "clean transitions of several cities into one on-disk replay buffer each (resumable)",
 }
@@ -331,6 +339,14 @@ def _meta_report(cfg) -> int:
     return _write_report(cfg, "meta_report", "meta-report")
 
 
+def _blind_report(cfg) -> int:
+    return _write_report(cfg, "blind_report", "blind-report")
+
+
+def _meta_data_report(cfg) -> int:
+    return _write_report(cfg, "meta_data_report", "meta-data-report")
+
+
 def _meta_train(cfg) -> int:
     from mdrc_rl.trainers.meta_run import meta_train
 
@@ -420,7 +436,7 @@ def format_buffer_summaries(summaries: dict[str, dict]) -> str:
 
 
 COMMANDS = {
-    "scenarios": _scenarios, "any-city-report": _any_city_report, "meta-train": _meta_train, "meta-report": _meta_report, "demo": _demo, "finetune": _finetune, "simulate": _simulate, "compare": _compare, "baselines": _baselines,
+    "scenarios": _scenarios, "any-city-report": _any_city_report, "meta-train": _meta_train, "meta-report": _meta_report, "meta-data-report": _meta_data_report, "blind-report": _blind_report, "demo": _demo, "finetune": _finetune, "simulate": _simulate, "compare": _compare, "baselines": _baselines,
     "train-controller": _train_controller, "controllers-report": _controllers_report, "defense-demo": _defense_demo,
     "train-recovery": _train_recovery, "attacks-report": _attacks_report, "recovery-report": _recovery_report,
     "collect": _collect,

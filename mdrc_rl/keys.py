@@ -29,6 +29,9 @@ SENSOR_MASK = (AGENTS, "sensor_mask")
 SENSOR_FAILED = (AGENTS, "sensor_failed")
 #: What the sensors delivered before recovery (kept by the recovery transform), (N, 12, F).
 OBSERVATION_RECEIVED = (AGENTS, "observation_received")
+#: What the sensors delivered before the sanity check, non-finite values at 0 (kept by the
+#: check, which may zero impossible readings before the recovery receives them), (N, 12, F).
+OBSERVATION_DELIVERED = (AGENTS, "observation_delivered")
 #: The recovered states a recovery step was conditioned on, oldest first, (N, H, 12, F).
 RECOVERY_HISTORY = (AGENTS, "recovery_history")
 #: The chosen phase per intersection, an index in [0, n_phases), int64 (N,).

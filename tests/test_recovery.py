@@ -229,14 +229,28 @@ def test_train_recovery_command_end_to_end(tmp_path, capsys):
 
 # ------------------------------------------------------------------ defense configs and closed loop
 def test_defense_factory(tmp_path):
-    from mdrc_rl.transforms.defense_factory import make_defense, noise_std_of
+    from mdrc_rl.transforms import SensorSanityCheck
+    from mdrc_rl.transforms.defense_factory import (
+        make_defense,
+        noise_std_of,
+        recovery_of,
+        sanity_check_of,
+    )
 
     path = save_recovery(small_model(), tmp_path / "m.pt")
     assert noise_std_of({"name": "gaussian", "scale": 3.5}) == 3.5
     assert noise_std_of({"name": "sensor_failure", "directions": ["W"]}) == 0.0
     d = make_defense({"name": "mdrc", "model": str(path), "steps": 2}, ("pressure", "running"), attack={"name": "mad", "scale": 4.0})
-    assert d.noise_std == 4.0 and d.steps == 2
-    assert make_defense({"name": "mdrc", "model": str(path), "noise_std": "estimate"}, ("pressure", "running")).noise_std is None
+    assert isinstance(sanity_check_of(d), SensorSanityCheck)  # on by default, in front of the recovery
+    assert recovery_of(d).noise_std == 4.0 and recovery_of(d).steps == 2
+    bare = make_defense({"name": "mdrc", "model": str(path), "noise_std": "estimate", "sanity": False}, ("pressure", "running"))
+    assert isinstance(bare, MDRCRecovery) and bare.noise_std is None and sanity_check_of(bare) is None
+    checked = make_defense({"name": "mdrc", "model": str(path), "sanity": ["negative"]}, ("pressure", "running"))
+    assert sanity_check_of(checked).checks == ("negative",) and sanity_check_of(d).checks == ()
+    with pytest.raises(ValueError, match="sanity must be true, false or a list"):
+        make_defense({"name": "mdrc", "model": str(path), "sanity": ["sometimes"]}, ("pressure", "running"))
+    with pytest.raises(ValueError, match="sanity must be true, false or a list"):
+        make_defense({"name": "mdrc", "model": str(path), "sanity": "yes"}, ("pressure", "running"))
     with pytest.raises(ValueError, match="unknown defense"):
         make_defense({"name": "robustlight"}, ("pressure", "running"))
     with pytest.raises(ValueError, match="got unknown"):
@@ -244,8 +258,8 @@ def test_defense_factory(tmp_path):
     with pytest.raises(ValueError, match="trained on features"):
         make_defense({"name": "mdrc", "model": str(path)}, ("queue",))
     kalman = make_defense({"name": "kalman", "model": str(path)}, ("pressure", "running"), attack={"name": "gaussian", "scale": 2.0})
-    assert kalman.r == 4.0
-    assert repr(make_defense({"name": "last_value"}, ("pressure", "running"))) == "LastValueHold()"
+    assert recovery_of(kalman).r == 4.0
+    assert repr(recovery_of(make_defense({"name": "last_value"}, ("pressure", "running")))) == "LastValueHold()"
 
 
 @pytest.mark.sumo

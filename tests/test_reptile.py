@@ -170,3 +170,30 @@ def test_pooled_baseline_spends_reptiles_gradient_steps(sources, tmp_path):
     rows = pooled.train()
     assert [r["steps"] for r in rows] == [pooled.steps_per_epoch] * 2
     assert pooled.provenance()["source"]["method"] == "pooled"
+
+
+def test_per_city_scaling_scales_each_source_by_its_own_statistics(sources, tmp_path):
+    from mdrc_rl.trainers.windows import rescaled
+
+    shared = ReptileTrainer(ReptileConfig(data=sources, inner_steps=1, out_dir=str(tmp_path), **TINY))
+    own = ReptileTrainer(ReptileConfig(data=sources, inner_steps=1, scaling="per_city", out_dir=str(tmp_path), **TINY))
+    # The stored (default) scaling is the pooled one either way.
+    assert torch.equal(shared.model.feature_mean, own.model.feature_mean) and float(shared.model.scale) == float(own.model.scale)
+
+    def centre(scaled, valid):
+        mask = valid.view(-1, 1, 12, 1).expand_as(scaled)
+        return float(scaled[mask].mean()), float(scaled[mask].std())
+
+    shared_stats = [centre(s, v) for s, _, v in shared._scaled]
+    own_stats = [centre(s, v) for s, _, v in own._scaled]
+    assert shared_stats[0][0] < -0.5 < 0.5 < shared_stats[2][0]  # levels 2 and 12 sit apart in shared units
+    assert all(abs(m) < 0.05 and abs(sd - 1.0) < 0.1 for m, sd in own_stats)  # each city centred, unit spread
+    assert own._clips[0] != own._clips[2] and own._clip == max(own._clips)
+    assert own.provenance()["source"]["scaling"] == "per_city"
+    # Rescaling on a city's windows gives the model that city's units and leaves the original alone.
+    before = float(own.model.scale)
+    model = rescaled(own.model, own.windows[2])
+    assert float(own.model.scale) == before and torch.allclose(model.to_model(own.windows[2]["states"])[..., 0].mean(),
+                                                               torch.tensor(0.0), atol=0.3)  # fmt: skip
+    with pytest.raises(ValueError, match="scaling must be one of"):
+        ReptileConfig(data=sources, scaling="stream")

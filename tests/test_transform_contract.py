@@ -27,17 +27,22 @@ from mdrc_rl.diffusion import ConditionalDenoiser
 from mdrc_rl.diffusion.recovery import DiffusionRecovery
 from mdrc_rl.testing import MockSignalEnv
 from mdrc_rl.transforms import (
+    ConstantBiasAttack,
     FaultDetector,
     GaussianNoiseAttack,
+    HistoryPoisoningAttack,
     IntersectionFailureAttack,
     KalmanRecovery,
     LastValueHold,
     MADAttack,
     MDRCRecovery,
     MinQAttack,
+    PhaseAwareAttack,
     RandomChannelFailureAttack,
     SensorFailureAttack,
+    SensorSanityCheck,
     UniformNoiseAttack,
+    WhiteBoxPGDAttack,
 )
 from mdrc_rl.transforms.state_transform import StatefulStateTransform, StateTransform
 
@@ -48,6 +53,11 @@ ALL_KEYS = {v for k, v in vars(keys).items() if k.isupper() and isinstance(v, st
 def tiny_model(features=("pressure", "running")) -> DiffusionRecovery:
     torch.manual_seed(0)
     return DiffusionRecovery(ConditionalDenoiser(n_features=len(features), **SMALL), features, scale=3.0)
+
+
+def toy_mdrc() -> MDRCRecovery:
+    """A small differentiable recovery for the white-box attacks to see through."""
+    return MDRCRecovery(tiny_model(), noise_std=1.0, steps=2, repaint_steps=2, resamples=1)
 
 
 def max_pressure() -> TensorDictModule:
@@ -86,9 +96,21 @@ CASES = {
     "mdrc": lambda: MDRCRecovery(tiny_model(), noise_std=1.0, steps=2, repaint_steps=4, resamples=1),
     "last_value": lambda: LastValueHold(),
     "kalman": lambda: KalmanRecovery(process_var=1.0, noise_var=4.0),
+    "sanity": lambda: SensorSanityCheck(),
+    "pgd_through_mdrc": lambda: WhiteBoxPGDAttack(max_pressure(), 4.0, defense=Compose(SensorSanityCheck(), toy_mdrc()),
+                                                  steps=2, eot=2, seed=0),  # fmt: skip
+    "pgd_alone": lambda: WhiteBoxPGDAttack(q_policy(LinearQNet(), 4, 4), 4.0, steps=2, loss="ce", seed=0),
+    "bias": lambda: ConstantBiasAttack(4.0, sign=-1, features=[1]),
+    "phase_hold": lambda: PhaseAwareAttack(4.0),
+    "phase_avoid": lambda: PhaseAwareAttack(4.0, pattern="avoid", policy=max_pressure()),
+    "history_drift": lambda: HistoryPoisoningAttack(4.0, ramp_decisions=3),
+    "history_lookahead": lambda: HistoryPoisoningAttack(4.0, ramp_decisions=3, method="lookahead", defense=toy_mdrc(),
+                                                        steps=2, seed=0),  # fmt: skip
 }
 #: Those with per-episode state (a reset clears it, a step advances it).
-STATEFUL = ("intersection_failure", "mdrc", "last_value", "kalman")
+STATEFUL = ("intersection_failure", "mdrc", "last_value", "kalman", "history_drift", "history_lookahead")
+#: Stateful attacks: their state is an attack's, not a recovery's.
+STATEFUL_ATTACKS = ("intersection_failure", "history_drift", "history_lookahead")
 #: Bases that are not transforms on their own.
 ABSTRACT = {"ObservationAttack", "StateTransform", "StatefulStateTransform"}
 
@@ -240,7 +262,7 @@ def test_stateless_transforms_keep_no_episode_state(name):
 def test_episode_state_reset_advanced_and_left_alone_by_direct_calls(name):
     transform = CASES[name]()
     env = TransformedEnv(MockSignalEnv(), transform)
-    assert isinstance(transform, StatefulStateTransform) or name == "intersection_failure"
+    assert isinstance(transform, StatefulStateTransform) or name in STATEFUL_ATTACKS
     last = feed(env)
     state = {k: v.clone() for k, v in transform._episode.items()}
     transform(state_batch())  # a direct call reads the state, never changes it

@@ -208,6 +208,71 @@ class MetaReportCommand(_ReportCommand):
 
 
 @dataclass
+class MetaDataReportCommand(_ReportCommand):
+    """``mdrc meta-data-report``: light vs wide source data, shared vs per-city scaling, on held-out networks."""
+
+    defaults: list[Any] = _defaults(("experiment", "meta_data"))
+    held_out: dict[str, Any] = MISSING
+    """Name -> {target: a city, sources: cities of other networks}."""
+    methods: list[str] = MISSING
+    """Meta-trainers compared (pooled, reptile)."""
+    wide_episodes: list[Any] = MISSING
+    """The episodes of each source's wide buffer: {controller, seed, epsilon?, attack?}."""
+    fidelity_attacks: list[str] = MISSING
+    recorded_by: list[str] = MISSING
+    """Controllers whose replayed target episode (seed 0) the fidelity is measured on."""
+    attacks: list[str] = MISSING
+    """Attack specs of the closed loop."""
+    controllers: list[str] = MISSING
+    seeds: list[int] = MISSING
+    """Evaluation seeds (never used for training data or the per-city rescaling)."""
+    source_seed: int = 0
+    data_seed: int = 100
+    """Seed of the target episode whose first ``samples`` decisions rescale the per-city models."""
+    samples: int = 100
+    meta_epochs: int = 25
+    wide_meta_epochs: list[int] = field(default_factory=lambda: [6, 25])
+    """Meta-epochs of the wide models, one model each (4 episodes per city: 6 spends about the light
+    models' gradient steps, 25 their meta-epochs)."""
+    buffers_root: str = "runs/buffers_cov"
+    model_store: str = "runs/store"
+    report: str = "docs/results/meta_data.md"
+    render_only: bool = False
+
+
+@dataclass
+class BlindReportCommand(_ReportCommand):
+    """``mdrc blind-report``: MDRC with an estimated noise level and imperfect detectors, beside the oracle."""
+
+    defaults: list[Any] = _defaults(("experiment", "blind"))
+    scenarios: list[str] = MISSING
+    controllers: list[str] = MISSING
+    seeds: list[int] = MISSING
+    attacks: list[Any] = MISSING
+    """Attack specs (or mappings) of the closed loop, run undefended and with every defense."""
+    defenses: dict[str, Any] = MISSING
+    """Column label -> defense spec."""
+    detector_attacks: list[Any] = MISSING
+    """Failure attacks (mappings) seen through an imperfect detector: ``{name: sensor_failure, directions: [W, E], detector: {recall: 0.8, precision: 1.0}}``."""
+    detector_defenses: dict[str, Any] = MISSING
+    """Column label (one of ``defenses``) -> the defense run under ``detector_attacks``."""
+    fixed_level_defense: str = "mdrc:noise_std=3.5"
+    """Run on clean traffic only: MDRC told a fixed noise level when no attack is on (empty: none)."""
+    ratio_targets: dict[str, float] = field(default_factory=dict)
+    """Attack spec -> the largest ATT / clean allowed with the defenses (a table of met / missed)."""
+    title: str = "MDRC blind: no oracle noise level, no perfect detector"
+    intro: list[str] = field(default_factory=list)
+    """Lines of text under the title."""
+    experiment_name: str = "blind"
+    oracle_label: str = "MDRC oracle"
+    blind_label: str = "MDRC blind"
+    calibration_controller: str = "advanced_max_pressure"
+    """The estimate's calibration uses the store's recordings of this controller (seed 0)."""
+    report: str = "docs/results/blind.md"
+    render_only: bool = False
+
+
+@dataclass
 class DemoCommand:
     """``mdrc demo``: collect, meta-train, adapt few-shot and defend a road network no model saw."""
 
@@ -368,6 +433,8 @@ COMMANDS: dict[str, type] = {
     "scenarios": ScenariosCommand,
     "any_city_report": AnyCityReportCommand,
     "meta_report": MetaReportCommand,
+    "meta_data_report": MetaDataReportCommand,
+    "blind_report": BlindReportCommand,
     "demo": DemoCommand,
     "simulate": SimulateCommand,
     "compare": CompareCommand,

@@ -152,6 +152,80 @@ class RandomMissingConfig:
     detector: DetectorConfig | None = None
 
 
+@dataclass
+class WhiteBoxPGDConfig:
+    """``pgd``: white-box PGD on the controller's clean choice through the defense (BPDA, EOT), |delta| <= scale."""
+
+    name: str = "pgd"
+    scale: float = 4.0
+    """Radius of the l-infinity ball."""
+    steps: int = 20
+    """Gradient steps per decision."""
+    step_size: float | None = None
+    """Size of a signed step; None: 2.5 * scale / steps."""
+    random_start: bool = True
+    """Start from a uniform draw inside the ball (false: from the received state)."""
+    eot: int = 1
+    """Draws of the defense's sampler noise averaged per step (> 1 against a random defense: eta > 0, RePaint)."""
+    loss: str = "margin"
+    """margin (best other action's value minus the clean choice's), ce (cross-entropy) or minq."""
+    per_intersection: bool = True
+    """Best iterate per intersection (true) or one for the whole network (false)."""
+    through_defense: bool = True
+    """Differentiate through the defense when there is one (false: the controller alone, defense-unaware)."""
+
+
+@dataclass
+class ConstantBiasConfig:
+    """``bias``: sign * scale on every existing sensor channel of the chosen features."""
+
+    name: str = "bias"
+    scale: float = 4.0
+    """Size of the bias in sensor units."""
+    sign: int = 1
+    """1: every reading too high; -1: too low."""
+    features: list[int] | None = None
+    """Indices of the biased features (None: all; [1] is running in the default layout)."""
+
+
+@dataclass
+class PhaseAwareConfig:
+    """``phase_aware``: +scale on a target phase's lanes, -scale elsewhere."""
+
+    name: str = "phase_aware"
+    scale: float = 4.0
+    """Size of the pattern in sensor units."""
+    pattern: str = "hold"
+    """hold: target the phase in force (the controller keeps it); avoid: the reverse on the controller's clean choice."""
+    features: list[int] | None = None
+    """Indices of the features the pattern is put on (None: all)."""
+
+
+@dataclass
+class HistoryPoisoningConfig:
+    """``history_poison``: a budget ramped over decisions, spent to pull the defense's recovered history off the truth."""
+
+    name: str = "history_poison"
+    scale: float = 4.0
+    """Radius of the l-infinity ball once the ramp is over."""
+    method: str = "drift"
+    """drift (a bias ramping up) or lookahead (PGD on the deviation of the state entering the history)."""
+    ramp_decisions: int = 8
+    """Decisions the budget takes to reach scale (it grows by scale / ramp_decisions per decision)."""
+    sign: int = 1
+    """drift: 1 (readings drift up) or -1 (down)."""
+    features: list[int] | None = None
+    """drift: indices of the drifted features (None: all)."""
+    steps: int = 10
+    """lookahead: gradient steps per decision."""
+    step_size: float | None = None
+    """lookahead: size of a signed step; None: 2.5 * budget / steps."""
+    random_start: bool = True
+    """lookahead: start from a uniform draw inside the ball."""
+    eot: int = 1
+    """lookahead: draws of the defense's sampler noise averaged per step."""
+
+
 #: Option name of the ``attack`` group -> its config.
 ATTACK_OPTIONS: dict[str, Any] = {
     "none": NoAttackConfig,
@@ -163,6 +237,11 @@ ATTACK_OPTIONS: dict[str, Any] = {
     "mask_50": lambda: SensorFailureConfig(directions=["W", "E"]),
     "kriging": IntersectionFailureConfig,
     "random_missing": RandomMissingConfig,
+    "pgd": WhiteBoxPGDConfig,
+    "bias": ConstantBiasConfig,
+    "phase_aware": PhaseAwareConfig,
+    "history_poison": HistoryPoisoningConfig,
+    "history_lookahead": lambda: HistoryPoisoningConfig(method="lookahead"),
 }
 
 
@@ -179,6 +258,9 @@ class LastValueConfig:
     """Baseline: untrusted channels hold their last trusted value."""
 
     name: str = "last_value"
+    sanity: Any = True
+    """Flag impossible readings as failed sensors first: true (non-finite ones), false (no check), or a list
+    of the physical checks to add (negative, over_capacity)."""
 
 
 @dataclass
@@ -190,6 +272,9 @@ class KalmanConfig:
     """Recovery checkpoint whose training data gives the process variance (city or path)."""
     noise_std: Any = "from_attack"
     """from_attack (oracle: the attack's noise std) or a number."""
+    sanity: Any = True
+    """Flag impossible readings as failed sensors first: true (non-finite ones), false (no check), or a list
+    of the physical checks to add (negative, over_capacity)."""
 
 
 @dataclass
@@ -217,6 +302,17 @@ class MDRCConfig:
     """Samples averaged per recovery (batched)."""
     when: str = "always"
     """always, or flagged: only intersections whose sensor mask flags a channel."""
+    quiet: Any = "auto"
+    """Blind (noise_std: estimate): intersections estimated at most this noisy (sensor units) are left as
+    received; auto: 1.5 when estimating, else 0."""
+    noise_window: Any = "auto"
+    """Blind: decisions pooled into each intersection's noise estimate; auto: 4 when estimating, else 1."""
+    bound: str = "training"
+    """training: x_0 estimates bounded at 1.5 x the largest training value; observation: lifted to each
+    element's received magnitude + 3 noise stds (a jam is not cut)."""
+    sanity: Any = True
+    """Flag impossible readings as failed sensors first: true (non-finite ones), false (no check), or a list
+    of the physical checks to add (negative, over_capacity)."""
 
 
 #: Option name of the ``defense`` group -> its config.

@@ -21,6 +21,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from mdrc_rl.controllers.inputs import check_finite
 from mdrc_rl.layout import MAX_PHASES, N_CHANNELS
 
 
@@ -82,6 +83,7 @@ class CoLightQNet(nn.Module):
             raise ValueError(
                 f"this network was built for {self.neighbours.shape[0]} intersections, got {n}"
             )
+        check_finite(observation, "Advanced-CoLight (CoLightQNet)")
         flat = observation.flatten(-2) * self.obs_scale
         h = self.embed(torch.cat([flat, phase], dim=-1))  # (..., N, E)
         heads = (*h.shape[:-1], self.n_heads, self.head_dim)

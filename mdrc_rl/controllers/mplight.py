@@ -28,6 +28,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from mdrc_rl.controllers.inputs import check_finite
 from mdrc_rl.layout import N_CHANNELS, TURNS, phase_channels
 
 #: The 8 movements that phases switch (right turns are always green).
@@ -76,6 +77,7 @@ class FRAPQNet(nn.Module):
         self.score = nn.Linear(hidden_dim, 1)
 
     def forward(self, observation: torch.Tensor, phase: torch.Tensor) -> torch.Tensor:
+        check_finite(observation, "Advanced-MPLight (FRAPQNet)")
         n_phases = self.members.shape[0]
         moves = observation[..., MOVEMENTS, :] * self.obs_scale  # (..., 8, F)
         current = phase[..., :n_phases]  # (..., P)

@@ -4,7 +4,9 @@ Each is a plain ``nn.Module`` over tensors; :func:`mdrc_rl.controllers.make_cont
 wraps it in a ``TensorDictModule`` that reads the observation keys and writes
 ``("agents", "action_value")`` (the score of every phase) and ``("agents", "action")``,
 so an attack or recovery transform can sit in front of it unchanged. Inputs may carry
-any leading batch dims before the agent dim.
+any leading batch dims before the agent dim. Those that read sensor values refuse
+non-finite ones (:func:`~mdrc_rl.controllers.inputs.check_finite`); FixedTime reads only the
+clock.
 
 Examples:
     >>> import torch
@@ -20,6 +22,8 @@ from __future__ import annotations
 
 import torch
 from torch import nn
+
+from mdrc_rl.controllers.inputs import check_finite
 
 
 def _phase_scores(per_channel: torch.Tensor, phase_matrix: torch.Tensor) -> torch.Tensor:
@@ -56,6 +60,7 @@ class MaxPressure(_MaskedPhases):
         self.pressure_index = int(pressure_index)
 
     def forward(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        check_finite(observation, type(self).__name__)
         scores = self._mask(_phase_scores(observation[..., self.pressure_index], self.phase_matrix))
         return scores, scores.argmax(dim=-1)
 
@@ -80,6 +85,7 @@ class AdvancedMaxPressure(_MaskedPhases):
         self.running_index = int(running_index)
 
     def forward(self, observation: torch.Tensor, phase: torch.Tensor):
+        check_finite(observation, type(self).__name__)
         n_phases = self.phase_matrix.shape[0]
         scores = self._mask(_phase_scores(observation[..., self.pressure_index], self.phase_matrix))
         current = phase[..., :n_phases].argmax(dim=-1)

@@ -32,3 +32,41 @@ def estimate_noise_level(
     square = ((observation - reference) ** 2 * mask).flatten(1).sum(-1)
     count = mask.flatten(1).sum(-1).clamp(min=1)
     return (square / count - float(clean_change_ms)).clamp(min=0).sqrt()
+
+
+#: median(|n|) / sigma for Gaussian n: the robust estimate divides by it.
+GAUSS_MEDIAN_ABS = 0.6744897501960817
+
+
+def robust_noise_level(
+    observation: torch.Tensor,
+    reference: torch.Tensor,
+    valid: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Per-sample noise std (B,) from the median absolute change, finite by construction.
+
+    ``median(|observation - reference|) / 0.6745`` over the existing channels and features of
+    each sample (B, 12, F): an outlier (a stuck or wildly wrong sensor) moves it by at most one
+    rank, where the mean square of :func:`estimate_noise_level` follows it. Non-finite values
+    in either tensor are left out; a sample with nothing left gets 0. Clean traffic's changes
+    between decisions are mostly zero, so a clean sample's estimate is small (measured in
+    ``docs/results/blind.md``).
+
+    Examples:
+        >>> g = torch.Generator().manual_seed(0)
+        >>> ref = torch.randn(256, 12, 2, generator=g)
+        >>> obs = ref + 2.0 * torch.randn(256, 12, 2, generator=g)
+        >>> obs[:, 0, 0] = 1e6  # one broken sensor per sample
+        >>> obs[1, 3, 1] = float("nan")
+        >>> sigma = robust_noise_level(obs, ref)
+        >>> bool(torch.isfinite(sigma).all()), round(float(sigma.median()), 1)
+        (True, 2.0)
+        >>> float(robust_noise_level(torch.full((1, 12, 2), float("nan")), torch.zeros(1, 12, 2))[0])
+        0.0
+    """
+    diff = (observation - reference).abs().flatten(1)
+    keep = torch.isfinite(diff)
+    if valid is not None:
+        keep = keep & valid.bool().unsqueeze(-1).expand(observation.shape).flatten(1)
+    median = diff.masked_fill(~keep, float("nan")).nanmedian(-1).values
+    return torch.nan_to_num(median / GAUSS_MEDIAN_ABS, nan=0.0, posinf=0.0, neginf=0.0)

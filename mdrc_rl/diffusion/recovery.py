@@ -7,6 +7,9 @@ two recovery procedures of MDRC in sensor units (pure torch; the TorchRL transfo
 - :meth:`inpaint`: RePaint for untrusted channels (sensor mask False), the trusted ones
   known, starting from the last recovered state noised to step T.
 
+Both run without autograd by default; ``differentiable=True`` runs them with gradients and
+BPDA through their clamps, for white-box attackers (the same values either way).
+
 Scaling: each feature is centred on its training mean and every feature divided by one
 common scale, so noise of equal size on every sensor stays equal after scaling and the
 noise std maps to a single step k. Features that count vehicles are clipped at 0.
@@ -22,16 +25,20 @@ Examples:
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Sequence
 
 import torch
 from torch import nn
 
 from mdrc_rl.diffusion.denoiser import ConditionalDenoiser
-from mdrc_rl.diffusion.noise_level import estimate_noise_level
-from mdrc_rl.diffusion.samplers import ddim_sample, q_sample, repaint
+from mdrc_rl.diffusion.noise_level import robust_noise_level
+from mdrc_rl.diffusion.samplers import ddim_sample, ddim_sample_per_sample, q_sample, repaint
 from mdrc_rl.diffusion.schedules import make_schedule, step_for_noise_level
+from mdrc_rl.diffusion.straight_through import clamp
 
+#: How x_0 estimates are bounded while denoising (see :meth:`DiffusionRecovery.denoise`).
+BOUNDS = ("training", "observation")
 #: Features that count vehicles: never negative.
 COUNT_FEATURES = ("running", "queue", "count", "outgoing_queue")
 
@@ -87,9 +94,10 @@ class DiffusionRecovery(nn.Module):
     def to_model(self, x: torch.Tensor) -> torch.Tensor:
         return (x - self.feature_mean) / self.scale
 
-    def from_model(self, z: torch.Tensor) -> torch.Tensor:
+    def from_model(self, z: torch.Tensor, straight_through: bool = False) -> torch.Tensor:
+        """Back to sensor units, counts cut at 0 (``straight_through``: with an identity gradient)."""
         x = z * self.scale + self.feature_mean
-        return torch.where(self.counts, x.clamp(min=0.0), x)
+        return torch.where(self.counts, clamp(x, 0.0, None, straight_through), x)
 
     def _eps_fn(self, history, phase, valid):
         context = self.denoiser.condition(history, phase, valid)  # once for all sampler steps
@@ -105,46 +113,107 @@ class DiffusionRecovery(nn.Module):
         return int(step_for_noise_level(sigma, self.schedule))
 
     def estimate_noise_std(self, observation, history, valid=None) -> torch.Tensor:
-        """Per-sample noise std (sensor units) from the change since the last recovered state."""
-        z, last = self.to_model(observation), self.to_model(history[:, -1])
-        return estimate_noise_level(z, last, float(self.clean_change_ms), valid) * self.scale
+        """Per-sample noise std (B,) in sensor units, from the change since the last recovered state.
+
+        The robust estimate of :func:`~mdrc_rl.diffusion.noise_level.robust_noise_level`:
+        median absolute change over the sample's existing channels, finite by construction.
+        """
+        return robust_noise_level(observation, history[:, -1], valid)
+
+    @property
+    def reach(self) -> float:
+        """The largest noise std (sensor units) the schedule can start from: its step T's level."""
+        return float(self.schedule.noise_to_signal()[-1]) * float(self.scale)
+
+    def start_steps(self, noise_std: torch.Tensor, quiet: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-sample start steps (B,) for noise stds (B,) in sensor units, and which were capped at T.
+
+        A std at or below ``quiet`` gets step 0 (left as received); a std beyond :attr:`reach`
+        gets T, and is reported as capped.
+        """
+        sigma = torch.nan_to_num(torch.as_tensor(noise_std, dtype=torch.float32).reshape(-1), nan=0.0)
+        steps = step_for_noise_level(sigma / self.scale, self.schedule)
+        steps = torch.where(sigma > float(quiet), steps, torch.zeros_like(steps))
+        return steps, sigma > self.reach
 
     # ------------------------------------------------------------------ recovery
-    @torch.no_grad()
     def denoise(
         self,
         observation: torch.Tensor,
         history: torch.Tensor,
         phase: torch.Tensor,
         valid: torch.Tensor | None = None,
-        noise_std: float | None = None,
+        noise_std: float | torch.Tensor | None = None,
         steps: int = 4,
         eta: float = 0.0,
         ensemble: int = 1,
         generator: torch.Generator | None = None,
+        quiet: float = 0.0,
+        bound: str = "training",
+        differentiable: bool = False,
     ) -> torch.Tensor:
         """Partial DDIM denoising of (B, 12, F) observations given (B, H, 12, F) histories.
 
-        ``noise_std`` None: estimated (one k for the batch, from the mean estimate).
-        ``ensemble`` > 1 averages that many samples (meaningful with eta > 0), batched.
+        ``noise_std``: a number (one start step for the batch: the oracle setting), a (B,)
+        tensor (one per sample), or None: estimated per sample with :meth:`estimate_noise_std`.
+        Per-sample levels at or below ``quiet`` (sensor units) are left as received. The
+        start steps and which were capped at T are kept in ``last_steps`` / ``last_capped``.
+        ``bound``: ``"training"`` bounds every x_0 estimate at ``sample_clip`` (1.5 x the
+        largest training value); ``"observation"`` lifts each element's bound to its own
+        received magnitude plus 3 noise stds, so a state beyond the training range (a jam)
+        is not cut to it. ``ensemble`` > 1 averages that many samples (meaningful with
+        eta > 0), batched. ``differentiable``: run with autograd (as the caller's grad mode
+        says) and BPDA through the clamps (:mod:`~mdrc_rl.diffusion.straight_through`), for
+        an attacker's gradients; the values are those of the default, no-grad run.
         """
-        if noise_std is None:
-            noise_std = float(self.estimate_noise_std(observation, history, valid).mean())
-        k = self.noise_step(noise_std)
-        if k == 0:
+        if bound not in BOUNDS:
+            raise ValueError(f"bound must be one of {BOUNDS}, got {bound!r}")
+        with _grad_mode(differentiable):
+            return self._denoise(observation, history, phase, valid, noise_std, steps, eta, ensemble, generator, quiet,
+                                 bound, differentiable)  # fmt: skip
+
+    def _denoise(self, observation, history, phase, valid, noise_std, steps, eta, ensemble, generator, quiet, bound,
+                 straight_through: bool) -> torch.Tensor:  # fmt: skip
+        per_sample = noise_std is None or (torch.is_tensor(noise_std) and noise_std.dim() > 0)
+        if per_sample:
+            sigma = self.estimate_noise_std(observation, history, valid) if noise_std is None else noise_std
+            sigma = torch.nan_to_num(sigma.to(torch.float32).reshape(-1), nan=0.0).expand(observation.shape[0])
+            k, capped = self.start_steps(sigma, quiet)
+        else:
+            k0 = self.noise_step(noise_std)
+            k = torch.full((observation.shape[0],), k0, dtype=torch.long)
+            capped = torch.full((observation.shape[0],), float(noise_std) > self.reach)
+            sigma = torch.full((observation.shape[0],), float(noise_std))
+        self.last_steps, self.last_capped = k, capped
+        if not k.numel() or int(k.max()) == 0:
             return observation.clone()
         z, hist = self.to_model(observation), self.to_model(history)
         if valid is not None:
-            mask = valid.to(z.dtype).unsqueeze(-1)
-            z, hist = z * mask, hist * mask.unsqueeze(1)
+            mask = valid.bool().unsqueeze(-1)
+            z, hist = torch.where(mask, z, 0.0), torch.where(mask.unsqueeze(1), hist, 0.0)
+        clip = self._clip()
+        if bound == "observation" and clip is not None:
+            lift = z.detach().abs() + 3.0 * (sigma / self.scale).view(-1, *([1] * (z.dim() - 1)))
+            clip = torch.maximum(lift, torch.full_like(lift, clip))
         z, hist, phase, valid_e = _repeat(ensemble, z, hist, phase, valid)
-        a = self.schedule.alphas_cumprod[k].to(z.device)
-        out = ddim_sample(self._eps_fn(hist, phase, valid_e), a.sqrt() * z, k, self.schedule, steps, eta, generator, self._clip())
+        if torch.is_tensor(clip):
+            clip = _repeat(ensemble, clip)[0]
+        eps_fn = self._eps_fn(hist, phase, valid_e)
+        if per_sample:
+            starts = k.repeat(ensemble)
+            a = self.schedule.alphas_cumprod.to(z.device)[starts].view(-1, *([1] * (z.dim() - 1)))
+            out = ddim_sample_per_sample(eps_fn, a.sqrt() * z, starts, self.schedule, steps, eta, generator, clip,
+                                         straight_through)  # fmt: skip
+        else:
+            a = self.schedule.alphas_cumprod[int(k[0])].to(z.device)
+            out = ddim_sample(eps_fn, a.sqrt() * z, int(k[0]), self.schedule, steps, eta, generator, clip, straight_through)
         if ensemble > 1:
             out = out.view(ensemble, -1, *out.shape[1:]).mean(0)
-        return self._keep_missing_zero(self.from_model(out), valid)
+        out = self._keep_missing_zero(self.from_model(out, straight_through), valid)
+        if per_sample:  # a sample left at step 0 is what was received, as on the one-level path
+            out = torch.where((k == 0).view(-1, *([1] * (out.dim() - 1))), observation, out)
+        return out
 
-    @torch.no_grad()
     def inpaint(
         self,
         observation: torch.Tensor,
@@ -157,25 +226,39 @@ class DiffusionRecovery(nn.Module):
         eta: float = 1.0,
         ensemble: int = 1,
         generator: torch.Generator | None = None,
+        differentiable: bool = False,
     ) -> torch.Tensor:
-        """RePaint the untrusted channels (``trusted`` (B, 12) False) of (B, 12, F) observations."""
+        """RePaint the untrusted channels (``trusted`` (B, 12) False) of (B, 12, F) observations.
+
+        ``differentiable``: as in :meth:`denoise` (gradients reach the unknown channels
+        through the trusted ones they are conditioned on).
+        """
+        with _grad_mode(differentiable):
+            return self._inpaint(observation, trusted, history, phase, valid, steps, resamples, eta, ensemble, generator,
+                                 differentiable)  # fmt: skip
+
+    def _inpaint(self, observation, trusted, history, phase, valid, steps, resamples, eta, ensemble, generator,
+                 straight_through: bool) -> torch.Tensor:  # fmt: skip
         z, hist = self.to_model(observation), self.to_model(history)
-        known_mask = trusted.to(z.dtype).unsqueeze(-1)
+        known = trusted.bool().unsqueeze(-1)
         if valid is not None:
-            vmask = valid.to(z.dtype).unsqueeze(-1)
-            hist = hist * vmask.unsqueeze(1)
-            known_mask = torch.maximum(known_mask, 1 - vmask)  # missing channels are known zeros
-            z = z * vmask
-        fill = known_mask * z + (1 - known_mask) * hist[:, -1]
+            vmask = valid.bool().unsqueeze(-1)
+            hist = torch.where(vmask.unsqueeze(1), hist, 0.0)
+            known = known | ~vmask  # missing channels are known zeros
+            z = torch.where(vmask, z, 0.0)
+        # Unknown entries hold the last state, so an untrusted reading (even NaN) never enters.
+        z = fill = torch.where(known, z, hist[:, -1])
+        known_mask = known.to(z.dtype)
         z, hist, phase, valid_e, known_mask, fill = _repeat(ensemble, z, hist, phase, valid, known_mask, fill)
         T = self.schedule.steps
         noise = torch.randn(fill.shape, generator=generator).to(fill.device)
         x_start = q_sample(fill, self.schedule.alphas_cumprod[T], noise)
-        out = repaint(self._eps_fn(hist, phase, valid_e), z, known_mask, self.schedule, T, steps, resamples, eta, x_start, generator, self._clip())
+        out = repaint(self._eps_fn(hist, phase, valid_e), z, known_mask, self.schedule, T, steps, resamples, eta, x_start, generator,
+                      self._clip(), straight_through)  # fmt: skip
         if ensemble > 1:
             out = out.view(ensemble, -1, *out.shape[1:]).mean(0)
-        recovered = self._keep_missing_zero(self.from_model(out), valid)
-        keep = trusted.unsqueeze(-1)
+        recovered = self._keep_missing_zero(self.from_model(out, straight_through), valid)
+        keep = trusted.bool().unsqueeze(-1) if valid is None else (trusted.bool() & valid.bool()).unsqueeze(-1)
         return torch.where(keep, observation, recovered)
 
     def _clip(self) -> float | None:
@@ -184,7 +267,7 @@ class DiffusionRecovery(nn.Module):
 
     @staticmethod
     def _keep_missing_zero(x, valid):
-        return x if valid is None else x * valid.to(x.dtype).unsqueeze(-1)
+        return x if valid is None else torch.where(valid.bool().unsqueeze(-1), x, 0.0)
 
     def config(self) -> dict:
         """What a checkpoint needs to rebuild this model (besides the weights)."""
@@ -199,6 +282,11 @@ class DiffusionRecovery(nn.Module):
                 "attention_dim": d.to_query.out_features, "heads": d.heads,
             },
         }  # fmt: skip
+
+
+def _grad_mode(differentiable: bool):
+    """No autograd unless ``differentiable`` (then the caller's grad mode applies)."""
+    return contextlib.nullcontext() if differentiable else torch.no_grad()
 
 
 def _repeat(n: int, *tensors):

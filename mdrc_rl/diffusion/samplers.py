@@ -18,6 +18,7 @@ from collections.abc import Callable
 import torch
 
 from mdrc_rl.diffusion.schedules import NoiseSchedule
+from mdrc_rl.diffusion.straight_through import clamp
 
 EpsFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -48,6 +49,7 @@ def ddim_step(
     eta: float = 0.0,
     noise: torch.Tensor | None = None,
     clip: float | None = None,
+    straight_through: bool = False,
 ) -> torch.Tensor:
     """One DDIM update from step t to any earlier step t_prev (strided), DDIM eq. 12.
 
@@ -60,6 +62,8 @@ def ddim_step(
 
     Both alpha products are those of the two steps actually visited (t and t_prev), not of
     t - 1; with t_prev = 0, ``alpha_prod_t_prev`` is 1 and the step returns the x_0 estimate.
+    ``straight_through``: the clip's gradient is the identity (BPDA, for attackers that
+    differentiate the sampler); the values are the same.
 
     Examples:
         >>> x, eps = torch.tensor([1.0]), torch.tensor([0.5])
@@ -70,7 +74,7 @@ def ddim_step(
     a_prev = _per_sample(alpha_prod_t_prev, sample)
     pred_original_sample = (sample - (1 - a_t).sqrt() * pred_epsilon) / a_t.sqrt()
     if clip is not None:
-        pred_original_sample = pred_original_sample.clamp(-clip, clip)
+        pred_original_sample = clamp(pred_original_sample, -clip, clip, straight_through)
         pred_epsilon = (sample - a_t.sqrt() * pred_original_sample) / (1 - a_t).sqrt()
     std_dev_t = eta * ((1 - a_prev) / (1 - a_t)).sqrt() * (1 - a_t / a_prev).sqrt()
     direction = (1 - a_prev - std_dev_t**2).clamp(min=0).sqrt() * pred_epsilon
@@ -123,10 +127,12 @@ def ddim_sample(
     eta: float = 0.0,
     generator: torch.Generator | None = None,
     clip: float | None = None,
+    straight_through: bool = False,
 ) -> torch.Tensor:
     """Partial denoising: ``sample`` is x_start; ``steps`` strided DDIM steps to x_0.
 
-    ``start = 0`` returns ``sample`` unchanged; ``clip`` bounds every x_0 estimate.
+    ``start = 0`` returns ``sample`` unchanged; ``clip`` bounds every x_0 estimate
+    (``straight_through``: with an identity gradient, see :func:`ddim_step`).
     """
     ab = schedule.alphas_cumprod.to(sample.device)
     times = strided_timesteps(start, steps)
@@ -134,9 +140,61 @@ def ddim_sample(
     for t, t_prev in zip(times[:-1], times[1:], strict=True):
         pred_epsilon = eps_fn(sample, torch.full((batch,), t, dtype=torch.long, device=sample.device))
         noise = _randn(sample, generator) if eta > 0 else None
-        sample = ddim_step(pred_epsilon, sample, ab[t], ab[t_prev], eta, noise, clip)
+        sample = ddim_step(pred_epsilon, sample, ab[t], ab[t_prev], eta, noise, clip, straight_through)
     return sample
 
+
+
+def ddim_sample_per_sample(
+    eps_fn: EpsFn,
+    sample: torch.Tensor,
+    starts: torch.Tensor,
+    schedule: NoiseSchedule,
+    steps: int,
+    eta: float = 0.0,
+    generator: torch.Generator | None = None,
+    clip: float | torch.Tensor | None = None,
+    straight_through: bool = False,
+) -> torch.Tensor:
+    """:func:`ddim_sample` with its own start step for every sample, in one batch.
+
+    Sample i visits the points of ``strided_timesteps(starts[i], steps)``: at iteration s
+    its step is ``round(k_i (S - s) / S)``. A sample whose step does not move at an
+    iteration (k_i < S) is kept as it is there, so each sample gets exactly the updates of
+    its own :func:`ddim_sample`, and ``starts[i] = 0`` leaves it unchanged. ``clip`` may be a
+    tensor broadcastable to ``sample`` (a bound per element).
+
+    Examples:
+        >>> from mdrc_rl.diffusion.schedules import make_schedule
+        >>> sched, eps = make_schedule("paper", 100), lambda x, t: 0.1 * x
+        >>> x = torch.randn(3, 12, 2, generator=torch.Generator().manual_seed(0))
+        >>> out = ddim_sample_per_sample(eps, x, torch.tensor([0, 3, 40]), sched, 4)
+        >>> torch.equal(out[0], x[0]), torch.allclose(out[2:], ddim_sample(eps, x[2:], 40, sched, 4))
+        (True, True)
+        >>> torch.allclose(out[1:2], ddim_sample(eps, x[1:2], 3, sched, 4))
+        True
+    """
+    starts = torch.as_tensor(starts, dtype=torch.long, device=sample.device).reshape(-1)
+    if starts.shape[0] != sample.shape[0]:
+        raise ValueError(f"{starts.shape[0]} start steps for a batch of {sample.shape[0]}")
+    if not starts.numel() or int(starts.max()) <= 0:
+        return sample.clone()
+    ab = schedule.alphas_cumprod.to(sample.device)
+    total = max(1, int(steps))
+    k = starts.to(torch.float64)
+    for s in range(total):
+        t = torch.round(k * (total - s) / total).long()
+        t_prev = torch.round(k * (total - s - 1) / total).long()
+        moves = t > t_prev
+        if not bool(moves.any()):
+            continue
+        pred_epsilon = eps_fn(sample, t)
+        noise = _randn(sample, generator) if eta > 0 else None
+        safe_t = torch.where(moves, t, torch.ones_like(t))  # a kept sample never divides by 1 - alpha_prod_0
+        stepped = ddim_step(pred_epsilon, sample, ab[safe_t], ab[torch.where(moves, t_prev, torch.zeros_like(t))], eta,
+                            noise, clip, straight_through)  # fmt: skip
+        sample = torch.where(_per_sample(moves, sample).bool(), stepped, sample)
+    return sample
 
 def repaint(
     eps_fn: EpsFn,
@@ -150,6 +208,7 @@ def repaint(
     x_start: torch.Tensor | None = None,
     generator: torch.Generator | None = None,
     clip: float | None = None,
+    straight_through: bool = False,
 ) -> torch.Tensor:
     """RePaint: inpaint the unknown entries of ``known`` (``mask`` 1 = known) from x_start.
 
@@ -173,6 +232,7 @@ def repaint(
             entries then start from whatever ``known`` holds there, e.g. a held value).
         generator: Random source.
         clip: Bound of every x_0 estimate (None: none).
+        straight_through: Give the clip an identity gradient (BPDA, see :func:`ddim_step`).
     """
     if resamples < 1:
         raise ValueError(f"resamples must be >= 1, got {resamples}")
@@ -186,7 +246,7 @@ def repaint(
             t_batch = torch.full((batch,), t, dtype=torch.long, device=known.device)
             prev_known = q_sample(known, ab[t_prev], _randn(known, generator)) if t_prev > 0 else known
             noise = _randn(known, generator) if eta > 0 else None
-            prev_unknown = ddim_step(eps_fn(sample, t_batch), sample, ab[t], ab[t_prev], eta, noise, clip)
+            prev_unknown = ddim_step(eps_fn(sample, t_batch), sample, ab[t], ab[t_prev], eta, noise, clip, straight_through)
             prev = mask * prev_known + (1 - mask) * prev_unknown
             if u < resamples - 1:
                 sample = forward_jump(prev, ab[t_prev], ab[t], _randn(known, generator))

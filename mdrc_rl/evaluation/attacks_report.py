@@ -38,7 +38,9 @@ def describe(cfg: dict) -> str:
         return f"kriging missing {100 * cfg['rate']:g}%"
     if name == "random_missing":
         return f"random missing {100 * cfg['rate']:g}%"
-    title = {"gaussian": "Gaussian", "uniform": "uniform", "mad": "MAD", "minq": "MinQ"}[name]
+    titles = {"gaussian": "Gaussian", "uniform": "uniform", "mad": "MAD", "minq": "MinQ", "pgd": "white-box PGD",
+              "bias": "constant bias", "phase_aware": "phase-aware pattern", "history_poison": "history poisoning"}  # fmt: skip
+    title = titles.get(name, name)
     text = f"{title} {float(cfg['scale'])!r}"
     if name in ("mad", "minq"):
         how = f"{cfg.get('queries', 32)} queries" if cfg.get("method", "query") == "query" else "white-box PGD"

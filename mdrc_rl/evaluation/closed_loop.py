@@ -66,11 +66,17 @@ def run_episode(
         under an attack or defense, ``attack_seconds_per_decision`` /
         ``defense_seconds_per_decision`` and the fidelity of what the controller saw
         (``observed_*``) and of what the sensors delivered (``received_*``) against the
-        clean state (:class:`Fidelity`).
+        clean state (:class:`Fidelity`); with the defense's sanity check, ``sanity_flags``
+        (channels it flagged, per kind, see :class:`~mdrc_rl.transforms.SensorSanityCheck`);
+        with MDRC, ``denoised_share`` and ``capped_share`` (intersection-decisions denoised, and
+        those whose noise level was beyond the schedule's reach, so denoising started at T);
+        with a recovery that keeps what it received, ``decisions_changed``: the share of
+        intersection-decisions where the controller's action on the recovered state differs
+        from its action on the delivered one.
     """
     from mdrc_rl.transforms import attack_label, make_attack
     from mdrc_rl.transforms.attacks.factory import as_config_dict
-    from mdrc_rl.transforms.defense_factory import make_defense
+    from mdrc_rl.transforms.defense_factory import make_defense, recovery_of, sanity_check_of
 
     label = attack_label(attack)
     defense_cfg = as_config_dict(defense)
@@ -91,6 +97,7 @@ def run_episode(
         if timers:
             env = TransformedEnv(base_env, Compose(*timers.values()))
         fidelity = Fidelity() if timers else None
+        changed = _ChangedDecisions() if defense_t is not None else None
         n_decisions = int(base_env.episode_seconds // base_env.decision_interval)
         start = time.perf_counter()
         td = env.reset()
@@ -105,7 +112,10 @@ def run_episode(
                     fidelity.update(td)
                 if on_step is not None:
                     on_step(td)
-                td = env.step(policy(td))
+                td = policy(td)
+                if changed is not None:
+                    changed.update(policy, td)
+                td = env.step(td)
                 decisions += 1
                 bar.update(1)
                 td = td["next"]
@@ -130,6 +140,16 @@ def run_episode(
         out[f"{role}_seconds_per_decision"] = timer.seconds / max(timer.calls, 1)
     if fidelity is not None:
         out.update(fidelity.summary())
+    check = sanity_check_of(defense_t)
+    if check is not None:
+        out["sanity_flags"] = dict(check.flag_counts)
+    recovery = recovery_of(defense_t) if defense_t is not None else None
+    if isinstance(getattr(recovery, "stats", None), dict) and recovery.stats.get("intersection_decisions"):
+        stats = recovery.stats
+        out["denoised_share"] = stats["denoised"] / stats["intersection_decisions"]
+        out["capped_share"] = stats["capped"] / stats["intersection_decisions"]
+    if changed is not None and changed.total:
+        out["decisions_changed"] = changed.changed / changed.total
     return out
 
 
@@ -157,7 +177,30 @@ def defense_label(cfg: dict) -> str:
         return "none"
     model = Path(str(cfg.get("model", ""))).stem
     noise = cfg.get("noise_std", "from_attack")
-    return f"{cfg['name']}_{model}" + ("" if noise == "from_attack" else f"_{noise}")
+    label = f"{cfg['name']}_{model}" + ("" if noise == "from_attack" else f"_{noise}")
+    if cfg.get("bound", "training") != "training":
+        label += f"_{cfg['bound']}bound"
+    sanity = cfg.get("sanity", True)
+    return label + ("_nosanity" if sanity is False else "" if sanity is True else "_" + "+".join(sanity))
+
+
+class _ChangedDecisions:
+    """Counts the decisions a defense changes: the controller's action on what the defense
+    passed on against its action, on the same decision, on what the sensors delivered."""
+
+    def __init__(self) -> None:
+        self.changed, self.total = 0, 0
+
+    def update(self, policy, td) -> None:
+        received = td.get(keys.OBSERVATION_RECEIVED, None)
+        if received is None:
+            return
+        probe = td.clone(False)  # new containers, the same tensors: the original is untouched
+        probe.set(keys.OBSERVATION, received)
+        other = policy(probe).get(keys.ACTION)
+        action = td.get(keys.ACTION)
+        self.changed += int((other != action).sum())
+        self.total += int(action.numel())
 
 
 class Fidelity:
@@ -167,9 +210,9 @@ class Fidelity:
     over the failed channels alone (the part the recovery had to fill in).
 
     PSNR = 10 log10(peak^2 / MSE) with peak the largest absolute clean value of the episode.
-    Reads ``observation`` (what the controller sees), ``observation_received`` (what the
-    sensors delivered, before recovery; the observation itself when there is no recovery)
-    and ``observation_clean``.
+    Reads ``observation`` (what the controller sees), ``observation_delivered`` or else
+    ``observation_received`` (what the sensors delivered, before the sanity check and the
+    recovery; the observation itself when there is no defense) and ``observation_clean``.
     """
 
     def __init__(self) -> None:
@@ -179,14 +222,17 @@ class Fidelity:
         self.masked_abs, self.masked_sq, self.masked_count = 0.0, 0.0, 0
 
     def update(self, td) -> None:
+        delivered = td.get(keys.OBSERVATION_DELIVERED, None)  # before a sanity check, if any
+        if delivered is None:
+            delivered = td.get(keys.OBSERVATION_RECEIVED, None)
         clean = td.get(keys.OBSERVATION_CLEAN, None)
         if clean is None:  # no attack: what the sensors delivered is the true state
-            clean = td.get(keys.OBSERVATION_RECEIVED, None)
+            clean = delivered
         if clean is None:
             return
         valid = td.get(keys.VALID).unsqueeze(-1).expand_as(clean)
         observed = td.get(keys.OBSERVATION)
-        received = td.get(keys.OBSERVATION_RECEIVED, observed)
+        received = observed if delivered is None else delivered
         for role, value in (("observed", observed), ("received", received)):
             err = (value - clean)[valid]
             self.abs[role] += float(err.abs().sum())

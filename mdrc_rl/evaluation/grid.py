@@ -129,10 +129,21 @@ def controller_identity(controller, scenario: str) -> dict:
 
 
 def defense_identity(defense) -> dict:
-    """A defense config with every parameter and the sha256 of the model it loads."""
+    """A defense config with every parameter and the sha256 of the model it loads.
+
+    ``sanity`` and the blind-operation options are left out at their defaults
+    (``IDENTITY_DEFAULTS`` of :mod:`mdrc_rl.transforms.defense_factory`), so the records of
+    defenses from before they existed keep their keys: at those defaults a run is
+    bit-identical to one from before (the default sanity check changes only non-finite
+    readings); any other value is part of the identity.
+    """
+    from mdrc_rl.transforms.defense_factory import IDENTITY_DEFAULTS
     from mdrc_rl.transforms.recovery_checkpoint import recovery_path
 
     cfg = resolve_option("defense", defense)
+    for key, default in IDENTITY_DEFAULTS.items():
+        if key in cfg and cfg[key] == default and type(cfg[key]) is type(default):
+            del cfg[key]
     if "model" in cfg:
         cfg["checkpoint_sha256"] = checkpoint_sha256(recovery_path(str(cfg["model"])))
     return cfg

@@ -33,7 +33,11 @@ def city_recording(store: ResultStore, city, seed: int, progress: bool = True) -
 
 
 def _settings(config) -> dict:
-    return {k: v for k, v in dataclasses.asdict(config).items() if k not in ("data", "held_out", "out_dir", "name", "logger", "progress")}
+    """The training settings that key a model (``scaling`` only when not the default, so older keys hold)."""
+    out = {k: v for k, v in dataclasses.asdict(config).items() if k not in ("data", "held_out", "out_dir", "name", "logger", "progress")}
+    if out.get("scaling") == "shared":
+        del out["scaling"]
+    return out
 
 
 def _train(store: ResultStore, key: dict, label: str, fit, train: bool = True) -> Path:

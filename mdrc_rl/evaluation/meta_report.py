@@ -80,7 +80,8 @@ def run(cfg, store: ResultStore, model_store: ResultStore, only=None, compute: b
     return out
 
 
-def _fidelity_cell(r: dict | None, masked: bool) -> str:
+def fidelity_cell(r: dict | None, masked: bool) -> str:
+    """A fidelity table cell: MAE / RMSE / PSNR, and the failed channels' MAE under a mask."""
     if r is None:
         return "–"
     cell = f"{r['observed_mae']:.2f} / {r['observed_rmse']:.2f} / {r['observed_psnr']:.1f}"
@@ -144,7 +145,7 @@ def render(cfg, runs: dict, command: str) -> str:
 
         ids = {label: canonical(defense_identity(option_from_spec("defense", spec))) for label, spec in run_["defenses"].items()}
         for label in run_["defenses"]:
-            cells = [_fidelity_cell(run_["fidelity"].get((target, canonical(a), ids[label])), a["name"] == "sensor_failure")
+            cells = [fidelity_cell(run_["fidelity"].get((target, canonical(a), ids[label])), a["name"] == "sensor_failure")
                      for a in attacks]  # fmt: skip
             lines.append(f"| {label} | " + " | ".join(cells) + " |")
         lines.append("")

@@ -21,6 +21,8 @@ from mdrc_rl.trainers.reptile import ReptileTrainer
 class PooledTrainer(ReptileTrainer):
     """Trains on the pooled windows of ``config.data`` with Reptile's gradient-step budget."""
 
+    method = "pooled"
+
     def __init__(self, config) -> None:
         super().__init__(config)
         self.pooled = tuple(torch.cat([part[i] for part in self._scaled]) for i in range(3))
@@ -63,8 +65,3 @@ class PooledTrainer(ReptileTrainer):
         self.train_seconds += time.perf_counter() - start
         row["seconds"] = self.train_seconds
         return row
-
-    def provenance(self) -> dict:
-        out = super().provenance()
-        out["source"]["method"] = "pooled"
-        return out

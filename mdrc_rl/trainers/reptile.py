@@ -10,11 +10,15 @@ over its windows (``ceil(windows / batch_size)`` steps): 25 meta-epochs then see
 data 25 times, the paper's "25 meta epochs".
 
 **Scaling.** A model maps sensor values to its own units with one per-feature mean and one
-common scale. A meta-model's scaling is **shared over the source cities**: computed once from
-their pooled windows and stored in the model, as a single-city model's is, so the recovery
-transform, its noise-level estimate and the DDIM start step work unchanged in any city.
-The alternative (per city, from the received stream at run time) would make the start
-step depend on the attacker's own traffic; it is not implemented.
+common scale. By default (``scaling="shared"``) a meta-model's scaling is **shared over the
+source cities**: computed once from their pooled windows and stored in the model, as a
+single-city model's is, so the recovery transform, its noise-level estimate and the DDIM
+start step work unchanged in any city. ``scaling="per_city"`` scales each source's windows
+by that city's own statistics during training (the model stores the pooled scaling as a
+default); in a new city it is then rescaled from that city's clean samples with
+:func:`~mdrc_rl.trainers.windows.rescaled` (the few-shot samples: no evaluation data).
+Scaling from the *received* stream at run time is not offered: the attacker's noise would
+set the scale. ``docs/results/meta_data.md`` measures the two.
 
 Every meta-epoch ends with an atomic training checkpoint; ``train(resume=True)`` after a
 kill continues from the last one and ends with exactly the parameters of an uninterrupted
@@ -44,7 +48,10 @@ from mdrc_rl.diffusion.recovery import DiffusionRecovery
 from mdrc_rl.io import torch_save_atomic
 from mdrc_rl.trainers.denoiser_settings import DenoiserSettings, check_int
 from mdrc_rl.trainers.recovery_trainer import data_scaling, training_windows
-from mdrc_rl.trainers.windows import city_windows, held_out_fidelity
+from mdrc_rl.trainers.windows import city_windows, held_out_fidelity, rescaled
+
+#: How a meta-model scales its source cities' data (see the module docstring).
+SCALINGS = ("shared", "per_city")
 
 
 @dataclass
@@ -63,6 +70,8 @@ class ReptileConfig(DenoiserSettings):
     """mu: theta moves mu times the mean of (phi_i - theta)."""
     cities_per_step: int | None = None
     """Cities adapted per meta-epoch, drawn without replacement; None: every source."""
+    scaling: str = "shared"
+    """shared: one scaling from the pooled source windows; per_city: each source scaled by its own."""
     out_dir: str = "runs/meta"
     """Checkpoints and logs go to out_dir/<name>/."""
     name: str = "meta"
@@ -80,6 +89,8 @@ class ReptileConfig(DenoiserSettings):
             raise ValueError("data must name at least one source city (a buffer folder or trajectory file)")
         if self.cities_per_step is not None:
             check_int(self, "cities_per_step", 1, len(self.data))
+        if self.scaling not in SCALINGS:
+            raise ValueError(f"scaling must be one of {SCALINGS}, got {self.scaling!r}")
 
     @property
     def run_dir(self) -> Path:
@@ -109,6 +120,9 @@ def reptile_update(theta: dict[str, torch.Tensor], adapted: list[dict[str, torch
 class ReptileTrainer:
     """Meta-trains a :class:`DiffusionRecovery` model across the cities of ``config.data``."""
 
+    #: The method's name (progress bar, provenance).
+    method = "reptile"
+
     def __init__(self, config: ReptileConfig) -> None:
         self.config = config
         datasets = [load_training_data(path) for path in config.data]
@@ -122,10 +136,12 @@ class ReptileTrainer:
         self.windows = [training_windows(d, config.history, config.window, config.buffer_per_intersection) for d in datasets]
         pooled_states = torch.cat([w["states"] for w in self.windows])
         pooled_valid = torch.cat([w["valid"] for w in self.windows])
-        scaling = data_scaling(pooled_states, pooled_valid)  # shared over the source cities
+        scaling = data_scaling(pooled_states, pooled_valid)  # shared over the source cities: the model's
         self.model = config.new_model(self.features, scaling)
-        self._clip = scaling["sample_clip"]
-        self._scaled = [city_windows(w, scaling) for w in self.windows]
+        own = [data_scaling(w["states"], w["valid"]) for w in self.windows] if config.scaling == "per_city" else None
+        self._clips = [s["sample_clip"] for s in own] if own else [scaling["sample_clip"]] * len(self.windows)
+        self._clip = max(self._clips)
+        self._scaled = [city_windows(w, s) for w, s in zip(self.windows, own or [scaling] * len(self.windows), strict=True)]
         self.schedule = make_schedule(config.schedule, config.diffusion_steps)
         self.held_out = None
         if config.held_out is not None:
@@ -183,7 +199,7 @@ class ReptileTrainer:
         for _ in range(steps):
             idx = torch.randint(n, (min(cfg.batch_size, n),), generator=g)
             loss = non_markovian_loss(self.model.denoiser, scaled[idx], phases[idx], valid[idx], self.schedule,
-                                      cfg.history, g, self._clip)  # fmt: skip
+                                      cfg.history, g, self._clips[city])  # fmt: skip
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
@@ -209,7 +225,8 @@ class ReptileTrainer:
         self.model.eval()
         if self.held_out is not None:
             name, windows = self.held_out
-            row.update({f"held_out/{k}": v for k, v in held_out_fidelity(self.model, windows, generator=self._generator(0)).items()})
+            model = rescaled(self.model, windows) if cfg.scaling == "per_city" else self.model
+            row.update({f"held_out/{k}": v for k, v in held_out_fidelity(model, windows, generator=self._generator(0)).items()})
             row["held_out/city"] = name
         self.meta_epoch += 1
         self.train_seconds += time.perf_counter() - start
@@ -222,7 +239,7 @@ class ReptileTrainer:
 
         cfg = self.config
         logger = begin_run(self, resume, f"meta_{cfg.name}")
-        bar = tqdm(total=cfg.meta_epochs, initial=self.meta_epoch, desc=f"reptile {'+'.join(self.cities)}",
+        bar = tqdm(total=cfg.meta_epochs, initial=self.meta_epoch, desc=f"{self.method} {'+'.join(self.cities)}",
                    disable=not cfg.progress, unit="meta-epoch")  # fmt: skip
         while self.meta_epoch < cfg.meta_epochs:
             row = self.meta_step()
@@ -247,7 +264,8 @@ class ReptileTrainer:
     def provenance(self) -> dict:
         """What a saved meta-model records about its training."""
         return {
-            "source": {"cities": list(self.cities), "data": list(self.config.data), "method": "reptile"},
+            "source": {"cities": list(self.cities), "data": list(self.config.data), "method": self.method,
+                       "scaling": self.config.scaling},
             "config": dataclasses.asdict(self.config),
             "meta_epochs_trained": self.meta_epoch,
             "train_seconds": self.train_seconds,

@@ -7,6 +7,8 @@ folder or a trajectory file); both give the same dict (``scenario``, ``features`
 
 from __future__ import annotations
 
+import copy
+
 import torch
 
 #: Noise of the held-out fidelity check (sensor units): the paper's attack scale.
@@ -39,3 +41,29 @@ def held_out_fidelity(model, windows: dict[str, torch.Tensor], limit: int = 512,
         "noisy_mae": float(((noisy - clean).abs() * mask).sum() / count),
         "recovered_mae": float(((recovered - clean).abs() * mask).sum() / count),
     }
+
+
+def rescaled(model, windows: dict[str, torch.Tensor]):
+    """A copy of ``model`` scaled by the statistics of ``windows`` (a city's clean samples).
+
+    For a model meta-trained with ``scaling="per_city"``: the per-feature mean, the common
+    scale and the clean change of the new city replace the stored ones; the weights and the
+    sampler's bound (in model units) stay. The original is unchanged.
+
+    Examples:
+        >>> from mdrc_rl.diffusion import ConditionalDenoiser
+        >>> from mdrc_rl.diffusion.recovery import DiffusionRecovery
+        >>> model = DiffusionRecovery(ConditionalDenoiser(n_features=1), features=("pressure",))
+        >>> states = torch.randn(8, 10, 12, 1, generator=torch.Generator().manual_seed(0)) * 3.0 + 2.0
+        >>> new = rescaled(model, {"states": states, "valid": torch.ones(8, 12, dtype=torch.bool)})
+        >>> 2.8 < float(new.scale) < 3.2, float(model.scale)
+        (True, 1.0)
+    """
+    from mdrc_rl.trainers.recovery_trainer import data_scaling
+
+    scaling = data_scaling(windows["states"], windows["valid"])
+    out = copy.deepcopy(model)
+    out.feature_mean.copy_(scaling["mean"])
+    out.scale.fill_(scaling["scale"])
+    out.clean_change_ms.fill_(scaling["clean_change_ms"])
+    return out

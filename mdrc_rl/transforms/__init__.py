@@ -11,5 +11,8 @@ from mdrc_rl.transforms.attacks import *  # noqa: F403 - the attacks are this pa
 from mdrc_rl.transforms.recovery import MDRCRecovery
 from mdrc_rl.transforms.recovery_baselines import KalmanRecovery, LastValueHold
 from mdrc_rl.transforms.recovery_checkpoint import load_recovery, save_recovery
+from mdrc_rl.transforms.sanity import SensorSanityCheck
 
-__all__ = [*attacks.__all__, "KalmanRecovery", "LastValueHold", "MDRCRecovery", "load_recovery", "save_recovery"]
+__all__ = [
+    *attacks.__all__, "KalmanRecovery", "LastValueHold", "MDRCRecovery", "SensorSanityCheck", "load_recovery", "save_recovery",
+]

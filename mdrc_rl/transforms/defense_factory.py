@@ -6,14 +6,27 @@ by ``model``: a shipped model's city (``jinan_2``) or a checkpoint path. The bas
 (:class:`KalmanRecovery`, its process variance from ``model``'s training data, its noise
 variance ``noise_std`` squared, at least 1e-2). ``noise_std:
 from_attack`` takes the std of the configured attack's noise (Gaussian: its scale;
-uniform: scale / sqrt 3; MAD / MinQ: the scale, their corruptions sit on the ball's
-vertices; failures: 0), ``estimate`` estimates it every step, a number fixes it.
+uniform: scale / sqrt 3; MAD / MinQ and the adaptive attacks (pgd, bias, phase_aware,
+history_poison): the scale, their corruptions sit on or near the ball's vertices;
+failures: 0), ``estimate`` estimates it every step, a number fixes it.
+
+``sanity: true`` (the default of every defense but ``none``) puts a
+:class:`~mdrc_rl.transforms.SensorSanityCheck` in front of the recovery, flagging non-finite
+readings as failed sensors: the defense is then ``Compose(check, recovery)``
+(:func:`recovery_of` and :func:`sanity_check_of` take it apart); a list
+(``sanity: [negative, over_capacity]``) adds those physical checks; ``sanity: false`` gives
+the recovery alone.
 
 Examples:
     >>> round(noise_std_of({"name": "uniform", "scale": 3.0}), 4)
     1.7321
     >>> make_defense({"name": "none"}, ("pressure", "running")) is None
     True
+    >>> defense = make_defense({"name": "last_value"}, ("pressure", "running"))
+    >>> sanity_check_of(defense), recovery_of(defense)
+    (SensorSanityCheck(min_spacing_m=5.0, checks=()), LastValueHold())
+    >>> make_defense({"name": "last_value", "sanity": False}, ("pressure", "running"))
+    LastValueHold()
 """
 
 from __future__ import annotations
@@ -21,10 +34,29 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 
+from torchrl.envs import Compose
+
 from mdrc_rl.transforms.recovery import MDRCRecovery
 from mdrc_rl.transforms.recovery_checkpoint import load_recovery, recovery_path
+from mdrc_rl.transforms.sanity import SensorSanityCheck
 
-_OPTIONS = ("mode", "steps", "repaint_steps", "resamples", "eta", "repaint_eta", "ensemble", "when", "seed")
+#: The physical checks of the default sanity check: none, so only non-finite readings are
+#: flagged. Noise attacks push counts below 0 and past short lanes' capacity (14,933 channel
+#: readings of jinan_1's Gaussian 3.5 episode); treating those as failed sensors made recovery
+#: worse there (MAE 0.80 -> 0.91, ATT 307.0 -> 310.1 s) and would change every stored defended
+#: record under noise. ``sanity: [negative, over_capacity]`` asks for them (docs/sensing.md).
+DEFAULT_CHECKS: tuple[str, ...] = ()
+_OPTIONS = ("mode", "steps", "repaint_steps", "resamples", "eta", "repaint_eta", "ensemble", "when", "seed", "quiet",
+            "noise_window", "bound")  # fmt: skip
+#: What ``quiet: auto`` and ``noise_window: auto`` mean when the noise level is estimated
+#: (``noise_std: estimate``): measured on clean recordings of the bundled cities, the
+#: per-intersection estimate pooled over 4 decisions stays below 1.5 sensor units
+#: (99th percentile 0.5-1.5), and at or above 1.8 under Gaussian or uniform noise of scale 3.5
+#: (1st percentile; docs/results/blind.md).
+BLIND_QUIET, BLIND_WINDOW = 1.5, 4
+#: Defense options left out of a defense's store identity at these values (added after the
+#: first records were made, which behave as these defaults).
+IDENTITY_DEFAULTS = {"sanity": True, "quiet": "auto", "noise_window": "auto", "bound": "training"}
 
 
 def noise_std_of(attack: Mapping | None) -> float:
@@ -34,24 +66,63 @@ def noise_std_of(attack: Mapping | None) -> float:
     name = attack["name"]
     if name == "uniform":
         return float(attack["scale"]) / math.sqrt(3.0)
-    if name in ("gaussian", "mad", "minq"):
+    if name in ("gaussian", "mad", "minq", "pgd", "bias", "phase_aware", "history_poison"):
         return float(attack["scale"])
     return 0.0
 
 
 def make_defense(cfg, features: Sequence[str], attack: Mapping | None = None, seed: int | None = 0):
-    """The recovery transform a defense config describes (None for ``name: none``).
+    """The transform a defense config describes (None for ``name: none``), sanity check included.
 
     Raises:
-        ValueError: unknown name or option, or a model trained on other features.
+        ValueError: unknown name or option, ``sanity`` not a boolean, or a model trained on
+            other features.
     """
     from mdrc_rl.transforms.attacks.factory import as_config_dict
-    from mdrc_rl.transforms.recovery_baselines import KalmanRecovery, LastValueHold
 
     cfg = as_config_dict(cfg)
     name = cfg.pop("name")
     if name == "none":
         return None
+    checks = sanity_checks(cfg.pop("sanity", True))
+    recovery = _recovery(name, cfg, features, attack, seed)
+    return recovery if checks is None else Compose(SensorSanityCheck(features, checks=checks), recovery)
+
+
+def sanity_checks(option) -> tuple[str, ...] | None:
+    """The physical checks a defense's ``sanity`` option asks for; None: no sanity check.
+
+    ``true`` (the default): :data:`DEFAULT_CHECKS`; ``false``: none at all; a list of
+    :data:`~mdrc_rl.transforms.sanity.CHECKS`: those (non-finite readings are always flagged).
+
+    Examples:
+        >>> sanity_checks(True), sanity_checks(False), sanity_checks(["negative", "over_capacity"])
+        ((), None, ('negative', 'over_capacity'))
+    """
+    from mdrc_rl.transforms.sanity import CHECKS
+
+    if isinstance(option, bool):
+        return DEFAULT_CHECKS if option else None
+    if isinstance(option, str) or not isinstance(option, Sequence) or sorted(set(option) - set(CHECKS)):
+        raise ValueError(f"defense option sanity must be true, false or a list of {list(CHECKS)}, got {option!r}")
+    return tuple(c for c in CHECKS if c in option)
+
+
+def recovery_of(defense):
+    """The recovery of a defense :func:`make_defense` built (itself when it has no sanity check)."""
+    return defense[-1] if isinstance(defense, Compose) else defense
+
+
+def sanity_check_of(defense) -> SensorSanityCheck | None:
+    """The sanity check of a defense :func:`make_defense` built, None without one."""
+    if isinstance(defense, Compose) and isinstance(defense[0], SensorSanityCheck):
+        return defense[0]
+    return None
+
+
+def _recovery(name: str, cfg: dict, features: Sequence[str], attack: Mapping | None, seed: int | None):
+    from mdrc_rl.transforms.recovery_baselines import KalmanRecovery, LastValueHold
+
     if name == "last_value":
         return LastValueHold()
     if name not in ("mdrc", "kalman"):
@@ -59,7 +130,9 @@ def make_defense(cfg, features: Sequence[str], attack: Mapping | None = None, se
     model = load_recovery(recovery_path(str(cfg.pop("model"))), features=features)
     noise = cfg.pop("noise_std", "from_attack")
     if name == "kalman":
-        std = noise_std_of(attack) if noise in ("from_attack", "estimate") else float(noise)
+        if noise == "estimate":
+            raise ValueError("defense 'kalman' has no blind mode: give noise_std from_attack (oracle) or a number")
+        std = noise_std_of(attack) if noise == "from_attack" else float(noise)
         return KalmanRecovery(float(model.clean_change_ms) * float(model.scale) ** 2, max(std**2, 1e-2))
     unknown = sorted(set(cfg) - set(_OPTIONS))
     if unknown:
@@ -71,4 +144,9 @@ def make_defense(cfg, features: Sequence[str], attack: Mapping | None = None, se
     else:
         noise_std = float(noise)
     cfg.setdefault("seed", seed)
+    blind = noise_std is None
+    if cfg.get("quiet", "auto") == "auto":
+        cfg["quiet"] = BLIND_QUIET if blind else 0.0
+    if cfg.get("noise_window", "auto") == "auto":
+        cfg["noise_window"] = BLIND_WINDOW if blind else 1
     return MDRCRecovery(model, noise_std=noise_std, **cfg)

@@ -17,10 +17,25 @@ updated. Called directly (``recovery(td)``: replay-buffer samples, or a
 candidate states) it never changes the FIFO: it reads the history from the TensorDict
 if present, else from the FIFO, broadcast over any leading batch dims.
 
+Differentiable queries. With ``differentiable`` True, direct calls run the sampler with
+autograd and BPDA through its clamps (:meth:`~mdrc_rl.diffusion.recovery.DiffusionRecovery.denoise`),
+drawing the sampler's noise from ``query_generator`` when one is set (the attacker's, so the
+defense's own random stream is left alone): a white-box attacker
+(:class:`~mdrc_rl.transforms.attacks.WhiteBoxPGDAttack`) switches it on while it queries,
+with :func:`~mdrc_rl.transforms.attacks.differentiable_defense`. Calls inside an env never
+are differentiable, and no call of either kind changes the FIFO but the env's own.
+
 Modes. ``"denoise"``: partial DDIM on every step. ``"inpaint"``: RePaint of untrusted
 channels only. ``"both"``: denoise, then inpaint. ``"auto"`` (default): inpaint where
 channels are untrusted and denoise unless ``noise_std`` is 0. ``when="flagged"`` recovers
 only the intersections whose mask flags a channel and passes the others through.
+
+Non-finite readings. A channel with a NaN or infinite reading is treated as a failed sensor
+for that decision (untrusted, its non-finite values read 0, the zeros kept under
+``observation_received``), and an output value that is not finite falls back to what was
+received, so nothing non-finite enters the history or reaches the controller. In front of
+the recovery, :class:`~mdrc_rl.transforms.SensorSanityCheck` does the same for every
+physically impossible reading and counts them.
 
 Layout. The observation must have as many features as the model was trained on (checked on
 every call). Inside an env that names its features (``env.features``: TrafficSignalEnv,
@@ -36,7 +51,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
 
 from mdrc_rl import keys
-from mdrc_rl.diffusion.recovery import DiffusionRecovery
+from mdrc_rl.diffusion.recovery import BOUNDS, DiffusionRecovery
 from mdrc_rl.transforms.attacks.base import make_generator
 from mdrc_rl.transforms.state_transform import StatefulStateTransform, fits
 
@@ -60,6 +75,14 @@ class MDRCRecovery(StatefulStateTransform):
         ensemble: Samples averaged per recovery (batched).
         when: ``always`` or ``flagged``.
         seed: Seed of the sampler's noise.
+        quiet: Blind operation (``noise_std=None``): an intersection whose estimated noise
+            std (sensor units) is at most this is left as received (clean traffic's
+            estimates stay below 1.5 on the bundled cities, ``docs/results/blind.md``).
+        noise_window: Blind operation: decisions (this one included) whose per-intersection
+            estimates are pooled, as the root mean square, into the level used. Direct calls
+            read the window an env run left, never change it.
+        bound: ``training`` or ``observation``: how the sampler bounds its x_0 estimates
+            (:meth:`~mdrc_rl.diffusion.recovery.DiffusionRecovery.denoise`).
 
     Raises:
         ValueError: on reset inside an env that observes other features than the model's
@@ -82,6 +105,9 @@ class MDRCRecovery(StatefulStateTransform):
         ensemble: int = 1,
         when: str = "always",
         seed: int | None = 0,
+        quiet: float = 0.0,
+        noise_window: int = 1,
+        bound: str = "training",
     ) -> None:
         super().__init__()
         if not isinstance(model, DiffusionRecovery):
@@ -98,6 +124,24 @@ class MDRCRecovery(StatefulStateTransform):
         self.steps, self.repaint_steps, self.resamples = int(steps), int(repaint_steps), int(resamples)
         self.eta, self.repaint_eta, self.ensemble = float(eta), float(repaint_eta), int(ensemble)
         self.generator = make_generator(seed)
+        if not float(quiet) >= 0:
+            raise ValueError(f"quiet must be >= 0 (sensor units), got {quiet}")
+        if isinstance(noise_window, bool) or not isinstance(noise_window, int) or noise_window < 1:
+            raise ValueError(f"noise_window must be a positive integer (decisions), got {noise_window!r}")
+        if bound not in BOUNDS:
+            raise ValueError(f"bound must be one of {BOUNDS}, got {bound!r}")
+        self.quiet, self.noise_window, self.bound = float(quiet), noise_window, bound
+        #: Direct calls run with gradients (BPDA through the clamps); off by default.
+        self.differentiable = False
+        #: The generator of differentiable direct calls' sampler noise (None: the defense's).
+        self.query_generator: torch.Generator | None = None
+        self.reset_stats()
+
+    def reset_stats(self) -> None:
+        """Zero the counts of :attr:`stats` (kept across episodes until called)."""
+        #: Inside an env: intersection-decisions recovered, denoised (start step > 0), and
+        #: whose noise level was beyond the schedule's reach (started at T, capped).
+        self.stats = {"intersection_decisions": 0, "denoised": 0, "capped": 0}
 
     def required_features(self) -> tuple[str, ...]:
         return tuple(self.model.features)
@@ -106,22 +150,39 @@ class MDRCRecovery(StatefulStateTransform):
     @property
     def _fifo(self) -> torch.Tensor | None:
         """The last H recovered states per intersection, (*env batch, N, H, 12, F)."""
-        return None if self._episode is None else self._episode["fifo"]
+        return None if self._episode is None else self._episode.get("fifo")
 
     @_fifo.setter
     def _fifo(self, fifo: torch.Tensor | None) -> None:
-        self._episode = None if fifo is None else {"fifo": fifo}
+        if fifo is None:
+            self._episode = None
+        else:
+            self._episode = {**(self._episode or {}), "fifo": fifo}
+
+    def _noise_level(self, obs, hist, trusted, valid, lead, update: bool) -> torch.Tensor:
+        """Per-intersection noise std (M,) of a blind step: this decision's robust estimate,
+        pooled (root mean square) with the last ``noise_window - 1`` decisions' of the episode."""
+        estimate = self.model.estimate_noise_std(obs, hist, trusted & valid)
+        if self.noise_window == 1:
+            return estimate
+        kept = None if self._episode is None else self._episode.get("noise")
+        squares = estimate.reshape(*lead, 1) ** 2
+        if kept is not None and fits(kept.shape[:-1], lead):
+            squares = torch.cat([kept.expand(*lead, kept.shape[-1]), squares], dim=-1)
+        if update:
+            self._episode = {**(self._episode or {}), "noise": squares[..., -(self.noise_window - 1):].detach()}
+        return squares.mean(-1).sqrt().reshape(-1)
 
     def _history(self, td, received, trusted) -> torch.Tensor:
         stored = td.get(keys.RECOVERY_HISTORY, None)
         if stored is not None:
-            return stored
+            return stored if bool(stored.isfinite().all()) else torch.where(stored.isfinite(), stored, torch.zeros_like(stored))
         H = self.model.history
         lead = received.shape[:-2]  # (..., N)
         fifo = self._fifo
         if fifo is not None and fits(fifo.shape[:-3], lead):
             return fifo.expand(*lead, *fifo.shape[-3:])
-        warm = received * trusted.unsqueeze(-1)
+        warm = torch.where(trusted.unsqueeze(-1), received, torch.zeros_like(received))
         return warm.unsqueeze(-3).expand(*lead, H, *received.shape[-2:]).clone()
 
     # ------------------------------------------------------------------ recovery
@@ -130,6 +191,10 @@ class MDRCRecovery(StatefulStateTransform):
         batch = received.shape[:-2]  # (..., N)
         mask = td.get(keys.SENSOR_MASK, None)
         trusted = torch.ones_like(received[..., 0], dtype=torch.bool) if mask is None else mask.bool()
+        if not bool(received.isfinite().all()):  # a non-finite reading is a failed sensor
+            finite = received.isfinite()
+            trusted = trusted & finite.all(-1)
+            received = torch.where(finite, received, torch.zeros_like(received))
         valid = td.get(keys.VALID, None)
         valid = torch.ones_like(trusted) if valid is None else valid.bool()
         phase = td.get(keys.PHASE)
@@ -139,20 +204,34 @@ class MDRCRecovery(StatefulStateTransform):
         obs_f, hist_f, trusted_f, valid_f = flat(received), flat(history), flat(trusted), flat(valid)
         phase_f = flat(phase)
         untrusted = ~trusted_f & valid_f
+        grad = self.differentiable and not update  # an env step is never differentiable
+        generator = self.query_generator if grad and self.query_generator is not None else self.generator
         out = obs_f
         if self.mode in ("denoise", "both") or (self.mode == "auto" and self.noise_std != 0.0):
-            out = self.model.denoise(out, hist_f, phase_f, valid_f, self.noise_std, self.steps, self.eta, self.ensemble, self.generator)
+            noise = self.noise_std
+            if noise is None:
+                noise = self._noise_level(obs_f, hist_f, trusted_f, valid_f, batch, update)
+            out = self.model.denoise(out, hist_f, phase_f, valid_f, noise, self.steps, self.eta, self.ensemble, generator,
+                                     quiet=self.quiet, bound=self.bound, differentiable=grad)  # fmt: skip
+            if update:
+                self.stats["denoised"] += int((self.model.last_steps > 0).sum())
+                self.stats["capped"] += int((self.model.last_capped & (self.model.last_steps > 0)).sum())
+        if update:
+            self.stats["intersection_decisions"] += int(obs_f.shape[0])
         if self.mode in ("inpaint", "both", "auto") and bool(untrusted.any()):
-            out = self.model.inpaint(out, ~untrusted, hist_f, phase_f, valid_f, self.repaint_steps, self.resamples, self.repaint_eta, self.ensemble, self.generator)
+            out = self.model.inpaint(out, ~untrusted, hist_f, phase_f, valid_f, self.repaint_steps, self.resamples, self.repaint_eta, self.ensemble, generator,
+                                     differentiable=grad)  # fmt: skip
         if self.when == "flagged":
             flagged = untrusted.any(-1).view(-1, 1, 1)
             out = torch.where(flagged, out, obs_f)
         recovered = out.reshape(received.shape)
+        if not bool(recovered.isfinite().all()):  # never into the history, never to a controller
+            recovered = torch.where(recovered.isfinite(), recovered, received)
         td.set(keys.OBSERVATION_RECEIVED, received)
         td.set(keys.RECOVERY_HISTORY, history)
         td.set(keys.OBSERVATION, recovered)
         if update:
-            self._fifo = torch.cat([history[..., 1:, :, :], recovered.unsqueeze(-3)], dim=-3).detach()
+            self._fifo = torch.cat([history[..., 1:, :, :], recovered.unsqueeze(-3)], dim=-3).detach()  # keeps "noise"
         return td
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
@@ -163,4 +242,6 @@ class MDRCRecovery(StatefulStateTransform):
         return observation_spec
 
     def __repr__(self) -> str:
-        return f"MDRCRecovery(mode={self.mode!r}, noise_std={self.noise_std}, steps={self.steps}, when={self.when!r})"
+        blind = "" if self.noise_std is not None else f", quiet={self.quiet}, noise_window={self.noise_window}"
+        bound = "" if self.bound == "training" else f", bound={self.bound!r}"
+        return f"MDRCRecovery(mode={self.mode!r}, noise_std={self.noise_std}, steps={self.steps}, when={self.when!r}{blind}{bound})"

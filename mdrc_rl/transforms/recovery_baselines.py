@@ -12,6 +12,9 @@ to ``("agents", "observation")``, keeping what arrived under
   textbook scalar filter, with untrusted channels predicted only. ``q`` comes from the data
   (the mean square clean change between decisions), ``r`` is the noise variance.
 
+Both treat a non-finite reading as untrusted (it reads 0 under ``observation_received``),
+so their state and output stay finite.
+
 Examples:
     >>> from torchrl.envs import Compose, TransformedEnv
     >>> from mdrc_rl.testing import MockSignalEnv
@@ -43,13 +46,18 @@ class _StatefulRecovery(StatefulStateTransform):
         received = td.get(keys.OBSERVATION)
         mask = td.get(keys.SENSOR_MASK, None)
         trusted = torch.ones_like(received[..., 0], dtype=torch.bool) if mask is None else mask.bool()
+        trusted = trusted.unsqueeze(-1)
+        if not bool(received.isfinite().all()):  # a non-finite reading is never trusted
+            finite = received.isfinite()
+            trusted = trusted & finite
+            received = torch.where(finite, received, torch.zeros_like(received))
         state = self._episode
         if state is not None and not fits(next(iter(state.values())).shape, received.shape):
             state = None
-        recovered, new_state = self.step(received, trusted.unsqueeze(-1), state)
+        recovered, new_state = self.step(received, trusted, state)
         valid = td.get(keys.VALID, None)
         if valid is not None:
-            recovered = recovered * valid.unsqueeze(-1).to(recovered.dtype)
+            recovered = torch.where(valid.bool().unsqueeze(-1), recovered, torch.zeros_like(recovered))
         td.set(keys.OBSERVATION_RECEIVED, received)
         td.set(keys.OBSERVATION, recovered)
         if update:
@@ -94,7 +102,7 @@ class KalmanRecovery(_StatefulRecovery):
             return x, {"x": x, "p": p}
         x, p = state["x"].expand_as(received), state["p"].expand_as(received) + self.q
         gain = torch.where(trusted, p / (p + self.r), torch.zeros_like(p))
-        x = x + gain * (received - x)
+        x = x + gain * torch.where(trusted, received - x, torch.zeros_like(x))
         p = (1 - gain) * p
         return x, {"x": x, "p": p}
 

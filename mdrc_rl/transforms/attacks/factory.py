@@ -5,6 +5,12 @@ A config is a mapping with ``name`` and the attack's arguments; failure attacks 
 them; MAD and MinQ may carry ``knows_defense: true``: they then query the defense followed
 by the controller, so the defense must be given. ``name: none`` means no attack.
 
+The adaptive attacks (docs/adaptive_attacks.md) are given what they adapt to: ``pgd``
+(:class:`WhiteBoxPGDAttack`) the controller and, unless ``through_defense: false``, the
+defense, differentiated through; ``history_poison`` the defense whose history it poisons;
+``phase_aware`` the controller (its ``avoid`` pattern asks for the clean choice);
+``bias`` nothing. Without a defense they attack what is there.
+
 Examples:
     >>> make_attack({"name": "gaussian", "scale": 3.5}, seed=0)
     GaussianNoiseAttack(scale=3.5)
@@ -28,8 +34,11 @@ from mdrc_rl.transforms.attacks.failures import (
     RandomChannelFailureAttack,
     SensorFailureAttack,
 )
+from mdrc_rl.transforms.attacks.history_poisoning import HistoryPoisoningAttack
 from mdrc_rl.transforms.attacks.noise import GaussianNoiseAttack, UniformNoiseAttack
 from mdrc_rl.transforms.attacks.policy_aware import MADAttack, MinQAttack
+from mdrc_rl.transforms.attacks.structured import ConstantBiasAttack, PhaseAwareAttack
+from mdrc_rl.transforms.attacks.white_box import WhiteBoxPGDAttack
 
 _POLICY = ("scale", "queries", "rounds", "method", "pgd_steps", "per_intersection", "objective")
 #: Attack name -> (class, its config arguments, whether it queries the policy, seeded).
@@ -41,7 +50,14 @@ ATTACKS: dict[str, tuple[type, tuple[str, ...], bool, bool]] = {
     "sensor_failure": (SensorFailureAttack, ("directions",), False, False),
     "intersection_failure": (IntersectionFailureAttack, ("rate", "resample"), False, True),
     "random_missing": (RandomChannelFailureAttack, ("rate",), False, True),
-}
+    "pgd": (WhiteBoxPGDAttack, ("scale", "steps", "step_size", "random_start", "eot", "loss", "per_intersection"), True, True),
+    "bias": (ConstantBiasAttack, ("scale", "sign", "features"), False, False),
+    "phase_aware": (PhaseAwareAttack, ("scale", "pattern", "features"), False, False),
+    "history_poison": (HistoryPoisoningAttack, ("scale", "ramp_decisions", "method", "sign", "features", "steps",
+                                                 "step_size", "random_start", "eot"), False, True),
+}  # fmt: skip
+#: What the adaptive attacks are given besides their arguments: the controller, the defense.
+ADAPTIVE_INPUTS: dict[str, tuple[str, ...]] = {"pgd": ("defense",), "phase_aware": ("policy",), "history_poison": ("defense",)}
 
 
 def as_config_dict(cfg) -> dict:
@@ -66,11 +82,13 @@ def make_attack(cfg, policy=None, seed: int | None = None, defense=None):
 
     Args:
         cfg: Mapping (or OmegaConf node) with ``name`` and the attack's arguments.
-        policy: What the policy-aware attacks (``mad``, ``minq``) query: the controller.
+        policy: What the policy-aware attacks (``mad``, ``minq``, ``pgd``, ``phase_aware``)
+            query: the controller.
         seed: Seed of the attack's draws (and of its detector's, offset by one).
         defense: The defense in front of the controller. An attack with
             ``knows_defense: true`` queries ``TensorDictSequential(defense, policy)``; the
-            defense's direct calls read its live history and never change it.
+            adaptive ``pgd`` and ``history_poison`` differentiate through it. Its direct
+            calls read its live history and never change it.
 
     Raises:
         ValueError: Unknown name or argument, a policy-aware attack without a policy, or
@@ -94,6 +112,8 @@ def make_attack(cfg, policy=None, seed: int | None = None, defense=None):
     if name not in ATTACKS:
         raise ValueError(f"unknown attack {name!r}; expected one of {['none', *ATTACKS]}")
     cls, arguments, needs_policy, seeded = ATTACKS[name]
+    through_defense = bool(cfg.pop("through_defense", True)) if name == "pgd" else True
+    given = {"policy": policy, "defense": defense if through_defense else None}
     unknown = sorted(set(cfg) - set(arguments))
     if unknown:
         raise ValueError(f"attack {name!r} takes {list(arguments)}, got unknown {unknown}")
@@ -101,6 +121,7 @@ def make_attack(cfg, policy=None, seed: int | None = None, defense=None):
         cfg["directions"] = tuple(cfg["directions"])
     if seeded:
         cfg["seed"] = seed
+    cfg.update({what: given[what] for what in ADAPTIVE_INPUTS.get(name, ())})
     if needs_policy:
         if policy is None:
             raise ValueError(f"attack {name!r} queries the policy: pass policy=<controller module>")
@@ -135,6 +156,8 @@ def attack_label(cfg) -> str:
         label = "sensor_failure_" + "".join(cfg.get("directions", ("W",)))
     elif name in ("intersection_failure", "random_missing"):
         label = f"{name}_{float(cfg.get('rate', 0.125)):g}"
+    elif name in ADAPTIVE_LABELS:
+        label = ADAPTIVE_LABELS[name](cfg)
     else:
         label = f"{name}_{float(cfg.get('scale'))}"
         if cfg.get("method", "query") != "query":
@@ -152,3 +175,46 @@ def attack_label(cfg) -> str:
     if detector:
         label += f"_det_r{float(detector.get('recall', 1.0)):g}_p{float(detector.get('precision', 1.0)):g}"
     return label
+
+
+def _features(cfg) -> str:
+    features = cfg.get("features")
+    return "" if features is None else "_f" + "".join(str(int(f)) for f in features)
+
+
+def _pgd_label(cfg) -> str:
+    label = f"pgd_{float(cfg.get('scale', 4.0))}_s{int(cfg.get('steps', 20))}"
+    if int(cfg.get("eot", 1)) > 1:
+        label += f"_eot{int(cfg['eot'])}"
+    if cfg.get("loss", "margin") != "margin":
+        label += f"_{cfg['loss']}"
+    if cfg.get("step_size") is not None:
+        label += f"_a{float(cfg['step_size']):g}"
+    if not cfg.get("random_start", True):
+        label += "_zerostart"
+    if not cfg.get("per_intersection", True):
+        label += "_joint"
+    return label + ("" if cfg.get("through_defense", True) else "_unaware")
+
+
+def _bias_label(cfg) -> str:
+    return f"bias_{float(cfg.get('scale', 4.0))}" + ("_neg" if int(cfg.get("sign", 1)) < 0 else "") + _features(cfg)
+
+
+def _phase_label(cfg) -> str:
+    return f"phase_{cfg.get('pattern', 'hold')}_{float(cfg.get('scale', 4.0))}" + _features(cfg)
+
+
+def _poison_label(cfg) -> str:
+    method = cfg.get("method", "drift")
+    label = f"poison_{method}_{float(cfg.get('scale', 4.0))}_r{int(cfg.get('ramp_decisions', 8))}"
+    if method == "drift":
+        return label + ("_neg" if int(cfg.get("sign", 1)) < 0 else "") + _features(cfg)
+    label += f"_s{int(cfg.get('steps', 10))}"
+    if int(cfg.get("eot", 1)) > 1:
+        label += f"_eot{int(cfg['eot'])}"
+    return label + ("" if cfg.get("step_size") is None else f"_a{float(cfg['step_size']):g}")
+
+
+#: Labels of the adaptive attacks (attack_label).
+ADAPTIVE_LABELS = {"pgd": _pgd_label, "bias": _bias_label, "phase_aware": _phase_label, "history_poison": _poison_label}

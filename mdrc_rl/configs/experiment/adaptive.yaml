@@ -1,0 +1,33 @@
+# @package _global_
+# `mdrc blind-report experiment=adaptive report=docs/results/adaptive.md`: attacks that know the
+# defense (white-box PGD through MDRC + controller, bias, phase-aware patterns, history
+# poisoning), undefended and with MDRC oracle / blind, against issue 12's targets.
+title: "Adaptive attacks: an attacker who knows the defense"
+experiment_name: adaptive
+intro:
+  - "Every attack here has an l-inf budget of 4.0 sensor units on existing channels (docs/adaptive_attacks.md);"
+  - "white-box PGD (20 steps) differentiates through the sanity check, MDRC (straight-through at its clamps) and"
+  - "the controller. MDRC oracle is told noise std 4.0 (the budget); MDRC blind estimates it. No hardening yet:"
+  - "this is the baseline the hardening must beat."
+scenarios: [jinan_1]
+controllers: [advanced_mplight, advanced_max_pressure]
+seeds: [0, 1, 2]
+attacks:
+  - pgd
+  - bias
+  - phase_aware
+  - history_poison
+  - history_lookahead
+defenses:
+  MDRC oracle: mdrc
+  MDRC blind: "mdrc:noise_std=estimate"
+detector_attacks: []
+detector_defenses: {}
+fixed_level_defense: ""
+calibration_controller: ""
+ratio_targets:
+  pgd: 1.5
+  bias: 1.15
+  phase_aware: 1.15
+  history_poison: 1.15
+  history_lookahead: 1.15

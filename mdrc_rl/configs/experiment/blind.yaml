@@ -1,0 +1,28 @@
+# @package _global_
+# `mdrc blind-report`: MDRC without the attack's noise level or a perfect fault detector,
+# beside the oracle rows of the same cells (docs/results/blind.md).
+scenarios: [jinan_1, hangzhou_1]
+controllers: [advanced_max_pressure, advanced_mplight]
+seeds: [0, 1, 2]
+attacks:
+  - "gaussian:scale=3.5"
+  - "uniform:scale=3.5"
+  - "minq:scale=4.0"
+  - mask_50
+defenses:
+  MDRC oracle: mdrc
+  MDRC blind: "mdrc:noise_std=estimate"
+  MDRC blind, observation bound: "mdrc:noise_std=estimate,bound=observation"
+# The 50% mask seen through imperfect fault detectors, blind MDRC.
+detector_attacks:
+  - {name: sensor_failure, directions: [W, E], detector: {recall: 0.6, precision: 1.0}}
+  - {name: sensor_failure, directions: [W, E], detector: {recall: 0.8, precision: 1.0}}
+  - {name: sensor_failure, directions: [W, E], detector: {recall: 0.9, precision: 1.0}}
+  - {name: sensor_failure, directions: [W, E], detector: {recall: 1.0, precision: 0.8}}
+detector_defenses:
+  MDRC blind: "mdrc:noise_std=estimate"
+# On clean runs only: what a fixed, attack-sized level costs when no attack is on.
+fixed_level_defense: "mdrc:noise_std=3.5"
+oracle_label: MDRC oracle
+blind_label: MDRC blind
+calibration_controller: advanced_max_pressure

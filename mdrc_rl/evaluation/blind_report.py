@@ -1,0 +1,291 @@
+"""``docs/results/blind.md``: MDRC as deployed, without the attack's noise level or a perfect detector.
+
+Every closed-loop result elsewhere gives MDRC the attack's noise level (``noise_std:
+from_attack``) and, under sensor failures, the true failure mask. Here the same cells run
+**blind**: ``noise_std: estimate`` (a robust per-intersection estimate pooled over the last
+decisions, intersections estimated quiet left as received, ``mdrc_rl.transforms.defense_factory``)
+and failures seen through an imperfect :class:`~mdrc_rl.transforms.FaultDetector`. Beside each
+blind row stands the oracle row of the same cell, and for every MDRC run the share of
+intersection-decisions it denoised, the share whose level was beyond the schedule's reach
+(denoising started at T: the cap), and, on clean runs, the share of the controller's decisions
+it changed.
+
+The calibration of the estimate (its percentiles on clean recordings and under noise) is
+computed from the committed recordings of ``docs/results/store/trajectories``.
+"""
+
+from __future__ import annotations
+
+import platform
+import statistics
+from pathlib import Path
+
+import torch
+
+from mdrc_rl.configs import option_from_spec, resolve_option
+from mdrc_rl.evaluation.attacks_report import describe
+from mdrc_rl.evaluation.grid import mean_std, run_grid
+from mdrc_rl.evaluation.store import ResultStore, canonical
+
+
+def _attack(spec) -> dict:
+    return option_from_spec("attack", spec) if isinstance(spec, str) else resolve_option("attack", spec)
+
+
+def _defense(spec) -> dict:
+    return option_from_spec("defense", spec) if isinstance(spec, str) else resolve_option("defense", spec)
+
+
+def _title(attack: dict) -> str:
+    detector = attack.get("detector")
+    text = describe(attack)
+    if detector:
+        text += f", detector recall {detector['recall']:g} / precision {detector['precision']:g}"
+    elif attack["name"] in ("sensor_failure", "intersection_failure", "random_channel_failure"):
+        text += ", perfect detector"
+    return text
+
+
+def calibration(recordings, levels=(("clean", 0.0, "gaussian"), ("Gaussian 1.0", 1.0, "gaussian"),
+                                    ("Gaussian 3.5", 3.5, "gaussian"), ("uniform 3.5", 3.5, "uniform")),
+                window: int = 4, seed: int = 0) -> dict[str, dict[str, list[float]]]:  # fmt: skip
+    """Percentiles (1, 50, 99) of the pooled per-intersection estimate on recorded clean episodes.
+
+    For each recording (a trajectory file) and level: noise of that kind is added to every
+    decision's state, each intersection's robust estimate is taken against its previous clean
+    state, and pooled as the root mean square over ``window`` decisions, as blind MDRC does.
+    """
+    from mdrc_rl.collectors import load_trajectories
+    from mdrc_rl.diffusion.noise_level import robust_noise_level
+
+    out: dict = {}
+    for path in recordings:
+        data = load_trajectories(path)
+        states, valid = data["states"][0], data["valid"]  # (T, N, 12, F)
+        g = torch.Generator().manual_seed(seed)
+        rows = {}
+        for label, scale, kind in levels:
+            noise = torch.randn(states[1:].shape, generator=g) if kind == "gaussian" else torch.rand(states[1:].shape, generator=g) * 2 - 1
+            obs = states[1:] + scale * noise
+            est = torch.stack([robust_noise_level(obs[t], states[t], valid) for t in range(obs.shape[0])])  # (T-1, N)
+            squares = est**2
+            pooled = torch.stack([squares[max(0, t - window + 1) : t + 1].mean(0) for t in range(squares.shape[0])]).sqrt()
+            rows[label] = [float(q) for q in torch.quantile(pooled.flatten(), torch.tensor([0.01, 0.5, 0.99]))]
+        out[str(data["scenario"])] = rows
+    return out
+
+
+def run(cfg, store: ResultStore, compute: bool = True) -> list[dict]:
+    """Every episode of the report (undefended, oracle and blind cells), running what is missing."""
+    from omegaconf import OmegaConf
+
+    env = OmegaConf.to_container(cfg.env, resolve=True)
+    attacks = [_attack(a) for a in OmegaConf.to_container(cfg.attacks, resolve=True)]
+    defenses = [_defense(d) for d in OmegaConf.to_container(cfg.defenses, resolve=True).values()]
+    results = run_grid(store, list(cfg.scenarios), list(cfg.controllers), list(cfg.seeds), attacks=[None, *attacks], env=env,
+                       progress=cfg.progress, run=compute)  # fmt: skip
+    results += run_grid(store, list(cfg.scenarios), list(cfg.controllers), list(cfg.seeds), attacks=[None, *attacks],
+                        defenses=defenses, env=env, progress=cfg.progress, run=compute)  # fmt: skip
+    detected = [_attack(a) for a in OmegaConf.to_container(cfg.detector_attacks, resolve=True)]
+    blind = [_defense(d) for d in OmegaConf.to_container(cfg.detector_defenses, resolve=True).values()]
+    results += run_grid(store, list(cfg.scenarios), list(cfg.controllers), list(cfg.seeds), attacks=detected, defenses=blind,
+                        env=env, progress=cfg.progress, run=compute)  # fmt: skip
+    if cfg.fixed_level_defense:
+        results += run_grid(store, list(cfg.scenarios), list(cfg.controllers), list(cfg.seeds),
+                            defenses=[_defense(cfg.fixed_level_defense)], env=env, progress=cfg.progress, run=compute)  # fmt: skip
+    return results
+
+
+def _groups(results) -> dict:
+    """(scenario, controller, attack, defense without its checkpoint hash) -> the runs of that cell."""
+    from mdrc_rl.scenarios.load import scenario_label
+
+    out: dict = {}
+    for r in results:
+        c = r["config"]
+        key = (scenario_label(c["scenario"]), r["controller"], canonical(c["attack"]),
+               canonical({k: v for k, v in c["defense"].items() if k != "checkpoint_sha256"}))  # fmt: skip
+        out.setdefault(key, []).append(r)
+    return out
+
+
+def _plain(defense: dict) -> str:
+    from mdrc_rl.evaluation.grid import defense_identity
+
+    return canonical({k: v for k, v in defense_identity(defense).items() if k != "checkpoint_sha256"})
+
+
+def _cell(runs, base: float | None) -> str:
+    if not runs:
+        return "–"
+    att = [r["att"] for r in runs]
+    ratio = f" ({statistics.fmean(att) / base:.3f}×)" if base else ""
+    return f"{mean_std(att)}{ratio}"
+
+
+def _shares(runs) -> str:
+    if not runs or "denoised_share" not in runs[0]:
+        return "–"
+    denoised = statistics.fmean(r["denoised_share"] for r in runs)
+    capped = statistics.fmean(r["capped_share"] for r in runs)
+    changed = [r["decisions_changed"] for r in runs if "decisions_changed" in r]
+    text = f"{denoised:.0%} / {capped:.0%}"
+    return text + (f" / {statistics.fmean(changed):.1%}" if changed else "")
+
+
+def render(cfg, results: list[dict], command: str, calib: dict) -> str:
+    """The Markdown report."""
+    from omegaconf import OmegaConf
+
+    groups = _groups(results)
+    attacks = [_attack(a) for a in OmegaConf.to_container(cfg.attacks, resolve=True)]
+    defenses = {label: _defense(d) for label, d in OmegaConf.to_container(cfg.defenses, resolve=True).items()}
+    detected = [_attack(a) for a in OmegaConf.to_container(cfg.detector_attacks, resolve=True)]
+    blind = {label: _defense(d) for label, d in OmegaConf.to_container(cfg.detector_defenses, resolve=True).items()}
+    none = canonical({"name": "none"})
+    seeds = ", ".join(map(str, cfg.seeds))
+    lines = [
+        f"# {cfg.title}",
+        "",
+        *(list(cfg.intro) + [""] if cfg.intro else []),
+        f"Made by: `{command}` (the `{cfg.experiment_name}` experiment; every episode is a record of `docs/results/store/`).",
+        f"ATT (s, mean ± std over seeds {seeds}) and / clean undefended. **oracle**: the attack's noise level and the true",
+        "failure mask, as in every other report. **blind**: `noise_std: estimate`: each intersection's noise std is",
+        "the median absolute change of its channels since its last recovered state (/ 0.6745), pooled as the root mean",
+        "square over the last 4 decisions; an intersection at most 1.5 sensor units noisy is left as received; the",
+        "DDIM start step is chosen per intersection. **observation bound**: the sampler's x_0 bound lifted to each",
+        "element's received magnitude + 3 noise stds (the training bound is 1.5 x the largest training value, so a jam",
+        "is cut to it). The model is the shipped `jinan_2` (jinan_1 shares its network; hangzhou_1 does not).",
+        "Shares (MDRC columns, second table): intersection-decisions denoised / capped (noise beyond the schedule's",
+        "reach, so denoising started at T) / controller decisions changed: the action on the recovered state differs",
+        "from the action on the delivered one at the same decision (on a clean run, what MDRC costs; under attack, what",
+        "it corrects, or miscorrects).",
+        f"The model's schedule reaches noise of std {_reach(defenses[cfg.oracle_label]):.2f} sensor units (step T): every cell",
+        "at 3.5 or 4.0 starts at T, capped, for the oracle as for the blind estimate. Records made before the",
+        "shares were counted show – there.",
+        f"Machine: {platform.machine()}, 2 vCPUs, Python {platform.python_version()}.",
+        "",
+    ]
+    if calib:
+        levels = list(next(iter(calib.values())))
+        lines += ["## The estimate on clean and noisy traffic", "",
+                  "Percentiles 1 / 50 / 99 of the pooled per-intersection estimate (sensor units) on recorded clean episodes",
+                  "(Advanced-MaxPressure, seed 0), with noise added to every decision. The quiet level 1.5 sits above every clean",
+                  "99th percentile and below every 1st percentile at scale 3.5; noise of std 1.0 is mostly left alone.", "",
+                  "| city | " + " | ".join(levels) + " |", "|---|" + "---|" * len(levels)]  # fmt: skip
+        for city, rows in calib.items():
+            lines.append(f"| {city} | " + " | ".join(" / ".join(f"{v:.2f}" for v in rows[lv]) for lv in levels) + " |")
+        lines.append("")
+    lines += _targets(cfg, groups)
+    verdicts = []
+    for scenario in cfg.scenarios:
+        for controller in cfg.controllers:
+            clean = groups.get((scenario, controller, none, none), [])
+            base = statistics.fmean(r["att"] for r in clean) if clean else None
+            labels = list(defenses)
+            lines += [f"## {scenario}, {controller}", "", f"Clean, undefended: {mean_std([r['att'] for r in clean]) if clean else '–'} s.", "",
+                      "| attack | undefended | " + " | ".join(labels) + " |", "|---|---|" + "---|" * len(labels)]  # fmt: skip
+            share_lines = ["| attack | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]
+            for attack in [{"name": "none"}, *attacks]:
+                a = canonical(resolve_option("attack", attack))
+                cells = [_cell(groups.get((scenario, controller, a, none)), base)]
+                shares = []
+                row = {}
+                for label, d in defenses.items():
+                    runs = groups.get((scenario, controller, a, _plain(d)))
+                    row[label] = runs
+                    cells.append(_cell(runs, base))
+                    shares.append(_shares(runs))
+                title = "clean" if attack["name"] == "none" else _title(resolve_option("attack", attack))
+                lines.append(f"| {title} | " + " | ".join(cells) + " |")
+                share_lines.append(f"| {title} | " + " | ".join(shares) + " |")
+                verdicts += _verdict(cfg, scenario, controller, title, row, base)
+            for attack in detected:
+                a = canonical(attack)
+                cells = ["–"]
+                row = {}
+                for label in defenses:
+                    match = [v for k, v in blind.items() if k == label]
+                    runs = groups.get((scenario, controller, a, _plain(match[0]))) if match else None
+                    row[label] = runs
+                    cells.append(_cell(runs, base))
+                lines.append(f"| {_title(attack)} | " + " | ".join(cells) + " |")
+                perfect = canonical(resolve_option("attack", {**attack, "detector": None}))
+                row[cfg.oracle_label] = groups.get((scenario, controller, perfect, _plain(defenses[cfg.oracle_label])))
+                verdicts += _verdict(cfg, scenario, controller, _title(attack) + " (oracle: the perfect detector)", row, base)
+            fixed = groups.get((scenario, controller, none, _plain(_defense(cfg.fixed_level_defense)))) if cfg.fixed_level_defense else None
+            if fixed and base:
+                changed = statistics.fmean(r["decisions_changed"] for r in fixed)
+                lines += ["", f"On clean traffic, MDRC told a fixed noise level (`{cfg.fixed_level_defense}`, what an oracle "
+                          f"setting does when no attack is on): {_cell(fixed, base)}, {changed:.1%} of the decisions changed."]  # fmt: skip
+            lines += ["", *share_lines, ""]
+    if verdicts:
+        lines += ["## Against the targets", "", *verdicts, ""]
+        if detected and any("detector" in v and "missed" in v for v in verdicts):
+            lines += ["Why the imperfect detectors miss: a failed sensor the detector misses reads 0 and is trusted, so",
+                      "it is not inpainted and its 0 reaches the controller as an empty approach; the noise estimate is",
+                      "a median, and a few zeroed channels do not move it. A consistency check of each channel against",
+                      "the model's prediction from the recovered history (issue 12, hardening) is what would catch them;",
+                      "it is not built yet. False alarms (precision 0.8) cost little: a trusted channel inpainted.", ""]  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def _targets(cfg, groups) -> list[str]:
+    """Per attack: the largest ATT / clean of each defense over the report's cities and controllers, against ``ratio_targets``."""
+    if not cfg.ratio_targets:
+        return []
+    from omegaconf import OmegaConf
+
+    none = canonical({"name": "none"})
+    targets = OmegaConf.to_container(cfg.ratio_targets, resolve=True)
+    defenses = {label: _defense(d) for label, d in OmegaConf.to_container(cfg.defenses, resolve=True).items()}
+    lines = ["## Against the targets: the worst ATT / clean over " + ", ".join(f"{s}" for s in cfg.scenarios) + " and "
+             + ", ".join(cfg.controllers), "",
+             "| attack | target | undefended | " + " | ".join(defenses) + " |", "|---|---|---|" + "---|" * len(defenses)]  # fmt: skip
+    for spec, target in targets.items():
+        a = canonical(_attack(spec))
+        cells = []
+        for d in [none, *(_plain(x) for x in defenses.values())]:
+            worst = None
+            for scenario in cfg.scenarios:
+                for controller in cfg.controllers:
+                    clean, runs = groups.get((scenario, controller, none, none)), groups.get((scenario, controller, a, d))
+                    if clean and runs:
+                        ratio = statistics.fmean(r["att"] for r in runs) / statistics.fmean(r["att"] for r in clean)
+                        worst = ratio if worst is None else max(worst, ratio)
+            cells.append("–" if worst is None else f"{worst:.2f}×" + ("" if d == none else (" met" if worst <= target else " **missed**")))
+        lines.append(f"| {_title(_attack(spec))} | ≤ {target:g}× | " + " | ".join(cells) + " |")
+    return [*lines, ""]
+
+
+def _reach(defense: dict) -> float:
+    """The noise std (sensor units) the defense's model starts at step T for."""
+    from mdrc_rl.transforms.recovery_checkpoint import load_recovery, recovery_path
+
+    return load_recovery(recovery_path(str(defense["model"]))).reach
+
+
+def _verdict(cfg, scenario: str, controller: str, title: str, row: dict, base: float | None) -> list[str]:
+    """Blind within 2% of oracle on every cell, and within 1% of clean ATT on the clean run."""
+    oracle, blind = row.get(cfg.oracle_label), row.get(cfg.blind_label)
+    if not oracle or not blind or not base:
+        return []
+    o, b = statistics.fmean(r["att"] for r in oracle), statistics.fmean(r["att"] for r in blind)
+    if title == "clean":
+        gap = b / base - 1.0
+        ok = abs(gap) <= 0.01
+        return [f"- {scenario}, {controller}, clean: blind {gap:+.1%} against clean ATT (target within 1%): "
+                f"{'met' if ok else 'missed'}."]  # fmt: skip
+    gap = b / o - 1.0
+    spread = max(statistics.pstdev([r["att"] for r in oracle]), statistics.pstdev([r["att"] for r in blind])) / o
+    verdict = "met" if gap <= 0.02 else f"missed by {gap - 0.02:.1%}"
+    return [f"- {scenario}, {controller}, {title}: blind {gap:+.1%} against oracle (target at most +2%; seed spread "
+            f"{spread:.1%}): {verdict}."]  # fmt: skip
+
+
+def report(store: ResultStore, cfg, command: str) -> str:
+    """Run what is missing (unless ``render_only``), then render."""
+    results = run(cfg, store, compute=not cfg.render_only)
+    calib = calibration(sorted(Path(cfg.store, "trajectories").glob(f"*__{cfg.calibration_controller}__seeds0--*.pt"))) \
+        if cfg.calibration_controller else {}
+    return render(cfg, results, command, calib)

@@ -1,0 +1,245 @@
+"""``docs/results/meta_data.md``: what a meta-model should learn from, and how it should scale.
+
+Two choices of :mod:`mdrc_rl.trainers.reptile` that ``meta.md`` takes for granted, measured
+on held-out networks (leave one network out, as there):
+
+- **Data.** ``light``: one clean Advanced-MaxPressure episode per source city (what
+  ``meta.md``'s models learn from). ``wide``: each source city's buffer of
+  ``mdrc collect`` episodes that reach congestion and unusual states (FixedTime jams,
+  exploration, the clean copy of an attacked run) beside that episode. The wide models take
+  ``wide_meta_epochs`` meta-epochs so that both spend about the same number of gradient steps.
+- **Scaling.** ``shared``: one scaling from the pooled sources, stored in the model.
+  ``per-city``: each source scaled by its own statistics in training; in the target the model is
+  rescaled from the target's K clean few-shot samples (seed ``data_seed``, no evaluation data)
+  and its weights are used zero-shot.
+
+Each model's fidelity is measured on replayed target episodes recorded under
+Advanced-MaxPressure (light traffic) and FixedTime (jams), and in closed loop. MDRC runs with
+the oracle noise level (the attack's scale), labelled as such. Records live in the result
+store; models are artefacts of ``model_store``, keyed by what they were trained on.
+"""
+
+from __future__ import annotations
+
+import platform
+import statistics
+from pathlib import Path
+
+from mdrc_rl.configs import option_from_spec
+from mdrc_rl.evaluation.attacks_report import describe
+from mdrc_rl.evaluation.grid import defense_identity, mean_std, run_grid
+from mdrc_rl.evaluation.meta_models import _train, city_recording, meta_model, meta_model_of
+from mdrc_rl.evaluation.meta_report import fidelity_cell
+from mdrc_rl.evaluation.recovery_report import run_fidelity
+from mdrc_rl.evaluation.store import ResultStore, canonical, checkpoint_sha256
+from mdrc_rl.scenarios.load import scenario_label
+
+
+def wide_buffers(cfg, sources, progress: bool, collect_missing: bool = True) -> list[tuple[dict, Path]]:
+    """Each source city's buffer of the ``wide`` episodes (collected when missing): ``(identity, folder)``."""
+    from mdrc_rl.collectors import CityBuffer, collect
+
+    if collect_missing:
+        for episode in cfg.wide_episodes:
+            collect(list(sources), controller=episode["controller"], seeds=[int(episode["seed"])],
+                    epsilon=float(episode.get("epsilon", 0.0)), attack=episode.get("attack"), root=cfg.buffers_root,
+                    workers=1, progress=progress)  # fmt: skip
+    out = []
+    for source in sources:
+        folder = Path(cfg.buffers_root) / scenario_label(source)
+        if not (folder / "buffer.json").is_file():
+            raise ValueError(f"no buffer at {folder}; run without render_only to collect it")
+        buffer = CityBuffer.open(folder)
+        episodes = buffer.episodes()
+        if len(episodes) != len(cfg.wide_episodes):
+            raise ValueError(f"the buffer {buffer.path} holds {len(episodes)} episodes, the experiment names "
+                             f"{len(cfg.wide_episodes)}; give this experiment its own buffers_root")  # fmt: skip
+        identity = {"buffer": buffer.settings, "episodes": sorted((e["settings"] for e in episodes.values()), key=canonical)}
+        out.append((identity, buffer.path))
+    return out
+
+
+def rescaled_model(store: ResultStore, base: Path, target, cfg, train: bool = True) -> Path:
+    """``base`` rescaled from the target's K clean samples (its weights unchanged), as an artefact."""
+    from mdrc_rl.collectors import load_trajectories
+    from mdrc_rl.trainers.fewshot import FewShotConfig, few_shot_samples
+    from mdrc_rl.trainers.recovery_trainer import training_windows
+    from mdrc_rl.trainers.windows import rescaled
+    from mdrc_rl.transforms.recovery_checkpoint import load_recovery
+
+    rec, path = city_recording(store, target, int(cfg.data_seed), cfg.progress)
+    shots = FewShotConfig(samples=int(cfg.samples), steps=0, eval_seeds=list(cfg.seeds))
+    key = {"method": "rescaled", "base": checkpoint_sha256(base), "target": rec, "samples": int(cfg.samples)}
+
+    def fit():
+        samples = few_shot_samples(load_trajectories(path), shots)
+        model = rescaled(load_recovery(base), training_windows(samples, shots.history, shots.window, shots.samples))
+        return model, {"rescaled_from": checkpoint_sha256(base), "samples": int(cfg.samples), "seed": int(cfg.data_seed)}
+
+    return _train(store, key, f"rescaled{cfg.samples}__{Path(base).stem.split('--')[0]}__{scenario_label(target)}", fit, train)
+
+
+def models(cfg, held: dict, model_store: ResultStore, train: bool = True) -> dict[str, str]:
+    """Label -> checkpoint of every model of one held-out city (trained when missing)."""
+    target, sources, seed = held["target"], list(held["sources"]), int(cfg.source_seed)
+    out = {}
+    for method in cfg.methods:
+        light = {"meta_epochs": int(cfg.meta_epochs)}
+        out[f"{method}, light, shared"] = str(meta_model(model_store, method, sources, seed, light, cfg.progress, train))
+        per_city = meta_model(model_store, method, sources, seed, {**light, "scaling": "per_city"}, cfg.progress, train)
+        out[f"{method}, light, per-city"] = str(rescaled_model(model_store, per_city, target, cfg, train))
+        data = wide_buffers(cfg, sources, cfg.progress, collect_missing=train)
+        for epochs in cfg.wide_meta_epochs:
+            wide = {"meta_epochs": int(epochs), "buffer_per_intersection": 240 * len(cfg.wide_episodes)}
+            label = f"{method}__wide__{'+'.join(scenario_label(s) for s in sources)}"
+            out[f"{method}, wide ({epochs} ep.), shared"] = str(meta_model_of(model_store, method, data, wide, label,
+                                                                                cfg.progress, train))  # fmt: skip
+    return out
+
+
+def run(cfg, store: ResultStore, model_store: ResultStore, compute: bool = True) -> dict:
+    """Train what is missing, then every fidelity and closed-loop result; per held-out city."""
+    from omegaconf import OmegaConf
+
+    env = OmegaConf.to_container(cfg.env, resolve=True)
+    out = {}
+    for name, held in cfg.held_out.items():
+        held = OmegaConf.to_container(held, resolve=True)
+        found = models(cfg, held, model_store, train=compute)
+        defenses = {"corrupted input": "none", **{label: f"mdrc:model={path}" for label, path in found.items()}}
+        fidelity = {recorded_by: run_fidelity(store, [held["target"]], list(cfg.fidelity_attacks), defenses, recorded_by, 0,
+                                              progress=cfg.progress, compute=compute)
+                    for recorded_by in cfg.recorded_by}  # fmt: skip
+        attacks = [option_from_spec("attack", s) for s in cfg.attacks]
+        closed = [option_from_spec("defense", spec) for label, spec in defenses.items() if label != "corrupted input"]
+        results = run_grid(store, [held["target"]], list(cfg.controllers), list(cfg.seeds), attacks=[None, *attacks], env=env,
+                           progress=cfg.progress, run=compute)  # fmt: skip
+        results += run_grid(store, [held["target"]], list(cfg.controllers), list(cfg.seeds), attacks=attacks, defenses=closed,
+                            env=env, progress=cfg.progress, run=compute)  # fmt: skip
+        out[name] = {"held": held, "models": found, "defenses": defenses, "fidelity": fidelity, "closed": results}
+    return out
+
+
+def _fidelity_tables(cfg, run_: dict, target: str) -> list[str]:
+    attacks = [option_from_spec("attack", s) for s in cfg.fidelity_attacks]
+    ids = {label: canonical(defense_identity(option_from_spec("defense", spec))) for label, spec in run_["defenses"].items()}
+    lines = []
+    for recorded_by, results in run_["fidelity"].items():
+        lines += [f"#### Replayed {recorded_by} episode (seed 0): MAE / RMSE / PSNR against the clean state", "",
+                  "| model | " + " | ".join(describe(a) for a in attacks) + " |", "|---|" + "---|" * len(attacks)]  # fmt: skip
+        for label in run_["defenses"]:
+            cells = [fidelity_cell(results.get((target, canonical(a), ids[label])), a["name"] == "sensor_failure") for a in attacks]
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines
+
+
+def _closed_loop(cfg, run_: dict) -> list[str]:
+    groups: dict = {}
+    for r in run_["closed"]:
+        groups.setdefault((r["controller"], canonical(r["config"]["attack"]), r["config"]["defense"].get("model")), []).append(r["att"])
+    labels = list(run_["models"])
+    lines = []
+    for controller in dict.fromkeys(r["controller"] for r in run_["closed"]):
+        clean = groups.get((controller, canonical({"name": "none"}), None))
+        if not clean:
+            continue
+        base = statistics.fmean(clean)
+        lines += [f"#### Closed loop, {controller}: ATT (s, mean ± std over seeds {', '.join(map(str, cfg.seeds))}), and / clean",
+                  "", f"Clean: {mean_std(clean)} s.", "",
+                  "| attack | undefended | " + " | ".join(labels) + " |", "|---|---|" + "---|" * len(labels)]  # fmt: skip
+        for spec in cfg.attacks:
+            a = canonical(option_from_spec("attack", spec))
+            cells = []
+            for model in [None, *(run_["models"][m] for m in labels)]:
+                att = groups.get((controller, a, model))
+                cells.append(f"{mean_std(att)} ({statistics.fmean(att) / base:.2f}×)" if att else "–")
+            lines.append(f"| {describe(option_from_spec('attack', spec))} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines
+
+
+def comparisons(cfg, runs: dict) -> list[tuple[str, str, int, int, float]]:
+    """(question, method, cells where the alternative has lower MAE, cells, mean MAE change) over every fidelity cell."""
+    attacks = [canonical(option_from_spec("attack", s)) for s in cfg.fidelity_attacks]
+    out = []
+    for method in cfg.methods:
+        questions = [(f"wide data ({e} meta-epochs) instead of light", "light, shared", f"wide ({e} ep.), shared")
+                     for e in cfg.wide_meta_epochs]
+        questions.append(("per-city scaling instead of shared", "light, shared", "light, per-city"))
+        for question, base, other in questions:
+            wins, total, change = 0, 0, []
+            for run_ in runs.values():
+                target = scenario_label(run_["held"]["target"])
+                ids = {k: canonical(defense_identity(option_from_spec("defense", run_["defenses"][f"{method}, {k}"])))
+                       for k in (base, other)}  # fmt: skip
+                for results in run_["fidelity"].values():
+                    for a in attacks:
+                        r0, r1 = results.get((target, a, ids[base])), results.get((target, a, ids[other]))
+                        if r0 and r1:
+                            total += 1
+                            wins += r1["observed_mae"] < r0["observed_mae"]
+                            change.append(r1["observed_mae"] - r0["observed_mae"])
+            if total:
+                out.append((question, method, wins, total, statistics.fmean(change)))
+    return out
+
+
+def render(cfg, runs: dict, command: str) -> str:
+    """The Markdown report from :func:`run`'s results."""
+    episodes = "; ".join(_episode_text(e) for e in cfg.wide_episodes)
+    lines = [
+        "# What a meta-model learns from, and how it scales",
+        "",
+        f"Made by: `{command}` (the `meta_data` experiment; results are records of `docs/results/store/`, models",
+        "artefacts of the model store `runs/store`). Leave one network out, as in `meta.md`, with the sources' data and",
+        "the models' scaling varied:",
+        "",
+        f"- **light**: one clean Advanced-MaxPressure episode (seed {cfg.source_seed}) per source city, {cfg.meta_epochs} "
+        "meta-epochs (`meta.md`'s models).",
+        f"- **wide**: each source city's buffer of {len(cfg.wide_episodes)} episodes from `mdrc collect` ({episodes}). "
+        f"With {len(cfg.wide_episodes)}x the windows, a meta-epoch takes {len(cfg.wide_episodes)}x the inner steps: "
+        f"{' or '.join(str(e) for e in cfg.wide_meta_epochs)} meta-epochs (about the light models' gradient steps, or "
+        "their meta-epochs; Reptile's outer progress counts meta-epochs, mu = 0.1 each).",
+        "- **shared** scaling: one per-feature mean and common scale from the pooled sources, stored in the model.",
+        f"- **per-city** scaling: each source scaled by its own statistics in training; in the target the model is rescaled "
+        f"from the target's first {cfg.samples} clean decisions of seed {cfg.data_seed} (the few-shot samples, "
+        "no evaluation data), weights zero-shot.",
+        "",
+        "MDRC runs with the **oracle** noise level (the attack's scale). Fidelity replays target episodes of seed 0 recorded "
+        "under each controller named below; FixedTime's is the congested one (pressure up to 50 on jinan_1 and 86 on "
+        "hangzhou_1, `buffers.md`).",
+        "New York is in no source set, here as in `meta.md`: one pass over its 196 intersections' windows costs 17x a",
+        "JiNan pass, beyond this machine's time for the study; the shipped `all_networks` model includes it.",
+        f"Machine: {platform.machine()}, 2 vCPUs, Python {platform.python_version()}.",
+        "",
+        "## Summary over every fidelity cell (both replays, every attack, every held-out city)",
+        "",
+        "| question | method | alternative has lower MAE | mean MAE change (sensor units) |",
+        "|---|---|---|---|",
+    ]
+    for question, method, wins, total, change in comparisons(cfg, runs):
+        lines.append(f"| {question} | {method} | {wins} of {total} | {change:+.2f} |")
+    lines.append("")
+    for name, run_ in runs.items():
+        target = scenario_label(run_["held"]["target"])
+        lines += [f"## Held out: {name} (target {target}; sources "
+                  f"{', '.join(scenario_label(s) for s in run_['held']['sources'])})", ""]  # fmt: skip
+        lines += _fidelity_tables(cfg, run_, target)
+        lines += _closed_loop(cfg, run_)
+    return "\n".join(lines) + "\n"
+
+
+def _episode_text(episode) -> str:
+    parts = [str(episode["controller"])]
+    if float(episode.get("epsilon", 0.0)):
+        parts.append(f"epsilon {episode['epsilon']}")
+    if episode.get("attack"):
+        parts.append(f"clean copy under {episode['attack']}")
+    return f"{', '.join(parts)}, seed {episode['seed']}"
+
+
+def report(store: ResultStore, cfg, command: str) -> str:
+    """Run what is missing (unless ``render_only``), then render."""
+    runs = run(cfg, store, ResultStore(cfg.model_store), compute=not cfg.render_only)
+    return render(cfg, runs, command)
