@@ -260,6 +260,9 @@ class BlindReportCommand(_ReportCommand):
     """Run on clean traffic only: MDRC told a fixed noise level when no attack is on (empty: none)."""
     ratio_targets: dict[str, float] = field(default_factory=dict)
     """Attack spec -> the largest ATT / clean allowed with the defenses (a table of met / missed)."""
+    jam_recorded_by: str = ""
+    """A controller whose replayed (seed 0) episode jams: fidelity of every defense there; empty: none."""
+    jam_attacks: list[str] = field(default_factory=lambda: ["none", "gaussian:scale=3.5"])
     title: str = "MDRC blind: no oracle noise level, no perfect detector"
     intro: list[str] = field(default_factory=list)
     """Lines of text under the title."""

@@ -75,6 +75,41 @@ def calibration(recordings, levels=(("clean", 0.0, "gaussian"), ("Gaussian 1.0",
     return out
 
 
+def jam_fidelity(cfg, store: ResultStore, compute: bool = True) -> dict:
+    """Fidelity of every defense on a replayed congested episode (``jam_recorded_by``, seed 0) per city."""
+    from omegaconf import OmegaConf
+
+    from mdrc_rl.evaluation.recovery_report import run_fidelity
+
+    if not cfg.jam_recorded_by:
+        return {}
+    defenses = {"corrupted input": "none", **OmegaConf.to_container(cfg.defenses, resolve=True)}
+    return run_fidelity(store, list(cfg.scenarios), list(cfg.jam_attacks), defenses, cfg.jam_recorded_by, 0,
+                        progress=cfg.progress, compute=compute)  # fmt: skip
+
+
+def _jam_table(cfg, fidelity: dict) -> list[str]:
+    from omegaconf import OmegaConf
+
+    from mdrc_rl.evaluation.grid import defense_identity
+    from mdrc_rl.evaluation.meta_report import fidelity_cell
+
+    if not fidelity:
+        return []
+    defenses = {"corrupted input": "none", **OmegaConf.to_container(cfg.defenses, resolve=True)}
+    attacks = [option_from_spec("attack", a) for a in cfg.jam_attacks]
+    lines = [f"## Jams: a replayed {cfg.jam_recorded_by} episode (seed 0)", "",
+             "MAE / RMSE / PSNR of what the controller would see, against the clean state (FixedTime jams reach pressure",
+             "50 on jinan_1 and 86 on hangzhou_1, far beyond the jinan_2 model's training bound of about 14.5).", "",
+             "| city | defense | " + " | ".join(describe(a) for a in attacks) + " |", "|---|---|" + "---|" * len(attacks)]  # fmt: skip
+    for scenario in cfg.scenarios:
+        for label, spec in defenses.items():
+            d = canonical(defense_identity(_defense(spec)))
+            lines.append(f"| {scenario} | {label} | " + " | ".join(fidelity_cell(fidelity.get((scenario, canonical(a), d)), False)
+                                                             for a in attacks) + " |")  # fmt: skip
+    return [*lines, ""]
+
+
 def run(cfg, store: ResultStore, compute: bool = True) -> list[dict]:
     """Every episode of the report (undefended, oracle and blind cells), running what is missing."""
     from omegaconf import OmegaConf
@@ -133,7 +168,7 @@ def _shares(runs) -> str:
     return text + (f" / {statistics.fmean(changed):.1%}" if changed else "")
 
 
-def render(cfg, results: list[dict], command: str, calib: dict) -> str:
+def render(cfg, results: list[dict], command: str, calib: dict, jams: dict | None = None) -> str:
     """The Markdown report."""
     from omegaconf import OmegaConf
 
@@ -177,6 +212,7 @@ def render(cfg, results: list[dict], command: str, calib: dict) -> str:
             lines.append(f"| {city} | " + " | ".join(" / ".join(f"{v:.2f}" for v in rows[lv]) for lv in levels) + " |")
         lines.append("")
     lines += _targets(cfg, groups)
+    lines += _jam_table(cfg, jams or {})
     verdicts = []
     for scenario in cfg.scenarios:
         for controller in cfg.controllers:
@@ -288,4 +324,4 @@ def report(store: ResultStore, cfg, command: str) -> str:
     results = run(cfg, store, compute=not cfg.render_only)
     calib = calibration(sorted(Path(cfg.store, "trajectories").glob(f"*__{cfg.calibration_controller}__seeds0--*.pt"))) \
         if cfg.calibration_controller else {}
-    return render(cfg, results, command, calib)
+    return render(cfg, results, command, calib, jam_fidelity(cfg, store, compute=not cfg.render_only))

@@ -26,3 +26,6 @@ fixed_level_defense: "mdrc:noise_std=3.5"
 oracle_label: MDRC oracle
 blind_label: MDRC blind
 calibration_controller: advanced_max_pressure
+# Fidelity on a congested replay (FixedTime jams): does the bound cut them?
+jam_recorded_by: fixed_time
+jam_attacks: [none, "gaussian:scale=3.5", "uniform:scale=3.5"]
