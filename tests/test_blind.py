@@ -205,3 +205,22 @@ def test_the_blind_report_renders_oracle_and_blind_side_by_side_with_its_verdict
     assert "blind +1.0% against oracle (target at most +2%" in text and "met." in text
     assert "clean: blind +0.3% against clean ATT (target within 1%): met." in text
     assert "| Gaussian 3.5 | ≤ 1.05× | 1.10× | 1.03× met | 1.04× met | 1.04× met |" in text
+
+
+def test_the_stuck_zero_check_inpaints_a_missed_failure_and_leaves_quiet_channels():
+    model = tiny_model()
+    recovery = MDRCRecovery(model, noise_std=0.0, repaint_steps=2, resamples=1, stuck_zero=2.0)
+    td = MockSignalEnv(n_agents=2).reset()
+    history = torch.zeros(2, model.history, 12, 2)
+    history[0, :, 3] = 6.0  # a busy channel ...
+    obs = history[:, -1].clone()
+    obs[0, 3] = 0.0  # ... that now reads exactly 0 in every feature: a failure nobody flagged
+    td.set(keys.OBSERVATION, obs).set(keys.RECOVERY_HISTORY, history).set(keys.SENSOR_MASK, torch.ones(2, 12, dtype=torch.bool))
+    fresh = td.clone()
+    out = recovery(td)[keys.OBSERVATION]
+    assert float(out[0, 3].abs().sum()) > 0  # inpainted, not passed on as an empty approach
+    assert torch.equal(out[1], obs[1]) and torch.equal(out[0, :3], obs[0, :3])  # quiet zeros stay zeros
+    off = MDRCRecovery(model, noise_std=0.0)(fresh)[keys.OBSERVATION]
+    assert torch.equal(off, obs)
+    with pytest.raises(ValueError, match="stuck_zero must be >= 0"):
+        MDRCRecovery(model, stuck_zero=-1.0)

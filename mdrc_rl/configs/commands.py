@@ -260,6 +260,9 @@ class BlindReportCommand(_ReportCommand):
     """Run on clean traffic only: MDRC told a fixed noise level when no attack is on (empty: none)."""
     ratio_targets: dict[str, float] = field(default_factory=dict)
     """Attack spec -> the largest ATT / clean allowed with the defenses (a table of met / missed)."""
+    check_defense: str = ""
+    """A blind defense with a consistency check, run on ``check_attacks`` beside the plain blind one; empty: none."""
+    check_attacks: list[Any] = field(default_factory=list)
     jam_recorded_by: str = ""
     """A controller whose replayed (seed 0) episode jams: fidelity of every defense there; empty: none."""
     jam_attacks: list[str] = field(default_factory=lambda: ["none", "gaussian:scale=3.5"])

@@ -310,6 +310,9 @@ class MDRCConfig:
     bound: str = "training"
     """training: x_0 estimates bounded at 1.5 x the largest training value; observation: lifted to each
     element's received magnitude + 3 noise stds (a jam is not cut)."""
+    stuck_zero: float = 0.0
+    """Consistency check for failures a detector missed: a channel reading exactly 0 in every feature while its
+    last recovered state held at least this much is inpainted; 0: off."""
     sanity: Any = True
     """Flag impossible readings as failed sensors first: true (non-finite ones), false (no check), or a list
     of the physical checks to add (negative, over_capacity)."""

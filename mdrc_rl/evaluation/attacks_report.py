@@ -42,6 +42,10 @@ def describe(cfg: dict) -> str:
               "bias": "constant bias", "phase_aware": "phase-aware pattern", "history_poison": "history poisoning"}  # fmt: skip
     title = titles.get(name, name)
     text = f"{title} {float(cfg['scale'])!r}"
+    if name == "history_poison":
+        text += f" ({cfg.get('method', 'drift')})"
+    if name == "phase_aware":
+        text += f" ({cfg.get('pattern', 'hold')})"
     if name in ("mad", "minq"):
         how = f"{cfg.get('queries', 32)} queries" if cfg.get("method", "query") == "query" else "white-box PGD"
         if cfg.get("knows_defense"):

@@ -125,6 +125,10 @@ def run(cfg, store: ResultStore, compute: bool = True) -> list[dict]:
     blind = [_defense(d) for d in OmegaConf.to_container(cfg.detector_defenses, resolve=True).values()]
     results += run_grid(store, list(cfg.scenarios), list(cfg.controllers), list(cfg.seeds), attacks=detected, defenses=blind,
                         env=env, progress=cfg.progress, run=compute)  # fmt: skip
+    if cfg.check_defense:
+        checked = [_attack(a) for a in OmegaConf.to_container(cfg.check_attacks, resolve=True)]
+        results += run_grid(store, list(cfg.scenarios), list(cfg.controllers), list(cfg.seeds), attacks=checked,
+                            defenses=[_defense(cfg.check_defense)], env=env, progress=cfg.progress, run=compute)  # fmt: skip
     if cfg.fixed_level_defense:
         results += run_grid(store, list(cfg.scenarios), list(cfg.controllers), list(cfg.seeds),
                             defenses=[_defense(cfg.fixed_level_defense)], env=env, progress=cfg.progress, run=compute)  # fmt: skip
@@ -255,14 +259,18 @@ def render(cfg, results: list[dict], command: str, calib: dict, jams: dict | Non
                 lines += ["", f"On clean traffic, MDRC told a fixed noise level (`{cfg.fixed_level_defense}`, what an oracle "
                           f"setting does when no attack is on): {_cell(fixed, base)}, {changed:.1%} of the decisions changed."]  # fmt: skip
             lines += ["", *share_lines, ""]
+    lines += _check_table(cfg, groups, defenses, blind)
     if verdicts:
         lines += ["## Against the targets", "", *verdicts, ""]
         if detected and any("detector" in v and "missed" in v for v in verdicts):
             lines += ["Why the imperfect detectors miss: a failed sensor the detector misses reads 0 and is trusted, so",
                       "it is not inpainted and its 0 reaches the controller as an empty approach; the noise estimate is",
-                      "a median, and a few zeroed channels do not move it. A consistency check of each channel against",
-                      "the model's prediction from the recovered history (issue 12, hardening) is what would catch them;",
-                      "it is not built yet. False alarms (precision 0.8) cost little: a trusted channel inpainted.", ""]  # fmt: skip
+                      "a median, and a few zeroed channels do not move it. False alarms (precision 0.8) cost little: a",
+                      "trusted channel inpainted. The simple consistency check above (a busy channel gone exactly to 0)",
+                      "does not close the gap: on clean traffic it fires on 3-5 channels per decision (busy channels do",
+                      "empty in 15 s), about as often as under the mask at recall 0.8, and its gains are within the seed",
+                      "spread but for one cell (jinan_1, Advanced-MaxPressure, recall 0.6: 1.61x to 1.51x). A check",
+                      "against the model's own prediction from the recovered history is what remains to try.", ""]  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
@@ -291,6 +299,36 @@ def _targets(cfg, groups) -> list[str]:
                         worst = ratio if worst is None else max(worst, ratio)
             cells.append("–" if worst is None else f"{worst:.2f}×" + ("" if d == none else (" met" if worst <= target else " **missed**")))
         lines.append(f"| {_title(_attack(spec))} | ≤ {target:g}× | " + " | ".join(cells) + " |")
+    return [*lines, ""]
+
+
+def _check_table(cfg, groups, defenses: dict, blind: dict) -> list[str]:
+    """ATT / clean of the blind defense with and without the consistency check, per cell of ``check_attacks``."""
+    if not cfg.check_defense:
+        return []
+    from omegaconf import OmegaConf
+
+    none = canonical({"name": "none"})
+    plain = _plain(defenses[cfg.blind_label])
+    checked = _plain(_defense(cfg.check_defense))
+    attacks = [_attack(a) for a in OmegaConf.to_container(cfg.check_attacks, resolve=True)]
+    lines = [f"## A consistency check for missed failures: `{cfg.check_defense}`", "",
+             "A trusted channel reading exactly 0 in every feature while its last recovered state held at least",
+             f"{_defense(cfg.check_defense).get('stuck_zero')} sensor units is taken as a failure the detector missed and",
+             "inpainted. ATT / clean (mean ± std over the seeds), blind MDRC without and with it, and how many channels",
+             "it caught per decision (over the whole city).", "",
+             "| city, controller | attack | blind | blind + check | channels caught per decision |", "|---|---|---|---|---|"]  # fmt: skip
+    for scenario in cfg.scenarios:
+        for controller in cfg.controllers:
+            clean = groups.get((scenario, controller, none, none), [])
+            base = statistics.fmean(r["att"] for r in clean) if clean else None
+            for attack in attacks:
+                a = canonical(attack)
+                runs = groups.get((scenario, controller, a, checked))
+                caught = f"{statistics.fmean(r['stuck_zero'] / r['decisions'] for r in runs):.2f}" \
+                    if runs and "stuck_zero" in runs[0] else "–"
+                lines.append(f"| {scenario}, {controller} | {_title(attack) if attack['name'] != 'none' else 'clean'} | "
+                             f"{_cell(groups.get((scenario, controller, a, plain)), base)} | {_cell(runs, base)} | {caught} |")  # fmt: skip
     return [*lines, ""]
 
 

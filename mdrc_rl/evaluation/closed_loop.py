@@ -148,6 +148,8 @@ def run_episode(
         stats = recovery.stats
         out["denoised_share"] = stats["denoised"] / stats["intersection_decisions"]
         out["capped_share"] = stats["capped"] / stats["intersection_decisions"]
+        if getattr(recovery, "stuck_zero", 0.0):
+            out["stuck_zero"] = stats["stuck_zero"]
     if changed is not None and changed.total:
         out["decisions_changed"] = changed.changed / changed.total
     return out

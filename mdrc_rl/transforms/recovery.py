@@ -83,6 +83,10 @@ class MDRCRecovery(StatefulStateTransform):
             read the window an env run left, never change it.
         bound: ``training`` or ``observation``: how the sampler bounds its x_0 estimates
             (:meth:`~mdrc_rl.diffusion.recovery.DiffusionRecovery.denoise`).
+        stuck_zero: A consistency check for failures the detector missed: a trusted channel
+            whose every feature reads exactly 0 while its last recovered state held at least
+            this much (sensor units, largest feature) is treated as failed for the decision and
+            inpainted. 0: off.
 
     Raises:
         ValueError: on reset inside an env that observes other features than the model's
@@ -108,6 +112,7 @@ class MDRCRecovery(StatefulStateTransform):
         quiet: float = 0.0,
         noise_window: int = 1,
         bound: str = "training",
+        stuck_zero: float = 0.0,
     ) -> None:
         super().__init__()
         if not isinstance(model, DiffusionRecovery):
@@ -131,6 +136,9 @@ class MDRCRecovery(StatefulStateTransform):
         if bound not in BOUNDS:
             raise ValueError(f"bound must be one of {BOUNDS}, got {bound!r}")
         self.quiet, self.noise_window, self.bound = float(quiet), noise_window, bound
+        if not float(stuck_zero) >= 0:
+            raise ValueError(f"stuck_zero must be >= 0 (sensor units; 0: off), got {stuck_zero}")
+        self.stuck_zero = float(stuck_zero)
         #: Direct calls run with gradients (BPDA through the clamps); off by default.
         self.differentiable = False
         #: The generator of differentiable direct calls' sampler noise (None: the defense's).
@@ -141,7 +149,7 @@ class MDRCRecovery(StatefulStateTransform):
         """Zero the counts of :attr:`stats` (kept across episodes until called)."""
         #: Inside an env: intersection-decisions recovered, denoised (start step > 0), and
         #: whose noise level was beyond the schedule's reach (started at T, capped).
-        self.stats = {"intersection_decisions": 0, "denoised": 0, "capped": 0}
+        self.stats = {"intersection_decisions": 0, "denoised": 0, "capped": 0, "stuck_zero": 0}
 
     def required_features(self) -> tuple[str, ...]:
         return tuple(self.model.features)
@@ -203,6 +211,11 @@ class MDRCRecovery(StatefulStateTransform):
         flat = lambda x: x.reshape(-1, *x.shape[len(batch) :])  # noqa: E731 - (..., N, *) -> (M, *)
         obs_f, hist_f, trusted_f, valid_f = flat(received), flat(history), flat(trusted), flat(valid)
         phase_f = flat(phase)
+        if self.stuck_zero > 0:  # a trusted channel gone exactly to 0 from a busy state: a missed failure
+            stuck = trusted_f & valid_f & (obs_f == 0).all(-1) & (hist_f[:, -1].abs().amax(-1) >= self.stuck_zero)
+            trusted_f = trusted_f & ~stuck
+            if update:
+                self.stats["stuck_zero"] += int(stuck.sum())
         untrusted = ~trusted_f & valid_f
         grad = self.differentiable and not update  # an env step is never differentiable
         generator = self.query_generator if grad and self.query_generator is not None else self.generator
@@ -244,4 +257,5 @@ class MDRCRecovery(StatefulStateTransform):
     def __repr__(self) -> str:
         blind = "" if self.noise_std is not None else f", quiet={self.quiet}, noise_window={self.noise_window}"
         bound = "" if self.bound == "training" else f", bound={self.bound!r}"
+        bound += "" if not self.stuck_zero else f", stuck_zero={self.stuck_zero}"
         return f"MDRCRecovery(mode={self.mode!r}, noise_std={self.noise_std}, steps={self.steps}, when={self.when!r}{blind}{bound})"

@@ -29,3 +29,10 @@ calibration_controller: advanced_max_pressure
 # Fidelity on a congested replay (FixedTime jams): does the bound cut them?
 jam_recorded_by: fixed_time
 jam_attacks: [none, "gaussian:scale=3.5", "uniform:scale=3.5"]
+# A consistency check for failures the detector missed, beside plain blind MDRC.
+check_defense: "mdrc:noise_std=estimate,stuck_zero=2.0"
+check_attacks:
+  - none
+  - "gaussian:scale=3.5"
+  - {name: sensor_failure, directions: [W, E], detector: {recall: 0.6, precision: 1.0}}
+  - {name: sensor_failure, directions: [W, E], detector: {recall: 0.8, precision: 1.0}}
