@@ -299,6 +299,23 @@ def _targets(cfg, groups) -> list[str]:
                         worst = ratio if worst is None else max(worst, ratio)
             cells.append("–" if worst is None else f"{worst:.2f}×" + ("" if d == none else (" met" if worst <= target else " **missed**")))
         lines.append(f"| {_title(_attack(spec))} | ≤ {target:g}× | " + " | ".join(cells) + " |")
+    worse = []
+    for spec in targets:
+        a = canonical(_attack(spec))
+        for scenario in cfg.scenarios:
+            for controller in cfg.controllers:
+                bare = groups.get((scenario, controller, a, none))
+                for label, d in defenses.items():
+                    runs = groups.get((scenario, controller, a, _plain(d)))
+                    if bare and runs:
+                        b, m = statistics.fmean(r["att"] for r in bare), statistics.fmean(r["att"] for r in runs)
+                        spread = max(statistics.pstdev([r["att"] for r in bare]), statistics.pstdev([r["att"] for r in runs]))
+                        if m - b > spread:
+                            worse.append(f"{label} under {_title(_attack(spec))} on {scenario}, {controller}: "
+                                         f"{m / b - 1:+.0%} against no defense")  # fmt: skip
+    lines.append("")
+    if worse:
+        lines += ["**Worse than no defense** (by more than the seed spread): " + "; ".join(worse) + "."]
     return [*lines, ""]
 
 
