@@ -182,6 +182,8 @@ def defense_label(cfg: dict) -> str:
     label = f"{cfg['name']}_{model}" + ("" if noise == "from_attack" else f"_{noise}")
     if cfg.get("bound", "training") != "training":
         label += f"_{cfg['bound']}bound"
+    if cfg.get("stuck_zero"):
+        label += f"_stuck{float(cfg['stuck_zero']):g}"
     sanity = cfg.get("sanity", True)
     return label + ("_nosanity" if sanity is False else "" if sanity is True else "_" + "+".join(sanity))
 

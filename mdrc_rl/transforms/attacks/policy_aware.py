@@ -184,6 +184,13 @@ class _PolicyAttack(ObservationAttack):
         return 1.0 - 2.0 * (self.draw("uniform", shape, like) < p_negative).to(like.dtype)
 
     def _pgd(self, base, observation, valid, q0, a0) -> torch.Tensor:
+        from mdrc_rl.transforms.attacks.white_box import differentiable_defense
+
+        # A defense in the queried policy (knows_defense) answers with gradients meanwhile.
+        with differentiable_defense(self.policy):
+            return self._pgd_steps(base, observation, valid, q0, a0)
+
+    def _pgd_steps(self, base, observation, valid, q0, a0) -> torch.Tensor:
         k = self.scale
         step = 2.5 * k / self.pgd_steps
         delta = (k * self._uniform(observation.shape, observation) * valid).detach()
