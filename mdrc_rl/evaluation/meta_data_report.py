@@ -28,7 +28,7 @@ from pathlib import Path
 from mdrc_rl.configs import option_from_spec
 from mdrc_rl.evaluation.attacks_report import describe
 from mdrc_rl.evaluation.grid import defense_identity, mean_std, run_grid
-from mdrc_rl.evaluation.meta_models import _train, city_recording, meta_model, meta_model_of
+from mdrc_rl.evaluation.meta_models import city_recording, meta_model, meta_model_of, train_artefact
 from mdrc_rl.evaluation.meta_report import fidelity_cell
 from mdrc_rl.evaluation.recovery_report import run_fidelity
 from mdrc_rl.evaluation.store import ResultStore, canonical, checkpoint_sha256
@@ -76,19 +76,19 @@ def rescaled_model(store: ResultStore, base: Path, target, cfg, train: bool = Tr
         model = rescaled(load_recovery(base), training_windows(samples, shots.history, shots.window, shots.samples))
         return model, {"rescaled_from": checkpoint_sha256(base), "samples": int(cfg.samples), "seed": int(cfg.data_seed)}
 
-    return _train(store, key, f"rescaled{cfg.samples}__{Path(base).stem.split('--')[0]}__{scenario_label(target)}", fit, train)
+    return train_artefact(store, key, f"rescaled{cfg.samples}__{Path(base).stem.split('--')[0]}__{scenario_label(target)}", fit, train)
 
 
 def models(cfg, held: dict, model_store: ResultStore, train: bool = True) -> dict[str, str]:
     """Label -> checkpoint of every model of one held-out city (trained when missing)."""
     target, sources, seed = held["target"], list(held["sources"]), int(cfg.source_seed)
     out = {}
+    data = wide_buffers(cfg, sources, cfg.progress, collect_missing=train)  # the same buffers for every method
     for method in cfg.methods:
         light = {"meta_epochs": int(cfg.meta_epochs)}
         out[f"{method}, light, shared"] = str(meta_model(model_store, method, sources, seed, light, cfg.progress, train))
         per_city = meta_model(model_store, method, sources, seed, {**light, "scaling": "per_city"}, cfg.progress, train)
         out[f"{method}, light, per-city"] = str(rescaled_model(model_store, per_city, target, cfg, train))
-        data = wide_buffers(cfg, sources, cfg.progress, collect_missing=train)
         for epochs in cfg.wide_meta_epochs:
             wide = {"meta_epochs": int(epochs), "buffer_per_intersection": 240 * len(cfg.wide_episodes)}
             label = f"{method}__wide__{'+'.join(scenario_label(s) for s in sources)}"

@@ -40,7 +40,7 @@ def _settings(config) -> dict:
     return out
 
 
-def _train(store: ResultStore, key: dict, label: str, fit, train: bool = True) -> Path:
+def train_artefact(store: ResultStore, key: dict, label: str, fit, train: bool = True) -> Path:
     """The artefact of ``key``, trained with ``fit() -> (model, extra)`` when missing (unless ``train=False``)."""
     from mdrc_rl.transforms.recovery_checkpoint import save_recovery
 
@@ -80,7 +80,7 @@ def meta_model_of(store: ResultStore, method: str, data: list[tuple[dict, Path]]
             trainer.train()
             return trainer.trained_model(), trainer.provenance()
 
-    return _train(store, key, label, fit, train)
+    return train_artefact(store, key, label, fit, train)
 
 
 def target_model(store: ResultStore, target, seed: int, config_kwargs: dict, progress: bool = True, train: bool = True) -> Path:
@@ -99,7 +99,7 @@ def target_model(store: ResultStore, target, seed: int, config_kwargs: dict, pro
             trainer.train()
             return trainer.trained_model(), trainer.provenance()
 
-    return _train(store, key, f"target__{scenario_label(target)}", fit, train)
+    return train_artefact(store, key, f"target__{scenario_label(target)}", fit, train)
 
 
 def few_shot_model(store: ResultStore, base: Path | str, target, seed: int, fewshot_kwargs: dict, progress: bool = True,
@@ -134,4 +134,4 @@ def few_shot_model_of(store: ResultStore, base: Path | str, identity: dict, path
         adapted = tuner.finetune()
         return adapted, {"adapted_from": base_id, **tuner.provenance()}
 
-    return _train(store, key, f"fewshot{config.samples}__{name}__{city}", fit, train)
+    return train_artefact(store, key, f"fewshot{config.samples}__{name}__{city}", fit, train)

@@ -44,6 +44,13 @@ def check_scale(scale) -> float:
     return scale
 
 
+def check_policy(policy):
+    """The policy an attack queries: anything callable on a TensorDict (a TensorDictModule)."""
+    if not callable(policy):
+        raise TypeError(f"policy must be a callable TensorDictModule, got {type(policy).__name__}")
+    return policy
+
+
 def valid_channels(td: TensorDictBase, observation: torch.Tensor) -> torch.Tensor:
     """(…, N, 12, 1) float: 1 on channels that exist (all of them when ``valid`` is absent)."""
     valid = td.get(keys.VALID, None)

@@ -50,7 +50,12 @@ import torch
 from tensordict import TensorDictBase
 
 from mdrc_rl import keys
-from mdrc_rl.transforms.attacks.base import ObservationAttack, check_scale, valid_channels
+from mdrc_rl.transforms.attacks.base import (
+    ObservationAttack,
+    check_policy,
+    check_scale,
+    valid_channels,
+)
 
 METHODS = ("query", "pgd")
 #: The keys a queried policy may read: the sensed state, clock, health mask and, for a
@@ -93,8 +98,7 @@ class _PolicyAttack(ObservationAttack):
         generator: torch.Generator | None = None,
     ) -> None:
         super().__init__(seed=seed, generator=generator)
-        if not callable(policy):
-            raise TypeError(f"policy must be a callable TensorDictModule, got {type(policy).__name__}")
+        check_policy(policy)
         self.policy = policy
         self.scale = check_scale(scale)
         if method not in METHODS:

@@ -49,7 +49,12 @@ import torch
 from tensordict import TensorDictBase
 
 from mdrc_rl import keys
-from mdrc_rl.transforms.attacks.base import ObservationAttack, check_scale, valid_channels
+from mdrc_rl.transforms.attacks.base import (
+    ObservationAttack,
+    check_policy,
+    check_scale,
+    valid_channels,
+)
 from mdrc_rl.transforms.attacks.policy_aware import _POLICY_INPUTS, finite
 
 LOSSES = ("margin", "ce", "minq")
@@ -206,8 +211,7 @@ class WhiteBoxPGDAttack(ObservationAttack):
         generator: torch.Generator | None = None,
     ) -> None:
         super().__init__(seed=seed, generator=generator)
-        if not callable(policy):
-            raise TypeError(f"policy must be a callable TensorDictModule, got {type(policy).__name__}")
+        check_policy(policy)
         if loss not in LOSSES:
             raise ValueError(f"unknown loss {loss!r}; expected one of {LOSSES}")
         self.policy, self.defense, self.scale = policy, check_defense(defense), check_scale(scale)
