@@ -333,3 +333,27 @@ def test_a_nan_burst_in_a_sumo_episode_is_flagged_counted_and_survived(grid2x2):
     assert decisions == 20 and torch.isfinite(torch.tensor(metrics["att"]))
     assert inject.injected == 5 * int(channels.sum()) > 0
     assert check.flag_counts["nan"] == check.flag_counts["channels"] == inject.injected  # nothing else flagged
+
+
+def test_a_nan_burst_costs_exactly_what_those_sensors_missing_cost_in_closed_loop(grid2x2):
+    """Issue 12's target: 10% of the channels NaN for 20 decisions, against the same channels failed."""
+    from mdrc_rl.controllers import make_controller
+    from mdrc_rl.envs import TrafficSignalEnv
+    from mdrc_rl.transforms.defense_factory import make_defense
+
+    outcome = {}
+    for value in (NAN, None):
+        base = TrafficSignalEnv(grid2x2, seed=0, features=FEATURES, episode_seconds=300)
+        try:
+            g = torch.Generator().manual_seed(1)
+            channels = base.valid & (torch.rand(base.valid.shape, generator=g) < 0.1)
+            channels[0, base.valid[0].nonzero()[0]] = True
+            defense = make_defense({"name": "mdrc", "model": "jinan_2", "steps": 2, "repaint_steps": 4, "resamples": 1}, FEATURES)
+            env = TransformedEnv(base, Compose(Inject(channels, decisions=range(20), value=value), defense))
+            rollout = env.rollout(100, make_controller("advanced_max_pressure", base), break_when_any_done=True)
+            outcome[value is None] = (rollout["next", "agents", "observation"], base.episode_metrics()["att"])
+        finally:
+            base.close()
+    assert outcome[False][0].shape[0] == 20
+    assert torch.equal(outcome[False][0], outcome[True][0])  # the same recovered states at every decision
+    assert outcome[False][1] == outcome[True][1]  # and the same ATT

@@ -94,6 +94,8 @@ CASES = {
     "random_channel_failure": lambda: RandomChannelFailureAttack(0.25, seed=0),
     "detector": lambda: FaultDetector(0.8, 0.9, seed=0),
     "mdrc": lambda: MDRCRecovery(tiny_model(), noise_std=1.0, steps=2, repaint_steps=4, resamples=1),
+    "mdrc_hardened": lambda: MDRCRecovery(tiny_model(), noise_std=None, steps=2, repaint_steps=2, resamples=1, quiet=0.5,
+                                          consistency=2.0, trust_radius=4.0, warm_start="empty"),  # fmt: skip
     "last_value": lambda: LastValueHold(),
     "kalman": lambda: KalmanRecovery(process_var=1.0, noise_var=4.0),
     "sanity": lambda: SensorSanityCheck(),
@@ -108,7 +110,7 @@ CASES = {
                                                         steps=2, seed=0),  # fmt: skip
 }
 #: Those with per-episode state (a reset clears it, a step advances it).
-STATEFUL = ("intersection_failure", "mdrc", "last_value", "kalman", "history_drift", "history_lookahead")
+STATEFUL = ("intersection_failure", "mdrc", "mdrc_hardened", "last_value", "kalman", "history_drift", "history_lookahead")
 #: Stateful attacks: their state is an attack's, not a recovery's.
 STATEFUL_ATTACKS = ("intersection_failure", "history_drift", "history_lookahead")
 #: Bases that are not transforms on their own.

@@ -263,6 +263,13 @@ class BlindReportCommand(_ReportCommand):
     check_defense: str = ""
     """A blind defense with a consistency check, run on ``check_attacks`` beside the plain blind one; empty: none."""
     check_attacks: list[Any] = field(default_factory=list)
+    few_cells: list[Any] = field(default_factory=list)
+    """Defenses run on a few cells only (their cost): mappings ``{label, defense, attacks, against, scenarios}``,
+    each a table of ``defense`` under ``attacks`` beside the ``against`` column of ``defenses`` on the same
+    cells (``against`` and ``scenarios``, a subset of the report's, optional)."""
+    residual_recordings: list[str] = field(default_factory=list)
+    """``<scenario>__<controller>`` recordings of the store (seed 0): how far clean readings are from the
+    model's forecast and from the last value (what a temporal check must tell an attack from); empty: none."""
     jam_recorded_by: str = ""
     """A controller whose replayed (seed 0) episode jams: fidelity of every defense there; empty: none."""
     jam_attacks: list[str] = field(default_factory=lambda: ["none", "gaussian:scale=3.5"])

@@ -313,6 +313,14 @@ class MDRCConfig:
     stuck_zero: float = 0.0
     """Consistency check for failures a detector missed: a channel reading exactly 0 in every feature while its
     last recovered state held at least this much is inpainted; 0: off."""
+    consistency: float = 0.0
+    """Hardening: a channel whose reading differs from the model's forecast from the recovered history by more
+    than this (sensor units) is inpainted; 0: off."""
+    trust_radius: float = 0.0
+    """Hardening: recovered channels stay within this distance (sensor units) of what a working sensor
+    delivered (the l-inf budget defended against); 0: off."""
+    warm_start: str = "received"
+    """The history at an episode's first decision: received (copies of the first observation) or empty."""
     sanity: Any = True
     """Flag impossible readings as failed sensors first: true (non-finite ones), false (no check), or a list
     of the physical checks to add (negative, over_capacity)."""

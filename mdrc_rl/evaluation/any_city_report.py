@@ -3,9 +3,10 @@
 The cities are RESCO networks shipped in the installed ``sumo-rl`` package, read from their
 ``.sumocfg`` as a user would give them (``${sumo_rl:...}`` in the ``any_city`` experiment
 resolves to the package's folder). Learned controllers run **zero-shot** with a checkpoint
-of another city (``transfer_from``); MDRC is the shipped model (trained on jinan_2). Every
-episode is a record of the result store, keyed by its full config including the files'
-sha256. The grid is the ``any_city`` experiment (``mdrc_rl/configs/experiment/any_city.yaml``).
+of another city (``transfer_from``); MDRC is the shipped model (trained on jinan_2), run as
+configured (the oracle, told the attack's noise std) and blind beside it (estimating it,
+:func:`~mdrc_rl.evaluation.recovery_report.blind_spec`). Every episode is a record of the
+result store, keyed by its full config including the files' sha256. The grid is the ``any_city`` experiment (``mdrc_rl/configs/experiment/any_city.yaml``).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from mdrc_rl.configs import option_from_spec
 from mdrc_rl.evaluation.attacks_report import describe
 from mdrc_rl.evaluation.figures import save_figure
 from mdrc_rl.evaluation.grid import mean_std, run_grid, scenario_spec
+from mdrc_rl.evaluation.recovery_report import blind_gaps, closed_loop_defenses
 from mdrc_rl.evaluation.store import ResultStore, canonical
 from mdrc_rl.scenarios.load import scenario_label
 
@@ -87,25 +89,32 @@ def describe_city(city: str) -> dict:
 
 def run(store: ResultStore, cities, controllers, attack_controllers, attack_specs, defense_spec, seeds, env=None,
         progress=True, compute=True) -> list[dict]:  # fmt: skip
-    """Every episode of the grid (clean, attacked, attacked + defense), running what is missing."""
+    """Every episode of the grid (clean, attacked; both with the defense and with its blind twin), running what is missing."""
     attacks = [option_from_spec("attack", s) for s in attack_specs]
-    defense = option_from_spec("defense", defense_spec)
     results = run_grid(store, cities, controllers, seeds, env=env, progress=progress, run=compute)
-    results += run_grid(store, cities, attack_controllers, seeds, attacks=[None, *attacks], defenses=[defense],
-                        env=env, progress=progress, run=compute)  # fmt: skip
+    for spec in closed_loop_defenses(defense_spec).values():
+        results += run_grid(store, cities, attack_controllers, seeds, attacks=[None, *attacks],
+                            defenses=[option_from_spec("defense", spec)], env=env, progress=progress, run=compute)  # fmt: skip
     results += run_grid(store, cities, attack_controllers, seeds, attacks=attacks, env=env, progress=progress,
                         run=compute)  # fmt: skip
     return results
 
 
+def _plain(cfg: dict) -> str:
+    """A controller or defense identity without its checkpoint hash, as a key."""
+    return canonical({k: v for k, v in cfg.items() if k != "checkpoint_sha256"})
+
+
 def _key(r: dict) -> tuple:
     cfg = r["config"]
-    controller = {k: v for k, v in cfg["controller"].items() if k != "checkpoint_sha256"}
-    return (scenario_label(cfg["scenario"]), canonical(controller), canonical(cfg["attack"]), cfg["defense"]["name"])
+    return (scenario_label(cfg["scenario"]), _plain(cfg["controller"]), canonical(cfg["attack"]), _plain(cfg["defense"]))
 
 
 def plot(ratios: dict, path: Path) -> Path:
-    """Bars of ATT / clean ATT per attack, undefended and with MDRC, one panel per (city, controller)."""
+    """Bars of ATT / clean ATT per attack, undefended and with each defense, one panel per (city, controller).
+
+    ``ratios``: (city, controller, attack) -> ``{label: ratio}``, the same labels in every entry.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -116,8 +125,11 @@ def plot(ratios: dict, path: Path) -> Path:
     for ax, (city, ctrl) in zip(axes[0], panels, strict=True):
         attacks = [a for c, k, a in ratios if (c, k) == (city, ctrl)]
         x = range(len(attacks))
-        for offset, (label, index) in zip((-0.2, 0.2), (("undefended", 0), ("+ MDRC", 1)), strict=True):
-            ax.bar([i + offset for i in x], [ratios[(city, ctrl, a)][index] for a in attacks], width=0.4, label=label)
+        labels = list(ratios[(city, ctrl, attacks[0])])
+        width = 0.8 / len(labels)
+        for j, label in enumerate(labels):
+            offset = (j - (len(labels) - 1) / 2) * width
+            ax.bar([i + offset for i in x], [ratios[(city, ctrl, a)][label] for a in attacks], width=width, label=label)
         ax.axhline(1.0, color="black", linewidth=0.8)
         ax.set_xticks(list(x), attacks, rotation=40, ha="right", fontsize=8)
         ax.set_title(f"{city}\n{ctrl}", fontsize=9)
@@ -126,13 +138,19 @@ def plot(ratios: dict, path: Path) -> Path:
     return save_figure(fig, path)
 
 
-def render(cities_info, controllers, attack_controllers, attacks, seeds, results, figures_dir, command) -> str:
-    """The Markdown report."""
+def render(cities_info, controllers, attack_controllers, attacks, seeds, results, figures_dir, command,
+           defense: str = "mdrc") -> str:  # fmt: skip
+    """The Markdown report (``defense``: the experiment's defense spec; its blind twin is the extra column)."""
+    from mdrc_rl.evaluation.grid import defense_identity
+
+    columns = {"undefended": _plain(defense_identity(None))}
+    columns.update({f"+ {label}": _plain(defense_identity(option_from_spec("defense", spec)))
+                    for label, spec in closed_loop_defenses(defense).items()})  # fmt: skip
     groups: dict[tuple, list[dict]] = {}
     for r in results:
         if r["seed"] in seeds:
             groups.setdefault(_key(r), []).append(r)
-    clean, lines = canonical({"name": "none"}), []
+    clean, none, lines = canonical({"name": "none"}), columns["undefended"], []
     lines += [
         "# Any SUMO city: bundled controllers, attacks and MDRC on cities given by their files",
         "",
@@ -143,8 +161,10 @@ def render(cities_info, controllers, attack_controllers, attacks, seeds, results
         f"ATT in s, mean ± sample std over seeds {', '.join(map(str, seeds))}. Learned controllers run",
         "**zero-shot** with the checkpoint of another city (`controller.transfer_from=<city>`); the",
         "layout checks (features, phases, 12 channels) still apply. MDRC is the shipped model, trained",
-        "on jinan_2 only, and runs with the **oracle** noise level (`noise_std: from_attack`, the attack's",
-        "scale), as in `recovery.md`; a blind setting is issue 12's work.",
+        "on jinan_2 only, and runs twice, as in `recovery.md`: **oracle**, told the attack's noise std",
+        "(`noise_std: from_attack`), and **blind**, estimating it per intersection from what it receives",
+        "(`noise_std: estimate`, described in `blind.md`). Under the mask both get the failed channels from",
+        "a perfect fault detector.",
         "Advanced-CoLight attends over each signal's 5 nearest neighbours, so it transfers only to a",
         "city with at least 5 signals (both here; RESCO's cologne1, cologne3 and ingolstadt1, with 1, 3",
         "and 1, are refused with that count).",
@@ -180,7 +200,7 @@ def render(cities_info, controllers, attack_controllers, attacks, seeds, results
     for ctrl in controllers:
         cells = []
         for c in cities_info:
-            rows = groups.get((c["name"], canonical(ctrl), clean, "none"), [])
+            rows = groups.get((c["name"], canonical(ctrl), clean, none), [])
             wall = statistics.fmean(r["wall_seconds"] for r in rows) if rows else None
             cells.append(f"{mean_std([r['att'] for r in rows])} ({wall:.1f} s/episode)" if rows else "–")
         lines.append(f"| {controller_title(ctrl)} | " + " | ".join(cells) + " |")
@@ -190,9 +210,10 @@ def render(cities_info, controllers, attack_controllers, attacks, seeds, results
         "",
         "In the attack tables the ratio is to the same controller's clean ATT over the same seeds. With",
         "the oracle noise level, MDRC on a clean run starts at step 0 and changes nothing, so its clean",
-        "row equals the undefended one. The 50% mask fails the W and E sensors; where an approach is",
-        "missing, the next present one fails instead (W -> E -> N -> S), so about half of the *existing*",
-        "channels fail (`docs/channel_mapping.md`).",
+        "row equals the undefended one; blind MDRC leaves an intersection it estimates quiet as received,",
+        "and its clean row is what it costs when nothing is wrong. The 50% mask fails the W and E sensors;",
+        "where an approach is missing, the next present one fails instead (W -> E -> N -> S), so about half",
+        "of the *existing* channels fail (`docs/channel_mapping.md`).",
         "",
     ]
     first = cities_info[0]["path"] if cities_info else "<city>.sumocfg"
@@ -208,34 +229,35 @@ def render(cities_info, controllers, attack_controllers, attacks, seeds, results
         "```",
         "",
     ]
-    ratios = {}
+    ratios, atts = {}, {}
     for c in cities_info:
         for ctrl in attack_controllers:
-            base = groups.get((c["name"], canonical(ctrl), clean, "none"))
+            base = groups.get((c["name"], canonical(ctrl), clean, none))
             if not base:
                 continue
             base_att = statistics.fmean(r["att"] for r in base)
-            lines += [f"## {c['name']}, {controller_title(ctrl)}: attacks, undefended and with MDRC", "",
-                      "| attack | undefended | + MDRC (oracle noise level) |", "|---|---|---|"]  # fmt: skip
-
+            lines += [f"## {c['name']}, {controller_title(ctrl)}: attacks, undefended and with MDRC (oracle and blind)", "",
+                      "| attack | " + " | ".join(columns) + " |", "|---|" + "---|" * len(columns)]  # fmt: skip
             for a in [{"name": "none"}, *attacks]:
                 cells = []
-                for defense in ("none", "mdrc"):
+                for label, defense in columns.items():
                     rows = groups.get((c["name"], canonical(ctrl), canonical(a), defense))
                     if not rows:
                         cells.append("–")
                         continue
                     mean = statistics.fmean(r["att"] for r in rows)
+                    atts[(c["name"], controller_title(ctrl), canonical(a), defense)] = [r["att"] for r in rows]
                     cells.append(f"{mean_std([r['att'] for r in rows])} ({mean / base_att:.2f}×)")
                     if a["name"] != "none":
-                        ratios.setdefault((c["name"], controller_title(ctrl), describe(a)), [None, None])[
-                            defense == "mdrc"] = mean / base_att  # fmt: skip
+                        ratios.setdefault((c["name"], controller_title(ctrl), describe(a)), dict.fromkeys(columns))[label] = mean / base_att
                 lines.append(f"| {describe(a)} | " + " | ".join(cells) + " |")
             lines.append("")
-    ratios = {k: v for k, v in ratios.items() if None not in v}
+    pair = {label.removeprefix("+ "): d for label, d in columns.items() if label != "undefended"}
+    lines += blind_gaps(atts, [c["name"] for c in cities_info], [controller_title(c) for c in attack_controllers], attacks, pair)
+    ratios = {k: v for k, v in ratios.items() if None not in v.values()}
     if ratios:
         figure = plot(ratios, Path(figures_dir) / "any_city_ratio.png")
-        lines += [f"![ATT / clean ATT, undefended and with MDRC]({figure.relative_to(Path(figures_dir).parent).as_posix()})", ""]
+        lines += [f"![ATT / clean ATT, undefended and with MDRC, oracle and blind]({figure.relative_to(Path(figures_dir).parent).as_posix()})", ""]
     return "\n".join(lines) + "\n"
 
 
@@ -251,5 +273,6 @@ def report(store: ResultStore, cfg, command: str) -> str:
     results = run(store, cities, controllers, attack_controllers, list(cfg.attacks), cfg.defense, list(cfg.seeds),
                   env, cfg.progress, not cfg.render_only)  # fmt: skip
     attacks = [option_from_spec("attack", s) for s in cfg.attacks]
-    return render(info, controllers, attack_controllers, attacks, list(cfg.seeds), results, cfg.figures_dir, command)
+    return render(info, controllers, attack_controllers, attacks, list(cfg.seeds), results, cfg.figures_dir, command,
+                  cfg.defense)  # fmt: skip
 

@@ -43,9 +43,12 @@ def describe(cfg: dict) -> str:
     title = titles.get(name, name)
     text = f"{title} {float(cfg['scale'])!r}"
     if name == "history_poison":
-        text += f" ({cfg.get('method', 'drift')})"
+        ramp = int(cfg.get("ramp_decisions", 8))
+        text += f" ({cfg.get('method', 'drift')}" + ("" if ramp == 8 else f", ramp {ramp} decisions") + ")"
     if name == "phase_aware":
         text += f" ({cfg.get('pattern', 'hold')})"
+    if name == "pgd" and int(cfg.get("eot", 1)) > 1:
+        text += f" (EOT {int(cfg['eot'])})"
     if name in ("mad", "minq"):
         how = f"{cfg.get('queries', 32)} queries" if cfg.get("method", "query") == "query" else "white-box PGD"
         if cfg.get("knows_defense"):

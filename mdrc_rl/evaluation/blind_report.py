@@ -75,6 +75,50 @@ def calibration(recordings, levels=(("clean", 0.0, "gaussian"), ("Gaussian 1.0",
     return out
 
 
+def forecast_residuals(recordings, model_spec: str = "jinan_2", seed: int = 0) -> dict[str, dict[str, list[float]]]:
+    """Percentiles (50, 90, 99, 99.9) of clean readings' distance to the model's forecast and to the last value.
+
+    For every decision of each recording (a trajectory file) but the first H, per existing
+    channel, the largest feature's absolute difference between the reading and (a) the model's
+    forecast from the H clean states before it and the phase (RePaint of every channel, as the
+    consistency check makes it), (b) the state one decision before (the last value held). What a
+    temporal check must tell an attack of 4.0 from.
+    """
+    from mdrc_rl.collectors import load_trajectories
+    from mdrc_rl.transforms.recovery_checkpoint import load_recovery, recovery_path
+
+    model = load_recovery(recovery_path(model_spec))
+    H, q = model.history, torch.tensor([0.5, 0.9, 0.99, 0.999])
+    out: dict = {}
+    for path in recordings:
+        data = load_trajectories(path)
+        states, phases, valid = data["states"][0], data["phases"][0], data["valid"]  # (T, N, 12, F), (T, N, P), (N, 12)
+        T, N = states.shape[:2]
+        obs = states[H:].reshape(-1, *states.shape[2:])
+        hist = torch.stack([states[t - H : t] for t in range(H, T)]).transpose(1, 2).reshape(-1, H, *states.shape[2:])
+        v = valid.expand(T - H, *valid.shape).reshape(-1, valid.shape[-1])
+        forecast = model.inpaint(obs, torch.zeros_like(v), hist, phases[H:].reshape(-1, phases.shape[-1]), v,
+                                 generator=torch.Generator().manual_seed(seed))  # fmt: skip
+        rows = {"forecast": (obs - forecast).abs().amax(-1)[v], "last value": (obs - hist[:, -1]).abs().amax(-1)[v]}
+        out[f"{data['scenario']}, {data['controller']}"] = {k: [float(x) for x in torch.quantile(r, q)] for k, r in rows.items()}
+    return out
+
+
+def _residual_table(residuals: dict) -> list[str]:
+    if not residuals:
+        return []
+    lines = ["## What a temporal check must tell an attack from", "",
+             "On recorded clean episodes (seed 0), per existing channel and decision: the largest feature's distance",
+             "(sensor units) from the reading to the model's forecast from the 4 clean states before it (as the",
+             "consistency check makes it) and to the last value. Percentiles 50 / 90 / 99 / 99.9. A perturbation of",
+             "4.0 is about the 99th percentile of clean traffic under Advanced-MaxPressure on jinan_1, and well inside",
+             "the spread of FixedTime's jams.", "",
+             "| recording | forecast | last value |", "|---|---|---|"]  # fmt: skip
+    for name, rows in residuals.items():
+        lines.append(f"| {name} | " + " | ".join(" / ".join(f"{v:.2f}" for v in rows[k]) for k in ("forecast", "last value")) + " |")
+    return [*lines, ""]
+
+
 def jam_fidelity(cfg, store: ResultStore, compute: bool = True) -> dict:
     """Fidelity of every defense on a replayed congested episode (``jam_recorded_by``, seed 0) per city."""
     from omegaconf import OmegaConf
@@ -129,10 +173,69 @@ def run(cfg, store: ResultStore, compute: bool = True) -> list[dict]:
         checked = [_attack(a) for a in OmegaConf.to_container(cfg.check_attacks, resolve=True)]
         results += run_grid(store, list(cfg.scenarios), list(cfg.controllers), list(cfg.seeds), attacks=checked,
                             defenses=[_defense(cfg.check_defense)], env=env, progress=cfg.progress, run=compute)  # fmt: skip
+    for item in _few_cells(cfg):
+        results += run_grid(store, item["scenarios"], list(cfg.controllers), list(cfg.seeds), attacks=item["attacks"],
+                            defenses=[item["defense"]], env=env, progress=cfg.progress, run=compute)  # fmt: skip
+        references = [None] + ([_defense(cfg.defenses[item["against"]])] if item["against"] else [])
+        # undefended and the reference column's cells, where the store has them (never run for this table)
+        results += run_grid(store, item["scenarios"], list(cfg.controllers), list(cfg.seeds), attacks=item["attacks"],
+                            defenses=references, env=env, progress=False, run=False)  # fmt: skip
     if cfg.fixed_level_defense:
         results += run_grid(store, list(cfg.scenarios), list(cfg.controllers), list(cfg.seeds),
                             defenses=[_defense(cfg.fixed_level_defense)], env=env, progress=cfg.progress, run=compute)  # fmt: skip
     return results
+
+
+def _few_cells(cfg) -> list[dict]:
+    """The ``few_cells`` items with their defense and attacks resolved (a ``none`` attack is the clean run).
+
+    Raises:
+        ValueError: an item without ``label``, ``defense`` and ``attacks``, or ``against`` naming no column.
+    """
+    from omegaconf import OmegaConf
+
+    items = OmegaConf.to_container(cfg.get("few_cells", []), resolve=True) or []
+    out = []
+    for item in items:
+        if not isinstance(item, dict) or sorted(set(item) - {"against", "scenarios"}) != ["attacks", "defense", "label"]:
+            raise ValueError(f"a few_cells item is {{label, defense, attacks, against, scenarios}}, got {item!r}")
+        scenarios = list(item.get("scenarios") or cfg.scenarios)
+        if sorted(set(scenarios) - set(cfg.scenarios)):
+            raise ValueError(f"few_cells item {item['label']!r}: scenarios {scenarios} are not all among {list(cfg.scenarios)}")
+        against = item.get("against")
+        if against is not None and against not in cfg.defenses:
+            raise ValueError(f"few_cells item {item['label']!r}: against={against!r} is not a column of defenses {list(cfg.defenses)}")
+        attacks = [None if a in ("none", None) else _attack(a) for a in item["attacks"]]
+        out.append({"label": item["label"], "defense": _defense(item["defense"]), "spec": item["defense"], "attacks": attacks,
+                    "against": against, "scenarios": scenarios})  # fmt: skip
+    return out
+
+
+def _few_cells_tables(cfg, groups) -> list[str]:
+    """One table per ``few_cells`` item: ATT / clean and shares, beside its ``against`` column."""
+    none = canonical({"name": "none"})
+    lines = []
+    for item in _few_cells(cfg):
+        plain = _plain(item["defense"])
+        ref = _plain(_defense(cfg.defenses[item["against"]])) if item["against"] else None
+        head = f"| city, controller | attack | undefended | {item['against']} | {item['label']} | shares |" if ref \
+            else f"| city, controller | attack | undefended | {item['label']} | shares |"
+        lines += [f"## {item['label']}", "", f"`{item['spec']}`. ATT / clean undefended (mean ± std over the seeds); shares as",
+                  "in the tables above.", "", head, "|---|---|---|---|" + ("---|---|" if ref else "---|")]  # fmt: skip
+        for scenario in item["scenarios"]:
+            for controller in cfg.controllers:
+                clean = groups.get((scenario, controller, none, none), [])
+                base = statistics.fmean(r["att"] for r in clean) if clean else None
+                for attack in item["attacks"]:
+                    a = none if attack is None else canonical(resolve_option("attack", attack))
+                    title = "clean" if attack is None else _title(resolve_option("attack", attack))
+                    runs = groups.get((scenario, controller, a, plain))
+                    cells = [_cell(groups.get((scenario, controller, a, none)), base)]
+                    cells += [_cell(groups.get((scenario, controller, a, ref)), base)] if ref else []
+                    cells += [_cell(runs, base), _shares(runs)]
+                    lines.append(f"| {scenario}, {controller} | {title} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines
 
 
 def _groups(results) -> dict:
@@ -140,8 +243,12 @@ def _groups(results) -> dict:
     from mdrc_rl.scenarios.load import scenario_label
 
     out: dict = {}
+    seen = set()
     for r in results:
         c = r["config"]
+        if canonical(c) in seen:  # a cell fetched twice (a few_cells reference column) counts once
+            continue
+        seen.add(canonical(c))
         key = (scenario_label(c["scenario"]), r["controller"], canonical(c["attack"]),
                canonical({k: v for k, v in c["defense"].items() if k != "checkpoint_sha256"}))  # fmt: skip
         out.setdefault(key, []).append(r)
@@ -172,7 +279,8 @@ def _shares(runs) -> str:
     return text + (f" / {statistics.fmean(changed):.1%}" if changed else "")
 
 
-def render(cfg, results: list[dict], command: str, calib: dict, jams: dict | None = None) -> str:
+def render(cfg, results: list[dict], command: str, calib: dict, jams: dict | None = None,
+           residuals: dict | None = None) -> str:  # fmt: skip
     """The Markdown report."""
     from omegaconf import OmegaConf
 
@@ -199,7 +307,8 @@ def render(cfg, results: list[dict], command: str, calib: dict, jams: dict | Non
         "reach, so denoising started at T) / controller decisions changed: the action on the recovered state differs",
         "from the action on the delivered one at the same decision (on a clean run, what MDRC costs; under attack, what",
         "it corrects, or miscorrects).",
-        f"The model's schedule reaches noise of std {_reach(defenses[cfg.oracle_label]):.2f} sensor units (step T): every cell",
+        f"The schedule of the {cfg.oracle_label} column's model (`{defenses[cfg.oracle_label]['model']}`) reaches noise of std "
+        f"{_reach(defenses[cfg.oracle_label]):.2f} sensor units (step T): with it every cell",
         "at 3.5 or 4.0 starts at T, capped, for the oracle as for the blind estimate. Records made before the",
         "shares were counted show – there.",
         f"Machine: {platform.machine()}, 2 vCPUs, Python {platform.python_version()}.",
@@ -216,6 +325,7 @@ def render(cfg, results: list[dict], command: str, calib: dict, jams: dict | Non
             lines.append(f"| {city} | " + " | ".join(" / ".join(f"{v:.2f}" for v in rows[lv]) for lv in levels) + " |")
         lines.append("")
     lines += _targets(cfg, groups)
+    lines += _residual_table(residuals or {})
     lines += _jam_table(cfg, jams or {})
     verdicts = []
     for scenario in cfg.scenarios:
@@ -260,6 +370,7 @@ def render(cfg, results: list[dict], command: str, calib: dict, jams: dict | Non
                           f"setting does when no attack is on): {_cell(fixed, base)}, {changed:.1%} of the decisions changed."]  # fmt: skip
             lines += ["", *share_lines, ""]
     lines += _check_table(cfg, groups, defenses, blind)
+    lines += _few_cells_tables(cfg, groups)
     if verdicts:
         lines += ["## Against the targets", "", *verdicts, ""]
         if detected and any("detector" in v and "missed" in v for v in verdicts):
@@ -379,4 +490,7 @@ def report(store: ResultStore, cfg, command: str) -> str:
     results = run(cfg, store, compute=not cfg.render_only)
     calib = calibration(sorted(Path(cfg.store, "trajectories").glob(f"*__{cfg.calibration_controller}__seeds0--*.pt"))) \
         if cfg.calibration_controller else {}
-    return render(cfg, results, command, calib, jam_fidelity(cfg, store, compute=not cfg.render_only))
+    residuals = forecast_residuals([p for c in cfg.get("residual_recordings", []) for p in
+                                    sorted(Path(cfg.store, "trajectories").glob(f"{c}__seeds0--*.pt"))]) \
+        if cfg.get("residual_recordings") else {}  # fmt: skip
+    return render(cfg, results, command, calib, jam_fidelity(cfg, store, compute=not cfg.render_only), residuals)

@@ -150,6 +150,10 @@ def run_episode(
         out["capped_share"] = stats["capped"] / stats["intersection_decisions"]
         if getattr(recovery, "stuck_zero", 0.0):
             out["stuck_zero"] = stats["stuck_zero"]
+        if getattr(recovery, "consistency", 0.0):
+            out["inconsistent"] = stats["inconsistent"]
+        if getattr(recovery, "trust_radius", 0.0):
+            out["trust_clamped"] = stats["trust_clamped"]
     if changed is not None and changed.total:
         out["decisions_changed"] = changed.changed / changed.total
     return out
@@ -184,6 +188,16 @@ def defense_label(cfg: dict) -> str:
         label += f"_{cfg['bound']}bound"
     if cfg.get("stuck_zero"):
         label += f"_stuck{float(cfg['stuck_zero']):g}"
+    if cfg.get("consistency"):
+        label += f"_consist{float(cfg['consistency']):g}"
+    if cfg.get("trust_radius"):
+        label += f"_trust{float(cfg['trust_radius']):g}"
+    if cfg.get("eta"):
+        label += f"_eta{float(cfg['eta']):g}"
+    if int(cfg.get("ensemble", 1)) > 1:
+        label += f"_ens{int(cfg['ensemble'])}"
+    if cfg.get("warm_start", "received") != "received":
+        label += f"_warm{cfg['warm_start']}"
     sanity = cfg.get("sanity", True)
     return label + ("_nosanity" if sanity is False else "" if sanity is True else "_" + "+".join(sanity))
 

@@ -12,7 +12,9 @@ training or few-shot data. Then:
   front, under every attack, seeds ``seeds``.
 
 MDRC runs with the oracle noise level (the attack's scale, ``noise_std: from_attack``), as in
-``recovery.md``; that is labelled in the tables. Every fidelity and episode result is a record
+``recovery.md``; that is labelled in the tables. The models of :data:`BLIND_MODELS` also run
+**blind** (estimating the noise std, ``noise_std: estimate``) in the closed loop and the
+fidelity tables, as ``<model> blind``; the others do not, for cost. Every fidelity and episode result is a record
 of the result store (``docs/results/store``), every model an artefact of ``model_store``.
 """
 
@@ -28,7 +30,7 @@ from mdrc_rl.evaluation.attacks_report import describe
 from mdrc_rl.evaluation.figures import save_figure
 from mdrc_rl.evaluation.grid import mean_std, run_grid
 from mdrc_rl.evaluation.meta_models import few_shot_model, meta_model, target_model
-from mdrc_rl.evaluation.recovery_report import run_fidelity
+from mdrc_rl.evaluation.recovery_report import blind_spec, run_fidelity
 from mdrc_rl.evaluation.store import ResultStore, canonical
 from mdrc_rl.scenarios.load import scenario_label
 
@@ -50,8 +52,45 @@ def models(cfg, held: dict, model_store: ResultStore, progress: bool, train: boo
     return out
 
 
+#: Models that also run blind (``noise_std: estimate``), beside their oracle runs. Reptile
+#: only, for cost: every blind model adds 4 attacks x 2 controllers x 3 seeds episodes per
+#: held-out target (96 in all; 30-50 s each on hangzhou_1 on this 2-vCPU machine when it is
+#: shared), and Reptile is the method under study.
+BLIND_MODELS = ("reptile",)
+
+
 def _defense(model: str) -> str:
     return f"mdrc:model={model}"
+
+
+def blind_label(model: str) -> str:
+    """The column label of a model's blind runs."""
+    return f"{model} blind"
+
+
+def _blind_models(cfg) -> list[str]:
+    return [m for m in BLIND_MODELS if m in cfg.closed_loop_models]
+
+
+def _columns(cfg, models: dict) -> dict[str, tuple]:
+    """Closed-loop column label -> (model path, noise_std) of its defense; ``undefended``: (None, None).
+
+    Each model of ``closed_loop_models`` runs with the oracle noise level; a blind model's
+    column follows its oracle one.
+    """
+    out = {"undefended": (None, None)}
+    for m in cfg.closed_loop_models:
+        out[m] = (models.get(m), "from_attack")
+        if m in _blind_models(cfg):
+            out[blind_label(m)] = (models.get(m), "estimate")
+    return out
+
+
+def _column_key(defense: dict) -> tuple:
+    """(model path, noise_std) of a defense config; (None, None) for no defense."""
+    if defense.get("name", "none") == "none":
+        return (None, None)
+    return (defense.get("model"), defense.get("noise_std", "from_attack"))
 
 
 def run(cfg, store: ResultStore, model_store: ResultStore, only=None, compute: bool = True) -> dict:
@@ -65,11 +104,16 @@ def run(cfg, store: ResultStore, model_store: ResultStore, only=None, compute: b
             continue
         held = OmegaConf.to_container(held, resolve=True)
         found = models(cfg, held, model_store, cfg.progress, train=compute)
-        defenses = {"corrupted input": "none", **{label: _defense(path) for label, path in found.items()}}
+        defenses = {"corrupted input": "none"}
+        for label, path in found.items():
+            defenses[label] = _defense(path)
+            if label in _blind_models(cfg):  # the blind row beside the oracle one
+                defenses[blind_label(label)] = blind_spec(_defense(path))
         fidelity = run_fidelity(store, [held["target"]], list(cfg.fidelity_attacks), defenses, "advanced_max_pressure", 0,
                                 progress=cfg.progress, compute=compute)  # fmt: skip
         attacks = [option_from_spec("attack", s) for s in cfg.attacks]
         closed = [option_from_spec("defense", _defense(found[m])) for m in cfg.closed_loop_models]
+        closed += [option_from_spec("defense", blind_spec(_defense(found[m]))) for m in _blind_models(cfg)]
         results = []
         for controller in [controller_from_spec(c) for c in held.get("controllers", cfg.controllers)]:
             results += run_grid(store, [held["target"]], [controller], list(cfg.seeds), attacks=[None, *attacks], env=env,
@@ -124,7 +168,11 @@ def render(cfg, runs: dict, command: str) -> str:
         f"settings ({cfg.meta_epochs} meta-epochs, mu = 0.1, one pass over each city's windows per meta-epoch); pooled:",
         "the same sources, scaling, initial weights and number of gradient steps, plain Adam on the pooled windows.",
         f"Single-source: the shipped model `{cfg.single_source}` (JiNan network).",
-        "MDRC runs with the **oracle** noise level (the attack's scale), as in `recovery.md`.",
+        "MDRC runs with the **oracle** noise level (the attack's scale), as in `recovery.md`. Only "
+        + ", ".join(f"`{m}`" for m in _blind_models(cfg)) + " also runs **blind** (`<model> blind`: `noise_std: estimate`,",
+        "the noise std estimated per intersection from what it receives, `blind.md`), in the fidelity tables and the",
+        "closed loop of every held-out target, attack, controller and seed; the other models do not, for cost (each",
+        "blind model is 96 more episodes). Masks come from a perfect fault detector in both.",
         f"Machine: {platform.machine()}, 2 vCPUs, Python {platform.python_version()}.",
         "",
     ]
@@ -165,8 +213,9 @@ def render(cfg, runs: dict, command: str) -> str:
 
 def _summary(cfg, runs: dict, seeds) -> list[str]:
     """Mean ATT / clean over the closed-loop attacks, per held-out city and model, one table per controller."""
-    labels, lines = ["undefended", *cfg.closed_loop_models], []
+    lines = []
     for controller in dict.fromkeys(controller_from_spec(c)["name"] for c in cfg.controllers):
+        labels = list(_columns(cfg, {}))
         lines += [f"## Summary, {controller}: mean ATT / clean over the {len(cfg.attacks)} closed-loop attacks (seeds "
                   f"{', '.join(map(str, seeds))})", "", "| held out | " + " | ".join(labels) + " |",
                   "|---|" + "---|" * len(labels)]  # fmt: skip
@@ -174,12 +223,12 @@ def _summary(cfg, runs: dict, seeds) -> list[str]:
             groups: dict = {}
             for r in run_["closed"]:
                 if r["seed"] in seeds and r["controller"] == controller:
-                    key = (canonical(r["config"]["attack"]), r["config"]["defense"].get("model"))
+                    key = (canonical(r["config"]["attack"]), _column_key(r["config"]["defense"]))
                     groups.setdefault(key, []).append(r["att"])
-            clean = groups.get((canonical({"name": "none"}), None))
+            clean = groups.get((canonical({"name": "none"}), (None, None)))
             cells = []
-            for model in [None, *(run_["models"][m] for m in cfg.closed_loop_models)]:
-                keys_ = [(canonical(option_from_spec("attack", a)), model) for a in cfg.attacks]
+            for column in _columns(cfg, run_["models"]).values():
+                keys_ = [(canonical(option_from_spec("attack", a)), column) for a in cfg.attacks]
                 ratios = [statistics.fmean(groups[k]) / statistics.fmean(clean) for k in keys_ if clean and k in groups]
                 cells.append(f"{statistics.fmean(ratios):.2f}×" if len(ratios) == len(keys_) else "–")
             lines.append(f"| {name} | " + " | ".join(cells) + " |")
@@ -202,25 +251,24 @@ def _closed_loop(cfg, run_: dict, target: str, seeds) -> list[str]:
     groups: dict = {}
     for r in run_["closed"]:
         if r["seed"] in seeds:
-            model = r["config"]["defense"].get("model")
-            groups.setdefault((r["controller"], canonical(r["config"]["attack"]), model), []).append(r["att"])
-    labels = list(cfg.closed_loop_models)
-    paths = [run_["models"][m] for m in labels]
+            column = _column_key(r["config"]["defense"])
+            groups.setdefault((r["controller"], canonical(r["config"]["attack"]), column), []).append(r["att"])
+    columns = _columns(cfg, run_["models"])
     lines = []
     titles = {r["controller"]: controller_title(r["config"]["controller"]) for r in run_["closed"]}
     for controller in titles:
-        clean = groups.get((controller, canonical({"name": "none"}), None))
+        clean = groups.get((controller, canonical({"name": "none"}), (None, None)))
         if not clean:
             continue
         base = statistics.fmean(clean)
         lines += [f"### Closed loop, {titles[controller]}: ATT (s), and / clean", "",
                   f"Clean: {mean_std(clean)} s.", "",
-                  "| attack | undefended | " + " | ".join(labels) + " |", "|---|---|" + "---|" * len(labels)]  # fmt: skip
+                  "| attack | " + " | ".join(columns) + " |", "|---|" + "---|" * len(columns)]  # fmt: skip
         for spec in cfg.attacks:
             a = canonical(option_from_spec("attack", spec))
             cells = []
-            for model in [None, *paths]:
-                att = groups.get((controller, a, model))
+            for column in columns.values():
+                att = groups.get((controller, a, column))
                 cells.append(f"{mean_std(att)} ({statistics.fmean(att) / base:.2f}×)" if att else "–")
             lines.append(f"| {describe(option_from_spec('attack', spec))} | " + " | ".join(cells) + " |")
         lines.append("")
@@ -233,8 +281,8 @@ def _verdict(cfg, run_: dict, target: str, ids: dict, attacks) -> list[str]:
     wins, total, losses = 0, 0, []
     for a in attacks:
         for mine, theirs in pairs:
-            r1 = run_["fidelity"].get((target, canonical(a), ids[mine]))
-            r2 = run_["fidelity"].get((target, canonical(a), ids[theirs]))
+            r1 = run_["fidelity"].get((target, canonical(a), ids.get(mine)))
+            r2 = run_["fidelity"].get((target, canonical(a), ids.get(theirs)))
             if r1 and r2:
                 total += 1
                 if r1["observed_mae"] < r2["observed_mae"]:

@@ -8,8 +8,11 @@ see against the clean state. Replaying the same recording makes the defenses dir
 comparable.
 
 ATT (closed loop): the experiment's controllers with its closed-loop defense in front under
-each attack, MAD and MinQ included, next to their clean and undefended ATTs. Every run is a
-record of the result store keyed by its full config.
+each attack, MAD and MinQ included, next to their clean and undefended ATTs. An MDRC defense
+runs twice: as configured (the **oracle**, told the attack's noise std, ``noise_std:
+from_attack``) and **blind** (:func:`blind_spec`: the same defense estimating the noise std,
+``noise_std: estimate``); masks come from a perfect fault detector in both (imperfect
+detectors: ``blind.md``). Every run is a record of the result store keyed by its full config.
 """
 
 from __future__ import annotations
@@ -31,6 +34,38 @@ from mdrc_rl.scenarios.load import scenario_label
 from mdrc_rl.transforms import attack_label, make_attack
 
 FIDELITY = "fidelity"
+#: The change that makes a defense spec blind: MDRC estimates the noise std instead of being told it.
+BLIND = "noise_std=estimate"
+
+
+def blind_spec(spec: str) -> str | None:
+    """The blind twin of an MDRC defense spec (it estimates the noise std); None for other defenses.
+
+    Examples:
+        >>> blind_spec("mdrc"), blind_spec("mdrc:model=jinan_2"), blind_spec("kalman")
+        ('mdrc:noise_std=estimate', 'mdrc:model=jinan_2,noise_std=estimate', None)
+        >>> blind_spec("mdrc:noise_std=estimate") is None  # already blind
+        True
+    """
+    name, colon, _ = str(spec).partition(":")
+    if name != "mdrc" or option_from_spec("defense", spec).get("noise_std") == "estimate":
+        return None
+    return f"{spec}{',' if colon else ':'}{BLIND}"
+
+
+def closed_loop_defenses(spec: str) -> dict[str, str]:
+    """Column label -> defense spec of the closed loop: the defense, and for MDRC its blind twin.
+
+    Examples:
+        >>> closed_loop_defenses("mdrc")
+        {'MDRC oracle': 'mdrc', 'MDRC blind': 'mdrc:noise_std=estimate'}
+        >>> closed_loop_defenses("kalman")
+        {'kalman': 'kalman'}
+    """
+    blind = blind_spec(spec)
+    if blind is None:
+        return {str(spec).partition(":")[0]: spec}
+    return {"MDRC oracle": spec, "MDRC blind": blind}
 
 
 def fidelity_run(data: dict, attack: dict, defense: dict, seed: int = 0) -> dict:
@@ -110,14 +145,18 @@ def render(fidelity: dict, closed: list[dict], scenarios, attack_specs, closed_s
     attacks = [option_from_spec("attack", s) for s in attack_specs]
     closed_attacks = [option_from_spec("attack", s) for s in closed_specs]
     columns = {label: canonical(defense_identity(option_from_spec("defense", spec))) for label, spec in defenses.items()}
+    closed_columns = {label: canonical(defense_identity(option_from_spec("defense", spec)))
+                      for label, spec in closed_loop_defenses(closed_defense).items()}  # fmt: skip
     lines = [
         "# State recovery: fidelity and closed-loop ATT",
         "",
         f"Made by: `{command}`. Machine: {platform.machine()}, 2 vCPUs, Python {platform.python_version()}.",
         *trained_on(closed_defense, scenarios),
-        "Kalman: process variance from the same training data, noise variance from the attack.",
-        "**Oracle settings**: the defenders are told the attack's noise std (`noise_std:",
-        "from_attack`) and masks come from a perfect fault detector; a blind defense estimates both.",
+        "Kalman: process variance from the same training data, noise variance from the attack (it has no blind mode).",
+        "**Oracle settings** (`MDRC oracle`, `Kalman`): the defender is told the attack's noise std (`noise_std:",
+        "from_attack`). **Blind** (`MDRC blind`, `noise_std: estimate`): MDRC estimates the noise std per intersection",
+        "from what it receives (`blind.md` describes the estimate). Masks come from a perfect fault detector in both;",
+        "blind MDRC behind imperfect detectors is in `blind.md`.",
         "",
         "## Fidelity (open loop, one clean recorded episode per city replayed through attack and defense)",
         "",
@@ -141,34 +180,65 @@ def render(fidelity: dict, closed: list[dict], scenarios, attack_specs, closed_s
             key = (r["scenario"], r["controller"], canonical(r["config"]["attack"]), canonical(r["config"]["defense"]))
             groups.setdefault(key, []).append(r["att"])
     lines += [
-        "## Closed loop: ATT (s) with MDRC in front",
+        "## Closed loop: ATT (s) with MDRC in front, oracle and blind",
         "",
         f"Seeds {', '.join(map(str, seeds))}, mean ± sample std; in brackets the ratio to the clean ATT.",
         "MAD and MinQ query the controller (the attacker does not know the defense), except in",
-        "the rows marked \"knows the defense\", where they query MDRC followed by the controller.",
+        "the rows marked \"knows the defense\", where they query MDRC (the oracle or the blind one",
+        "of the column) followed by the controller. The clean row is no attack: the defense's cost",
+        "when nothing is wrong (the oracle is told noise 0 and changes nothing).",
         "",
     ]
-    none_key, mdrc = canonical({"name": "none"}), canonical(defense_identity(option_from_spec("defense", closed_defense)))
+    none_key = canonical({"name": "none"})
     for scenario in scenarios:
-        lines += [f"### {scenario}", "", "| attack | " + " | ".join(f"{c} no defense | {c} + MDRC" for c in controllers) + " |",
-                  "|---|" + "---|---|" * len(controllers)]  # fmt: skip
-        for a in closed_attacks:
+        header = " | ".join(f"{c} no defense | " + " | ".join(f"{c} + {label}" for label in closed_columns) for c in controllers)
+        lines += [f"### {scenario}", "", f"| attack | {header} |", "|---|" + "---|" * ((1 + len(closed_columns)) * len(controllers))]
+        for a in [{"name": "none"}, *closed_attacks]:
             cells = []
             for c in controllers:
                 clean = groups.get((scenario, c, none_key, none_key))
-                for d in (none_key, mdrc):
+                for d in (none_key, *closed_columns.values()):
                     att = groups.get((scenario, c, canonical(a), d))
                     if not att or not clean:
                         cells.append("–")
                         continue
                     cells.append(f"{mean_std(att)} ({statistics.fmean(att) / statistics.fmean(clean):.2f}×)" + ("" if len(att) == len(seeds) else f" [{len(att)} seed]"))
-            lines.append(f"| {describe(a)} | " + " | ".join(cells) + " |")
+            lines.append(f"| {'clean' if a['name'] == 'none' else describe(a)} | " + " | ".join(cells) + " |")
         lines.append("")
+    lines += blind_gaps(groups, scenarios, controllers, closed_attacks, closed_columns)
     return "\n".join(lines) + "\n"
 
 
+def blind_gaps(groups: dict, scenarios, controllers, attacks, columns: Mapping[str, str]) -> list[str]:
+    """Report lines: the largest blind / oracle ATT gaps of the closed loop (nothing without both)."""
+    if set(columns) != {"MDRC oracle", "MDRC blind"}:
+        return []
+    from mdrc_rl.evaluation.attacks_report import describe
+
+    gaps = []
+    for scenario in scenarios:
+        for c in controllers:
+            for a in [{"name": "none"}, *attacks]:
+                oracle, blind = (groups.get((scenario, c, canonical(a), columns[k])) for k in ("MDRC oracle", "MDRC blind"))
+                if oracle and blind:
+                    gaps.append((statistics.fmean(blind) / statistics.fmean(oracle) - 1.0, scenario, c,
+                                 "clean" if a["name"] == "none" else describe(a)))  # fmt: skip
+    if not gaps:
+        return []
+    gaps.sort(reverse=True)
+    worst = "; ".join(f"{s}, {c}, {a}: {g:+.1%}" for g, s, c, a in gaps[:3])
+    best = gaps[-1]
+    within = sum(abs(g) <= 0.02 for g, *_ in gaps)
+    return [f"**Blind against oracle** (mean ATT over the seeds, blind / oracle - 1): within 2% in {within} of {len(gaps)}"
+            f" cells. Largest: {worst}. Smallest: {best[1]}, {best[2]}, {best[3]}: {best[0]:+.1%}.", ""]  # fmt: skip
+
+
 def report(store: ResultStore, cfg, command: str) -> str:
-    """Run the missing fidelity runs and closed-loop episodes of a ``recovery_report`` config, then render."""
+    """Run the missing fidelity runs and closed-loop episodes of a ``recovery_report`` config, then render.
+
+    The closed loop runs ``closed_loop_defense`` and, for MDRC, its blind twin
+    (:func:`closed_loop_defenses`), each on clean traffic and under every attack.
+    """
     from omegaconf import OmegaConf
 
     c = OmegaConf.to_container(cfg, resolve=True)
@@ -177,7 +247,7 @@ def report(store: ResultStore, cfg, command: str) -> str:
                             c["recording_seed"], c["env"]["episode_seconds"], progress)  # fmt: skip
     closed_specs = [*c["attacks"], *c["closed_loop_attacks"]]
     attacks = [option_from_spec("attack", s) for s in closed_specs]
-    defense = option_from_spec("defense", c["closed_loop_defense"])
+    defenses = [option_from_spec("defense", s) for s in closed_loop_defenses(c["closed_loop_defense"]).values()]
     closed = []
     for controller in c["controllers"]:
         # Clean and undefended runs are the attacks report's records when the settings agree.
@@ -185,7 +255,8 @@ def report(store: ResultStore, cfg, command: str) -> str:
         undefended = [a for a in attacks if not a.get("knows_defense")]
         closed += run_grid(store, c["scenarios"], [controller], c["seeds"], attacks=undefended, env=c["env"],
                            progress=progress, run=not c["fidelity_only"])  # fmt: skip
-        closed += run_grid(store, c["scenarios"], [controller], c["seeds"], attacks=attacks, defenses=[defense],
-                           env=c["env"], progress=progress, run=not c["fidelity_only"])  # fmt: skip
+        for defense in defenses:
+            closed += run_grid(store, c["scenarios"], [controller], c["seeds"], attacks=[None, *attacks], defenses=[defense],
+                               env=c["env"], progress=progress, run=not c["fidelity_only"])  # fmt: skip
     return render(fidelity, closed, c["scenarios"], c["attacks"], closed_specs, c["defenses"], c["closed_loop_defense"],
                   c["controllers"], c["seeds"], command)  # fmt: skip

@@ -47,7 +47,7 @@ from mdrc_rl.transforms.sanity import SensorSanityCheck
 #: record under noise. ``sanity: [negative, over_capacity]`` asks for them (docs/sensing.md).
 DEFAULT_CHECKS: tuple[str, ...] = ()
 _OPTIONS = ("mode", "steps", "repaint_steps", "resamples", "eta", "repaint_eta", "ensemble", "when", "seed", "quiet",
-            "noise_window", "bound", "stuck_zero")  # fmt: skip
+            "noise_window", "bound", "stuck_zero", "consistency", "trust_radius", "warm_start")  # fmt: skip
 #: What ``quiet: auto`` and ``noise_window: auto`` mean when the noise level is estimated
 #: (``noise_std: estimate``): measured on clean recordings of the bundled cities, the
 #: per-intersection estimate pooled over 4 decisions stays below 1.5 sensor units
@@ -56,7 +56,8 @@ _OPTIONS = ("mode", "steps", "repaint_steps", "resamples", "eta", "repaint_eta",
 BLIND_QUIET, BLIND_WINDOW = 1.5, 4
 #: Defense options left out of a defense's store identity at these values (added after the
 #: first records were made, which behave as these defaults).
-IDENTITY_DEFAULTS = {"sanity": True, "quiet": "auto", "noise_window": "auto", "bound": "training", "stuck_zero": 0.0}
+IDENTITY_DEFAULTS = {"sanity": True, "quiet": "auto", "noise_window": "auto", "bound": "training", "stuck_zero": 0.0,
+                     "consistency": 0.0, "trust_radius": 0.0, "warm_start": "received"}  # fmt: skip
 
 
 def noise_std_of(attack: Mapping | None) -> float:

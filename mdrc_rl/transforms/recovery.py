@@ -52,11 +52,15 @@ from torchrl.data import Composite, Unbounded
 
 from mdrc_rl import keys
 from mdrc_rl.diffusion.recovery import BOUNDS, DiffusionRecovery
+from mdrc_rl.diffusion.straight_through import clamp
 from mdrc_rl.transforms.attacks.base import make_generator
 from mdrc_rl.transforms.state_transform import StatefulStateTransform, fits
 
 MODES = ("auto", "denoise", "inpaint", "both")
 WHEN = ("always", "flagged")
+#: How the history starts at an episode's first decision: H copies of what was received, or
+#: an empty network (all zeros: every bundled scenario starts with no vehicle).
+WARM_STARTS = ("received", "empty")
 
 
 class MDRCRecovery(StatefulStateTransform):
@@ -87,6 +91,18 @@ class MDRCRecovery(StatefulStateTransform):
             whose every feature reads exactly 0 while its last recovered state held at least
             this much (sensor units, largest feature) is treated as failed for the decision and
             inpainted. 0: off.
+        consistency: Hardening: a trusted channel whose reading differs from the model's
+            forecast (RePaint of every channel from the recovered history and the phase) by
+            more than this (sensor units, largest feature) is treated as failed for the
+            decision and inpainted. 0: off.
+        trust_radius: Hardening: every channel a working sensor delivered is recovered to
+            within this distance (sensor units, per element) of its reading. For an attack
+            whose l-inf budget is at most the radius, the truth lies in that box, so the
+            projection never moves an element further from the truth than the model put it
+            (docs/hardening.md). 0: off.
+        warm_start: ``received`` (H copies of the first observation) or ``empty`` (zeros: an
+            empty network, as every bundled scenario starts; an attack from the first decision
+            then shows as a change instead of becoming the history).
 
     Raises:
         ValueError: on reset inside an env that observes other features than the model's
@@ -113,6 +129,9 @@ class MDRCRecovery(StatefulStateTransform):
         noise_window: int = 1,
         bound: str = "training",
         stuck_zero: float = 0.0,
+        consistency: float = 0.0,
+        trust_radius: float = 0.0,
+        warm_start: str = "received",
     ) -> None:
         super().__init__()
         if not isinstance(model, DiffusionRecovery):
@@ -139,6 +158,12 @@ class MDRCRecovery(StatefulStateTransform):
         if not float(stuck_zero) >= 0:
             raise ValueError(f"stuck_zero must be >= 0 (sensor units; 0: off), got {stuck_zero}")
         self.stuck_zero = float(stuck_zero)
+        for name, value in (("consistency", consistency), ("trust_radius", trust_radius)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not float(value) >= 0:
+                raise ValueError(f"{name} must be a number >= 0 (sensor units; 0: off), got {value!r}")
+        if warm_start not in WARM_STARTS:
+            raise ValueError(f"warm_start must be one of {WARM_STARTS}, got {warm_start!r}")
+        self.consistency, self.trust_radius, self.warm_start = float(consistency), float(trust_radius), warm_start
         #: Direct calls run with gradients (BPDA through the clamps); off by default.
         self.differentiable = False
         #: The generator of differentiable direct calls' sampler noise (None: the defense's).
@@ -149,7 +174,10 @@ class MDRCRecovery(StatefulStateTransform):
         """Zero the counts of :attr:`stats` (kept across episodes until called)."""
         #: Inside an env: intersection-decisions recovered, denoised (start step > 0), and
         #: whose noise level was beyond the schedule's reach (started at T, capped).
-        self.stats = {"intersection_decisions": 0, "denoised": 0, "capped": 0, "stuck_zero": 0}
+        #: ``stuck_zero`` / ``inconsistent``: channel-decisions those checks took as failed;
+        #: ``trust_clamped``: elements the trust radius moved.
+        self.stats = {"intersection_decisions": 0, "denoised": 0, "capped": 0, "stuck_zero": 0, "inconsistent": 0,
+                      "trust_clamped": 0}  # fmt: skip
 
     def required_features(self) -> tuple[str, ...]:
         return tuple(self.model.features)
@@ -190,6 +218,8 @@ class MDRCRecovery(StatefulStateTransform):
         fifo = self._fifo
         if fifo is not None and fits(fifo.shape[:-3], lead):
             return fifo.expand(*lead, *fifo.shape[-3:])
+        if self.warm_start == "empty":
+            return torch.zeros(*lead, H, *received.shape[-2:], dtype=received.dtype, device=received.device)
         warm = torch.where(trusted.unsqueeze(-1), received, torch.zeros_like(received))
         return warm.unsqueeze(-3).expand(*lead, H, *received.shape[-2:]).clone()
 
@@ -216,9 +246,17 @@ class MDRCRecovery(StatefulStateTransform):
             trusted_f = trusted_f & ~stuck
             if update:
                 self.stats["stuck_zero"] += int(stuck.sum())
-        untrusted = ~trusted_f & valid_f
         grad = self.differentiable and not update  # an env step is never differentiable
         generator = self.query_generator if grad and self.query_generator is not None else self.generator
+        delivered = trusted_f & valid_f  # what working sensors delivered (the trust radius's centres)
+        if self.consistency > 0:  # a reading far from the model's forecast is taken as failed
+            forecast = self.model.inpaint(obs_f, torch.zeros_like(trusted_f), hist_f, phase_f, valid_f, self.repaint_steps,
+                                          self.resamples, self.repaint_eta, 1, generator, differentiable=grad)  # fmt: skip
+            far = delivered & ((obs_f - forecast).abs().amax(-1) > self.consistency)
+            trusted_f = trusted_f & ~far
+            if update:
+                self.stats["inconsistent"] += int(far.sum())
+        untrusted = ~trusted_f & valid_f
         out = obs_f
         if self.mode in ("denoise", "both") or (self.mode == "auto" and self.noise_std != 0.0):
             noise = self.noise_std
@@ -237,6 +275,11 @@ class MDRCRecovery(StatefulStateTransform):
         if self.when == "flagged":
             flagged = untrusted.any(-1).view(-1, 1, 1)
             out = torch.where(flagged, out, obs_f)
+        if self.trust_radius > 0:
+            bounded = clamp(out, obs_f - self.trust_radius, obs_f + self.trust_radius, straight_through=grad)
+            if update:
+                self.stats["trust_clamped"] += int(((bounded != out) & delivered.unsqueeze(-1)).sum())
+            out = torch.where(delivered.unsqueeze(-1), bounded, out)
         recovered = out.reshape(received.shape)
         if not bool(recovered.isfinite().all()):  # never into the history, never to a controller
             recovered = torch.where(recovered.isfinite(), recovered, received)
@@ -258,4 +301,7 @@ class MDRCRecovery(StatefulStateTransform):
         blind = "" if self.noise_std is not None else f", quiet={self.quiet}, noise_window={self.noise_window}"
         bound = "" if self.bound == "training" else f", bound={self.bound!r}"
         bound += "" if not self.stuck_zero else f", stuck_zero={self.stuck_zero}"
+        bound += "" if not self.consistency else f", consistency={self.consistency}"
+        bound += "" if not self.trust_radius else f", trust_radius={self.trust_radius}"
+        bound += "" if self.warm_start == "received" else f", warm_start={self.warm_start!r}"
         return f"MDRCRecovery(mode={self.mode!r}, noise_std={self.noise_std}, steps={self.steps}, when={self.when!r}{blind}{bound})"

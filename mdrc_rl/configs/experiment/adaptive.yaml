@@ -7,8 +7,8 @@ experiment_name: adaptive
 intro:
   - "Every attack here has an l-inf budget of 4.0 sensor units on existing channels (docs/adaptive_attacks.md);"
   - "white-box PGD (20 steps) differentiates through the sanity check, MDRC (straight-through at its clamps) and"
-  - "the controller. MDRC oracle is told noise std 4.0 (the budget); MDRC blind estimates it. No hardening yet:"
-  - "this is the baseline the hardening must beat."
+  - "the controller. MDRC oracle is told noise std 4.0 (the budget); MDRC blind estimates it. MDRC here is not"
+  - "hardened: this is the baseline docs/results/hardening.md (the hardened defense, same attacks) starts from."
 scenarios: [jinan_1]
 controllers: [advanced_mplight, advanced_max_pressure]
 seeds: [0, 1, 2]

@@ -1,6 +1,6 @@
 # @package _global_
 # `mdrc recovery-report`: recovery fidelity on a replayed clean episode, and closed-loop ATT
-# with MDRC in front (docs/results/recovery.md). Defenses are options of the defense group.
+# with MDRC in front, oracle and blind (docs/results/recovery.md). Defenses are options of the defense group.
 scenarios: [jinan_1, hangzhou_1]
 controllers: [advanced_max_pressure, advanced_mplight]
 seeds: [0, 1, 2]
@@ -23,5 +23,7 @@ defenses:
   corrupted input: none
   last value held: last_value
   Kalman: kalman
-  MDRC: mdrc
+  MDRC oracle: mdrc
+  MDRC blind: "mdrc:noise_std=estimate"
+# Run in closed loop as given (the oracle) and, being MDRC, blind beside it (noise_std=estimate).
 closed_loop_defense: mdrc

@@ -1,0 +1,111 @@
+"""What the hardening options cost per control step, as ratios to blind MDRC in the same run.
+
+States are recorded on the scenario under Advanced-MaxPressure (see bench_attacks.py) and
+corrupted with Gaussian noise of scale 4.0, so every intersection is denoised. For each
+scenario, alternating within every pass, on the same states:
+
+- ``blind``: MDRCRecovery with the shipped jinan_2 model, ``noise_std=None`` (estimated), quiet 1.5,
+  noise window 4, as ``defense=mdrc defense.noise_std=estimate`` builds it;
+- ``blind + empty start + trust 4``: the hardened defense of docs/results/hardening.md;
+- ``... + consistency 3.0``: plus a forecast (RePaint of every channel) per step;
+- ``... randomized (eta 1)``: stochastic DDIM steps instead of deterministic ones.
+
+Each method runs as a stateful step (``_call``: the FIFO advances), as inside an env.
+
+Usage:
+    python benchmarks/bench_hardening.py --scenarios jinan_1 --out docs/results/bench_hardening.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_attacks import record_states  # noqa: E402
+
+from mdrc_rl.io import write_json_atomic, write_text_atomic  # noqa: E402
+from mdrc_rl.transforms import GaussianNoiseAttack, MDRCRecovery, load_recovery  # noqa: E402
+from mdrc_rl.transforms.defense_factory import BLIND_QUIET, BLIND_WINDOW  # noqa: E402
+from mdrc_rl.transforms.recovery_checkpoint import shipped_recovery  # noqa: E402
+
+HARDENED = {"warm_start": "empty", "trust_radius": 4.0}
+
+
+def methods() -> dict[str, dict]:
+    """Method name -> MDRCRecovery options (blind: the noise level is estimated)."""
+    blind = {"noise_std": None, "quiet": BLIND_QUIET, "noise_window": BLIND_WINDOW}
+    return {
+        "blind": blind,
+        "blind + empty start + trust 4": {**blind, **HARDENED},
+        "... + consistency 3.0": {**blind, **HARDENED, "consistency": 3.0},
+        "... randomized (eta 1)": {**blind, **HARDENED, "eta": 1.0},
+    }
+
+
+def timed(recovery: MDRCRecovery, states) -> float:
+    recovery._episode = None  # a fresh episode per pass
+    start = time.perf_counter()
+    for td in states:
+        recovery._call(td.clone())
+    return (time.perf_counter() - start) / len(states)
+
+
+def bench(scenario: str, decisions: int, repeats: int, model_path: Path) -> list[dict]:
+    states, _policies, n_agents = record_states(scenario, decisions)
+    model = load_recovery(model_path)
+    noisy = [GaussianNoiseAttack(4.0, seed=i)(td.clone()) for i, td in enumerate(states)]
+    recoveries = {name: MDRCRecovery(model, **options) for name, options in methods().items()}
+    for recovery in recoveries.values():  # warm-up
+        timed(recovery, noisy[:1])
+    times = {name: [] for name in recoveries}
+    for _ in range(repeats):
+        for name, recovery in recoveries.items():
+            times[name].append(timed(recovery, noisy))
+    rows = [{"scenario": scenario, "intersections": n_agents, "method": name, "ms": 1e3 * statistics.median(values)}
+            for name, values in times.items()]  # fmt: skip
+    for r in rows:
+        r["over_blind"] = r["ms"] / rows[0]["ms"]
+        print(f"{scenario:10s} {r['method']:32s} {r['ms']:8.2f} ms  {r['over_blind']:.2f}x")
+    return rows
+
+
+def markdown(rows, command: str, threads: int) -> str:
+    lines = [
+        "# What hardening costs per control step",
+        "",
+        f"Made by: `{command}`. Machine: {platform.machine()}, 2 vCPUs, torch threads {threads}, Python",
+        f"{platform.python_version()}. Median over passes; every method on the same recorded states under Gaussian",
+        "noise 4.0, alternating within each pass; the ratio is to blind MDRC in the same run.",
+        "",
+        "| scenario | N | method | ms / step | / blind |",
+        "|---|---|---|---|---|",
+    ]
+    lines += [f"| {r['scenario']} | {r['intersections']} | {r['method']} | {r['ms']:.2f} | {r['over_blind']:.2f} |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--scenarios", nargs="+", default=["jinan_1"])
+    parser.add_argument("--decisions", type=int, default=10)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--model", default=str(shipped_recovery("jinan_2")))
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--out", default="docs/results/bench_hardening.json")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    rows = [r for s in args.scenarios for r in bench(s, args.decisions, args.repeats, Path(args.model))]
+    command = "python benchmarks/bench_hardening.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    write_json_atomic(args.out, {"machine": platform.machine(), "threads": args.threads, "rows": rows})
+    write_text_atomic(args.out.replace(".json", ".md"), markdown(rows, command.strip(), args.threads))
+
+
+if __name__ == "__main__":
+    main()
