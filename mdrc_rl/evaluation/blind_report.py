@@ -174,11 +174,11 @@ def run(cfg, store: ResultStore, compute: bool = True) -> list[dict]:
         results += run_grid(store, list(cfg.scenarios), list(cfg.controllers), list(cfg.seeds), attacks=checked,
                             defenses=[_defense(cfg.check_defense)], env=env, progress=cfg.progress, run=compute)  # fmt: skip
     for item in _few_cells(cfg):
-        results += run_grid(store, item["scenarios"], list(cfg.controllers), list(cfg.seeds), attacks=item["attacks"],
+        results += run_grid(store, item["scenarios"], item["controllers"], item["seeds"], attacks=item["attacks"],
                             defenses=[item["defense"]], env=env, progress=cfg.progress, run=compute)  # fmt: skip
         references = [None] + ([_defense(cfg.defenses[item["against"]])] if item["against"] else [])
         # undefended and the reference column's cells, where the store has them (never run for this table)
-        results += run_grid(store, item["scenarios"], list(cfg.controllers), list(cfg.seeds), attacks=item["attacks"],
+        results += run_grid(store, item["scenarios"], item["controllers"], list(cfg.seeds), attacks=[None, *item["attacks"]],
                             defenses=references, env=env, progress=False, run=False)  # fmt: skip
     if cfg.fixed_level_defense:
         results += run_grid(store, list(cfg.scenarios), list(cfg.controllers), list(cfg.seeds),
@@ -197,17 +197,18 @@ def _few_cells(cfg) -> list[dict]:
     items = OmegaConf.to_container(cfg.get("few_cells", []), resolve=True) or []
     out = []
     for item in items:
-        if not isinstance(item, dict) or sorted(set(item) - {"against", "scenarios"}) != ["attacks", "defense", "label"]:
-            raise ValueError(f"a few_cells item is {{label, defense, attacks, against, scenarios}}, got {item!r}")
+        optional = {"against", "scenarios", "controllers", "seeds"}
+        if not isinstance(item, dict) or sorted(set(item) - optional) != ["attacks", "defense", "label"]:
+            raise ValueError(f"a few_cells item is {{label, defense, attacks}} and optionally {sorted(optional)}, got {item!r}")
         scenarios = list(item.get("scenarios") or cfg.scenarios)
-        if sorted(set(scenarios) - set(cfg.scenarios)):
-            raise ValueError(f"few_cells item {item['label']!r}: scenarios {scenarios} are not all among {list(cfg.scenarios)}")
+        controllers = list(item.get("controllers") or cfg.controllers)
         against = item.get("against")
         if against is not None and against not in cfg.defenses:
             raise ValueError(f"few_cells item {item['label']!r}: against={against!r} is not a column of defenses {list(cfg.defenses)}")
         attacks = [None if a in ("none", None) else _attack(a) for a in item["attacks"]]
+        seeds = [int(x) for x in (item.get("seeds") or cfg.seeds)]
         out.append({"label": item["label"], "defense": _defense(item["defense"]), "spec": item["defense"], "attacks": attacks,
-                    "against": against, "scenarios": scenarios})  # fmt: skip
+                    "against": against, "scenarios": scenarios, "controllers": controllers, "seeds": seeds})  # fmt: skip
     return out
 
 
@@ -220,19 +221,23 @@ def _few_cells_tables(cfg, groups) -> list[str]:
         ref = _plain(_defense(cfg.defenses[item["against"]])) if item["against"] else None
         head = f"| city, controller | attack | undefended | {item['against']} | {item['label']} | shares |" if ref \
             else f"| city, controller | attack | undefended | {item['label']} | shares |"
-        lines += [f"## {item['label']}", "", f"`{item['spec']}`. ATT / clean undefended (mean ± std over the seeds); shares as",
-                  "in the tables above.", "", head, "|---|---|---|---|" + ("---|---|" if ref else "---|")]  # fmt: skip
+        seeds = "the seeds" if item["seeds"] == list(cfg.seeds) else "seed" + ("s " if len(item["seeds"]) > 1 else " ") \
+            + ", ".join(map(str, item["seeds"])) + " only"
+        lines += [f"## {item['label']}", "", f"`{item['spec']}`. ATT / clean undefended (mean ± std over {seeds}; the other",
+                  "columns over all the report's seeds); shares as in the tables above.", "", head, "|---|---|---|---|" + ("---|---|" if ref else "---|")]  # fmt: skip
         for scenario in item["scenarios"]:
-            for controller in cfg.controllers:
+            for controller in item["controllers"]:
                 clean = groups.get((scenario, controller, none, none), [])
                 base = statistics.fmean(r["att"] for r in clean) if clean else None
                 for attack in item["attacks"]:
                     a = none if attack is None else canonical(resolve_option("attack", attack))
                     title = "clean" if attack is None else _title(resolve_option("attack", attack))
-                    runs = groups.get((scenario, controller, a, plain))
+                    runs = [r for r in groups.get((scenario, controller, a, plain), []) if r["config"]["seed"] in item["seeds"]] or None
                     cells = [_cell(groups.get((scenario, controller, a, none)), base)]
                     cells += [_cell(groups.get((scenario, controller, a, ref)), base)] if ref else []
-                    cells += [_cell(runs, base), _shares(runs)]
+                    missing = runs and len(runs) < len(item["seeds"])  # a cell short of seeds says which it has
+                    cells += [_cell(runs, base) + (f" (seeds {', '.join(str(r['config']['seed']) for r in runs)} only)"
+                                                   if missing else ""), _shares(runs)]  # fmt: skip
                     lines.append(f"| {scenario}, {controller} | {title} | " + " | ".join(cells) + " |")
         lines.append("")
     return lines

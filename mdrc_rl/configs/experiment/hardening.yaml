@@ -56,13 +56,25 @@ few_cells:
     attacks: [none]
     against: "MDRC blind + empty start + trust 4"
   # Everything that helped on the cells above at once, against the strongest attack for each part: PGD with
-  # EOT over 4 draws (the recovery is random), a bias below the consistency threshold, the drift and a drift
-  # five times slower (0.1 per decision: below any per-decision check).
+  # EOT over 4 draws (the recovery is random; next item), a bias below the consistency threshold, the drift
+  # and a drift five times slower (0.1 per decision: below any per-decision check).
   - label: "all of it: T150 + empty start + trust 4 + consistency 3.0 + randomized"
     defense: "mdrc:model=jinan_2_T150,noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0,eta=1.0"
-    attacks: [none, "pgd:eot=4", bias, "bias:scale=2.5", phase_aware, history_poison, "history_poison:ramp_decisions=40",
-              history_lookahead]
+    attacks: [none, bias, "bias:scale=2.5", phase_aware, history_poison, "history_poison:ramp_decisions=40", history_lookahead]
     against: "MDRC blind + empty start + trust 4"
+  # PGD with EOT over 4 draws through the consistency check's RePaint and the T = 150 sampler: one episode
+  # takes about 25 min on this machine, so seed 0 only.
+  - label: "all of it, under white-box PGD with EOT 4"
+    defense: "mdrc:model=jinan_2_T150,noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0,eta=1.0"
+    attacks: ["pgd:eot=4"]
+    against: "MDRC blind + empty start + trust 4"
+    seeds: [0]
+  # What it costs on clean traffic of another network (seed 0).
+  - label: "all of it, clean, on hangzhou_1 (another network)"
+    defense: "mdrc:model=jinan_2_T150,noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0,eta=1.0"
+    attacks: [none]
+    scenarios: [hangzhou_1]
+    seeds: [0]
 ratio_targets:
   pgd: 1.5
   bias: 1.15
