@@ -85,6 +85,7 @@ def forecast_residuals(recordings, model_spec: str = "jinan_2", seed: int = 0) -
     temporal check must tell an attack of 4.0 from.
     """
     from mdrc_rl.collectors import load_trajectories
+    from mdrc_rl.trainers.recovery_trainer import training_windows
     from mdrc_rl.transforms.recovery_checkpoint import load_recovery, recovery_path
 
     model = load_recovery(recovery_path(model_spec))
@@ -92,12 +93,9 @@ def forecast_residuals(recordings, model_spec: str = "jinan_2", seed: int = 0) -
     out: dict = {}
     for path in recordings:
         data = load_trajectories(path)
-        states, phases, valid = data["states"][0], data["phases"][0], data["valid"]  # (T, N, 12, F), (T, N, P), (N, 12)
-        T, N = states.shape[:2]
-        obs = states[H:].reshape(-1, *states.shape[2:])
-        hist = torch.stack([states[t - H : t] for t in range(H, T)]).transpose(1, 2).reshape(-1, H, *states.shape[2:])
-        v = valid.expand(T - H, *valid.shape).reshape(-1, valid.shape[-1])
-        forecast = model.inpaint(obs, torch.zeros_like(v), hist, phases[H:].reshape(-1, phases.shape[-1]), v,
+        windows = training_windows(data, H, 1, data["states"].shape[1])  # (M, H + 1, 12, F): H states, then the reading
+        hist, obs, v = windows["states"][:, :H], windows["states"][:, H], windows["valid"]
+        forecast = model.inpaint(obs, torch.zeros_like(v), hist, windows["phases"][:, H], v,
                                  generator=torch.Generator().manual_seed(seed))  # fmt: skip
         rows = {"forecast": (obs - forecast).abs().amax(-1)[v], "last value": (obs - hist[:, -1]).abs().amax(-1)[v]}
         out[f"{data['scenario']}, {data['controller']}"] = {k: [float(x) for x in torch.quantile(r, q)] for k, r in rows.items()}
@@ -178,7 +176,7 @@ def run(cfg, store: ResultStore, compute: bool = True) -> list[dict]:
                             defenses=[item["defense"]], env=env, progress=cfg.progress, run=compute)  # fmt: skip
         references = [None] + ([_defense(cfg.defenses[item["against"]])] if item["against"] else [])
         # undefended and the reference column's cells, where the store has them (never run for this table)
-        results += run_grid(store, item["scenarios"], item["controllers"], list(cfg.seeds), attacks=[None, *item["attacks"]],
+        results += run_grid(store, item["scenarios"], item["controllers"], list(cfg.seeds), attacks=[None, *(a for a in item["attacks"] if a is not None)],
                             defenses=references, env=env, progress=False, run=False)  # fmt: skip
     if cfg.fixed_level_defense:
         results += run_grid(store, list(cfg.scenarios), list(cfg.controllers), list(cfg.seeds),
