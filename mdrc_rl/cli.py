@@ -25,6 +25,7 @@ Commands:
     mdrc meta-report [--only hangzhou ...] [--render-only]             leave one network out
     mdrc meta-data-report [--render-only]                              light vs wide data, shared vs per-city scaling
     mdrc blind-report [--render-only]                                  MDRC without oracle noise level or detector
+    mdrc defenses-report [--cities ...] [--fidelity-only] [--render-only]  MDRC vs RobustLight, DMBP, ablations
     mdrc finetune --model M --scenario S [--samples 100] [--data-seed 100] [--out FILE]   few-shot
 """
 
@@ -58,7 +59,8 @@ FLAGS: dict[str, dict[str, tuple[str, str]]] = {
     "defense-demo": {"--scenario": ("scenario", "value"), "--seed": ("seed", "int"), "--scale": ("attack.scale", "value"),
                      "--train-scenario": ("defense.model", "value"), "--retrain": ("retrain", "true"),
                      "--out-dir": ("out_dir", "value"), **_COMMON},
-    "train-recovery": {"--scenario": ("scenario", "value"), "--resume": ("resume", "true"), "--ship": ("ship", "true"), **_COMMON},
+    "train-recovery": {"--scenario": ("scenario", "value"), "--method": ("method", "value"), "--resume": ("resume", "true"),
+                       "--ship": ("ship", "true"), **_COMMON},  # fmt: skip
     "attacks-report": {"--scenarios": ("scenarios", "list"), "--controllers": ("controllers", "list"),
                        "--attacks": ("attacks", "list"), "--seeds": ("seeds", "ints"), "--store": ("store", "value"),
                        "--figures-dir": ("figures_dir", "value"), "--report": ("report", "value"),
@@ -76,6 +78,9 @@ FLAGS: dict[str, dict[str, tuple[str, str]]] = {
                     "--report": ("report", "value"), "--render-only": ("render_only", "true"), **_COMMON},
     "blind-report": {"--seeds": ("seeds", "ints"), "--store": ("store", "value"), "--report": ("report", "value"),
                      "--render-only": ("render_only", "true"), **_COMMON},
+    "defenses-report": {"--cities": ("cities", "list"), "--seeds": ("seeds", "ints"), "--store": ("store", "value"),
+                        "--report": ("report", "value"), "--fidelity-only": ("fidelity_only", "true"),
+                        "--render-only": ("render_only", "true"), **_COMMON},
     "meta-data-report": {"--seeds": ("seeds", "ints"), "--store": ("store", "value"), "--report": ("report", "value"),
                          "--render-only": ("render_only", "true"), **_COMMON},
     "any-city-report": {"--cities": ("cities", "list"), "--seeds": ("seeds", "ints"), "--store": ("store", "value"),
@@ -93,7 +98,7 @@ HELP = {
     "train-controller": "train Advanced-MPLight or Advanced-CoLight (DQN)",
     "controllers-report": "evaluate the shipped controllers and write the report",
     "defense-demo": "clean / attacked / attacked + MDRC on demand the model never saw",
-    "train-recovery": "train the MDRC denoiser on one city's offline data",
+    "train-recovery": "train the MDRC denoiser (or a per-city baseline's, --method) on one city's offline data",
     "attacks-report": "controllers under every attack, no defense (resumable)",
     "recovery-report": "recovery fidelity and closed-loop ATT with MDRC (resumable)",
     "any-city-report": "controllers, attacks and MDRC on cities given by their SUMO files (resumable)",
@@ -101,6 +106,7 @@ HELP = {
     "demo": "the whole pipeline: collect, meta-train, few-shot, defend an unseen network",
     "meta-report": "leave one network out: Reptile vs pooled vs single-source vs target, zero- and few-shot",
     "blind-report": "MDRC with an estimated noise level and imperfect fault detectors, beside the oracle",
+    "defenses-report": "MDRC against RobustLight, DMBP, the paper's ablations and classical estimators",
     "meta-data-report": "what a meta-model learns from (light or wide data) and how it scales (shared or per city)",
     "finetune": "adapt a recovery model to a target city on K clean samples",
     "collect": "clean transitions of several cities into one on-disk replay buffer each (resumable)",
@@ -335,6 +341,10 @@ def _demo(cfg) -> int:
     return 0
 
 
+def _defenses_report(cfg) -> int:
+    return _write_report(cfg, "defenses_report", "defenses-report")
+
+
 def _meta_report(cfg) -> int:
     return _write_report(cfg, "meta_report", "meta-report")
 
@@ -436,7 +446,7 @@ def format_buffer_summaries(summaries: dict[str, dict]) -> str:
 
 
 COMMANDS = {
-    "scenarios": _scenarios, "any-city-report": _any_city_report, "meta-train": _meta_train, "meta-report": _meta_report, "meta-data-report": _meta_data_report, "blind-report": _blind_report, "demo": _demo, "finetune": _finetune, "simulate": _simulate, "compare": _compare, "baselines": _baselines,
+    "scenarios": _scenarios, "any-city-report": _any_city_report, "meta-train": _meta_train, "meta-report": _meta_report, "defenses-report": _defenses_report, "meta-data-report": _meta_data_report, "blind-report": _blind_report, "demo": _demo, "finetune": _finetune, "simulate": _simulate, "compare": _compare, "baselines": _baselines,
     "train-controller": _train_controller, "controllers-report": _controllers_report, "defense-demo": _defense_demo,
     "train-recovery": _train_recovery, "attacks-report": _attacks_report, "recovery-report": _recovery_report,
     "collect": _collect,

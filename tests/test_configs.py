@@ -30,7 +30,7 @@ def test_every_command_has_a_config_that_composes():
     assert set(command_names()) == {
         "scenarios", "simulate", "compare", "baselines", "train_controller", "controllers_report",
         "defense_demo", "train_recovery", "attacks_report", "recovery_report", "any_city_report",
-        "collect", "meta_train", "finetune", "meta_report", "meta_data_report", "blind_report", "demo",
+        "collect", "meta_train", "finetune", "meta_report", "meta_data_report", "blind_report", "demo", "defenses_report",
     }  # fmt: skip
     for name in command_names():
         cfg = load_config(name)
@@ -46,7 +46,7 @@ def test_an_experiment_sets_every_value_it_names():
                    "recovery": "recovery_report", "any_city": "any_city_report",
                    "meta": "meta_report", "meta_data": "meta_data_report",
                    "blind": "blind_report", "adaptive": "blind_report", "hardening": "blind_report",
-                   "reach": "blind_report"}[path.stem]  # fmt: skip
+                   "reach": "blind_report", "defenses": "defenses_report"}[path.stem]  # fmt: skip
         cfg = OmegaConf.to_container(load_config(command, [f"experiment={path.stem}"]), resolve=True)
         expected = OmegaConf.to_container(OmegaConf.create(yaml.safe_load(path.read_text())), resolve=True)  # ${sumo_rl:...}
         for key, value in expected.items():
@@ -65,7 +65,7 @@ def test_sumo_rl_files_resolve_to_the_installed_package():
 def test_configs_ship_inside_the_package_not_the_repo_root():
     assert not (REPO / "configs").exists(), "configs live in mdrc_rl/configs (package data), not the repo root"
     experiments = sorted(p.name for p in (PACKAGE / "configs" / "experiment").glob("*.yaml"))
-    assert experiments == ["adaptive.yaml", "any_city.yaml", "attacks.yaml", "baselines.yaml", "blind.yaml", "controllers.yaml", "hardening.yaml", "meta.yaml", "meta_data.yaml", "reach.yaml", "recovery.yaml"]
+    assert experiments == ["adaptive.yaml", "any_city.yaml", "attacks.yaml", "baselines.yaml", "blind.yaml", "controllers.yaml", "defenses.yaml", "hardening.yaml", "meta.yaml", "meta_data.yaml", "reach.yaml", "recovery.yaml"]
     # Every non-Python file under mdrc_rl/configs is declared package data, so a wheel has it.
     patterns = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]["mdrc_rl"]
     for path in (PACKAGE / "configs").rglob("*"):
@@ -85,7 +85,8 @@ def test_configs_resolve_from_the_package_location_in_another_directory(tmp_path
 def test_group_options_and_specs():
     assert sorted(ATTACK_OPTIONS) == ["bias", "gaussian", "history_lookahead", "history_poison", "kriging", "mad", "mask_25",
                                       "mask_50", "minq", "none", "pgd", "phase_aware", "random_missing", "uniform"]  # fmt: skip
-    assert sorted(DEFENSE_OPTIONS) == ["kalman", "last_value", "mdrc", "none"]
+    assert sorted(DEFENSE_OPTIONS) == ["ddim_target", "dmbp", "hold", "interp", "kalman", "last_value", "mdrc", "mdrc_ddpm",
+                                       "none", "robustlight", "zero_fill"]  # fmt: skip
     assert option_from_spec("attack", "gaussian:scale=3.54")["scale"] == 3.54
     assert option_from_spec("defense", "mdrc:noise_std=estimate,steps=8") == {**resolve_option("defense", {"name": "mdrc"}),
                                                                              "noise_std": "estimate", "steps": 8}  # fmt: skip

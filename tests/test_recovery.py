@@ -252,7 +252,7 @@ def test_defense_factory(tmp_path):
     with pytest.raises(ValueError, match="sanity must be true, false or a list"):
         make_defense({"name": "mdrc", "model": str(path), "sanity": "yes"}, ("pressure", "running"))
     with pytest.raises(ValueError, match="unknown defense"):
-        make_defense({"name": "robustlight"}, ("pressure", "running"))
+        make_defense({"name": "magic"}, ("pressure", "running"))
     with pytest.raises(ValueError, match="got unknown"):
         make_defense({"name": "mdrc", "model": str(path), "temperature": 2}, ("pressure", "running"))
     with pytest.raises(ValueError, match="trained on features"):

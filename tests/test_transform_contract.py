@@ -42,7 +42,9 @@ from mdrc_rl.transforms import (
     SensorFailureAttack,
     SensorSanityCheck,
     UniformNoiseAttack,
+    UpstreamInterpolation,
     WhiteBoxPGDAttack,
+    ZeroFill,
 )
 from mdrc_rl.transforms.state_transform import StatefulStateTransform, StateTransform
 
@@ -96,8 +98,14 @@ CASES = {
     "mdrc": lambda: MDRCRecovery(tiny_model(), noise_std=1.0, steps=2, repaint_steps=4, resamples=1),
     "mdrc_hardened": lambda: MDRCRecovery(tiny_model(), noise_std=None, steps=2, repaint_steps=2, resamples=1, quiet=0.5,
                                           consistency=2.0, trust_radius=4.0, warm_start="empty"),  # fmt: skip
+    # RobustLight / DMBP / MDRC-DDPM as the defense factory builds them (DDPM, fixed depth, repeated copies)
+    "robustlight": lambda: MDRCRecovery(tiny_model(), noise_std=1.0, sampler="ddpm", start_step=3, ensemble=3,
+                                        repaint_steps=100, resamples=1),  # fmt: skip
+    "dmbp": lambda: MDRCRecovery(tiny_model(), noise_std=1.0, sampler="ddpm", repaint_steps=100, resamples=1),
     "last_value": lambda: LastValueHold(),
     "kalman": lambda: KalmanRecovery(process_var=1.0, noise_var=4.0),
+    "zero_fill": lambda: ZeroFill(),
+    "interp": lambda: UpstreamInterpolation(),
     "sanity": lambda: SensorSanityCheck(),
     "pgd_through_mdrc": lambda: WhiteBoxPGDAttack(max_pressure(), 4.0, defense=Compose(SensorSanityCheck(), toy_mdrc()),
                                                   steps=2, eot=2, seed=0),  # fmt: skip
@@ -110,7 +118,8 @@ CASES = {
                                                         steps=2, seed=0),  # fmt: skip
 }
 #: Those with per-episode state (a reset clears it, a step advances it).
-STATEFUL = ("intersection_failure", "mdrc", "mdrc_hardened", "last_value", "kalman", "history_drift", "history_lookahead")
+STATEFUL = ("intersection_failure", "mdrc", "mdrc_hardened", "robustlight", "dmbp", "last_value", "kalman", "interp", "history_drift",
+            "history_lookahead")  # zero_fill keeps no state: it is held to the stateless contract
 #: Stateful attacks: their state is an attack's, not a recovery's.
 STATEFUL_ATTACKS = ("intersection_failure", "history_drift", "history_lookahead")
 #: Bases that are not transforms on their own.

@@ -381,7 +381,10 @@ def training_commands() -> dict[str, type]:
         data: Any = None
         """A trajectory file to train on; None: collected (or reused from the store)."""
         name: Any = None
-        """Run name; None: the scenario's name."""
+        """Run name; None: the scenario's name (``<method>__<scenario>`` for a baseline method)."""
+        method: str = "mdrc"
+        """mdrc, or a baseline trained on its target city only: ddim_target, robustlight, dmbp (the same denoiser,
+        loss and schedule; they differ in how they sample, docs/defenses.md)."""
         collect_controller: str = "advanced_max_pressure"
         """Controller of the offline episodes."""
         collect_seeds: list[int] = field(default_factory=lambda: [0])
@@ -442,6 +445,44 @@ def training_commands() -> dict[str, type]:
             "meta_train": MetaTrainCommand, "finetune": FinetuneCommand}  # fmt: skip
 
 
+@dataclass
+class DefensesReportCommand(_ReportCommand):
+    """``mdrc defenses-report``: MDRC against RobustLight, DMBP, the ablations and classical estimators."""
+
+    defaults: list[Any] = _defaults(("experiment", "defenses"))
+    cities: list[str] = MISSING
+    attacks: list[str] = MISSING
+    """Attack specs of the fidelity tables and of the closed loop (the same cells)."""
+    defenses: dict[str, str] = MISSING
+    """Label -> defense spec; ``{target}``: the city's target-trained model, ``{meta}``: its Reptile model."""
+    closed_loop: list[str] = MISSING
+    """Labels of ``defenses`` run in closed loop (``none`` among them: the undefended column)."""
+    controllers: list[str] = MISSING
+    seeds: list[int] = MISSING
+    """Evaluation seeds (never a training seed: the per-city models learn from ``data_seed``)."""
+    meta_sources: dict[str, list[str]] = field(default_factory=dict)
+    """City -> source cities of its Reptile model (other networks); a city without: no ``{meta}`` defenses."""
+    recording_controller: str = "advanced_max_pressure"
+    recording_seed: int = 0
+    """The recorded clean episode the fidelity runs replay."""
+    data_seed: int = 100
+    """Seed of the city's episode the target-trained model learns from."""
+    target_variants: dict[str, Any] = field(default_factory=dict)
+    """Placeholder -> training settings changed from the target model's (e.g. ``target_T50: {diffusion_steps: 50}``)."""
+    meta_variants: dict[str, Any] = field(default_factory=dict)
+    """Placeholder -> Reptile settings changed from the meta model's (``meta_mu001: {meta_step: 0.01}``)."""
+    target_epochs: int = 90
+    source_seed: int = 0
+    meta_epochs: int = 25
+    model_store: str = "runs/store"
+    bench: str = "docs/results/bench_defenses.md"
+    """The latency table of benchmarks/bench_defenses.py included in the report."""
+    fidelity_only: bool = False
+    """Skip the closed-loop episodes (render what the store has)."""
+    render_only: bool = False
+    report: str = "docs/results/defenses.md"
+
+
 COMMANDS: dict[str, type] = {
     "scenarios": ScenariosCommand,
     "any_city_report": AnyCityReportCommand,
@@ -455,6 +496,7 @@ COMMANDS: dict[str, type] = {
     "controllers_report": ControllersReportCommand,
     "attacks_report": AttacksReportCommand,
     "recovery_report": RecoveryReportCommand,
+    "defenses_report": DefensesReportCommand,
     "defense_demo": DefenseDemoCommand,
     "collect": CollectCommand,
 }

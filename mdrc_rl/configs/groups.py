@@ -321,15 +321,99 @@ class MDRCConfig:
     delivered (the l-inf budget defended against); 0: off."""
     warm_start: str = "received"
     """The history at an episode's first decision: received (copies of the first observation) or empty."""
+    sampler: str = "ddim"
+    """ddim (strided, the paper's) or ddpm (ancestral, every step: the slow sampler of the ablation)."""
+    start_step: Any = None
+    """A fixed start step k of the partial denoising for every intersection; None: from the noise std."""
     sanity: Any = True
     """Flag impossible readings as failed sensors first: true (non-finite ones), false (no check), or a list
     of the physical checks to add (negative, over_capacity)."""
 
 
-#: Option name of the ``defense`` group -> its config.
+@dataclass
+class DDIMTargetConfig(MDRCConfig):
+    """Ablation: MDRC's sampler on a model trained on the target city only (no meta-learning)."""
+
+    name: str = "ddim_target"
+    model: Any = None
+    """Checkpoint trained on the target city (mdrc train-recovery --method ddim_target --scenario S)."""
+
+
+@dataclass
+class MDRCDDPMConfig(MDRCConfig):
+    """Ablation: MDRC's model with a DDPM sampler (every step from the start step, and DDPM RePaint)."""
+
+    name: str = "mdrc_ddpm"
+    sampler: str = "ddpm"
+
+
+@dataclass
+class RobustLightConfig:
+    """Baseline RobustLight: a model of the target city only, DDPM partial denoising from a depth chosen
+    from the attack, averaged over repeated copies; DDPM RePaint for failed sensors (an oracle setting: the
+    depth needs the attack's type and scale)."""
+
+    name: str = "robustlight"
+    model: Any = None
+    """Checkpoint trained on the target city (mdrc train-recovery --method robustlight --scenario S)."""
+    repeats: int = 50
+    """Copies denoised and averaged per recovery (50 in the published code)."""
+    depth: Any = "rule"
+    """rule: k = int((s + 0.02) / 0.04) for Gaussian / uniform noise of scale s, int((s + 0.02) / 0.05) for
+    MAD / MinQ (and the other l-inf attacks); or a fixed step."""
+    resamples: int = 1
+    """RePaint's U (DDPM RePaint over every step from T)."""
+    sanity: Any = True
+    """Flag impossible readings as failed sensors first (see mdrc)."""
+
+
+@dataclass
+class DMBPConfig:
+    """Baseline DMBP: a diffusion state predictor trained offline on the target city (non-Markovian loss),
+    DDPM partial denoising from the noise level's step, DDPM RePaint for failed sensors."""
+
+    name: str = "dmbp"
+    model: Any = None
+    """Checkpoint trained on the target city (mdrc train-recovery --method dmbp --scenario S)."""
+    noise_std: Any = "from_attack"
+    """from_attack (oracle), estimate (blind) or a number: the start step's noise level."""
+    resamples: int = 1
+    """RePaint's U (DDPM RePaint over every step from T)."""
+    sanity: Any = True
+    """Flag impossible readings as failed sensors first (see mdrc)."""
+
+
+@dataclass
+class ZeroFillConfig:
+    """Baseline: untrusted channels read 0 (zero-fill, named as such)."""
+
+    name: str = "zero_fill"
+    sanity: Any = True
+    """Flag impossible readings as failed sensors first (see last_value)."""
+
+
+@dataclass
+class InterpConfig:
+    """Baseline: a failed channel is its last trusted value moved by the change in what the upstream
+    intersection sends into its approach (temporal interpolation from the neighbours' upstream flows)."""
+
+    name: str = "interp"
+    sanity: Any = True
+    """Flag impossible readings as failed sensors first (see last_value)."""
+
+
+#: Option name of the ``defense`` group -> its config. ``hold`` is ``last_value`` by another name
+#: (the same config, so the same records).
 DEFENSE_OPTIONS: dict[str, Any] = {
     "none": NoDefenseConfig,
     "last_value": LastValueConfig,
+    "hold": LastValueConfig,
     "kalman": KalmanConfig,
     "mdrc": MDRCConfig,
+    "ddim_target": DDIMTargetConfig,
+    "mdrc_ddpm": MDRCDDPMConfig,
+    "robustlight": RobustLightConfig,
+    "dmbp": DMBPConfig,
+    "zero_fill": ZeroFillConfig,
+    "interp": InterpConfig,
 }

@@ -1,5 +1,5 @@
 """The diffusion model of MDRC, in pure torch (no TorchRL): schedules, the conditional
-denoiser, the non-Markovian loss and the samplers (DDIM, partial denoising, RePaint).
+denoiser, the non-Markovian loss and the samplers (DDIM, DDPM, partial denoising, RePaint).
 
 Examples:
     >>> import torch
@@ -13,8 +13,12 @@ from mdrc_rl.diffusion.denoiser import ConditionalDenoiser, timestep_embedding
 from mdrc_rl.diffusion.losses import non_markovian_loss
 from mdrc_rl.diffusion.noise_level import estimate_noise_level
 from mdrc_rl.diffusion.samplers import (
+    SAMPLERS,
     ddim_sample,
+    ddim_sample_per_sample,
     ddim_step,
+    ddpm_sample,
+    ddpm_sample_per_sample,
     ddpm_step,
     forward_jump,
     q_sample,
@@ -29,11 +33,15 @@ from mdrc_rl.diffusion.schedules import (
 )
 
 __all__ = [
+    "SAMPLERS",
     "SCHEDULES",
     "ConditionalDenoiser",
     "NoiseSchedule",
     "ddim_sample",
+    "ddim_sample_per_sample",
     "ddim_step",
+    "ddpm_sample",
+    "ddpm_sample_per_sample",
     "ddpm_step",
     "estimate_noise_level",
     "forward_jump",

@@ -2,10 +2,13 @@
 two recovery procedures of MDRC in sensor units (pure torch; the TorchRL transform wraps it).
 
 - :meth:`denoise`: partial denoising. The observation, scaled, is taken as x_k, k chosen
-  from the noise std (given, or estimated from the last recovered state), then S strided
-  DDIM steps run to x_0.
+  from the noise std (given, or estimated from the last recovered state) or fixed, then S
+  strided DDIM steps (or every ancestral DDPM step) run to x_0.
 - :meth:`inpaint`: RePaint for untrusted channels (sensor mask False), the trusted ones
   known, starting from the last recovered state noised to step T.
+
+``sampler`` (one of :data:`SAMPLERS`) picks the reverse process of both: ``"ddim"``, MDRC's
+strided DDIM, or ``"ddpm"``, ancestral DDPM over every step (the baselines' sampler).
 
 Both run without autograd by default; ``differentiable=True`` runs them with gradients and
 BPDA through their clamps, for white-box attackers (the same values either way).
@@ -26,6 +29,7 @@ Examples:
 from __future__ import annotations
 
 import contextlib
+import operator
 from collections.abc import Sequence
 
 import torch
@@ -33,7 +37,15 @@ from torch import nn
 
 from mdrc_rl.diffusion.denoiser import ConditionalDenoiser
 from mdrc_rl.diffusion.noise_level import robust_noise_level
-from mdrc_rl.diffusion.samplers import ddim_sample, ddim_sample_per_sample, q_sample, repaint
+from mdrc_rl.diffusion.samplers import (
+    SAMPLERS,
+    ddim_sample,
+    ddim_sample_per_sample,
+    ddpm_sample,
+    ddpm_sample_per_sample,
+    q_sample,
+    repaint,
+)
 from mdrc_rl.diffusion.schedules import make_schedule, step_for_noise_level
 from mdrc_rl.diffusion.straight_through import clamp
 
@@ -151,8 +163,10 @@ class DiffusionRecovery(nn.Module):
         quiet: float = 0.0,
         bound: str = "training",
         differentiable: bool = False,
+        sampler: str = "ddim",
+        start_step: int | None = None,
     ) -> torch.Tensor:
-        """Partial DDIM denoising of (B, 12, F) observations given (B, H, 12, F) histories.
+        """Partial denoising of (B, 12, F) observations given (B, H, 12, F) histories.
 
         ``noise_std``: a number (one start step for the batch: the oracle setting), a (B,)
         tensor (one per sample), or None: estimated per sample with :meth:`estimate_noise_std`.
@@ -162,20 +176,34 @@ class DiffusionRecovery(nn.Module):
         largest training value); ``"observation"`` lifts each element's bound to its own
         received magnitude plus 3 noise stds, so a state beyond the training range (a jam)
         is not cut to it. ``ensemble`` > 1 averages that many samples (meaningful with
-        eta > 0), batched. ``differentiable``: run with autograd (as the caller's grad mode
-        says) and BPDA through the clamps (:mod:`~mdrc_rl.diffusion.straight_through`), for
-        an attacker's gradients; the values are those of the default, no-grad run.
+        eta > 0 or DDPM: each copy draws its own noise), batched. ``differentiable``: run
+        with autograd (as the caller's grad mode says) and BPDA through the clamps
+        (:mod:`~mdrc_rl.diffusion.straight_through`), for an attacker's gradients; the
+        values are those of the default, no-grad run.
+
+        ``sampler``: ``"ddim"`` runs ``steps`` strided DDIM steps of stochasticity ``eta``;
+        ``"ddpm"`` every ancestral step from k to 1 (``steps`` and ``eta`` unused).
+        ``start_step``: a fixed k for the whole batch (clamped to [0, T]), e.g. RobustLight's
+        depth rule; ``noise_std`` and ``quiet`` are then unused, ``last_capped`` is all
+        False, and the ``"observation"`` bound takes the noise std step k stands for.
         """
         if bound not in BOUNDS:
             raise ValueError(f"bound must be one of {BOUNDS}, got {bound!r}")
+        _check_sampler(sampler)
+        start_step = _check_start_step(start_step)
         with _grad_mode(differentiable):
             return self._denoise(observation, history, phase, valid, noise_std, steps, eta, ensemble, generator, quiet,
-                                 bound, differentiable)  # fmt: skip
+                                 bound, differentiable, sampler, start_step)  # fmt: skip
 
     def _denoise(self, observation, history, phase, valid, noise_std, steps, eta, ensemble, generator, quiet, bound,
-                 straight_through: bool) -> torch.Tensor:  # fmt: skip
-        per_sample = noise_std is None or (torch.is_tensor(noise_std) and noise_std.dim() > 0)
-        if per_sample:
+                 straight_through: bool, sampler: str = "ddim", start_step: int | None = None) -> torch.Tensor:  # fmt: skip
+        per_sample = start_step is None and (noise_std is None or (torch.is_tensor(noise_std) and noise_std.dim() > 0))
+        if start_step is not None:
+            k0 = min(start_step, self.schedule.steps)
+            k = torch.full((observation.shape[0],), k0, dtype=torch.long)
+            capped = torch.zeros(observation.shape[0], dtype=torch.bool)
+            sigma = torch.full((observation.shape[0],), float(self.schedule.noise_to_signal()[k0]) * float(self.scale))
+        elif per_sample:
             sigma = self.estimate_noise_std(observation, history, valid) if noise_std is None else noise_std
             sigma = torch.nan_to_num(sigma.to(torch.float32).reshape(-1), nan=0.0).expand(observation.shape[0])
             k, capped = self.start_steps(sigma, quiet)
@@ -202,11 +230,18 @@ class DiffusionRecovery(nn.Module):
         if per_sample:
             starts = k.repeat(ensemble)
             a = self.schedule.alphas_cumprod.to(z.device)[starts].view(-1, *([1] * (z.dim() - 1)))
-            out = ddim_sample_per_sample(eps_fn, a.sqrt() * z, starts, self.schedule, steps, eta, generator, clip,
-                                         straight_through)  # fmt: skip
+            if sampler == "ddpm":
+                out = ddpm_sample_per_sample(eps_fn, a.sqrt() * z, starts, self.schedule, generator, clip, straight_through)
+            else:
+                out = ddim_sample_per_sample(eps_fn, a.sqrt() * z, starts, self.schedule, steps, eta, generator, clip,
+                                             straight_through)  # fmt: skip
         else:
             a = self.schedule.alphas_cumprod[int(k[0])].to(z.device)
-            out = ddim_sample(eps_fn, a.sqrt() * z, int(k[0]), self.schedule, steps, eta, generator, clip, straight_through)
+            if sampler == "ddpm":
+                out = ddpm_sample(eps_fn, a.sqrt() * z, int(k[0]), self.schedule, generator, clip, straight_through)
+            else:
+                out = ddim_sample(eps_fn, a.sqrt() * z, int(k[0]), self.schedule, steps, eta, generator, clip,
+                                  straight_through)  # fmt: skip
         if ensemble > 1:
             out = out.view(ensemble, -1, *out.shape[1:]).mean(0)
         out = self._keep_missing_zero(self.from_model(out, straight_through), valid)
@@ -227,18 +262,22 @@ class DiffusionRecovery(nn.Module):
         ensemble: int = 1,
         generator: torch.Generator | None = None,
         differentiable: bool = False,
+        sampler: str = "ddim",
     ) -> torch.Tensor:
         """RePaint the untrusted channels (``trusted`` (B, 12) False) of (B, 12, F) observations.
 
         ``differentiable``: as in :meth:`denoise` (gradients reach the unknown channels
-        through the trusted ones they are conditioned on).
+        through the trusted ones they are conditioned on). ``sampler``: ``"ddim"``, ``steps``
+        strided steps from T; ``"ddpm"``, every ancestral step from T (``steps`` and ``eta``
+        unused), see :func:`~mdrc_rl.diffusion.samplers.repaint`.
         """
+        _check_sampler(sampler)
         with _grad_mode(differentiable):
             return self._inpaint(observation, trusted, history, phase, valid, steps, resamples, eta, ensemble, generator,
-                                 differentiable)  # fmt: skip
+                                 differentiable, sampler)  # fmt: skip
 
     def _inpaint(self, observation, trusted, history, phase, valid, steps, resamples, eta, ensemble, generator,
-                 straight_through: bool) -> torch.Tensor:  # fmt: skip
+                 straight_through: bool, sampler: str = "ddim") -> torch.Tensor:  # fmt: skip
         z, hist = self.to_model(observation), self.to_model(history)
         known = trusted.bool().unsqueeze(-1)
         if valid is not None:
@@ -254,7 +293,7 @@ class DiffusionRecovery(nn.Module):
         noise = torch.randn(fill.shape, generator=generator).to(fill.device)
         x_start = q_sample(fill, self.schedule.alphas_cumprod[T], noise)
         out = repaint(self._eps_fn(hist, phase, valid_e), z, known_mask, self.schedule, T, steps, resamples, eta, x_start, generator,
-                      self._clip(), straight_through)  # fmt: skip
+                      self._clip(), straight_through, sampler)  # fmt: skip
         if ensemble > 1:
             out = out.view(ensemble, -1, *out.shape[1:]).mean(0)
         recovered = self._keep_missing_zero(self.from_model(out, straight_through), valid)
@@ -282,6 +321,24 @@ class DiffusionRecovery(nn.Module):
                 "attention_dim": d.to_query.out_features, "heads": d.heads,
             },
         }  # fmt: skip
+
+
+def _check_sampler(sampler: str) -> None:
+    if sampler not in SAMPLERS:
+        raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
+
+
+def _check_start_step(start_step) -> int | None:
+    """None, or an integer step, a negative one taken as 0 (clamping to T is the model's)."""
+    if start_step is None:
+        return None
+    try:
+        if isinstance(start_step, bool):
+            raise TypeError
+        value = operator.index(start_step)
+    except TypeError:
+        raise ValueError(f"start_step must be None or an integer step >= 0, got {start_step!r}") from None
+    return max(value, 0)
 
 
 def _grad_mode(differentiable: bool):

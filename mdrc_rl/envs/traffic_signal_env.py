@@ -36,7 +36,7 @@ from mdrc_rl.envs.topology import (
     mapping_problem,
     movement_topology,
 )
-from mdrc_rl.layout import MAX_PHASES, N_CHANNELS, phase_channels, phase_names
+from mdrc_rl.layout import APPROACHES, MAX_PHASES, N_CHANNELS, phase_channels, phase_names
 
 REWARDS = ("queue", "pressure")
 #: What to do with signals the layout cannot map; the first is the default.
@@ -254,6 +254,43 @@ class TrafficSignalEnv(EnvBase):
                              f"channels and benchmark phases: {listing}; {hint}")  # fmt: skip
         warnings.warn(f"{where}: these signals keep their own program and are not controlled: {listing}", stacklevel=3)
         return kept
+
+    @property
+    def upstream_channels(self) -> torch.Tensor:
+        """Which movements of which intersection feed each approach, bool (N, 4, N, 12).
+
+        ``upstream_channels[i, a, j, d]`` is True where channel ``d`` of intersection ``j``
+        sends its traffic onto an incoming edge of approach ``a`` (W, E, N, S) of
+        intersection ``i``: one of the channel's outgoing edges is one of the approach's
+        incoming edges, so ``j`` is the signalized intersection at the other end of that
+        edge. An approach with no True entry has no signalized intersection directly
+        upstream: a boundary approach, or one reached through an unsignalized (or skipped)
+        junction. Built from the channel layout, with no simulation call; a new tensor
+        each time.
+
+        Examples:
+            >>> env = TrafficSignalEnv("grid2x2", episode_seconds=60)
+            >>> up = env.upstream_channels
+            >>> up.shape
+            torch.Size([4, 4, 4, 12])
+            >>> up.any(-1).any(-1).int().tolist()   # per junction, fed approaches W, E, N, S
+            [[0, 1, 1, 0], [0, 1, 0, 1], [1, 0, 1, 0], [1, 0, 0, 1]]
+            >>> up[0, 1].nonzero().tolist()   # 1_1's east approach: 2_1's westbound E_T, N_R, S_L
+            [[2, 4], [2, 8], [2, 9]]
+            >>> env.close()
+        """
+        feeds: dict[str, list[tuple[int, int]]] = {}  # edge -> (intersection, channel) sending onto it
+        for j, topo in enumerate(self.topologies):
+            for d, edges in enumerate(topo.channel_out_edges):
+                for edge in edges:
+                    feeds.setdefault(edge, []).append((j, d))
+        relation = torch.zeros(self.n_agents, len(APPROACHES), self.n_agents, N_CHANNELS, dtype=torch.bool)
+        for i, topo in enumerate(self.topologies):
+            for c, lanes in enumerate(topo.channel_in_lanes):
+                for edge in {lane.rsplit("_", 1)[0] for lane in lanes}:  # a SUMO lane id is <edge>_<index>
+                    for j, d in feeds.get(edge, ()):
+                        relation[i, c // 3, j, d] = True  # channel = 3 * approach + turn
+        return relation
 
     def _make_spec(self) -> None:
         assign_specs(self, self.n_agents, len(self.features), len(self.phase_names))

@@ -198,6 +198,12 @@ def defense_label(cfg: dict) -> str:
         label += f"_ens{int(cfg['ensemble'])}"
     if cfg.get("warm_start", "received") != "received":
         label += f"_warm{cfg['warm_start']}"
+    if cfg.get("sampler", "ddim") != "ddim" and cfg["name"] != "mdrc_ddpm":
+        label += f"_{cfg['sampler']}"
+    if cfg.get("start_step") is not None:
+        label += f"_k{int(cfg['start_step'])}"
+    if int(cfg.get("repeats", 50)) != 50:
+        label += f"_rep{int(cfg['repeats'])}"
     sanity = cfg.get("sanity", True)
     return label + ("_nosanity" if sanity is False else "" if sanity is True else "_" + "+".join(sanity))
 

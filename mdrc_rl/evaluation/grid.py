@@ -144,7 +144,7 @@ def defense_identity(defense) -> dict:
     for key, default in IDENTITY_DEFAULTS.items():
         if key in cfg and cfg[key] == default and type(cfg[key]) is type(default):
             del cfg[key]
-    if "model" in cfg:
+    if cfg.get("model") is not None:  # a per-city defense without its model is refused when it is built
         cfg["checkpoint_sha256"] = checkpoint_sha256(recovery_path(str(cfg["model"])))
     return cfg
 

@@ -21,7 +21,14 @@ from torchrl.envs import EnvBase
 
 from mdrc_rl import keys
 from mdrc_rl.envs.specs import assign_specs
-from mdrc_rl.envs.topology import MAX_PHASES, N_CHANNELS, phase_channels, phase_names
+from mdrc_rl.envs.topology import (
+    APPROACHES,
+    MAX_PHASES,
+    N_CHANNELS,
+    channel_index,
+    phase_channels,
+    phase_names,
+)
 
 
 class MockSignalEnv(EnvBase):
@@ -57,6 +64,35 @@ class MockSignalEnv(EnvBase):
         self.phase_available = (self.valid.float() @ matrix.T) > 0
         self.generator = torch.Generator().manual_seed(int(seed))
         self._make_spec()
+
+    @property
+    def upstream_channels(self) -> torch.Tensor:
+        """Which movements feed each approach, bool (N, 4, N, 12), as ``TrafficSignalEnv``'s.
+
+        The mock is a two-way east-west corridor, intersection 0 at the west end: the W
+        approach of intersection i is fed by i - 1's eastbound movements (W_T, N_L, S_R),
+        its E approach by i + 1's westbound ones (E_T, N_R, S_L); N and S approaches are
+        boundary approaches. Only existing channels feed, only existing approaches are fed.
+        It describes the layout only: the mock's arrivals do not depend on it.
+
+        Examples:
+            >>> up = MockSignalEnv(n_agents=3).upstream_channels
+            >>> up.shape
+            torch.Size([3, 4, 3, 12])
+            >>> up[1, 0].nonzero().tolist()   # 1's west approach: 0's W_T (absent), N_L, S_R
+            [[0, 6], [0, 11]]
+        """
+        n = self.n_agents
+        relation = torch.zeros(n, len(APPROACHES), n, N_CHANNELS, dtype=torch.bool)
+        eastbound = [channel_index(*m) for m in (("W", "T"), ("N", "L"), ("S", "R"))]
+        westbound = [channel_index(*m) for m in (("E", "T"), ("N", "R"), ("S", "L"))]
+        for i in range(n):
+            if i > 0:
+                relation[i, APPROACHES.index("W"), i - 1, eastbound] = True
+            if i < n - 1:
+                relation[i, APPROACHES.index("E"), i + 1, westbound] = True
+        fed = self.valid.view(n, len(APPROACHES), -1).any(-1)  # (N, 4) approaches that exist
+        return relation & fed[:, :, None, None] & self.valid[None, None]
 
     def _make_spec(self) -> None:
         assign_specs(self, self.n_agents, self.n_features, len(self.phase_names))

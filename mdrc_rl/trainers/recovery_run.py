@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -12,6 +13,12 @@ from omegaconf import DictConfig, OmegaConf
 from mdrc_rl.configs import load_config
 from mdrc_rl.scenarios.load import scenario_label, scenario_setting
 from mdrc_rl.trainers.recovery_trainer import RecoveryTrainConfig, RecoveryTrainer
+
+#: What ``--method`` trains. Every method trains the same denoiser with the same non-Markovian loss,
+#: schedule and settings on one city's data; the baselines differ from MDRC in where the data
+#: comes from (the target city only) and in how they sample (``defense`` group), so one model
+#: per city serves them all. The method names the checkpoint and is kept in its provenance.
+METHODS = ("mdrc", "ddim_target", "robustlight", "dmbp")
 
 
 def training_data(raw: dict, scenario) -> Path:
@@ -54,9 +61,15 @@ def train_recovery(cfg: DictConfig | Sequence[str], resume: bool | None = None) 
     scenario = scenario_setting(spec)
     label = scenario_label(scenario)
     ship, resume = bool(raw.pop("ship")), bool(raw.pop("resume")) if resume is None else resume
+    method = str(raw.pop("method", "mdrc"))
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; expected one of {list(METHODS)}")
     if ship and not isinstance(scenario, str):
         raise ValueError("--ship replaces a bundled scenario's shipped model; a city given by files keeps its model in out_dir")
-    name = raw.pop("name") or label
+    if ship and method != "mdrc":
+        raise ValueError(f"--ship replaces the shipped MDRC model; a {method} model is kept in out_dir")
+    prefix = "mdrc" if method == "mdrc" else method
+    name = raw.pop("name") or (label if method == "mdrc" else f"{method}__{label}")
     fields = {f.name for f in dataclasses.fields(RecoveryTrainConfig)}
     settings = {k: v for k, v in raw.items() if k in fields and k != "data"}
     config = RecoveryTrainConfig(data="", name=name, **settings)  # checks the settings before any work
@@ -64,10 +77,12 @@ def train_recovery(cfg: DictConfig | Sequence[str], resume: bool | None = None) 
     torch.set_num_threads(1)
     trainer = RecoveryTrainer(config)
     history = trainer.train(resume=resume)
-    model, extra = trainer.trained_model(), trainer.provenance()
-    out = save_recovery(model, config.run_dir / f"mdrc__{label}.pt", extra)
+    model, extra = trainer.trained_model(), {**trainer.provenance(), "method": method}
+    out = save_recovery(model, config.run_dir / f"{prefix}__{label}.pt", extra)
+    print(f"{method} on {label}: {trainer.epoch} epochs, {trainer.train_seconds:.0f} s of training -> {out}", file=sys.stderr)
     shipped = save_recovery(model, shipped_recovery(label), extra) if ship else None
     return {
+        "method": method,
         "checkpoint": str(out),
         "shipped": str(shipped) if shipped else None,
         "data": config.data,

@@ -9,10 +9,16 @@ Examples:
 from mdrc_rl.transforms import attacks
 from mdrc_rl.transforms.attacks import *  # noqa: F403 - the attacks are this package's API
 from mdrc_rl.transforms.recovery import MDRCRecovery
-from mdrc_rl.transforms.recovery_baselines import KalmanRecovery, LastValueHold
+from mdrc_rl.transforms.recovery_baselines import (
+    KalmanRecovery,
+    LastValueHold,
+    UpstreamInterpolation,
+    ZeroFill,
+)
 from mdrc_rl.transforms.recovery_checkpoint import load_recovery, save_recovery
 from mdrc_rl.transforms.sanity import SensorSanityCheck
 
 __all__ = [
     *attacks.__all__, "KalmanRecovery", "LastValueHold", "MDRCRecovery", "SensorSanityCheck", "load_recovery", "save_recovery",
+    "UpstreamInterpolation", "ZeroFill",
 ]

@@ -2,9 +2,22 @@
 
 ``name: none`` is no defense; ``name: mdrc`` is :class:`MDRCRecovery` with a model given
 by ``model``: a shipped model's city (``jinan_2``) or a checkpoint path. The baselines:
-``name: last_value`` (:class:`LastValueHold`) and ``name: kalman``
+``name: last_value`` (or ``hold``: :class:`LastValueHold`), ``zero_fill`` (:class:`ZeroFill`),
+``interp`` (:class:`UpstreamInterpolation`) and ``name: kalman``
 (:class:`KalmanRecovery`, its process variance from ``model``'s training data, its noise
-variance ``noise_std`` squared, at least 1e-2). ``noise_std:
+variance ``noise_std`` squared, at least 1e-2). The diffusion baselines and ablations are
+:class:`MDRCRecovery` configurations (docs/defenses.md):
+
+- ``robustlight``: a model of the target city only (``model`` is required), DDPM from the
+  start step :func:`robustlight_depth` gives, every step, averaged over ``repeats`` copies
+  (50); DDPM RePaint over every step from T for failed sensors, also repeated. Its depth
+  needs the attack's type and scale: an oracle setting by construction.
+- ``dmbp``: a model of the target city only, DDPM from the noise level's start step, one
+  copy; DDPM RePaint.
+- ``ddim_target``: MDRC's sampler on a model of the target city only.
+- ``mdrc_ddpm``: MDRC's model and options with ``sampler: ddpm``.
+
+``noise_std:
 from_attack`` takes the std of the configured attack's noise (Gaussian: its scale;
 uniform: scale / sqrt 3; MAD / MinQ and the adaptive attacks (pgd, bias, phase_aware,
 history_poison): the scale, their corruptions sit on or near the ball's vertices;
@@ -47,7 +60,16 @@ from mdrc_rl.transforms.sanity import SensorSanityCheck
 #: record under noise. ``sanity: [negative, over_capacity]`` asks for them (docs/sensing.md).
 DEFAULT_CHECKS: tuple[str, ...] = ()
 _OPTIONS = ("mode", "steps", "repaint_steps", "resamples", "eta", "repaint_eta", "ensemble", "when", "seed", "quiet",
-            "noise_window", "bound", "stuck_zero", "consistency", "trust_radius", "warm_start")  # fmt: skip
+            "noise_window", "bound", "stuck_zero", "consistency", "trust_radius", "warm_start", "sampler",
+            "start_step")  # fmt: skip
+#: The MDRC-family defenses: :class:`MDRCRecovery` with a model and these options.
+MDRC_FAMILY = ("mdrc", "ddim_target", "mdrc_ddpm")
+#: Defenses whose model must be trained on the city they run in (no default model).
+PER_CITY = ("ddim_target", "robustlight", "dmbp")
+#: RobustLight's depth rule: attack name -> the divisor d of k = int((s + 0.02) / d).
+#: Gaussian and uniform noise: 0.04; MAD / MinQ: 0.05, and the other l-inf attacks with them.
+ROBUSTLIGHT_DIVISOR = {"gaussian": 0.04, "uniform": 0.04, "mad": 0.05, "minq": 0.05, "pgd": 0.05, "bias": 0.05,
+                       "phase_aware": 0.05, "history_poison": 0.05}  # fmt: skip
 #: What ``quiet: auto`` and ``noise_window: auto`` mean when the noise level is estimated
 #: (``noise_std: estimate``): measured on clean recordings of the bundled cities, the
 #: per-intersection estimate pooled over 4 decisions stays below 1.5 sensor units
@@ -57,7 +79,8 @@ BLIND_QUIET, BLIND_WINDOW = 1.5, 4
 #: Defense options left out of a defense's store identity at these values (added after the
 #: first records were made, which behave as these defaults).
 IDENTITY_DEFAULTS = {"sanity": True, "quiet": "auto", "noise_window": "auto", "bound": "training", "stuck_zero": 0.0,
-                     "consistency": 0.0, "trust_radius": 0.0, "warm_start": "received"}  # fmt: skip
+                     "consistency": 0.0, "trust_radius": 0.0, "warm_start": "received", "sampler": "ddim",
+                     "start_step": None}  # fmt: skip
 
 
 def noise_std_of(attack: Mapping | None) -> float:
@@ -70,6 +93,25 @@ def noise_std_of(attack: Mapping | None) -> float:
     if name in ("gaussian", "mad", "minq", "pgd", "bias", "phase_aware", "history_poison"):
         return float(attack["scale"])
     return 0.0
+
+
+def robustlight_depth(attack: Mapping | None, steps: int = 100) -> int:
+    """RobustLight's start step for an attack: k = int((s + 0.02) / d), at most T = ``steps``.
+
+    d is 0.04 for Gaussian and uniform noise of scale s, 0.05 for MAD, MinQ and the other
+    l-inf attacks (:data:`ROBUSTLIGHT_DIVISOR`); no attack or a sensor failure gives 0 (RePaint
+    alone handles failures).
+
+    Examples:
+        >>> robustlight_depth({"name": "gaussian", "scale": 3.5}), robustlight_depth({"name": "minq", "scale": 4.0})
+        (88, 80)
+        >>> robustlight_depth({"name": "gaussian", "scale": 4.0}), robustlight_depth(None)
+        (100, 0)
+    """
+    if not attack or attack.get("name", "none") not in ROBUSTLIGHT_DIVISOR:
+        return 0
+    k = int((float(attack["scale"]) + 0.02) / ROBUSTLIGHT_DIVISOR[attack["name"]])
+    return max(0, min(k, int(steps)))
 
 
 def make_defense(cfg, features: Sequence[str], attack: Mapping | None = None, seed: int | None = 0):
@@ -122,22 +164,42 @@ def sanity_check_of(defense) -> SensorSanityCheck | None:
 
 
 def _recovery(name: str, cfg: dict, features: Sequence[str], attack: Mapping | None, seed: int | None):
-    from mdrc_rl.transforms.recovery_baselines import KalmanRecovery, LastValueHold
+    from mdrc_rl.transforms.recovery_baselines import (
+        KalmanRecovery,
+        LastValueHold,
+        UpstreamInterpolation,
+        ZeroFill,
+    )
 
-    if name == "last_value":
-        return LastValueHold()
-    if name not in ("mdrc", "kalman"):
-        raise ValueError(f"unknown defense {name!r}; expected one of ['none', 'mdrc', 'last_value', 'kalman']")
+    simple = {"last_value": LastValueHold, "hold": LastValueHold, "zero_fill": ZeroFill, "interp": UpstreamInterpolation}
+    if name in simple:
+        return simple[name]()
+    known = ["none", *simple, "kalman", *MDRC_FAMILY, "robustlight", "dmbp"]
+    if name not in known:
+        raise ValueError(f"unknown defense {name!r}; expected one of {known}")
+    if cfg.get("model") is None:
+        if name in PER_CITY:
+            raise ValueError(f"defense {name!r} runs a model trained on the target city only: train it with "
+                             f"`mdrc train-recovery --method {name} --scenario <city>` and give model=<its checkpoint>")  # fmt: skip
+        raise ValueError(f"defense {name!r} needs a model (a shipped model's city or a checkpoint path)")
     model = load_recovery(recovery_path(str(cfg.pop("model"))), features=features)
+    if name == "robustlight":
+        return _robustlight(model, cfg, attack, seed)
     noise = cfg.pop("noise_std", "from_attack")
     if name == "kalman":
         if noise == "estimate":
             raise ValueError("defense 'kalman' has no blind mode: give noise_std from_attack (oracle) or a number")
         std = noise_std_of(attack) if noise == "from_attack" else float(noise)
         return KalmanRecovery(float(model.clean_change_ms) * float(model.scale) ** 2, max(std**2, 1e-2))
+    if name == "dmbp":  # DDPM from the noise level's step, one copy; DDPM RePaint over every step
+        unknown = sorted(set(cfg) - {"resamples", "seed"})
+        if unknown:
+            raise ValueError(f"defense 'dmbp' takes model, noise_std, resamples, got unknown {unknown}")
+        cfg = {"sampler": "ddpm", "repaint_steps": model.diffusion_steps, "resamples": int(cfg.get("resamples", 1)),
+               "seed": cfg.get("seed", seed)}  # fmt: skip
     unknown = sorted(set(cfg) - set(_OPTIONS))
     if unknown:
-        raise ValueError(f"defense 'mdrc' takes model, noise_std and {list(_OPTIONS)}, got unknown {unknown}")
+        raise ValueError(f"defense {name!r} takes model, noise_std and {list(_OPTIONS)}, got unknown {unknown}")
     if noise == "from_attack":
         noise_std = noise_std_of(attack)
     elif noise == "estimate":
@@ -151,3 +213,24 @@ def _recovery(name: str, cfg: dict, features: Sequence[str], attack: Mapping | N
     if cfg.get("noise_window", "auto") == "auto":
         cfg["noise_window"] = BLIND_WINDOW if blind else 1
     return MDRCRecovery(model, noise_std=noise_std, **cfg)
+
+
+def _robustlight(model, cfg: dict, attack: Mapping | None, seed: int | None) -> MDRCRecovery:
+    """RobustLight as an :class:`MDRCRecovery`: DDPM from its depth rule's step, ``repeats`` copies averaged."""
+    unknown = sorted(set(cfg) - {"repeats", "depth", "resamples", "seed"})
+    if unknown:
+        raise ValueError(f"defense 'robustlight' takes model, repeats, depth, resamples, got unknown {unknown}")
+    repeats, depth = int(cfg.get("repeats", 50)), cfg.get("depth", "rule")
+    if repeats < 1:
+        raise ValueError(f"robustlight repeats must be >= 1, got {repeats}")
+    if depth == "rule":
+        k = robustlight_depth(attack, model.diffusion_steps)
+    elif isinstance(depth, int) and not isinstance(depth, bool) and 0 <= depth <= model.diffusion_steps:
+        k = depth
+    else:
+        raise ValueError(f"robustlight depth must be 'rule' or a step in [0, {model.diffusion_steps}], got {depth!r}")
+    # noise_std only decides whether to denoise (mode auto); the start step is k.
+    noise_std = noise_std_of(attack) if k > 0 else 0.0
+    return MDRCRecovery(model, noise_std=noise_std, start_step=k, sampler="ddpm", ensemble=repeats,
+                        repaint_steps=model.diffusion_steps, resamples=int(cfg.get("resamples", 1)),
+                        seed=cfg.get("seed", seed))  # fmt: skip

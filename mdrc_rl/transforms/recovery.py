@@ -25,8 +25,8 @@ defense's own random stream is left alone): a white-box attacker
 with :func:`~mdrc_rl.transforms.attacks.differentiable_defense`. Calls inside an env never
 are differentiable, and no call of either kind changes the FIFO but the env's own.
 
-Modes. ``"denoise"``: partial DDIM on every step. ``"inpaint"``: RePaint of untrusted
-channels only. ``"both"``: denoise, then inpaint. ``"auto"`` (default): inpaint where
+Modes. ``"denoise"``: partial DDIM (or, with ``sampler="ddpm"``, ancestral DDPM) on every
+step. ``"inpaint"``: RePaint of untrusted channels only. ``"both"``: denoise, then inpaint. ``"auto"`` (default): inpaint where
 channels are untrusted and denoise unless ``noise_std`` is 0. ``when="flagged"`` recovers
 only the intersections whose mask flags a channel and passes the others through.
 
@@ -51,7 +51,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
 
 from mdrc_rl import keys
-from mdrc_rl.diffusion.recovery import BOUNDS, DiffusionRecovery
+from mdrc_rl.diffusion.recovery import BOUNDS, SAMPLERS, DiffusionRecovery
 from mdrc_rl.diffusion.straight_through import clamp
 from mdrc_rl.transforms.attacks.base import make_generator
 from mdrc_rl.transforms.state_transform import StatefulStateTransform, fits
@@ -103,6 +103,22 @@ class MDRCRecovery(StatefulStateTransform):
         warm_start: ``received`` (H copies of the first observation) or ``empty`` (zeros: an
             empty network, as every bundled scenario starts; an attack from the first decision
             then shows as a change instead of becoming the history).
+        sampler: ``ddim`` (strided, ``steps`` of stochasticity ``eta``; RePaint with
+            ``repaint_steps``) or ``ddpm`` (ancestral, every step: the partial denoising from
+            its start step, RePaint from T; ``steps``, ``eta``, ``repaint_steps`` and
+            ``repaint_eta`` unused). Applies to denoising, RePaint and the ``consistency``
+            forecast.
+        start_step: A fixed start step k of the partial denoising for every intersection
+            (clamped to T; e.g. RobustLight's depth rule); None: from the noise std (given
+            or estimated). With it, ``noise_std`` only decides whether ``auto`` denoises.
+
+    Examples:
+        A DDPM variant of the recovery, 3 copies averaged, always from step 5:
+
+        >>> from mdrc_rl.diffusion import ConditionalDenoiser
+        >>> model = DiffusionRecovery(ConditionalDenoiser(n_features=2), ("pressure", "running"))
+        >>> MDRCRecovery(model, sampler="ddpm", ensemble=3, start_step=5)
+        MDRCRecovery(mode='auto', noise_std=None, steps=4, when='always', quiet=0.0, noise_window=1, sampler='ddpm', start_step=5)
 
     Raises:
         ValueError: on reset inside an env that observes other features than the model's
@@ -132,6 +148,8 @@ class MDRCRecovery(StatefulStateTransform):
         consistency: float = 0.0,
         trust_radius: float = 0.0,
         warm_start: str = "received",
+        sampler: str = "ddim",
+        start_step: int | None = None,
     ) -> None:
         super().__init__()
         if not isinstance(model, DiffusionRecovery):
@@ -164,6 +182,11 @@ class MDRCRecovery(StatefulStateTransform):
         if warm_start not in WARM_STARTS:
             raise ValueError(f"warm_start must be one of {WARM_STARTS}, got {warm_start!r}")
         self.consistency, self.trust_radius, self.warm_start = float(consistency), float(trust_radius), warm_start
+        if sampler not in SAMPLERS:
+            raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
+        if start_step is not None and (isinstance(start_step, bool) or not isinstance(start_step, int) or start_step < 0):
+            raise ValueError(f"start_step must be None or an integer step >= 0, got {start_step!r}")
+        self.sampler, self.start_step = sampler, start_step
         #: Direct calls run with gradients (BPDA through the clamps); off by default.
         self.differentiable = False
         #: The generator of differentiable direct calls' sampler noise (None: the defense's).
@@ -251,7 +274,8 @@ class MDRCRecovery(StatefulStateTransform):
         delivered = trusted_f & valid_f  # what working sensors delivered (the trust radius's centres)
         if self.consistency > 0:  # a reading far from the model's forecast is taken as failed
             forecast = self.model.inpaint(obs_f, torch.zeros_like(trusted_f), hist_f, phase_f, valid_f, self.repaint_steps,
-                                          self.resamples, self.repaint_eta, 1, generator, differentiable=grad)  # fmt: skip
+                                          self.resamples, self.repaint_eta, 1, generator, differentiable=grad,
+                                          sampler=self.sampler)  # fmt: skip
             far = delivered & ((obs_f - forecast).abs().amax(-1) > self.consistency)
             trusted_f = trusted_f & ~far
             if update:
@@ -260,10 +284,11 @@ class MDRCRecovery(StatefulStateTransform):
         out = obs_f
         if self.mode in ("denoise", "both") or (self.mode == "auto" and self.noise_std != 0.0):
             noise = self.noise_std
-            if noise is None:
+            if noise is None and self.start_step is None:  # a fixed start step needs no estimate
                 noise = self._noise_level(obs_f, hist_f, trusted_f, valid_f, batch, update)
             out = self.model.denoise(out, hist_f, phase_f, valid_f, noise, self.steps, self.eta, self.ensemble, generator,
-                                     quiet=self.quiet, bound=self.bound, differentiable=grad)  # fmt: skip
+                                     quiet=self.quiet, bound=self.bound, differentiable=grad, sampler=self.sampler,
+                                     start_step=self.start_step)  # fmt: skip
             if update:
                 self.stats["denoised"] += int((self.model.last_steps > 0).sum())
                 self.stats["capped"] += int((self.model.last_capped & (self.model.last_steps > 0)).sum())
@@ -271,7 +296,7 @@ class MDRCRecovery(StatefulStateTransform):
             self.stats["intersection_decisions"] += int(obs_f.shape[0])
         if self.mode in ("inpaint", "both", "auto") and bool(untrusted.any()):
             out = self.model.inpaint(out, ~untrusted, hist_f, phase_f, valid_f, self.repaint_steps, self.resamples, self.repaint_eta, self.ensemble, generator,
-                                     differentiable=grad)  # fmt: skip
+                                     differentiable=grad, sampler=self.sampler)  # fmt: skip
         if self.when == "flagged":
             flagged = untrusted.any(-1).view(-1, 1, 1)
             out = torch.where(flagged, out, obs_f)
@@ -304,4 +329,6 @@ class MDRCRecovery(StatefulStateTransform):
         bound += "" if not self.consistency else f", consistency={self.consistency}"
         bound += "" if not self.trust_radius else f", trust_radius={self.trust_radius}"
         bound += "" if self.warm_start == "received" else f", warm_start={self.warm_start!r}"
+        bound += "" if self.sampler == "ddim" else f", sampler={self.sampler!r}"
+        bound += "" if self.start_step is None else f", start_step={self.start_step}"
         return f"MDRCRecovery(mode={self.mode!r}, noise_std={self.noise_std}, steps={self.steps}, when={self.when!r}{blind}{bound})"

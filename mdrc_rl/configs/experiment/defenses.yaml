@@ -1,0 +1,48 @@
+# @package _global_
+# `mdrc defenses-report`: MDRC against the defenses it is compared with (docs/results/defenses.md).
+# {target}: the city's model trained on its own clean episode of data_seed (100, never an evaluation
+# seed); {meta}: its Reptile model from other networks (the meta study's); the *_T / *_mu entries are
+# the same trainings with one setting changed (the diffusion-step and meta-step sweeps).
+cities: [jinan_1, hangzhou_1]
+attacks:
+  - "gaussian:scale=3.5"
+  - "gaussian:scale=4.0"
+  - "uniform:scale=3.5"
+  - "uniform:scale=4.0"
+  - "minq:scale=4.0"
+  - mask_25
+  - mask_50
+defenses:
+  none: none
+  mdrc: mdrc
+  mdrc blind: "mdrc:noise_std=estimate"
+  mdrc reptile: "mdrc:model={meta}"
+  mdrc_ddpm: "mdrc_ddpm:model={meta}"
+  ddim_target: "ddim_target:model={target}"
+  robustlight: "robustlight:model={target}"
+  dmbp: "dmbp:model={target}"
+  kalman: kalman
+  hold: hold
+  interp: interp
+  zero_fill: zero_fill
+  ddim_target T=50: "ddim_target:model={target_T50}"
+  ddim_target T=150: "ddim_target:model={target_T150}"
+  mdrc reptile T=50: "mdrc:model={meta_T50}"
+  mdrc reptile T=150: "mdrc:model={meta_T150}"
+  mdrc reptile mu=0.01: "mdrc:model={meta_mu001}"
+  mdrc reptile mu=0.5: "mdrc:model={meta_mu05}"
+target_variants:
+  target_T50: {diffusion_steps: 50}
+  target_T150: {diffusion_steps: 150}
+meta_variants:
+  meta_T50: {diffusion_steps: 50}
+  meta_T150: {diffusion_steps: 150}
+  meta_mu001: {meta_step: 0.01}
+  meta_mu05: {meta_step: 0.5}
+# Jinan's and HangZhou's Reptile models are the meta study's (meta.yaml): sources of other networks.
+meta_sources:
+  jinan_1: [hangzhou_1, cologne8]
+  hangzhou_1: [jinan_1, cologne8]
+closed_loop: [none, mdrc, robustlight, dmbp, kalman]
+controllers: [advanced_max_pressure, advanced_colight]
+seeds: [0, 1, 2]

@@ -1,0 +1,218 @@
+"""``mdrc defenses-report``: MDRC against the defenses it is compared with, on the same cells.
+
+Every defense is a config of the ``defense`` group (:mod:`mdrc_rl.transforms.defense_factory`):
+RobustLight, DMBP and the ablations are :class:`~mdrc_rl.transforms.MDRCRecovery`
+configurations, the classical estimators are their own transforms. A defense spec of the
+experiment may name two models that depend on the city it runs in:
+
+- ``{target}``: the model trained on that city's own clean episode of ``data_seed`` (never an
+  evaluation seed), :func:`~mdrc_rl.evaluation.meta_models.target_model`: what RobustLight,
+  DMBP and the DDIM-on-the-target ablation run (the same model, so they differ in how they
+  sample); the meta study's ``target`` model.
+- ``{meta}``: the Reptile model meta-trained on ``meta_sources[city]`` (other networks), the
+  meta study's ``reptile`` model (:func:`~mdrc_rl.evaluation.meta_models.meta_model`).
+
+Fidelity replays the city's recorded clean episode (seed ``recording_seed``); the closed loop
+runs ``closed_loop`` defenses for ``controllers`` and ``seeds``. Latency is not a record: it is
+measured side by side by ``benchmarks/bench_defenses.py`` and its table is included when present.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import statistics
+from pathlib import Path
+
+from mdrc_rl.configs import option_from_spec
+from mdrc_rl.evaluation.attacks_report import describe
+from mdrc_rl.evaluation.grid import defense_identity, mean_std, run_grid
+from mdrc_rl.evaluation.meta_report import fidelity_cell
+from mdrc_rl.evaluation.recovery_report import run_fidelity
+from mdrc_rl.evaluation.store import ResultStore, canonical
+
+#: The paper's headline: mean ATT lowered vs RobustLight under attacks / under sensor masks (%).
+PAPER_GAIN = {"attacks": 6.77, "masks": 12.75}
+
+
+def city_models(cfg, city: str, model_store: ResultStore, train: bool = True) -> dict[str, str]:
+    """Placeholder -> model path of a city (trained when missing, unless ``train=False``).
+
+    ``target`` and ``meta`` (when ``meta_sources`` names the city's sources), and one per entry
+    of ``target_variants`` / ``meta_variants``: the same training with those settings changed
+    (the diffusion-step and meta-step sweeps).
+    """
+    from mdrc_rl.evaluation.meta_models import meta_model, target_model
+
+    progress = bool(cfg.progress)
+    targets = {"target": {}, **{str(k): dict(v) for k, v in cfg.target_variants.items()}}
+    out = {}
+    for name, changes in targets.items():
+        settings = {"epochs": int(cfg.target_epochs), **changes}
+        out[name] = str(target_model(model_store, city, int(cfg.data_seed), settings, progress, train))
+    sources = list(cfg.meta_sources.get(city, []))
+    if sources:
+        metas = {"meta": {}, **{str(k): dict(v) for k, v in cfg.meta_variants.items()}}
+        for name, changes in metas.items():
+            settings = {"meta_epochs": int(cfg.meta_epochs), **changes}
+            out[name] = str(meta_model(model_store, "reptile", sources, int(cfg.source_seed), settings, progress, train))
+    return out
+
+
+def city_defenses(cfg, models: dict[str, str]) -> dict[str, str]:
+    """Label -> defense spec of one city, ``{target}`` / ``{meta}`` replaced by its models."""
+    import re
+
+    out = {}
+    for label, spec in cfg.defenses.items():
+        spec = str(spec)
+        if any(name not in models for name in re.findall(r"\{(\w+)\}", spec)):
+            continue  # a model this city has not (no meta sources)
+        out[str(label)] = spec.format(**models)
+    return out
+
+
+def run(cfg, store: ResultStore, compute: bool = True) -> dict:
+    """Per city: its models, defenses, fidelity results and closed-loop episodes."""
+    from omegaconf import OmegaConf
+
+    env = OmegaConf.to_container(cfg.env, resolve=True)
+    model_store = ResultStore(cfg.model_store)
+    out = {}
+    for city in cfg.cities:
+        models = city_models(cfg, city, model_store, train=compute)
+        defenses = city_defenses(cfg, models)
+        fidelity = run_fidelity(store, [city], list(cfg.attacks), defenses, cfg.recording_controller, int(cfg.recording_seed),
+                                progress=bool(cfg.progress), compute=compute)  # fmt: skip
+        attacks = [option_from_spec("attack", s) for s in cfg.attacks]
+        closed_defenses = [option_from_spec("defense", defenses[label]) for label in cfg.closed_loop if label in defenses]
+        results = []
+        for controller in cfg.controllers:
+            results += run_grid(store, [city], [controller], list(cfg.seeds), attacks=[None, *attacks], env=env,
+                                progress=bool(cfg.progress), run=compute and not cfg.fidelity_only)  # fmt: skip
+            results += run_grid(store, [city], [controller], list(cfg.seeds), attacks=attacks,
+                                defenses=[d for d in closed_defenses if d["name"] != "none"], env=env,
+                                progress=bool(cfg.progress), run=compute and not cfg.fidelity_only)  # fmt: skip
+        out[city] = {"models": models, "defenses": defenses, "fidelity": fidelity, "closed": results}
+    return out
+
+
+def _plain(defense: dict) -> str:
+    return canonical({k: v for k, v in defense.items() if k != "checkpoint_sha256"})
+
+
+def _closed_cells(results: list[dict]) -> dict:
+    """(controller, attack canonical, defense canonical without sha) -> ATT of each seed."""
+    cells: dict = {}
+    for r in results:
+        c = r["config"]
+        cells.setdefault((r["controller"], canonical(c["attack"]), _plain(c["defense"])), []).append(float(r["att"]))
+    return cells
+
+
+def mean_gain(pairs: list[tuple[float, float]]) -> float | None:
+    """Mean relative ATT difference (%) of MDRC against a baseline over cells: mean of (b - m) / b.
+
+    Positive: MDRC's ATT is lower. Examples:
+        >>> round(mean_gain([(90.0, 100.0), (110.0, 100.0)]), 6), mean_gain([])
+        (0.0, None)
+    """
+    if not pairs:
+        return None
+    return 100.0 * statistics.fmean((b - m) / b for m, b in pairs)
+
+
+def _training_cost(models: dict[str, str]) -> list[str]:
+    """A row per model: its file and its training time (the store's record, else the checkpoint's provenance)."""
+    from mdrc_rl.transforms.recovery_checkpoint import read_recovery, recovery_path
+
+    lines = []
+    for label, model in models.items():
+        path = recovery_path(model)
+        record = path.with_suffix(".json")
+        seconds = json.loads(record.read_text()).get("result", {}).get("train_seconds") if record.is_file() else None
+        if seconds is None and path.is_file():
+            seconds = read_recovery(path).get("extra", {}).get("train_seconds")
+        lines.append(f"| {label} | `{path.name}` | {f'{seconds:.0f} s' if seconds else 'not recorded'} |")
+    return lines
+
+
+def _bench_lines(path: Path) -> list[str]:
+    if not path.is_file():
+        return [f"No latency table yet: run `python benchmarks/bench_defenses.py` (it writes `{path}`).", ""]
+    text = path.read_text().strip().splitlines()
+    body = [line for line in text if not line.startswith("# ")]
+    return [f"From `{path}` (`benchmarks/bench_defenses.py`; every defense timed side by side in one run):", "", *body, ""]
+
+
+def render(cfg, runs: dict, command: str) -> str:
+    """The Markdown report from :func:`run`'s results."""
+    attacks = [option_from_spec("attack", s) for s in cfg.attacks]
+    lines = [
+        "# MDRC against the defenses it is compared with",
+        "",
+        f"Made by: `{command}` (the `defenses` experiment; results are records of `docs/results/store/`, models artefacts",
+        "of the model store `runs/store`). Every defense here is an **oracle** setting, as in the paper: noise-level",
+        "defenses are told the attack's noise std, RobustLight's depth comes from the attack's type and scale, and",
+        "failed sensors come from a perfect detector; `mdrc blind` is MDRC estimating the noise (no oracle), beside them.",
+        "What each defense is: docs/defenses.md. RobustLight, DMBP and `ddim_target` run **one** model per city, trained on",
+        f"that city's own clean Advanced-MaxPressure episode of seed {cfg.data_seed} ({cfg.target_epochs} epochs); they differ",
+        "in how they sample. `mdrc` is the shipped model (trained on jinan_2: jinan_1 shares its network, hangzhou_1 does",
+        "not); `mdrc reptile` the model meta-trained on other networks (zero-shot in the city).",
+        f"Machine: {platform.machine()}, 2 vCPUs, Python {platform.python_version()}.",
+        "",
+    ]
+    for city, r in runs.items():
+        lines += [f"## {city}", "", "### Training cost", "", "| model | file | training |", "|---|---|---|"]
+        lines += _training_cost({"mdrc (shipped)": "jinan_2", **r["models"]}) + [""]
+        ids = {label: _plain(defense_identity(option_from_spec("defense", spec))) for label, spec in r["defenses"].items()}
+        lines += ["### Fidelity (MAE / RMSE / PSNR against the clean state; under masks, the failed channels' MAE)", "",
+                  "| defense | " + " | ".join(describe(a) for a in attacks) + " |", "|---|" + "---|" * len(attacks)]  # fmt: skip
+        by_plain = {(k[1], _plain(json.loads(k[2]))): v for k, v in r["fidelity"].items()}
+        for label in r["defenses"]:
+            cells = [fidelity_cell(by_plain.get((canonical(a), ids[label])), a["name"] == "sensor_failure") for a in attacks]
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        lines.append("")
+        lines += _closed_tables(cfg, city, r, attacks, ids)
+    lines += ["## Latency per control step", ""] + _bench_lines(Path(cfg.bench))
+    return "\n".join(lines) + "\n"
+
+
+def _closed_tables(cfg, city: str, r: dict, attacks: list[dict], ids: dict) -> list[str]:
+    cells = _closed_cells(r["closed"])
+    labels = [label for label in cfg.closed_loop if label in r["defenses"]]
+    none_id = _plain(defense_identity(option_from_spec("defense", "none")))
+    lines = []
+    gains: dict[str, list] = {"attacks": [], "masks": []}
+    for controller in cfg.controllers:
+        clean = cells.get((controller, canonical(option_from_spec("attack", "none")), none_id), [])
+        base = statistics.fmean(clean) if clean else None
+        lines += [f"### Closed loop, {controller} (ATT s, mean ± std over seeds {', '.join(map(str, cfg.seeds))}; × clean)", "",
+                  f"Clean, undefended: {mean_std(clean) if clean else '–'} s.", "",
+                  "| attack | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]  # fmt: skip
+        for a in attacks:
+            row = []
+            values = {}
+            for label in labels:
+                att = cells.get((controller, canonical(a), ids[label]), [])
+                if len(att) == len(cfg.seeds):
+                    values[label] = statistics.fmean(att)
+                row.append("–" if not att else mean_std(att) + (f" ({statistics.fmean(att) / base:.2f}×)" if base else "")
+                           + ("" if len(att) == len(cfg.seeds) else f" (seeds: {len(att)})"))  # fmt: skip
+            if "mdrc" in values and "robustlight" in values:
+                gains["masks" if a["name"] == "sensor_failure" else "attacks"].append((values["mdrc"], values["robustlight"]))
+                if values["robustlight"] < values["mdrc"]:
+                    row[labels.index("robustlight")] += " **RobustLight wins**"
+            lines.append(f"| {describe(a)} | " + " | ".join(row) + " |")
+        lines.append("")
+    for kind, pairs in gains.items():
+        gain = mean_gain(pairs)
+        text = "not measured yet" if gain is None else f"{gain:+.2f}% over {len(pairs)} cells"
+        lines.append(f"- MDRC vs RobustLight, mean relative ATT difference under {kind} on {city}: {text} "
+                     f"(paper: {PAPER_GAIN[kind]:.2f}% lower with MDRC).")  # fmt: skip
+    return lines + [""]
+
+
+def report(store: ResultStore, cfg, command: str) -> str:
+    """Run what is missing (unless ``render_only``), then render."""
+    return render(cfg, run(cfg, store, compute=not cfg.render_only), command)
