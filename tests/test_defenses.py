@@ -165,3 +165,15 @@ def test_the_store_keys_every_setting_of_a_defense_and_its_model():
     # MDRC's new options are left out at their defaults, so every older record keeps its key
     assert "sampler" not in defense_identity(option_from_spec("defense", "mdrc"))
     assert defense_identity(option_from_spec("defense", "mdrc_ddpm"))["sampler"] == "ddpm"
+
+
+def test_a_policy_aware_attack_replayed_offline_queries_the_recordings_controller():
+    from mdrc_rl.evaluation.recovery_report import fidelity_run
+
+    window = {**_window(), "controller": "advanced_max_pressure"}
+    minq = {"name": "minq", "scale": 4.0, "queries": 8}
+    none = fidelity_run(window, minq, {"name": "none"})
+    assert none["received_mae"] == pytest.approx(4.0, rel=0.05)  # MinQ sits on the ball's vertices
+    assert fidelity_run(window, minq, {"name": "mdrc", "model": MODEL})["observed_mae"] < 0.5 * none["received_mae"]
+    with pytest.raises(ValueError, match="only recordings of advanced_max_pressure or max_pressure"):
+        fidelity_run({**window, "controller": "advanced_colight"}, minq, {"name": "none"})

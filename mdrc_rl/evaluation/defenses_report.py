@@ -45,17 +45,22 @@ def city_models(cfg, city: str, model_store: ResultStore, train: bool = True) ->
     from mdrc_rl.evaluation.meta_models import meta_model, target_model
 
     progress = bool(cfg.progress)
-    targets = {"target": {}, **{str(k): dict(v) for k, v in cfg.target_variants.items()}}
-    out = {}
-    for name, changes in targets.items():
-        settings = {"epochs": int(cfg.target_epochs), **changes}
-        out[name] = str(target_model(model_store, city, int(cfg.data_seed), settings, progress, train))
+    jobs = {name: lambda s=dict(changes): target_model(model_store, city, int(cfg.data_seed),
+                                                      {"epochs": int(cfg.target_epochs), **s}, progress, train)
+            for name, changes in {"target": {}, **cfg.target_variants}.items()}  # fmt: skip
     sources = list(cfg.meta_sources.get(city, []))
     if sources:
-        metas = {"meta": {}, **{str(k): dict(v) for k, v in cfg.meta_variants.items()}}
-        for name, changes in metas.items():
-            settings = {"meta_epochs": int(cfg.meta_epochs), **changes}
-            out[name] = str(meta_model(model_store, "reptile", sources, int(cfg.source_seed), settings, progress, train))
+        jobs |= {name: lambda s=dict(changes): meta_model(model_store, "reptile", sources, int(cfg.source_seed),
+                                                          {"meta_epochs": int(cfg.meta_epochs), **s}, progress, train)
+                 for name, changes in {"meta": {}, **cfg.meta_variants}.items()}  # fmt: skip
+    out = {}
+    for name, fit in jobs.items():
+        try:
+            out[str(name)] = str(fit())
+        except ValueError:
+            if train:
+                raise
+            # rendering only: a model not trained yet leaves its defenses out (the report says which)
     return out
 
 

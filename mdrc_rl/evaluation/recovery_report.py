@@ -21,6 +21,7 @@ import platform
 import statistics
 from collections.abc import Mapping
 
+import torch
 from torchrl.envs import Compose, TransformedEnv
 from tqdm.auto import tqdm
 
@@ -68,13 +69,52 @@ def closed_loop_defenses(spec: str) -> dict[str, str]:
     return {"MDRC oracle": spec, "MDRC blind": blind}
 
 
+def replay_policy(data: dict):
+    """The recording's rule-based controller, reading the replayed states: what a policy-aware attack queries.
+
+    Built from the layout as the env builds it (a phase's green channels, a phase available
+    where it gives green to an existing movement). Learned controllers are not rebuilt here.
+
+    Raises:
+        ValueError: the recording's controller is not Advanced-MaxPressure or MaxPressure.
+    """
+    from tensordict.nn import TensorDictModule
+
+    from mdrc_rl.controllers.rule_based import AdvancedMaxPressure, MaxPressure
+    from mdrc_rl.layout import N_CHANNELS, phase_channels, phase_names
+
+    name, features = data.get("controller"), list(data["features"])
+    names = phase_names(4)  # the replay env's action space
+    matrix = torch.zeros(len(names), N_CHANNELS)
+    for p, phase in enumerate(names):
+        matrix[p, list(phase_channels(phase))] = 1.0
+    available = (data["valid"].float() @ matrix.T) > 0
+    out_keys = [keys.ACTION_VALUE, keys.ACTION]
+    if name == "advanced_max_pressure":
+        module = AdvancedMaxPressure(matrix, features.index("pressure"), features.index("running"), phase_available=available)
+        return TensorDictModule(module, in_keys=[keys.OBSERVATION, keys.PHASE], out_keys=out_keys)
+    if name == "max_pressure" and "raw_pressure" in features:
+        return TensorDictModule(MaxPressure(matrix, features.index("raw_pressure"), phase_available=available),
+                                in_keys=[keys.OBSERVATION], out_keys=out_keys)  # fmt: skip
+    raise ValueError(f"a policy-aware attack replayed on a recording of {name!r} needs its controller; "
+                     "only recordings of advanced_max_pressure or max_pressure can be attacked offline")  # fmt: skip
+
+
 def fidelity_run(data: dict, attack: dict, defense: dict, seed: int = 0) -> dict:
-    """Replay episode 0 of ``data`` through the attack and defense; fidelity metrics."""
+    """Replay episode 0 of ``data`` through the attack and defense; fidelity metrics.
+
+    A policy-aware attack (MAD, MinQ) queries the recording's own controller
+    (:func:`replay_policy`) on the states it corrupts.
+    """
     from mdrc_rl.envs.replay import TrajectoryReplayEnv
+    from mdrc_rl.transforms.attacks.factory import ATTACKS
     from mdrc_rl.transforms.defense_factory import make_defense
 
     env = TrajectoryReplayEnv(data["states"][0], data["phases"][0], data["valid"])
-    parts = [make_attack(attack, seed=seed), make_defense(dict(defense), data["features"], attack=attack, seed=seed)]
+    name = attack.get("name", "none")
+    policy = replay_policy(data) if name in ATTACKS and ATTACKS[name][2] else None
+    parts = [make_attack(attack, seed=seed, policy=policy),
+             make_defense(dict(defense), data["features"], attack=attack, seed=seed)]  # fmt: skip
     env = TransformedEnv(env, Compose(*[p for p in parts if p is not None]))
     fidelity = Fidelity()
     td = env.reset()
