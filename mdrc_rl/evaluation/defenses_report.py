@@ -188,8 +188,8 @@ def _closed_tables(cfg, city: str, r: dict, attacks: list[dict], ids: dict) -> l
     labels = [label for label in cfg.closed_loop if label in r["defenses"]]
     none_id = _plain(defense_identity(option_from_spec("defense", "none")))
     lines = []
-    gains: dict[str, list] = {"attacks": [], "masks": []}
     for controller in cfg.controllers:
+        gains: dict[str, list] = {"attacks": [], "masks": []}
         clean = cells.get((controller, canonical(option_from_spec("attack", "none")), none_id), [])
         base = statistics.fmean(clean) if clean else None
         lines += [f"### Closed loop, {controller} (ATT s, mean ± std over seeds {', '.join(map(str, cfg.seeds))}; × clean)", "",
@@ -205,16 +205,44 @@ def _closed_tables(cfg, city: str, r: dict, attacks: list[dict], ids: dict) -> l
                 row.append("–" if not att else mean_std(att) + (f" ({statistics.fmean(att) / base:.2f}×)" if base else "")
                            + ("" if len(att) == len(cfg.seeds) else f" (seeds: {len(att)})"))  # fmt: skip
             if "mdrc" in values and "robustlight" in values:
-                gains["masks" if a["name"] == "sensor_failure" else "attacks"].append((values["mdrc"], values["robustlight"]))
+                m, b = (cells[(controller, canonical(a), ids[k])] for k in ("mdrc", "robustlight"))
+                clear = abs(values["mdrc"] - values["robustlight"]) > _spread(m) + _spread(b)
+                gains["masks" if a["name"] == "sensor_failure" else "attacks"].append((values["mdrc"], values["robustlight"], clear))
                 if values["robustlight"] < values["mdrc"]:
-                    row[labels.index("robustlight")] += " **RobustLight wins**"
+                    row[labels.index("robustlight")] += " **RobustLight wins**" + ("" if clear else " (within the seed spread)")
             lines.append(f"| {describe(a)} | " + " | ".join(row) + " |")
         lines.append("")
-    for kind, pairs in gains.items():
-        gain = mean_gain(pairs)
-        text = "not measured yet" if gain is None else f"{gain:+.2f}% over {len(pairs)} cells"
-        lines.append(f"- MDRC vs RobustLight, mean relative ATT difference under {kind} on {city}: {text} "
-                     f"(paper: {PAPER_GAIN[kind]:.2f}% lower with MDRC).")  # fmt: skip
+        for kind, pairs in gains.items():
+            gain = mean_gain([(m, b) for m, b, _ in pairs])
+            wins = sum(1 for m, b, clear in pairs if clear and m < b), sum(1 for m, b, clear in pairs if clear and b < m)
+            text = "not measured yet" if gain is None else (
+                f"{gain:+.2f}% over {len(pairs)} cells (beyond the seed spread: MDRC lower in {wins[0]}, RobustLight in {wins[1]})")
+            lines.append(f"- MDRC vs RobustLight under {kind}, {city}, {controller}: mean relative ATT difference {text} "
+                         f"(paper: {PAPER_GAIN[kind]:.2f}% lower with MDRC).")  # fmt: skip
+        lines.append("")
+    return lines + _summary(cfg, cells, attacks, ids, labels, none_id)
+
+
+def _spread(values: list[float]) -> float:
+    return statistics.stdev(values) if len(values) > 1 else 0.0
+
+
+def _summary(cfg, cells: dict, attacks: list[dict], ids: dict, labels: list[str], none_id: str) -> list[str]:
+    """Mean ATT / clean per defense over the attacks and over the masks, per controller (complete cells only)."""
+    kinds = {"attacks": [a for a in attacks if a["name"] != "sensor_failure"],
+             "masks": [a for a in attacks if a["name"] == "sensor_failure"]}  # fmt: skip
+    header = [f"{c}, {k}" for c in cfg.controllers for k in kinds]
+    lines = ["Mean ATT / clean over the cells every seed finished (their number in brackets):", "",
+             "| defense | " + " | ".join(header) + " |", "|---|" + "---|" * len(header)]  # fmt: skip
+    for label in labels:
+        row = []
+        for controller in cfg.controllers:
+            clean = cells.get((controller, canonical(option_from_spec("attack", "none")), none_id), [])
+            for group in kinds.values():
+                ratios = [statistics.fmean(att) / statistics.fmean(clean) for a in group
+                          if clean and len(att := cells.get((controller, canonical(a), ids[label]), [])) == len(cfg.seeds)]  # fmt: skip
+                row.append(f"{statistics.fmean(ratios):.3f}× ({len(ratios)})" if ratios else "–")
+        lines.append(f"| {label} | " + " | ".join(row) + " |")
     return lines + [""]
 
 

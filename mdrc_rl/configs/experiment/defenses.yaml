@@ -17,7 +17,7 @@ defenses:
   mdrc: mdrc
   mdrc blind: "mdrc:noise_std=estimate"
   mdrc reptile: "mdrc:model={meta}"
-  mdrc_ddpm: "mdrc_ddpm:model={meta}"
+  mdrc reptile, DDPM: "mdrc_ddpm:model={meta}"
   ddim_target: "ddim_target:model={target}"
   robustlight: "robustlight:model={target}"
   dmbp: "dmbp:model={target}"
