@@ -177,3 +177,20 @@ def test_a_policy_aware_attack_replayed_offline_queries_the_recordings_controlle
     assert fidelity_run(window, minq, {"name": "mdrc", "model": MODEL})["observed_mae"] < 0.5 * none["received_mae"]
     with pytest.raises(ValueError, match="only recordings of advanced_max_pressure or max_pressure"):
         fidelity_run({**window, "controller": "advanced_colight"}, minq, {"name": "none"})
+
+
+def test_kalman_matches_the_closed_form_scalar_filter():
+    """Two decisions by hand: x0 = z0, p0 = r; then p = p0 + q, k = p / (p + r), x = x0 + k (z1 - x0), p = (1 - k) p."""
+    from tensordict import TensorDict
+
+    from mdrc_rl.transforms.recovery_baselines import KalmanRecovery
+
+    q, r = 0.5, 4.0
+    kalman = KalmanRecovery(process_var=q, noise_var=r)
+    z0, z1 = torch.full((1, 12, 2), 2.0), torch.full((1, 12, 2), 5.0)
+    first = kalman.recover(TensorDict({"agents": {"observation": z0}}, batch_size=()), update=True)
+    second = kalman.recover(TensorDict({"agents": {"observation": z1}}, batch_size=()), update=True)
+    gain = (r + q) / (r + q + r)
+    assert torch.allclose(first["agents", "observation"], z0)
+    assert torch.allclose(second["agents", "observation"], z0 + gain * (z1 - z0))
+    assert torch.allclose(kalman._episode["p"], torch.full_like(z0, (1 - gain) * (r + q)))
