@@ -63,12 +63,11 @@ few_cells:
     attacks: [none, bias, "bias:scale=2.5", phase_aware, history_poison, "history_poison:ramp_decisions=40", history_lookahead]
     against: "MDRC blind + empty start + trust 4"
   # PGD with EOT over 4 draws through the consistency check's RePaint and the T = 150 sampler: one episode
-  # takes about 25 min on this machine, so seed 0 only.
+  # takes about 280 s with this machine to itself (over 45 min when three other jobs share it).
   - label: "all of it, under white-box PGD with EOT 4"
     defense: "mdrc:model=jinan_2_T150,noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0,eta=1.0"
     attacks: ["pgd:eot=4"]
     against: "MDRC blind + empty start + trust 4"
-    seeds: [0]
   # What it costs on clean traffic of another network (seed 0).
   - label: "all of it, clean, on hangzhou_1 (another network)"
     defense: "mdrc:model=jinan_2_T150,noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0,eta=1.0"
