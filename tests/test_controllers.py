@@ -3,15 +3,13 @@
 import pytest
 import torch
 
+from mdrc_rl import phases
 from mdrc_rl.controllers import AdvancedMaxPressure, FixedTime, MaxPressure
-from mdrc_rl.envs.topology import channel_index, phase_channels, phase_names
+from mdrc_rl.envs.topology import channel_index, phase_names
 
 
 def phase_matrix(n_phases=4):
-    m = torch.zeros(n_phases, 12)
-    for p, name in enumerate(phase_names(n_phases)):
-        m[p, list(phase_channels(name))] = 1.0
-    return m
+    return phases.phase_matrix(phase_names(n_phases))
 
 
 def obs_with(channel_values: dict, n_agents=1, n_features=2, feature=0):

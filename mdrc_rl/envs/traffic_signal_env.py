@@ -36,7 +36,8 @@ from mdrc_rl.envs.topology import (
     mapping_problem,
     movement_topology,
 )
-from mdrc_rl.layout import APPROACHES, MAX_PHASES, N_CHANNELS, phase_channels, phase_names
+from mdrc_rl.layout import APPROACHES, MAX_PHASES, N_CHANNELS, phase_names
+from mdrc_rl.phases import phase_availability, phase_matrix
 
 REWARDS = ("queue", "pressure")
 #: What to do with signals the layout cannot map; the first is the default.
@@ -227,12 +228,9 @@ class TrafficSignalEnv(EnvBase):
         self._incoming_edges = tuple(sorted({lane.rsplit("_", 1)[0] for lane in self.sensors.in_lanes}))
         self._all_edges = tuple(sumo.edge.getIDList())
         # Rows: phases, columns: channels; 1 where the phase gives the channel green.
-        matrix = torch.zeros(len(self.phase_names), N_CHANNELS)
-        for p, name in enumerate(self.phase_names):
-            matrix[p, list(phase_channels(name))] = 1.0
-        self.phase_matrix = matrix
+        self.phase_matrix = phase_matrix(self.phase_names)
         # A phase is available where it gives green to at least one existing movement.
-        self.phase_available = (self.valid.float() @ matrix.T) > 0
+        self.phase_available = phase_availability(self.valid, self.phase_matrix)
 
     def _drop_unmappable(self, topologies: list[MovementTopology]) -> list[MovementTopology]:
         """Refuse (``unmappable="error"``) or set aside (``"skip"``) the signals the layout cannot map.

@@ -21,7 +21,6 @@ import platform
 import statistics
 from collections.abc import Mapping
 
-import torch
 from torchrl.envs import Compose, TransformedEnv
 from tqdm.auto import tqdm
 
@@ -81,14 +80,12 @@ def replay_policy(data: dict):
     from tensordict.nn import TensorDictModule
 
     from mdrc_rl.controllers.rule_based import AdvancedMaxPressure, MaxPressure
-    from mdrc_rl.layout import N_CHANNELS, phase_channels, phase_names
+    from mdrc_rl.layout import phase_names
+    from mdrc_rl.phases import phase_availability, phase_matrix
 
     name, features = data.get("controller"), list(data["features"])
-    names = phase_names(4)  # the replay env's action space
-    matrix = torch.zeros(len(names), N_CHANNELS)
-    for p, phase in enumerate(names):
-        matrix[p, list(phase_channels(phase))] = 1.0
-    available = (data["valid"].float() @ matrix.T) > 0
+    matrix = phase_matrix(phase_names(4))  # the replay env's action space
+    available = phase_availability(data["valid"], matrix)
     out_keys = [keys.ACTION_VALUE, keys.ACTION]
     if name == "advanced_max_pressure":
         module = AdvancedMaxPressure(matrix, features.index("pressure"), features.index("running"), phase_available=available)

@@ -26,9 +26,9 @@ from mdrc_rl.envs.topology import (
     MAX_PHASES,
     N_CHANNELS,
     channel_index,
-    phase_channels,
     phase_names,
 )
+from mdrc_rl.phases import phase_availability, phase_matrix
 
 
 class MockSignalEnv(EnvBase):
@@ -55,13 +55,10 @@ class MockSignalEnv(EnvBase):
         self.episode_decisions, self.decision_interval = int(episode_decisions), int(decision_interval)
         self.phase_names = phase_names(4)
         self.features = ("pressure", "running", "queue", "count")[: self.n_features]
-        matrix = torch.zeros(len(self.phase_names), N_CHANNELS)
-        for p, name in enumerate(self.phase_names):
-            matrix[p, list(phase_channels(name))] = 1.0
-        self.phase_matrix = matrix
+        self.phase_matrix = phase_matrix(self.phase_names)
         self.valid = torch.ones(self.n_agents, N_CHANNELS, dtype=torch.bool)
         self.valid[0, :3] = False  # a T-junction: no west approach
-        self.phase_available = (self.valid.float() @ matrix.T) > 0
+        self.phase_available = phase_availability(self.valid, self.phase_matrix)
         self.generator = torch.Generator().manual_seed(int(seed))
         self._make_spec()
 

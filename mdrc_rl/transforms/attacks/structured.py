@@ -40,7 +40,8 @@ import torch
 from tensordict import TensorDictBase
 
 from mdrc_rl import keys
-from mdrc_rl.layout import N_CHANNELS, PHASES_8, phase_channels
+from mdrc_rl.layout import PHASES_8
+from mdrc_rl.phases import phase_matrix
 from mdrc_rl.transforms.attacks.base import ObservationAttack, check_scale, valid_channels
 from mdrc_rl.transforms.attacks.white_box import QUERY_INPUTS
 
@@ -87,10 +88,7 @@ def phase_channel_matrix() -> torch.Tensor:
         >>> phase_channel_matrix()[2].nonzero().flatten().tolist()   # WL_EL
         [0, 3]
     """
-    matrix = torch.zeros(len(PHASES_8), N_CHANNELS)
-    for i, name in enumerate(PHASES_8):
-        matrix[i, list(phase_channels(name))] = 1.0
-    return matrix
+    return phase_matrix(PHASES_8)
 
 
 class ConstantBiasAttack(ObservationAttack):
