@@ -82,6 +82,23 @@ def test_the_any_city_report_has_an_mdrc_blind_column(tmp_path):
     assert (tmp_path / "figures" / "any_city_ratio.png").is_file()
 
 
+def test_the_seed_check_pairs_blind_with_oracle_seed_by_seed():
+    from mdrc_rl.evaluation.any_city_report import seed_check_table
+
+    blind = "mdrc:noise_std=estimate"
+    results = _episodes({(None, None): 200.0, ("gaussian:scale=3.5", None): 240.0, ("gaussian:scale=3.5", "mdrc"): 220.0},
+                        seeds=(0, 1, 2))  # fmt: skip
+    shifted = _episodes({("gaussian:scale=3.5", blind): 221.0}, seeds=(0, 1, 2))
+    shifted[2]["att"] += 3.0  # blind - oracle: +1, +1, +4 on seeds 0, 1, 2
+    check = {"city": "jinan_1", "seeds": [0, 1, 2], "attacks": ["gaussian:scale=3.5"]}
+    lines = seed_check_table(check, results + shifted, [{"name": AMP}], "mdrc")
+    assert "| controller | attack | undefended | MDRC oracle | MDRC blind | blind - oracle, per seed |" in lines
+    row = next(line for line in lines if "Gaussian 3.5" in line)
+    assert "| 241.0 ± 1.0 | 221.0 ± 1.0 | 223.0 ± 2.6 |" in row
+    assert row.endswith("| +2.0 ± 1.7 (t = 2.0), median +1.0, 3 seeds |")
+    assert seed_check_table({}, results, [{"name": AMP}], "mdrc") == []
+
+
 def test_the_meta_report_runs_only_reptile_blind_and_shows_it_beside_its_oracle_column():
     from mdrc_rl.evaluation import meta_report
 

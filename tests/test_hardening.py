@@ -81,6 +81,44 @@ def test_the_consistency_check_inpaints_a_reading_far_from_the_forecast_and_coun
         MDRCRecovery(model, trust_radius="4")
 
 
+def test_a_dropped_inconsistent_channel_is_not_held_to_the_reading_the_check_rejected():
+    model = tiny_model()
+    td = step_input(jump=60.0)  # channel 4 reads 62 where the history says 2
+    options = {"noise_std": 0.0, "consistency": 25.0, "trust_radius": 1.0, "repaint_steps": 2, "resamples": 1}
+    boxed = MDRCRecovery(model, **options)(td.clone())[keys.OBSERVATION]
+    dropped = MDRCRecovery(model, inconsistent="dropped", **options)(td.clone())[keys.OBSERVATION]
+    assert float(boxed[:, 4].min()) >= 62.0 - 1.0 - 1e-5  # boxed: the inpainted value is pulled back to the reading
+    assert float(dropped[:, 4].abs().max()) < 30.0  # dropped: the forecast's value, as for a failed sensor
+    kept = td[keys.VALID].bool().clone()
+    kept[:, 4] = False
+    assert torch.equal(dropped[kept], boxed[kept])  # the channels the check accepted are treated alike
+    with pytest.raises(ValueError, match="inconsistent must be one of"):
+        MDRCRecovery(model, inconsistent="ignored")
+
+
+def test_an_intersection_mostly_inconsistent_is_flagged_whole():
+    model = tiny_model()
+    td = step_input()
+    obs = td[keys.OBSERVATION].clone()
+    obs[2, :7] += 60.0  # 7 of intersection 2's 12 channels jump; intersection 1's channel 4 alone
+    obs[1, 4] += 60.0
+    td.set(keys.OBSERVATION, obs)
+    options = {"noise_std": 0.0, "consistency": 25.0, "inconsistent": "dropped", "repaint_steps": 2, "resamples": 1}
+    per_channel = MDRCRecovery(model, **options)(td.clone())[keys.OBSERVATION]
+    whole = MDRCRecovery(model, consistency_share=0.5, **options)(td.clone())[keys.OBSERVATION]
+    assert torch.equal(per_channel[2, 7:], obs[2, 7:])  # per channel: the 5 consistent channels pass as read
+    assert not torch.equal(whole[2, 7:], obs[2, 7:])  # 7 of 12 >= 0.5: every channel of it is inpainted
+    assert torch.equal(whole[1, :4], obs[1, :4]) and torch.equal(whole[1, 5:], obs[1, 5:])  # 1 of 12 < 0.5
+    boxed = {**options, "inconsistent": "boxed", "trust_radius": 1.0}
+    whole_boxed = MDRCRecovery(model, consistency_share=0.5, **boxed)(td.clone())[keys.OBSERVATION]
+    assert float((whole_boxed[2, :7] - obs[2, :7]).abs().max()) > 30.0  # a failed intersection: no box round its readings
+    one = MDRCRecovery(model, consistency_share=0.5, **boxed)(td.clone())[keys.OBSERVATION]
+    assert float((one[1, 4] - obs[1, 4]).abs().max()) <= 1.0 + 1e-5  # a channel flagged alone stays boxed
+    for bad in (1.5, -0.1, True, "half"):
+        with pytest.raises(ValueError, match="consistency_share must be a share in"):
+            MDRCRecovery(model, consistency_share=bad)
+
+
 def test_the_empty_warm_start_makes_a_bias_from_the_first_decision_visible_to_the_blind_estimate():
     model = tiny_model()
     attack = ConstantBiasAttack(4.0)
@@ -109,6 +147,10 @@ def test_hardening_options_come_from_config_and_stay_out_of_older_records_identi
     assert defense_identity(at_default) == defense_identity(plain)
     assert defense_identity(hardened) != defense_identity(plain)
     assert defense_label(hardened) == "mdrc_jinan_2_estimate_consist3_trust4_warmempty"
+    whole = {**hardened, "inconsistent": "dropped", "consistency_share": 0.5}
+    assert defense_label(whole) == "mdrc_jinan_2_estimate_consist3_dropped_whole0.5_trust4_warmempty"
+    assert defense_identity({**hardened, "inconsistent": "boxed", "consistency_share": 0.0}) == defense_identity(hardened)
+    assert "consistency_share=0.5" in repr(recovery_of(make_defense(whole, FEATURES)))
     with pytest.raises(ValueError, match="warm_start must be one of"):
         make_defense({**plain, "warm_start": "cold"}, FEATURES)
 

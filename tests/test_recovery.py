@@ -383,3 +383,18 @@ def test_fidelity_scores_the_failed_channels_on_their_own():
     out = fidelity.summary()
     assert out["masked_mae"] == pytest.approx(2.0) and out["observed_mae"] == pytest.approx(6.0 / 24)
     assert "masked_mae" not in Fidelity().summary()
+
+
+def test_fidelity_measures_the_error_along_the_phase_in_force():
+    from mdrc_rl.evaluation.closed_loop import Fidelity
+    from mdrc_rl.transforms import PhaseAwareAttack
+
+    td = PhaseAwareAttack(4.0)(MockSignalEnv(n_agents=3).reset())
+    fidelity = Fidelity()
+    fidelity.update(td)
+    out = fidelity.summary()
+    assert out["received_phase_bias"] == pytest.approx(4.0)  # the hold pattern delivers its scale along the phase
+    assert out["observed_mae"] == pytest.approx(4.0)
+    plain = Fidelity()
+    plain.update(td.exclude(("agents", "phase")))
+    assert "observed_phase_bias" not in plain.summary()  # no phase bits, no phase-aligned error

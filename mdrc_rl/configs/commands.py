@@ -165,6 +165,9 @@ class AnyCityReportCommand(_ReportCommand):
     defense: str = MISSING
     """A defense spec of the defense group (``name:key=value,...``)."""
     seeds: list[int] = MISSING
+    seed_check: dict[str, Any] = field(default_factory=dict)
+    """Optional {city, seeds, attacks}: one city's attack-controller cells on more seeds, undefended and with each
+    closed-loop defense, with blind - oracle seed by seed (a section of its own); empty: none."""
     figures_dir: str = "docs/results/figures"
     report: str = "docs/results/any_city.md"
     render_only: bool = False

@@ -316,6 +316,12 @@ class MDRCConfig:
     consistency: float = 0.0
     """Hardening: a channel whose reading differs from the model's forecast from the recovered history by more
     than this (sensor units) is inpainted; 0: off."""
+    inconsistent: str = "boxed"
+    """With consistency: a flagged channel is boxed (inpainted, then held within trust_radius of its reading) or
+    dropped (inpainted like a failed sensor, not held to its reading)."""
+    consistency_share: float = 0.0
+    """With consistency: an intersection with at least this share of its channels flagged is taken as failed whole
+    (inpainted, not held to its readings); 0: off."""
     trust_radius: float = 0.0
     """Hardening: recovered channels stay within this distance (sensor units) of what a working sensor
     delivered (the l-inf budget defended against); 0: off."""

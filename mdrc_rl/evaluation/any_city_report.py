@@ -100,6 +100,65 @@ def run(store: ResultStore, cities, controllers, attack_controllers, attack_spec
     return results
 
 
+def run_seed_check(store: ResultStore, check: dict, attack_controllers, defense_spec, env=None, progress=True,
+                   compute=True) -> list[dict]:  # fmt: skip
+    """The ``seed_check`` episodes: one city, more seeds, undefended and each closed-loop defense."""
+    if not check:
+        return []
+    attacks = [None if a in ("none", None) else option_from_spec("attack", a) for a in check["attacks"]]
+    defenses = [None, *(option_from_spec("defense", spec) for spec in closed_loop_defenses(defense_spec).values())]
+    return run_grid(store, [str(check["city"])], attack_controllers, [int(x) for x in check["seeds"]], attacks=attacks,
+                    defenses=defenses, env=env, progress=progress, run=compute)  # fmt: skip
+
+
+def paired_difference(a: dict[int, float], b: dict[int, float]) -> str:
+    """``b - a`` seed by seed over the seeds both have: mean ± std, its t against 0, and the median.
+
+    Examples:
+        >>> paired_difference({0: 100.0, 1: 110.0, 2: 90.0}, {0: 101.0, 1: 113.0, 2: 92.0})
+        '+2.0 ± 1.0 (t = 3.5), median +2.0, 3 seeds'
+    """
+    seeds = sorted(set(a) & set(b))
+    d = [b[s] - a[s] for s in seeds]
+    if len(d) < 2:
+        return "–"
+    sd = statistics.stdev(d)
+    t = statistics.fmean(d) / (sd / len(d) ** 0.5) if sd > 0 else float("inf")
+    return f"{statistics.fmean(d):+.1f} ± {sd:.1f} (t = {t:.1f}), median {statistics.median(d):+.1f}, {len(d)} seeds"
+
+
+def seed_check_table(check: dict, results, attack_controllers, defense_spec: str) -> list[str]:
+    """ATT over the check's seeds per controller and attack, and blind - oracle seed by seed."""
+    from mdrc_rl.evaluation.grid import defense_identity
+
+    if not check:
+        return []
+    city = scenario_label(str(check["city"]))
+    seeds = [int(x) for x in check["seeds"]]
+    columns = {"undefended": _plain(defense_identity(None))}
+    columns.update({label: _plain(defense_identity(option_from_spec("defense", spec)))
+                    for label, spec in closed_loop_defenses(defense_spec).items()})  # fmt: skip
+    att: dict[tuple, dict[int, float]] = {}
+    for r in results:
+        if r["seed"] in seeds and scenario_label(r["config"]["scenario"]) == city:
+            att.setdefault(_key(r)[1:], {})[r["seed"]] = r["att"]
+    labels = list(columns)
+    lines = [f"## More seeds: {city}", "",
+             f"The cells above on seeds {seeds[0]}-{seeds[-1]} ({len(seeds)} seeds; `seed_check` in the experiment). A "
+             "difference between two columns is real only where it stands out of the seed-to-seed spread: the last column "
+             "is blind minus oracle on the same seed (t: its mean over its standard error).", "",
+             "| controller | attack | " + " | ".join(labels) + " | blind - oracle, per seed |",
+             "|---|---|" + "---|" * len(labels) + "---|"]  # fmt: skip
+    for ctrl in attack_controllers:
+        for a in check["attacks"]:
+            attack = {"name": "none"} if a in ("none", None) else option_from_spec("attack", a)
+            runs = {label: att.get((_plain(ctrl), canonical(attack), d), {}) for label, d in columns.items()}
+            cells = [mean_std(list(v.values())) if v else "–" for v in runs.values()]
+            pair = paired_difference(runs[labels[1]], runs[labels[2]]) if len(labels) == 3 else "–"
+            lines.append(f"| {controller_title(ctrl)} | {describe(attack)} | " + " | ".join(cells) + f" | {pair} |")
+    return [*lines, ""]
+
+
 def _plain(cfg: dict) -> str:
     """A controller or defense identity without its checkpoint hash, as a key."""
     return canonical({k: v for k, v in cfg.items() if k != "checkpoint_sha256"})
@@ -272,7 +331,10 @@ def report(store: ResultStore, cfg, command: str) -> str:
     info = [describe_city(c) for c in cities]
     results = run(store, cities, controllers, attack_controllers, list(cfg.attacks), cfg.defense, list(cfg.seeds),
                   env, cfg.progress, not cfg.render_only)  # fmt: skip
+    check = OmegaConf.to_container(cfg.seed_check, resolve=True) if cfg.get("seed_check") else {}
+    checked = run_seed_check(store, check, attack_controllers, cfg.defense, env, cfg.progress, not cfg.render_only)
     attacks = [option_from_spec("attack", s) for s in cfg.attacks]
-    return render(info, controllers, attack_controllers, attacks, list(cfg.seeds), results, cfg.figures_dir, command,
+    text = render(info, controllers, attack_controllers, attacks, list(cfg.seeds), results, cfg.figures_dir, command,
                   cfg.defense)  # fmt: skip
+    return text + "\n".join(["", *seed_check_table(check, checked, attack_controllers, cfg.defense)]) if check else text
 

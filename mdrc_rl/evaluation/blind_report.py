@@ -222,7 +222,9 @@ def _few_cells_tables(cfg, groups) -> list[str]:
         seeds = "the seeds" if item["seeds"] == list(cfg.seeds) else "seed" + ("s " if len(item["seeds"]) > 1 else " ") \
             + ", ".join(map(str, item["seeds"])) + " only"
         lines += [f"## {item['label']}", "", f"`{item['spec']}`. ATT / clean undefended (mean ± std over {seeds}; the other",
-                  "columns over all the report's seeds); shares as in the tables above.", "", head, "|---|---|---|---|" + ("---|---|" if ref else "---|")]  # fmt: skip
+                  "columns over all the report's seeds); shares as in the tables above, and where the delivered readings"
+                  " were off along the phase in force, what the controller saw was off along it (`observed_phase_bias`,"
+                  " sensor units: + on the served lanes, - elsewhere; the phase-aware pattern delivers its scale).", "", head, "|---|---|---|---|" + ("---|---|" if ref else "---|")]  # fmt: skip
         for scenario in item["scenarios"]:
             for controller in item["controllers"]:
                 clean = groups.get((scenario, controller, none, none), [])
@@ -234,8 +236,9 @@ def _few_cells_tables(cfg, groups) -> list[str]:
                     cells = [_cell(groups.get((scenario, controller, a, none)), base)]
                     cells += [_cell(groups.get((scenario, controller, a, ref)), base)] if ref else []
                     missing = runs and len(runs) < len(item["seeds"])  # a cell short of seeds says which it has
-                    cells += [_cell(runs, base) + (f" (seeds {', '.join(str(r['config']['seed']) for r in runs)} only)"
-                                                   if missing else ""), _shares(runs)]  # fmt: skip
+                    have = ", ".join(str(r["config"]["seed"]) for r in runs or [])
+                    cells += [_cell(runs, base) + (f" (seed{'s' if len(runs) > 1 else ''} {have} only)" if missing else ""),
+                              _shares(runs)]  # fmt: skip
                     lines.append(f"| {scenario}, {controller} | {title} | " + " | ".join(cells) + " |")
         lines.append("")
     return lines
@@ -279,7 +282,10 @@ def _shares(runs) -> str:
     capped = statistics.fmean(r["capped_share"] for r in runs)
     changed = [r["decisions_changed"] for r in runs if "decisions_changed" in r]
     text = f"{denoised:.0%} / {capped:.0%}"
-    return text + (f" / {statistics.fmean(changed):.1%}" if changed else "")
+    text += f" / {statistics.fmean(changed):.1%}" if changed else ""
+    if all("observed_phase_bias" in r for r in runs) and any(abs(r.get("received_phase_bias", 0.0)) > 0 for r in runs):
+        text += f" / {statistics.fmean(r['observed_phase_bias'] for r in runs):+.2f}"  # under a phase-aligned attack
+    return text
 
 
 def render(cfg, results: list[dict], command: str, calib: dict, jams: dict | None = None,

@@ -14,6 +14,8 @@ from tqdm.auto import tqdm
 from mdrc_rl import keys
 from mdrc_rl.controllers import make_controller, required_features
 from mdrc_rl.envs import DEFAULT_FEATURES, TrafficSignalEnv
+from mdrc_rl.layout import PHASES_8
+from mdrc_rl.phases import phase_matrix
 
 
 def episode_features(controller: str, features: Sequence[str] = DEFAULT_FEATURES) -> tuple[str, ...]:
@@ -190,6 +192,10 @@ def defense_label(cfg: dict) -> str:
         label += f"_stuck{float(cfg['stuck_zero']):g}"
     if cfg.get("consistency"):
         label += f"_consist{float(cfg['consistency']):g}"
+    if cfg.get("inconsistent", "boxed") != "boxed":
+        label += f"_{cfg['inconsistent']}"
+    if cfg.get("consistency_share"):
+        label += f"_whole{float(cfg['consistency_share']):g}"
     if cfg.get("trust_radius"):
         label += f"_trust{float(cfg['trust_radius']):g}"
     if cfg.get("eta"):
@@ -234,6 +240,10 @@ class Fidelity:
     over the failed channels alone (the part the recovery had to fill in).
 
     PSNR = 10 log10(peak^2 / MSE) with peak the largest absolute clean value of the episode.
+    ``*_phase_bias`` is the mean signed error along the phase in force: (value - clean) counted
+    + on the channels that phase serves and - on every other existing channel, over all features.
+    Positive: the phase in force looks more loaded against the others than it is, which keeps a
+    pressure controller on it (the phase-aware ``hold`` pattern at scale s delivers exactly s).
     Reads ``observation`` (what the controller sees), ``observation_delivered`` or else
     ``observation_received`` (what the sensors delivered, before the sanity check and the
     recovery; the observation itself when there is no defense) and ``observation_clean``.
@@ -244,6 +254,9 @@ class Fidelity:
         self.sq = {"observed": 0.0, "received": 0.0}
         self.count, self.peak = 0, 0.0
         self.masked_abs, self.masked_sq, self.masked_count = 0.0, 0.0, 0
+        self.phase_bias = {"observed": 0.0, "received": 0.0}
+        self._served = phase_matrix(PHASES_8).bool()  # the phase bits are one-hot over the 8-phase order
+        self._phase_seen = False
 
     def update(self, td) -> None:
         delivered = td.get(keys.OBSERVATION_DELIVERED, None)  # before a sanity check, if any
@@ -257,10 +270,18 @@ class Fidelity:
         valid = td.get(keys.VALID).unsqueeze(-1).expand_as(clean)
         observed = td.get(keys.OBSERVATION)
         received = observed if delivered is None else delivered
+        phase = td.get(keys.PHASE, None)
+        sign = None
+        if phase is not None:
+            served = self._served[phase.argmax(-1)].unsqueeze(-1).expand_as(clean)
+            sign = torch.where(served, 1.0, -1.0).to(clean.dtype)[valid]
+            self._phase_seen = True
         for role, value in (("observed", observed), ("received", received)):
             err = (value - clean)[valid]
             self.abs[role] += float(err.abs().sum())
             self.sq[role] += float((err**2).sum())
+            if sign is not None:
+                self.phase_bias[role] += float((err * sign).sum())
         self.count += int(valid.sum())
         self.peak = max(self.peak, float(clean[valid].abs().max()) if valid.any() else 0.0)
         failed = td.get(keys.SENSOR_FAILED, None)
@@ -279,6 +300,8 @@ class Fidelity:
             out[f"{role}_mae"] = self.abs[role] / n
             out[f"{role}_rmse"] = math.sqrt(mse)
             out[f"{role}_psnr"] = 10 * math.log10(self.peak**2 / mse) if mse > 0 and self.peak > 0 else float("inf")
+            if self._phase_seen:
+                out[f"{role}_phase_bias"] = self.phase_bias[role] / n
         if self.masked_count:
             mse = self.masked_sq / self.masked_count
             out["masked_mae"], out["masked_rmse"] = self.masked_abs / self.masked_count, math.sqrt(mse)

@@ -159,7 +159,7 @@ def render(cfg, runs: dict, command: str) -> str:
         "# Is meta-learning worth it? Leave one network out",
         "",
         f"Made by: `{command}` (the `meta` experiment; fidelity and episode results are records of",
-        "`docs/results/store/`, models artefacts of the model store `runs/store`, each keyed by what it was trained on).",
+        f"`{cfg.store}/`, models artefacts of the model store `{cfg.model_store}/`, each keyed by what it was trained on).",
         f"Sources: one clean Advanced-MaxPressure episode (seed {cfg.source_seed}) per source city. The target's own",
         f"episode of seed {cfg.data_seed} feeds the target-trained model and the few-shot samples; fidelity replays the",
         f"target's seed-0 episode and the closed loop runs seeds {', '.join(map(str, seeds))}, none of which produced",

@@ -61,7 +61,7 @@ from mdrc_rl.transforms.sanity import SensorSanityCheck
 DEFAULT_CHECKS: tuple[str, ...] = ()
 _OPTIONS = ("mode", "steps", "repaint_steps", "resamples", "eta", "repaint_eta", "ensemble", "when", "seed", "quiet",
             "noise_window", "bound", "stuck_zero", "consistency", "trust_radius", "warm_start", "sampler",
-            "start_step")  # fmt: skip
+            "start_step", "inconsistent", "consistency_share")  # fmt: skip
 #: The MDRC-family defenses: :class:`MDRCRecovery` with a model and these options.
 MDRC_FAMILY = ("mdrc", "ddim_target", "mdrc_ddpm")
 #: Defenses whose model must be trained on the city they run in (no default model).
@@ -80,7 +80,7 @@ BLIND_QUIET, BLIND_WINDOW = 1.5, 4
 #: first records were made, which behave as these defaults).
 IDENTITY_DEFAULTS = {"sanity": True, "quiet": "auto", "noise_window": "auto", "bound": "training", "stuck_zero": 0.0,
                      "consistency": 0.0, "trust_radius": 0.0, "warm_start": "received", "sampler": "ddim",
-                     "start_step": None}  # fmt: skip
+                     "start_step": None, "inconsistent": "boxed", "consistency_share": 0.0}  # fmt: skip
 
 
 def noise_std_of(attack: Mapping | None) -> float:

@@ -61,6 +61,8 @@ WHEN = ("always", "flagged")
 #: How the history starts at an episode's first decision: H copies of what was received, or
 #: an empty network (all zeros: every bundled scenario starts with no vehicle).
 WARM_STARTS = ("received", "empty")
+#: What becomes of a channel the consistency check flags (``inconsistent``).
+INCONSISTENT = ("boxed", "dropped")
 
 
 class MDRCRecovery(StatefulStateTransform):
@@ -95,6 +97,14 @@ class MDRCRecovery(StatefulStateTransform):
             forecast (RePaint of every channel from the recovered history and the phase) by
             more than this (sensor units, largest feature) is treated as failed for the
             decision and inpainted. 0: off.
+        inconsistent: What becomes of a channel the ``consistency`` check flags: ``boxed``
+            (inpainted, then held within ``trust_radius`` of its reading like any delivered
+            channel) or ``dropped`` (inpainted and not held to its reading: a failed sensor's).
+            A box around a reading the attacker set keeps the recovered error on the attack's
+            side (docs/hardening.md, "The phase-aware pattern"); dropping it does not.
+        consistency_share: With ``consistency``: an intersection where at least this share of
+            its existing channels is flagged is taken as failed as a whole: every delivered channel
+            is inpainted and none is held to its reading, whatever ``inconsistent`` says. 0: off.
         trust_radius: Hardening: every channel a working sensor delivered is recovered to
             within this distance (sensor units, per element) of its reading. For an attack
             whose l-inf budget is at most the radius, the truth lies in that box, so the
@@ -150,6 +160,8 @@ class MDRCRecovery(StatefulStateTransform):
         warm_start: str = "received",
         sampler: str = "ddim",
         start_step: int | None = None,
+        inconsistent: str = "boxed",
+        consistency_share: float = 0.0,
     ) -> None:
         super().__init__()
         if not isinstance(model, DiffusionRecovery):
@@ -182,6 +194,12 @@ class MDRCRecovery(StatefulStateTransform):
         if warm_start not in WARM_STARTS:
             raise ValueError(f"warm_start must be one of {WARM_STARTS}, got {warm_start!r}")
         self.consistency, self.trust_radius, self.warm_start = float(consistency), float(trust_radius), warm_start
+        if inconsistent not in INCONSISTENT:
+            raise ValueError(f"inconsistent must be one of {INCONSISTENT}, got {inconsistent!r}")
+        share = consistency_share
+        if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0 <= share <= 1:
+            raise ValueError(f"consistency_share must be a share in [0, 1] (0: off), got {share!r}")
+        self.inconsistent, self.consistency_share = inconsistent, float(share)
         if sampler not in SAMPLERS:
             raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
         if start_step is not None and (isinstance(start_step, bool) or not isinstance(start_step, int) or start_step < 0):
@@ -277,7 +295,12 @@ class MDRCRecovery(StatefulStateTransform):
                                           self.resamples, self.repaint_eta, 1, generator, differentiable=grad,
                                           sampler=self.sampler)  # fmt: skip
             far = delivered & ((obs_f - forecast).abs().amax(-1) > self.consistency)
+            rejected = far if self.inconsistent == "dropped" else torch.zeros_like(far)
+            if self.consistency_share > 0:  # most of an intersection disagrees: all of it is a failed sensor
+                whole = (far.sum(-1) >= self.consistency_share * valid_f.sum(-1).clamp(min=1)).unsqueeze(-1) & delivered
+                far, rejected = far | whole, rejected | whole
             trusted_f = trusted_f & ~far
+            delivered = delivered & ~rejected  # not held to a reading the check rejected
             if update:
                 self.stats["inconsistent"] += int(far.sum())
         untrusted = ~trusted_f & valid_f
@@ -327,6 +350,8 @@ class MDRCRecovery(StatefulStateTransform):
         bound = "" if self.bound == "training" else f", bound={self.bound!r}"
         bound += "" if not self.stuck_zero else f", stuck_zero={self.stuck_zero}"
         bound += "" if not self.consistency else f", consistency={self.consistency}"
+        bound += "" if self.inconsistent == "boxed" else f", inconsistent={self.inconsistent!r}"
+        bound += "" if not self.consistency_share else f", consistency_share={self.consistency_share}"
         bound += "" if not self.trust_radius else f", trust_radius={self.trust_radius}"
         bound += "" if self.warm_start == "received" else f", warm_start={self.warm_start!r}"
         bound += "" if self.sampler == "ddim" else f", sampler={self.sampler!r}"

@@ -23,3 +23,9 @@ attacks:
   - mask_50
 defense: mdrc
 seeds: [0, 1, 2]
+# ingolstadt7's seeds spread widely (one gridlock moves a mean by 50%): its attacked cells on ten seeds,
+# with blind - oracle seed by seed, to tell a real difference from chance.
+seed_check:
+  city: ${sumo_rl:nets/RESCO/ingolstadt7/ingolstadt7.sumocfg}
+  seeds: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]
+  attacks: [none, "gaussian:scale=3.5", "minq:scale=3.5"]

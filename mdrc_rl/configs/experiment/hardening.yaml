@@ -60,7 +60,22 @@ few_cells:
   # and a drift five times slower (0.1 per decision: below any per-decision check).
   - label: "all of it: T150 + empty start + trust 4 + consistency 3.0 + randomized"
     defense: "mdrc:model=jinan_2_T150,noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0,eta=1.0"
-    attacks: [none, bias, "bias:scale=2.5", phase_aware, history_poison, "history_poison:ramp_decisions=40", history_lookahead]
+    attacks: [none, bias, "bias:scale=2.5", phase_aware, "phase_aware:scale=2.5", history_poison,
+              "history_poison:ramp_decisions=40", history_lookahead]
+    against: "MDRC blind + empty start + trust 4"
+  # The phase-aware pattern against "all of it": the trust box around a reading the attacker set keeps
+  # the recovered error on the attack's side (+ on the served phase's lanes, - elsewhere). Dropping the
+  # channels the consistency check rejects, and the whole intersection where half of it is rejected,
+  # removes that; the pattern at 2.5 (under the check's threshold) is the attack that knows it.
+  - label: "all of it, rejected channels dropped, whole intersection at half"
+    defense: "mdrc:model=jinan_2_T150,noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0,eta=1.0,inconsistent=dropped,consistency_share=0.5"
+    attacks: [none, phase_aware, "phase_aware:scale=2.5"]
+    against: "MDRC blind + empty start + trust 4"
+  # Channels the check rejects one by one stay boxed (what keeps "all of it" cheap on clean traffic); an
+  # intersection three quarters rejected is taken as failed whole, with no box round its readings.
+  - label: "all of it, an intersection three quarters rejected failed whole"
+    defense: "mdrc:model=jinan_2_T150,noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0,eta=1.0,consistency_share=0.75"
+    attacks: [none, phase_aware, "phase_aware:scale=2.5", bias, history_poison, history_lookahead]
     against: "MDRC blind + empty start + trust 4"
   # PGD with EOT over 4 draws through the consistency check's RePaint and the T = 150 sampler: one episode
   # takes about 280 s with this machine to itself (over 45 min when three other jobs share it).

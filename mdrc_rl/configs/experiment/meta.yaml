@@ -32,3 +32,7 @@ controllers: [advanced_max_pressure, advanced_mplight]
 seeds: [0, 1, 2]
 closed_loop_models: [single-source, reptile, pooled, target, few-shot 100 from reptile, few-shot 100 from pooled]
 shots: [50, 100]
+# The study's models are committed beside its records: retraining is not bit-reproducible across machines
+# (float kernels differ), and every closed-loop record is keyed by its model's sha256, so models kept in the
+# untracked runs/store were lost with the machine and their records could no longer be found.
+model_store: docs/results/models
