@@ -157,7 +157,7 @@ def render(cfg, runs: dict, command: str) -> str:
         "# MDRC against the defenses it is compared with",
         "",
         f"Made by: `{command}` (the `defenses` experiment; results are records of `docs/results/store/`, models artefacts",
-        "of the model store `runs/store`). Every defense here is an **oracle** setting, as in the paper: noise-level",
+        f"of the model store `{cfg.model_store}`). Every defense here is an **oracle** setting, as in the paper: noise-level",
         "defenses are told the attack's noise std, RobustLight's depth comes from the attack's type and scale, and",
         "failed sensors come from a perfect detector; `mdrc blind` is MDRC estimating the noise (no oracle), beside them.",
         "What each defense is: docs/defenses.md. RobustLight, DMBP and `ddim_target` run **one** model per city, trained on",

@@ -192,7 +192,7 @@ def render(cfg, runs: dict, command: str) -> str:
         "# What a meta-model learns from, and how it scales",
         "",
         f"Made by: `{command}` (the `meta_data` experiment; results are records of `docs/results/store/`, models",
-        "artefacts of the model store `runs/store`). Leave one network out, as in `meta.md`, with the sources' data and",
+        f"artefacts of the model store `{cfg.model_store}`). Leave one network out, as in `meta.md`, with the sources' data and",
         "the models' scaling varied:",
         "",
         f"- **light**: one clean Advanced-MaxPressure episode (seed {cfg.source_seed}) per source city, {cfg.meta_epochs} "

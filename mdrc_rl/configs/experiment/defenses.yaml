@@ -46,3 +46,6 @@ meta_sources:
 closed_loop: [none, mdrc, robustlight, dmbp, kalman]
 controllers: [advanced_max_pressure, advanced_colight]
 seeds: [0, 1, 2]
+# The report's models are committed beside its records (as meta.yaml's): retraining is not bit-reproducible
+# across machines and every record is keyed by its model's sha256.
+model_store: docs/results/models
