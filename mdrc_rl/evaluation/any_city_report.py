@@ -129,15 +129,11 @@ def paired_difference(a: dict[int, float], b: dict[int, float]) -> str:
 
 def seed_check_table(check: dict, results, attack_controllers, defense_spec: str) -> list[str]:
     """ATT over the check's seeds per controller and attack, and blind - oracle seed by seed."""
-    from mdrc_rl.evaluation.grid import defense_identity
-
     if not check:
         return []
     city = scenario_label(str(check["city"]))
     seeds = [int(x) for x in check["seeds"]]
-    columns = {"undefended": _plain(defense_identity(None))}
-    columns.update({label: _plain(defense_identity(option_from_spec("defense", spec)))
-                    for label, spec in closed_loop_defenses(defense_spec).items()})  # fmt: skip
+    columns = _defense_columns(defense_spec)
     att: dict[tuple, dict[int, float]] = {}
     for r in results:
         if r["seed"] in seeds and scenario_label(r["config"]["scenario"]) == city:
@@ -157,6 +153,16 @@ def seed_check_table(check: dict, results, attack_controllers, defense_spec: str
             pair = paired_difference(runs[labels[1]], runs[labels[2]]) if len(labels) == 3 else "–"
             lines.append(f"| {controller_title(ctrl)} | {describe(attack)} | " + " | ".join(cells) + f" | {pair} |")
     return [*lines, ""]
+
+
+def _defense_columns(defense_spec: str) -> dict[str, str]:
+    """Column label -> plain defense identity: ``undefended``, then each closed-loop defense (oracle, blind)."""
+    from mdrc_rl.evaluation.grid import defense_identity
+
+    columns = {"undefended": _plain(defense_identity(None))}
+    columns.update({label: _plain(defense_identity(option_from_spec("defense", spec)))
+                    for label, spec in closed_loop_defenses(defense_spec).items()})  # fmt: skip
+    return columns
 
 
 def _plain(cfg: dict) -> str:
@@ -200,11 +206,7 @@ def plot(ratios: dict, path: Path) -> Path:
 def render(cities_info, controllers, attack_controllers, attacks, seeds, results, figures_dir, command,
            defense: str = "mdrc") -> str:  # fmt: skip
     """The Markdown report (``defense``: the experiment's defense spec; its blind twin is the extra column)."""
-    from mdrc_rl.evaluation.grid import defense_identity
-
-    columns = {"undefended": _plain(defense_identity(None))}
-    columns.update({f"+ {label}": _plain(defense_identity(option_from_spec("defense", spec)))
-                    for label, spec in closed_loop_defenses(defense).items()})  # fmt: skip
+    columns = {("undefended" if label == "undefended" else f"+ {label}"): d for label, d in _defense_columns(defense).items()}
     groups: dict[tuple, list[dict]] = {}
     for r in results:
         if r["seed"] in seeds:
