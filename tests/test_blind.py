@@ -207,6 +207,31 @@ def test_the_blind_report_renders_oracle_and_blind_side_by_side_with_its_verdict
     assert "| Gaussian 3.5 | ≤ 1.05× | 1.10× | 1.03× met | 1.04× met | 1.04× met |" in text
 
 
+def test_the_targets_table_has_a_row_per_city_where_the_report_has_several():
+    """With two cities, each attack's worst case is given per city, not the worst of both."""
+    from mdrc_rl.configs import load_config
+    from mdrc_rl.evaluation.blind_report import _attack, _defense, _groups, _targets
+    from mdrc_rl.evaluation.grid import episode_config
+
+    cfg = load_config("blind_report", ["scenarios=[jinan_1,hangzhou_1]", "controllers=[advanced_max_pressure]",
+                                       "seeds=[0]", "attacks=['gaussian:scale=3.5']", "detector_attacks=[]",
+                                       "detector_defenses={}", "fixed_level_defense=''"])  # fmt: skip
+    cfg.ratio_targets = {"gaussian:scale=3.5": 1.05}
+    cfg.defenses = {"MDRC oracle": "mdrc"}
+    oracle = _defense("mdrc")
+    att = {("jinan_1", None): 300.0, ("jinan_1", "a"): 330.0, ("jinan_1", "d"): 309.0,
+           ("hangzhou_1", None): 200.0, ("hangzhou_1", "a"): 300.0, ("hangzhou_1", "d"): 240.0}  # fmt: skip
+    results = []
+    for (city, cell), value in att.items():
+        attack = None if cell is None else _attack("gaussian:scale=3.5")
+        config = episode_config(city, "advanced_max_pressure", 0, attack, oracle if cell == "d" else None)
+        results.append({"att": value, "controller": "advanced_max_pressure", "config": config})
+    text = "\n".join(_targets(cfg, _groups(results)))
+    assert "over advanced_max_pressure, per city" in text
+    assert "| Gaussian 3.5 | jinan_1 | ≤ 1.05× | 1.10× | 1.03× met |" in text
+    assert "| Gaussian 3.5 | hangzhou_1 | ≤ 1.05× | 1.50× | 1.20× **missed** |" in text
+
+
 def test_the_stuck_zero_check_inpaints_a_missed_failure_and_leaves_quiet_channels():
     model = tiny_model()
     recovery = MDRCRecovery(model, noise_std=0.0, repaint_steps=2, resamples=1, stuck_zero=2.0)

@@ -395,7 +395,7 @@ def render(cfg, results: list[dict], command: str, calib: dict, jams: dict | Non
 
 
 def _targets(cfg, groups) -> list[str]:
-    """Per attack: the largest ATT / clean of each defense over the report's cities and controllers, against ``ratio_targets``."""
+    """Per attack (and city, where there are several): the largest ATT / clean of each defense over the controllers, against ``ratio_targets``."""
     if not cfg.ratio_targets:
         return []
     from omegaconf import OmegaConf
@@ -403,22 +403,28 @@ def _targets(cfg, groups) -> list[str]:
     none = canonical({"name": "none"})
     targets = OmegaConf.to_container(cfg.ratio_targets, resolve=True)
     defenses = {label: _defense(d) for label, d in OmegaConf.to_container(cfg.defenses, resolve=True).items()}
-    lines = ["## Against the targets: the worst ATT / clean over " + ", ".join(f"{s}" for s in cfg.scenarios) + " and "
-             + ", ".join(cfg.controllers), "",
-             "| attack | target | undefended | " + " | ".join(defenses) + " |", "|---|---|---|" + "---|" * len(defenses)]  # fmt: skip
+    cities = list(cfg.scenarios)
+    per_city = len(cities) > 1  # one row per attack and city; with one city the row is the attack's
+    scope = "per city" if per_city else ", ".join(cities)
+    lines = [f"## Against the targets: the worst ATT / clean over {', '.join(cfg.controllers)}, {scope}" if per_city
+             else f"## Against the targets: the worst ATT / clean over {scope} and {', '.join(cfg.controllers)}", "",
+             "| attack | " + ("city | " if per_city else "") + "target | undefended | " + " | ".join(defenses) + " |",
+             "|---|" + ("---|" if per_city else "") + "---|---|" + "---|" * len(defenses)]  # fmt: skip
     for spec, target in targets.items():
         a = canonical(_attack(spec))
-        cells = []
-        for d in [none, *(_plain(x) for x in defenses.values())]:
-            worst = None
-            for scenario in cfg.scenarios:
-                for controller in cfg.controllers:
-                    clean, runs = groups.get((scenario, controller, none, none)), groups.get((scenario, controller, a, d))
-                    if clean and runs:
-                        ratio = statistics.fmean(r["att"] for r in runs) / statistics.fmean(r["att"] for r in clean)
-                        worst = ratio if worst is None else max(worst, ratio)
-            cells.append("–" if worst is None else f"{worst:.2f}×" + ("" if d == none else (" met" if worst <= target else " **missed**")))
-        lines.append(f"| {_title(_attack(spec))} | ≤ {target:g}× | " + " | ".join(cells) + " |")
+        for rows in ([[c] for c in cities] if per_city else [cities]):
+            cells = []
+            for d in [none, *(_plain(x) for x in defenses.values())]:
+                worst = None
+                for scenario in rows:
+                    for controller in cfg.controllers:
+                        clean, runs = groups.get((scenario, controller, none, none)), groups.get((scenario, controller, a, d))
+                        if clean and runs:
+                            ratio = statistics.fmean(r["att"] for r in runs) / statistics.fmean(r["att"] for r in clean)
+                            worst = ratio if worst is None else max(worst, ratio)
+                cells.append("–" if worst is None else f"{worst:.2f}×" + ("" if d == none else (" met" if worst <= target else " **missed**")))
+            city = f"{rows[0]} | " if per_city else ""
+            lines.append(f"| {_title(_attack(spec))} | {city}≤ {target:g}× | " + " | ".join(cells) + " |")
     worse = []
     for spec in targets:
         a = canonical(_attack(spec))

@@ -17,7 +17,7 @@ intro:
   - "defense runs before any attack), so an attack from the first decision shows as a change instead of"
   - "becoming the history. The first tables compare them with the unhardened columns; the last ones are"
   - "options tried on a few cells only because of their cost. docs/hardening.md says what was chosen and why."
-scenarios: [jinan_1]
+scenarios: [jinan_1, hangzhou_1]
 controllers: [advanced_mplight, advanced_max_pressure]
 seeds: [0, 1, 2]
 attacks:
@@ -45,16 +45,19 @@ few_cells:
     defense: "mdrc:noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0"
     attacks: [none, bias]
     against: "MDRC blind + empty start + trust 4"
+    scenarios: [jinan_1]
   - label: "blind hardened, randomized (eta 1)"
     defense: "mdrc:noise_std=estimate,warm_start=empty,trust_radius=4.0,eta=1.0"
     attacks: [none, pgd, "pgd:eot=4"]
     against: "MDRC blind + empty start + trust 4"
+    scenarios: [jinan_1]
   # No estimate at all: always denoise at the defended budget. Under every attack here (all at 4.0) it is
   # the "MDRC oracle + trust 4" column by construction (the same noise level); on clean traffic it pays.
   - label: "always on: fixed level 4.0 + trust 4"
     defense: "mdrc:noise_std=4.0,trust_radius=4.0"
     attacks: [none]
     against: "MDRC blind + empty start + trust 4"
+    scenarios: [jinan_1]
   # Everything that helped on the cells above at once, against the strongest attack for each part: PGD with
   # EOT over 4 draws (the recovery is random; next item), a bias below the consistency threshold, the drift
   # and a drift five times slower (0.1 per decision: below any per-decision check).
@@ -63,6 +66,7 @@ few_cells:
     attacks: [none, bias, "bias:scale=2.5", phase_aware, "phase_aware:scale=2.5", history_poison,
               "history_poison:ramp_decisions=40", history_lookahead]
     against: "MDRC blind + empty start + trust 4"
+    scenarios: [jinan_1]
   # The phase-aware pattern against "all of it": the trust box around a reading the attacker set keeps
   # the recovered error on the attack's side (+ on the served phase's lanes, - elsewhere). Dropping the
   # channels the consistency check rejects, and the whole intersection where half of it is rejected,
@@ -71,22 +75,32 @@ few_cells:
     defense: "mdrc:model=jinan_2_T150,noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0,eta=1.0,inconsistent=dropped,consistency_share=0.5"
     attacks: [none, phase_aware, "phase_aware:scale=2.5"]
     against: "MDRC blind + empty start + trust 4"
+    scenarios: [jinan_1]
   # Channels the check rejects one by one stay boxed (what keeps "all of it" cheap on clean traffic); an
   # intersection three quarters rejected is taken as failed whole, with no box round its readings.
   - label: "all of it, an intersection three quarters rejected failed whole"
     defense: "mdrc:model=jinan_2_T150,noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0,eta=1.0,consistency_share=0.75"
     attacks: [none, phase_aware, "phase_aware:scale=2.5", bias, history_poison, history_lookahead]
     against: "MDRC blind + empty start + trust 4"
+    scenarios: [jinan_1]
   # PGD with EOT over 4 draws through the consistency check's RePaint and the T = 150 sampler: one episode
   # takes about 280 s with this machine to itself (over 45 min when three other jobs share it).
   - label: "all of it, under white-box PGD with EOT 4"
     defense: "mdrc:model=jinan_2_T150,noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0,eta=1.0"
     attacks: ["pgd:eot=4"]
     against: "MDRC blind + empty start + trust 4"
-  # What it costs on clean traffic of another network (seed 0).
-  - label: "all of it, clean, on hangzhou_1 (another network)"
+    scenarios: [jinan_1]
+  # The same defense on another network (the model's forecast is JiNan's), against the attacks above; PGD with
+  # EOT 4 through it on seed 0 only, for cost.
+  - label: "all of it on hangzhou_1 (another network)"
     defense: "mdrc:model=jinan_2_T150,noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0,eta=1.0"
-    attacks: [none]
+    attacks: [none, bias, phase_aware, history_poison, history_lookahead]
+    against: "MDRC blind + empty start + trust 4"
+    scenarios: [hangzhou_1]
+  - label: "all of it on hangzhou_1, under white-box PGD with EOT 4"
+    defense: "mdrc:model=jinan_2_T150,noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0,eta=1.0"
+    attacks: ["pgd:eot=4"]
+    against: "MDRC blind + empty start + trust 4"
     scenarios: [hangzhou_1]
     seeds: [0]
 ratio_targets:
