@@ -398,3 +398,17 @@ def test_fidelity_measures_the_error_along_the_phase_in_force():
     plain = Fidelity()
     plain.update(td.exclude(("agents", "phase")))
     assert "observed_phase_bias" not in plain.summary()  # no phase bits, no phase-aligned error
+
+
+def test_a_target_model_is_named_after_its_city_and_keyed_without_the_name(tmp_path, monkeypatch):
+    from mdrc_rl.evaluation import meta_models
+    from mdrc_rl.evaluation.store import ResultStore
+    from mdrc_rl.transforms.recovery_checkpoint import read_recovery
+
+    data = mock_trajectories(tmp_path / "traj.pt", steps=12)
+    monkeypatch.setattr(meta_models, "city_recording", lambda store, city, seed, progress=True: ({"city": city}, data))
+    store = ResultStore(tmp_path / "models")
+    settings = {"epochs": 1, "buffer_per_intersection": 12, **SMALL}
+    path = meta_models.target_model(store, "hangzhou_1", 100, settings, progress=False)
+    assert read_recovery(path)["extra"]["config"]["name"] == "hangzhou_1"
+    assert meta_models.target_model(store, "hangzhou_1", 100, settings, progress=False, train=False) == path

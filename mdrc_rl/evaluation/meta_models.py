@@ -95,7 +95,8 @@ def target_model(store: ResultStore, target, seed: int, config_kwargs: dict, pro
 
     def fit():
         with tempfile.TemporaryDirectory() as out:
-            trainer = RecoveryTrainer(dataclasses.replace(probe, out_dir=out, logger="none", progress=progress))
+            run = dataclasses.replace(probe, out_dir=out, name=scenario_label(target), logger="none", progress=progress)
+            trainer = RecoveryTrainer(run)
             trainer.train()
             return trainer.trained_model(), trainer.provenance()
 

@@ -43,7 +43,7 @@ meta_variants:
 meta_sources:
   jinan_1: [hangzhou_1, cologne8]
   hangzhou_1: [jinan_1, cologne8]
-closed_loop: [none, mdrc, robustlight, dmbp, kalman]
+closed_loop: [none, mdrc, mdrc blind, robustlight, dmbp, kalman]
 controllers: [advanced_max_pressure, advanced_colight]
 seeds: [0, 1, 2]
 # The report's models are committed beside its records (as meta.yaml's): retraining is not bit-reproducible
