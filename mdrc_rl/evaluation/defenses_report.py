@@ -31,6 +31,8 @@ from mdrc_rl.evaluation.meta_report import fidelity_cell
 from mdrc_rl.evaluation.recovery_report import run_fidelity
 from mdrc_rl.evaluation.store import ResultStore, canonical
 
+#: The closed-loop column of MDRC estimating the noise level, compared cell by cell with oracle ``mdrc``.
+BLIND = "mdrc blind"
 #: The paper's headline: mean ATT lowered vs RobustLight under attacks / under sensor masks (%).
 PAPER_GAIN = {"attacks": 6.77, "masks": 12.75}
 
@@ -127,6 +129,19 @@ def mean_gain(pairs: list[tuple[float, float]]) -> float | None:
     return 100.0 * statistics.fmean((b - m) / b for m, b in pairs)
 
 
+def largest_gap(pairs: list[tuple[str, float, float]]) -> tuple[str, float] | None:
+    """The cell where blind and oracle differ most: ``(label, relative difference %)`` of (label, oracle, blind) triples.
+
+    Positive: blind's ATT is higher. Examples:
+        >>> largest_gap([("a", 100.0, 101.0), ("b", 100.0, 98.0)]), largest_gap([])
+        (('b', -2.0), None)
+    """
+    if not pairs:
+        return None
+    label, oracle, blind = max(pairs, key=lambda p: abs(p[2] - p[1]) / p[1])
+    return label, 100.0 * (blind - oracle) / oracle
+
+
 def _training_cost(models: dict[str, str]) -> list[str]:
     """A row per model: its file and its training time (the store's record, else the checkpoint's provenance)."""
     from mdrc_rl.transforms.recovery_checkpoint import read_recovery, recovery_path
@@ -190,6 +205,7 @@ def _closed_tables(cfg, city: str, r: dict, attacks: list[dict], ids: dict) -> l
     lines = []
     for controller in cfg.controllers:
         gains: dict[str, list] = {"attacks": [], "masks": []}
+        blind: list[tuple[str, float, float]] = []
         clean = cells.get((controller, canonical(option_from_spec("attack", "none")), none_id), [])
         base = statistics.fmean(clean) if clean else None
         lines += [f"### Closed loop, {controller} (ATT s, mean ± std over seeds {', '.join(map(str, cfg.seeds))}; × clean)", "",
@@ -204,6 +220,8 @@ def _closed_tables(cfg, city: str, r: dict, attacks: list[dict], ids: dict) -> l
                     values[label] = statistics.fmean(att)
                 row.append("–" if not att else mean_std(att) + (f" ({statistics.fmean(att) / base:.2f}×)" if base else "")
                            + ("" if len(att) == len(cfg.seeds) else f" (seeds: {len(att)})"))  # fmt: skip
+            if "mdrc" in values and BLIND in values:
+                blind.append((describe(a), values["mdrc"], values[BLIND]))
             if "mdrc" in values and "robustlight" in values:
                 m, b = (cells[(controller, canonical(a), ids[k])] for k in ("mdrc", "robustlight"))
                 clear = abs(values["mdrc"] - values["robustlight"]) > _spread(m) + _spread(b)
@@ -219,6 +237,10 @@ def _closed_tables(cfg, city: str, r: dict, attacks: list[dict], ids: dict) -> l
                 f"{gain:+.2f}% over {len(pairs)} cells (beyond the seed spread: MDRC lower in {wins[0]}, RobustLight in {wins[1]})")
             lines.append(f"- MDRC vs RobustLight under {kind}, {city}, {controller}: mean relative ATT difference {text} "
                          f"(paper: {PAPER_GAIN[kind]:.2f}% lower with MDRC).")  # fmt: skip
+        if (gap := largest_gap(blind)) is not None:
+            within = sum(1 for _, o, b in blind if abs(b - o) <= 0.02 * o)
+            lines.append(f"- {BLIND} against mdrc (oracle), {city}, {controller}: within 2% in {within} of {len(blind)} cells "
+                         f"(issue 12's target: all); the largest difference {gap[1]:+.1f}% ({gap[0]}).")  # fmt: skip
         lines.append("")
     return lines + _summary(cfg, cells, attacks, ids, labels, none_id)
 
