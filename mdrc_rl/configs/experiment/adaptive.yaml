@@ -9,6 +9,8 @@ intro:
   - "white-box PGD (20 steps) differentiates through the sanity check, MDRC (straight-through at its clamps) and"
   - "the controller. MDRC oracle is told noise std 4.0 (the budget); MDRC blind estimates it. MDRC here is not"
   - "hardened: this is the baseline docs/results/hardening.md (the hardened defense, same attacks) starts from."
+  - "Why the targets missed below are missed, and what was tried against each: docs/hardening.md (\"Why the"
+  - "remaining targets are missed\"); the hardened defense's own distance to each target: hardening.md."
 scenarios: [jinan_1, hangzhou_1]
 controllers: [advanced_mplight, advanced_max_pressure]
 seeds: [0, 1, 2]
