@@ -42,8 +42,8 @@ from bench_attacks import record_states  # noqa: E402
 
 from mdrc_rl.configs import option_from_spec  # noqa: E402
 from mdrc_rl.envs import DEFAULT_FEATURES  # noqa: E402
-from mdrc_rl.evaluation.attacks_report import describe  # noqa: E402
 from mdrc_rl.io import write_json_atomic, write_text_atomic  # noqa: E402
+from mdrc_rl.studies.attacks_report import describe  # noqa: E402
 from mdrc_rl.transforms import make_attack  # noqa: E402
 from mdrc_rl.transforms.defense_factory import make_defense  # noqa: E402
 
@@ -76,9 +76,9 @@ def city_target_model(city: str, store: str) -> Path:
     Raises:
         ValueError: the model (or the recording it is trained on) is not in the store, saying how to make it.
     """
-    from mdrc_rl.evaluation.meta_models import RECORDED_BY, target_model
-    from mdrc_rl.evaluation.recordings import KIND, recording_config
-    from mdrc_rl.evaluation.store import ResultStore
+    from mdrc_rl.collectors.recordings import KIND, recording_config
+    from mdrc_rl.runs.store import ResultStore
+    from mdrc_rl.studies.meta_models import RECORDED_BY, target_model
 
     model_store = ResultStore(store)
     how = (f"make it with `mdrc train-recovery --method robustlight --scenario {city} collect_seeds=[{DATA_SEED}]` "

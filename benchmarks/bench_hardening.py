@@ -30,10 +30,10 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_attacks import record_states  # noqa: E402
 
+from mdrc_rl.diffusion.checkpoint import shipped_recovery  # noqa: E402
 from mdrc_rl.io import write_json_atomic, write_text_atomic  # noqa: E402
 from mdrc_rl.transforms import GaussianNoiseAttack, MDRCRecovery, load_recovery  # noqa: E402
 from mdrc_rl.transforms.defense_factory import BLIND_QUIET, BLIND_WINDOW  # noqa: E402
-from mdrc_rl.transforms.recovery_checkpoint import shipped_recovery  # noqa: E402
 
 HARDENED = {"warm_start": "empty", "trust_radius": 4.0}
 

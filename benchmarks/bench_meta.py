@@ -48,8 +48,8 @@ print(json.dumps({"wall_seconds": wall, "peak_rss_mib": resource.getrusage(resou
 
 def city_data(store: str) -> list[str]:
     """One clean recording per city (collected once into ``store``)."""
-    from mdrc_rl.evaluation.recordings import recording, recording_config
-    from mdrc_rl.evaluation.store import ResultStore
+    from mdrc_rl.collectors.recordings import recording, recording_config
+    from mdrc_rl.runs.store import ResultStore
 
     return [str(recording(ResultStore(store), recording_config(c, "advanced_max_pressure", [0]))) for c in CITIES]
 

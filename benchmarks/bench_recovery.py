@@ -36,9 +36,9 @@ from bench_attacks import record_states  # noqa: E402
 
 from mdrc_rl import keys  # noqa: E402
 from mdrc_rl.diffusion import ddpm_step  # noqa: E402
+from mdrc_rl.diffusion.checkpoint import shipped_recovery  # noqa: E402
 from mdrc_rl.io import write_json_atomic, write_text_atomic  # noqa: E402
 from mdrc_rl.transforms import GaussianNoiseAttack, MDRCRecovery, SensorFailureAttack, load_recovery  # noqa: E402
-from mdrc_rl.transforms.recovery_checkpoint import shipped_recovery  # noqa: E402
 
 
 def _flat(td):

@@ -12,7 +12,7 @@ from mdrc_rl import keys
 from mdrc_rl.cli import main
 from mdrc_rl.controllers import make_controller
 from mdrc_rl.envs import TrafficSignalEnv
-from mdrc_rl.evaluation import run_episode
+from mdrc_rl.runs import run_episode
 from mdrc_rl.transforms import FaultDetector, MADAttack, RandomChannelFailureAttack
 
 pytestmark = pytest.mark.sumo

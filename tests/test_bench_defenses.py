@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from mdrc_rl.transforms.recovery_checkpoint import shipped_recovery
+from mdrc_rl.diffusion.checkpoint import shipped_recovery
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_defenses.py"
 

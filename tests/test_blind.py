@@ -157,7 +157,7 @@ def test_direct_calls_read_the_noise_window_but_never_change_it():
 
 # ------------------------------------------------------------------ config and store
 def test_blind_defaults_resolve_from_the_noise_mode_and_leave_old_keys_alone():
-    from mdrc_rl.evaluation.grid import defense_identity
+    from mdrc_rl.runs.grid import defense_identity
     from mdrc_rl.transforms.defense_factory import (
         BLIND_QUIET,
         BLIND_WINDOW,
@@ -180,9 +180,9 @@ def test_blind_defaults_resolve_from_the_noise_mode_and_leave_old_keys_alone():
 # ------------------------------------------------------------------ the report
 def test_the_blind_report_renders_oracle_and_blind_side_by_side_with_its_verdicts():
     """Synthetic records through the real grid keys: the tables, the shares and the target lines."""
-    from mdrc_rl.configs import load_config
-    from mdrc_rl.evaluation.blind_report import _attack, _defense, render
-    from mdrc_rl.evaluation.grid import episode_config
+    from mdrc_rl.cli import load_command_config as load_config
+    from mdrc_rl.runs.grid import episode_config
+    from mdrc_rl.studies.blind_report import _attack, _defense, render
 
     cfg = load_config("blind_report", ["scenarios=[jinan_1]", "controllers=[advanced_max_pressure]", "seeds=[0,1]",
                                        "attacks=['gaussian:scale=3.5']", "detector_attacks=[]", "detector_defenses={}",
@@ -209,9 +209,9 @@ def test_the_blind_report_renders_oracle_and_blind_side_by_side_with_its_verdict
 
 def test_the_targets_table_has_a_row_per_city_where_the_report_has_several():
     """With two cities, each attack's worst case is given per city, not the worst of both."""
-    from mdrc_rl.configs import load_config
-    from mdrc_rl.evaluation.blind_report import _attack, _defense, _groups, _targets
-    from mdrc_rl.evaluation.grid import episode_config
+    from mdrc_rl.cli import load_command_config as load_config
+    from mdrc_rl.runs.grid import episode_config
+    from mdrc_rl.studies.blind_report import _attack, _defense, _groups, _targets
 
     cfg = load_config("blind_report", ["scenarios=[jinan_1,hangzhou_1]", "controllers=[advanced_max_pressure]",
                                        "seeds=[0]", "attacks=['gaussian:scale=3.5']", "detector_attacks=[]",

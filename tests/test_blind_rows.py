@@ -12,9 +12,9 @@ from types import SimpleNamespace
 import pytest
 
 from mdrc_rl.configs import option_from_spec
-from mdrc_rl.evaluation.grid import defense_identity, episode_config
-from mdrc_rl.evaluation.recovery_report import blind_spec, closed_loop_defenses
-from mdrc_rl.evaluation.store import canonical
+from mdrc_rl.runs.grid import defense_identity, episode_config
+from mdrc_rl.runs.store import canonical
+from mdrc_rl.studies.recovery_report import blind_spec, closed_loop_defenses
 
 AMP = "advanced_max_pressure"
 
@@ -46,7 +46,7 @@ def _episodes(cells: dict, scenario="jinan_1", controller=AMP, seeds=(0, 1)) -> 
 
 
 def test_the_recovery_report_puts_blind_beside_oracle_in_both_tables():
-    from mdrc_rl.evaluation.recovery_report import render
+    from mdrc_rl.studies.recovery_report import render
 
     blind = "mdrc:noise_std=estimate"
     closed = _episodes({(None, None): 300.0, ("gaussian:scale=3.5", None): 330.0, ("gaussian:scale=3.5", "mdrc"): 309.0,
@@ -65,7 +65,7 @@ def test_the_recovery_report_puts_blind_beside_oracle_in_both_tables():
 
 
 def test_the_any_city_report_has_an_mdrc_blind_column(tmp_path):
-    from mdrc_rl.evaluation.any_city_report import render
+    from mdrc_rl.studies.any_city_report import render
 
     blind = "mdrc:noise_std=estimate"
     results = _episodes({(None, None): 200.0, ("uniform:scale=3.5", None): 240.0, ("uniform:scale=3.5", "mdrc"): 220.0,
@@ -83,7 +83,7 @@ def test_the_any_city_report_has_an_mdrc_blind_column(tmp_path):
 
 
 def test_the_seed_check_pairs_blind_with_oracle_seed_by_seed():
-    from mdrc_rl.evaluation.any_city_report import seed_check_table
+    from mdrc_rl.studies.any_city_report import seed_check_table
 
     blind = "mdrc:noise_std=estimate"
     results = _episodes({(None, None): 200.0, ("gaussian:scale=3.5", None): 240.0, ("gaussian:scale=3.5", "mdrc"): 220.0},
@@ -100,7 +100,7 @@ def test_the_seed_check_pairs_blind_with_oracle_seed_by_seed():
 
 
 def test_the_meta_report_runs_only_reptile_blind_and_shows_it_beside_its_oracle_column():
-    from mdrc_rl.evaluation import meta_report
+    from mdrc_rl.studies import meta_report
 
     cfg = SimpleNamespace(closed_loop_models=["single-source", "reptile"], attacks=["gaussian:scale=3.5"],
                           controllers=[AMP])  # fmt: skip
@@ -127,7 +127,7 @@ def test_the_meta_report_runs_only_reptile_blind_and_shows_it_beside_its_oracle_
 
 @pytest.mark.parametrize("command", ["recovery_report", "any_city_report", "meta_report"])
 def test_the_experiments_still_load(command):
-    from mdrc_rl.configs import load_config
+    from mdrc_rl.cli import load_command_config as load_config
 
     cfg = load_config(command)
     if command == "recovery_report":

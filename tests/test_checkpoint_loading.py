@@ -13,9 +13,9 @@ import torch
 from mdrc_rl.controllers import learned
 from mdrc_rl.controllers.learned import load_controller, read_checkpoint, shipped_checkpoint
 from mdrc_rl.diffusion import ConditionalDenoiser
+from mdrc_rl.diffusion import checkpoint as recovery_checkpoint
+from mdrc_rl.diffusion.checkpoint import load_recovery, recovery_dict, shipped_recovery
 from mdrc_rl.diffusion.recovery import DiffusionRecovery
-from mdrc_rl.transforms import recovery_checkpoint
-from mdrc_rl.transforms.recovery_checkpoint import load_recovery, recovery_dict, shipped_recovery
 
 DATA = Path(__file__).parent / "data"
 SMALL = {"embed_dim": 16, "hidden_dim": 32, "attention_dim": 16, "heads": 2}

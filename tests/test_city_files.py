@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 
 import mdrc_rl
-from mdrc_rl.configs import load_config
-from mdrc_rl.evaluation.grid import episode_config, resolve_scenario, scenario_label
+from mdrc_rl.runs.config import load_config
+from mdrc_rl.runs.grid import episode_config, resolve_scenario, scenario_label
 from mdrc_rl.scenarios import load_scenario, scenario_from_files
 from mdrc_rl.scenarios.built import episode_vehicles
 from mdrc_rl.scenarios.demand import planned_vehicles

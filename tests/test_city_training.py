@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from mdrc_rl.controllers.learned import read_checkpoint
-from mdrc_rl.evaluation.grid import episode_config, run_config
+from mdrc_rl.runs.grid import episode_config, run_config
 from mdrc_rl.trainers.controller_run import train_controller
 
 

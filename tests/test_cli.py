@@ -43,7 +43,7 @@ def test_simulate_runs_the_defense_group(tmp_path):
 
 
 def test_unknown_names_and_bad_values_are_clear_errors(capsys, tmp_path, monkeypatch):
-    from mdrc_rl.evaluation import grid
+    from mdrc_rl.runs import grid
 
     monkeypatch.setattr(grid, "run_config", lambda *a, **k: pytest.fail("ran before checking its input"))
     cases = [

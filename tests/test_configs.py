@@ -12,18 +12,17 @@ import tomllib
 from omegaconf import OmegaConf
 
 import mdrc_rl
-from mdrc_rl.configs import (
-    ATTACK_OPTIONS,
-    DEFENSE_OPTIONS,
-    command_names,
-    load_config,
-    option_from_spec,
-    resolve_option,
-)
+from mdrc_rl.cli import all_commands
+from mdrc_rl.cli import load_command_config as load_config
+from mdrc_rl.configs import ATTACK_OPTIONS, DEFENSE_OPTIONS, option_from_spec, resolve_option
 from mdrc_rl.configs.checks import check_command
 
 REPO = Path(__file__).resolve().parents[1]
 PACKAGE = Path(mdrc_rl.__file__).resolve().parent
+
+
+def command_names() -> list[str]:
+    return sorted(c.config_name for c in all_commands().values())
 
 
 def test_every_command_has_a_config_that_composes():
@@ -75,11 +74,11 @@ def test_configs_ship_inside_the_package_not_the_repo_root():
 
 
 def test_configs_resolve_from_the_package_location_in_another_directory(tmp_path):
-    code = ("import mdrc_rl.configs as c, pathlib; cfg = c.load_config('attacks_report'); "
+    code = ("import mdrc_rl.cli as c, pathlib; cfg = c.load_command_config('attacks_report'); "
             "print(len(cfg.attacks), pathlib.Path(c.__file__).parent)")  # fmt: skip
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, check=True)
     count, where = out.stdout.split()
-    assert int(count) == 12 and Path(where) == PACKAGE / "configs"
+    assert int(count) == 12 and Path(where) == PACKAGE
 
 
 def test_group_options_and_specs():

@@ -9,11 +9,11 @@ import pytest
 import torch
 
 from mdrc_rl.configs import DEFENSE_OPTIONS, option_from_spec
-from mdrc_rl.evaluation.grid import defense_identity
+from mdrc_rl.diffusion.checkpoint import shipped_recovery
+from mdrc_rl.runs.grid import defense_identity
 from mdrc_rl.transforms import MDRCRecovery
 from mdrc_rl.transforms.defense_factory import make_defense, recovery_of, robustlight_depth
 from mdrc_rl.transforms.recovery_baselines import LastValueHold, UpstreamInterpolation, ZeroFill
-from mdrc_rl.transforms.recovery_checkpoint import shipped_recovery
 
 FEATURES = ("pressure", "running")
 WINDOW = Path(__file__).parent / "data" / "jinan1_window.pt"
@@ -83,7 +83,7 @@ def _window() -> dict:
 # from k = 20 (its configurable settings); the rule itself is tested above.
 @pytest.mark.parametrize("spec", ["robustlight:repeats=3,depth=20", "dmbp", "ddim_target", "mdrc_ddpm", "mdrc", "kalman:model=jinan_2"])
 def test_each_diffusion_defense_recovers_noise_better_than_the_corrupted_input(spec):
-    from mdrc_rl.evaluation.recovery_report import fidelity_run
+    from mdrc_rl.studies.recovery_report import fidelity_run
 
     defense = option_from_spec("defense", spec)
     if "model" in defense and defense["model"] is None:
@@ -96,7 +96,7 @@ def test_each_diffusion_defense_recovers_noise_better_than_the_corrupted_input(s
 def test_each_diffusion_defense_fills_failed_sensors_better_than_the_zeros_they_read(spec):
     """RMSE on the failed channels: zero-fill has a low MAE here (many of W / E's channels are near 0),
     the inpainting wins on the large values that matter to a controller."""
-    from mdrc_rl.evaluation.recovery_report import fidelity_run
+    from mdrc_rl.studies.recovery_report import fidelity_run
 
     defense = option_from_spec("defense", spec)
     if "model" in defense and defense["model"] is None:
@@ -109,7 +109,7 @@ def test_each_diffusion_defense_fills_failed_sensors_better_than_the_zeros_they_
 
 def test_hold_and_interp_read_zero_under_a_failure_from_the_first_decision():
     """A sensor failed from the reset never delivered a value to hold: hold and interp are zero-fill there."""
-    from mdrc_rl.evaluation.recovery_report import fidelity_run
+    from mdrc_rl.studies.recovery_report import fidelity_run
 
     mask = {"name": "sensor_failure", "directions": ["W", "E"]}
     zero = fidelity_run(_window(), mask, {"name": "zero_fill"})
@@ -119,9 +119,9 @@ def test_hold_and_interp_read_zero_under_a_failure_from_the_first_decision():
 
 def test_train_recovery_method_names_the_checkpoint_and_records_it(tmp_path):
     from mdrc_rl.collectors import load_trajectories, save_trajectories
+    from mdrc_rl.diffusion.checkpoint import read_recovery
     from mdrc_rl.testing import MockSignalEnv
     from mdrc_rl.trainers.recovery_run import train_recovery
-    from mdrc_rl.transforms.recovery_checkpoint import read_recovery
 
     env = MockSignalEnv(n_agents=3, episode_decisions=30)
     r = env.rollout(30, break_when_any_done=False)
@@ -144,8 +144,8 @@ def test_train_recovery_method_names_the_checkpoint_and_records_it(tmp_path):
 
 
 def test_defenses_report_renders_from_what_the_store_has(tmp_path):
-    from mdrc_rl.configs import load_config
-    from mdrc_rl.evaluation.defenses_report import city_defenses, mean_gain, render
+    from mdrc_rl.cli import load_command_config as load_config
+    from mdrc_rl.studies.defenses_report import city_defenses, mean_gain, render
 
     cfg = load_config("defenses_report", [f"bench={tmp_path / 'none.md'}"])
     specs = city_defenses(cfg, {"target": MODEL})  # no meta model: its rows are left out
@@ -168,7 +168,7 @@ def test_the_store_keys_every_setting_of_a_defense_and_its_model():
 
 
 def test_a_policy_aware_attack_replayed_offline_queries_the_recordings_controller():
-    from mdrc_rl.evaluation.recovery_report import fidelity_run
+    from mdrc_rl.studies.recovery_report import fidelity_run
 
     window = {**_window(), "controller": "advanced_max_pressure"}
     minq = {"name": "minq", "scale": 4.0, "queries": 8}

@@ -17,8 +17,8 @@ from torchrl.envs import TransformedEnv
 from mdrc_rl import keys
 from mdrc_rl.diffusion import ConditionalDenoiser
 from mdrc_rl.diffusion.recovery import DiffusionRecovery
-from mdrc_rl.evaluation.closed_loop import defense_label
-from mdrc_rl.evaluation.grid import defense_identity
+from mdrc_rl.runs.episode import defense_label
+from mdrc_rl.runs.grid import defense_identity
 from mdrc_rl.testing import MockSignalEnv
 from mdrc_rl.transforms import ConstantBiasAttack, MDRCRecovery
 from mdrc_rl.transforms.defense_factory import make_defense, recovery_of
@@ -157,9 +157,9 @@ def test_hardening_options_come_from_config_and_stay_out_of_older_records_identi
 
 def test_the_report_renders_defenses_tried_on_a_few_cells_beside_their_reference_column():
     """Synthetic records through the real grid keys; a bad ``few_cells`` item is refused by name."""
-    from mdrc_rl.configs import load_config
-    from mdrc_rl.evaluation.blind_report import _attack, _defense, _few_cells, render
-    from mdrc_rl.evaluation.grid import episode_config
+    from mdrc_rl.cli import load_command_config as load_config
+    from mdrc_rl.runs.grid import episode_config
+    from mdrc_rl.studies.blind_report import _attack, _defense, _few_cells, render
 
     cfg = load_config("blind_report", ["experiment=hardening", "controllers=[advanced_mplight]", "seeds=[0]"])
     item = _few_cells(cfg)[0]
@@ -188,7 +188,7 @@ def test_the_forecast_residuals_of_a_committed_recording_are_finite_ordered_and_
     from pathlib import Path
 
     from mdrc_rl.collectors import load_trajectories
-    from mdrc_rl.evaluation.blind_report import _residual_table, forecast_residuals
+    from mdrc_rl.studies.blind_report import _residual_table, forecast_residuals
 
     found = sorted(Path(__file__).resolve().parents[1].glob("docs/results/store/trajectories/hangzhou_1__advanced_max_pressure__seeds0--*.pt"))
     if not found:

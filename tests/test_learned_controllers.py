@@ -207,8 +207,8 @@ def test_checkpoint_error_paths(tmp_path, monkeypatch):
 @pytest.mark.sumo
 def test_train_ship_and_report(tmp_path, monkeypatch):
     from mdrc_rl.controllers import learned
-    from mdrc_rl.evaluation.controllers_report import render
-    from mdrc_rl.evaluation.store import ResultStore
+    from mdrc_rl.runs.store import ResultStore
+    from mdrc_rl.studies.controllers_report import render
     from mdrc_rl.trainers.controller_run import train_controller
 
     monkeypatch.setattr(learned, "CHECKPOINT_DIR", tmp_path / "shipped")
@@ -227,7 +227,7 @@ def test_train_ship_and_report(tmp_path, monkeypatch):
 
 @pytest.mark.sumo
 def test_shipped_checkpoints_load_into_their_scenario():
-    from mdrc_rl.evaluation.controllers_report import shipped_runs
+    from mdrc_rl.studies.controllers_report import shipped_runs
 
     runs = shipped_runs()
     assert {(s, c) for s, c, _ in runs} >= {("jinan_1", "advanced_mplight"), ("hangzhou_1", "advanced_colight")}

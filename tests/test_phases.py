@@ -3,9 +3,9 @@
 import pytest
 import torch
 
-from mdrc_rl.evaluation.recovery_report import replay_policy
 from mdrc_rl.layout import PHASES_4, PHASES_8, phase_channels, phase_names
 from mdrc_rl.phases import phase_availability, phase_matrix
+from mdrc_rl.studies.recovery_report import replay_policy
 from mdrc_rl.testing import MockSignalEnv
 from mdrc_rl.transforms.attacks.structured import phase_channel_matrix
 

@@ -264,7 +264,7 @@ def test_defense_factory(tmp_path):
 
 @pytest.mark.sumo
 def test_closed_loop_with_attack_and_defense_reports_fidelity(grid2x2, tmp_path):
-    from mdrc_rl.evaluation import run_episode
+    from mdrc_rl.runs import run_episode
 
     path = save_recovery(small_model(), tmp_path / "m.pt")
     seen = []
@@ -308,7 +308,7 @@ def test_last_value_hold_and_kalman_baselines():
 
 def test_open_loop_fidelity_on_a_replayed_episode(tmp_path):
     from mdrc_rl.collectors import load_trajectories
-    from mdrc_rl.evaluation.recovery_report import fidelity_run
+    from mdrc_rl.studies.recovery_report import fidelity_run
 
     data = load_trajectories(mock_trajectories(tmp_path / "t.pt", steps=60))
     recovery = small_model()
@@ -347,7 +347,7 @@ def test_recovery_behind_attacks_in_a_torchrl_collector():
 
 @pytest.mark.sumo
 def test_an_attacker_that_knows_the_defense_queries_it(grid2x2, tmp_path, monkeypatch):
-    from mdrc_rl.evaluation import run_episode
+    from mdrc_rl.runs import run_episode
 
     path = save_recovery(small_model(), tmp_path / "m.pt")
     calls = []
@@ -369,7 +369,7 @@ def test_an_attacker_that_knows_the_defense_queries_it(grid2x2, tmp_path, monkey
 
 
 def test_fidelity_scores_the_failed_channels_on_their_own():
-    from mdrc_rl.evaluation.closed_loop import Fidelity
+    from mdrc_rl.runs.episode import Fidelity
 
     clean = torch.ones(2, 12, 1)
     seen = clean.clone()
@@ -386,7 +386,7 @@ def test_fidelity_scores_the_failed_channels_on_their_own():
 
 
 def test_fidelity_measures_the_error_along_the_phase_in_force():
-    from mdrc_rl.evaluation.closed_loop import Fidelity
+    from mdrc_rl.runs.episode import Fidelity
     from mdrc_rl.transforms import PhaseAwareAttack
 
     td = PhaseAwareAttack(4.0)(MockSignalEnv(n_agents=3).reset())
@@ -401,9 +401,9 @@ def test_fidelity_measures_the_error_along_the_phase_in_force():
 
 
 def test_a_target_model_is_named_after_its_city_and_keyed_without_the_name(tmp_path, monkeypatch):
-    from mdrc_rl.evaluation import meta_models
-    from mdrc_rl.evaluation.store import ResultStore
-    from mdrc_rl.transforms.recovery_checkpoint import read_recovery
+    from mdrc_rl.diffusion.checkpoint import read_recovery
+    from mdrc_rl.runs.store import ResultStore
+    from mdrc_rl.studies import meta_models
 
     data = mock_trajectories(tmp_path / "traj.pt", steps=12)
     monkeypatch.setattr(meta_models, "city_recording", lambda store, city, seed, progress=True: ({"city": city}, data))

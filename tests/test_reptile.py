@@ -70,7 +70,7 @@ def test_each_city_adapts_on_its_own_windows_only(sources, tmp_path):
 
 
 def test_held_out_fidelity_is_logged_and_the_model_loads(sources, tmp_path):
-    from mdrc_rl.transforms.recovery_checkpoint import load_recovery, save_recovery
+    from mdrc_rl.diffusion.checkpoint import load_recovery, save_recovery
 
     cfg = ReptileConfig(data=sources[:2], held_out=sources[2], meta_epochs=2, inner_steps=2, out_dir=str(tmp_path), **TINY)
     trainer = ReptileTrainer(cfg)
@@ -138,8 +138,8 @@ def test_few_shot_uses_k_decisions_of_a_non_evaluation_seed(sources, tmp_path):
 
 def test_meta_train_and_finetune_commands(sources, tmp_path):
     from mdrc_rl.cli import main
+    from mdrc_rl.diffusion.checkpoint import load_recovery, read_recovery
     from mdrc_rl.transforms import MDRCRecovery
-    from mdrc_rl.transforms.recovery_checkpoint import load_recovery, read_recovery
 
     tiny = [f"{k}={v}" for k, v in TINY.items()]
     args = ["meta-train", "--sources", *sources[:2], "--held-out", sources[2], "meta_epochs=2", "inner_steps=2",

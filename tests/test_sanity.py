@@ -20,6 +20,7 @@ from mdrc_rl.controllers import CoLightQNet, FRAPQNet
 from mdrc_rl.controllers.colight import nearest_neighbours
 from mdrc_rl.controllers.rule_based import AdvancedMaxPressure, MaxPressure
 from mdrc_rl.diffusion import ConditionalDenoiser
+from mdrc_rl.diffusion.checkpoint import shipped_recovery
 from mdrc_rl.diffusion.recovery import DiffusionRecovery
 from mdrc_rl.testing import MockSignalEnv
 from mdrc_rl.transforms import (
@@ -30,7 +31,6 @@ from mdrc_rl.transforms import (
     load_recovery,
 )
 from mdrc_rl.transforms.capacity import channel_bounds, lane_capacity, net_lane_lengths
-from mdrc_rl.transforms.recovery_checkpoint import shipped_recovery
 from mdrc_rl.transforms.state_transform import StateTransform
 
 FEATURES = ("pressure", "running")
@@ -276,8 +276,8 @@ def test_controllers_raise_on_non_finite_input(name, value):
 
 # ------------------------------------------------------------------ on by default, store keys unchanged
 def test_the_default_sanity_option_is_not_part_of_the_defense_identity():
-    from mdrc_rl.evaluation.closed_loop import defense_label
-    from mdrc_rl.evaluation.grid import defense_identity
+    from mdrc_rl.runs.episode import defense_label
+    from mdrc_rl.runs.grid import defense_identity
 
     default = defense_identity({"name": "mdrc"})
     assert "sanity" not in default and default == defense_identity({"name": "mdrc", "sanity": True})
@@ -289,8 +289,8 @@ def test_the_default_sanity_option_is_not_part_of_the_defense_identity():
 
 
 def test_a_stored_defended_record_is_still_found():
-    from mdrc_rl.evaluation.grid import episode_config
-    from mdrc_rl.evaluation.store import config_key
+    from mdrc_rl.runs.grid import episode_config
+    from mdrc_rl.runs.store import config_key
 
     records = sorted(STORE.glob("jinan_1__advanced_max_pressure__sensor_failure_WE__mdrc_jinan_2__seed0--*.json"))
     if not records:

@@ -6,9 +6,9 @@ import json
 
 import pytest
 
-from mdrc_rl.evaluation import grid
-from mdrc_rl.evaluation.grid import episode_config, run_grid
-from mdrc_rl.evaluation.store import ResultStore, canonical, config_key
+from mdrc_rl.runs import grid
+from mdrc_rl.runs.grid import episode_config, run_grid
+from mdrc_rl.runs.store import ResultStore, canonical, config_key
 
 SHORT = {"episode_seconds": 30}
 
@@ -31,8 +31,8 @@ def small_checkpoint(path, seed):
     import torch
 
     from mdrc_rl.diffusion import ConditionalDenoiser
+    from mdrc_rl.diffusion.checkpoint import save_recovery
     from mdrc_rl.diffusion.recovery import DiffusionRecovery
-    from mdrc_rl.transforms.recovery_checkpoint import save_recovery
 
     torch.manual_seed(seed)
     den = ConditionalDenoiser(embed_dim=8, hidden_dim=16, attention_dim=8, heads=2)

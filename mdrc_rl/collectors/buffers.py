@@ -79,7 +79,7 @@ def buffer_settings(scenario, features: Sequence[str] = DEFAULT_FEATURES, env: M
         ('grid2x2', ['pressure', 'running'], 120.0, 15)
     """
     from mdrc_rl.envs.features import check_features
-    from mdrc_rl.evaluation.grid import resolve_env, resolve_scenario, scenario_spec
+    from mdrc_rl.runs.grid import resolve_env, resolve_scenario, scenario_spec
     from mdrc_rl.scenarios import load_scenario
     from mdrc_rl.scenarios.load import scenario_label
 
@@ -113,7 +113,7 @@ def episode_settings(controller, city: str, seed: int, epsilon: float = 0.0, att
     """
     from mdrc_rl.configs import option_from_spec, resolve_option
     from mdrc_rl.configs.checks import check_seed
-    from mdrc_rl.evaluation.grid import controller_identity
+    from mdrc_rl.runs.grid import controller_identity
 
     check_seed("seed", seed)
     epsilon = float(epsilon)
@@ -136,7 +136,7 @@ def episode_name(settings: Mapping) -> str:
         ...               "epsilon": 0.1, "attack": None, "seed": 3})
         'fixed_time__eps0.1__seed3--...'
     """
-    from mdrc_rl.evaluation.store import config_key
+    from mdrc_rl.runs.store import config_key
     from mdrc_rl.scenarios.load import scenario_label
     from mdrc_rl.transforms import attack_label
 

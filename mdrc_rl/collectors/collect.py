@@ -108,7 +108,7 @@ def collect_city(
     Args:
         scenario: Anything :func:`mdrc_rl.scenarios.load_scenario` takes (name, files, mapping).
         controller: A controller name, or a mapping with ``name`` and ``checkpoint`` /
-            ``transfer_from`` (see :func:`mdrc_rl.evaluation.grid.controller_identity`).
+            ``transfer_from`` (see :func:`mdrc_rl.runs.grid.controller_identity`).
         seeds: One episode per seed (SUMO's seed; attack and exploration draws too).
         epsilon: Probability that an intersection takes a random available phase.
         attack: None (clean), an attack config mapping or spec (``"gaussian:scale=3.5"``).
@@ -150,8 +150,8 @@ def collect_episode(buffer: CityBuffer, controller, settings: Mapping, progress:
     from torchrl.envs import TransformedEnv
 
     from mdrc_rl.envs import TrafficSignalEnv
-    from mdrc_rl.evaluation.closed_loop import episode_features
-    from mdrc_rl.evaluation.grid import resolve_controller, scenario_spec
+    from mdrc_rl.runs.episode import episode_features
+    from mdrc_rl.runs.grid import resolve_controller, scenario_spec
     from mdrc_rl.transforms import make_attack
 
     scenario, features = buffer.settings["scenario"], list(buffer.features)

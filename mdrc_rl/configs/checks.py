@@ -1,7 +1,7 @@
 """Checks of a composed command config that a type alone cannot express, run before any work.
 
 Examples:
-    >>> from mdrc_rl.configs import load_config
+    >>> from mdrc_rl.runs.config import load_config
     >>> check_command("simulate", load_config("simulate", ["env.episode_seconds=0"]))
     Traceback (most recent call last):
     ...
@@ -16,10 +16,8 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
-#: Longest episode accepted, in simulated seconds (a week); the env refuses longer ones too.
-MAX_EPISODE_SECONDS = 7 * 24 * 3600
-#: SUMO's ``--seed`` is a signed 32-bit integer.
-MAX_SEED = 2**31 - 1
+from mdrc_rl.limits import MAX_EPISODE_SECONDS, MAX_SEED
+
 _OUTPUT_FILES = ("out", "report")
 _OUTPUT_DIRS = ("store", "figures_dir", "out_dir")
 

@@ -71,6 +71,8 @@ class ControllerConfig:
     """Run the checkpoint shipped for this other city zero-shot (learned controllers; layout checks still apply)."""
 
 
+#: The controllers trained by DQN (``mdrc train-controller``; :data:`mdrc_rl.controllers.LEARNED`).
+LEARNED_CONTROLLERS = ("advanced_mplight", "advanced_colight")
 CONTROLLER_NAMES = ("fixed_time", "max_pressure", "advanced_max_pressure", "advanced_mplight", "advanced_colight")
 
 
@@ -283,7 +285,7 @@ class MDRCConfig:
 
     name: str = "mdrc"
     model: str = "jinan_2"
-    """A shipped model's training city (transforms/checkpoints/mdrc__<city>.pt) or a path."""
+    """A shipped model's training city (diffusion/checkpoints/mdrc__<city>.pt) or a path."""
     noise_std: Any = "from_attack"
     """from_attack (oracle), estimate (blind, every step) or a number."""
     mode: str = "auto"

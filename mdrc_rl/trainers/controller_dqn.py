@@ -22,9 +22,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -36,6 +34,7 @@ from torchrl.objectives import DQNLoss, HardUpdate
 from tqdm.auto import tqdm
 
 from mdrc_rl import keys
+from mdrc_rl.configs.training import ControllerTrainConfig
 from mdrc_rl.controllers.learned import LEARNED, checkpoint_dict, q_network_for_env, q_policy
 from mdrc_rl.envs import TrafficSignalEnv
 from mdrc_rl.io import torch_save_atomic, write_json_atomic
@@ -44,73 +43,9 @@ from mdrc_rl.trainers.checkpointing import load_training_state
 from mdrc_rl.trainers.loggers import make_logger
 
 
-@dataclass
-class ControllerTrainConfig:
-    """Settings of one controller training run (defaults: the paper's table)."""
-
-    scenario: Any = "jinan_1"
-    """Scenario to train on: a bundled name, a city's .sumocfg, or a mapping (name, routes, begin, duration)."""
-    controller: str = "advanced_mplight"
-    """advanced_mplight or advanced_colight."""
-    rounds: int = 80
-    """Episodes of collection + training."""
-    seed: int = 0
-    """Base seed: SUMO gets seed + round, torch is seeded from (seed, round)."""
-    gamma: float = 0.8
-    """Discount."""
-    lr: float = 1e-3
-    """Adam learning rate."""
-    batch_size: int = 20
-    """Decisions (whole-network transitions) per gradient step."""
-    buffer_size: int = 12000
-    """Replay capacity in intersection transitions."""
-    updates_per_round: int = 400
-    """Gradient steps after each collected episode."""
-    target_update_rounds: int = 5
-    """Rounds between hard target-network updates."""
-    eps_init: float = 0.8
-    """Exploration at round 0."""
-    eps_decay: float = 0.95
-    """Exploration multiplier per round."""
-    eps_min: float = 0.2
-    """Exploration floor."""
-    episode_seconds: float | None = None
-    """Episode length (None: the scenario's 3,600 s)."""
-    out_dir: str = "runs/controllers"
-    """Checkpoints and logs go to out_dir/<scenario>/<controller>/."""
-    logger: str = "wandb"
-    """wandb (offline by default), csv or none."""
-    progress: bool = True
-    """Show a progress bar over rounds."""
-
-    def __post_init__(self) -> None:
-        if self.controller not in LEARNED:
-            raise ValueError(f"unknown learned controller {self.controller!r}; expected one of {sorted(LEARNED)}")
-        for name in ("rounds", "batch_size", "buffer_size", "target_update_rounds"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.updates_per_round < 0:
-            raise ValueError(f"updates_per_round must be >= 0, got {self.updates_per_round}")
-        if not 0.0 <= self.eps_min <= self.eps_init <= 1.0:
-            raise ValueError(f"need 0 <= eps_min <= eps_init <= 1, got {self.eps_min}, {self.eps_init}")
-
-    def epsilon(self, round_index: int) -> float:
-        """Exploration rate of a round.
-
-        Examples:
-            >>> ControllerTrainConfig().epsilon(0), round(ControllerTrainConfig().epsilon(2), 4)
-            (0.8, 0.722)
-        """
-        return max(self.eps_min, self.eps_init * self.eps_decay**round_index)
-
-    @property
-    def run_dir(self) -> Path:
-        return Path(self.out_dir) / self.scenario_name / self.controller
-
-    @property
-    def scenario_name(self) -> str:
-        """The scenario's short name (a city given by files: its file's stem)."""
-        return scenario_label(self.scenario)
+def run_dir(config: ControllerTrainConfig) -> Path:
+    """Where a controller training run keeps its checkpoints and logs: ``out_dir/<scenario>/<controller>``."""
+    return Path(config.out_dir) / scenario_label(config.scenario) / config.controller
 
 
 def _add_agent_done(td: TensorDictBase) -> TensorDictBase:
@@ -258,7 +193,7 @@ class ControllerTrainer:
 
     @property
     def checkpoint_path(self) -> Path:
-        return self.config.run_dir / "training_state.pt"
+        return run_dir(self.config) / "training_state.pt"
 
     # ----------------------------------------------------------- loop
     def train(self, resume: bool = False) -> list[dict]:
@@ -271,8 +206,8 @@ class ControllerTrainer:
                 f"choose another out_dir"
             )
         if self.run_id is None:
-            self.run_id = f"{cfg.scenario_name}-{cfg.controller}-s{cfg.seed}-{int(time.time())}"
-        logger = make_logger(cfg.logger, f"{cfg.scenario_name}-{cfg.controller}", cfg.run_dir / "logs", self.run_id)
+            self.run_id = f"{scenario_label(cfg.scenario)}-{cfg.controller}-s{cfg.seed}-{int(time.time())}"
+        logger = make_logger(cfg.logger, f"{scenario_label(cfg.scenario)}-{cfg.controller}", run_dir(cfg) / "logs", self.run_id)
         n_decisions = int(self.env.episode_seconds // self.env.decision_interval)
         explore_policy = TensorDictSequential(self.policy, self.explore)
         collector = Collector(
@@ -283,7 +218,7 @@ class ControllerTrainer:
             reset_at_each_iter=True,
             auto_register_policy_transforms=False,
         )
-        bar = tqdm(total=cfg.rounds, initial=self.round, desc=f"{cfg.scenario_name} {cfg.controller}", disable=not cfg.progress)
+        bar = tqdm(total=cfg.rounds, initial=self.round, desc=f"{scenario_label(cfg.scenario)} {cfg.controller}", disable=not cfg.progress)
         iterator = iter(collector)
         try:
             while self.round < cfg.rounds:
@@ -322,7 +257,7 @@ class ControllerTrainer:
             collector.shutdown(close_env=False) if hasattr(collector, "shutdown") else None
             if logger is not None and hasattr(logger, "experiment") and cfg.logger == "wandb":
                 logger.experiment.finish()
-        write_json_atomic(cfg.run_dir / "history.json", self.history)
+        write_json_atomic(run_dir(cfg) / "history.json", self.history)
         return self.history
 
     def _update(self) -> float:

@@ -8,11 +8,11 @@ from collections.abc import Sequence
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from mdrc_rl.configs import load_config
 from mdrc_rl.controllers.learned import shipped_checkpoint
 from mdrc_rl.io import torch_save_atomic
-from mdrc_rl.scenarios.load import scenario_setting
-from mdrc_rl.trainers.controller_dqn import ControllerTrainConfig, ControllerTrainer
+from mdrc_rl.runs.config import load_config
+from mdrc_rl.scenarios.load import scenario_label, scenario_setting
+from mdrc_rl.trainers.controller_dqn import ControllerTrainConfig, ControllerTrainer, run_dir
 
 
 def training_config(cfg: DictConfig | Sequence[str]) -> tuple[ControllerTrainConfig, bool, bool]:
@@ -54,7 +54,7 @@ def train_controller(cfg: DictConfig | Sequence[str], resume: bool | None = None
         checkpoint = trainer.controller_checkpoint()
     finally:
         trainer.close()
-    out = torch_save_atomic(checkpoint, config.run_dir / f"{config.controller}__{config.scenario_name}.pt")
+    out = torch_save_atomic(checkpoint, run_dir(config) / f"{config.controller}__{scenario_label(config.scenario)}.pt")
     shipped = None
     if ship:
         shipped = torch_save_atomic(checkpoint, shipped_checkpoint(config.controller, config.scenario))

@@ -23,57 +23,14 @@ from __future__ import annotations
 import copy
 import dataclasses
 import time
-from dataclasses import dataclass, field
 
 import torch
 
+from mdrc_rl.configs.training import FewShotConfig
 from mdrc_rl.diffusion import make_schedule, non_markovian_loss
 from mdrc_rl.diffusion.recovery import DiffusionRecovery
-from mdrc_rl.trainers.denoiser_settings import check_int
 from mdrc_rl.trainers.recovery_trainer import training_windows
 from mdrc_rl.trainers.windows import city_windows
-
-#: Simulated seconds per sample (one decision).
-SAMPLE_SECONDS = 15
-
-
-@dataclass
-class FewShotConfig:
-    """Settings of one few-shot adaptation."""
-
-    samples: int = 100
-    """K: consecutive decisions of the target city (see the module docstring)."""
-    start: int = 0
-    """First decision of the samples in the episode."""
-    episode: int = 0
-    """Which episode of the target data the samples come from."""
-    steps: int = 300
-    """Adam steps on the samples' windows."""
-    lr: float = 3e-4
-    batch_size: int = 16
-    history: int = 4
-    """Must be the model's."""
-    window: int = 6
-    seed: int = 0
-    """Seed of batches, steps and noise."""
-    eval_seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
-    """Seeds the adapted model will be evaluated on: the samples may not come from them."""
-
-    def __post_init__(self) -> None:
-        for key, (low, high) in {"samples": (1, 10_000_000), "start": (0, 10_000_000), "episode": (0, 100_000),
-                                 "steps": (0, 10_000_000), "batch_size": (1, 65_536), "history": (1, 64),
-                                 "window": (1, 64)}.items():  # fmt: skip
-            check_int(self, key, low, high)
-        if self.samples < self.history + self.window:
-            raise ValueError(f"samples ({self.samples}) must be at least history + window "
-                             f"({self.history + self.window}) decisions")  # fmt: skip
-        if not 0.0 < float(self.lr) < 1.0:
-            raise ValueError(f"lr must be in (0, 1), got {self.lr}")
-
-    @property
-    def minutes(self) -> float:
-        """The samples as minutes of target-city traffic."""
-        return self.samples * SAMPLE_SECONDS / 60.0
 
 
 def few_shot_samples(data: dict, config: FewShotConfig) -> dict:

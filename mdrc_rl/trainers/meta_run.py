@@ -17,7 +17,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from mdrc_rl.collectors.buffers import load_training_data
-from mdrc_rl.configs import load_config
+from mdrc_rl.runs.config import load_config
 from mdrc_rl.scenarios.load import scenario_label, scenario_setting
 from mdrc_rl.trainers.fewshot import FewShotConfig, FewShotFinetuner
 from mdrc_rl.trainers.reptile import ReptileConfig, ReptileTrainer
@@ -26,8 +26,8 @@ from mdrc_rl.trainers.reptile import ReptileConfig, ReptileTrainer
 def source_data(spec, buffers: str | Path, store: str | Path, controller: str, seeds: Sequence[int],
                 progress: bool = True) -> Path:  # fmt: skip
     """The data file or folder of one source: a path as given, the city's buffer, or a stored recording."""
-    from mdrc_rl.evaluation.recordings import recording, recording_config
-    from mdrc_rl.evaluation.store import ResultStore
+    from mdrc_rl.collectors.recordings import recording, recording_config
+    from mdrc_rl.runs.store import ResultStore
 
     if isinstance(spec, str) and Path(spec).exists() and not spec.endswith((".sumocfg", ".net.xml")):
         return Path(spec)
@@ -46,7 +46,7 @@ def _split(cfg: DictConfig | Sequence[str], command: str) -> dict:
 
 def meta_train(cfg: DictConfig | Sequence[str]) -> dict:
     """Meta-train (or resume) across the source cities; write the model; a summary."""
-    from mdrc_rl.transforms.recovery_checkpoint import save_recovery, shipped_recovery
+    from mdrc_rl.diffusion.checkpoint import save_recovery, shipped_recovery
 
     raw = _split(cfg, "meta_train")
     resume, ship = bool(raw.pop("resume")), bool(raw.pop("ship"))
@@ -75,7 +75,7 @@ def meta_train(cfg: DictConfig | Sequence[str]) -> dict:
 
 def finetune(cfg: DictConfig | Sequence[str]) -> dict:
     """Adapt a model to a target city on K samples; write the adapted model; a summary."""
-    from mdrc_rl.transforms.recovery_checkpoint import load_recovery, recovery_path, save_recovery
+    from mdrc_rl.diffusion.checkpoint import load_recovery, recovery_path, save_recovery
 
     raw = _split(cfg, "finetune")
     spec = scenario_setting(raw.pop("scenario"))

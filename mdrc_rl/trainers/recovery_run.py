@@ -10,7 +10,7 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from mdrc_rl.configs import load_config
+from mdrc_rl.runs.config import load_config
 from mdrc_rl.scenarios.load import scenario_label, scenario_setting
 from mdrc_rl.trainers.recovery_trainer import RecoveryTrainConfig, RecoveryTrainer
 
@@ -28,8 +28,8 @@ def training_data(raw: dict, scenario) -> Path:
     controller (and checkpoint), seeds and features exists, and is collected otherwise.
     """
     from mdrc_rl.collectors.buffers import load_training_data
-    from mdrc_rl.evaluation.recordings import recording, recording_config
-    from mdrc_rl.evaluation.store import ResultStore
+    from mdrc_rl.collectors.recordings import recording, recording_config
+    from mdrc_rl.runs.store import ResultStore
 
     if raw["data"] is not None:
         path, label = Path(raw["data"]), scenario_label(scenario)
@@ -52,7 +52,7 @@ def train_recovery(cfg: DictConfig | Sequence[str], resume: bool | None = None) 
     Raises:
         ValueError: a bad override or setting, or ``data`` recorded on another city.
     """
-    from mdrc_rl.transforms.recovery_checkpoint import save_recovery, shipped_recovery
+    from mdrc_rl.diffusion.checkpoint import save_recovery, shipped_recovery
 
     if not isinstance(cfg, DictConfig):
         cfg = load_config("train_recovery", cfg)

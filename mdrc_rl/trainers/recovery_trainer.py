@@ -19,43 +19,17 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 from tqdm.auto import tqdm
 
 from mdrc_rl.collectors import load_training_data
+from mdrc_rl.configs.training import RecoveryTrainConfig
 from mdrc_rl.diffusion import ConditionalDenoiser, make_schedule, non_markovian_loss
 from mdrc_rl.diffusion.recovery import DiffusionRecovery
 from mdrc_rl.io import torch_save_atomic
-from mdrc_rl.trainers.denoiser_settings import DenoiserSettings, check_int
-
-
-@dataclass
-class RecoveryTrainConfig(DenoiserSettings):
-    """Settings of one single-city recovery training run (defaults: the paper's table)."""
-
-    data: str = "runs/trajectories/jinan_2.pt"
-    """A city buffer folder (``runs/buffers/<city>``, from ``mdrc collect``) or a legacy trajectory file."""
-    epochs: int = 90
-    """Passes over the windows."""
-    ema_decay: float = 0.995
-    """Decay of the weight average that is saved."""
-    out_dir: str = "runs/recovery"
-    """Checkpoints and logs go to out_dir/<name>/."""
-    name: str = "jinan_2"
-    """Run name (the city by default)."""
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        check_int(self, "epochs", 1, 100_000)
-        if not 0.0 <= float(self.ema_decay) < 1.0:
-            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
-
-    @property
-    def run_dir(self) -> Path:
-        return Path(self.out_dir) / self.name
+from mdrc_rl.trainers.denoiser_settings import new_model
 
 
 def training_windows(data: dict, history: int, window: int, buffer: int) -> dict[str, torch.Tensor]:
@@ -102,7 +76,7 @@ class RecoveryTrainer:
         self.source = {k: data[k] for k in ("scenario", "controller", "seeds")}
         self.windows = training_windows(data, config.history, config.window, config.buffer_per_intersection)
         scaling = data_scaling(self.windows["states"], self.windows["valid"])
-        self.model = config.new_model(self.features, scaling)
+        self.model = new_model(config, self.features, scaling)
         self._clip = scaling["sample_clip"]
         self.ema = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
         self.schedule = make_schedule(config.schedule, config.diffusion_steps)

@@ -36,65 +36,19 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 from tqdm.auto import tqdm
 
 from mdrc_rl.collectors.buffers import load_training_data
+from mdrc_rl.configs.training import ReptileConfig
 from mdrc_rl.diffusion import make_schedule, non_markovian_loss
 from mdrc_rl.diffusion.recovery import DiffusionRecovery
 from mdrc_rl.io import torch_save_atomic
-from mdrc_rl.trainers.denoiser_settings import DenoiserSettings, check_int
+from mdrc_rl.trainers.denoiser_settings import new_model
 from mdrc_rl.trainers.recovery_trainer import data_scaling, training_windows
 from mdrc_rl.trainers.windows import city_windows, held_out_fidelity, rescaled
-
-#: How a meta-model scales its source cities' data (see the module docstring).
-SCALINGS = ("shared", "per_city")
-
-
-@dataclass
-class ReptileConfig(DenoiserSettings):
-    """Settings of one Reptile meta-training run (defaults: the paper's table)."""
-
-    data: list[str] = field(default_factory=list)
-    """One source per city: a buffer folder (``runs/buffers/<city>``) or a trajectory file."""
-    held_out: str | None = None
-    """Data of a city kept out of training, for the per-meta-epoch fidelity log; None: none."""
-    meta_epochs: int = 25
-    """Outer iterations."""
-    inner_steps: int | None = None
-    """Adam steps per city per meta-epoch; None: one pass over that city's windows."""
-    meta_step: float = 0.1
-    """mu: theta moves mu times the mean of (phi_i - theta)."""
-    cities_per_step: int | None = None
-    """Cities adapted per meta-epoch, drawn without replacement; None: every source."""
-    scaling: str = "shared"
-    """shared: one scaling from the pooled source windows; per_city: each source scaled by its own."""
-    out_dir: str = "runs/meta"
-    """Checkpoints and logs go to out_dir/<name>/."""
-    name: str = "meta"
-    """Run name."""
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        check_int(self, "meta_epochs", 1, 100_000)
-        if self.inner_steps is not None:
-            check_int(self, "inner_steps", 1, 10_000_000)
-        if not 0.0 < float(self.meta_step) <= 1.0:
-            raise ValueError(f"meta_step (mu) must be in (0, 1], got {self.meta_step}")
-        self.data = [str(d) for d in self.data]
-        if not self.data:
-            raise ValueError("data must name at least one source city (a buffer folder or trajectory file)")
-        if self.cities_per_step is not None:
-            check_int(self, "cities_per_step", 1, len(self.data))
-        if self.scaling not in SCALINGS:
-            raise ValueError(f"scaling must be one of {SCALINGS}, got {self.scaling!r}")
-
-    @property
-    def run_dir(self) -> Path:
-        return Path(self.out_dir) / self.name
 
 
 def reptile_update(theta: dict[str, torch.Tensor], adapted: list[dict[str, torch.Tensor]], mu: float) -> dict[str, torch.Tensor]:
@@ -137,7 +91,7 @@ class ReptileTrainer:
         pooled_states = torch.cat([w["states"] for w in self.windows])
         pooled_valid = torch.cat([w["valid"] for w in self.windows])
         scaling = data_scaling(pooled_states, pooled_valid)  # shared over the source cities: the model's
-        self.model = config.new_model(self.features, scaling)
+        self.model = new_model(config, self.features, scaling)
         own = [data_scaling(w["states"], w["valid"]) for w in self.windows] if config.scaling == "per_city" else None
         self._clips = [s["sample_clip"] for s in own] if own else [scaling["sample_clip"]] * len(self.windows)
         self._clip = max(self._clips)

@@ -6,6 +6,7 @@ Examples:
     GaussianNoiseAttack(scale=3.5)
 """
 
+from mdrc_rl.diffusion.checkpoint import load_recovery, save_recovery
 from mdrc_rl.transforms import attacks
 from mdrc_rl.transforms.attacks import *  # noqa: F403 - the attacks are this package's API
 from mdrc_rl.transforms.recovery import MDRCRecovery
@@ -15,7 +16,6 @@ from mdrc_rl.transforms.recovery_baselines import (
     UpstreamInterpolation,
     ZeroFill,
 )
-from mdrc_rl.transforms.recovery_checkpoint import load_recovery, save_recovery
 from mdrc_rl.transforms.sanity import SensorSanityCheck
 
 __all__ = [

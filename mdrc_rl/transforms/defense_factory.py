@@ -49,8 +49,8 @@ from collections.abc import Mapping, Sequence
 
 from torchrl.envs import Compose
 
+from mdrc_rl.diffusion.checkpoint import load_recovery, recovery_path
 from mdrc_rl.transforms.recovery import MDRCRecovery
-from mdrc_rl.transforms.recovery_checkpoint import load_recovery, recovery_path
 from mdrc_rl.transforms.sanity import SensorSanityCheck
 
 #: The physical checks of the default sanity check: none, so only non-finite readings are

@@ -11,7 +11,7 @@ intro:
   - "Gaussian noise, MinQ and PGD at 3.5 and 4.0 all start at T, capped. `jinan_2_T150` continues the same"
   - "schedule to T = 150 (reach 6.7 sensor units) and is trained on the same data with the same settings"
   - "(`mdrc train-recovery --scenario jinan_2 diffusion_steps=150`, shipped as"
-  - "`mdrc_rl/transforms/checkpoints/mdrc__jinan_2_T150.pt`). Oracle and blind, each with either model."
+  - "`mdrc_rl/diffusion/checkpoints/mdrc__jinan_2_T150.pt`). Oracle and blind, each with either model."
 scenarios: [jinan_1, hangzhou_1]
 controllers: [advanced_mplight, advanced_max_pressure]
 seeds: [0, 1, 2]

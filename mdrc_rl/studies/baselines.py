@@ -4,8 +4,14 @@ from __future__ import annotations
 
 import platform
 from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
 
-from mdrc_rl.evaluation.grid import summarize
+from omegaconf import MISSING, OmegaConf
+
+from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
+from mdrc_rl.runs.grid import run_grid, summarize
+from mdrc_rl.runs.store import ResultStore
 from mdrc_rl.scenarios.load import scenario_label
 
 #: The paper's FixedTime figures (CityFlow, benchmark ATT convention), DESIGN.md.
@@ -91,3 +97,29 @@ def render(results: Sequence[dict], command: str, scenarios: Sequence[str], cont
             f"{CITYFLOW_MAX_PRESSURE_BENCH[scenario]:.2f} |"
         )
     return "\n".join(lines) + "\n"
+
+
+@dataclass
+class BaselinesCommand(ReportCommand):
+    """``mdrc baselines``: rule-based controllers on many scenarios (resumable, through the store)."""
+
+    defaults: list[Any] = group_defaults(("experiment", "baselines"))
+    scenarios: list[str] = MISSING
+    controllers: list[str] = MISSING
+    seeds: list[int] = MISSING
+    large: list[str] = field(default_factory=list)
+    """Scenarios run with ``seeds_large`` only (196 intersections, minutes per episode)."""
+    seeds_large: list[int] = field(default_factory=lambda: [0])
+    report: str = "docs/results/baselines.md"
+
+
+def _run(cfg, command_line: str) -> str:
+    store, results = ResultStore(cfg.store), []
+    env = OmegaConf.to_container(cfg.env, resolve=True)
+    for scenario in cfg.scenarios:
+        seeds = cfg.seeds_large if scenario in cfg.large else cfg.seeds
+        results += run_grid(store, [scenario], list(cfg.controllers), list(seeds), env=env, progress=cfg.progress)
+    return render(results, command_line, cfg.scenarios, cfg.controllers)
+
+
+COMMAND = Report("baselines", BaselinesCommand, _run)

@@ -12,11 +12,16 @@ import json
 import platform
 import statistics
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
+from omegaconf import MISSING, OmegaConf
+
+from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
 from mdrc_rl.controllers import learned
-from mdrc_rl.evaluation.grid import mean_std, run_grid
-from mdrc_rl.evaluation.store import ResultStore
+from mdrc_rl.runs.grid import mean_std, run_grid
+from mdrc_rl.runs.store import ResultStore
 
 METRICS = ("att", "att_bench", "throughput", "mean_waiting_vehicles")
 
@@ -115,3 +120,23 @@ def render(
         lines += ["", "Training curves are ATT of the epsilon-greedy training episodes (epsilon >= 0.2), so",
                   "they sit above the greedy evaluation in the table.", f"![learning curves]({Path(figure).relative_to(Path(figures_dir).parent).as_posix()})", ""]
     return "\n".join(lines) + "\n"
+
+
+@dataclass
+class ControllersReportCommand(ReportCommand):
+    """``mdrc controllers-report``: evaluate the shipped controllers, learning curves as PNG."""
+
+    defaults: list[Any] = group_defaults(("experiment", "controllers"))
+    seeds: list[int] = MISSING
+    reference: list[str] = MISSING
+    """Rule-based controllers evaluated beside the learned ones."""
+    figures_dir: str = "docs/results/figures"
+    report: str = "docs/results/controllers.md"
+
+
+def _run(cfg, command_line: str) -> str:
+    return render(ResultStore(cfg.store), list(cfg.seeds), list(cfg.reference), cfg.figures_dir, command_line,
+                  env=OmegaConf.to_container(cfg.env, resolve=True), progress=cfg.progress)  # fmt: skip
+
+
+COMMAND = Report("controllers-report", ControllersReportCommand, _run)

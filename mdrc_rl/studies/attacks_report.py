@@ -11,11 +11,16 @@ from __future__ import annotations
 import platform
 import statistics
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
+
+from omegaconf import MISSING, OmegaConf
 
 from mdrc_rl.configs import option_from_spec
-from mdrc_rl.evaluation.grid import mean_std, run_grid
-from mdrc_rl.evaluation.store import ResultStore, canonical
+from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
+from mdrc_rl.runs.grid import mean_std, run_grid
+from mdrc_rl.runs.store import ResultStore, canonical
 from mdrc_rl.scenarios.load import scenario_label
 
 
@@ -154,3 +159,32 @@ def report(store: ResultStore, scenarios: Sequence[str], controllers: Sequence[s
     """Run the missing episodes (unless ``compute=False``), then render the report."""
     attacks, results = run(store, scenarios, controllers, attack_specs, seeds, env, progress, compute)
     return render(scenarios, controllers, attacks, seeds, results, figures_dir, command)
+
+
+@dataclass
+class AttacksReportCommand(ReportCommand):
+    """``mdrc attacks-report``: controllers under every attack, no defense."""
+
+    defaults: list[Any] = group_defaults(("experiment", "attacks"))
+    scenarios: list[str] = MISSING
+    controllers: list[str] = MISSING
+    attacks: list[str] = MISSING
+    """Attack specs: an option of the attack group with changes, ``name:key=value,key=value``."""
+    seeds: list[int] = MISSING
+    figures_dir: str = "docs/results/figures"
+    report: str = "docs/results/attacks.md"
+    render_only: bool = False
+    """Write the report from the records so far; run nothing."""
+
+
+def _run(cfg, command_line: str) -> str:
+    from mdrc_rl.controllers import required_features
+
+    for c in cfg.controllers:
+        required_features(c)
+    return report(ResultStore(cfg.store), list(cfg.scenarios), list(cfg.controllers), list(cfg.attacks), list(cfg.seeds),
+                  cfg.figures_dir, command_line, env=OmegaConf.to_container(cfg.env, resolve=True), progress=cfg.progress,
+                  compute=not cfg.render_only)  # fmt: skip
+
+
+COMMAND = Report("attacks-report", AttacksReportCommand, _run)

@@ -28,8 +28,8 @@ from tqdm.auto import tqdm
 from mdrc_rl.configs import resolve_option
 from mdrc_rl.configs.groups import ControllerConfig, EnvConfig, ScenarioConfig
 from mdrc_rl.envs.traffic_signal_env import UNMAPPABLE
-from mdrc_rl.evaluation.closed_loop import defense_label, episode_features, run_episode
-from mdrc_rl.evaluation.store import ResultStore, canonical, checkpoint_sha256, file_sha256
+from mdrc_rl.runs.episode import defense_label, episode_features, run_episode
+from mdrc_rl.runs.store import ResultStore, canonical, checkpoint_sha256, file_sha256
 from mdrc_rl.scenarios.load import scenario_label
 
 KIND = "episode"
@@ -137,8 +137,8 @@ def defense_identity(defense) -> dict:
     bit-identical to one from before (the default sanity check changes only non-finite
     readings); any other value is part of the identity.
     """
+    from mdrc_rl.diffusion.checkpoint import recovery_path
     from mdrc_rl.transforms.defense_factory import IDENTITY_DEFAULTS
-    from mdrc_rl.transforms.recovery_checkpoint import recovery_path
 
     cfg = resolve_option("defense", defense)
     for key, default in IDENTITY_DEFAULTS.items():

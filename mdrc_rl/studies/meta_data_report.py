@@ -23,16 +23,21 @@ from __future__ import annotations
 
 import platform
 import statistics
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
+
+from omegaconf import MISSING
 
 from mdrc_rl.configs import option_from_spec
-from mdrc_rl.evaluation.attacks_report import describe
-from mdrc_rl.evaluation.grid import defense_identity, mean_std, run_grid
-from mdrc_rl.evaluation.meta_models import city_recording, meta_model, meta_model_of, train_artefact
-from mdrc_rl.evaluation.meta_report import fidelity_cell
-from mdrc_rl.evaluation.recovery_report import run_fidelity
-from mdrc_rl.evaluation.store import ResultStore, canonical, checkpoint_sha256
+from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
+from mdrc_rl.runs.grid import defense_identity, mean_std, run_grid
+from mdrc_rl.runs.store import ResultStore, canonical, checkpoint_sha256
 from mdrc_rl.scenarios.load import scenario_label
+from mdrc_rl.studies.attacks_report import describe
+from mdrc_rl.studies.meta_models import city_recording, meta_model, meta_model_of, train_artefact
+from mdrc_rl.studies.meta_report import fidelity_cell
+from mdrc_rl.studies.recovery_report import run_fidelity
 
 
 def wide_buffers(cfg, sources, progress: bool, collect_missing: bool = True) -> list[tuple[dict, Path]]:
@@ -62,10 +67,10 @@ def wide_buffers(cfg, sources, progress: bool, collect_missing: bool = True) -> 
 def rescaled_model(store: ResultStore, base: Path, target, cfg, train: bool = True) -> Path:
     """``base`` rescaled from the target's K clean samples (its weights unchanged), as an artefact."""
     from mdrc_rl.collectors import load_trajectories
+    from mdrc_rl.diffusion.checkpoint import load_recovery
     from mdrc_rl.trainers.fewshot import FewShotConfig, few_shot_samples
     from mdrc_rl.trainers.recovery_trainer import training_windows
     from mdrc_rl.trainers.windows import rescaled
-    from mdrc_rl.transforms.recovery_checkpoint import load_recovery
 
     rec, path = city_recording(store, target, int(cfg.data_seed), cfg.progress)
     shots = FewShotConfig(samples=int(cfg.samples), steps=0, eval_seeds=list(cfg.seeds))
@@ -243,3 +248,43 @@ def report(store: ResultStore, cfg, command: str) -> str:
     """Run what is missing (unless ``render_only``), then render."""
     runs = run(cfg, store, ResultStore(cfg.model_store), compute=not cfg.render_only)
     return render(cfg, runs, command)
+
+
+@dataclass
+class MetaDataReportCommand(ReportCommand):
+    """``mdrc meta-data-report``: light vs wide source data, shared vs per-city scaling, on held-out networks."""
+
+    defaults: list[Any] = group_defaults(("experiment", "meta_data"))
+    held_out: dict[str, Any] = MISSING
+    """Name -> {target: a city, sources: cities of other networks}."""
+    methods: list[str] = MISSING
+    """Meta-trainers compared (pooled, reptile)."""
+    wide_episodes: list[Any] = MISSING
+    """The episodes of each source's wide buffer: {controller, seed, epsilon?, attack?}."""
+    fidelity_attacks: list[str] = MISSING
+    recorded_by: list[str] = MISSING
+    """Controllers whose replayed target episode (seed 0) the fidelity is measured on."""
+    attacks: list[str] = MISSING
+    """Attack specs of the closed loop."""
+    controllers: list[str] = MISSING
+    seeds: list[int] = MISSING
+    """Evaluation seeds (never used for training data or the per-city rescaling)."""
+    source_seed: int = 0
+    data_seed: int = 100
+    """Seed of the target episode whose first ``samples`` decisions rescale the per-city models."""
+    samples: int = 100
+    meta_epochs: int = 25
+    wide_meta_epochs: list[int] = field(default_factory=lambda: [6, 25])
+    """Meta-epochs of the wide models, one model each (4 episodes per city: 6 spends about the light
+    models' gradient steps, 25 their meta-epochs)."""
+    buffers_root: str = "runs/buffers_cov"
+    model_store: str = "runs/store"
+    report: str = "docs/results/meta_data.md"
+    render_only: bool = False
+
+
+def _run(cfg, command_line: str) -> str:
+    return report(ResultStore(cfg.store), cfg, command_line)
+
+
+COMMAND = Report("meta-data-report", MetaDataReportCommand, _run)

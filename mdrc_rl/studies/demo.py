@@ -18,8 +18,11 @@ from __future__ import annotations
 
 import platform
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
+from mdrc_rl.configs.commands import STORE, Command
+from mdrc_rl.configs.groups import EnvConfig
 from mdrc_rl.io import write_json_atomic, write_text_atomic
 
 CONTROLLER = "advanced_max_pressure"
@@ -38,12 +41,12 @@ def run_meta_demo(cfg, command: str = "mdrc demo") -> str:
 
     from mdrc_rl.collectors.collect import collect
     from mdrc_rl.configs import option_from_spec
-    from mdrc_rl.evaluation.attacks_report import describe
-    from mdrc_rl.evaluation.defense_demo import TraceRecorder, plot_traces
-    from mdrc_rl.evaluation.grid import episode_config, episode_label, run_config
-    from mdrc_rl.evaluation.meta_models import few_shot_model_of, meta_model_of
-    from mdrc_rl.evaluation.store import ResultStore
+    from mdrc_rl.runs.grid import episode_config, episode_label, run_config
+    from mdrc_rl.runs.store import ResultStore
     from mdrc_rl.scenarios.load import scenario_label
+    from mdrc_rl.studies.attacks_report import describe
+    from mdrc_rl.studies.defense_demo import TraceRecorder, plot_traces
+    from mdrc_rl.studies.meta_models import few_shot_model_of, meta_model_of
 
     c = OmegaConf.to_container(cfg, resolve=True)
     store, model_store, out_dir = ResultStore(c["store"]), ResultStore(c["model_store"]), Path(c["out_dir"])
@@ -128,3 +131,40 @@ def run_meta_demo(cfg, command: str = "mdrc demo") -> str:
     write_text_atomic(out_dir / "meta_demo.md", text)
     write_json_atomic(out_dir / "meta_demo.json", {"rows": rows, "timings": timings, "models": models})
     return text
+
+
+@dataclass
+class DemoCommand:
+    """``mdrc demo``: collect, meta-train, adapt few-shot and defend a road network no model saw."""
+
+    env: EnvConfig = field(default_factory=EnvConfig)
+    sources: list[str] = field(default_factory=lambda: ["jinan_1", "jinan_2", "cologne8"])
+    """Source cities (two networks: JiNan and Cologne)."""
+    target: str = "hangzhou_1"
+    """The unseen city (another network)."""
+    source_seed: int = 0
+    """Seed of the sources' collected episodes."""
+    data_seed: int = 100
+    """Seed of the target episode the few-shot samples come from."""
+    seed: int = 0
+    """Seed of the closed-loop episodes (never used for data)."""
+    samples: int = 100
+    """K few-shot samples (decisions of the target city)."""
+    fewshot_steps: int = 300
+    meta_epochs: int = 10
+    """Reptile meta-epochs (the paper's 25 are meta-report's; 10 keep the demo under five minutes)."""
+    attacks: list[str] = field(default_factory=lambda: ["gaussian:scale=3.5", "mask_50"])
+    workers: int = 2
+    """Cities collected at once (one process each)."""
+    buffers: str = "runs/buffers"
+    store: str = STORE
+    model_store: str = "runs/store"
+    out_dir: str = "docs/results/demo"
+    progress: bool = True
+
+
+def _run(cfg, command_line: str) -> str:
+    return run_meta_demo(cfg, command_line)
+
+
+COMMAND = Command("demo", DemoCommand, _run)

@@ -20,16 +20,20 @@ from __future__ import annotations
 import platform
 import statistics
 from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
 
+from omegaconf import MISSING
 from torchrl.envs import Compose, TransformedEnv
 from tqdm.auto import tqdm
 
 from mdrc_rl import keys
+from mdrc_rl.collectors.recordings import recording, recording_config
 from mdrc_rl.configs import option_from_spec
-from mdrc_rl.evaluation.closed_loop import Fidelity
-from mdrc_rl.evaluation.grid import defense_identity, mean_std, run_grid
-from mdrc_rl.evaluation.recordings import recording, recording_config
-from mdrc_rl.evaluation.store import ResultStore, canonical
+from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
+from mdrc_rl.runs.episode import Fidelity
+from mdrc_rl.runs.grid import defense_identity, mean_std, run_grid
+from mdrc_rl.runs.store import ResultStore, canonical
 from mdrc_rl.scenarios.load import scenario_label
 from mdrc_rl.transforms import attack_label, make_attack
 
@@ -177,7 +181,7 @@ def render(fidelity: dict, closed: list[dict], scenarios, attack_specs, closed_s
            closed_defense: str, controllers, seeds, command) -> str:  # fmt: skip
     """The Markdown report from fidelity results and closed-loop episodes."""
     scenarios = [scenario_label(s) for s in scenarios]  # results name a city given by files by its stem
-    from mdrc_rl.evaluation.attacks_report import describe
+    from mdrc_rl.studies.attacks_report import describe
 
     attacks = [option_from_spec("attack", s) for s in attack_specs]
     closed_attacks = [option_from_spec("attack", s) for s in closed_specs]
@@ -250,7 +254,7 @@ def blind_gaps(groups: dict, scenarios, controllers, attacks, columns: Mapping[s
     """Report lines: the largest blind / oracle ATT gaps of the closed loop (nothing without both)."""
     if set(columns) != {"MDRC oracle", "MDRC blind"}:
         return []
-    from mdrc_rl.evaluation.attacks_report import describe
+    from mdrc_rl.studies.attacks_report import describe
 
     gaps = []
     for scenario in scenarios:
@@ -297,3 +301,34 @@ def report(store: ResultStore, cfg, command: str) -> str:
                                env=c["env"], progress=progress, run=not c["fidelity_only"])  # fmt: skip
     return render(fidelity, closed, c["scenarios"], c["attacks"], closed_specs, c["defenses"], c["closed_loop_defense"],
                   c["controllers"], c["seeds"], command)  # fmt: skip
+
+
+@dataclass
+class RecoveryReportCommand(ReportCommand):
+    """``mdrc recovery-report``: recovery fidelity and closed-loop ATT with a defense."""
+
+    defaults: list[Any] = group_defaults(("experiment", "recovery"))
+    scenarios: list[str] = MISSING
+    attacks: list[str] = MISSING
+    """Attack specs of the fidelity tables and the closed loop."""
+    closed_loop_attacks: list[str] = MISSING
+    """Attack specs run in closed loop only (policy-aware ones query a live controller)."""
+    defenses: dict[str, str] = MISSING
+    """Fidelity columns: label -> defense spec (``name:key=value,...`` of the defense group)."""
+    closed_loop_defense: str = MISSING
+    """The defense spec in front of the controllers in closed loop."""
+    controllers: list[str] = MISSING
+    seeds: list[int] = MISSING
+    recording_controller: str = "advanced_max_pressure"
+    """Controller of the clean recorded episode the fidelity runs replay."""
+    recording_seed: int = 0
+    fidelity_only: bool = False
+    """Skip the closed-loop episodes."""
+    report: str = "docs/results/recovery.md"
+
+
+def _run(cfg, command_line: str) -> str:
+    return report(ResultStore(cfg.store), cfg, command_line)
+
+
+COMMAND = Report("recovery-report", RecoveryReportCommand, _run)

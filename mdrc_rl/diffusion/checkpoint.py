@@ -46,7 +46,7 @@ REQUIRED_KEYS = (
     "denoiser", "state_dict",
 )  # fmt: skip
 #: The recovery models that ship in the package, ``mdrc__<training city>.pt``.
-RECOVERY_CHECKPOINT_DIR = Path(str(resources.files("mdrc_rl.transforms") / "checkpoints"))
+RECOVERY_CHECKPOINT_DIR = Path(str(resources.files("mdrc_rl.diffusion") / "checkpoints"))
 
 
 def shipped_recovery(scenario: str) -> Path:
@@ -172,10 +172,20 @@ def model_from_dict(data: dict, source: str = "recovery checkpoint") -> Diffusio
 def load_recovery(path: str | Path, features: Sequence[str] | None = None) -> DiffusionRecovery:
     """Load a recovery model; with ``features``, refuse one trained on another layout.
 
+    Args:
+        path: A checkpoint file, or the name of a shipped model (``"jinan_2"``,
+            ``"all_networks"``): what ``defense.model`` takes (:func:`recovery_path`).
+        features: The env's observed features; ``None``: not checked.
+
+    Examples:
+        >>> load_recovery("jinan_2").features
+        ('pressure', 'running')
+
     Raises:
         ValueError: see :func:`read_recovery` and :func:`model_from_dict`, or the layout
             does not match.
     """
+    path = recovery_path(str(path)) if isinstance(path, str) else path
     data = read_recovery(path)
     if features is not None and list(features) != list(data["features"]):
         raise ValueError(

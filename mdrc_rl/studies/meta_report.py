@@ -1,7 +1,7 @@
 """``docs/results/meta.md``: is meta-learning worth it? Leave one network out, and compare.
 
 For each held-out city (a network none of its sources shares), the models of
-:mod:`mdrc_rl.evaluation.meta_models` are trained on one clean Advanced-MaxPressure episode
+:mod:`mdrc_rl.studies.meta_models` are trained on one clean Advanced-MaxPressure episode
 (seed ``source_seed``) of each source city; the target's own episode of ``data_seed`` feeds
 the upper reference and the few-shot samples; evaluation uses seeds that never produced
 training or few-shot data. Then:
@@ -22,17 +22,22 @@ from __future__ import annotations
 
 import platform
 import statistics
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
+
+from omegaconf import MISSING
 
 from mdrc_rl.configs import option_from_spec
-from mdrc_rl.evaluation.any_city_report import controller_from_spec, controller_title
-from mdrc_rl.evaluation.attacks_report import describe
-from mdrc_rl.evaluation.figures import save_figure
-from mdrc_rl.evaluation.grid import mean_std, run_grid
-from mdrc_rl.evaluation.meta_models import few_shot_model, meta_model, target_model
-from mdrc_rl.evaluation.recovery_report import blind_spec, run_fidelity
-from mdrc_rl.evaluation.store import ResultStore, canonical
+from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
+from mdrc_rl.runs.grid import mean_std, run_grid
+from mdrc_rl.runs.store import ResultStore, canonical
 from mdrc_rl.scenarios.load import scenario_label
+from mdrc_rl.studies.any_city_report import controller_from_spec, controller_title
+from mdrc_rl.studies.attacks_report import describe
+from mdrc_rl.studies.figures import save_figure
+from mdrc_rl.studies.meta_models import few_shot_model, meta_model, target_model
+from mdrc_rl.studies.recovery_report import blind_spec, run_fidelity
 
 
 def models(cfg, held: dict, model_store: ResultStore, progress: bool, train: bool = True) -> dict[str, str]:
@@ -189,7 +194,7 @@ def render(cfg, runs: dict, command: str) -> str:
         cols = " | ".join(describe(a) for a in attacks)
         lines += ["### Fidelity (MAE / RMSE / PSNR against the clean state; lower MAE is better)", "",
                   f"| model | {cols} |", "|---|" + "---|" * len(attacks)]  # fmt: skip
-        from mdrc_rl.evaluation.grid import defense_identity
+        from mdrc_rl.runs.grid import defense_identity
 
         ids = {label: canonical(defense_identity(option_from_spec("defense", spec))) for label, spec in run_["defenses"].items()}
         for label in run_["defenses"]:
@@ -301,3 +306,46 @@ def report(store: ResultStore, cfg, command: str) -> str:
     """Run what is missing (unless ``render_only``), then render."""
     runs = run(cfg, store, ResultStore(cfg.model_store), list(cfg.only) or None, compute=not cfg.render_only)
     return render(cfg, runs, command)
+
+
+@dataclass
+class MetaReportCommand(ReportCommand):
+    """``mdrc meta-report``: leave one network out; Reptile vs pooled vs single-source vs target, zero- and few-shot."""
+
+    defaults: list[Any] = group_defaults(("experiment", "meta"))
+    held_out: dict[str, Any] = MISSING
+    """Name -> {target: a city, sources: cities of other networks}."""
+    only: list[str] = field(default_factory=list)
+    """Run only these held-out entries (the others render from the store); empty: all."""
+    fidelity_attacks: list[str] = MISSING
+    """Attack specs of the offline fidelity tables (no policy-aware ones: they need a live controller)."""
+    attacks: list[str] = MISSING
+    """Attack specs of the closed loop."""
+    controllers: list[str] = MISSING
+    seeds: list[int] = MISSING
+    """Evaluation seeds (never used for training or few-shot data)."""
+    closed_loop_models: list[str] = MISSING
+    """Model labels run in closed loop (single-source, reptile, pooled, target, few-shot K from reptile|pooled|scratch)."""
+    shots: list[int] = MISSING
+    """K of the few-shot models."""
+    single_source: str = "jinan_2"
+    """The shipped single-city model compared with."""
+    source_seed: int = 0
+    """Seed of the sources' recorded episodes."""
+    data_seed: int = 100
+    """Seed of the target's episode for the target-trained model and the few-shot samples."""
+    meta_epochs: int = 25
+    target_epochs: int = 90
+    fewshot_steps: int = 300
+    model_store: str = "runs/store"
+    """Where the trained models are kept (artefacts keyed by their training)."""
+    figures_dir: str = "docs/results/figures"
+    report: str = "docs/results/meta.md"
+    render_only: bool = False
+
+
+def _run(cfg, command_line: str) -> str:
+    return report(ResultStore(cfg.store), cfg, command_line)
+
+
+COMMAND = Report("meta-report", MetaReportCommand, _run)

@@ -17,8 +17,8 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-from mdrc_rl.evaluation.recordings import recording, recording_config
-from mdrc_rl.evaluation.store import ResultStore, checkpoint_sha256
+from mdrc_rl.collectors.recordings import recording, recording_config
+from mdrc_rl.runs.store import ResultStore, checkpoint_sha256
 from mdrc_rl.scenarios.load import scenario_label
 
 KIND = "recovery_model"
@@ -42,7 +42,7 @@ def _settings(config) -> dict:
 
 def train_artefact(store: ResultStore, key: dict, label: str, fit, train: bool = True) -> Path:
     """The artefact of ``key``, trained with ``fit() -> (model, extra)`` when missing (unless ``train=False``)."""
-    from mdrc_rl.transforms.recovery_checkpoint import save_recovery
+    from mdrc_rl.diffusion.checkpoint import save_recovery
 
     found = store.artefact(KIND, key)
     if found is not None:
@@ -114,10 +114,10 @@ def few_shot_model_of(store: ResultStore, base: Path | str, identity: dict, path
                       train: bool = True) -> Path:  # fmt: skip
     """``base`` adapted on K samples of prepared target data (``identity`` keys it, ``path`` holds it)."""
     from mdrc_rl.collectors.buffers import load_training_data
-    from mdrc_rl.trainers.denoiser_settings import DenoiserSettings
+    from mdrc_rl.diffusion.checkpoint import load_recovery
+    from mdrc_rl.trainers.denoiser_settings import DenoiserSettings, new_model
     from mdrc_rl.trainers.fewshot import FewShotConfig, FewShotFinetuner, few_shot_samples
     from mdrc_rl.trainers.recovery_trainer import data_scaling, training_windows
-    from mdrc_rl.transforms.recovery_checkpoint import load_recovery
 
     config = FewShotConfig(**fewshot_kwargs)
     base_id = "scratch" if base == "scratch" else checkpoint_sha256(base)
@@ -128,7 +128,7 @@ def few_shot_model_of(store: ResultStore, base: Path | str, identity: dict, path
         data = load_training_data(path)
         if base == "scratch":
             windows = training_windows(few_shot_samples(data, config), config.history, config.window, config.samples)
-            model = DenoiserSettings(seed=config.seed).new_model(data["features"], data_scaling(windows["states"], windows["valid"]))
+            model = new_model(DenoiserSettings(seed=config.seed), data["features"], data_scaling(windows["states"], windows["valid"]))
         else:
             model = load_recovery(base)
         tuner = FewShotFinetuner(model, data, config)

@@ -6,11 +6,11 @@ configurations, the classical estimators are their own transforms. A defense spe
 experiment may name two models that depend on the city it runs in:
 
 - ``{target}``: the model trained on that city's own clean episode of ``data_seed`` (never an
-  evaluation seed), :func:`~mdrc_rl.evaluation.meta_models.target_model`: what RobustLight,
+  evaluation seed), :func:`~mdrc_rl.studies.meta_models.target_model`: what RobustLight,
   DMBP and the DDIM-on-the-target ablation run (the same model, so they differ in how they
   sample); the meta study's ``target`` model.
 - ``{meta}``: the Reptile model meta-trained on ``meta_sources[city]`` (other networks), the
-  meta study's ``reptile`` model (:func:`~mdrc_rl.evaluation.meta_models.meta_model`).
+  meta study's ``reptile`` model (:func:`~mdrc_rl.studies.meta_models.meta_model`).
 
 Fidelity replays the city's recorded clean episode (seed ``recording_seed``); the closed loop
 runs ``closed_loop`` defenses for ``controllers`` and ``seeds``. Latency is not a record: it is
@@ -22,14 +22,19 @@ from __future__ import annotations
 import json
 import platform
 import statistics
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
+
+from omegaconf import MISSING
 
 from mdrc_rl.configs import option_from_spec
-from mdrc_rl.evaluation.attacks_report import describe
-from mdrc_rl.evaluation.grid import defense_identity, mean_std, run_grid
-from mdrc_rl.evaluation.meta_report import fidelity_cell
-from mdrc_rl.evaluation.recovery_report import run_fidelity
-from mdrc_rl.evaluation.store import ResultStore, canonical
+from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
+from mdrc_rl.runs.grid import defense_identity, mean_std, run_grid
+from mdrc_rl.runs.store import ResultStore, canonical
+from mdrc_rl.studies.attacks_report import describe
+from mdrc_rl.studies.meta_report import fidelity_cell
+from mdrc_rl.studies.recovery_report import run_fidelity
 
 #: The closed-loop column of MDRC estimating the noise level, compared cell by cell with oracle ``mdrc``.
 BLIND = "mdrc blind"
@@ -44,7 +49,7 @@ def city_models(cfg, city: str, model_store: ResultStore, train: bool = True) ->
     of ``target_variants`` / ``meta_variants``: the same training with those settings changed
     (the diffusion-step and meta-step sweeps).
     """
-    from mdrc_rl.evaluation.meta_models import meta_model, target_model
+    from mdrc_rl.studies.meta_models import meta_model, target_model
 
     progress = bool(cfg.progress)
     jobs = {name: lambda s=dict(changes): target_model(model_store, city, int(cfg.data_seed),
@@ -144,7 +149,7 @@ def largest_gap(pairs: list[tuple[str, float, float]]) -> tuple[str, float] | No
 
 def _training_cost(models: dict[str, str]) -> list[str]:
     """A row per model: its file and its training time (the store's record, else the checkpoint's provenance)."""
-    from mdrc_rl.transforms.recovery_checkpoint import read_recovery, recovery_path
+    from mdrc_rl.diffusion.checkpoint import read_recovery, recovery_path
 
     lines = []
     for label, model in models.items():
@@ -271,3 +276,48 @@ def _summary(cfg, cells: dict, attacks: list[dict], ids: dict, labels: list[str]
 def report(store: ResultStore, cfg, command: str) -> str:
     """Run what is missing (unless ``render_only``), then render."""
     return render(cfg, run(cfg, store, compute=not cfg.render_only), command)
+
+
+@dataclass
+class DefensesReportCommand(ReportCommand):
+    """``mdrc defenses-report``: MDRC against RobustLight, DMBP, the ablations and classical estimators."""
+
+    defaults: list[Any] = group_defaults(("experiment", "defenses"))
+    cities: list[str] = MISSING
+    attacks: list[str] = MISSING
+    """Attack specs of the fidelity tables and of the closed loop (the same cells)."""
+    defenses: dict[str, str] = MISSING
+    """Label -> defense spec; ``{target}``: the city's target-trained model, ``{meta}``: its Reptile model."""
+    closed_loop: list[str] = MISSING
+    """Labels of ``defenses`` run in closed loop (``none`` among them: the undefended column)."""
+    controllers: list[str] = MISSING
+    seeds: list[int] = MISSING
+    """Evaluation seeds (never a training seed: the per-city models learn from ``data_seed``)."""
+    meta_sources: dict[str, list[str]] = field(default_factory=dict)
+    """City -> source cities of its Reptile model (other networks); a city without: no ``{meta}`` defenses."""
+    recording_controller: str = "advanced_max_pressure"
+    recording_seed: int = 0
+    """The recorded clean episode the fidelity runs replay."""
+    data_seed: int = 100
+    """Seed of the city's episode the target-trained model learns from."""
+    target_variants: dict[str, Any] = field(default_factory=dict)
+    """Placeholder -> training settings changed from the target model's (e.g. ``target_T50: {diffusion_steps: 50}``)."""
+    meta_variants: dict[str, Any] = field(default_factory=dict)
+    """Placeholder -> Reptile settings changed from the meta model's (``meta_mu001: {meta_step: 0.01}``)."""
+    target_epochs: int = 90
+    source_seed: int = 0
+    meta_epochs: int = 25
+    model_store: str = "runs/store"
+    bench: str = "docs/results/bench_defenses.md"
+    """The latency table of benchmarks/bench_defenses.py included in the report."""
+    fidelity_only: bool = False
+    """Skip the closed-loop episodes (render what the store has)."""
+    render_only: bool = False
+    report: str = "docs/results/defenses.md"
+
+
+def _run(cfg, command_line: str) -> str:
+    return report(ResultStore(cfg.store), cfg, command_line)
+
+
+COMMAND = Report("defenses-report", DefensesReportCommand, _run)

@@ -18,14 +18,18 @@ from __future__ import annotations
 
 import platform
 import statistics
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import torch
+from omegaconf import MISSING
 
 from mdrc_rl.configs import option_from_spec, resolve_option
-from mdrc_rl.evaluation.attacks_report import describe
-from mdrc_rl.evaluation.grid import mean_std, run_grid
-from mdrc_rl.evaluation.store import ResultStore, canonical
+from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
+from mdrc_rl.runs.grid import mean_std, run_grid
+from mdrc_rl.runs.store import ResultStore, canonical
+from mdrc_rl.studies.attacks_report import describe
 
 
 def _attack(spec) -> dict:
@@ -85,8 +89,8 @@ def forecast_residuals(recordings, model_spec: str = "jinan_2", seed: int = 0) -
     temporal check must tell an attack of 4.0 from.
     """
     from mdrc_rl.collectors import load_trajectories
+    from mdrc_rl.diffusion.checkpoint import load_recovery, recovery_path
     from mdrc_rl.trainers.recovery_trainer import training_windows
-    from mdrc_rl.transforms.recovery_checkpoint import load_recovery, recovery_path
 
     model = load_recovery(recovery_path(model_spec))
     H, q = model.history, torch.tensor([0.5, 0.9, 0.99, 0.999])
@@ -121,7 +125,7 @@ def jam_fidelity(cfg, store: ResultStore, compute: bool = True) -> dict:
     """Fidelity of every defense on a replayed congested episode (``jam_recorded_by``, seed 0) per city."""
     from omegaconf import OmegaConf
 
-    from mdrc_rl.evaluation.recovery_report import run_fidelity
+    from mdrc_rl.studies.recovery_report import run_fidelity
 
     if not cfg.jam_recorded_by:
         return {}
@@ -133,8 +137,8 @@ def jam_fidelity(cfg, store: ResultStore, compute: bool = True) -> dict:
 def _jam_table(cfg, fidelity: dict) -> list[str]:
     from omegaconf import OmegaConf
 
-    from mdrc_rl.evaluation.grid import defense_identity
-    from mdrc_rl.evaluation.meta_report import fidelity_cell
+    from mdrc_rl.runs.grid import defense_identity
+    from mdrc_rl.studies.meta_report import fidelity_cell
 
     if not fidelity:
         return []
@@ -262,7 +266,7 @@ def _groups(results) -> dict:
 
 
 def _plain(defense: dict) -> str:
-    from mdrc_rl.evaluation.grid import defense_identity
+    from mdrc_rl.runs.grid import defense_identity
 
     return canonical({k: v for k, v in defense_identity(defense).items() if k != "checkpoint_sha256"})
 
@@ -477,7 +481,7 @@ def _check_table(cfg, groups, defenses: dict, blind: dict) -> list[str]:
 
 def _reach(defense: dict) -> float:
     """The noise std (sensor units) the defense's model starts at step T for."""
-    from mdrc_rl.transforms.recovery_checkpoint import load_recovery, recovery_path
+    from mdrc_rl.diffusion.checkpoint import load_recovery, recovery_path
 
     return load_recovery(recovery_path(str(defense["model"]))).reach
 
@@ -509,3 +513,55 @@ def report(store: ResultStore, cfg, command: str) -> str:
                                     sorted(Path(cfg.store, "trajectories").glob(f"{c}__seeds0--*.pt"))]) \
         if cfg.get("residual_recordings") else {}  # fmt: skip
     return render(cfg, results, command, calib, jam_fidelity(cfg, store, compute=not cfg.render_only), residuals)
+
+
+@dataclass
+class BlindReportCommand(ReportCommand):
+    """``mdrc blind-report``: MDRC with an estimated noise level and imperfect detectors, beside the oracle."""
+
+    defaults: list[Any] = group_defaults(("experiment", "blind"))
+    scenarios: list[str] = MISSING
+    controllers: list[str] = MISSING
+    seeds: list[int] = MISSING
+    attacks: list[Any] = MISSING
+    """Attack specs (or mappings) of the closed loop, run undefended and with every defense."""
+    defenses: dict[str, Any] = MISSING
+    """Column label -> defense spec."""
+    detector_attacks: list[Any] = MISSING
+    """Failure attacks (mappings) seen through an imperfect detector: ``{name: sensor_failure, directions: [W, E], detector: {recall: 0.8, precision: 1.0}}``."""
+    detector_defenses: dict[str, Any] = MISSING
+    """Column label (one of ``defenses``) -> the defense run under ``detector_attacks``."""
+    fixed_level_defense: str = "mdrc:noise_std=3.5"
+    """Run on clean traffic only: MDRC told a fixed noise level when no attack is on (empty: none)."""
+    ratio_targets: dict[str, float] = field(default_factory=dict)
+    """Attack spec -> the largest ATT / clean allowed with the defenses (a table of met / missed)."""
+    check_defense: str = ""
+    """A blind defense with a consistency check, run on ``check_attacks`` beside the plain blind one; empty: none."""
+    check_attacks: list[Any] = field(default_factory=list)
+    few_cells: list[Any] = field(default_factory=list)
+    """Defenses run on a few cells only (their cost): mappings ``{label, defense, attacks, against, scenarios}``,
+    each a table of ``defense`` under ``attacks`` beside the ``against`` column of ``defenses`` on the same
+    cells (``against`` and ``scenarios``, a subset of the report's, optional)."""
+    residual_recordings: list[str] = field(default_factory=list)
+    """``<scenario>__<controller>`` recordings of the store (seed 0): how far clean readings are from the
+    model's forecast and from the last value (what a temporal check must tell an attack from); empty: none."""
+    jam_recorded_by: str = ""
+    """A controller whose replayed (seed 0) episode jams: fidelity of every defense there; empty: none."""
+    jam_attacks: list[str] = field(default_factory=lambda: ["none", "gaussian:scale=3.5"])
+    title: str = "MDRC blind: no oracle noise level, no perfect detector"
+    intro: list[str] = field(default_factory=list)
+    """Lines of text under the title."""
+    experiment_name: str = "blind"
+    oracle_label: str = "MDRC oracle"
+    blind_label: str = "MDRC blind"
+    calibration_controller: str = "advanced_max_pressure"
+    """The estimate's calibration uses the store's recordings of this controller (seed 0)."""
+    report: str = "docs/results/blind.md"
+    render_only: bool = False
+
+
+def _run(cfg, command_line: str) -> str:
+    return report(ResultStore(cfg.store), cfg, command_line)
+
+
+COMMAND = Report("blind-report", BlindReportCommand, _run)

@@ -13,11 +13,16 @@ PNG.
 from __future__ import annotations
 
 import platform
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
+from omegaconf import MISSING
 
 from mdrc_rl import keys
+from mdrc_rl.configs.commands import STORE, Command, EpisodesCommand, group_defaults
+from mdrc_rl.configs.groups import ControllerConfig
 from mdrc_rl.io import write_json_atomic, write_text_atomic
 
 CONTROLLER = "advanced_max_pressure"
@@ -79,10 +84,10 @@ def run_demo(cfg, command: str = "mdrc defense-demo") -> str:
     """
     from omegaconf import OmegaConf
 
-    from mdrc_rl.evaluation.grid import episode_config, episode_label, run_config
-    from mdrc_rl.evaluation.store import ResultStore
+    from mdrc_rl.diffusion.checkpoint import recovery_path
+    from mdrc_rl.runs.grid import episode_config, episode_label, run_config
+    from mdrc_rl.runs.store import ResultStore
     from mdrc_rl.trainers.recovery_run import train_recovery
-    from mdrc_rl.transforms.recovery_checkpoint import recovery_path
 
     c = OmegaConf.to_container(cfg, resolve=True)
     progress, out_dir, store = bool(c["progress"]), Path(c["out_dir"]), ResultStore(c["store"])
@@ -138,7 +143,7 @@ def describe_attack(attack: dict) -> str:
         >>> describe_attack({"name": "gaussian", "scale": 3.5})
         'Gaussian 3.5'
     """
-    from mdrc_rl.evaluation.attacks_report import describe
+    from mdrc_rl.studies.attacks_report import describe
 
     return describe(attack)
 
@@ -162,3 +167,24 @@ def _oracle_note(defense: dict) -> str:
 
 def _settings(defense: dict) -> str:
     return ", ".join(f"{k}={v}" for k, v in defense.items() if k != "name")
+
+
+@dataclass
+class DefenseDemoCommand(EpisodesCommand):
+    """``mdrc defense-demo``: clean / attacked / attacked + defense on traffic the model never saw."""
+
+    defaults: list[Any] = group_defaults(("scenario", "jinan_1"), ("controller", "advanced_max_pressure"),
+                                    ("attack", "gaussian"), ("defense", "mdrc"))  # fmt: skip
+    controller: ControllerConfig = MISSING
+    seed: int = 0
+    retrain: bool = False
+    """Train the recovery model on the city ``defense.model`` names instead of loading the shipped one."""
+    store: str = STORE
+    out_dir: str = "docs/results/demo"
+
+
+def _run(cfg, command_line: str) -> str:
+    return run_demo(cfg, command_line)
+
+
+COMMAND = Command("defense-demo", DefenseDemoCommand, _run, flags={"--scale": "attack.scale", "--train-scenario": "defense.model"})

@@ -16,13 +16,13 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-from mdrc_rl.evaluation.grid import (
+from mdrc_rl.runs.grid import (
     controller_identity,
     resolve_env,
     resolve_scenario,
     scenario_spec,
 )
-from mdrc_rl.evaluation.store import ResultStore
+from mdrc_rl.runs.store import ResultStore
 from mdrc_rl.scenarios.load import scenario_label
 
 KIND = "trajectories"

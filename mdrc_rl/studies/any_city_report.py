@@ -5,7 +5,7 @@ The cities are RESCO networks shipped in the installed ``sumo-rl`` package, read
 resolves to the package's folder). Learned controllers run **zero-shot** with a checkpoint
 of another city (``transfer_from``); MDRC is the shipped model (trained on jinan_2), run as
 configured (the oracle, told the attack's noise std) and blind beside it (estimating it,
-:func:`~mdrc_rl.evaluation.recovery_report.blind_spec`). Every episode is a record of the
+:func:`~mdrc_rl.studies.recovery_report.blind_spec`). Every episode is a record of the
 result store, keyed by its full config including the files' sha256. The grid is the ``any_city`` experiment (``mdrc_rl/configs/experiment/any_city.yaml``).
 """
 
@@ -16,15 +16,20 @@ import statistics
 import tempfile
 import time
 import warnings
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
+
+from omegaconf import MISSING
 
 from mdrc_rl.configs import option_from_spec
-from mdrc_rl.evaluation.attacks_report import describe
-from mdrc_rl.evaluation.figures import save_figure
-from mdrc_rl.evaluation.grid import mean_std, run_grid, scenario_spec
-from mdrc_rl.evaluation.recovery_report import blind_gaps, closed_loop_defenses
-from mdrc_rl.evaluation.store import ResultStore, canonical
+from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
+from mdrc_rl.runs.grid import mean_std, run_grid, scenario_spec
+from mdrc_rl.runs.store import ResultStore, canonical
 from mdrc_rl.scenarios.load import scenario_label
+from mdrc_rl.studies.attacks_report import describe
+from mdrc_rl.studies.figures import save_figure
+from mdrc_rl.studies.recovery_report import blind_gaps, closed_loop_defenses
 
 
 def controller_from_spec(spec: str) -> dict:
@@ -157,7 +162,7 @@ def seed_check_table(check: dict, results, attack_controllers, defense_spec: str
 
 def _defense_columns(defense_spec: str) -> dict[str, str]:
     """Column label -> plain defense identity: ``undefended``, then each closed-loop defense (oracle, blind)."""
-    from mdrc_rl.evaluation.grid import defense_identity
+    from mdrc_rl.runs.grid import defense_identity
 
     columns = {"undefended": _plain(defense_identity(None))}
     columns.update({label: _plain(defense_identity(option_from_spec("defense", spec)))
@@ -340,3 +345,33 @@ def report(store: ResultStore, cfg, command: str) -> str:
                   cfg.defense)  # fmt: skip
     return text + "\n".join(["", *seed_check_table(check, checked, attack_controllers, cfg.defense)]) if check else text
 
+
+@dataclass
+class AnyCityReportCommand(ReportCommand):
+    """``mdrc any-city-report``: controllers, attacks and MDRC on cities given by their SUMO files."""
+
+    defaults: list[Any] = group_defaults(("experiment", "any_city"))
+    cities: list[str] = MISSING
+    """Cities by file (``.sumocfg``); ``${sumo_rl:nets/...}`` is a file of the installed sumo-rl."""
+    controllers: list[str] = MISSING
+    """Clean runs: ``name`` or ``name:transfer_from=<city>`` (a learned one, zero-shot)."""
+    attack_controllers: list[str] = MISSING
+    """Controllers run under every attack, undefended and with ``defense``."""
+    attacks: list[str] = MISSING
+    defense: str = MISSING
+    """A defense spec of the defense group (``name:key=value,...``)."""
+    seeds: list[int] = MISSING
+    seed_check: dict[str, Any] = field(default_factory=dict)
+    """Optional {city, seeds, attacks}: one city's attack-controller cells on more seeds, undefended and with each
+    closed-loop defense, with blind - oracle seed by seed (a section of its own); empty: none."""
+    figures_dir: str = "docs/results/figures"
+    report: str = "docs/results/any_city.md"
+    render_only: bool = False
+    """Write the report from the records so far; run nothing."""
+
+
+def _run(cfg, command_line: str) -> str:
+    return report(ResultStore(cfg.store), cfg, command_line)
+
+
+COMMAND = Report("any-city-report", AnyCityReportCommand, _run)
