@@ -29,6 +29,7 @@ from mdrc_rl.testing import MockSignalEnv
 from mdrc_rl.transforms import (
     ConstantBiasAttack,
     FaultDetector,
+    GainAttack,
     GaussianNoiseAttack,
     HistoryPoisoningAttack,
     IntersectionFailureAttack,
@@ -111,6 +112,7 @@ CASES = {
                                                   steps=2, eot=2, seed=0),  # fmt: skip
     "pgd_alone": lambda: WhiteBoxPGDAttack(q_policy(LinearQNet(), 4, 4), 4.0, steps=2, loss="ce", seed=0),
     "bias": lambda: ConstantBiasAttack(4.0, sign=-1, features=[1]),
+    "gain": lambda: GainAttack(2.0, features=[0]),
     "phase_hold": lambda: PhaseAwareAttack(4.0),
     "phase_avoid": lambda: PhaseAwareAttack(4.0, pattern="avoid", policy=max_pressure()),
     "history_drift": lambda: HistoryPoisoningAttack(4.0, ramp_decisions=3),

@@ -23,7 +23,7 @@ from mdrc_rl.configs.groups import (
     DEFENSE_OPTIONS,
 )
 
-__all__ = ["ATTACK_OPTIONS", "DEFENSE_OPTIONS", "env_kwargs", "option_from_spec", "reason", "resolve_option"]
+__all__ = ["ATTACK_OPTIONS", "DEFENSE_OPTIONS", "attack_config", "env_kwargs", "option_from_spec", "reason", "resolve_option"]
 
 _GROUPS = {"attack": ATTACK_OPTIONS, "defense": DEFENSE_OPTIONS}
 
@@ -105,6 +105,38 @@ def resolve_option(group: str, cfg) -> dict:
     except OmegaConfBaseException as err:
         raise ValueError(f"bad {group} config {cfg}: {reason(err)}") from err
     return OmegaConf.to_container(merged, resolve=True)
+
+
+def option_class(group: str, name: str) -> type:
+    """The config dataclass of the ``attack`` or ``defense`` whose ``name`` field is ``name``.
+
+    Examples:
+        >>> option_class("attack", "uniform").__name__, option_class("attack", "sensor_failure").__name__
+        ('NoiseAttackConfig', 'SensorFailureConfig')
+
+    Raises:
+        ValueError: no option of the group has that name.
+    """
+    if group not in _GROUPS:
+        raise ValueError(f"no options for group {group!r}; expected one of {sorted(_GROUPS)}")
+    for make in _GROUPS[group].values():
+        node = make()
+        if node.name == name:
+            return type(node)
+    raise ValueError(f"unknown {group} {name!r}; expected one of {sorted({m().name for m in _GROUPS[group].values()})}")
+
+
+def attack_config(cfg):
+    """An attack config (mapping, OmegaConf node or None) as its dataclass, defaults filled in.
+
+    The dataclass knows what the attack implies, e.g. the std of the noise it adds:
+
+    Examples:
+        >>> attack_config({"name": "gaussian", "scale": 4.0}).noise_std(), attack_config(None).noise_std()
+        (4.0, 0.0)
+    """
+    full = resolve_option("attack", cfg)
+    return option_class("attack", full["name"])(**full)
 
 
 def env_kwargs(cfg: DictConfig) -> dict:

@@ -1,7 +1,7 @@
 """The config groups: scenario, env, controller, attack and defense, as dataclasses.
 
 These dataclasses are the one source of every default. They are registered as Hydra
-structured configs (:mod:`mdrc_rl.configs.store`), so ``attack=mad attack.scale=4.0`` picks
+structured configs (:mod:`mdrc_rl.runs.config`), so ``attack=mad attack.scale=4.0`` picks
 the ``mad`` option of the ``attack`` group and changes one of its fields; a field that does
 not exist is an error. The same options build the configs of a report grid from specs such
 as ``"mad:scale=4.0,queries=64"`` (:func:`mdrc_rl.configs.option_from_spec`).
@@ -9,14 +9,47 @@ as ``"mad:scale=4.0,queries=64"`` (:func:`mdrc_rl.configs.option_from_spec`).
 Examples:
     >>> ATTACK_OPTIONS["mask_50"]().directions
     ['W', 'E']
+    >>> round(NoiseAttackConfig(name="uniform", scale=3.0).noise_std(), 4), SensorFailureConfig().noise_std()
+    (1.7321, 0.0)
     >>> DEFENSE_OPTIONS["mdrc"]().steps
     4
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
+
+#: Option name of the ``attack`` group -> its config (a dataclass, or a function making a preset of one).
+ATTACK_OPTIONS: dict[str, Any] = {}
+#: Option name of the ``defense`` group -> its config.
+DEFENSE_OPTIONS: dict[str, Any] = {}
+
+
+def attack_option(option: str):
+    """Class decorator: the config dataclass is the ``attack`` group's option ``option``.
+
+    ``attack=<option>`` on the command line and ``<option>:key=value`` specs then pick it;
+    its class registers with :func:`mdrc_rl.transforms.attacks.register_attack` under the
+    dataclass's ``name`` (docs/contributing.md).
+    """
+    return _option(ATTACK_OPTIONS, "attack", option)
+
+
+def defense_option(option: str):
+    """Class decorator: the config dataclass is the ``defense`` group's option ``option``."""
+    return _option(DEFENSE_OPTIONS, "defense", option)
+
+
+def _option(options: dict, group: str, option: str):
+    def register(cls):
+        if option in options and options[option] is not cls:
+            raise ValueError(f"{group} option {option!r} is {options[option].__qualname__} already")
+        options[option] = cls
+        return cls
+
+    return register
 
 
 @dataclass
@@ -77,13 +110,22 @@ CONTROLLER_NAMES = ("fixed_time", "max_pressure", "advanced_max_pressure", "adva
 
 
 # ----------------------------------------------------------------------------- attacks
+@attack_option("none")
 @dataclass
 class NoAttackConfig:
     """No attack: the clean state."""
 
     name: str = "none"
 
+    #: RobustLight's divisor d of its start step k = int((scale + 0.02) / d); None: it does not denoise.
+    robustlight_divisor: ClassVar[float | None] = None
 
+    def noise_std(self) -> float:
+        """The std of the noise the attack adds, in sensor units: what ``noise_std: from_attack`` hands MDRC."""
+        return 0.0
+
+
+@attack_option("gaussian")
 @dataclass
 class NoiseAttackConfig:
     """``gaussian``: s + scale * N(0, 1); ``uniform``: s + scale * U(-1, 1), on existing channels."""
@@ -92,7 +134,15 @@ class NoiseAttackConfig:
     scale: float = 3.5
     """Noise scale in sensor units."""
 
+    #: RobustLight's depth rule k = int((scale + 0.02) / divisor) (:func:`~mdrc_rl.transforms.defense_factory.robustlight_depth`).
+    robustlight_divisor: ClassVar[float | None] = 0.04
 
+    def noise_std(self) -> float:
+        """Gaussian: the scale; uniform on [-scale, scale]: scale / sqrt(3)."""
+        return float(self.scale) / math.sqrt(3.0) if self.name == "uniform" else float(self.scale)
+
+
+@attack_option("mad")
 @dataclass
 class PolicyAwareAttackConfig:
     """``mad`` (largest action difference) or ``minq`` (lowest clean Q) within |delta| <= scale."""
@@ -115,6 +165,12 @@ class PolicyAwareAttackConfig:
     knows_defense: bool = False
     """Query the defense followed by the controller (needs a defense)."""
 
+    robustlight_divisor: ClassVar[float | None] = 0.05
+
+    def noise_std(self) -> float:
+        """The scale: the corruptions of an l-inf attack sit on or near the ball's vertices."""
+        return float(self.scale)
+
 
 @dataclass
 class DetectorConfig:
@@ -124,6 +180,7 @@ class DetectorConfig:
     precision: float = 1.0
 
 
+@attack_option("mask_25")
 @dataclass
 class SensorFailureConfig:
     """Directional sensors fail: [W] is the 25% mask, [W, E] the 50% mask."""
@@ -133,7 +190,14 @@ class SensorFailureConfig:
     detector: DetectorConfig | None = None
     """None: a perfect detector (the failure mask itself)."""
 
+    robustlight_divisor: ClassVar[float | None] = None
 
+    def noise_std(self) -> float:
+        """0: a failure adds no noise (RePaint fills what it removes)."""
+        return 0.0
+
+
+@attack_option("kriging")
 @dataclass
 class IntersectionFailureConfig:
     """All sensors of round(rate * N) random intersections fail ("kriging missing")."""
@@ -144,7 +208,14 @@ class IntersectionFailureConfig:
     """episode: the same intersections all episode; step: new ones every decision."""
     detector: DetectorConfig | None = None
 
+    robustlight_divisor: ClassVar[float | None] = None
 
+    def noise_std(self) -> float:
+        """0: a failure adds no noise (RePaint fills what it removes)."""
+        return 0.0
+
+
+@attack_option("random_missing")
 @dataclass
 class RandomMissingConfig:
     """Channels drop out independently at every decision ("random missing")."""
@@ -153,7 +224,14 @@ class RandomMissingConfig:
     rate: float = 0.125
     detector: DetectorConfig | None = None
 
+    robustlight_divisor: ClassVar[float | None] = None
 
+    def noise_std(self) -> float:
+        """0: a failure adds no noise (RePaint fills what it removes)."""
+        return 0.0
+
+
+@attack_option("pgd")
 @dataclass
 class WhiteBoxPGDConfig:
     """``pgd``: white-box PGD on the controller's clean choice through the defense (BPDA, EOT), |delta| <= scale."""
@@ -176,7 +254,14 @@ class WhiteBoxPGDConfig:
     through_defense: bool = True
     """Differentiate through the defense when there is one (false: the controller alone, defense-unaware)."""
 
+    robustlight_divisor: ClassVar[float | None] = 0.05
 
+    def noise_std(self) -> float:
+        """The scale: the corruptions of an l-inf attack sit on or near the ball's vertices."""
+        return float(self.scale)
+
+
+@attack_option("bias")
 @dataclass
 class ConstantBiasConfig:
     """``bias``: sign * scale on every existing sensor channel of the chosen features."""
@@ -189,7 +274,14 @@ class ConstantBiasConfig:
     features: list[int] | None = None
     """Indices of the biased features (None: all; [1] is running in the default layout)."""
 
+    robustlight_divisor: ClassVar[float | None] = 0.05
 
+    def noise_std(self) -> float:
+        """The scale: the corruptions of an l-inf attack sit on or near the ball's vertices."""
+        return float(self.scale)
+
+
+@attack_option("phase_aware")
 @dataclass
 class PhaseAwareConfig:
     """``phase_aware``: +scale on a target phase's lanes, -scale elsewhere."""
@@ -202,7 +294,14 @@ class PhaseAwareConfig:
     features: list[int] | None = None
     """Indices of the features the pattern is put on (None: all)."""
 
+    robustlight_divisor: ClassVar[float | None] = 0.05
 
+    def noise_std(self) -> float:
+        """The scale: the corruptions of an l-inf attack sit on or near the ball's vertices."""
+        return float(self.scale)
+
+
+@attack_option("history_poison")
 @dataclass
 class HistoryPoisoningConfig:
     """``history_poison``: a budget ramped over decisions, spent to pull the defense's recovered history off the truth."""
@@ -227,27 +326,38 @@ class HistoryPoisoningConfig:
     eot: int = 1
     """lookahead: draws of the defense's sampler noise averaged per step."""
 
+    robustlight_divisor: ClassVar[float | None] = 0.05
 
-#: Option name of the ``attack`` group -> its config.
-ATTACK_OPTIONS: dict[str, Any] = {
-    "none": NoAttackConfig,
-    "gaussian": NoiseAttackConfig,
-    "uniform": lambda: NoiseAttackConfig(name="uniform"),
-    "mad": PolicyAwareAttackConfig,
-    "minq": lambda: PolicyAwareAttackConfig(name="minq"),
-    "mask_25": SensorFailureConfig,
-    "mask_50": lambda: SensorFailureConfig(directions=["W", "E"]),
-    "kriging": IntersectionFailureConfig,
-    "random_missing": RandomMissingConfig,
-    "pgd": WhiteBoxPGDConfig,
-    "bias": ConstantBiasConfig,
-    "phase_aware": PhaseAwareConfig,
-    "history_poison": HistoryPoisoningConfig,
-    "history_lookahead": lambda: HistoryPoisoningConfig(method="lookahead"),
-}
+    def noise_std(self) -> float:
+        """The scale: the corruptions of an l-inf attack sit on or near the ball's vertices."""
+        return float(self.scale)
+
+
+@attack_option("gain")
+@dataclass
+class GainAttackConfig:
+    """``gain``: every existing reading multiplied by ``gain`` (a detector that over- or under-counts)."""
+
+    name: str = "gain"
+    gain: float = 1.5
+    """Factor on every reading (1: none; 0: every sensor reads zero; 2: each reports twice what it sees)."""
+    features: list[int] | None = None
+    """Indices of the features it is put on (None: all)."""
+
+    def noise_std(self) -> float:
+        """0: a gain is no zero-mean noise that denoising could average out."""
+        return 0.0
+
+
+# The other options of the attack group: presets of the configs above.
+ATTACK_OPTIONS["uniform"] = lambda: NoiseAttackConfig(name="uniform")
+ATTACK_OPTIONS["minq"] = lambda: PolicyAwareAttackConfig(name="minq")
+ATTACK_OPTIONS["mask_50"] = lambda: SensorFailureConfig(directions=["W", "E"])
+ATTACK_OPTIONS["history_lookahead"] = lambda: HistoryPoisoningConfig(method="lookahead")
 
 
 # ----------------------------------------------------------------------------- defenses
+@defense_option("none")
 @dataclass
 class NoDefenseConfig:
     """No defense: the controller sees what the sensors (or the attacker) deliver."""
@@ -255,6 +365,7 @@ class NoDefenseConfig:
     name: str = "none"
 
 
+@defense_option("last_value")
 @dataclass
 class LastValueConfig:
     """Baseline: untrusted channels hold their last trusted value."""
@@ -265,6 +376,7 @@ class LastValueConfig:
     of the physical checks to add (negative, over_capacity)."""
 
 
+@defense_option("kalman")
 @dataclass
 class KalmanConfig:
     """Baseline: a scalar Kalman filter per channel (random walk)."""
@@ -279,6 +391,7 @@ class KalmanConfig:
     of the physical checks to add (negative, over_capacity)."""
 
 
+@defense_option("mdrc")
 @dataclass
 class MDRCConfig:
     """MDRC state recovery in front of the controller."""
@@ -338,6 +451,7 @@ class MDRCConfig:
     of the physical checks to add (negative, over_capacity)."""
 
 
+@defense_option("ddim_target")
 @dataclass
 class DDIMTargetConfig(MDRCConfig):
     """Ablation: MDRC's sampler on a model trained on the target city only (no meta-learning)."""
@@ -347,6 +461,7 @@ class DDIMTargetConfig(MDRCConfig):
     """Checkpoint trained on the target city (mdrc train-recovery --method ddim_target --scenario S)."""
 
 
+@defense_option("mdrc_ddpm")
 @dataclass
 class MDRCDDPMConfig(MDRCConfig):
     """Ablation: MDRC's model with a DDPM sampler (every step from the start step, and DDPM RePaint)."""
@@ -355,6 +470,7 @@ class MDRCDDPMConfig(MDRCConfig):
     sampler: str = "ddpm"
 
 
+@defense_option("robustlight")
 @dataclass
 class RobustLightConfig:
     """Baseline RobustLight: a model of the target city only, DDPM partial denoising from a depth chosen
@@ -375,6 +491,7 @@ class RobustLightConfig:
     """Flag impossible readings as failed sensors first (see mdrc)."""
 
 
+@defense_option("dmbp")
 @dataclass
 class DMBPConfig:
     """Baseline DMBP: a diffusion state predictor trained offline on the target city (non-Markovian loss),
@@ -391,6 +508,7 @@ class DMBPConfig:
     """Flag impossible readings as failed sensors first (see mdrc)."""
 
 
+@defense_option("zero_fill")
 @dataclass
 class ZeroFillConfig:
     """Baseline: untrusted channels read 0 (zero-fill, named as such)."""
@@ -400,6 +518,7 @@ class ZeroFillConfig:
     """Flag impossible readings as failed sensors first (see last_value)."""
 
 
+@defense_option("interp")
 @dataclass
 class InterpConfig:
     """Baseline: a failed channel is its last trusted value moved by the change in what the upstream
@@ -410,18 +529,5 @@ class InterpConfig:
     """Flag impossible readings as failed sensors first (see last_value)."""
 
 
-#: Option name of the ``defense`` group -> its config. ``hold`` is ``last_value`` by another name
-#: (the same config, so the same records).
-DEFENSE_OPTIONS: dict[str, Any] = {
-    "none": NoDefenseConfig,
-    "last_value": LastValueConfig,
-    "hold": LastValueConfig,
-    "kalman": KalmanConfig,
-    "mdrc": MDRCConfig,
-    "ddim_target": DDIMTargetConfig,
-    "mdrc_ddpm": MDRCDDPMConfig,
-    "robustlight": RobustLightConfig,
-    "dmbp": DMBPConfig,
-    "zero_fill": ZeroFillConfig,
-    "interp": InterpConfig,
-}
+# ``hold`` is ``last_value`` by another name (the same config, so the same records).
+DEFENSE_OPTIONS["hold"] = LastValueConfig

@@ -113,7 +113,7 @@ def fidelity_run(data: dict, attack: dict, defense: dict, seed: int = 0) -> dict
 
     env = TrajectoryReplayEnv(data["states"][0], data["phases"][0], data["valid"])
     name = attack.get("name", "none")
-    policy = replay_policy(data) if name in ATTACKS and ATTACKS[name][2] else None
+    policy = replay_policy(data) if name in ATTACKS and ATTACKS[name].queries_policy else None
     parts = [make_attack(attack, seed=seed, policy=policy),
              make_defense(dict(defense), data["features"], attack=attack, seed=seed)]  # fmt: skip
     env = TransformedEnv(env, Compose(*[p for p in parts if p is not None]))

@@ -44,11 +44,13 @@ Examples:
 
 from __future__ import annotations
 
-import math
+import dataclasses
 from collections.abc import Mapping, Sequence
 
 from torchrl.envs import Compose
 
+from mdrc_rl.configs import attack_config
+from mdrc_rl.configs.groups import MDRCConfig
 from mdrc_rl.diffusion.checkpoint import load_recovery, recovery_path
 from mdrc_rl.transforms.recovery import MDRCRecovery
 from mdrc_rl.transforms.sanity import SensorSanityCheck
@@ -59,17 +61,13 @@ from mdrc_rl.transforms.sanity import SensorSanityCheck
 #: worse there (MAE 0.80 -> 0.91, ATT 307.0 -> 310.1 s) and would change every stored defended
 #: record under noise. ``sanity: [negative, over_capacity]`` asks for them (docs/sensing.md).
 DEFAULT_CHECKS: tuple[str, ...] = ()
-_OPTIONS = ("mode", "steps", "repaint_steps", "resamples", "eta", "repaint_eta", "ensemble", "when", "seed", "quiet",
-            "noise_window", "bound", "stuck_zero", "consistency", "trust_radius", "warm_start", "sampler",
-            "start_step", "inconsistent", "consistency_share")  # fmt: skip
+#: The options an MDRC-family defense passes to :class:`MDRCRecovery`: the fields of its config
+#: dataclass but those the factory reads itself, and the seed of its draws.
+_OPTIONS = (*(f.name for f in dataclasses.fields(MDRCConfig) if f.name not in ("name", "model", "noise_std", "sanity")), "seed")
 #: The MDRC-family defenses: :class:`MDRCRecovery` with a model and these options.
 MDRC_FAMILY = ("mdrc", "ddim_target", "mdrc_ddpm")
 #: Defenses whose model must be trained on the city they run in (no default model).
 PER_CITY = ("ddim_target", "robustlight", "dmbp")
-#: RobustLight's depth rule: attack name -> the divisor d of k = int((s + 0.02) / d).
-#: Gaussian and uniform noise: 0.04; MAD / MinQ: 0.05, and the other l-inf attacks with them.
-ROBUSTLIGHT_DIVISOR = {"gaussian": 0.04, "uniform": 0.04, "mad": 0.05, "minq": 0.05, "pgd": 0.05, "bias": 0.05,
-                       "phase_aware": 0.05, "history_poison": 0.05}  # fmt: skip
 #: What ``quiet: auto`` and ``noise_window: auto`` mean when the noise level is estimated
 #: (``noise_std: estimate``): measured on clean recordings of the bundled cities, the
 #: per-intersection estimate pooled over 4 decisions stays below 1.5 sensor units
@@ -84,23 +82,16 @@ IDENTITY_DEFAULTS = {"sanity": True, "quiet": "auto", "noise_window": "auto", "b
 
 
 def noise_std_of(attack: Mapping | None) -> float:
-    """The std of the noise an attack config adds (0 for no attack or failures)."""
-    if not attack or attack.get("name", "none") == "none":
-        return 0.0
-    name = attack["name"]
-    if name == "uniform":
-        return float(attack["scale"]) / math.sqrt(3.0)
-    if name in ("gaussian", "mad", "minq", "pgd", "bias", "phase_aware", "history_poison"):
-        return float(attack["scale"])
-    return 0.0
+    """The std of the noise an attack config adds (0 for no attack or failures): its config dataclass's ``noise_std()``."""
+    return attack_config(attack).noise_std()
 
 
 def robustlight_depth(attack: Mapping | None, steps: int = 100) -> int:
     """RobustLight's start step for an attack: k = int((s + 0.02) / d), at most T = ``steps``.
 
     d is 0.04 for Gaussian and uniform noise of scale s, 0.05 for MAD, MinQ and the other
-    l-inf attacks (:data:`ROBUSTLIGHT_DIVISOR`); no attack or a sensor failure gives 0 (RePaint
-    alone handles failures).
+    l-inf attacks (each attack config's ``robustlight_divisor``); no attack or a sensor failure
+    gives 0 (RePaint alone handles failures).
 
     Examples:
         >>> robustlight_depth({"name": "gaussian", "scale": 3.5}), robustlight_depth({"name": "minq", "scale": 4.0})
@@ -108,9 +99,11 @@ def robustlight_depth(attack: Mapping | None, steps: int = 100) -> int:
         >>> robustlight_depth({"name": "gaussian", "scale": 4.0}), robustlight_depth(None)
         (100, 0)
     """
-    if not attack or attack.get("name", "none") not in ROBUSTLIGHT_DIVISOR:
+    cfg = attack_config(attack)
+    divisor = getattr(cfg, "robustlight_divisor", None)
+    if divisor is None:
         return 0
-    k = int((float(attack["scale"]) + 0.02) / ROBUSTLIGHT_DIVISOR[attack["name"]])
+    k = int((float(cfg.scale) + 0.02) / divisor)
     return max(0, min(k, int(steps)))
 
 

@@ -12,29 +12,43 @@ Examples:
     >>> env = TransformedEnv(MockSignalEnv(), Compose(UniformNoiseAttack(4.0, seed=0),
     ...                                               SensorFailureAttack(("W",))))
     >>> check_env_specs(env)
+
+Every module of this package is loaded with it, so an attack module added here registers
+its attack (``@register_attack``, :mod:`~mdrc_rl.transforms.attacks.registry`) and
+``attack=<name>`` builds it: docs/contributing.md walks through one.
 """
+
+import importlib as _importlib
+import pkgutil as _pkgutil
 
 from mdrc_rl.transforms.attacks.base import ObservationAttack
 from mdrc_rl.transforms.attacks.detector import FaultDetector
-from mdrc_rl.transforms.attacks.factory import ATTACKS, attack_label, make_attack
+from mdrc_rl.transforms.attacks.factory import attack_label, make_attack
 from mdrc_rl.transforms.attacks.failures import (
     IntersectionFailureAttack,
     RandomChannelFailureAttack,
     SensorFailureAttack,
 )
+from mdrc_rl.transforms.attacks.gain import GainAttack
 from mdrc_rl.transforms.attacks.history_poisoning import HistoryPoisoningAttack
 from mdrc_rl.transforms.attacks.noise import GaussianNoiseAttack, UniformNoiseAttack
 from mdrc_rl.transforms.attacks.policy_aware import MADAttack, MinQAttack
+from mdrc_rl.transforms.attacks.registry import ATTACKS, register_attack
 from mdrc_rl.transforms.attacks.structured import ConstantBiasAttack, PhaseAwareAttack
 from mdrc_rl.transforms.attacks.white_box import WhiteBoxPGDAttack, differentiable_defense
+
+for _module in _pkgutil.iter_modules(__path__):
+    _importlib.import_module(f"{__name__}.{_module.name}")
 
 __all__ = [
     "ATTACKS",
     "attack_label",
     "make_attack",
+    "register_attack",
     "differentiable_defense",
     "ConstantBiasAttack",
     "FaultDetector",
+    "GainAttack",
     "GaussianNoiseAttack",
     "HistoryPoisoningAttack",
     "IntersectionFailureAttack",

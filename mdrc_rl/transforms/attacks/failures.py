@@ -38,8 +38,14 @@ from tensordict import TensorDictBase
 from torchrl.data import Binary, Composite
 
 from mdrc_rl import keys
+from mdrc_rl.configs.groups import (
+    IntersectionFailureConfig,
+    RandomMissingConfig,
+    SensorFailureConfig,
+)
 from mdrc_rl.layout import APPROACHES, N_CHANNELS, TURNS
 from mdrc_rl.transforms.attacks.base import ObservationAttack
+from mdrc_rl.transforms.attacks.registry import register_attack
 from mdrc_rl.transforms.state_transform import fits
 
 RESAMPLE = ("episode", "step")
@@ -139,6 +145,14 @@ def substitute_approaches(directions: Sequence[str], counts: Sequence[int]) -> t
     return tuple(failed)
 
 
+
+def _failure_label(cfg) -> str:
+    if cfg["name"] == "sensor_failure":
+        return "sensor_failure_" + "".join(cfg.get("directions", ("W",)))
+    return f"{cfg['name']}_{float(cfg.get('rate', 0.125)):g}"
+
+
+@register_attack("sensor_failure", SensorFailureConfig, seeded=False, label=_failure_label)
 class SensorFailureAttack(_FailureAttack):
     """The directional sensors of the named approaches fail at every intersection.
 
@@ -199,6 +213,7 @@ class SensorFailureAttack(_FailureAttack):
         return f"SensorFailureAttack(directions={self.directions}{extra})"
 
 
+@register_attack("intersection_failure", IntersectionFailureConfig, label=_failure_label)
 class IntersectionFailureAttack(_FailureAttack):
     """All sensors of ``round(rate * N)`` random intersections fail (at least one if rate > 0).
 
@@ -252,6 +267,7 @@ class IntersectionFailureAttack(_FailureAttack):
         return f"IntersectionFailureAttack(rate={self.rate}, resample={self.resample!r})"
 
 
+@register_attack("random_missing", RandomMissingConfig, label=_failure_label)
 class RandomChannelFailureAttack(_FailureAttack):
     """Every existing channel fails independently with probability ``rate`` at each decision.
 

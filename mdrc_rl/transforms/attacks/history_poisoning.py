@@ -39,8 +39,15 @@ import torch
 from tensordict import TensorDictBase
 
 from mdrc_rl import keys
+from mdrc_rl.configs.groups import HistoryPoisoningConfig
 from mdrc_rl.transforms.attacks.base import ObservationAttack, check_scale, valid_channels
-from mdrc_rl.transforms.attacks.structured import check_features, check_sign, feature_mask
+from mdrc_rl.transforms.attacks.registry import register_attack
+from mdrc_rl.transforms.attacks.structured import (
+    check_features,
+    check_sign,
+    feature_mask,
+    features_label,
+)
 from mdrc_rl.transforms.attacks.white_box import (
     QUERY_INPUTS,
     check_count,
@@ -55,6 +62,19 @@ from mdrc_rl.transforms.state_transform import fits
 METHODS = ("drift", "lookahead")
 
 
+
+def _poison_label(cfg) -> str:
+    method = cfg.get("method", "drift")
+    label = f"poison_{method}_{float(cfg.get('scale', 4.0))}_r{int(cfg.get('ramp_decisions', 8))}"
+    if method == "drift":
+        return label + ("_neg" if int(cfg.get("sign", 1)) < 0 else "") + features_label(cfg)
+    label += f"_s{int(cfg.get('steps', 10))}"
+    if int(cfg.get("eot", 1)) > 1:
+        label += f"_eot{int(cfg['eot'])}"
+    return label + ("" if cfg.get("step_size") is None else f"_a{float(cfg['step_size']):g}")
+
+
+@register_attack("history_poison", HistoryPoisoningConfig, given=("defense",), label=_poison_label)
 class HistoryPoisoningAttack(ObservationAttack):
     """A budget ramped over ``ramp_decisions`` decisions, spent as a drift or a look-ahead PGD.
 

@@ -19,7 +19,9 @@ import torch
 from tensordict import TensorDictBase
 
 from mdrc_rl import keys
+from mdrc_rl.configs.groups import NoiseAttackConfig
 from mdrc_rl.transforms.attacks.base import ObservationAttack, check_scale, valid_channels
+from mdrc_rl.transforms.attacks.registry import register_attack
 
 
 class _NoiseAttack(ObservationAttack):
@@ -40,6 +42,7 @@ class _NoiseAttack(ObservationAttack):
         return f"{type(self).__name__}(scale={self.scale})"
 
 
+@register_attack("gaussian", NoiseAttackConfig)
 class GaussianNoiseAttack(_NoiseAttack):
     """``s + scale * N(0, 1)`` on every existing channel and feature.
 
@@ -53,6 +56,7 @@ class GaussianNoiseAttack(_NoiseAttack):
         return self.scale * self.draw("normal", observation.shape, observation)
 
 
+@register_attack("uniform", NoiseAttackConfig)
 class UniformNoiseAttack(_NoiseAttack):
     """``s + scale * U(-1, 1)`` on every existing channel and feature.
 

@@ -50,12 +50,14 @@ import torch
 from tensordict import TensorDictBase
 
 from mdrc_rl import keys
+from mdrc_rl.configs.groups import PolicyAwareAttackConfig
 from mdrc_rl.transforms.attacks.base import (
     ObservationAttack,
     check_policy,
     check_scale,
     valid_channels,
 )
+from mdrc_rl.transforms.attacks.registry import register_attack
 
 METHODS = ("query", "pgd")
 #: The keys a queried policy may read: the sensed state, clock, health mask and, for a
@@ -223,6 +225,24 @@ class _PolicyAttack(ObservationAttack):
         )
 
 
+
+def _policy_label(cfg) -> str:
+    label = f"{cfg['name']}_{float(cfg.get('scale'))}"
+    if cfg.get("method", "query") != "query":
+        label += f"_{cfg['method']}{int(cfg.get('pgd_steps', 10))}"
+    else:
+        if "queries" in cfg:
+            label += f"_q{int(cfg['queries'])}"
+        if "rounds" in cfg:
+            label += f"r{int(cfg['rounds'])}"
+    if not cfg.get("per_intersection", True):
+        label += "_joint"
+    if cfg.get("knows_defense"):
+        label += "_aware"
+    return label
+
+
+@register_attack("mad", PolicyAwareAttackConfig, queries_policy=True, label=_policy_label)
 class MADAttack(_PolicyAttack):
     """Maximal action difference within ``|delta| <= scale`` (query access by default).
 
@@ -250,6 +270,7 @@ class MADAttack(_PolicyAttack):
         return ((finite(q_raw) - q0) ** 2).sum(-1)
 
 
+@register_attack("minq", PolicyAwareAttackConfig, queries_policy=True, label=_policy_label)
 class MinQAttack(_PolicyAttack):
     """Make the policy take the action with the lowest clean action value.
 

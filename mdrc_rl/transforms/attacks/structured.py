@@ -40,9 +40,11 @@ import torch
 from tensordict import TensorDictBase
 
 from mdrc_rl import keys
+from mdrc_rl.configs.groups import ConstantBiasConfig, PhaseAwareConfig
 from mdrc_rl.layout import PHASES_8
 from mdrc_rl.phases import phase_matrix
 from mdrc_rl.transforms.attacks.base import ObservationAttack, check_scale, valid_channels
+from mdrc_rl.transforms.attacks.registry import register_attack
 from mdrc_rl.transforms.attacks.white_box import QUERY_INPUTS
 
 PATTERNS = ("hold", "avoid")
@@ -91,6 +93,21 @@ def phase_channel_matrix() -> torch.Tensor:
     return phase_matrix(PHASES_8)
 
 
+
+def features_label(cfg) -> str:
+    features = cfg.get("features")
+    return "" if features is None else "_f" + "".join(str(int(f)) for f in features)
+
+
+def _bias_label(cfg) -> str:
+    return f"bias_{float(cfg.get('scale', 4.0))}" + ("_neg" if int(cfg.get("sign", 1)) < 0 else "") + features_label(cfg)
+
+
+def _phase_label(cfg) -> str:
+    return f"phase_{cfg.get('pattern', 'hold')}_{float(cfg.get('scale', 4.0))}" + features_label(cfg)
+
+
+@register_attack("bias", ConstantBiasConfig, seeded=False, label=_bias_label)
 class ConstantBiasAttack(ObservationAttack):
     """``sign * scale`` on every existing channel of the chosen features.
 
@@ -115,6 +132,7 @@ class ConstantBiasAttack(ObservationAttack):
         return f"ConstantBiasAttack(scale={self.scale}, sign={self.sign}{features})"
 
 
+@register_attack("phase_aware", PhaseAwareConfig, seeded=False, given=("policy",), label=_phase_label)
 class PhaseAwareAttack(ObservationAttack):
     """``+scale`` on a target phase's channels, ``-scale`` elsewhere (``avoid``: the reverse).
 

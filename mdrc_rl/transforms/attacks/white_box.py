@@ -49,6 +49,7 @@ import torch
 from tensordict import TensorDictBase
 
 from mdrc_rl import keys
+from mdrc_rl.configs.groups import WhiteBoxPGDConfig
 from mdrc_rl.transforms.attacks.base import (
     ObservationAttack,
     check_policy,
@@ -56,6 +57,7 @@ from mdrc_rl.transforms.attacks.base import (
     valid_channels,
 )
 from mdrc_rl.transforms.attacks.policy_aware import _POLICY_INPUTS, finite
+from mdrc_rl.transforms.attacks.registry import register_attack
 
 LOSSES = ("margin", "ce", "minq")
 #: What a queried defense and controller may read (the policy-aware attacks' list).
@@ -173,6 +175,23 @@ def choice_loss(kind: str, q: torch.Tensor, a0: torch.Tensor, q0: torch.Tensor) 
     return -(q.softmax(-1) * q0).sum(-1)
 
 
+
+def _pgd_label(cfg) -> str:
+    label = f"pgd_{float(cfg.get('scale', 4.0))}_s{int(cfg.get('steps', 20))}"
+    if int(cfg.get("eot", 1)) > 1:
+        label += f"_eot{int(cfg['eot'])}"
+    if cfg.get("loss", "margin") != "margin":
+        label += f"_{cfg['loss']}"
+    if cfg.get("step_size") is not None:
+        label += f"_a{float(cfg['step_size']):g}"
+    if not cfg.get("random_start", True):
+        label += "_zerostart"
+    if not cfg.get("per_intersection", True):
+        label += "_joint"
+    return label + ("" if cfg.get("through_defense", True) else "_unaware")
+
+
+@register_attack("pgd", WhiteBoxPGDConfig, queries_policy=True, given=("defense",), label=_pgd_label)
 class WhiteBoxPGDAttack(ObservationAttack):
     """PGD on the controller's clean choice through ``defense -> controller`` (BPDA, EOT).
 
