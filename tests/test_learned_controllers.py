@@ -218,7 +218,11 @@ def test_train_ship_and_report(tmp_path, monkeypatch):
         ship=True,
     )  # fmt: skip
     assert summary["rounds"] == 2 and summary["shipped"].endswith("advanced_colight__grid2x2.pt")
-    assert list((tmp_path / "runs").rglob("offline-run-*")), "W&B should log offline"
+    runs = list((tmp_path / "runs").rglob("offline-run-*"))
+    assert runs, "W&B should log offline"
+    # the run logged its settings and stored the model as an artifact (offline: in the run's .wandb log)
+    log = b"".join(p.read_bytes() for p in runs[0].glob("*.wandb"))
+    assert b"eps_decay" in log and b"advanced_colight__grid2x2.pt" in log
     store = ResultStore(tmp_path / "store")
     report = render(store, [0], ["advanced_max_pressure"], tmp_path / "figures", "cmd", env={"episode_seconds": 150}, progress=False)
     assert "| advanced_colight |" in report and "| advanced_max_pressure |" in report

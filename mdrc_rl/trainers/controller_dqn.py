@@ -40,7 +40,7 @@ from mdrc_rl.envs import TrafficSignalEnv
 from mdrc_rl.io import torch_save_atomic, write_json_atomic
 from mdrc_rl.scenarios.load import scenario_label
 from mdrc_rl.trainers.checkpointing import load_training_state
-from mdrc_rl.trainers.loggers import make_logger
+from mdrc_rl.trainers.loggers import finish_run, log_settings, make_logger
 
 
 def run_dir(config: ControllerTrainConfig) -> Path:
@@ -144,6 +144,7 @@ class ControllerTrainer:
         self.round = 0
         self.history: list[dict] = []
         self.run_id: str | None = None
+        self.logger = None  # the run's logger once train() starts (finished by controller_run, which saves the model)
         self.train_seconds = 0.0
 
     # ----------------------------------------------------------- state
@@ -207,7 +208,8 @@ class ControllerTrainer:
             )
         if self.run_id is None:
             self.run_id = f"{scenario_label(cfg.scenario)}-{cfg.controller}-s{cfg.seed}-{int(time.time())}"
-        logger = make_logger(cfg.logger, f"{scenario_label(cfg.scenario)}-{cfg.controller}", run_dir(cfg) / "logs", self.run_id)
+        logger = self.logger = make_logger(cfg.logger, f"{scenario_label(cfg.scenario)}-{cfg.controller}", run_dir(cfg) / "logs", self.run_id)
+        log_settings(logger, cfg)
         n_decisions = int(self.env.episode_seconds // self.env.decision_interval)
         explore_policy = TensorDictSequential(self.policy, self.explore)
         collector = Collector(
@@ -252,11 +254,12 @@ class ControllerTrainer:
                 torch_save_atomic(self.state_dict(), self.checkpoint_path)
                 bar.update(1)
                 bar.set_postfix(att=f"{metrics['att']:.0f}", eps=f"{cfg.epsilon(r):.2f}")
+        except BaseException:
+            finish_run(logger)  # the run ends here; a finished one stores its model (controller_run)
+            raise
         finally:
             bar.close()
             collector.shutdown(close_env=False) if hasattr(collector, "shutdown") else None
-            if logger is not None and hasattr(logger, "experiment") and cfg.logger == "wandb":
-                logger.experiment.finish()
         write_json_atomic(run_dir(cfg) / "history.json", self.history)
         return self.history
 

@@ -13,6 +13,7 @@ from mdrc_rl.io import torch_save_atomic
 from mdrc_rl.runs.config import load_config
 from mdrc_rl.scenarios.load import scenario_label, scenario_setting
 from mdrc_rl.trainers.controller_dqn import ControllerTrainConfig, ControllerTrainer, run_dir
+from mdrc_rl.trainers.loggers import finish_run
 
 
 def training_config(cfg: DictConfig | Sequence[str]) -> tuple[ControllerTrainConfig, bool, bool]:
@@ -55,6 +56,7 @@ def train_controller(cfg: DictConfig | Sequence[str], resume: bool | None = None
     finally:
         trainer.close()
     out = torch_save_atomic(checkpoint, run_dir(config) / f"{config.controller}__{scenario_label(config.scenario)}.pt")
+    finish_run(trainer.logger, out, f"{config.controller}__{scenario_label(config.scenario)}", {"rounds": trainer.round})
     shipped = None
     if ship:
         shipped = torch_save_atomic(checkpoint, shipped_checkpoint(config.controller, config.scenario))

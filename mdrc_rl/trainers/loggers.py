@@ -1,8 +1,24 @@
-"""Experiment loggers: TorchRL's W&B logger, offline by default, or CSV, or none."""
+"""Experiment loggers: TorchRL's W&B logger, offline by default, or CSV, or none.
+
+A training run logs its settings as hyperparameters when it starts (:func:`log_settings`),
+its losses as it goes, and ends with :func:`finish_run`: under W&B the trained model is stored
+as an artifact of type ``model`` and the run is finished (offline: ``wandb sync`` uploads run
+and artifact later).
+
+Examples:
+    >>> import tempfile, dataclasses
+    >>> from mdrc_rl.configs.training import FewShotConfig
+    >>> logger = make_logger("csv", "demo", tempfile.mkdtemp())
+    >>> log_settings(logger, FewShotConfig(samples=20))
+    >>> finish_run(logger)
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import os
+import re
+from collections.abc import Mapping
 from pathlib import Path
 
 LOGGERS = ("wandb", "csv", "none")
@@ -46,3 +62,25 @@ def make_logger(kind: str, exp_name: str, log_dir: str | Path, run_id: str | Non
         resume="allow",
         log_env_packages=False,
     )
+
+
+def log_settings(logger, settings) -> None:
+    """Log a run's settings (a dataclass or mapping) as its hyperparameters; nothing without a logger."""
+    if logger is None:
+        return
+    values = dataclasses.asdict(settings) if dataclasses.is_dataclass(settings) else dict(settings)
+    logger.log_hparams({k: v if isinstance(v, (bool, int, float, str, type(None))) else str(v) for k, v in values.items()})
+
+
+def finish_run(logger, model: str | Path | None = None, name: str = "model", metadata: Mapping | None = None) -> None:
+    """End a run: under W&B, store ``model`` (a file) as an artifact of type ``model``, then finish the run."""
+    experiment = getattr(logger, "experiment", None)
+    if logger is None or type(logger).__name__ != "WandbLogger" or experiment is None:
+        return
+    if model is not None:
+        import wandb
+
+        artifact = wandb.Artifact(re.sub(r"[^A-Za-z0-9_.-]+", "_", name), type="model", metadata=dict(metadata or {}))
+        artifact.add_file(str(model))
+        experiment.log_artifact(artifact)
+    experiment.finish()

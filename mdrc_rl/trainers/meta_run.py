@@ -20,6 +20,7 @@ from mdrc_rl.collectors.buffers import load_training_data
 from mdrc_rl.runs.config import load_config
 from mdrc_rl.scenarios.load import scenario_label, scenario_setting
 from mdrc_rl.trainers.fewshot import FewShotConfig, FewShotFinetuner
+from mdrc_rl.trainers.loggers import finish_run
 from mdrc_rl.trainers.reptile import ReptileConfig, ReptileTrainer
 
 
@@ -68,6 +69,7 @@ def meta_train(cfg: DictConfig | Sequence[str]) -> dict:
     model, extra = trainer.trained_model(), trainer.provenance()
     out = save_recovery(model, config.run_dir / f"mdrc__{config.name}.pt", extra)
     shipped = save_recovery(model, shipped_recovery(config.name), extra) if ship else None
+    finish_run(trainer.logger, out, f"mdrc__{config.name}", {"meta_epochs": trainer.meta_epoch, "cities": trainer.cities})
     return {"checkpoint": str(out), "shipped": str(shipped) if shipped else None, "cities": trainer.cities,
             "meta_epochs": trainer.meta_epoch, "train_seconds": trainer.train_seconds,
             "last": history[-1] if history else None}  # fmt: skip

@@ -12,6 +12,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from mdrc_rl.runs.config import load_config
 from mdrc_rl.scenarios.load import scenario_label, scenario_setting
+from mdrc_rl.trainers.loggers import finish_run
 from mdrc_rl.trainers.recovery_trainer import RecoveryTrainConfig, RecoveryTrainer
 
 #: What ``--method`` trains. Every method trains the same denoiser with the same non-Markovian loss,
@@ -81,6 +82,7 @@ def train_recovery(cfg: DictConfig | Sequence[str], resume: bool | None = None) 
     out = save_recovery(model, config.run_dir / f"{prefix}__{label}.pt", extra)
     print(f"{method} on {label}: {trainer.epoch} epochs, {trainer.train_seconds:.0f} s of training -> {out}", file=sys.stderr)
     shipped = save_recovery(model, shipped_recovery(label), extra) if ship else None
+    finish_run(trainer.logger, out, f"{prefix}__{label}", {"epochs": trainer.epoch, "method": method})
     return {
         "method": method,
         "checkpoint": str(out),

@@ -82,6 +82,7 @@ class RecoveryTrainer:
         self.schedule = make_schedule(config.schedule, config.diffusion_steps)
         self.optimizer = torch.optim.Adam(self.model.denoiser.parameters(), lr=config.lr)
         self.epoch, self.history, self.train_seconds, self.logger_id = 0, [], 0.0, None
+        self.logger = None  # the run's logger once train() starts (finished by the command that saves the model)
         self._scaled = (self.windows["states"] - scaling["mean"]) / scaling["scale"]
         self._scaled = self._scaled * self.windows["valid"].view(-1, 1, 12, 1)
 
@@ -117,9 +118,11 @@ class RecoveryTrainer:
     # ------------------------------------------------------------------ loop
     def train(self, resume: bool = False) -> list[dict]:
         from mdrc_rl.trainers.checkpointing import begin_run
+        from mdrc_rl.trainers.loggers import log_settings
 
         cfg = self.config
-        logger = begin_run(self, resume, f"recovery_{cfg.name}")
+        logger = self.logger = begin_run(self, resume, f"recovery_{cfg.name}")
+        log_settings(logger, cfg)
         n = self._scaled.shape[0]
         bar = tqdm(total=cfg.epochs, initial=self.epoch, desc=f"recovery {cfg.name}", disable=not cfg.progress, unit="epoch")
         while self.epoch < cfg.epochs:

@@ -106,6 +106,7 @@ class ReptileTrainer:
                 raise ValueError(f"held_out city {held['scenario']!r} is also a source")
             self.held_out = (str(held["scenario"]), training_windows(held, config.history, 1, config.buffer_per_intersection))
         self.meta_epoch, self.history, self.train_seconds, self.logger_id = 0, [], 0.0, None
+        self.logger = None  # the run's logger once train() starts (finished by the command that saves the model)
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict:
@@ -190,9 +191,11 @@ class ReptileTrainer:
     def train(self, resume: bool = False) -> list[dict]:
         """Run (or resume) until ``meta_epochs``; the per-meta-epoch rows."""
         from mdrc_rl.trainers.checkpointing import begin_run
+        from mdrc_rl.trainers.loggers import log_settings
 
         cfg = self.config
-        logger = begin_run(self, resume, f"meta_{cfg.name}")
+        logger = self.logger = begin_run(self, resume, f"meta_{cfg.name}")
+        log_settings(logger, cfg)
         bar = tqdm(total=cfg.meta_epochs, initial=self.meta_epoch, desc=f"{self.method} {'+'.join(self.cities)}",
                    disable=not cfg.progress, unit="meta-epoch")  # fmt: skip
         while self.meta_epoch < cfg.meta_epochs:
