@@ -27,8 +27,9 @@ import time
 import torch
 
 from mdrc_rl.configs.training import FewShotConfig
-from mdrc_rl.diffusion import make_schedule, non_markovian_loss
+from mdrc_rl.diffusion import make_schedule
 from mdrc_rl.diffusion.recovery import DiffusionRecovery
+from mdrc_rl.trainers.fit import fit_steps, random_batches
 from mdrc_rl.trainers.recovery_trainer import training_windows
 from mdrc_rl.trainers.windows import city_windows
 
@@ -78,15 +79,9 @@ class FewShotFinetuner:
         optimizer = torch.optim.Adam(self.model.denoiser.parameters(), lr=cfg.lr)
         clip = float(self.model.sample_clip) if torch.isfinite(self.model.sample_clip) else 6.0
         n = self._scaled.shape[0]
-        self.model.train()
-        for _ in range(cfg.steps):
-            idx = torch.randint(n, (min(cfg.batch_size, n),), generator=g)
-            loss = non_markovian_loss(self.model.denoiser, self._scaled[idx], self._phases[idx], self._valid[idx],
-                                      self.schedule, cfg.history, g, clip)  # fmt: skip
-            optimizer.zero_grad()
-            loss.backward()
-            optimizer.step()
-            self.losses.append(loss.item())
+        windows = (self._scaled, self._phases, self._valid)
+        self.losses += fit_steps(self.model, optimizer, windows, random_batches(n, cfg.batch_size, cfg.steps, g),
+                                 self.schedule, cfg.history, g, clip)  # fmt: skip
         self.seconds = time.perf_counter() - start
         return self.model.eval()
 

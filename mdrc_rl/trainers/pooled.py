@@ -14,7 +14,7 @@ import time
 
 import torch
 
-from mdrc_rl.diffusion import non_markovian_loss
+from mdrc_rl.trainers.fit import fit_steps, random_batches
 from mdrc_rl.trainers.reptile import ReptileTrainer
 
 
@@ -49,16 +49,9 @@ class PooledTrainer(ReptileTrainer):
         start = time.perf_counter()
         scaled, phases, valid = self.pooled
         g = self._generator(self.meta_epoch, 2 * 10**6)
-        self.model.train()
-        total, steps = 0.0, self.steps_per_epoch
-        for _ in range(steps):
-            idx = torch.randint(scaled.shape[0], (min(cfg.batch_size, scaled.shape[0]),), generator=g)
-            loss = non_markovian_loss(self.model.denoiser, scaled[idx], phases[idx], valid[idx], self.schedule,
-                                      cfg.history, g, self._clip)  # fmt: skip
-            self.optimizer.zero_grad()
-            loss.backward()
-            self.optimizer.step()
-            total += loss.item()
+        steps = self.steps_per_epoch
+        batches = random_batches(scaled.shape[0], cfg.batch_size, steps, g)
+        total = sum(fit_steps(self.model, self.optimizer, self.pooled, batches, self.schedule, cfg.history, g, self._clip))
         self.model.eval()
         row = {"meta_epoch": self.meta_epoch + 1, "pooled_loss": total / steps, "meta_step_norm": 0.0, "steps": steps}
         self.meta_epoch += 1

@@ -26,10 +26,11 @@ from tqdm.auto import tqdm
 
 from mdrc_rl.collectors import load_training_data
 from mdrc_rl.configs.training import RecoveryTrainConfig
-from mdrc_rl.diffusion import ConditionalDenoiser, make_schedule, non_markovian_loss
+from mdrc_rl.diffusion import ConditionalDenoiser, make_schedule
 from mdrc_rl.diffusion.recovery import DiffusionRecovery
 from mdrc_rl.io import torch_save_atomic
 from mdrc_rl.trainers.denoiser_settings import new_model
+from mdrc_rl.trainers.fit import epoch_batches, fit_steps
 
 
 def training_windows(data: dict, history: int, window: int, buffer: int) -> dict[str, torch.Tensor]:
@@ -128,28 +129,12 @@ class RecoveryTrainer:
         while self.epoch < cfg.epochs:
             start = time.perf_counter()
             g = torch.Generator().manual_seed(cfg.seed * 100_003 + self.epoch)
-            order = torch.randperm(n, generator=g)
-            total, batches = 0.0, 0
-            self.model.train()
-            for i in range(0, n, cfg.batch_size):
-                idx = order[i : i + cfg.batch_size]
-                loss = non_markovian_loss(
-                    self.model.denoiser, self._scaled[idx], self.windows["phases"][idx],
-                    self.windows["valid"][idx], self.schedule, cfg.history, g, self._clip,
-                )  # fmt: skip
-                self.optimizer.zero_grad()
-                loss.backward()
-                self.optimizer.step()
-                with torch.no_grad():
-                    for k, v in self.model.state_dict().items():
-                        if v.is_floating_point():
-                            self.ema[k].lerp_(v, 1.0 - cfg.ema_decay)
-                        else:
-                            self.ema[k].copy_(v)
-                total, batches = total + loss.item(), batches + 1
+            windows = (self._scaled, self.windows["phases"], self.windows["valid"])
+            losses = fit_steps(self.model, self.optimizer, windows, epoch_batches(n, cfg.batch_size, g), self.schedule,
+                               cfg.history, g, self._clip, after_step=self._update_average)  # fmt: skip
             self.epoch += 1
             self.train_seconds += time.perf_counter() - start
-            row = {"epoch": self.epoch, "loss": total / batches, "seconds": self.train_seconds}
+            row = {"epoch": self.epoch, "loss": sum(losses) / len(losses), "seconds": self.train_seconds}
             self.history.append(row)
             if logger is not None:
                 logger.log_scalar("loss", row["loss"], step=self.epoch)
@@ -158,6 +143,15 @@ class RecoveryTrainer:
             bar.set_postfix(loss=f"{row['loss']:.4f}")
         bar.close()
         return self.history
+
+    @torch.no_grad()
+    def _update_average(self) -> None:
+        """The saved weights: an exponential moving average of the trained ones."""
+        for k, v in self.model.state_dict().items():
+            if v.is_floating_point():
+                self.ema[k].lerp_(v, 1.0 - self.config.ema_decay)
+            else:
+                self.ema[k].copy_(v)
 
     def trained_model(self) -> DiffusionRecovery:
         """The EMA weights in a fresh model (eval mode)."""

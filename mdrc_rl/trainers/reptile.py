@@ -43,10 +43,11 @@ from tqdm.auto import tqdm
 
 from mdrc_rl.collectors.buffers import load_training_data
 from mdrc_rl.configs.training import ReptileConfig
-from mdrc_rl.diffusion import make_schedule, non_markovian_loss
+from mdrc_rl.diffusion import make_schedule
 from mdrc_rl.diffusion.recovery import DiffusionRecovery
 from mdrc_rl.io import torch_save_atomic
 from mdrc_rl.trainers.denoiser_settings import new_model
+from mdrc_rl.trainers.fit import fit_steps, random_batches
 from mdrc_rl.trainers.recovery_trainer import data_scaling, training_windows
 from mdrc_rl.trainers.windows import city_windows, held_out_fidelity, rescaled
 
@@ -147,19 +148,11 @@ class ReptileTrainer:
         n = scaled.shape[0]
         steps = cfg.inner_steps or math.ceil(n / cfg.batch_size)
         self.model.load_state_dict(theta)
-        self.model.train()
         optimizer = torch.optim.Adam(self.model.denoiser.parameters(), lr=cfg.lr)  # fresh for every city
         g = self._generator(self.meta_epoch, city)
-        total = 0.0
-        for _ in range(steps):
-            idx = torch.randint(n, (min(cfg.batch_size, n),), generator=g)
-            loss = non_markovian_loss(self.model.denoiser, scaled[idx], phases[idx], valid[idx], self.schedule,
-                                      cfg.history, g, self._clips[city])  # fmt: skip
-            optimizer.zero_grad()
-            loss.backward()
-            optimizer.step()
-            total += loss.item()
-        return {k: v.detach().clone() for k, v in self.model.state_dict().items()}, total / steps
+        losses = fit_steps(self.model, optimizer, (scaled, phases, valid), random_batches(n, cfg.batch_size, steps, g),
+                           self.schedule, cfg.history, g, self._clips[city])  # fmt: skip
+        return {k: v.detach().clone() for k, v in self.model.state_dict().items()}, sum(losses) / steps
 
     def meta_step(self) -> dict:
         """One meta-epoch: adapt to the sampled cities, move theta; the logged row."""
