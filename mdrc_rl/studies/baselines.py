@@ -55,7 +55,7 @@ def render(results: Sequence[dict], command: str, scenarios: Sequence[str], cont
         "",
         f"Made by: `{command}` (the `baselines` experiment; resumable: every episode is a record of",
         "the result store `docs/results/store/`, keyed by its full config).",
-        f"Machine: {platform.machine()}, {platform.system()} {platform.release()}, Python "
+        f"Machine: {platform.machine()}, {platform.system()}, Python "
         f"{platform.python_version()}; wall time per episode in the last column, as measured when",
         "the episode ran (often beside other runs on the two cores, so it varies between reruns).",
         "",
