@@ -138,3 +138,15 @@ def test_the_new_attack_runs_in_a_closed_loop_from_the_command_line(tmp_path):
     one, two = (json.loads(p.read_text()) for p in out.values())
     assert one["attack"] == "gain_1" and two["attack"] == "gain_2"
     assert two["observed_mae"] > 0 == one["observed_mae"]  # the doubled readings reached the controller
+
+
+def test_every_defense_option_is_registered_and_old_records_keep_their_identity():
+    from mdrc_rl.configs import DEFENSE_OPTIONS
+    from mdrc_rl.transforms.defense_factory import DEFENSES, IDENTITY_DEFAULTS
+
+    assert {make().name for make in DEFENSE_OPTIONS.values()} - {"none"} <= set(DEFENSES)
+    # the defaults at which an option is left out of a record's key: what they were when the options were added
+    assert IDENTITY_DEFAULTS == {"sanity": True, "quiet": "auto", "noise_window": "auto", "bound": "training", "stuck_zero": 0.0,
+                                 "consistency": 0.0, "trust_radius": 0.0, "warm_start": "received", "sampler": "ddim",
+                                 "start_step": None, "inconsistent": "boxed", "consistency_share": 0.0}  # fmt: skip
+    assert DEFENSES["robustlight"].per_city and not DEFENSES["mdrc"].per_city and not DEFENSES["hold"].needs_model

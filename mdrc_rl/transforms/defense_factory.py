@@ -45,14 +45,21 @@ Examples:
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 
 from torchrl.envs import Compose
 
 from mdrc_rl.configs import attack_config
-from mdrc_rl.configs.groups import MDRCConfig
+from mdrc_rl.configs.groups import DEFENSE_OPTIONS, MDRCConfig
 from mdrc_rl.diffusion.checkpoint import load_recovery, recovery_path
 from mdrc_rl.transforms.recovery import MDRCRecovery
+from mdrc_rl.transforms.recovery_baselines import (
+    KalmanRecovery,
+    LastValueHold,
+    UpstreamInterpolation,
+    ZeroFill,
+)
 from mdrc_rl.transforms.sanity import SensorSanityCheck
 
 #: The physical checks of the default sanity check: none, so only non-finite readings are
@@ -64,21 +71,55 @@ DEFAULT_CHECKS: tuple[str, ...] = ()
 #: The options an MDRC-family defense passes to :class:`MDRCRecovery`: the fields of its config
 #: dataclass but those the factory reads itself, and the seed of its draws.
 _OPTIONS = (*(f.name for f in dataclasses.fields(MDRCConfig) if f.name not in ("name", "model", "noise_std", "sanity")), "seed")
-#: The MDRC-family defenses: :class:`MDRCRecovery` with a model and these options.
-MDRC_FAMILY = ("mdrc", "ddim_target", "mdrc_ddpm")
-#: Defenses whose model must be trained on the city they run in (no default model).
-PER_CITY = ("ddim_target", "robustlight", "dmbp")
 #: What ``quiet: auto`` and ``noise_window: auto`` mean when the noise level is estimated
 #: (``noise_std: estimate``): measured on clean recordings of the bundled cities, the
 #: per-intersection estimate pooled over 4 decisions stays below 1.5 sensor units
 #: (99th percentile 0.5-1.5), and at or above 1.8 under Gaussian or uniform noise of scale 3.5
 #: (1st percentile; docs/results/blind.md).
 BLIND_QUIET, BLIND_WINDOW = 1.5, 4
-#: Defense options left out of a defense's store identity at these values (added after the
-#: first records were made, which behave as these defaults).
-IDENTITY_DEFAULTS = {"sanity": True, "quiet": "auto", "noise_window": "auto", "bound": "training", "stuck_zero": 0.0,
-                     "consistency": 0.0, "trust_radius": 0.0, "warm_start": "received", "sampler": "ddim",
-                     "start_step": None, "inconsistent": "boxed", "consistency_share": 0.0}  # fmt: skip
+#: Defense options added after the first records were made: left out of a defense's store
+#: identity at MDRC's defaults (those records behave as these defaults), part of it otherwise.
+IDENTITY_OPTIONAL = ("quiet", "noise_window", "bound", "stuck_zero", "consistency", "trust_radius", "warm_start",
+                     "sampler", "start_step", "inconsistent", "consistency_share")  # fmt: skip
+#: Those options at their defaults: MDRC's (an ablation with another default, as ``mdrc_ddpm``'s
+#: sampler, keeps it in its identity), and the sanity check's.
+IDENTITY_DEFAULTS = {"sanity": True, **{k: getattr(MDRCConfig, k) for k in IDENTITY_OPTIONAL}}
+
+
+@dataclass(frozen=True)
+class DefenseEntry:
+    """How the factory builds one defense (:func:`register_defense`)."""
+
+    name: str
+    config: type
+    """Its config dataclass (:mod:`mdrc_rl.configs.groups`): the options and their defaults."""
+    build: Callable
+    """``build(name, options, model, features, attack, seed)``: the recovery transform."""
+    needs_model: bool = True
+    """Loads ``model`` (a recovery checkpoint) and hands it to ``build``."""
+    per_city: bool = False
+    """Its model must be trained on the city it runs in: no default model."""
+
+    @property
+    def options(self) -> tuple[str, ...]:
+        """The config fields handed to ``build`` (all but name, model and sanity)."""
+        return tuple(f.name for f in dataclasses.fields(self.config) if f.name not in ("name", "model", "sanity"))
+
+
+#: Defense name -> its entry (``none`` is no defense).
+DEFENSES: dict[str, DefenseEntry] = {}
+
+
+def register_defense(name: str, config: type, *, needs_model: bool = True, per_city: bool = False):
+    """Decorator of a build function: ``defense=<name>`` builds the recovery it returns."""
+
+    def register(build: Callable) -> Callable:
+        if name in DEFENSES and DEFENSES[name].build is not build:
+            raise ValueError(f"defense {name!r} is registered already")
+        DEFENSES[name] = DefenseEntry(name, config, build, needs_model, per_city)
+        return build
+
+    return register
 
 
 def noise_std_of(attack: Mapping | None) -> float:
@@ -157,48 +198,45 @@ def sanity_check_of(defense) -> SensorSanityCheck | None:
 
 
 def _recovery(name: str, cfg: dict, features: Sequence[str], attack: Mapping | None, seed: int | None):
-    from mdrc_rl.transforms.recovery_baselines import (
-        KalmanRecovery,
-        LastValueHold,
-        UpstreamInterpolation,
-        ZeroFill,
-    )
-
-    simple = {"last_value": LastValueHold, "hold": LastValueHold, "zero_fill": ZeroFill, "interp": UpstreamInterpolation}
-    if name in simple:
-        return simple[name]()
-    known = ["none", *simple, "kalman", *MDRC_FAMILY, "robustlight", "dmbp"]
-    if name not in known:
-        raise ValueError(f"unknown defense {name!r}; expected one of {known}")
+    if name not in DEFENSES:
+        raise ValueError(f"unknown defense {name!r}; expected one of {['none', *DEFENSES]}")
+    entry = DEFENSES[name]
+    if not entry.needs_model:
+        return entry.build(name, cfg, None, features, attack, seed)
     if cfg.get("model") is None:
-        if name in PER_CITY:
+        if entry.per_city:
             raise ValueError(f"defense {name!r} runs a model trained on the target city only: train it with "
                              f"`mdrc train-recovery --method {name} --scenario <city>` and give model=<its checkpoint>")  # fmt: skip
         raise ValueError(f"defense {name!r} needs a model (a shipped model's city or a checkpoint path)")
     model = load_recovery(recovery_path(str(cfg.pop("model"))), features=features)
-    if name == "robustlight":
-        return _robustlight(model, cfg, attack, seed)
+    return entry.build(name, cfg, model, features, attack, seed)
+
+
+for _name, _cls in (("last_value", LastValueHold), ("hold", LastValueHold), ("zero_fill", ZeroFill), ("interp", UpstreamInterpolation)):
+    register_defense(_name, DEFENSE_OPTIONS[_name], needs_model=False)(lambda name, cfg, model, features, attack, seed, _cls=_cls: _cls())
+
+
+def _noise_option(cfg: dict, attack: Mapping | None) -> float | None:
+    """``noise_std`` of a config: from_attack (the attack's, an oracle), estimate (None) or a number."""
     noise = cfg.pop("noise_std", "from_attack")
-    if name == "kalman":
-        if noise == "estimate":
-            raise ValueError("defense 'kalman' has no blind mode: give noise_std from_attack (oracle) or a number")
-        std = noise_std_of(attack) if noise == "from_attack" else float(noise)
-        return KalmanRecovery(float(model.clean_change_ms) * float(model.scale) ** 2, max(std**2, 1e-2))
-    if name == "dmbp":  # DDPM from the noise level's step, one copy; DDPM RePaint over every step
-        unknown = sorted(set(cfg) - {"resamples", "seed"})
-        if unknown:
-            raise ValueError(f"defense 'dmbp' takes model, noise_std, resamples, got unknown {unknown}")
-        cfg = {"sampler": "ddpm", "repaint_steps": model.diffusion_steps, "resamples": int(cfg.get("resamples", 1)),
-               "seed": cfg.get("seed", seed)}  # fmt: skip
+    if noise == "from_attack":
+        return noise_std_of(attack)
+    return None if noise == "estimate" else float(noise)
+
+
+@register_defense("kalman", DEFENSE_OPTIONS["kalman"])
+def _kalman(name: str, cfg: dict, model, features, attack, seed) -> KalmanRecovery:
+    if cfg.get("noise_std", "from_attack") == "estimate":
+        raise ValueError("defense 'kalman' has no blind mode: give noise_std from_attack (oracle) or a number")
+    std = _noise_option(cfg, attack)
+    return KalmanRecovery(float(model.clean_change_ms) * float(model.scale) ** 2, max(std**2, 1e-2))
+
+
+def _mdrc(name: str, cfg: dict, model, features, attack, seed) -> MDRCRecovery:
+    noise_std = _noise_option(cfg, attack)
     unknown = sorted(set(cfg) - set(_OPTIONS))
     if unknown:
         raise ValueError(f"defense {name!r} takes model, noise_std and {list(_OPTIONS)}, got unknown {unknown}")
-    if noise == "from_attack":
-        noise_std = noise_std_of(attack)
-    elif noise == "estimate":
-        noise_std = None
-    else:
-        noise_std = float(noise)
     cfg.setdefault("seed", seed)
     blind = noise_std is None
     if cfg.get("quiet", "auto") == "auto":
@@ -208,7 +246,24 @@ def _recovery(name: str, cfg: dict, features: Sequence[str], attack: Mapping | N
     return MDRCRecovery(model, noise_std=noise_std, **cfg)
 
 
-def _robustlight(model, cfg: dict, attack: Mapping | None, seed: int | None) -> MDRCRecovery:
+for _name in ("mdrc", "ddim_target", "mdrc_ddpm"):
+    register_defense(_name, DEFENSE_OPTIONS[_name], per_city=_name == "ddim_target")(_mdrc)
+
+
+@register_defense("dmbp", DEFENSE_OPTIONS["dmbp"], per_city=True)
+def _dmbp(name: str, cfg: dict, model, features, attack, seed) -> MDRCRecovery:
+    """DDPM from the noise level's step, one copy; DDPM RePaint over every step."""
+    noise = cfg.pop("noise_std", "from_attack")
+    unknown = sorted(set(cfg) - {"resamples", "seed"})
+    if unknown:
+        raise ValueError(f"defense 'dmbp' takes model, noise_std, resamples, got unknown {unknown}")
+    options = {"noise_std": noise, "sampler": "ddpm", "repaint_steps": model.diffusion_steps,
+               "resamples": int(cfg.get("resamples", 1)), "seed": cfg.get("seed", seed)}  # fmt: skip
+    return _mdrc(name, options, model, features, attack, seed)
+
+
+@register_defense("robustlight", DEFENSE_OPTIONS["robustlight"], per_city=True)
+def _robustlight(name: str, cfg: dict, model, features, attack: Mapping | None, seed: int | None) -> MDRCRecovery:
     """RobustLight as an :class:`MDRCRecovery`: DDPM from its depth rule's step, ``repeats`` copies averaged."""
     unknown = sorted(set(cfg) - {"repeats", "depth", "resamples", "seed"})
     if unknown:
