@@ -33,13 +33,24 @@ def test_simulate_prints_and_writes_metrics(tmp_path, capsys):
     assert "ATT (s)" in capsys.readouterr().out
 
 
-def test_simulate_runs_the_defense_group(tmp_path):
+def test_simulate_runs_the_defense_group(tmp_path, capsys):
     out = tmp_path / "m.json"
     assert main(["simulate", "--scenario", "grid2x2", "attack=mask_50", "defense=mdrc", "env.episode_seconds=60",
                  "--quiet", "--out", str(out)]) == 0  # fmt: skip
     result = json.loads(out.read_text())
     assert result["defense"] == "mdrc_jinan_2" and result["attack"] == "sensor_failure_WE"
     assert result["defense_seconds_per_decision"] > 0
+    header, row = capsys.readouterr().out.splitlines()[:2]  # the table says what the ATT was measured under
+    assert header.split()[:5] == ["scenario", "controller", "attack", "defense", "seed"]
+    assert row.split()[:5] == ["grid2x2", "advanced_max_pressure", "sensor_failure_WE", "mdrc_jinan_2", "0"]
+
+
+def test_compare_table_has_a_row_per_controller_with_its_attack(capsys):
+    assert main(["compare", "--scenario", "grid2x2", "--controllers", "fixed_time", "max_pressure", "--seeds", "0", "1",
+                 "attack=gaussian", "env.episode_seconds=60", "--quiet"]) == 0  # fmt: skip
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].split()[:5] == ["scenario", "controller", "attack", "defense", "seed"]
+    assert [line.split()[1:4] for line in lines[1:3]] == [["fixed_time", "gaussian_3.5", "none"], ["max_pressure", "gaussian_3.5", "none"]]
 
 
 def test_unknown_names_and_bad_values_are_clear_errors(capsys, tmp_path, monkeypatch):

@@ -29,3 +29,17 @@ def test_the_demo_pipeline_end_to_end_on_tiny_cities(grid2x2, tmp_path):
     # A rerun trains and collects nothing new.
     assert main(args) == 0
     assert sorted(p.name for p in (tmp_path / "models" / "recovery_model").glob("*.pt")) == models
+
+
+def test_the_demos_write_into_git_ignored_folders_by_default():
+    """``make demo`` in a fresh clone leaves it clean; docs/results/demo is the published copy, made on purpose."""
+    from pathlib import Path
+
+    from mdrc_rl.runs.config import load_config
+
+    ignored = {line.strip() for line in (Path(__file__).parents[1] / ".gitignore").read_text().splitlines()}
+    assert "/runs/" in ignored
+    for command in ("demo", "defense_demo"):
+        cfg = load_config(command, [])
+        assert Path(cfg.out_dir).parts[0] == "runs" and Path(cfg.store).parts[0] == "runs", command
+    assert load_config("demo", ["out_dir=docs/results/demo"]).out_dir == "docs/results/demo"

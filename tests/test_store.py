@@ -116,3 +116,65 @@ def test_run_false_reads_only(tmp_path, counted):
     store = ResultStore(tmp_path)
     assert run_grid(store, ["grid2x2"], ["fixed_time"], [0], env=SHORT, progress=False, run=False) == []
     assert not counted
+
+
+def _git(*args, cwd):
+    import subprocess
+
+    return subprocess.run(["git", "-c", "user.name=t", "-c", "user.email=t@t", *args], cwd=cwd, check=True,
+                          capture_output=True, text=True).stdout.strip()  # fmt: skip
+
+
+@pytest.fixture
+def checkout(tmp_path):
+    """A git checkout holding a package file and a results page, one commit."""
+    repo = tmp_path / "repo"
+    (repo / "pkg").mkdir(parents=True)
+    (repo / "docs" / "results").mkdir(parents=True)
+    (repo / "pkg" / "store.py").write_text("x = 1\n")
+    (repo / "docs" / "results" / "page.md").write_text("a\n")
+    _git("init", "-q", cwd=repo)
+    _git("add", ".", cwd=repo)
+    _git("commit", "-q", "-m", "one", cwd=repo)
+    return repo
+
+
+def test_git_commit_from_anywhere_and_dirty_only_for_changed_tracked_code(checkout, tmp_path, monkeypatch):
+    from mdrc_rl.runs.store import git_commit
+
+    head = _git("rev-parse", "HEAD", cwd=checkout)
+    monkeypatch.chdir(tmp_path)  # the current folder is no checkout
+    monkeypatch.setenv("GIT_DIR", str(tmp_path / "elsewhere"))  # nor does a stray setting mislead it
+    assert git_commit(checkout / "pkg" / "store.py") == head
+    (checkout / "new.py").write_text("untracked\n")
+    (checkout / "docs" / "results" / "page.md").write_text("re-rendered\n")  # output the runs write
+    assert git_commit(checkout / "pkg" / "store.py") == head
+    (checkout / "pkg" / "store.py").write_text("x = 2\n")
+    assert git_commit(checkout / "pkg" / "store.py") == head + "+dirty"
+
+
+def test_git_commit_of_a_worktree_and_none_for_an_untracked_copy(checkout, tmp_path):
+    from mdrc_rl.runs.store import git_commit
+
+    _git("worktree", "add", "-q", "--detach", str(tmp_path / "wt"), cwd=checkout)
+    assert (tmp_path / "wt" / ".git").is_file()
+    assert git_commit(tmp_path / "wt" / "pkg" / "store.py") == _git("rev-parse", "HEAD", cwd=checkout)
+    copy = checkout / ".venv" / "site-packages" / "pkg"  # an installed copy inside the checkout: not its code
+    copy.mkdir(parents=True)
+    (copy / "store.py").write_text("x = 1\n")
+    assert git_commit(copy / "store.py") is None
+    assert git_commit(tmp_path / "nowhere.py") is None
+
+
+def test_a_failed_commit_lookup_is_not_kept_for_the_whole_process(monkeypatch):
+    from mdrc_rl.runs import store
+
+    answers = iter([None, "abc"])
+    monkeypatch.setattr(store, "git_commit", lambda: next(answers))
+    store._provenance.cache_clear()
+    try:
+        assert store.provenance()["git_commit"] is None
+        assert store.provenance()["git_commit"] == "abc"
+        assert store.provenance()["git_commit"] == "abc"  # found: kept
+    finally:
+        store._provenance.cache_clear()

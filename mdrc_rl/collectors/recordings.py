@@ -48,16 +48,18 @@ def recording_config(scenario, controller: str, seeds: Sequence[int], features: 
     }
 
 
-def recording(store: ResultStore, config: dict, progress: bool = True) -> Path:
-    """The trajectory file of a recording config, collected (and stored) when missing."""
+def recording(store: ResultStore, config: dict, progress: bool = True, collect: bool = True) -> Path:
+    """The trajectory file of a recording config, collected (and stored) when missing (``ValueError`` instead when not ``collect``)."""
     from mdrc_rl.collectors import collect_trajectories, save_trajectories
 
     found = store.artefact(KIND, config)
     if found is not None:
         return found
+    label = f"{scenario_label(config['scenario'])}__{config['controller']['name']}__seeds{'_'.join(map(str, config['seeds']))}"
+    if not collect:
+        raise ValueError(f"the store {store.root} holds no recording {label}; run without render_only to collect it")
     env = config["env"]
     data = collect_trajectories(scenario_spec(config["scenario"]), config["controller"]["name"], config["seeds"],
                                 features=env["features"], episode_seconds=env["episode_seconds"], progress=progress)  # fmt: skip
-    label = f"{scenario_label(config['scenario'])}__{config['controller']['name']}__seeds{'_'.join(map(str, config['seeds']))}"
     summary = {"shape": list(data["states"].shape), "max": float(data["states"].max()), "min": float(data["states"].min())}
     return store.put_artefact(KIND, config, lambda p: save_trajectories(data, p), label, summary)

@@ -32,6 +32,7 @@ import functools
 import hashlib
 import json
 import math
+import os
 import re
 import subprocess
 from collections.abc import Callable, Mapping
@@ -90,27 +91,63 @@ def checkpoint_sha256(path: str | Path) -> str:
     return file_sha256(str(path.resolve()), path.stat().st_mtime_ns)
 
 
+#: Where the runs write (pages, records, model artefacts): a change there is output, not code,
+#: and whatever of it a result depends on is in its config by sha256.
+RESULTS = "docs/results"
+#: Settings that would point git at another repository than the one holding the package.
+_GIT_ENV = ("GIT_DIR", "GIT_WORK_TREE", "GIT_INDEX_FILE", "GIT_COMMON_DIR", "GIT_CEILING_DIRECTORIES")
+
+
+def _git(args: list[str], cwd: Path) -> str | None:
+    """git's output, or None when it fails (not installed, not a repository, too slow)."""
+    env = {k: v for k, v in os.environ.items() if k not in _GIT_ENV}
+    try:
+        done = subprocess.run(["git", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=60)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return done.stdout if done.returncode == 0 else None
+
+
+def git_commit(path: str | Path = __file__) -> str | None:
+    """The commit of the checkout ``path`` is a tracked file of, ``+dirty`` when a tracked file differs from it.
+
+    The repository is asked for from the file's own folder, whatever the current folder, so
+    a worktree (whose ``.git`` is a file) and a checkout run from elsewhere find their
+    commit; a copy of the package that the repository does not track (an installed wheel,
+    even in a venv inside a checkout) has none. Files under ``docs/results`` (what the runs
+    write) do not make it dirty; when git cannot tell, ``+status-unknown`` says so.
+    """
+    path = Path(path).resolve()
+    top = _git(["rev-parse", "--show-toplevel"], path.parent)
+    if top is None:
+        return None
+    top = Path(top.strip())
+    if not path.is_relative_to(top) or _git(["ls-files", "--error-unmatch", "--", path.relative_to(top).as_posix()], top) is None:
+        return None
+    head = _git(["rev-parse", "HEAD"], top)
+    if head is None:
+        return None
+    status = _git(["status", "--porcelain", "--untracked-files=no", "--", ".", f":(exclude){RESULTS}"], top)
+    return head.strip() + ("+status-unknown" if status is None else "+dirty" if status.strip() else "")
+
+
 @functools.lru_cache(maxsize=1)
-def provenance() -> dict:
-    """The package version and, from a git checkout, the commit (with ``+dirty``)."""
+def _provenance() -> dict:
     from importlib.metadata import PackageNotFoundError, version
 
     try:
         pkg = version("mdrc_rl")
     except PackageNotFoundError:  # pragma: no cover - running from a bare source tree
         pkg = "unknown"
-    commit = None
-    root = Path(__file__).resolve().parents[2]
-    if (root / ".git").exists():
-        try:
-            head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10)
-            dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                                   capture_output=True, text=True, timeout=10)  # fmt: skip
-            if head.returncode == 0:
-                commit = head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
-        except (OSError, subprocess.SubprocessError):
-            commit = None
-    return {"mdrc_rl_version": pkg, "git_commit": commit}
+    return {"mdrc_rl_version": pkg, "git_commit": git_commit()}
+
+
+def provenance() -> dict:
+    """The package version and, from a git checkout, the commit (:func:`git_commit`); found once per process."""
+    found = _provenance()
+    if found["git_commit"] is None:
+        _provenance.cache_clear()  # asked again at the next record: one failed lookup never marks a whole run
+    return dict(found)
 
 
 class ResultStore:
@@ -122,6 +159,33 @@ class ResultStore:
 
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)
+        self._asked: dict[str, set[str]] = {}
+        self._absent: dict[str, set[str]] = {}
+
+    def _looked_up(self, kind: str, config: Mapping, found: bool) -> None:
+        key, absent = config_key(config), self._absent.setdefault(kind, set())
+        self._asked.setdefault(kind, set()).add(key)
+        if found:
+            absent.discard(key)
+        else:
+            absent.add(key)
+
+    def absent(self) -> dict[str, tuple[int, int]]:
+        """Per kind: (records asked for and not found, records asked for) since this store was opened.
+
+        What a report rendered from the records alone lacks (a record stored since it was
+        asked for counts as found).
+
+        Examples:
+            >>> import tempfile
+            >>> store = ResultStore(tempfile.mkdtemp())
+            >>> store.get("episode", {"seed": 0}), store.get("episode", {"seed": 1})
+            (None, None)
+            >>> _ = store.put("episode", {"seed": 1}, {"att": 1.0})
+            >>> store.absent()
+            {'episode': (1, 2)}
+        """
+        return {kind: (len(self._absent.get(kind, ())), len(keys)) for kind, keys in sorted(self._asked.items())}
 
     def path(self, kind: str, config: Mapping, label: str = "", suffix: str = ".json") -> Path:
         """Where the record (or, with ``suffix='.pt'``, the artefact) of a config lives."""
@@ -138,6 +202,11 @@ class ResultStore:
 
     def record(self, kind: str, config: Mapping) -> dict | None:
         """The whole record of ``config`` (None when absent or made by another config)."""
+        data = self._read(kind, config)
+        self._looked_up(kind, config, data is not None)
+        return data
+
+    def _read(self, kind: str, config: Mapping) -> dict | None:
         path = self._find(kind, config)
         if path is None:
             return None
@@ -173,6 +242,7 @@ class ResultStore:
         path = write_json_atomic(self.path(kind, config, label), record)
         if old is not None and old != path:
             old.unlink(missing_ok=True)
+        self._absent.get(kind, set()).discard(config_key(config))
         return record
 
     def get_or_compute(self, kind: str, config: Mapping, compute: Callable[[], object], label: str = ""):
@@ -192,6 +262,7 @@ class ResultStore:
             return None
         path = self._find(kind, config).with_suffix(".pt")
         if not path.is_file() or file_sha256(str(path), path.stat().st_mtime_ns) != data.get("artefact_sha256"):
+            self._looked_up(kind, config, False)
             return None
         return path
 

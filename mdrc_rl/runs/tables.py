@@ -23,19 +23,23 @@ def _fmt(value) -> str:
 
 
 def format_metrics_table(rows: Sequence[dict], markdown: bool = False) -> str:
-    """A table with one row per result dict (scenario, controller, seed, metrics).
+    """A table with one row per result dict (scenario, controller, attack, defense, seed, metrics).
+
+    The attack and defense are the labels of ``run_episode``'s result (``none`` when absent),
+    so a printed ATT always says what it was measured under.
 
     Examples:
-        >>> print(format_metrics_table([{"scenario": "s", "controller": "c", "seed": 0,
-        ...     "att": 1.0, "att_bench": 0.5, "sumo_duration_arrived": 0.9, "throughput": 3,
-        ...     "mean_waiting_vehicles": 0.0, "awt": 0.0, "teleports": 0}], markdown=True))
-        | scenario | controller | seed | ATT (s) | ATT bench (s) | SUMO dur. arrived (s) | throughput | waiting veh. | AWT (s) | teleports |
-        |---|---|---|---|---|---|---|---|---|---|
-        | s | c | 0 | 1.0 | 0.5 | 0.9 | 3 | 0.0 | 0.0 | 0 |
+        >>> print(format_metrics_table([{"scenario": "s", "controller": "c", "attack": "gaussian_3.5",
+        ...     "defense": "mdrc", "seed": 0, "att": 1.0, "att_bench": 0.5, "sumo_duration_arrived": 0.9,
+        ...     "throughput": 3, "mean_waiting_vehicles": 0.0, "awt": 0.0, "teleports": 0}], markdown=True))
+        | scenario | controller | attack | defense | seed | ATT (s) | ATT bench (s) | SUMO dur. arrived (s) | throughput | waiting veh. | AWT (s) | teleports |
+        |---|---|---|---|---|---|---|---|---|---|---|---|
+        | s | c | gaussian_3.5 | mdrc | 0 | 1.0 | 0.5 | 0.9 | 3 | 0.0 | 0.0 | 0 |
     """
-    header = ["scenario", "controller", "seed"] + [h for _, h in COLUMNS]
+    header = ["scenario", "controller", "attack", "defense", "seed"] + [h for _, h in COLUMNS]
     body = [
-        [str(r.get("scenario")), str(r.get("controller")), str(r.get("seed"))]
+        [str(r.get("scenario")), str(r.get("controller")), str(r.get("attack", "none")), str(r.get("defense", "none")),
+         str(r.get("seed"))]
         + [_fmt(r.get(k, "")) for k, _ in COLUMNS]
         for r in rows
     ]

@@ -28,8 +28,9 @@ from mdrc_rl.runs.grid import mean_std, run_grid, scenario_spec
 from mdrc_rl.runs.store import ResultStore, canonical
 from mdrc_rl.scenarios.load import scenario_label
 from mdrc_rl.studies.attacks_report import describe
-from mdrc_rl.studies.figures import save_figure
+from mdrc_rl.studies.figures import figures_dir, save_figure
 from mdrc_rl.studies.recovery_report import blind_gaps, closed_loop_defenses
+from mdrc_rl.studies.render_only import require_records
 
 
 def controller_from_spec(spec: str) -> dict:
@@ -340,8 +341,10 @@ def report(store: ResultStore, cfg, command: str) -> str:
                   env, cfg.progress, not cfg.render_only)  # fmt: skip
     check = OmegaConf.to_container(cfg.seed_check, resolve=True) if cfg.get("seed_check") else {}
     checked = run_seed_check(store, check, attack_controllers, cfg.defense, env, cfg.progress, not cfg.render_only)
+    if cfg.render_only:
+        require_records(command, store)
     attacks = [option_from_spec("attack", s) for s in cfg.attacks]
-    text = render(info, controllers, attack_controllers, attacks, list(cfg.seeds), results, cfg.figures_dir, command,
+    text = render(info, controllers, attack_controllers, attacks, list(cfg.seeds), results, figures_dir(cfg), command,
                   cfg.defense)  # fmt: skip
     return text + "\n".join(["", *seed_check_table(check, checked, attack_controllers, cfg.defense)]) if check else text
 
@@ -364,10 +367,11 @@ class AnyCityReportCommand(ReportCommand):
     seed_check: dict[str, Any] = field(default_factory=dict)
     """Optional {city, seeds, attacks}: one city's attack-controller cells on more seeds, undefended and with each
     closed-loop defense, with blind - oracle seed by seed (a section of its own); empty: none."""
-    figures_dir: str = "docs/results/figures"
+    figures_dir: str | None = None
+    """Where the figures are written; None: ``figures/`` beside ``report``."""
     report: str = "docs/results/any_city.md"
     render_only: bool = False
-    """Write the report from the records so far; run nothing."""
+    """Write the report from the store alone: run, train and collect nothing; refused when a record is missing."""
 
 
 def _run(cfg, command_line: str) -> str:

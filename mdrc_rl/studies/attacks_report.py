@@ -22,6 +22,8 @@ from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
 from mdrc_rl.runs.grid import mean_std, run_grid
 from mdrc_rl.runs.store import ResultStore, canonical
 from mdrc_rl.scenarios.load import scenario_label
+from mdrc_rl.studies.figures import figures_dir as figures_of
+from mdrc_rl.studies.render_only import require_records
 
 
 def describe(cfg: dict) -> str:
@@ -156,8 +158,10 @@ def render(scenarios, controllers, attacks, seeds, results, figures_dir, command
 def report(store: ResultStore, scenarios: Sequence[str], controllers: Sequence[str], attack_specs: Sequence[str],
            seeds: Sequence[int], figures_dir: str | Path, command: str, env=None, progress: bool = True,
            compute: bool = True) -> str:  # fmt: skip
-    """Run the missing episodes (unless ``compute=False``), then render the report."""
+    """Run the missing episodes (unless ``compute=False``: then every one must be in the store), then render the report."""
     attacks, results = run(store, scenarios, controllers, attack_specs, seeds, env, progress, compute)
+    if not compute:
+        require_records(command, store)
     return render(scenarios, controllers, attacks, seeds, results, figures_dir, command)
 
 
@@ -171,10 +175,11 @@ class AttacksReportCommand(ReportCommand):
     attacks: list[str] = MISSING
     """Attack specs: an option of the attack group with changes, ``name:key=value,key=value``."""
     seeds: list[int] = MISSING
-    figures_dir: str = "docs/results/figures"
+    figures_dir: str | None = None
+    """Where the figures are written; None: ``figures/`` beside ``report``."""
     report: str = "docs/results/attacks.md"
     render_only: bool = False
-    """Write the report from the records so far; run nothing."""
+    """Write the report from the store alone: run, train and collect nothing; refused when a record is missing."""
 
 
 def _run(cfg, command_line: str) -> str:
@@ -183,7 +188,7 @@ def _run(cfg, command_line: str) -> str:
     for c in cfg.controllers:
         required_features(c)
     return report(ResultStore(cfg.store), list(cfg.scenarios), list(cfg.controllers), list(cfg.attacks), list(cfg.seeds),
-                  cfg.figures_dir, command_line, env=OmegaConf.to_container(cfg.env, resolve=True), progress=cfg.progress,
+                  figures_of(cfg), command_line, env=OmegaConf.to_container(cfg.env, resolve=True), progress=cfg.progress,
                   compute=not cfg.render_only)  # fmt: skip
 
 

@@ -30,6 +30,7 @@ from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
 from mdrc_rl.runs.grid import mean_std, run_grid
 from mdrc_rl.runs.store import ResultStore, canonical
 from mdrc_rl.studies.attacks_report import describe
+from mdrc_rl.studies.render_only import require_records
 
 
 def _attack(spec) -> dict:
@@ -507,12 +508,15 @@ def _verdict(cfg, scenario: str, controller: str, title: str, row: dict, base: f
 def report(store: ResultStore, cfg, command: str) -> str:
     """Run what is missing (unless ``render_only``), then render."""
     results = run(cfg, store, compute=not cfg.render_only)
+    jam = jam_fidelity(cfg, store, compute=not cfg.render_only)
+    if cfg.render_only:
+        require_records(command, store)
     calib = calibration(sorted(Path(cfg.store, "trajectories").glob(f"*__{cfg.calibration_controller}__seeds0--*.pt"))) \
         if cfg.calibration_controller else {}
     residuals = forecast_residuals([p for c in cfg.get("residual_recordings", []) for p in
                                     sorted(Path(cfg.store, "trajectories").glob(f"{c}__seeds0--*.pt"))]) \
         if cfg.get("residual_recordings") else {}  # fmt: skip
-    return render(cfg, results, command, calib, jam_fidelity(cfg, store, compute=not cfg.render_only), residuals)
+    return render(cfg, results, command, calib, jam, residuals)
 
 
 @dataclass
@@ -558,6 +562,7 @@ class BlindReportCommand(ReportCommand):
     """The estimate's calibration uses the store's recordings of this controller (seed 0)."""
     report: str = "docs/results/blind.md"
     render_only: bool = False
+    """Write the report from the store alone: run, train and collect nothing; refused when a record is missing."""
 
 
 def _run(cfg, command_line: str) -> str:

@@ -22,6 +22,7 @@ from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
 from mdrc_rl.controllers import learned
 from mdrc_rl.runs.grid import mean_std, run_grid
 from mdrc_rl.runs.store import ResultStore
+from mdrc_rl.studies.figures import figures_dir
 
 METRICS = ("att", "att_bench", "throughput", "mean_waiting_vehicles")
 
@@ -130,12 +131,13 @@ class ControllersReportCommand(ReportCommand):
     seeds: list[int] = MISSING
     reference: list[str] = MISSING
     """Rule-based controllers evaluated beside the learned ones."""
-    figures_dir: str = "docs/results/figures"
+    figures_dir: str | None = None
+    """Where the figures are written; None: ``figures/`` beside ``report``."""
     report: str = "docs/results/controllers.md"
 
 
 def _run(cfg, command_line: str) -> str:
-    return render(ResultStore(cfg.store), list(cfg.seeds), list(cfg.reference), cfg.figures_dir, command_line,
+    return render(ResultStore(cfg.store), list(cfg.seeds), list(cfg.reference), figures_dir(cfg), command_line,
                   env=OmegaConf.to_container(cfg.env, resolve=True), progress=cfg.progress)  # fmt: skip
 
 

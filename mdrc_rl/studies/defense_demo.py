@@ -21,7 +21,7 @@ import torch
 from omegaconf import MISSING
 
 from mdrc_rl import keys
-from mdrc_rl.configs.commands import STORE, Command, EpisodesCommand, group_defaults
+from mdrc_rl.configs.commands import Command, EpisodesCommand, group_defaults
 from mdrc_rl.configs.groups import ControllerConfig
 from mdrc_rl.io import write_json_atomic, write_text_atomic
 
@@ -179,8 +179,11 @@ class DefenseDemoCommand(EpisodesCommand):
     seed: int = 0
     retrain: bool = False
     """Train the recovery model on the city ``defense.model`` names instead of loading the shipped one."""
-    store: str = STORE
-    out_dir: str = "docs/results/demo"
+    store: str = "runs/store"
+    """Where the episode records go (git-ignored; the published copy's are in ``docs/results/store``)."""
+    out_dir: str = "runs/demo"
+    """Where demo.md, .json and the PNG go (git-ignored, so a fresh clone stays clean); the published copy
+    is ``docs/results/demo``, made with ``out_dir=docs/results/demo store=docs/results/store``."""
 
 
 def _run(cfg, command_line: str) -> str:

@@ -35,6 +35,7 @@ from mdrc_rl.runs.store import ResultStore, canonical
 from mdrc_rl.studies.attacks_report import describe
 from mdrc_rl.studies.meta_report import fidelity_cell
 from mdrc_rl.studies.recovery_report import run_fidelity
+from mdrc_rl.studies.render_only import require_records
 
 #: The closed-loop column of MDRC estimating the noise level, compared cell by cell with oracle ``mdrc``.
 BLIND = "mdrc blind"
@@ -84,12 +85,12 @@ def city_defenses(cfg, models: dict[str, str]) -> dict[str, str]:
     return out
 
 
-def run(cfg, store: ResultStore, compute: bool = True) -> dict:
+def run(cfg, store: ResultStore, compute: bool = True, model_store: ResultStore | None = None) -> dict:
     """Per city: its models, defenses, fidelity results and closed-loop episodes."""
     from omegaconf import OmegaConf
 
     env = OmegaConf.to_container(cfg.env, resolve=True)
-    model_store = ResultStore(cfg.model_store)
+    model_store = model_store or ResultStore(cfg.model_store)
     out = {}
     for city in cfg.cities:
         models = city_models(cfg, city, model_store, train=compute)
@@ -275,7 +276,11 @@ def _summary(cfg, cells: dict, attacks: list[dict], ids: dict, labels: list[str]
 
 def report(store: ResultStore, cfg, command: str) -> str:
     """Run what is missing (unless ``render_only``), then render."""
-    return render(cfg, run(cfg, store, compute=not cfg.render_only), command)
+    model_store = ResultStore(cfg.model_store)
+    runs = run(cfg, store, compute=not cfg.render_only, model_store=model_store)
+    if cfg.render_only:  # fidelity_only renders the closed-loop episodes the store has
+        require_records(command, store, model_store, ignore=("episode",) if cfg.fidelity_only else ())
+    return render(cfg, runs, command)
 
 
 @dataclass
@@ -313,6 +318,7 @@ class DefensesReportCommand(ReportCommand):
     fidelity_only: bool = False
     """Skip the closed-loop episodes (render what the store has)."""
     render_only: bool = False
+    """Write the report from the store alone: run, train and collect nothing; refused when a record is missing."""
     report: str = "docs/results/defenses.md"
 
 

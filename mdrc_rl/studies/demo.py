@@ -21,7 +21,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mdrc_rl.configs.commands import STORE, Command
+from mdrc_rl.configs.commands import Command
 from mdrc_rl.configs.groups import EnvConfig
 from mdrc_rl.io import write_json_atomic, write_text_atomic
 
@@ -157,9 +157,12 @@ class DemoCommand:
     workers: int = 2
     """Cities collected at once (one process each)."""
     buffers: str = "runs/buffers"
-    store: str = STORE
+    store: str = "runs/store"
+    """Where the episode records go (git-ignored; the published copy's are in ``docs/results/store``)."""
     model_store: str = "runs/store"
-    out_dir: str = "docs/results/demo"
+    out_dir: str = "runs/demo"
+    """Where meta_demo.md, .json and .png go (git-ignored, so a fresh clone stays clean); the published copy
+    is ``docs/results/demo``, made with ``out_dir=docs/results/demo store=docs/results/store``."""
     progress: bool = True
 
 

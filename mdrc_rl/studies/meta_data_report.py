@@ -38,6 +38,7 @@ from mdrc_rl.studies.attacks_report import describe
 from mdrc_rl.studies.meta_models import city_recording, meta_model, meta_model_of, train_artefact
 from mdrc_rl.studies.meta_report import fidelity_cell
 from mdrc_rl.studies.recovery_report import run_fidelity
+from mdrc_rl.studies.render_only import require_records
 
 
 def wide_buffers(cfg, sources, progress: bool, collect_missing: bool = True) -> list[tuple[dict, Path]]:
@@ -72,7 +73,7 @@ def rescaled_model(store: ResultStore, base: Path, target, cfg, train: bool = Tr
     from mdrc_rl.trainers.recovery_trainer import training_windows
     from mdrc_rl.trainers.windows import rescaled
 
-    rec, path = city_recording(store, target, int(cfg.data_seed), cfg.progress)
+    rec, path = city_recording(store, target, int(cfg.data_seed), cfg.progress, collect=train)
     shots = FewShotConfig(samples=int(cfg.samples), steps=0, eval_seeds=list(cfg.seeds))
     key = {"method": "rescaled", "base": checkpoint_sha256(base), "target": rec, "samples": int(cfg.samples)}
 
@@ -246,7 +247,10 @@ def _episode_text(episode) -> str:
 
 def report(store: ResultStore, cfg, command: str) -> str:
     """Run what is missing (unless ``render_only``), then render."""
-    runs = run(cfg, store, ResultStore(cfg.model_store), compute=not cfg.render_only)
+    model_store = ResultStore(cfg.model_store)
+    runs = run(cfg, store, model_store, compute=not cfg.render_only)
+    if cfg.render_only:
+        require_records(command, store, model_store)
     return render(cfg, runs, command)
 
 
@@ -281,6 +285,7 @@ class MetaDataReportCommand(ReportCommand):
     model_store: str = "runs/store"
     report: str = "docs/results/meta_data.md"
     render_only: bool = False
+    """Write the report from the store alone: run, train and collect nothing; refused when a record is missing."""
 
 
 def _run(cfg, command_line: str) -> str:

@@ -26,10 +26,10 @@ KIND = "recovery_model"
 RECORDED_BY = "advanced_max_pressure"
 
 
-def city_recording(store: ResultStore, city, seed: int, progress: bool = True) -> tuple[dict, Path]:
-    """A city's clean recording config and file (collected into ``store`` when missing)."""
+def city_recording(store: ResultStore, city, seed: int, progress: bool = True, collect: bool = True) -> tuple[dict, Path]:
+    """A city's clean recording config and file (collected into ``store`` when missing, unless not ``collect``)."""
     config = recording_config(city, RECORDED_BY, [seed])
-    return config, recording(store, config, progress=progress)
+    return config, recording(store, config, progress=progress, collect=collect)
 
 
 def _settings(config) -> dict:
@@ -57,7 +57,7 @@ def train_artefact(store: ResultStore, key: dict, label: str, fit, train: bool =
 def meta_model(store: ResultStore, method: str, sources: list, seed: int, config_kwargs: dict, progress: bool = True,
                train: bool = True) -> Path:  # fmt: skip
     """A Reptile (``method="reptile"``) or pooled (``"pooled"``) model of the source cities' recordings of ``seed``."""
-    recordings = [city_recording(store, s, seed, progress) for s in sources]
+    recordings = [city_recording(store, s, seed, progress, collect=train) for s in sources]
     label = f"{method}__{'+'.join(scenario_label(s) for s in sources)}"
     return meta_model_of(store, method, recordings, config_kwargs, label, progress, train)
 
@@ -89,7 +89,7 @@ def target_model(store: ResultStore, target, seed: int, config_kwargs: dict, pro
 
     from mdrc_rl.trainers.recovery_trainer import RecoveryTrainConfig, RecoveryTrainer
 
-    rec, path = city_recording(store, target, seed, progress)
+    rec, path = city_recording(store, target, seed, progress, collect=train)
     probe = RecoveryTrainConfig(data=str(path), **config_kwargs)
     key = {"method": "target", "sources": [rec], "settings": _settings(probe)}
 
@@ -106,7 +106,7 @@ def target_model(store: ResultStore, target, seed: int, config_kwargs: dict, pro
 def few_shot_model(store: ResultStore, base: Path | str, target, seed: int, fewshot_kwargs: dict, progress: bool = True,
                    train: bool = True) -> Path:  # fmt: skip
     """``base`` adapted on K samples of the target's recording of ``seed``; ``base="scratch"``: from a fresh model."""
-    rec, path = city_recording(store, target, seed, progress)
+    rec, path = city_recording(store, target, seed, progress, collect=train)
     return few_shot_model_of(store, base, rec, path, fewshot_kwargs, scenario_label(target), train)
 
 

@@ -35,9 +35,10 @@ from mdrc_rl.runs.store import ResultStore, canonical
 from mdrc_rl.scenarios.load import scenario_label
 from mdrc_rl.studies.any_city_report import controller_from_spec, controller_title
 from mdrc_rl.studies.attacks_report import describe
-from mdrc_rl.studies.figures import save_figure
+from mdrc_rl.studies.figures import figures_dir, save_figure
 from mdrc_rl.studies.meta_models import few_shot_model, meta_model, target_model
 from mdrc_rl.studies.recovery_report import blind_spec, run_fidelity
+from mdrc_rl.studies.render_only import require_records
 
 
 def models(cfg, held: dict, model_store: ResultStore, progress: bool, train: bool = True) -> dict[str, str]:
@@ -210,9 +211,9 @@ def render(cfg, runs: dict, command: str) -> str:
         lines += _closed_loop(cfg, run_, target, seeds)
         lines += _verdict(cfg, run_, target, ids, attacks)
     if shot_plot:
-        figure = plot_shots(shot_plot, list(cfg.shots), Path(cfg.figures_dir) / "meta_fewshot.png")
+        figure = plot_shots(shot_plot, list(cfg.shots), figures_dir(cfg) / "meta_fewshot.png")
         lines += [f"![Fidelity MAE under {describe(option_from_spec('attack', cfg.fidelity_attacks[0]))} vs K]"
-                  f"({figure.relative_to(Path(cfg.figures_dir).parent).as_posix()})", ""]  # fmt: skip
+                  f"({figure.relative_to(figures_dir(cfg).parent).as_posix()})", ""]  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
@@ -304,7 +305,10 @@ def _verdict(cfg, run_: dict, target: str, ids: dict, attacks) -> list[str]:
 
 def report(store: ResultStore, cfg, command: str) -> str:
     """Run what is missing (unless ``render_only``), then render."""
-    runs = run(cfg, store, ResultStore(cfg.model_store), list(cfg.only) or None, compute=not cfg.render_only)
+    model_store = ResultStore(cfg.model_store)
+    runs = run(cfg, store, model_store, list(cfg.only) or None, compute=not cfg.render_only)
+    if cfg.render_only:
+        require_records(command, store, model_store)
     return render(cfg, runs, command)
 
 
@@ -339,9 +343,11 @@ class MetaReportCommand(ReportCommand):
     fewshot_steps: int = 300
     model_store: str = "runs/store"
     """Where the trained models are kept (artefacts keyed by their training)."""
-    figures_dir: str = "docs/results/figures"
+    figures_dir: str | None = None
+    """Where the figures are written; None: ``figures/`` beside ``report``."""
     report: str = "docs/results/meta.md"
     render_only: bool = False
+    """Write the report from the store alone: run, train and collect nothing; refused when a record is missing."""
 
 
 def _run(cfg, command_line: str) -> str:

@@ -1,0 +1,41 @@
+"""Rendering a report from its records alone (``render_only``): refused when any is missing.
+
+Every committed page is rendered from a store that holds each record it shows, so a record
+missing under ``render_only`` means another store, changed settings or a grid not computed
+yet; a page of "–" cells would only hide that. The error says how many records of how many
+are missing and the command that computes them.
+
+Examples:
+    >>> compute_command("mdrc attacks-report store=/tmp/s --render-only --quiet")
+    'mdrc attacks-report store=/tmp/s --quiet'
+"""
+
+from __future__ import annotations
+
+from mdrc_rl.runs.store import ResultStore
+
+
+def compute_command(command: str) -> str:
+    """The command line as typed, less what makes it render only."""
+    return " ".join(t for t in command.split() if t != "--render-only" and not t.lstrip("+").startswith("render_only="))
+
+
+def require_records(command: str, *stores: ResultStore, ignore: tuple[str, ...] = ()) -> None:
+    """``ValueError`` when a store lacks a record the report asked it for (kinds in ``ignore`` aside).
+
+    Call it after the report has read what it shows and before anything is drawn or written.
+    """
+    lacking, absent_total, asked_total = [], 0, 0
+    for store in stores:
+        for kind, (absent, asked) in store.absent().items():
+            if kind in ignore:
+                continue
+            absent_total, asked_total = absent_total + absent, asked_total + asked
+            if absent:
+                lacking.append(f"{absent} of {asked} {kind} records of {store.root}")
+    if lacking:
+        raise ValueError(
+            f"render_only: {absent_total} of the {asked_total} records this report reads are missing "
+            f"({'; '.join(lacking)}), so nothing was written; compute them with `{compute_command(command)}` "
+            "or give store= a store that holds them"
+        )
