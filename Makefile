@@ -28,4 +28,4 @@ test: $(STAMP)
 	$(PY) -m pytest -q
 
 lint: $(STAMP)
-	$(VENV)/bin/ruff check mdrc_rl tests benchmarks
+	$(VENV)/bin/ruff check mdrc_rl tests benchmarks scripts

@@ -14,7 +14,13 @@ import pytest
 from mdrc_rl.cli import all_commands, command_flags, main
 from mdrc_rl.configs import ATTACK_OPTIONS, attack_config, option_class
 from mdrc_rl.configs.groups import GainAttackConfig
-from mdrc_rl.transforms.attacks import ATTACKS, GainAttack, attack_label, make_attack, register_attack
+from mdrc_rl.transforms.attacks import (
+    ATTACKS,
+    GainAttack,
+    attack_label,
+    make_attack,
+    register_attack,
+)
 from mdrc_rl.transforms.defense_factory import noise_std_of, robustlight_depth
 
 REPO = Path(__file__).resolve().parents[1]
