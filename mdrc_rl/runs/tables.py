@@ -44,10 +44,32 @@ def format_metrics_table(rows: Sequence[dict], markdown: bool = False) -> str:
         for r in rows
     ]
     if markdown:
-        lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-        lines += ["| " + " | ".join(row) + " |" for row in body]
-        return "\n".join(lines)
+        return "\n".join(markdown_table(header, body))
     widths = [max(len(h), *(len(row[i]) for row in body)) for i, h in enumerate(header)]
     lines = ["  ".join(h.rjust(w) for h, w in zip(header, widths, strict=True))]
     lines += ["  ".join(c.rjust(w) for c, w in zip(row, widths, strict=True)) for row in body]
     return "\n".join(lines)
+
+
+def table_row(cells: Sequence) -> str:
+    """One Markdown table row: ``| a | b |`` (an empty cell is ``| |``).
+
+    Examples:
+        >>> table_row(["jinan_1", 3, ""])
+        '| jinan_1 | 3 | |'
+    """
+    return "|" + "".join(f" {c} |" if str(c) != "" else " |" for c in cells)
+
+
+def markdown_table(header: Sequence, rows: Sequence[Sequence]) -> list[str]:
+    """The lines of a Markdown table: the header, the separator, a line per row of cells.
+
+    Every report's tables are made here, so they share one format.
+
+    Examples:
+        >>> print("\\n".join(markdown_table(["attack", "ATT (s)"], [["gaussian 3.5", "316.5 ± 1.0"]])))
+        | attack | ATT (s) |
+        |---|---|
+        | gaussian 3.5 | 316.5 ± 1.0 |
+    """
+    return [table_row(header), "|" + "---|" * len(header), *(table_row(r) for r in rows)]

@@ -21,6 +21,7 @@ from mdrc_rl.configs import option_from_spec
 from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
 from mdrc_rl.runs.grid import mean_std, run_grid
 from mdrc_rl.runs.store import ResultStore, canonical
+from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.scenarios.load import scenario_label
 from mdrc_rl.studies.figures import figures_dir as figures_of
 from mdrc_rl.studies.render_only import require_records
@@ -133,7 +134,7 @@ def render(scenarios, controllers, attacks, seeds, results, figures_dir, command
     order = [{"name": "none"}, *attacks]
     for scenario in scenarios:
         present = [c for c in controllers if (scenario, c, clean_key) in groups]
-        lines += [f"## {scenario}", "", "| attack | " + " | ".join(present) + " |", "|---|" + "---|" * len(present)]
+        table = []
         for a in order:
             key = canonical(a)
             cells = []
@@ -148,8 +149,8 @@ def render(scenarios, controllers, attacks, seeds, results, figures_dir, command
                 if len(rows) < len(seeds):
                     cell += f" [{len(rows)} seed{'s' if len(rows) > 1 else ''}]"
                 cells.append(cell)
-            lines.append(f"| {describe(a)} | " + " | ".join(cells) + " |")
-        lines.append("")
+            table.append([describe(a), *cells])
+        lines += [f"## {scenario}", "", *markdown_table(["attack", *present], table), ""]
     figure = plot_ratios(means, scenarios, controllers, attacks, Path(figures_dir) / "attacks_ratio.png")
     lines += [f"![ATT under attack / clean ATT]({Path(figure).relative_to(Path(figures_dir).parent).as_posix()})", ""]
     return "\n".join(lines) + "\n"

@@ -12,6 +12,7 @@ from omegaconf import MISSING, OmegaConf
 from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
 from mdrc_rl.runs.grid import run_grid, summarize
 from mdrc_rl.runs.store import ResultStore
+from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.scenarios.load import scenario_label
 
 #: The paper's FixedTime figures (CityFlow, benchmark ATT convention), DESIGN.md.
@@ -66,18 +67,18 @@ def render(results: Sequence[dict], command: str, scenarios: Sequence[str], cont
         "waiting time (speed < 0.1 m/s) per vehicle that entered; teleports are SUMO's",
         "jam resolutions (300 s threshold).",
         "",
-        "| scenario | controller | seeds | ATT (s) | ATT bench (s) | throughput | waiting veh. | AWT (s) | teleports | s / episode |",
-        "|---|---|---|---|---|---|---|---|---|---|",
     ]
+    head = ["scenario", "controller", "seeds", "ATT (s)", "ATT bench (s)", "throughput", "waiting veh.", "AWT (s)", "teleports",
+            "s / episode"]  # fmt: skip
+    rows = []
     for scenario in scenarios:
         for controller in controllers:
             row = table.get((scenario, controller))
             if row is None:
-                lines.append(f"| {scenario} | {controller} | not run | | | | | | | |")
+                rows.append([scenario, controller, "not run", *[""] * 7])
                 continue
-            seeds = ",".join(map(str, row["seeds"]))
-            cells = " | ".join(row[m] for m in METRICS)
-            lines.append(f"| {scenario} | {controller} | {seeds} | {cells} | {row['wall_seconds']:.0f} |")
+            rows.append([scenario, controller, ",".join(map(str, row["seeds"])), *(row[m] for m in METRICS), f"{row['wall_seconds']:.0f}"])
+    lines += markdown_table(head, rows)
     lines += [
         "",
         "## Beside the paper's CityFlow figures",
@@ -85,17 +86,16 @@ def render(results: Sequence[dict], command: str, scenarios: Sequence[str], cont
         "The paper ran CityFlow; we run SUMO, which models car following, lane changes and",
         "junction conflicts in more detail, so absolute seconds differ: compare ratios.",
         "",
-        "| scenario | FixedTime ATT bench, ours (SUMO) | FixedTime, paper (CityFlow) | FixedTime ATT, ours | FixedTime ATT, CityFlow's own | MaxPressure ATT bench, ours | MaxPressure, CityFlow |",
-        "|---|---|---|---|---|---|---|",
     ]
+    head = ["scenario", "FixedTime ATT bench, ours (SUMO)", "FixedTime, paper (CityFlow)", "FixedTime ATT, ours",
+            "FixedTime ATT, CityFlow's own", "MaxPressure ATT bench, ours", "MaxPressure, CityFlow"]  # fmt: skip
+    rows = []
     for scenario, paper in PAPER_FIXED_TIME_BENCH.items():
         ft = table.get((scenario, "fixed_time"), {})
         mp = table.get((scenario, "max_pressure"), {})
-        lines.append(
-            f"| {scenario} | {ft.get('att_bench', '-')} | {paper:.2f} | {ft.get('att', '-')} | "
-            f"{CITYFLOW_FIXED_TIME_ATT[scenario]:.1f} | {mp.get('att_bench', '-')} | "
-            f"{CITYFLOW_MAX_PRESSURE_BENCH[scenario]:.2f} |"
-        )
+        rows.append([scenario, ft.get("att_bench", "-"), f"{paper:.2f}", ft.get("att", "-"), f"{CITYFLOW_FIXED_TIME_ATT[scenario]:.1f}",
+                     mp.get("att_bench", "-"), f"{CITYFLOW_MAX_PRESSURE_BENCH[scenario]:.2f}"])  # fmt: skip
+    lines += markdown_table(head, rows)
     return "\n".join(lines) + "\n"
 
 

@@ -22,6 +22,7 @@ from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
 from mdrc_rl.controllers import learned
 from mdrc_rl.runs.grid import mean_std, run_grid
 from mdrc_rl.runs.store import ResultStore
+from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.studies.figures import figures_dir
 
 METRICS = ("att", "att_bench", "throughput", "mean_waiting_vehicles")
@@ -98,10 +99,8 @@ def render(
         lines += [
             f"## {scenario}",
             "",
-            "| controller | ATT (s) | ATT bench (s) | throughput | waiting veh. | ATT / Adv-MP | rounds × updates | training wall-clock |",
-            "|---|---|---|---|---|---|---|---|",
         ]
-        histories, references = {}, {}
+        histories, references, table = {}, {}, []
         for controller in (*reference, *[c for s, c, _ in runs if s == scenario]):
             if controller not in rows:
                 continue
@@ -116,7 +115,9 @@ def render(
                 histories[controller] = json.loads(config.get("history", "[]"))
             else:
                 references[controller] = statistics.fmean(r["att"] for r in rows[controller])
-            lines.append(f"| {controller} | {' | '.join(cells)} | {ratio:.3f} | {rounds} | {wall} |")
+            table.append([controller, *cells, f"{ratio:.3f}", rounds, wall])
+        lines += markdown_table(["controller", "ATT (s)", "ATT bench (s)", "throughput", "waiting veh.", "ATT / Adv-MP",
+                                 "rounds × updates", "training wall-clock"], table)  # fmt: skip
         figure = plot_learning_curves(scenario, histories, references, Path(figures_dir) / f"learning_{scenario}.png")
         lines += ["", "Training curves are ATT of the epsilon-greedy training episodes (epsilon >= 0.2), so",
                   "they sit above the greedy evaluation in the table.", f"![learning curves]({Path(figure).relative_to(Path(figures_dir).parent).as_posix()})", ""]

@@ -24,6 +24,7 @@ from mdrc_rl import keys
 from mdrc_rl.configs.commands import Command, EpisodesCommand, group_defaults
 from mdrc_rl.configs.groups import ControllerConfig
 from mdrc_rl.io import write_json_atomic, write_text_atomic
+from mdrc_rl.runs.tables import markdown_table
 
 CONTROLLER = "advanced_max_pressure"
 
@@ -122,13 +123,14 @@ def run_demo(cfg, command: str = "mdrc defense-demo") -> str:
         f"Defense settings: {_settings(defense)}{_oracle_note(defense)}",
         f"The records are in the result store `{c['store']}`.",
         "",
-        "| run | ATT (s) | ATT bench (s) | throughput | ATT / clean | sensor MAE seen by the controller | recovery ms / decision |",
-        "|---|---|---|---|---|---|---|",
     ]
+    table = []
     for label, r in runs:
         mae = f"{r['observed_mae']:.2f}" if "observed_mae" in r else "0"
         ms = f"{1e3 * r['defense_seconds_per_decision']:.1f}" if "defense_seconds_per_decision" in r else "–"
-        lines.append(f"| {label} | {r['att']:.1f} | {r['att_bench']:.1f} | {r['throughput']} | {r['att'] / clean_att:.3f} | {mae} | {ms} |")
+        table.append([label, f"{r['att']:.1f}", f"{r['att_bench']:.1f}", r["throughput"], f"{r['att'] / clean_att:.3f}", mae, ms])
+    lines += markdown_table(["run", "ATT (s)", "ATT bench (s)", "throughput", "ATT / clean", "sensor MAE seen by the controller",
+                             "recovery ms / decision"], table)  # fmt: skip
     lines += ["", f"![recovered vs clean vs received]({figure.name})", ""]
     text = "\n".join(lines) + "\n"
     write_json_atomic(out_dir / "demo.json", [dict(r, run=label) for label, r in runs])

@@ -24,6 +24,7 @@ from pathlib import Path
 from mdrc_rl.configs.commands import Command
 from mdrc_rl.configs.groups import EnvConfig
 from mdrc_rl.io import write_json_atomic, write_text_atomic
+from mdrc_rl.runs.tables import markdown_table
 
 CONTROLLER = "advanced_max_pressure"
 
@@ -117,12 +118,10 @@ def run_meta_demo(cfg, command: str = "mdrc demo") -> str:
         "MDRC runs with the **oracle** noise level (the attack's scale); with it, MDRC on a clean run changes nothing,",
         "so the clean row has no defended column.",
         "",
-        "| attack | defense | ATT (s) | / clean | recovery (ms / decision) |",
-        "|---|---|---|---|---|",
     ]
-    for r in rows:
-        ms = f"{r['recovery_ms']:.1f}" if r["defense"] not in ("none", "undefended") else "–"
-        lines.append(f"| {r['attack']} | {r['defense']} | {r['att']:.1f} | {r['att'] / clean:.2f} | {ms} |")
+    table = [[r["attack"], r["defense"], f"{r['att']:.1f}", f"{r['att'] / clean:.2f}",
+              f"{r['recovery_ms']:.1f}" if r["defense"] not in ("none", "undefended") else "–"] for r in rows]  # fmt: skip
+    lines += markdown_table(["attack", "defense", "ATT (s)", "/ clean", "recovery (ms / decision)"], table)
     lines += ["", "Wall clock of this run (s; a rerun reuses collected buffers, trained models and stored episodes): "
               + ", ".join(f"{k} {v:.0f}" for k, v in timings.items()) + ".", ""]  # fmt: skip
     if figure is not None:

@@ -34,6 +34,7 @@ from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
 from mdrc_rl.runs.episode import Fidelity
 from mdrc_rl.runs.grid import defense_identity, mean_std, run_grid
 from mdrc_rl.runs.store import ResultStore, canonical
+from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.scenarios.load import scenario_label
 from mdrc_rl.transforms import attack_label, make_attack
 
@@ -207,14 +208,14 @@ def render(fidelity: dict, closed: list[dict], scenarios, attack_specs, closed_s
         "",
     ]
     for scenario in scenarios:
-        lines += [f"### {scenario}", "", "| attack | " + " | ".join(columns) + " |", "|---|" + "---|" * len(columns)]
+        table = []
         for a in attacks:
             cells = []
             for d in columns.values():
                 r = fidelity.get((scenario, canonical(a), d))
                 cells.append("–" if r is None else f"{r['observed_mae']:.2f} / {r['observed_rmse']:.2f} / {r['observed_psnr']:.1f}")
-            lines.append(f"| {describe(a)} | " + " | ".join(cells) + " |")
-        lines.append("")
+            table.append([describe(a), *cells])
+        lines += [f"### {scenario}", "", *markdown_table(["attack", *columns], table), ""]
     groups: dict = {}
     for r in closed:
         if r["seed"] in seeds:
@@ -232,8 +233,8 @@ def render(fidelity: dict, closed: list[dict], scenarios, attack_specs, closed_s
     ]
     none_key = canonical({"name": "none"})
     for scenario in scenarios:
-        header = " | ".join(f"{c} no defense | " + " | ".join(f"{c} + {label}" for label in closed_columns) for c in controllers)
-        lines += [f"### {scenario}", "", f"| attack | {header} |", "|---|" + "---|" * ((1 + len(closed_columns)) * len(controllers))]
+        header = [h for c in controllers for h in (f"{c} no defense", *(f"{c} + {label}" for label in closed_columns))]
+        table = []
         for a in [{"name": "none"}, *closed_attacks]:
             cells = []
             for c in controllers:
@@ -244,8 +245,8 @@ def render(fidelity: dict, closed: list[dict], scenarios, attack_specs, closed_s
                         cells.append("–")
                         continue
                     cells.append(f"{mean_std(att)} ({statistics.fmean(att) / statistics.fmean(clean):.2f}×)" + ("" if len(att) == len(seeds) else f" [{len(att)} seed]"))
-            lines.append(f"| {'clean' if a['name'] == 'none' else describe(a)} | " + " | ".join(cells) + " |")
-        lines.append("")
+            table.append(["clean" if a["name"] == "none" else describe(a), *cells])
+        lines += [f"### {scenario}", "", *markdown_table(["attack", *header], table), ""]
     lines += blind_gaps(groups, scenarios, controllers, closed_attacks, closed_columns)
     return "\n".join(lines) + "\n"
 
