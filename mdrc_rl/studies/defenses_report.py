@@ -32,6 +32,7 @@ from mdrc_rl.configs import option_from_spec
 from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
 from mdrc_rl.runs.grid import defense_identity, mean_std, run_grid
 from mdrc_rl.runs.store import ResultStore, canonical
+from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.studies.attacks_report import describe
 from mdrc_rl.studies.meta_report import fidelity_cell
 from mdrc_rl.studies.recovery_report import run_fidelity
@@ -148,19 +149,19 @@ def largest_gap(pairs: list[tuple[str, float, float]]) -> tuple[str, float] | No
     return label, 100.0 * (blind - oracle) / oracle
 
 
-def _training_cost(models: dict[str, str]) -> list[str]:
+def _training_cost(models: dict[str, str]) -> list[list[str]]:
     """A row per model: its file and its training time (the store's record, else the checkpoint's provenance)."""
     from mdrc_rl.diffusion.checkpoint import read_recovery, recovery_path
 
-    lines = []
+    rows = []
     for label, model in models.items():
         path = recovery_path(model)
         record = path.with_suffix(".json")
         seconds = json.loads(record.read_text()).get("result", {}).get("train_seconds") if record.is_file() else None
         if seconds is None and path.is_file():
             seconds = read_recovery(path).get("extra", {}).get("train_seconds")
-        lines.append(f"| {label} | `{path.name}` | {f'{seconds:.0f} s' if seconds else 'not recorded'} |")
-    return lines
+        rows.append([label, f"`{path.name}`", f"{seconds:.0f} s" if seconds else "not recorded"])
+    return rows
 
 
 def _bench_lines(path: Path) -> list[str]:
@@ -189,16 +190,14 @@ def render(cfg, runs: dict, command: str) -> str:
         "",
     ]
     for city, r in runs.items():
-        lines += [f"## {city}", "", "### Training cost", "", "| model | file | training |", "|---|---|---|"]
-        lines += _training_cost({"mdrc (shipped)": "jinan_2", **r["models"]}) + [""]
+        lines += [f"## {city}", "", "### Training cost", "",
+                  *markdown_table(["model", "file", "training"], _training_cost({"mdrc (shipped)": "jinan_2", **r["models"]})), ""]
         ids = {label: _plain(defense_identity(option_from_spec("defense", spec))) for label, spec in r["defenses"].items()}
-        lines += ["### Fidelity (MAE / RMSE / PSNR against the clean state; under masks, the failed channels' MAE)", "",
-                  "| defense | " + " | ".join(describe(a) for a in attacks) + " |", "|---|" + "---|" * len(attacks)]  # fmt: skip
         by_plain = {(k[1], _plain(json.loads(k[2]))): v for k, v in r["fidelity"].items()}
-        for label in r["defenses"]:
-            cells = [fidelity_cell(by_plain.get((canonical(a), ids[label])), a["name"] == "sensor_failure") for a in attacks]
-            lines.append(f"| {label} | " + " | ".join(cells) + " |")
-        lines.append("")
+        table = [[label, *(fidelity_cell(by_plain.get((canonical(a), ids[label])), a["name"] == "sensor_failure") for a in attacks)]
+                 for label in r["defenses"]]  # fmt: skip
+        lines += ["### Fidelity (MAE / RMSE / PSNR against the clean state; under masks, the failed channels' MAE)", "",
+                  *markdown_table(["defense", *(describe(a) for a in attacks)], table), ""]
         lines += _closed_tables(cfg, city, r, attacks, ids)
     lines += ["## Latency per control step", ""] + _bench_lines(Path(cfg.bench))
     return "\n".join(lines) + "\n"
@@ -214,9 +213,7 @@ def _closed_tables(cfg, city: str, r: dict, attacks: list[dict], ids: dict) -> l
         blind: list[tuple[str, float, float]] = []
         clean = cells.get((controller, canonical(option_from_spec("attack", "none")), none_id), [])
         base = statistics.fmean(clean) if clean else None
-        lines += [f"### Closed loop, {controller} (ATT s, mean ± std over seeds {', '.join(map(str, cfg.seeds))}; × clean)", "",
-                  f"Clean, undefended: {mean_std(clean) if clean else '–'} s.", "",
-                  "| attack | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]  # fmt: skip
+        table = []
         for a in attacks:
             row = []
             values = {}
@@ -234,8 +231,9 @@ def _closed_tables(cfg, city: str, r: dict, attacks: list[dict], ids: dict) -> l
                 gains["masks" if a["name"] == "sensor_failure" else "attacks"].append((values["mdrc"], values["robustlight"], clear))
                 if values["robustlight"] < values["mdrc"]:
                     row[labels.index("robustlight")] += " **RobustLight wins**" + ("" if clear else " (within the seed spread)")
-            lines.append(f"| {describe(a)} | " + " | ".join(row) + " |")
-        lines.append("")
+            table.append([describe(a), *row])
+        lines += [f"### Closed loop, {controller} (ATT s, mean ± std over seeds {', '.join(map(str, cfg.seeds))}; × clean)", "",
+                  f"Clean, undefended: {mean_std(clean) if clean else '–'} s.", "", *markdown_table(["attack", *labels], table), ""]  # fmt: skip
         for kind, pairs in gains.items():
             gain = mean_gain([(m, b) for m, b, _ in pairs])
             wins = sum(1 for m, b, clear in pairs if clear and m < b), sum(1 for m, b, clear in pairs if clear and b < m)
@@ -260,8 +258,7 @@ def _summary(cfg, cells: dict, attacks: list[dict], ids: dict, labels: list[str]
     kinds = {"attacks": [a for a in attacks if a["name"] != "sensor_failure"],
              "masks": [a for a in attacks if a["name"] == "sensor_failure"]}  # fmt: skip
     header = [f"{c}, {k}" for c in cfg.controllers for k in kinds]
-    lines = ["Mean ATT / clean over the cells every seed finished (their number in brackets):", "",
-             "| defense | " + " | ".join(header) + " |", "|---|" + "---|" * len(header)]  # fmt: skip
+    table = []
     for label in labels:
         row = []
         for controller in cfg.controllers:
@@ -270,8 +267,9 @@ def _summary(cfg, cells: dict, attacks: list[dict], ids: dict, labels: list[str]
                 ratios = [statistics.fmean(att) / statistics.fmean(clean) for a in group
                           if clean and len(att := cells.get((controller, canonical(a), ids[label]), [])) == len(cfg.seeds)]  # fmt: skip
                 row.append(f"{statistics.fmean(ratios):.3f}× ({len(ratios)})" if ratios else "–")
-        lines.append(f"| {label} | " + " | ".join(row) + " |")
-    return lines + [""]
+        table.append([label, *row])
+    return ["Mean ATT / clean over the cells every seed finished (their number in brackets):", "",
+            *markdown_table(["defense", *header], table), ""]
 
 
 def report(store: ResultStore, cfg, command: str) -> str:

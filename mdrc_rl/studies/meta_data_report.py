@@ -33,6 +33,7 @@ from mdrc_rl.configs import option_from_spec
 from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
 from mdrc_rl.runs.grid import defense_identity, mean_std, run_grid
 from mdrc_rl.runs.store import ResultStore, canonical, checkpoint_sha256
+from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.scenarios.load import scenario_label
 from mdrc_rl.studies.attacks_report import describe
 from mdrc_rl.studies.meta_models import city_recording, meta_model, meta_model_of, train_artefact
@@ -131,12 +132,10 @@ def _fidelity_tables(cfg, run_: dict, target: str) -> list[str]:
     ids = {label: canonical(defense_identity(option_from_spec("defense", spec))) for label, spec in run_["defenses"].items()}
     lines = []
     for recorded_by, results in run_["fidelity"].items():
+        table = [[label, *(fidelity_cell(results.get((target, canonical(a), ids[label])), a["name"] == "sensor_failure")
+                           for a in attacks)] for label in run_["defenses"]]  # fmt: skip
         lines += [f"#### Replayed {recorded_by} episode (seed 0): MAE / RMSE / PSNR against the clean state", "",
-                  "| model | " + " | ".join(describe(a) for a in attacks) + " |", "|---|" + "---|" * len(attacks)]  # fmt: skip
-        for label in run_["defenses"]:
-            cells = [fidelity_cell(results.get((target, canonical(a), ids[label])), a["name"] == "sensor_failure") for a in attacks]
-            lines.append(f"| {label} | " + " | ".join(cells) + " |")
-        lines.append("")
+                  *markdown_table(["model", *(describe(a) for a in attacks)], table), ""]
     return lines
 
 
@@ -151,17 +150,16 @@ def _closed_loop(cfg, run_: dict) -> list[str]:
         if not clean:
             continue
         base = statistics.fmean(clean)
-        lines += [f"#### Closed loop, {controller}: ATT (s, mean ± std over seeds {', '.join(map(str, cfg.seeds))}), and / clean",
-                  "", f"Clean: {mean_std(clean)} s.", "",
-                  "| attack | undefended | " + " | ".join(labels) + " |", "|---|---|" + "---|" * len(labels)]  # fmt: skip
+        table = []
         for spec in cfg.attacks:
             a = canonical(option_from_spec("attack", spec))
             cells = []
             for model in [None, *(run_["models"][m] for m in labels)]:
                 att = groups.get((controller, a, model))
                 cells.append(f"{mean_std(att)} ({statistics.fmean(att) / base:.2f}×)" if att else "–")
-            lines.append(f"| {describe(option_from_spec('attack', spec))} | " + " | ".join(cells) + " |")
-        lines.append("")
+            table.append([describe(option_from_spec("attack", spec)), *cells])
+        lines += [f"#### Closed loop, {controller}: ATT (s, mean ± std over seeds {', '.join(map(str, cfg.seeds))}), and / clean",
+                  "", f"Clean: {mean_std(clean)} s.", "", *markdown_table(["attack", "undefended", *labels], table), ""]  # fmt: skip
     return lines
 
 
@@ -221,12 +219,10 @@ def render(cfg, runs: dict, command: str) -> str:
         "",
         "## Summary over every fidelity cell (both replays, every attack, every held-out city)",
         "",
-        "| question | method | alternative has lower MAE | mean MAE change (sensor units) |",
-        "|---|---|---|---|",
+        *markdown_table(["question", "method", "alternative has lower MAE", "mean MAE change (sensor units)"],
+                        [[q, m, f"{wins} of {total}", f"{change:+.2f}"] for q, m, wins, total, change in comparisons(cfg, runs)]),
+        "",
     ]
-    for question, method, wins, total, change in comparisons(cfg, runs):
-        lines.append(f"| {question} | {method} | {wins} of {total} | {change:+.2f} |")
-    lines.append("")
     for name, run_ in runs.items():
         target = scenario_label(run_["held"]["target"])
         lines += [f"## Held out: {name} (target {target}; sources "

@@ -32,6 +32,7 @@ from mdrc_rl.configs import option_from_spec
 from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
 from mdrc_rl.runs.grid import mean_std, run_grid
 from mdrc_rl.runs.store import ResultStore, canonical
+from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.scenarios.load import scenario_label
 from mdrc_rl.studies.any_city_report import controller_from_spec, controller_title
 from mdrc_rl.studies.attacks_report import describe
@@ -192,17 +193,13 @@ def render(cfg, runs: dict, command: str) -> str:
         if same_network:
             lines += [f"The single-source model `{cfg.single_source}` was trained on this target's network: not a transfer.", ""]
         attacks = [option_from_spec("attack", s) for s in cfg.fidelity_attacks]
-        cols = " | ".join(describe(a) for a in attacks)
-        lines += ["### Fidelity (MAE / RMSE / PSNR against the clean state; lower MAE is better)", "",
-                  f"| model | {cols} |", "|---|" + "---|" * len(attacks)]  # fmt: skip
         from mdrc_rl.runs.grid import defense_identity
 
         ids = {label: canonical(defense_identity(option_from_spec("defense", spec))) for label, spec in run_["defenses"].items()}
-        for label in run_["defenses"]:
-            cells = [fidelity_cell(run_["fidelity"].get((target, canonical(a), ids[label])), a["name"] == "sensor_failure")
-                     for a in attacks]  # fmt: skip
-            lines.append(f"| {label} | " + " | ".join(cells) + " |")
-        lines.append("")
+        table = [[label, *(fidelity_cell(run_["fidelity"].get((target, canonical(a), ids[label])), a["name"] == "sensor_failure")
+                           for a in attacks)] for label in run_["defenses"]]  # fmt: skip
+        lines += ["### Fidelity (MAE / RMSE / PSNR against the clean state; lower MAE is better)", "",
+                  *markdown_table(["model", *(describe(a) for a in attacks)], table), ""]
         first = canonical(attacks[0])
         mae = {label: (run_["fidelity"].get((target, first, ids[label])) or {}).get("observed_mae") for label in ids}
         shot_plot[name] = {base: [(0, mae.get(base) if base != "scratch" else None)] +
@@ -222,9 +219,7 @@ def _summary(cfg, runs: dict, seeds) -> list[str]:
     lines = []
     for controller in dict.fromkeys(controller_from_spec(c)["name"] for c in cfg.controllers):
         labels = list(_columns(cfg, {}))
-        lines += [f"## Summary, {controller}: mean ATT / clean over the {len(cfg.attacks)} closed-loop attacks (seeds "
-                  f"{', '.join(map(str, seeds))})", "", "| held out | " + " | ".join(labels) + " |",
-                  "|---|" + "---|" * len(labels)]  # fmt: skip
+        table = []
         for name, run_ in runs.items():
             groups: dict = {}
             for r in run_["closed"]:
@@ -237,8 +232,9 @@ def _summary(cfg, runs: dict, seeds) -> list[str]:
                 keys_ = [(canonical(option_from_spec("attack", a)), column) for a in cfg.attacks]
                 ratios = [statistics.fmean(groups[k]) / statistics.fmean(clean) for k in keys_ if clean and k in groups]
                 cells.append(f"{statistics.fmean(ratios):.2f}×" if len(ratios) == len(keys_) else "–")
-            lines.append(f"| {name} | " + " | ".join(cells) + " |")
-        lines.append("")
+            table.append([name, *cells])
+        lines += [f"## Summary, {controller}: mean ATT / clean over the {len(cfg.attacks)} closed-loop attacks (seeds "
+                  f"{', '.join(map(str, seeds))})", "", *markdown_table(["held out", *labels], table), ""]  # fmt: skip
     transferred = [f"{name} ({controller_title(c)})" for name, run_ in runs.items()
                    for c in (controller_from_spec(x) for x in run_["held"].get("controllers", []))
                    if c.get("transfer_from")]  # fmt: skip
@@ -267,17 +263,16 @@ def _closed_loop(cfg, run_: dict, target: str, seeds) -> list[str]:
         if not clean:
             continue
         base = statistics.fmean(clean)
-        lines += [f"### Closed loop, {titles[controller]}: ATT (s), and / clean", "",
-                  f"Clean: {mean_std(clean)} s.", "",
-                  "| attack | " + " | ".join(columns) + " |", "|---|" + "---|" * len(columns)]  # fmt: skip
+        table = []
         for spec in cfg.attacks:
             a = canonical(option_from_spec("attack", spec))
             cells = []
             for column in columns.values():
                 att = groups.get((controller, a, column))
                 cells.append(f"{mean_std(att)} ({statistics.fmean(att) / base:.2f}×)" if att else "–")
-            lines.append(f"| {describe(option_from_spec('attack', spec))} | " + " | ".join(cells) + " |")
-        lines.append("")
+            table.append([describe(option_from_spec("attack", spec)), *cells])
+        lines += [f"### Closed loop, {titles[controller]}: ATT (s), and / clean", "", f"Clean: {mean_std(clean)} s.", "",
+                  *markdown_table(["attack", *columns], table), ""]  # fmt: skip
     return lines
 
 
