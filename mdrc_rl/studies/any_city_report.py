@@ -26,6 +26,7 @@ from mdrc_rl.configs import option_from_spec
 from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
 from mdrc_rl.runs.grid import mean_std, run_grid, scenario_spec
 from mdrc_rl.runs.store import ResultStore, canonical
+from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.scenarios.load import scenario_label
 from mdrc_rl.studies.attacks_report import describe
 from mdrc_rl.studies.figures import figures_dir, save_figure
@@ -148,17 +149,16 @@ def seed_check_table(check: dict, results, attack_controllers, defense_spec: str
     lines = [f"## More seeds: {city}", "",
              f"The cells above on seeds {seeds[0]}-{seeds[-1]} ({len(seeds)} seeds; `seed_check` in the experiment). A "
              "difference between two columns is real only where it stands out of the seed-to-seed spread: the last column "
-             "is blind minus oracle on the same seed (t: its mean over its standard error).", "",
-             "| controller | attack | " + " | ".join(labels) + " | blind - oracle, per seed |",
-             "|---|---|" + "---|" * len(labels) + "---|"]  # fmt: skip
+             "is blind minus oracle on the same seed (t: its mean over its standard error).", ""]  # fmt: skip
+    table = []
     for ctrl in attack_controllers:
         for a in check["attacks"]:
             attack = {"name": "none"} if a in ("none", None) else option_from_spec("attack", a)
             runs = {label: att.get((_plain(ctrl), canonical(attack), d), {}) for label, d in columns.items()}
             cells = [mean_std(list(v.values())) if v else "–" for v in runs.values()]
             pair = paired_difference(runs[labels[1]], runs[labels[2]]) if len(labels) == 3 else "–"
-            lines.append(f"| {controller_title(ctrl)} | {describe(attack)} | " + " | ".join(cells) + f" | {pair} |")
-    return [*lines, ""]
+            table.append([controller_title(ctrl), describe(attack), *cells, pair])
+    return [*lines, *markdown_table(["controller", "attack", *labels, "blind - oracle, per seed"], table), ""]
 
 
 def _defense_columns(defense_spec: str) -> dict[str, str]:
@@ -239,18 +239,16 @@ def render(cities_info, controllers, attack_controllers, attacks, seeds, results
         "",
         "## The cities",
         "",
-        "| city | files | signals | existing channels | signals missing an approach | (signal, phase) pairs unavailable |"
-        " vehicles planned | build (s) | open env (s) |",
-        "|---|---|---|---|---|---|---|---|---|",
     ]
+    table = []
     for c in cities_info:
-        lines.append(
-            f"| {c['name']} | {', '.join(c['files'])} | {c['signals']} | {c['channels']} of {12 * c['signals']}"
-            f" ({100 * c['channel_share']:.0f}%) | {c['partial']} | {c['phases_missing']} of {4 * c['signals']} |"
-            f" {c['vehicles']} | {c['build_seconds']:.2f} | {c['open_seconds']:.2f} |"
-        )
+        table.append([c["name"], ", ".join(c["files"]), c["signals"], f"{c['channels']} of {12 * c['signals']} ({100 * c['channel_share']:.0f}%)",
+                      c["partial"], f"{c['phases_missing']} of {4 * c['signals']}", c["vehicles"], f"{c['build_seconds']:.2f}",
+                      f"{c['open_seconds']:.2f}"])  # fmt: skip
         if c["unmapped"]:
-            lines.append(f"|  | not mapped: {c['unmapped']} | | | | | | | |")
+            table.append(["", f"not mapped: {c['unmapped']}", *[""] * 7])
+    lines += markdown_table(["city", "files", "signals", "existing channels", "signals missing an approach",
+                             "(signal, phase) pairs unavailable", "vehicles planned", "build (s)", "open env (s)"], table)  # fmt: skip
     lines += [
         "",
         "Build = reading the files and writing the plan of vehicles into a fresh cache; open env =",
@@ -261,16 +259,16 @@ def render(cities_info, controllers, attack_controllers, attacks, seeds, results
         "",
         "## Clean ATT",
         "",
-        "| controller | " + " | ".join(c["name"] for c in cities_info) + " |",
-        "|---|" + "---|" * len(cities_info),
     ]
+    table = []
     for ctrl in controllers:
         cells = []
         for c in cities_info:
             rows = groups.get((c["name"], canonical(ctrl), clean, none), [])
             wall = statistics.fmean(r["wall_seconds"] for r in rows) if rows else None
             cells.append(f"{mean_std([r['att'] for r in rows])} ({wall:.1f} s/episode)" if rows else "–")
-        lines.append(f"| {controller_title(ctrl)} | " + " | ".join(cells) + " |")
+        table.append([controller_title(ctrl), *cells])
+    lines += markdown_table(["controller", *(c["name"] for c in cities_info)], table)
     lines += [
         "",
         "The time in brackets is the wall clock of one 3,600 s episode (240 decisions) on this machine.",
@@ -303,8 +301,7 @@ def render(cities_info, controllers, attack_controllers, attacks, seeds, results
             if not base:
                 continue
             base_att = statistics.fmean(r["att"] for r in base)
-            lines += [f"## {c['name']}, {controller_title(ctrl)}: attacks, undefended and with MDRC (oracle and blind)", "",
-                      "| attack | " + " | ".join(columns) + " |", "|---|" + "---|" * len(columns)]  # fmt: skip
+            table = []
             for a in [{"name": "none"}, *attacks]:
                 cells = []
                 for label, defense in columns.items():
@@ -317,8 +314,9 @@ def render(cities_info, controllers, attack_controllers, attacks, seeds, results
                     cells.append(f"{mean_std([r['att'] for r in rows])} ({mean / base_att:.2f}×)")
                     if a["name"] != "none":
                         ratios.setdefault((c["name"], controller_title(ctrl), describe(a)), dict.fromkeys(columns))[label] = mean / base_att
-                lines.append(f"| {describe(a)} | " + " | ".join(cells) + " |")
-            lines.append("")
+                table.append([describe(a), *cells])
+            lines += [f"## {c['name']}, {controller_title(ctrl)}: attacks, undefended and with MDRC (oracle and blind)", "",
+                      *markdown_table(["attack", *columns], table), ""]  # fmt: skip
     pair = {label.removeprefix("+ "): d for label, d in columns.items() if label != "undefended"}
     lines += blind_gaps(atts, [c["name"] for c in cities_info], [controller_title(c) for c in attack_controllers], attacks, pair)
     ratios = {k: v for k, v in ratios.items() if None not in v.values()}
