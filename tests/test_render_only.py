@@ -1,4 +1,4 @@
-"""``--render-only``: a report from the records alone, refused when any is missing; nothing run, nothing written."""
+"""``--render-only``: a report from the records alone, refused when none is there, warned when some are not; nothing run."""
 
 from __future__ import annotations
 
@@ -11,12 +11,16 @@ from mdrc_rl.studies.render_only import require_records
 GRID = ["--scenarios", "grid2x2", "--controllers", "advanced_max_pressure", "--seeds", "0", "env.episode_seconds=300", "--quiet"]
 
 
-def test_require_records_counts_what_is_missing(tmp_path):
+def test_require_records_counts_what_is_missing(tmp_path, capsys):
     store = ResultStore(tmp_path)
     store.put("episode", {"seed": 0}, {"att": 1.0})
     assert store.get("episode", {"seed": 0}) and store.get("episode", {"seed": 1}) is None
-    with pytest.raises(ValueError, match=r"1 of the 2 records .*1 of 2 episode records.*`mdrc x-report store=s`"):
-        require_records("mdrc x-report store=s --render-only", store)
+    require_records("mdrc x-report store=s --render-only", store)  # one of two found: rendered, with a warning
+    assert "1 of the 2 records" in capsys.readouterr().err
+    other = ResultStore(tmp_path / "other")
+    assert other.get("episode", {"seed": 0}) is None and other.get("episode", {"seed": 1}) is None
+    with pytest.raises(ValueError, match=r"all 2 of the records .*2 of 2 episode records.*`mdrc x-report store=s`"):
+        require_records("mdrc x-report store=s --render-only", other)
     store.put("episode", {"seed": 1}, {"att": 2.0})  # stored since: found
     require_records("mdrc x-report", store)
     store.get("fidelity", {"seed": 2})
@@ -29,12 +33,12 @@ def test_render_only_of_an_empty_store_refuses_and_writes_nothing(tmp_path, monk
     args = ["attacks-report", *GRID, "--attacks", "mask_25", "--store", str(tmp_path / "empty"), "--report", str(report)]
     assert main([*args, "--render-only"]) == 2
     err = capsys.readouterr().err
-    assert "mdrc: error: render_only: 2 of the 2 records this report reads are missing" in err
+    assert "mdrc: error: render_only: all 2 of the records this report reads are missing" in err
     assert "compute them with `mdrc attacks-report`" in err
     assert sorted(p.name for p in tmp_path.iterdir()) == []  # no page, no figures, no ./docs/results
 
 
-def test_render_only_renders_a_complete_store_and_refuses_a_partial_one(tmp_path, monkeypatch, capsys):
+def test_render_only_renders_a_complete_store_and_says_what_a_partial_one_lacks(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     report = tmp_path / "out" / "attacks.md"
     where = ["--store", str(tmp_path / "store"), "--report", str(report)]
@@ -46,9 +50,10 @@ def test_render_only_renders_a_complete_store_and_refuses_a_partial_one(tmp_path
     assert main([*args, "--render-only"]) == 0
     assert report.read_text().replace(" --render-only", "") == page
     capsys.readouterr()
-    assert main(["attacks-report", *GRID, "--attacks", "mask_25", "mask_50", *where, "--render-only"]) == 2
-    assert "1 of the 3 records" in capsys.readouterr().err
-    assert report.read_text().replace(" --render-only", "") == page  # the page is left as it was
+    assert main(["attacks-report", *GRID, "--attacks", "mask_25", "mask_50", *where, "--render-only"]) == 0
+    assert "warning: render_only: 1 of the 3 records" in capsys.readouterr().err
+    partial = report.read_text()
+    assert partial.count("–") > page.count("–")  # the cell never run shows as such
 
 
 def test_a_recording_that_may_not_be_collected_is_an_error_not_a_sumo_run(tmp_path, monkeypatch):

@@ -29,6 +29,7 @@ from mdrc_rl.configs import option_from_spec, resolve_option
 from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
 from mdrc_rl.runs.grid import mean_std, run_grid
 from mdrc_rl.runs.store import ResultStore, canonical
+from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.studies.attacks_report import describe
 from mdrc_rl.studies.render_only import require_records
 
@@ -115,11 +116,9 @@ def _residual_table(residuals: dict) -> list[str]:
              "(sensor units) from the reading to the model's forecast from the 4 clean states before it (as the",
              "consistency check makes it) and to the last value. Percentiles 50 / 90 / 99 / 99.9. A perturbation of",
              "4.0 is about the 99th percentile of clean traffic under Advanced-MaxPressure on jinan_1, and well inside",
-             "the spread of FixedTime's jams.", "",
-             "| recording | forecast | last value |", "|---|---|---|"]  # fmt: skip
-    for name, rows in residuals.items():
-        lines.append(f"| {name} | " + " | ".join(" / ".join(f"{v:.2f}" for v in rows[k]) for k in ("forecast", "last value")) + " |")
-    return [*lines, ""]
+             "the spread of FixedTime's jams.", ""]  # fmt: skip
+    table = [[name, *(" / ".join(f"{v:.2f}" for v in rows[k]) for k in ("forecast", "last value"))] for name, rows in residuals.items()]
+    return [*lines, *markdown_table(["recording", "forecast", "last value"], table), ""]
 
 
 def jam_fidelity(cfg, store: ResultStore, compute: bool = True) -> dict:
@@ -147,14 +146,13 @@ def _jam_table(cfg, fidelity: dict) -> list[str]:
     attacks = [option_from_spec("attack", a) for a in cfg.jam_attacks]
     lines = [f"## Jams: a replayed {cfg.jam_recorded_by} episode (seed 0)", "",
              "MAE / RMSE / PSNR of what the controller would see, against the clean state (FixedTime jams reach pressure",
-             "50 on jinan_1 and 86 on hangzhou_1, far beyond the jinan_2 model's training bound of about 14.5).", "",
-             "| city | defense | " + " | ".join(describe(a) for a in attacks) + " |", "|---|---|" + "---|" * len(attacks)]  # fmt: skip
+             "50 on jinan_1 and 86 on hangzhou_1, far beyond the jinan_2 model's training bound of about 14.5).", ""]  # fmt: skip
+    table = []
     for scenario in cfg.scenarios:
         for label, spec in defenses.items():
             d = canonical(defense_identity(_defense(spec)))
-            lines.append(f"| {scenario} | {label} | " + " | ".join(fidelity_cell(fidelity.get((scenario, canonical(a), d)), False)
-                                                             for a in attacks) + " |")  # fmt: skip
-    return [*lines, ""]
+            table.append([scenario, label, *(fidelity_cell(fidelity.get((scenario, canonical(a), d)), False) for a in attacks)])
+    return [*lines, *markdown_table(["city", "defense", *(describe(a) for a in attacks)], table), ""]
 
 
 def run(cfg, store: ResultStore, compute: bool = True) -> list[dict]:
@@ -222,14 +220,14 @@ def _few_cells_tables(cfg, groups) -> list[str]:
     for item in _few_cells(cfg):
         plain = _plain(item["defense"])
         ref = _plain(_defense(cfg.defenses[item["against"]])) if item["against"] else None
-        head = f"| city, controller | attack | undefended | {item['against']} | {item['label']} | shares |" if ref \
-            else f"| city, controller | attack | undefended | {item['label']} | shares |"
+        head = ["city, controller", "attack", "undefended", *([item["against"]] if ref else []), item["label"], "shares"]
         seeds = "the seeds" if item["seeds"] == list(cfg.seeds) else "seed" + ("s " if len(item["seeds"]) > 1 else " ") \
             + ", ".join(map(str, item["seeds"])) + " only"
         lines += [f"## {item['label']}", "", f"`{item['spec']}`. ATT / clean undefended (mean ± std over {seeds}; the other",
                   "columns over all the report's seeds); shares as in the tables above, and where the delivered readings"
                   " were off along the phase in force, what the controller saw was off along it (`observed_phase_bias`,"
-                  " sensor units: + on the served lanes, - elsewhere; the phase-aware pattern delivers its scale).", "", head, "|---|---|---|---|" + ("---|---|" if ref else "---|")]  # fmt: skip
+                  " sensor units: + on the served lanes, - elsewhere; the phase-aware pattern delivers its scale).", ""]  # fmt: skip
+        table = []
         for scenario in item["scenarios"]:
             for controller in item["controllers"]:
                 clean = groups.get((scenario, controller, none, none), [])
@@ -244,8 +242,8 @@ def _few_cells_tables(cfg, groups) -> list[str]:
                     have = ", ".join(str(r["config"]["seed"]) for r in runs or [])
                     cells += [_cell(runs, base) + (f" (seed{'s' if len(runs) > 1 else ''} {have} only)" if missing else ""),
                               _shares(runs)]  # fmt: skip
-                    lines.append(f"| {scenario}, {controller} | {title} | " + " | ".join(cells) + " |")
-        lines.append("")
+                    table.append([f"{scenario}, {controller}", title, *cells])
+        lines += [*markdown_table(head, table), ""]
     return lines
 
 
@@ -334,10 +332,8 @@ def render(cfg, results: list[dict], command: str, calib: dict, jams: dict | Non
                   "Percentiles 1 / 50 / 99 of the pooled per-intersection estimate (sensor units) on recorded clean episodes",
                   "(Advanced-MaxPressure, seed 0), with noise added to every decision. The quiet level 1.5 sits above every clean",
                   "99th percentile and below every 1st percentile at scale 3.5; noise of std 1.0 is mostly left alone.", "",
-                  "| city | " + " | ".join(levels) + " |", "|---|" + "---|" * len(levels)]  # fmt: skip
-        for city, rows in calib.items():
-            lines.append(f"| {city} | " + " | ".join(" / ".join(f"{v:.2f}" for v in rows[lv]) for lv in levels) + " |")
-        lines.append("")
+                  *markdown_table(["city", *levels], [[city, *(" / ".join(f"{v:.2f}" for v in rows[lv]) for lv in levels)]
+                                                      for city, rows in calib.items()]), ""]  # fmt: skip
     lines += _targets(cfg, groups)
     lines += _residual_table(residuals or {})
     lines += _jam_table(cfg, jams or {})
@@ -347,9 +343,8 @@ def render(cfg, results: list[dict], command: str, calib: dict, jams: dict | Non
             clean = groups.get((scenario, controller, none, none), [])
             base = statistics.fmean(r["att"] for r in clean) if clean else None
             labels = list(defenses)
-            lines += [f"## {scenario}, {controller}", "", f"Clean, undefended: {mean_std([r['att'] for r in clean]) if clean else '–'} s.", "",
-                      "| attack | undefended | " + " | ".join(labels) + " |", "|---|---|" + "---|" * len(labels)]  # fmt: skip
-            share_lines = ["| attack | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]
+            lines += [f"## {scenario}, {controller}", "", f"Clean, undefended: {mean_std([r['att'] for r in clean]) if clean else '–'} s.", ""]  # fmt: skip
+            table, share_rows = [], []
             for attack in [{"name": "none"}, *attacks]:
                 a = canonical(resolve_option("attack", attack))
                 cells = [_cell(groups.get((scenario, controller, a, none)), base)]
@@ -361,8 +356,8 @@ def render(cfg, results: list[dict], command: str, calib: dict, jams: dict | Non
                     cells.append(_cell(runs, base))
                     shares.append(_shares(runs))
                 title = "clean" if attack["name"] == "none" else _title(resolve_option("attack", attack))
-                lines.append(f"| {title} | " + " | ".join(cells) + " |")
-                share_lines.append(f"| {title} | " + " | ".join(shares) + " |")
+                table.append([title, *cells])
+                share_rows.append([title, *shares])
                 verdicts += _verdict(cfg, scenario, controller, title, row, base)
             for attack in detected:
                 a = canonical(attack)
@@ -373,16 +368,17 @@ def render(cfg, results: list[dict], command: str, calib: dict, jams: dict | Non
                     runs = groups.get((scenario, controller, a, _plain(match[0]))) if match else None
                     row[label] = runs
                     cells.append(_cell(runs, base))
-                lines.append(f"| {_title(attack)} | " + " | ".join(cells) + " |")
+                table.append([_title(attack), *cells])
                 perfect = canonical(resolve_option("attack", {**attack, "detector": None}))
                 row[cfg.oracle_label] = groups.get((scenario, controller, perfect, _plain(defenses[cfg.oracle_label])))
                 verdicts += _verdict(cfg, scenario, controller, _title(attack) + " (oracle: the perfect detector)", row, base)
+            lines += markdown_table(["attack", "undefended", *labels], table)
             fixed = groups.get((scenario, controller, none, _plain(_defense(cfg.fixed_level_defense)))) if cfg.fixed_level_defense else None
             if fixed and base:
                 changed = statistics.fmean(r["decisions_changed"] for r in fixed)
                 lines += ["", f"On clean traffic, MDRC told a fixed noise level (`{cfg.fixed_level_defense}`, what an oracle "
                           f"setting does when no attack is on): {_cell(fixed, base)}, {changed:.1%} of the decisions changed."]  # fmt: skip
-            lines += ["", *share_lines, ""]
+            lines += ["", *markdown_table(["attack", *labels], share_rows), ""]
     lines += _check_table(cfg, groups, defenses, blind)
     lines += _few_cells_tables(cfg, groups)
     if verdicts:
@@ -412,9 +408,8 @@ def _targets(cfg, groups) -> list[str]:
     per_city = len(cities) > 1  # one row per attack and city; with one city the row is the attack's
     scope = "per city" if per_city else ", ".join(cities)
     lines = [f"## Against the targets: the worst ATT / clean over {', '.join(cfg.controllers)}, {scope}" if per_city
-             else f"## Against the targets: the worst ATT / clean over {scope} and {', '.join(cfg.controllers)}", "",
-             "| attack | " + ("city | " if per_city else "") + "target | undefended | " + " | ".join(defenses) + " |",
-             "|---|" + ("---|" if per_city else "") + "---|---|" + "---|" * len(defenses)]  # fmt: skip
+             else f"## Against the targets: the worst ATT / clean over {scope} and {', '.join(cfg.controllers)}", ""]  # fmt: skip
+    table = []
     for spec, target in targets.items():
         a = canonical(_attack(spec))
         for rows in ([[c] for c in cities] if per_city else [cities]):
@@ -428,8 +423,8 @@ def _targets(cfg, groups) -> list[str]:
                             ratio = statistics.fmean(r["att"] for r in runs) / statistics.fmean(r["att"] for r in clean)
                             worst = ratio if worst is None else max(worst, ratio)
                 cells.append("–" if worst is None else f"{worst:.2f}×" + ("" if d == none else (" met" if worst <= target else " **missed**")))
-            city = f"{rows[0]} | " if per_city else ""
-            lines.append(f"| {_title(_attack(spec))} | {city}≤ {target:g}× | " + " | ".join(cells) + " |")
+            table.append([_title(_attack(spec)), *([rows[0]] if per_city else []), f"≤ {target:g}×", *cells])
+    lines += markdown_table(["attack", *(["city"] if per_city else []), "target", "undefended", *defenses], table)
     worse = []
     for spec in targets:
         a = canonical(_attack(spec))
@@ -464,8 +459,8 @@ def _check_table(cfg, groups, defenses: dict, blind: dict) -> list[str]:
              "A trusted channel reading exactly 0 in every feature while its last recovered state held at least",
              f"{_defense(cfg.check_defense).get('stuck_zero')} sensor units is taken as a failure the detector missed and",
              "inpainted. ATT / clean (mean ± std over the seeds), blind MDRC without and with it, and how many channels",
-             "it caught per decision (over the whole city).", "",
-             "| city, controller | attack | blind | blind + check | channels caught per decision |", "|---|---|---|---|---|"]  # fmt: skip
+             "it caught per decision (over the whole city).", ""]  # fmt: skip
+    table = []
     for scenario in cfg.scenarios:
         for controller in cfg.controllers:
             clean = groups.get((scenario, controller, none, none), [])
@@ -475,9 +470,9 @@ def _check_table(cfg, groups, defenses: dict, blind: dict) -> list[str]:
                 runs = groups.get((scenario, controller, a, checked))
                 caught = f"{statistics.fmean(r['stuck_zero'] / r['decisions'] for r in runs):.2f}" \
                     if runs and "stuck_zero" in runs[0] else "–"
-                lines.append(f"| {scenario}, {controller} | {_title(attack) if attack['name'] != 'none' else 'clean'} | "
-                             f"{_cell(groups.get((scenario, controller, a, plain)), base)} | {_cell(runs, base)} | {caught} |")  # fmt: skip
-    return [*lines, ""]
+                table.append([f"{scenario}, {controller}", _title(attack) if attack["name"] != "none" else "clean",
+                              _cell(groups.get((scenario, controller, a, plain)), base), _cell(runs, base), caught])  # fmt: skip
+    return [*lines, *markdown_table(["city, controller", "attack", "blind", "blind + check", "channels caught per decision"], table), ""]
 
 
 def _reach(defense: dict) -> float:

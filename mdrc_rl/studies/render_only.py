@@ -1,9 +1,10 @@
-"""Rendering a report from its records alone (``render_only``): refused when any is missing.
+"""Rendering a report from its records alone (``render_only``): refused when none is there, said when some are not.
 
-Every committed page is rendered from a store that holds each record it shows, so a record
-missing under ``render_only`` means another store, changed settings or a grid not computed
-yet; a page of "–" cells would only hide that. The error says how many records of how many
-are missing and the command that computes them.
+A store that holds none of the records a report reads is another store, changed settings or
+a grid not computed yet: a page of "–" cells would only hide that, so it is refused, saying
+how many records are missing and the command that computes them. A page may show a few
+cells that were never run (``hardening.md`` runs its costliest items on some seeds only and
+says so in the cell); then the page is rendered and stderr says how many records it lacks.
 
 Examples:
     >>> compute_command("mdrc attacks-report store=/tmp/s --render-only --quiet")
@@ -11,6 +12,8 @@ Examples:
 """
 
 from __future__ import annotations
+
+import sys
 
 from mdrc_rl.runs.store import ResultStore
 
@@ -21,9 +24,10 @@ def compute_command(command: str) -> str:
 
 
 def require_records(command: str, *stores: ResultStore, ignore: tuple[str, ...] = ()) -> None:
-    """``ValueError`` when a store lacks a record the report asked it for (kinds in ``ignore`` aside).
+    """``ValueError`` when a store holds none of the records the report asked it for; a warning when it lacks some.
 
-    Call it after the report has read what it shows and before anything is drawn or written.
+    Kinds in ``ignore`` aside. Call it after the report has read what it shows and before
+    anything is drawn or written.
     """
     lacking, absent_total, asked_total = [], 0, 0
     for store in stores:
@@ -33,9 +37,12 @@ def require_records(command: str, *stores: ResultStore, ignore: tuple[str, ...] 
             absent_total, asked_total = absent_total + absent, asked_total + asked
             if absent:
                 lacking.append(f"{absent} of {asked} {kind} records of {store.root}")
-    if lacking:
+    if lacking and absent_total < asked_total:
+        print(f"mdrc: warning: render_only: {absent_total} of the {asked_total} records this report reads are missing "
+              f"({'; '.join(lacking)}); their cells show '–'. `{compute_command(command)}` computes them.", file=sys.stderr)
+    elif lacking:
         raise ValueError(
-            f"render_only: {absent_total} of the {asked_total} records this report reads are missing "
+            f"render_only: all {absent_total} of the records this report reads are missing "
             f"({'; '.join(lacking)}), so nothing was written; compute them with `{compute_command(command)}` "
             "or give store= a store that holds them"
         )
