@@ -8,6 +8,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import torch
+from tensordict.nn import TensorDictModule
 from torchrl.envs import Compose, TransformedEnv
 from tqdm.auto import tqdm
 
@@ -216,7 +217,13 @@ def defense_label(cfg: dict) -> str:
 
 class _ChangedDecisions:
     """Counts the decisions a defense changes: the controller's action on what the defense
-    passed on against its action, on the same decision, on what the sensors delivered."""
+    passed on against its action, on the same decision, on what the sensors delivered.
+
+    Asking the controller a second time is the one cost of the defended loop beyond the
+    defense itself (as much as one decision of the controller), so it is skipped when the
+    defense passed on, bit for bit, what it received: a controller is a function of the
+    TensorDict it reads, and that TensorDict is then the same.
+    """
 
     def __init__(self) -> None:
         self.changed, self.total = 0, 0
@@ -225,12 +232,45 @@ class _ChangedDecisions:
         received = td.get(keys.OBSERVATION_RECEIVED, None)
         if received is None:
             return
-        probe = td.clone(False)  # new containers, the same tensors: the original is untouched
-        probe.set(keys.OBSERVATION, received)
-        other = policy(probe).get(keys.ACTION)
         action = td.get(keys.ACTION)
-        self.changed += int((other != action).sum())
         self.total += int(action.numel())
+        if _same_bits(received, td.get(keys.OBSERVATION)):
+            return
+        self.changed += int((_action_on(policy, td, received) != action).sum())
+
+
+def _action_on(policy, td, observation: torch.Tensor) -> torch.Tensor:
+    """The policy's action on ``td`` with ``observation`` in place of its own; ``td`` is untouched.
+
+    A plain ``TensorDictModule`` (the rule-based controllers) is asked through its module
+    directly, the very computation it makes on ``td``, without the TensorDict round trip.
+    """
+    if type(policy) is TensorDictModule and not getattr(policy, "_kwargs", None) and keys.ACTION in policy.out_keys:
+        inputs = [observation if key == keys.OBSERVATION else td.get(key) for key in policy.in_keys]
+        out = policy.module(*inputs)
+        return out[policy.out_keys.index(keys.ACTION)] if len(policy.out_keys) > 1 else out
+    probe = td.clone(False)  # new containers, the same tensors: the original is untouched
+    probe.set(keys.OBSERVATION, observation)
+    return policy(probe).get(keys.ACTION)
+
+
+def _same_bits(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """Whether two tensors hold the same bytes (unlike ``==``, -0.0 is not 0.0).
+
+    Equal values are compared first (cheap, and false for nearly every recovered state), so
+    a NaN anywhere answers False: then the controller is asked, which is never wrong.
+
+    Examples:
+        >>> _same_bits(torch.tensor([0.0, 1.5]), torch.tensor([0.0, 1.5]))
+        True
+        >>> _same_bits(torch.tensor([0.0]), torch.tensor([-0.0]))
+        False
+    """
+    if a is b:
+        return True
+    if a.shape != b.shape or a.dtype != b.dtype or not torch.equal(a, b):
+        return False
+    return torch.equal(a.contiguous().view(torch.uint8), b.contiguous().view(torch.uint8))
 
 
 class Fidelity:
