@@ -406,7 +406,7 @@ def test_a_target_model_is_named_after_its_city_and_keyed_without_the_name(tmp_p
     from mdrc_rl.studies import meta_models
 
     data = mock_trajectories(tmp_path / "traj.pt", steps=12)
-    monkeypatch.setattr(meta_models, "city_recording", lambda store, city, seed, progress=True: ({"city": city}, data))
+    monkeypatch.setattr(meta_models, "city_recording", lambda store, city, seed, progress=True, collect=True: ({"city": city}, data))
     store = ResultStore(tmp_path / "models")
     settings = {"epochs": 1, "buffer_per_intersection": 12, **SMALL}
     path = meta_models.target_model(store, "hangzhou_1", 100, settings, progress=False)
