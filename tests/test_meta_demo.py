@@ -35,7 +35,7 @@ def test_the_demos_write_into_git_ignored_folders_by_default():
     """``make demo`` in a fresh clone leaves it clean; docs/results/demo is the published copy, made on purpose."""
     from pathlib import Path
 
-    from mdrc_rl.runs.config import load_config
+    from mdrc_rl.cli import load_command_config as load_config
 
     ignored = {line.strip() for line in (Path(__file__).parents[1] / ".gitignore").read_text().splitlines()}
     assert "/runs/" in ignored

@@ -30,6 +30,7 @@ from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.scenarios.load import scenario_label
 from mdrc_rl.studies.attacks_report import describe
 from mdrc_rl.studies.figures import figures_dir, save_figure
+from mdrc_rl.studies.prose import prose
 from mdrc_rl.studies.recovery_report import blind_gaps, closed_loop_defenses
 from mdrc_rl.studies.render_only import require_records
 
@@ -218,28 +219,7 @@ def render(cities_info, controllers, attack_controllers, attacks, seeds, results
         if r["seed"] in seeds:
             groups.setdefault(_key(r), []).append(r)
     clean, none, lines = canonical({"name": "none"}), columns["undefended"], []
-    lines += [
-        "# Any SUMO city: bundled controllers, attacks and MDRC on cities given by their files",
-        "",
-        f"Made by: `{command}` (the `any_city` experiment; every episode is a record of the result",
-        "store `docs/results/store/`, keyed by its full config, the sha256 of every file SUMO reads included).",
-        "The cities are RESCO networks shipped in the installed `sumo-rl` package, given by their",
-        "`.sumocfg` and nothing else: no code, no conversion, no registry entry.",
-        f"ATT in s, mean ± sample std over seeds {', '.join(map(str, seeds))}. Learned controllers run",
-        "**zero-shot** with the checkpoint of another city (`controller.transfer_from=<city>`); the",
-        "layout checks (features, phases, 12 channels) still apply. MDRC is the shipped model, trained",
-        "on jinan_2 only, and runs twice, as in `recovery.md`: **oracle**, told the attack's noise std",
-        "(`noise_std: from_attack`), and **blind**, estimating it per intersection from what it receives",
-        "(`noise_std: estimate`, described in `blind.md`). Under the mask both get the failed channels from",
-        "a perfect fault detector.",
-        "Advanced-CoLight attends over each signal's 5 nearest neighbours, so it transfers only to a",
-        "city with at least 5 signals (both here; RESCO's cologne1, cologne3 and ingolstadt1, with 1, 3",
-        "and 1, are refused with that count).",
-        f"Machine: {platform.machine()}, 2 vCPUs, Python {platform.python_version()}.",
-        "",
-        "## The cities",
-        "",
-    ]
+    lines += prose("any_city_report", command=command, seeds=', '.join(map(str, seeds)), machine=platform.machine(), python=platform.python_version())
     table = []
     for c in cities_info:
         table.append([c["name"], ", ".join(c["files"]), c["signals"], f"{c['channels']} of {12 * c['signals']} ({100 * c['channel_share']:.0f}%)",

@@ -24,6 +24,7 @@ from mdrc_rl.runs.store import ResultStore, canonical
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.scenarios.load import scenario_label
 from mdrc_rl.studies.figures import figures_dir as figures_of
+from mdrc_rl.studies.prose import prose
 from mdrc_rl.studies.render_only import require_records
 
 
@@ -115,21 +116,7 @@ def render(scenarios, controllers, attacks, seeds, results, figures_dir, command
         if r["seed"] in seeds:
             groups.setdefault((r["scenario"], r["controller"], canonical(r["config"]["attack"])), []).append(r)
     means = {k: statistics.fmean(r["att"] for r in rows) for k, rows in groups.items()}
-    lines = [
-        "# Controllers under attack, no defense (the paper's \"base\" column)",
-        "",
-        f"Made by: `{command}` (the `attacks` experiment; every episode a record of the result",
-        "store `docs/results/store/`, keyed by its full config).",
-        f"ATT in s, mean ± sample std over seeds {', '.join(map(str, seeds))} (SUMO seed and attack",
-        "seed alike), and in brackets the ratio to the same controller's clean ATT on the same",
-        "seeds. MAD and MinQ query the controller they attack, black box, with the budget of the",
-        "`mad` and `minq` options of the attack group unless the row says otherwise (32",
-        "candidates in 4 rounds per decision).",
-        "FixedTime never reads its sensors, so every attack must leave it exactly at its clean ATT",
-        "of the same seed: its column checks that an attack changes nothing but the observation.",
-        f"Machine: {platform.machine()}, 2 vCPUs, Python {platform.python_version()}.",
-        "",
-    ]
+    lines = prose("attacks_report", command=command, seeds=', '.join(map(str, seeds)), machine=platform.machine(), python=platform.python_version())
     clean_key = canonical({"name": "none"})
     order = [{"name": "none"}, *attacks]
     for scenario in scenarios:

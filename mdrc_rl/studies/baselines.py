@@ -14,6 +14,7 @@ from mdrc_rl.runs.grid import run_grid, summarize
 from mdrc_rl.runs.store import ResultStore
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.scenarios.load import scenario_label
+from mdrc_rl.studies.prose import prose
 
 #: The paper's FixedTime figures (CityFlow, benchmark ATT convention), DESIGN.md.
 PAPER_FIXED_TIME_BENCH = {
@@ -46,28 +47,7 @@ def render(results: Sequence[dict], command: str, scenarios: Sequence[str], cont
     """The Markdown report of a baselines grid."""
     scenarios = [scenario_label(s) for s in scenarios]  # results name a city given by files by its stem
     table = summarize(results, METRICS)
-    lines = [
-        "# Rule-based baselines on every scenario (SUMO)",
-        "",
-        "Closed-loop episodes of 3,600 s (240 decisions of 15 s, 5 s yellow on a phase change),",
-        "default env settings. Values are mean ± sample std over the seeds listed (SUMO's",
-        "`--seed`; vehicles have no driver imperfection, so seeds differ only through SUMO's",
-        "speed factors and insertion).",
-        "",
-        f"Made by: `{command}` (the `baselines` experiment; resumable: every episode is a record of",
-        "the result store `docs/results/store/`, keyed by its full config).",
-        f"Machine: {platform.machine()}, {platform.system()}, Python "
-        f"{platform.python_version()}; wall time per episode in the last column, as measured when",
-        "the episode ran (often beside other runs on the two cores, so it varies between reruns).",
-        "",
-        "Metrics (see `mdrc_rl/envs/metrics.py`): **ATT** counts insertion delay and",
-        "unfinished vehicles to the episode end; **ATT bench** is the benchmark convention of",
-        "the paper's tables (time on incoming lanes of signalized intersections); waiting",
-        "vehicles are halting vehicles on those lanes averaged over decisions; AWT is the mean",
-        "waiting time (speed < 0.1 m/s) per vehicle that entered; teleports are SUMO's",
-        "jam resolutions (300 s threshold).",
-        "",
-    ]
+    lines = prose("baselines", command=command, machine=platform.machine(), system=platform.system(), python=platform.python_version())
     head = ["scenario", "controller", "seeds", "ATT (s)", "ATT bench (s)", "throughput", "waiting veh.", "AWT (s)", "teleports",
             "s / episode"]  # fmt: skip
     rows = []

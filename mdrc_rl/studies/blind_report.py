@@ -31,6 +31,7 @@ from mdrc_rl.runs.grid import mean_std, run_grid
 from mdrc_rl.runs.store import ResultStore, canonical
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.studies.attacks_report import describe
+from mdrc_rl.studies.prose import prose
 from mdrc_rl.studies.render_only import require_records
 
 
@@ -303,29 +304,8 @@ def render(cfg, results: list[dict], command: str, calib: dict, jams: dict | Non
     blind = {label: _defense(d) for label, d in OmegaConf.to_container(cfg.detector_defenses, resolve=True).items()}
     none = canonical({"name": "none"})
     seeds = ", ".join(map(str, cfg.seeds))
-    lines = [
-        f"# {cfg.title}",
-        "",
-        *(list(cfg.intro) + [""] if cfg.intro else []),
-        f"Made by: `{command}` (the `{cfg.experiment_name}` experiment; every episode is a record of `docs/results/store/`).",
-        f"ATT (s, mean ± std over seeds {seeds}) and / clean undefended. **oracle**: the attack's noise level and the true",
-        "failure mask, as in every other report. **blind**: `noise_std: estimate`: each intersection's noise std is",
-        "the median absolute change of its channels since its last recovered state (/ 0.6745), pooled as the root mean",
-        "square over the last 4 decisions; an intersection at most 1.5 sensor units noisy is left as received; the",
-        "DDIM start step is chosen per intersection. **observation bound**: the sampler's x_0 bound lifted to each",
-        "element's received magnitude + 3 noise stds (the training bound is 1.5 x the largest training value, so a jam",
-        "is cut to it). The model is the shipped `jinan_2` (jinan_1 shares its network; hangzhou_1 does not).",
-        "Shares (MDRC columns, second table): intersection-decisions denoised / capped (noise beyond the schedule's",
-        "reach, so denoising started at T) / controller decisions changed: the action on the recovered state differs",
-        "from the action on the delivered one at the same decision (on a clean run, what MDRC costs; under attack, what",
-        "it corrects, or miscorrects).",
-        f"The schedule of the {cfg.oracle_label} column's model (`{defenses[cfg.oracle_label]['model']}`) reaches noise of std "
-        f"{_reach(defenses[cfg.oracle_label]):.2f} sensor units (step T): with it every cell",
-        "at 3.5 or 4.0 starts at T, capped, for the oracle as for the blind estimate. Records made before the",
-        "shares were counted show – there.",
-        f"Machine: {platform.machine()}, 2 vCPUs, Python {platform.python_version()}.",
-        "",
-    ]
+    lines = [f"# {cfg.title}", "", *(list(cfg.intro) + [""] if cfg.intro else [])]
+    lines += prose("blind_report", command=command, experiment_name=cfg.experiment_name, seeds=seeds, oracle_label=cfg.oracle_label, oracle_model=defenses[cfg.oracle_label]['model'], oracle_reach=f"{_reach(defenses[cfg.oracle_label]):.2f}", machine=platform.machine(), python=platform.python_version())
     if calib:
         levels = list(next(iter(calib.values())))
         lines += ["## The estimate on clean and noisy traffic", "",

@@ -24,6 +24,7 @@ from mdrc_rl.runs.grid import mean_std, run_grid
 from mdrc_rl.runs.store import ResultStore
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.studies.figures import figures_dir
+from mdrc_rl.studies.prose import prose
 
 METRICS = ("att", "att_bench", "throughput", "mean_waiting_vehicles")
 
@@ -76,19 +77,7 @@ def render(
     for scenario in scenarios:
         names = [c for s, c, _ in runs if s == scenario]
         results += run_grid(store, [scenario], [*reference, *names], seeds, env=env, progress=progress)
-    lines = [
-        "# Trained controllers (Advanced-MPLight, Advanced-CoLight) on SUMO",
-        "",
-        f"Made by: `{command}`; training by `mdrc train-controller --scenario S --controller C --ship`",
-        "(80 rounds, the paper's DQN settings, `mdrc_rl/configs`, config `train_controller`).",
-        f"Evaluation: greedy policy, seeds {', '.join(map(str, seeds))}, mean ± sample std;",
-        f"{', '.join(reference)} on the same seeds (records of the result store `docs/results/store/`).",
-        f"Machine: {platform.machine()}, 2 vCPUs, Python {platform.python_version()}. Training",
-        "wall-clock is the whole run's, measured while several training and evaluation jobs",
-        "shared the two cores (a run alone is faster); `updates_per_round` and every other",
-        "setting a checkpoint was trained with are stored in it (`read_checkpoint(p)['config']`).",
-        "",
-    ]
+    lines = prose("controllers_report", command=command, seeds=', '.join(map(str, seeds)), reference=', '.join(reference), machine=platform.machine(), python=platform.python_version())
     for scenario in scenarios:
         rows = {}
         for r in results:

@@ -25,6 +25,7 @@ from mdrc_rl.configs.commands import Command, EpisodesCommand, group_defaults
 from mdrc_rl.configs.groups import ControllerConfig
 from mdrc_rl.io import write_json_atomic, write_text_atomic
 from mdrc_rl.runs.tables import markdown_table
+from mdrc_rl.studies.prose import prose
 
 CONTROLLER = "advanced_max_pressure"
 
@@ -115,15 +116,7 @@ def run_demo(cfg, command: str = "mdrc defense-demo") -> str:
     figure = plot_traces(traces, features, valid, out_dir / "demo_recovery.png",
                          f"{scenario}, intersection 0, {describe_attack(attack)}: model trained on {train_scenario} only")  # fmt: skip
     clean_att = runs[0][1]["att"]
-    lines = [
-        f"# MDRC demo: {controller} on {scenario}, recovery trained on {train_scenario}",
-        "",
-        f"Made by: `{command}` (seed {seed}; recovery model `{model.name}`, "
-        f"{'retrained' if c['retrain'] else 'shipped'}). Machine: {platform.machine()}, 2 vCPUs.",
-        f"Defense settings: {_settings(defense)}{_oracle_note(defense)}",
-        f"The records are in the result store `{c['store']}`.",
-        "",
-    ]
+    lines = prose("defense_demo", controller=controller, scenario=scenario, train_scenario=train_scenario, command=command, seed=seed, model=model.name, model_origin='retrained' if c['retrain'] else 'shipped', machine=platform.machine(), settings=_settings(defense), oracle_note=_oracle_note(defense), store=c['store'])
     table = []
     for label, r in runs:
         mae = f"{r['observed_mae']:.2f}" if "observed_mae" in r else "0"

@@ -35,6 +35,7 @@ from mdrc_rl.runs.store import ResultStore, canonical
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.studies.attacks_report import describe
 from mdrc_rl.studies.meta_report import fidelity_cell
+from mdrc_rl.studies.prose import prose
 from mdrc_rl.studies.recovery_report import run_fidelity
 from mdrc_rl.studies.render_only import require_records
 
@@ -175,20 +176,7 @@ def _bench_lines(path: Path) -> list[str]:
 def render(cfg, runs: dict, command: str) -> str:
     """The Markdown report from :func:`run`'s results."""
     attacks = [option_from_spec("attack", s) for s in cfg.attacks]
-    lines = [
-        "# MDRC against the defenses it is compared with",
-        "",
-        f"Made by: `{command}` (the `defenses` experiment; results are records of `docs/results/store/`, models artefacts",
-        f"of the model store `{cfg.model_store}`). Every defense here is an **oracle** setting, as in the paper: noise-level",
-        "defenses are told the attack's noise std, RobustLight's depth comes from the attack's type and scale, and",
-        "failed sensors come from a perfect detector; `mdrc blind` is MDRC estimating the noise (no oracle), beside them.",
-        "What each defense is: docs/defenses.md. RobustLight, DMBP and `ddim_target` run **one** model per city, trained on",
-        f"that city's own clean Advanced-MaxPressure episode of seed {cfg.data_seed} ({cfg.target_epochs} epochs); they differ",
-        "in how they sample. `mdrc` is the shipped model (trained on jinan_2: jinan_1 shares its network, hangzhou_1 does",
-        "not); `mdrc reptile` the model meta-trained on other networks (zero-shot in the city).",
-        f"Machine: {platform.machine()}, 2 vCPUs, Python {platform.python_version()}.",
-        "",
-    ]
+    lines = prose("defenses_report", command=command, model_store=cfg.model_store, data_seed=cfg.data_seed, target_epochs=cfg.target_epochs, machine=platform.machine(), python=platform.python_version())
     for city, r in runs.items():
         lines += [f"## {city}", "", "### Training cost", "",
                   *markdown_table(["model", "file", "training"], _training_cost({"mdrc (shipped)": "jinan_2", **r["models"]})), ""]

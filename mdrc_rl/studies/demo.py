@@ -25,6 +25,7 @@ from mdrc_rl.configs.commands import Command
 from mdrc_rl.configs.groups import EnvConfig
 from mdrc_rl.io import write_json_atomic, write_text_atomic
 from mdrc_rl.runs.tables import markdown_table
+from mdrc_rl.studies.prose import prose
 
 CONTROLLER = "advanced_max_pressure"
 
@@ -106,19 +107,7 @@ def run_meta_demo(cfg, command: str = "mdrc demo") -> str:
             env.close()
         figure = plot_traces(traces[0], c["env"]["features"], valid, out_dir / "meta_demo.png",
                              f"{scenario_label(target)}, intersection 0, Gaussian 3.5, few-shot MDRC")  # fmt: skip
-    lines = [
-        f"# MDRC end to end: meta-trained on {', '.join(scenario_label(s) for s in sources)}; run on {scenario_label(target)}",
-        "",
-        f"Made by: `{command}`. Machine: {platform.machine()}, 2 vCPUs, Python {platform.python_version()}.",
-        f"Sources: one clean {CONTROLLER} episode each (seed {c['source_seed']}), two road networks; the target's",
-        f"network is in none of them. Reptile: {c['meta_epochs']} meta-epochs (the paper's 25 are `mdrc meta-report`'s;",
-        "fewer keep this demo under five minutes), mu = 0.1, one pass over each city's windows per meta-epoch.",
-        f"Few-shot: K = {c['samples']} samples = {c['samples'] * 15 / 60:g} minutes of the target (seed {c['data_seed']}),",
-        f"{c['fewshot_steps']} Adam steps. Closed loop: {CONTROLLER} on {scenario_label(target)}, seed {c['seed']}.",
-        "MDRC runs with the **oracle** noise level (the attack's scale); with it, MDRC on a clean run changes nothing,",
-        "so the clean row has no defended column.",
-        "",
-    ]
+    lines = prose("demo", sources=', '.join(scenario_label(s) for s in sources), target=scenario_label(target), command=command, machine=platform.machine(), python=platform.python_version(), controller=CONTROLLER, source_seed=c['source_seed'], meta_epochs=c['meta_epochs'], samples=c['samples'], minutes=f"{c['samples'] * 15 / 60:g}", data_seed=c['data_seed'], fewshot_steps=c['fewshot_steps'], seed=c['seed'])
     table = [[r["attack"], r["defense"], f"{r['att']:.1f}", f"{r['att'] / clean:.2f}",
               f"{r['recovery_ms']:.1f}" if r["defense"] not in ("none", "undefended") else "–"] for r in rows]  # fmt: skip
     lines += markdown_table(["attack", "defense", "ATT (s)", "/ clean", "recovery (ms / decision)"], table)

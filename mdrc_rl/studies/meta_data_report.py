@@ -38,6 +38,7 @@ from mdrc_rl.scenarios.load import scenario_label
 from mdrc_rl.studies.attacks_report import describe
 from mdrc_rl.studies.meta_models import city_recording, meta_model, meta_model_of, train_artefact
 from mdrc_rl.studies.meta_report import fidelity_cell
+from mdrc_rl.studies.prose import prose
 from mdrc_rl.studies.recovery_report import run_fidelity
 from mdrc_rl.studies.render_only import require_records
 
@@ -192,31 +193,8 @@ def comparisons(cfg, runs: dict) -> list[tuple[str, str, int, int, float]]:
 def render(cfg, runs: dict, command: str) -> str:
     """The Markdown report from :func:`run`'s results."""
     episodes = "; ".join(_episode_text(e) for e in cfg.wide_episodes)
-    lines = [
-        "# What a meta-model learns from, and how it scales",
-        "",
-        f"Made by: `{command}` (the `meta_data` experiment; results are records of `docs/results/store/`, models",
-        f"artefacts of the model store `{cfg.model_store}`). Leave one network out, as in `meta.md`, with the sources' data and",
-        "the models' scaling varied:",
-        "",
-        f"- **light**: one clean Advanced-MaxPressure episode (seed {cfg.source_seed}) per source city, {cfg.meta_epochs} "
-        "meta-epochs (`meta.md`'s models).",
-        f"- **wide**: each source city's buffer of {len(cfg.wide_episodes)} episodes from `mdrc collect` ({episodes}). "
-        f"With {len(cfg.wide_episodes)}x the windows, a meta-epoch takes {len(cfg.wide_episodes)}x the inner steps: "
-        f"{' or '.join(str(e) for e in cfg.wide_meta_epochs)} meta-epochs (about the light models' gradient steps, or "
-        "their meta-epochs; Reptile's outer progress counts meta-epochs, mu = 0.1 each).",
-        "- **shared** scaling: one per-feature mean and common scale from the pooled sources, stored in the model.",
-        f"- **per-city** scaling: each source scaled by its own statistics in training; in the target the model is rescaled "
-        f"from the target's first {cfg.samples} clean decisions of seed {cfg.data_seed} (the few-shot samples, "
-        "no evaluation data), weights zero-shot.",
-        "",
-        "MDRC runs with the **oracle** noise level (the attack's scale). Fidelity replays target episodes of seed 0 recorded "
-        "under each controller named below; FixedTime's is the congested one (pressure up to 50 on jinan_1 and 86 on "
-        "hangzhou_1, `buffers.md`).",
-        "New York is in no source set, here as in `meta.md`: one pass over its 196 intersections' windows costs 17x a",
-        "JiNan pass, beyond this machine's time for the study; the shipped `all_networks` model includes it.",
-        f"Machine: {platform.machine()}, 2 vCPUs, Python {platform.python_version()}.",
-        "",
+    lines = prose("meta_data_report", command=command, model_store=cfg.model_store, source_seed=cfg.source_seed, meta_epochs=cfg.meta_epochs, wide_episodes=len(cfg.wide_episodes), episodes=episodes, wide_meta_epochs=' or '.join(str(e) for e in cfg.wide_meta_epochs), samples=cfg.samples, data_seed=cfg.data_seed, machine=platform.machine(), python=platform.python_version())
+    lines += [
         "## Summary over every fidelity cell (both replays, every attack, every held-out city)",
         "",
         *markdown_table(["question", "method", "alternative has lower MAE", "mean MAE change (sensor units)"],

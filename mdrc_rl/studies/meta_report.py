@@ -38,6 +38,7 @@ from mdrc_rl.studies.any_city_report import controller_from_spec, controller_tit
 from mdrc_rl.studies.attacks_report import describe
 from mdrc_rl.studies.figures import figures_dir, save_figure
 from mdrc_rl.studies.meta_models import few_shot_model, meta_model, target_model
+from mdrc_rl.studies.prose import prose
 from mdrc_rl.studies.recovery_report import blind_spec, run_fidelity
 from mdrc_rl.studies.render_only import require_records
 
@@ -162,27 +163,7 @@ def plot_shots(data: dict, shots, path: Path) -> Path:
 def render(cfg, runs: dict, command: str) -> str:
     """The Markdown report from :func:`run`'s results."""
     seeds = list(cfg.seeds)
-    lines = [
-        "# Is meta-learning worth it? Leave one network out",
-        "",
-        f"Made by: `{command}` (the `meta` experiment; fidelity and episode results are records of",
-        f"`{cfg.store}/`, models artefacts of the model store `{cfg.model_store}/`, each keyed by what it was trained on).",
-        f"Sources: one clean Advanced-MaxPressure episode (seed {cfg.source_seed}) per source city. The target's own",
-        f"episode of seed {cfg.data_seed} feeds the target-trained model and the few-shot samples; fidelity replays the",
-        f"target's seed-0 episode and the closed loop runs seeds {', '.join(map(str, seeds))}, none of which produced",
-        "training data. A **sample** is one decision of the whole city (15 s): K = 100 is 25 minutes of target traffic,",
-        f"K = 50 is 12.5 minutes; few-shot takes {cfg.fewshot_steps} Adam steps on their windows. Reptile: the paper's",
-        f"settings ({cfg.meta_epochs} meta-epochs, mu = 0.1, one pass over each city's windows per meta-epoch); pooled:",
-        "the same sources, scaling, initial weights and number of gradient steps, plain Adam on the pooled windows.",
-        f"Single-source: the shipped model `{cfg.single_source}` (JiNan network).",
-        "MDRC runs with the **oracle** noise level (the attack's scale), as in `recovery.md`. Only "
-        + ", ".join(f"`{m}`" for m in _blind_models(cfg)) + " also runs **blind** (`<model> blind`: `noise_std: estimate`,",
-        "the noise std estimated per intersection from what it receives, `blind.md`), in the fidelity tables and the",
-        "closed loop of every held-out target, attack, controller and seed; the other models do not, for cost (each",
-        "blind model is 96 more episodes). Masks come from a perfect fault detector in both.",
-        f"Machine: {platform.machine()}, 2 vCPUs, Python {platform.python_version()}.",
-        "",
-    ]
+    lines = prose("meta_report", command=command, store=cfg.store, model_store=cfg.model_store, source_seed=cfg.source_seed, data_seed=cfg.data_seed, seeds=', '.join(map(str, seeds)), fewshot_steps=cfg.fewshot_steps, meta_epochs=cfg.meta_epochs, single_source=cfg.single_source, blind_models=', '.join(f'`{m}`' for m in _blind_models(cfg)), machine=platform.machine(), python=platform.python_version())
     lines += _summary(cfg, runs, seeds)
     shot_plot: dict = {}
     for name, run_ in runs.items():

@@ -36,6 +36,7 @@ from mdrc_rl.runs.grid import defense_identity, mean_std, run_grid
 from mdrc_rl.runs.store import ResultStore, canonical
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.scenarios.load import scenario_label
+from mdrc_rl.studies.prose import prose
 from mdrc_rl.transforms import attack_label, make_attack
 
 FIDELITY = "fidelity"
@@ -189,24 +190,8 @@ def render(fidelity: dict, closed: list[dict], scenarios, attack_specs, closed_s
     columns = {label: canonical(defense_identity(option_from_spec("defense", spec))) for label, spec in defenses.items()}
     closed_columns = {label: canonical(defense_identity(option_from_spec("defense", spec)))
                       for label, spec in closed_loop_defenses(closed_defense).items()}  # fmt: skip
-    lines = [
-        "# State recovery: fidelity and closed-loop ATT",
-        "",
-        f"Made by: `{command}`. Machine: {platform.machine()}, 2 vCPUs, Python {platform.python_version()}.",
-        *trained_on(closed_defense, scenarios),
-        "Kalman: process variance from the same training data, noise variance from the attack (it has no blind mode).",
-        "**Oracle settings** (`MDRC oracle`, `Kalman`): the defender is told the attack's noise std (`noise_std:",
-        "from_attack`). **Blind** (`MDRC blind`, `noise_std: estimate`): MDRC estimates the noise std per intersection",
-        "from what it receives (`blind.md` describes the estimate). Masks come from a perfect fault detector in both;",
-        "blind MDRC behind imperfect detectors is in `blind.md`.",
-        "",
-        "## Fidelity (open loop, one clean recorded episode per city replayed through attack and defense)",
-        "",
-        "MAE / RMSE / PSNR (dB) of the sensor values the controller sees, against the clean state,",
-        "over existing channels and both features (pressure, running). Lower MAE/RMSE and higher",
-        "PSNR are better; `corrupted input` is no defense.",
-        "",
-    ]
+    trained = "\n".join(trained_on(closed_defense, scenarios))
+    lines = prose("recovery_report", command=command, machine=platform.machine(), python=platform.python_version(), trained=trained)
     for scenario in scenarios:
         table = []
         for a in attacks:
