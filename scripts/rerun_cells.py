@@ -48,7 +48,8 @@ CELLS: dict[str, Callable[[dict], bool]] = {
     "controllers": lambda c: c["controller"]["name"] in ("advanced_mplight", "advanced_colight") and c["attack"]["name"] == "none"
     and _defense(c)["name"] == "none" and _bundled(c),
     "attacks": lambda c: c["attack"]["name"] in ("gaussian", "uniform", "mad", "minq") and _defense(c)["name"] == "none",
-    "recovery": lambda c: _defense(c)["name"] == "mdrc" and _model(c) == "jinan_2" and len(_defense(c)) <= 12
+    "recovery": lambda c: _defense(c)["name"] == "mdrc" and _model(c) == "jinan_2"
+    and not {"trust_radius", "consistency", "warm_start", "sampler"} & set(_defense(c))
     and _defense(c).get("noise_std") == "from_attack" and _bundled(c),
     "any_city": lambda c: "files_sha256" in c["scenario"],
     "blind": lambda c: _defense(c)["name"] == "mdrc" and _defense(c).get("noise_std") == "estimate"

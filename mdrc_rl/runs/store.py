@@ -37,6 +37,7 @@ import re
 import subprocess
 from collections.abc import Callable, Mapping
 from pathlib import Path
+from typing import Any
 
 from mdrc_rl.io import write_json_atomic
 
@@ -273,3 +274,12 @@ class ResultStore:
         write(path)
         self.put(kind, config, summary or {}, label, artefact_sha256=file_sha256(str(path), path.stat().st_mtime_ns))
         return path
+
+
+def with_store(report: Callable[[ResultStore, Any, str], str]) -> Callable[[Any, str], str]:
+    """A report ``report(store, cfg, command_line)`` as a command's ``run(cfg, command_line)``, on the store ``cfg.store``."""
+
+    def run(cfg, command_line: str) -> str:
+        return report(ResultStore(cfg.store), cfg, command_line)
+
+    return run

@@ -25,7 +25,7 @@ from omegaconf import MISSING
 from mdrc_rl.configs import option_from_spec
 from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
 from mdrc_rl.runs.grid import mean_std, run_grid, scenario_spec
-from mdrc_rl.runs.store import ResultStore, canonical
+from mdrc_rl.runs.store import ResultStore, canonical, with_store
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.scenarios.load import scenario_label
 from mdrc_rl.studies.attacks_report import describe
@@ -349,11 +349,7 @@ class AnyCityReportCommand(ReportCommand):
     """Where the figures are written; None: ``figures/`` beside ``report``."""
     report: str = "docs/results/any_city.md"
     render_only: bool = False
-    """Write the report from the store alone: run, train and collect nothing; refused when a record is missing."""
+    """Write the report from the store alone: run, train and collect nothing; refused when none of its records is there."""
 
 
-def _run(cfg, command_line: str) -> str:
-    return report(ResultStore(cfg.store), cfg, command_line)
-
-
-COMMAND = Report("any-city-report", AnyCityReportCommand, _run)
+COMMAND = Report("any-city-report", AnyCityReportCommand, with_store(report))

@@ -167,7 +167,7 @@ class AttacksReportCommand(ReportCommand):
     """Where the figures are written; None: ``figures/`` beside ``report``."""
     report: str = "docs/results/attacks.md"
     render_only: bool = False
-    """Write the report from the store alone: run, train and collect nothing; refused when a record is missing."""
+    """Write the report from the store alone: run, train and collect nothing; refused when none of its records is there."""
 
 
 def _run(cfg, command_line: str) -> str:

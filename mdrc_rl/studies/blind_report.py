@@ -28,7 +28,7 @@ from omegaconf import MISSING
 from mdrc_rl.configs import option_from_spec, resolve_option
 from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
 from mdrc_rl.runs.grid import mean_std, run_grid
-from mdrc_rl.runs.store import ResultStore, canonical
+from mdrc_rl.runs.store import ResultStore, canonical, with_store
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.studies.attacks_report import describe
 from mdrc_rl.studies.prose import prose
@@ -537,11 +537,7 @@ class BlindReportCommand(ReportCommand):
     """The estimate's calibration uses the store's recordings of this controller (seed 0)."""
     report: str = "docs/results/blind.md"
     render_only: bool = False
-    """Write the report from the store alone: run, train and collect nothing; refused when a record is missing."""
+    """Write the report from the store alone: run, train and collect nothing; refused when none of its records is there."""
 
 
-def _run(cfg, command_line: str) -> str:
-    return report(ResultStore(cfg.store), cfg, command_line)
-
-
-COMMAND = Report("blind-report", BlindReportCommand, _run)
+COMMAND = Report("blind-report", BlindReportCommand, with_store(report))

@@ -181,8 +181,4 @@ class DefenseDemoCommand(EpisodesCommand):
     is ``docs/results/demo``, made with ``out_dir=docs/results/demo store=docs/results/store``."""
 
 
-def _run(cfg, command_line: str) -> str:
-    return run_demo(cfg, command_line)
-
-
-COMMAND = Command("defense-demo", DefenseDemoCommand, _run, flags={"--scale": "attack.scale", "--train-scenario": "defense.model"})
+COMMAND = Command("defense-demo", DefenseDemoCommand, run_demo, flags={"--scale": "attack.scale", "--train-scenario": "defense.model"})

@@ -31,7 +31,7 @@ from omegaconf import MISSING
 from mdrc_rl.configs import option_from_spec
 from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
 from mdrc_rl.runs.grid import defense_identity, mean_std, run_grid
-from mdrc_rl.runs.store import ResultStore, canonical
+from mdrc_rl.runs.store import ResultStore, canonical, with_store
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.studies.attacks_report import describe
 from mdrc_rl.studies.meta_report import fidelity_cell
@@ -304,12 +304,8 @@ class DefensesReportCommand(ReportCommand):
     fidelity_only: bool = False
     """Skip the closed-loop episodes (render what the store has)."""
     render_only: bool = False
-    """Write the report from the store alone: run, train and collect nothing; refused when a record is missing."""
+    """Write the report from the store alone: run, train and collect nothing; refused when none of its records is there."""
     report: str = "docs/results/defenses.md"
 
 
-def _run(cfg, command_line: str) -> str:
-    return report(ResultStore(cfg.store), cfg, command_line)
-
-
-COMMAND = Report("defenses-report", DefensesReportCommand, _run)
+COMMAND = Report("defenses-report", DefensesReportCommand, with_store(report))

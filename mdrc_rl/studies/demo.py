@@ -154,8 +154,4 @@ class DemoCommand:
     progress: bool = True
 
 
-def _run(cfg, command_line: str) -> str:
-    return run_meta_demo(cfg, command_line)
-
-
-COMMAND = Command("demo", DemoCommand, _run)
+COMMAND = Command("demo", DemoCommand, run_meta_demo)

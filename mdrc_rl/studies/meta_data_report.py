@@ -32,7 +32,7 @@ from omegaconf import MISSING
 from mdrc_rl.configs import option_from_spec
 from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
 from mdrc_rl.runs.grid import defense_identity, mean_std, run_grid
-from mdrc_rl.runs.store import ResultStore, canonical, checkpoint_sha256
+from mdrc_rl.runs.store import ResultStore, canonical, checkpoint_sha256, with_store
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.scenarios.load import scenario_label
 from mdrc_rl.studies.attacks_report import describe
@@ -259,11 +259,7 @@ class MetaDataReportCommand(ReportCommand):
     model_store: str = "runs/store"
     report: str = "docs/results/meta_data.md"
     render_only: bool = False
-    """Write the report from the store alone: run, train and collect nothing; refused when a record is missing."""
+    """Write the report from the store alone: run, train and collect nothing; refused when none of its records is there."""
 
 
-def _run(cfg, command_line: str) -> str:
-    return report(ResultStore(cfg.store), cfg, command_line)
-
-
-COMMAND = Report("meta-data-report", MetaDataReportCommand, _run)
+COMMAND = Report("meta-data-report", MetaDataReportCommand, with_store(report))

@@ -31,7 +31,7 @@ from omegaconf import MISSING
 from mdrc_rl.configs import option_from_spec
 from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
 from mdrc_rl.runs.grid import mean_std, run_grid
-from mdrc_rl.runs.store import ResultStore, canonical
+from mdrc_rl.runs.store import ResultStore, canonical, with_store
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.scenarios.load import scenario_label
 from mdrc_rl.studies.any_city_report import controller_from_spec, controller_title
@@ -323,11 +323,7 @@ class MetaReportCommand(ReportCommand):
     """Where the figures are written; None: ``figures/`` beside ``report``."""
     report: str = "docs/results/meta.md"
     render_only: bool = False
-    """Write the report from the store alone: run, train and collect nothing; refused when a record is missing."""
+    """Write the report from the store alone: run, train and collect nothing; refused when none of its records is there."""
 
 
-def _run(cfg, command_line: str) -> str:
-    return report(ResultStore(cfg.store), cfg, command_line)
-
-
-COMMAND = Report("meta-report", MetaReportCommand, _run)
+COMMAND = Report("meta-report", MetaReportCommand, with_store(report))

@@ -33,7 +33,7 @@ from mdrc_rl.configs import option_from_spec
 from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
 from mdrc_rl.runs.episode import Fidelity
 from mdrc_rl.runs.grid import defense_identity, mean_std, run_grid
-from mdrc_rl.runs.store import ResultStore, canonical
+from mdrc_rl.runs.store import ResultStore, canonical, with_store
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.scenarios.load import scenario_label
 from mdrc_rl.studies.prose import prose
@@ -313,8 +313,4 @@ class RecoveryReportCommand(ReportCommand):
     report: str = "docs/results/recovery.md"
 
 
-def _run(cfg, command_line: str) -> str:
-    return report(ResultStore(cfg.store), cfg, command_line)
-
-
-COMMAND = Report("recovery-report", RecoveryReportCommand, _run)
+COMMAND = Report("recovery-report", RecoveryReportCommand, with_store(report))
