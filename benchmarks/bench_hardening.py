@@ -4,7 +4,7 @@ States are recorded on the scenario under Advanced-MaxPressure (see bench_attack
 corrupted with Gaussian noise of scale 4.0, so every intersection is denoised. For each
 scenario, alternating within every pass, on the same states:
 
-- ``blind``: MDRCRecovery with the shipped jinan_2 model, ``noise_std=None`` (estimated), quiet 1.5,
+- ``blind``: MDRCDefense with the shipped jinan_2 model, ``noise_std=None`` (estimated), quiet 1.5,
   noise window 4, as ``defense=mdrc defense.noise_std=estimate`` builds it;
 - ``blind + empty start + trust 4``: the hardened defense of docs/results/hardening.md;
 - ``... + consistency 3.0``: plus a forecast (RePaint of every channel) per step;
@@ -32,14 +32,14 @@ from bench_attacks import record_states  # noqa: E402
 
 from mdrc_rl.diffusion.checkpoint import shipped_recovery  # noqa: E402
 from mdrc_rl.io import write_json_atomic, write_text_atomic  # noqa: E402
-from mdrc_rl.transforms import GaussianNoiseAttack, MDRCRecovery, load_recovery  # noqa: E402
+from mdrc_rl.transforms import GaussianNoiseAttack, MDRCDefense, load_recovery  # noqa: E402
 from mdrc_rl.transforms.defense_factory import BLIND_QUIET, BLIND_WINDOW  # noqa: E402
 
 HARDENED = {"warm_start": "empty", "trust_radius": 4.0}
 
 
 def methods() -> dict[str, dict]:
-    """Method name -> MDRCRecovery options (blind: the noise level is estimated)."""
+    """Method name -> MDRCDefense options (blind: the noise level is estimated)."""
     blind = {"noise_std": None, "quiet": BLIND_QUIET, "noise_window": BLIND_WINDOW}
     return {
         "blind": blind,
@@ -49,7 +49,7 @@ def methods() -> dict[str, dict]:
     }
 
 
-def timed(recovery: MDRCRecovery, states) -> float:
+def timed(recovery: MDRCDefense, states) -> float:
     recovery._episode = None  # a fresh episode per pass
     start = time.perf_counter()
     for td in states:
@@ -61,7 +61,7 @@ def bench(scenario: str, decisions: int, repeats: int, model_path: Path) -> list
     states, _policies, n_agents = record_states(scenario, decisions)
     model = load_recovery(model_path)
     noisy = [GaussianNoiseAttack(4.0, seed=i)(td.clone()) for i, td in enumerate(states)]
-    recoveries = {name: MDRCRecovery(model, **options) for name, options in methods().items()}
+    recoveries = {name: MDRCDefense(model, **options) for name, options in methods().items()}
     for recovery in recoveries.values():  # warm-up
         timed(recovery, noisy[:1])
     times = {name: [] for name in recoveries}

@@ -5,9 +5,9 @@ States are recorded from the scenario under Advanced-MaxPressure (see bench_atta
 then corrupted: Gaussian noise of scale 3.5 for denoising, the 50% mask (W and E sensors
 failed) for RePaint. For each scenario, alternating within every pass:
 
-- ``denoise``: MDRCRecovery with the shipped jinan_2 model, noise std 3.5, S DDIM steps;
+- ``denoise``: MDRCDefense with the shipped jinan_2 model, noise std 3.5, S DDIM steps;
 - ``denoise floor``: S bare forward passes of the denoiser on the same batch;
-- ``repaint``: MDRCRecovery in inpaint mode (10 strided steps x U = 2 resamples);
+- ``repaint``: MDRCDefense in inpaint mode (10 strided steps x U = 2 resamples);
 - ``repaint floor``: the 20 bare forward passes RePaint makes;
 - ``DDPM reference``: what the public reference code does per step: k ancestral DDPM steps
   (every step from k, k = the same start step) on 50 repeated copies of every state.
@@ -38,7 +38,7 @@ from mdrc_rl import keys  # noqa: E402
 from mdrc_rl.diffusion import ddpm_step  # noqa: E402
 from mdrc_rl.diffusion.checkpoint import shipped_recovery  # noqa: E402
 from mdrc_rl.io import write_json_atomic, write_text_atomic  # noqa: E402
-from mdrc_rl.transforms import GaussianNoiseAttack, MDRCRecovery, SensorFailureAttack, load_recovery  # noqa: E402
+from mdrc_rl.transforms import GaussianNoiseAttack, MDRCDefense, SensorFailureAttack, load_recovery  # noqa: E402
 
 
 def _flat(td):
@@ -80,8 +80,8 @@ def bench(scenario: str, decisions: int, repeats: int, steps: int, model_path: P
     noisy = [GaussianNoiseAttack(3.5, seed=i)(td.clone()) for i, td in enumerate(states)]
     masked = [SensorFailureAttack(("W", "E"))(td.clone()) for td in states]
     k = model.noise_step(3.5)
-    denoise = MDRCRecovery(model, mode="denoise", noise_std=3.5, steps=steps)
-    repaint = MDRCRecovery(model, mode="inpaint", repaint_steps=10, resamples=2)
+    denoise = MDRCDefense(model, mode="denoise", noise_std=3.5, steps=steps)
+    repaint = MDRCDefense(model, mode="inpaint", repaint_steps=10, resamples=2)
     methods = {
         "denoise": (lambda td: denoise._call(td), noisy),
         f"denoise floor ({steps} forwards)": (lambda td: floor(model, td, steps), noisy),

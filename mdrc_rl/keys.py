@@ -34,6 +34,10 @@ OBSERVATION_RECEIVED = (AGENTS, "observation_received")
 OBSERVATION_DELIVERED = (AGENTS, "observation_delivered")
 #: The recovered states a recovery step was conditioned on, oldest first, (N, H, 12, F).
 RECOVERY_HISTORY = (AGENTS, "recovery_history")
+#: The channels whose reading a recovery is held to (the trust box's centres: what working
+#: sensors delivered, less what a consistency check rejected), bool (N, 12); written by the
+#: checks in front of MDRC (:mod:`mdrc_rl.transforms.trust`), read by its projection.
+HELD_TO_READING = (AGENTS, "held_to_reading")
 #: The chosen phase per intersection, an index in [0, n_phases), int64 (N,).
 ACTION = (AGENTS, "action")
 #: Q-values or phase scores per intersection, (N, n_phases).

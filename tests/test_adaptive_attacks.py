@@ -24,7 +24,7 @@ from mdrc_rl.testing import MockSignalEnv
 from mdrc_rl.transforms import (
     ConstantBiasAttack,
     HistoryPoisoningAttack,
-    MDRCRecovery,
+    MDRCDefense,
     MinQAttack,
     PhaseAwareAttack,
     WhiteBoxPGDAttack,
@@ -138,20 +138,20 @@ def test_the_differentiable_inpaint_gives_the_same_values_and_gradients_to_the_t
 
 
 def test_differentiable_queries_never_change_the_fifo_the_stats_or_the_defenses_random_stream():
-    defense = MDRCRecovery(tiny_model(), noise_std=1.0, steps=2, eta=1.0)
+    defense = MDRCDefense(tiny_model(), noise_std=1.0, steps=2, eta=1.0)
     env = TransformedEnv(MockSignalEnv(), defense)
     td = env.rollout(3)[-1]
     fifo, stats, rng = defense._fifo.clone(), dict(defense.stats), defense.generator.get_state()
     probe = td.select(keys.OBSERVATION, keys.PHASE, keys.VALID).clone()
     probe[keys.OBSERVATION] = probe[keys.OBSERVATION].requires_grad_(True)
     with differentiable_defense(env.transform, torch.Generator().manual_seed(0)) as found:
-        assert found == [defense] and defense.differentiable
+        assert found == [defense.recovery] and defense.recovery.differentiable  # the stage that samples
         out = defense(probe)
     assert out[keys.OBSERVATION].requires_grad
-    assert not defense.differentiable and defense.query_generator is None  # restored
+    assert not defense.recovery.differentiable and defense.recovery.query_generator is None  # restored
     assert torch.equal(defense._fifo, fifo) and defense.stats == stats
     assert torch.equal(defense.generator.get_state(), rng)
-    defense.differentiable = True  # even so, an env step is never differentiable
+    defense.recovery.differentiable = True  # even so, an env step is never differentiable
     with torch.enable_grad():
         step = env.rollout(2)
     assert not step[keys.OBSERVATION].requires_grad and not defense._fifo.requires_grad
@@ -181,7 +181,7 @@ ADAPTIVE = list(adaptive_attacks(MockSignalEnv(), None))
 @pytest.mark.parametrize("name", ADAPTIVE)
 def test_adaptive_attacks_stay_in_budget_and_never_touch_phase_valid_or_clock(name):
     env = MockSignalEnv()
-    defense = MDRCRecovery(tiny_model(clip=1.0), noise_std=1.0, steps=2)
+    defense = MDRCDefense(tiny_model(clip=1.0), noise_std=1.0, steps=2)
     attack = adaptive_attacks(env, defense)[name]
     td = batched_state()
     before = td.clone()
@@ -201,7 +201,7 @@ def test_adaptive_attacks_stay_in_budget_and_never_touch_phase_valid_or_clock(na
 def test_adaptive_attacks_are_seeded_and_stay_in_budget_in_a_closed_loop(name):
     def run(seed):
         env = MockSignalEnv()
-        defense = MDRCRecovery(tiny_model(), noise_std=1.0, steps=2)
+        defense = MDRCDefense(tiny_model(), noise_std=1.0, steps=2)
         attack = adaptive_attacks(env, defense)[name]
         attack.generator.manual_seed(seed)
         return TransformedEnv(MockSignalEnv(), Compose(attack, defense)).rollout(5)
@@ -218,7 +218,7 @@ def test_pgd_sees_through_blind_denoising_and_repaint_in_a_closed_loop():
     from mdrc_rl.transforms import SensorFailureAttack, SensorSanityCheck
 
     env = MockSignalEnv()
-    defense = Compose(SensorSanityCheck(), MDRCRecovery(tiny_model(), noise_std=None, quiet=0.5, noise_window=2, steps=2,
+    defense = Compose(SensorSanityCheck(), MDRCDefense(tiny_model(), noise_std=None, quiet=0.5, noise_window=2, steps=2,
                                                         repaint_steps=2, resamples=1))  # fmt: skip
     attack = WhiteBoxPGDAttack(max_pressure(env), 2.0, defense=defense, steps=2, eot=2, seed=0)
     rollout = TransformedEnv(MockSignalEnv(), Compose(SensorFailureAttack(("N",)), attack, defense)).rollout(4)
@@ -269,7 +269,7 @@ def test_drift_ramps_up_per_decision_and_per_sub_env_and_direct_calls_read_the_c
 def test_the_lookahead_pushes_the_recovered_state_off_the_truth_and_more_steps_never_do_worse():
     from mdrc_rl.transforms import UniformNoiseAttack
 
-    defense = MDRCRecovery(tiny_model(), noise_std=1.0, steps=2)
+    defense = MDRCDefense(tiny_model(), noise_std=1.0, steps=2)
     td = busy_state(32)
     truth, valid = td[keys.OBSERVATION].clone(), td[keys.VALID].unsqueeze(-1)
 
@@ -291,7 +291,7 @@ def test_pgd_through_a_toy_defense_beats_query_search_on_the_same_budget():
     """Each PGD step costs a forward and a backward pass; MinQ gets three forwards for each."""
     env = MockSignalEnv(n_agents=64, seed=1)
     policy = max_pressure(env)
-    defense = MDRCRecovery(tiny_model(), noise_std=1.0, steps=2)
+    defense = MDRCDefense(tiny_model(), noise_std=1.0, steps=2)
     pipeline = TensorDictSequential(defense, policy)
     td = busy_state(64)
     clean_choice = policy(td.clone())[keys.ACTION]
@@ -307,7 +307,7 @@ def test_pgd_through_a_toy_defense_beats_query_search_on_the_same_budget():
 
 
 def test_eot_averages_the_gradient_over_the_samplers_draws():
-    defense = MDRCRecovery(tiny_model(), noise_std=1.0, steps=2, eta=1.0)  # a random defense
+    defense = MDRCDefense(tiny_model(), noise_std=1.0, steps=2, eta=1.0)  # a random defense
     env = MockSignalEnv(n_agents=4)
     policy = max_pressure(env)
     td = busy_state(4)
@@ -369,7 +369,7 @@ def test_every_adaptive_option_round_trips_through_configs_and_the_factory(optio
     assert cfg == resolve_option("attack", OmegaConf.to_container(OmegaConf.structured(ATTACK_OPTIONS[option]())))
     assert resolve_option("attack", {"name": cfg["name"], **{k: v for k, v in cfg.items() if k != "name"}}) == cfg
     env = MockSignalEnv()
-    defense = MDRCRecovery(tiny_model(), noise_std=1.0, steps=2)
+    defense = MDRCDefense(tiny_model(), noise_std=1.0, steps=2)
     attack = make_attack(cfg, policy=max_pressure(env), seed=0, defense=defense)
     assert type(attack) is NEW_OPTIONS[option]
     assert float(attack.scale) == 4.0
@@ -383,7 +383,7 @@ def test_every_adaptive_option_round_trips_through_configs_and_the_factory(optio
 
 def test_factory_arguments_labels_and_errors():
     env = MockSignalEnv()
-    policy, defense = max_pressure(env), MDRCRecovery(tiny_model())
+    policy, defense = max_pressure(env), MDRCDefense(tiny_model())
     pgd = make_attack(option_from_spec("attack", "pgd:steps=5,eot=4,loss=ce,through_defense=false"), policy=policy, seed=0,
                       defense=defense)  # fmt: skip
     assert (pgd.steps, pgd.eot, pgd.loss, pgd.defense, pgd.step_size) == (5, 4, "ce", None, 2.0)

@@ -11,7 +11,7 @@ from mdrc_rl.controllers.rule_based import MaxPressure
 from mdrc_rl.diffusion import ConditionalDenoiser
 from mdrc_rl.diffusion.recovery import DiffusionRecovery
 from mdrc_rl.testing import MockSignalEnv
-from mdrc_rl.transforms import LastValueHold, MDRCRecovery, make_attack
+from mdrc_rl.transforms import LastValueHold, MDRCDefense, make_attack
 
 
 def policy_of(env):
@@ -24,7 +24,7 @@ def test_knows_defense_queries_defense_then_controller():
     policy = policy_of(env)
     torch.manual_seed(0)
     model = DiffusionRecovery(ConditionalDenoiser(embed_dim=8, hidden_dim=16, attention_dim=8, heads=2), ("pressure", "running"), diffusion_steps=20)
-    defense = MDRCRecovery(model, noise_std=1.0)
+    defense = MDRCDefense(model, noise_std=1.0)
     attack = make_attack({"name": "minq", "scale": 2.0, "queries": 4, "knows_defense": True}, policy=policy, seed=0, defense=defense)
     assert isinstance(attack.policy, TensorDictSequential)
     assert attack.policy.module[0] is defense and attack.policy.module[1] is policy

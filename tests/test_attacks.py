@@ -491,18 +491,18 @@ def test_white_box_mad_differentiates_through_a_defense_it_knows():
 
     from mdrc_rl.diffusion import ConditionalDenoiser
     from mdrc_rl.diffusion.recovery import DiffusionRecovery
-    from mdrc_rl.transforms import MDRCRecovery
+    from mdrc_rl.transforms import MDRCDefense
 
     torch.manual_seed(0)
     model = DiffusionRecovery(ConditionalDenoiser(n_features=2, embed_dim=16, hidden_dim=32, attention_dim=16, heads=2),
                               ("pressure", "running"), scale=3.0).eval()  # fmt: skip
-    defense = MDRCRecovery(model, noise_std=1.0, steps=2)
+    defense = MDRCDefense(model, noise_std=1.0, steps=2)
     td = MockSignalEnv(n_agents=3).reset()
     policy = TensorDictSequential(defense, linear_policy())
     out = MADAttack(policy, 3.5, method="pgd", pgd_steps=3, seed=0)(td.clone())
     delta = out["agents", "observation"] - td["agents", "observation"]
     assert 0 < float(delta.abs().max()) <= 3.5 + 1e-5
-    assert defense.differentiable is False  # switched back after the queries
+    assert defense.recovery.differentiable is False  # switched back after the queries
     attack = MADAttack(policy, 3.5, method="pgd", pgd_steps=3, seed=0)
     attack._pgd = attack._pgd_steps  # the queries without the differentiable path: no gradient reaches delta
     with pytest.raises(ValueError, match="depend differentiably"):

@@ -18,7 +18,7 @@ from mdrc_rl.diffusion.recovery import DiffusionRecovery
 from mdrc_rl.diffusion.samplers import ddim_sample, ddim_sample_per_sample
 from mdrc_rl.diffusion.schedules import make_schedule
 from mdrc_rl.testing import MockSignalEnv
-from mdrc_rl.transforms import MDRCRecovery
+from mdrc_rl.transforms import MDRCDefense
 
 FEATURES = ("pressure", "running")
 
@@ -104,7 +104,7 @@ def test_the_observation_bound_lets_a_jam_through_the_training_one_cuts_it():
 
 
 # ------------------------------------------------------------------ the transform
-def _env_run(recovery: MDRCRecovery, noisy: list[int], decisions: int = 6, scale: float = 3.0):
+def _env_run(recovery: MDRCDefense, noisy: list[int], decisions: int = 6, scale: float = 3.0):
     """Run MockSignalEnv through ``recovery``; noise of ``scale`` on the intersections ``noisy``."""
     from torchrl.envs import TransformedEnv
 
@@ -130,7 +130,7 @@ def _env_run(recovery: MDRCRecovery, noisy: list[int], decisions: int = 6, scale
 
 
 def test_the_transform_denoises_only_the_attacked_intersections_and_counts():
-    recovery = MDRCRecovery(tiny_model(scale=1.0), noise_std=None, steps=2, quiet=1.5, noise_window=4)
+    recovery = MDRCDefense(tiny_model(scale=1.0), noise_std=None, steps=2, quiet=1.5, noise_window=4)
     _env_run(recovery, noisy=[1, 3], decisions=6)
     stats = recovery.stats
     assert stats["intersection_decisions"] == 4 * 7  # reset + 6 steps
@@ -143,16 +143,16 @@ def test_the_transform_denoises_only_the_attacked_intersections_and_counts():
 
 
 def test_direct_calls_read_the_noise_window_but_never_change_it():
-    recovery = _env_run(MDRCRecovery(tiny_model(), noise_std=None, steps=2, quiet=0.5, noise_window=3), noisy=[0])
+    recovery = _env_run(MDRCDefense(tiny_model(), noise_std=None, steps=2, quiet=0.5, noise_window=3), noisy=[0])
     kept = recovery._episode["noise"].clone()
     stats = dict(recovery.stats)
     td = MockSignalEnv(n_agents=4).reset()
     recovery(td)
     assert torch.equal(recovery._episode["noise"], kept) and recovery.stats == stats
     with pytest.raises(ValueError, match="noise_window must be a positive integer"):
-        MDRCRecovery(tiny_model(), noise_window=0)
+        MDRCDefense(tiny_model(), noise_window=0)
     with pytest.raises(ValueError, match="quiet must be >= 0"):
-        MDRCRecovery(tiny_model(), quiet=-1.0)
+        MDRCDefense(tiny_model(), quiet=-1.0)
 
 
 # ------------------------------------------------------------------ config and store
@@ -234,7 +234,7 @@ def test_the_targets_table_has_a_row_per_city_where_the_report_has_several():
 
 def test_the_stuck_zero_check_inpaints_a_missed_failure_and_leaves_quiet_channels():
     model = tiny_model()
-    recovery = MDRCRecovery(model, noise_std=0.0, repaint_steps=2, resamples=1, stuck_zero=2.0)
+    recovery = MDRCDefense(model, noise_std=0.0, repaint_steps=2, resamples=1, stuck_zero=2.0)
     td = MockSignalEnv(n_agents=2).reset()
     history = torch.zeros(2, model.history, 12, 2)
     history[0, :, 3] = 6.0  # a busy channel ...
@@ -245,7 +245,7 @@ def test_the_stuck_zero_check_inpaints_a_missed_failure_and_leaves_quiet_channel
     out = recovery(td)[keys.OBSERVATION]
     assert float(out[0, 3].abs().sum()) > 0  # inpainted, not passed on as an empty approach
     assert torch.equal(out[1], obs[1]) and torch.equal(out[0, :3], obs[0, :3])  # quiet zeros stay zeros
-    off = MDRCRecovery(model, noise_std=0.0)(fresh)[keys.OBSERVATION]
+    off = MDRCDefense(model, noise_std=0.0)(fresh)[keys.OBSERVATION]
     assert torch.equal(off, obs)
-    with pytest.raises(ValueError, match="stuck_zero must be >= 0"):
-        MDRCRecovery(model, stuck_zero=-1.0)
+    with pytest.raises(ValueError, match="stuck_zero must be a number >= 0"):
+        MDRCDefense(model, stuck_zero=-1.0)

@@ -19,7 +19,7 @@ from mdrc_rl.diffusion import (
 )
 from mdrc_rl.diffusion.recovery import SAMPLERS, DiffusionRecovery
 from mdrc_rl.testing import MockSignalEnv
-from mdrc_rl.transforms import GaussianNoiseAttack, MDRCRecovery, SensorFailureAttack
+from mdrc_rl.transforms import GaussianNoiseAttack, MDRCDefense, SensorFailureAttack
 
 MU, S = 1.5, 0.7  # the toy target: every element x_0 ~ N(MU, S^2), independently
 SCHEDULE = make_schedule("paper", 100)
@@ -218,7 +218,7 @@ def test_inpaint_with_ddpm_keeps_trusted_channels():
 
 # ------------------------------------------------------------------ MDRCRecovery
 def test_mdrc_recovery_with_ddpm_runs_in_an_env_rollout():
-    recovery = MDRCRecovery(small_model(), sampler="ddpm", ensemble=3, start_step=5, resamples=1)
+    recovery = MDRCDefense(small_model(), sampler="ddpm", ensemble=3, start_step=5, resamples=1)
     env = TransformedEnv(MockSignalEnv(), Compose(GaussianNoiseAttack(3.5, seed=0), SensorFailureAttack(("W",)), recovery))
     rollout = env.rollout(3)
     assert rollout["agents", "observation"].shape == (3, 4, 12, 2)
@@ -226,7 +226,7 @@ def test_mdrc_recovery_with_ddpm_runs_in_an_env_rollout():
     assert recovery.stats["denoised"] == recovery.stats["intersection_decisions"] > 0
     assert recovery.model.last_steps.tolist() == [5] * 4
     assert "sampler='ddpm'" in repr(recovery) and "start_step=5" in repr(recovery)
-    assert "sampler" not in repr(MDRCRecovery(small_model()))
+    assert "sampler" not in repr(MDRCDefense(small_model()))
 
 
 @pytest.mark.parametrize(
@@ -236,7 +236,7 @@ def test_mdrc_recovery_with_ddpm_runs_in_an_env_rollout():
 )  # fmt: skip
 def test_mdrc_recovery_refuses_bad_sampler_options(options, match):
     with pytest.raises(ValueError, match=match):
-        MDRCRecovery(small_model(), **options)
+        MDRCDefense(small_model(), **options)
 
 
 def test_samplers_constant():

@@ -11,7 +11,7 @@ import torch
 from mdrc_rl.configs import DEFENSE_OPTIONS, option_from_spec
 from mdrc_rl.diffusion.checkpoint import shipped_recovery
 from mdrc_rl.runs.grid import defense_identity
-from mdrc_rl.transforms import MDRCRecovery
+from mdrc_rl.transforms import MDRCDefense
 from mdrc_rl.transforms.defense_factory import make_defense, recovery_of, robustlight_depth
 from mdrc_rl.transforms.recovery_baselines import LastValueHold, UpstreamInterpolation, ZeroFill
 
@@ -43,7 +43,7 @@ def test_every_defense_name_of_the_issue_is_an_option():
 def test_robustlight_is_ddpm_from_its_depth_averaged_over_repeats():
     gaussian = {"name": "gaussian", "scale": 3.5}
     rl = recovery_of(make_defense({"name": "robustlight", "model": MODEL}, FEATURES, attack=gaussian))
-    assert isinstance(rl, MDRCRecovery)
+    assert isinstance(rl, MDRCDefense)
     assert (rl.sampler, rl.start_step, rl.ensemble, rl.repaint_steps) == ("ddpm", 88, 50, 100)
     few = recovery_of(make_defense({"name": "robustlight", "model": MODEL, "repeats": 4, "depth": 10}, FEATURES, attack=gaussian))
     assert (few.start_step, few.ensemble) == (10, 4)

@@ -20,7 +20,7 @@ from mdrc_rl.diffusion.recovery import DiffusionRecovery
 from mdrc_rl.runs.episode import defense_label
 from mdrc_rl.runs.grid import defense_identity
 from mdrc_rl.testing import MockSignalEnv
-from mdrc_rl.transforms import ConstantBiasAttack, MDRCRecovery
+from mdrc_rl.transforms import ConstantBiasAttack, MDRCDefense
 from mdrc_rl.transforms.defense_factory import make_defense, recovery_of
 
 FEATURES = ("pressure", "running")
@@ -49,9 +49,9 @@ def test_the_trust_radius_keeps_delivered_channels_within_the_budget_and_leaves_
     mask = torch.ones(3, 12, dtype=torch.bool)
     mask[0, 7] = False  # a failed sensor: its reading says nothing, so no box around it
     td.set(keys.SENSOR_MASK, mask)
-    free = MDRCRecovery(model, noise_std=30.0, seed=0)(td.clone())[keys.OBSERVATION]
+    free = MDRCDefense(model, noise_std=30.0, seed=0)(td.clone())[keys.OBSERVATION]
     assert float((free - obs).abs().max()) > 1.0  # from step T the model moves far from what arrived
-    bounded = MDRCRecovery(model, noise_std=30.0, trust_radius=1.0, seed=0)(td.clone())[keys.OBSERVATION]
+    bounded = MDRCDefense(model, noise_std=30.0, trust_radius=1.0, seed=0)(td.clone())[keys.OBSERVATION]
     delivered = (mask & td[keys.VALID].bool()).unsqueeze(-1).expand_as(obs)  # missing channels stay 0
     assert float((bounded - obs).abs()[delivered].max()) <= 1.0 + 1e-6
     assert torch.equal(bounded[0, 7], free[0, 7])  # the failed channel is recovered as without the radius
@@ -63,37 +63,37 @@ def test_the_trust_radius_keeps_delivered_channels_within_the_budget_and_leaves_
 def test_the_consistency_check_inpaints_a_reading_far_from_the_forecast_and_counts_it():
     model = tiny_model()
     td = step_input(jump=60.0)  # channel 4 jumps by 60 sensor units in one decision
-    checked = MDRCRecovery(model, noise_std=0.0, consistency=25.0, repaint_steps=2, resamples=1)
+    checked = MDRCDefense(model, noise_std=0.0, consistency=25.0, repaint_steps=2, resamples=1)
     out = checked(td.clone())[keys.OBSERVATION]
     assert float(out[:, 4].abs().max()) < 30.0  # not passed on: inpainted from the others and the history
     kept = td[keys.VALID].bool().clone()
     kept[:, 4] = False
     assert torch.equal(out[kept], td[keys.OBSERVATION][kept])  # the (untrained) model's forecast is within 25 of the rest
-    off = MDRCRecovery(model, noise_std=0.0)(td.clone())[keys.OBSERVATION]
+    off = MDRCDefense(model, noise_std=0.0)(td.clone())[keys.OBSERVATION]
     assert torch.equal(off, td[keys.OBSERVATION])  # without the check, noise_std 0 passes the jump through
-    env = TransformedEnv(MockSignalEnv(n_agents=3), MDRCRecovery(model, noise_std=0.0, consistency=1e-3, repaint_steps=2,
+    env = TransformedEnv(MockSignalEnv(n_agents=3), MDRCDefense(model, noise_std=0.0, consistency=1e-3, repaint_steps=2,
                                                                  resamples=1))  # fmt: skip
     env.rollout(3)
     assert env.transform.stats["inconsistent"] > 0  # a threshold below any forecast error flags channels, counted
     with pytest.raises(ValueError, match="consistency must be a number >= 0"):
-        MDRCRecovery(model, consistency=-1.0)
+        MDRCDefense(model, consistency=-1.0)
     with pytest.raises(ValueError, match="trust_radius must be a number >= 0"):
-        MDRCRecovery(model, trust_radius="4")
+        MDRCDefense(model, trust_radius="4")
 
 
 def test_a_dropped_inconsistent_channel_is_not_held_to_the_reading_the_check_rejected():
     model = tiny_model()
     td = step_input(jump=60.0)  # channel 4 reads 62 where the history says 2
     options = {"noise_std": 0.0, "consistency": 25.0, "trust_radius": 1.0, "repaint_steps": 2, "resamples": 1}
-    boxed = MDRCRecovery(model, **options)(td.clone())[keys.OBSERVATION]
-    dropped = MDRCRecovery(model, inconsistent="dropped", **options)(td.clone())[keys.OBSERVATION]
+    boxed = MDRCDefense(model, **options)(td.clone())[keys.OBSERVATION]
+    dropped = MDRCDefense(model, inconsistent="dropped", **options)(td.clone())[keys.OBSERVATION]
     assert float(boxed[:, 4].min()) >= 62.0 - 1.0 - 1e-5  # boxed: the inpainted value is pulled back to the reading
     assert float(dropped[:, 4].abs().max()) < 30.0  # dropped: the forecast's value, as for a failed sensor
     kept = td[keys.VALID].bool().clone()
     kept[:, 4] = False
     assert torch.equal(dropped[kept], boxed[kept])  # the channels the check accepted are treated alike
     with pytest.raises(ValueError, match="inconsistent must be one of"):
-        MDRCRecovery(model, inconsistent="ignored")
+        MDRCDefense(model, inconsistent="ignored")
 
 
 def test_an_intersection_mostly_inconsistent_is_flagged_whole():
@@ -104,19 +104,19 @@ def test_an_intersection_mostly_inconsistent_is_flagged_whole():
     obs[1, 4] += 60.0
     td.set(keys.OBSERVATION, obs)
     options = {"noise_std": 0.0, "consistency": 25.0, "inconsistent": "dropped", "repaint_steps": 2, "resamples": 1}
-    per_channel = MDRCRecovery(model, **options)(td.clone())[keys.OBSERVATION]
-    whole = MDRCRecovery(model, consistency_share=0.5, **options)(td.clone())[keys.OBSERVATION]
+    per_channel = MDRCDefense(model, **options)(td.clone())[keys.OBSERVATION]
+    whole = MDRCDefense(model, consistency_share=0.5, **options)(td.clone())[keys.OBSERVATION]
     assert torch.equal(per_channel[2, 7:], obs[2, 7:])  # per channel: the 5 consistent channels pass as read
     assert not torch.equal(whole[2, 7:], obs[2, 7:])  # 7 of 12 >= 0.5: every channel of it is inpainted
     assert torch.equal(whole[1, :4], obs[1, :4]) and torch.equal(whole[1, 5:], obs[1, 5:])  # 1 of 12 < 0.5
     boxed = {**options, "inconsistent": "boxed", "trust_radius": 1.0}
-    whole_boxed = MDRCRecovery(model, consistency_share=0.5, **boxed)(td.clone())[keys.OBSERVATION]
+    whole_boxed = MDRCDefense(model, consistency_share=0.5, **boxed)(td.clone())[keys.OBSERVATION]
     assert float((whole_boxed[2, :7] - obs[2, :7]).abs().max()) > 30.0  # a failed intersection: no box round its readings
-    one = MDRCRecovery(model, consistency_share=0.5, **boxed)(td.clone())[keys.OBSERVATION]
+    one = MDRCDefense(model, consistency_share=0.5, **boxed)(td.clone())[keys.OBSERVATION]
     assert float((one[1, 4] - obs[1, 4]).abs().max()) <= 1.0 + 1e-5  # a channel flagged alone stays boxed
     for bad in (1.5, -0.1, True, "half"):
         with pytest.raises(ValueError, match="consistency_share must be a share in"):
-            MDRCRecovery(model, consistency_share=bad)
+            MDRCDefense(model, consistency_share=bad)
 
 
 def test_the_empty_warm_start_makes_a_bias_from_the_first_decision_visible_to_the_blind_estimate():
@@ -124,7 +124,7 @@ def test_the_empty_warm_start_makes_a_bias_from_the_first_decision_visible_to_th
     attack = ConstantBiasAttack(4.0)
     levels = {}
     for warm in ("received", "empty"):
-        recovery = MDRCRecovery(model, noise_std=None, quiet=1.5, warm_start=warm, repaint_steps=2, resamples=1)
+        recovery = MDRCDefense(model, noise_std=None, quiet=1.5, warm_start=warm, repaint_steps=2, resamples=1)
         env = TransformedEnv(MockSignalEnv(n_agents=3), attack.clone() if hasattr(attack, "clone") else attack)
         env.append_transform(recovery)
         td = env.reset()
@@ -134,7 +134,7 @@ def test_the_empty_warm_start_makes_a_bias_from_the_first_decision_visible_to_th
         levels[warm] = recovery.stats["denoised"]
     assert levels["received"] == 0 and levels["empty"] > 0  # received: the bias is the history, nothing to see
     with pytest.raises(ValueError, match="warm_start must be one of"):
-        MDRCRecovery(model, warm_start="zeros")
+        MDRCDefense(model, warm_start="zeros")
 
 
 def test_hardening_options_come_from_config_and_stay_out_of_older_records_identity():

@@ -22,6 +22,7 @@ from mdrc_rl.trainers.recovery_trainer import RecoveryTrainConfig, RecoveryTrain
 from mdrc_rl.transforms import (
     GaussianNoiseAttack,
     MADAttack,
+    MDRCDefense,
     MDRCRecovery,
     SensorFailureAttack,
     load_recovery,
@@ -45,7 +46,7 @@ def controller(env):
 # ------------------------------------------------------------------ the transform contract
 @pytest.mark.parametrize("mode", ["auto", "denoise", "inpaint", "both"])
 def test_recovery_in_env_compose_serial_and_replay_buffer(mode):
-    make = lambda: MDRCRecovery(small_model(), mode=mode, noise_std=3.5)  # noqa: E731
+    make = lambda: MDRCDefense(small_model(), mode=mode, noise_std=3.5)  # noqa: E731
     attacks = lambda: Compose(GaussianNoiseAttack(3.5, seed=0), SensorFailureAttack(("W",)))  # noqa: E731
     env = TransformedEnv(MockSignalEnv(), Compose(attacks(), make()))
     check_env_specs(env)
@@ -67,7 +68,7 @@ def test_recovery_in_env_compose_serial_and_replay_buffer(mode):
 
 
 def test_recovery_never_touches_phase_and_keeps_trusted_and_missing_channels():
-    env = TransformedEnv(MockSignalEnv(), Compose(SensorFailureAttack(("W", "E")), MDRCRecovery(small_model(), mode="inpaint")))
+    env = TransformedEnv(MockSignalEnv(), Compose(SensorFailureAttack(("W", "E")), MDRCDefense(small_model(), mode="inpaint")))
     td = env.rollout(5)
     obs, received = td["agents", "observation"], td["agents", "observation_received"]
     trusted = td["agents", "sensor_mask"]
@@ -81,7 +82,7 @@ def test_recovery_never_touches_phase_and_keeps_trusted_and_missing_channels():
 
 
 def test_fifo_warm_start_and_reset():
-    recovery = MDRCRecovery(small_model(), mode="denoise", noise_std=1.0)
+    recovery = MDRCDefense(small_model(), mode="denoise", noise_std=1.0)
     env = TransformedEnv(MockSignalEnv(), recovery)
     td = env.reset()
     hist = td["agents", "recovery_history"]
@@ -101,7 +102,7 @@ def test_flagged_mode_passes_unflagged_intersections_through():
 
     env = TransformedEnv(
         MockSignalEnv(n_agents=8),
-        Compose(GaussianNoiseAttack(2.0, seed=0), IntersectionFailureAttack(0.25, seed=0), MDRCRecovery(small_model(), noise_std=2.0, when="flagged")),
+        Compose(GaussianNoiseAttack(2.0, seed=0), IntersectionFailureAttack(0.25, seed=0), MDRCDefense(small_model(), noise_std=2.0, when="flagged")),
     )
     td = env.rollout(3)
     flagged = (~td["agents", "sensor_mask"]).any(-1)
@@ -111,8 +112,8 @@ def test_flagged_mode_passes_unflagged_intersections_through():
 
 def test_attacking_through_the_defense_does_not_disturb_its_state():
     base = MockSignalEnv()
-    recovery = MDRCRecovery(small_model(), noise_std=3.5)
-    pipeline = TensorDictSequential(MDRCRecovery(small_model(), noise_std=3.5), controller(base))
+    recovery = MDRCDefense(small_model(), noise_std=3.5)
+    pipeline = TensorDictSequential(MDRCDefense(small_model(), noise_std=3.5), controller(base))
     pipeline[0]._fifo = None
     env = TransformedEnv(base, Compose(MADAttack(pipeline, 3.5, queries=8, seed=0), recovery))
     env.rollout(4, controller(base))
@@ -122,14 +123,14 @@ def test_attacking_through_the_defense_does_not_disturb_its_state():
 
 def test_recovery_errors():
     with pytest.raises(TypeError, match="DiffusionRecovery"):
-        MDRCRecovery(ConditionalDenoiser())
+        MDRCDefense(ConditionalDenoiser())
     with pytest.raises(ValueError, match="unknown mode"):
-        MDRCRecovery(small_model(), mode="magic")
+        MDRCDefense(small_model(), mode="magic")
     with pytest.raises(ValueError, match="when must be"):
-        MDRCRecovery(small_model(), when="sometimes")
+        MDRCDefense(small_model(), when="sometimes")
     with pytest.raises(ValueError, match="noise_std"):
-        MDRCRecovery(small_model(), noise_std=-1.0)
-    env = TransformedEnv(MockSignalEnv(n_features=3), MDRCRecovery(small_model()))
+        MDRCDefense(small_model(), noise_std=-1.0)
+    env = TransformedEnv(MockSignalEnv(n_features=3), MDRCDefense(small_model()))
     with pytest.raises(ValueError, match="trained on 2"):
         env.reset()
 
@@ -244,7 +245,7 @@ def test_defense_factory(tmp_path):
     assert isinstance(sanity_check_of(d), SensorSanityCheck)  # on by default, in front of the recovery
     assert recovery_of(d).noise_std == 4.0 and recovery_of(d).steps == 2
     bare = make_defense({"name": "mdrc", "model": str(path), "noise_std": "estimate", "sanity": False}, ("pressure", "running"))
-    assert isinstance(bare, MDRCRecovery) and bare.noise_std is None and sanity_check_of(bare) is None
+    assert isinstance(bare, MDRCDefense) and bare.noise_std is None and sanity_check_of(bare) is None
     checked = make_defense({"name": "mdrc", "model": str(path), "sanity": ["negative"]}, ("pressure", "running"))
     assert sanity_check_of(checked).checks == ("negative",) and sanity_check_of(d).checks == ()
     with pytest.raises(ValueError, match="sanity must be true, false or a list"):
@@ -330,7 +331,7 @@ def test_recovery_behind_attacks_in_a_torchrl_collector():
     from torchrl.collectors import Collector
 
     base = MockSignalEnv(episode_decisions=6)
-    recovery = MDRCRecovery(small_model(), noise_std=3.5)
+    recovery = MDRCDefense(small_model(), noise_std=3.5)
     env = TransformedEnv(base, Compose(GaussianNoiseAttack(3.5, seed=0), SensorFailureAttack(("S",)), recovery))
     collector = Collector(env, controller(base), frames_per_batch=8, total_frames=16, auto_register_policy_transforms=False)
     try:

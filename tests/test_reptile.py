@@ -139,7 +139,7 @@ def test_few_shot_uses_k_decisions_of_a_non_evaluation_seed(sources, tmp_path):
 def test_meta_train_and_finetune_commands(sources, tmp_path):
     from mdrc_rl.cli import main
     from mdrc_rl.diffusion.checkpoint import load_recovery, read_recovery
-    from mdrc_rl.transforms import MDRCRecovery
+    from mdrc_rl.transforms import MDRCDefense
 
     tiny = [f"{k}={v}" for k, v in TINY.items()]
     args = ["meta-train", "--sources", *sources[:2], "--held-out", sources[2], "meta_epochs=2", "inner_steps=2",
@@ -155,7 +155,7 @@ def test_meta_train_and_finetune_commands(sources, tmp_path):
                  "steps=3", "eval_seeds=[5]", "--out", str(out), "--quiet"]) == 0  # fmt: skip
     adapted = read_recovery(out)["extra"]
     assert adapted["few_shot"]["city"] == "c" and adapted["adapted_from"] == str(path)
-    assert isinstance(MDRCRecovery(load_recovery(out), noise_std=3.5), MDRCRecovery)
+    assert isinstance(MDRCDefense(load_recovery(out), noise_std=3.5), MDRCDefense)
     assert main(["finetune", "--model", str(path), "scenario.name=c", f"data={sources[2]}", "--out", str(out), "--quiet"]) == 2
 
 

@@ -26,7 +26,7 @@ from mdrc_rl.testing import MockSignalEnv
 from mdrc_rl.transforms import (
     KalmanRecovery,
     LastValueHold,
-    MDRCRecovery,
+    MDRCDefense,
     SensorSanityCheck,
     load_recovery,
 )
@@ -188,7 +188,7 @@ def nan_run(sanity: bool, value: float | None, model, noise_std=None, decisions:
     """Observations the controller saw over a mock episode with channel (1, 4) bad at decision 2."""
     channels = torch.zeros(4, 12, dtype=torch.bool)
     channels[1, 4] = True
-    recovery = MDRCRecovery(model, noise_std=noise_std, steps=2, repaint_steps=4, resamples=1, seed=0)
+    recovery = MDRCDefense(model, noise_std=noise_std, steps=2, repaint_steps=4, resamples=1, seed=0)
     parts = [Inject(channels, {2}, value), *([SensorSanityCheck(FEATURES)] if sanity else []), recovery]
     env = TransformedEnv(MockSignalEnv(seed=2), Compose(*parts))
     td, seen = env.reset(), []
@@ -216,7 +216,7 @@ def test_an_infinite_reading_fed_to_mdrc_directly_stays_out_of_its_output():
     td = mock_state(4)
     td["agents", "observation"][2, 6, 0] = INF
     td["agents", "observation"][3, 6, 1] = NAN
-    out = MDRCRecovery(tiny_model(), noise_std=None, steps=2, repaint_steps=4)(td)
+    out = MDRCDefense(tiny_model(), noise_std=None, steps=2, repaint_steps=4)(td)
     for key in (keys.OBSERVATION, keys.OBSERVATION_RECEIVED, keys.RECOVERY_HISTORY):
         assert out[key].isfinite().all(), key
 

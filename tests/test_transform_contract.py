@@ -36,7 +36,7 @@ from mdrc_rl.transforms import (
     KalmanRecovery,
     LastValueHold,
     MADAttack,
-    MDRCRecovery,
+    MDRCDefense,
     MinQAttack,
     PhaseAwareAttack,
     RandomChannelFailureAttack,
@@ -58,9 +58,9 @@ def tiny_model(features=("pressure", "running")) -> DiffusionRecovery:
     return DiffusionRecovery(ConditionalDenoiser(n_features=len(features), **SMALL), features, scale=3.0)
 
 
-def toy_mdrc() -> MDRCRecovery:
+def toy_mdrc() -> MDRCDefense:
     """A small differentiable recovery for the white-box attacks to see through."""
-    return MDRCRecovery(tiny_model(), noise_std=1.0, steps=2, repaint_steps=2, resamples=1)
+    return MDRCDefense(tiny_model(), noise_std=1.0, steps=2, repaint_steps=2, resamples=1)
 
 
 def max_pressure() -> TensorDictModule:
@@ -96,13 +96,13 @@ CASES = {
     "intersection_failure_step": lambda: IntersectionFailureAttack(0.5, resample="step", seed=0),
     "random_channel_failure": lambda: RandomChannelFailureAttack(0.25, seed=0),
     "detector": lambda: FaultDetector(0.8, 0.9, seed=0),
-    "mdrc": lambda: MDRCRecovery(tiny_model(), noise_std=1.0, steps=2, repaint_steps=4, resamples=1),
-    "mdrc_hardened": lambda: MDRCRecovery(tiny_model(), noise_std=None, steps=2, repaint_steps=2, resamples=1, quiet=0.5,
-                                          consistency=2.0, trust_radius=4.0, warm_start="empty"),  # fmt: skip
+    "mdrc": lambda: MDRCDefense(tiny_model(), noise_std=1.0, steps=2, repaint_steps=4, resamples=1),
+    "mdrc_hardened": lambda: MDRCDefense(tiny_model(), noise_std=None, steps=2, repaint_steps=2, resamples=1, quiet=0.5,
+                                          consistency=2.0, trust_radius=4.0, warm_start="empty", stuck_zero=1.0),  # fmt: skip
     # RobustLight / DMBP / MDRC-DDPM as the defense factory builds them (DDPM, fixed depth, repeated copies)
-    "robustlight": lambda: MDRCRecovery(tiny_model(), noise_std=1.0, sampler="ddpm", start_step=3, ensemble=3,
+    "robustlight": lambda: MDRCDefense(tiny_model(), noise_std=1.0, sampler="ddpm", start_step=3, ensemble=3,
                                         repaint_steps=100, resamples=1),  # fmt: skip
-    "dmbp": lambda: MDRCRecovery(tiny_model(), noise_std=1.0, sampler="ddpm", repaint_steps=100, resamples=1),
+    "dmbp": lambda: MDRCDefense(tiny_model(), noise_std=1.0, sampler="ddpm", repaint_steps=100, resamples=1),
     "last_value": lambda: LastValueHold(),
     "kalman": lambda: KalmanRecovery(process_var=1.0, noise_var=4.0),
     "zero_fill": lambda: ZeroFill(),
@@ -140,7 +140,9 @@ def concrete_transforms() -> set[type]:
 
 def test_every_transform_class_has_a_contract_case():
     exported = {obj for obj in vars(transforms).values() if inspect.isclass(obj) and issubclass(obj, StateTransform)}
-    covered = {type(make()) for make in CASES.values()}
+    made = [make() for make in CASES.values()]
+    # MDRC's stages (history, checks, recovery, trust box) are held to the contract as its chain
+    covered = {type(t) for t in made} | {type(stage) for t in made if isinstance(t, MDRCDefense) for stage in t}
     assert concrete_transforms() - covered == set()
     assert {c for c in exported if c.__name__ not in ABSTRACT} <= covered
 
@@ -256,7 +258,7 @@ def test_nn_module_apply_visits_every_module(name):
 
 
 def test_apply_reaches_the_denoiser_inside_mdrc():
-    env = TransformedEnv(MockSignalEnv(), Compose(GaussianNoiseAttack(3.5, seed=0), MDRCRecovery(tiny_model())))
+    env = TransformedEnv(MockSignalEnv(), Compose(GaussianNoiseAttack(3.5, seed=0), MDRCDefense(tiny_model())))
     linears = []
     env.apply(lambda m: isinstance(m, nn.Linear) and linears.append(nn.init.zeros_(m.weight)))
     model_linears = [m for m in env.transform[1].model.modules() if isinstance(m, nn.Linear)]
@@ -275,7 +277,7 @@ def test_stateless_transforms_keep_no_episode_state(name):
 def test_episode_state_reset_advanced_and_left_alone_by_direct_calls(name):
     transform = CASES[name]()
     env = TransformedEnv(MockSignalEnv(), transform)
-    assert isinstance(transform, StatefulStateTransform) or name in STATEFUL_ATTACKS
+    assert isinstance(transform, (StatefulStateTransform, MDRCDefense)) or name in STATEFUL_ATTACKS
     last = feed(env)
     state = {k: v.clone() for k, v in transform._episode.items()}
     transform(state_batch())  # a direct call reads the state, never changes it
@@ -307,7 +309,7 @@ def test_a_partial_reset_restarts_only_the_reset_sub_env(name):
 
 
 def test_mdrc_history_continues_in_one_sub_env_and_warm_starts_in_the_reset_one():
-    recovery = MDRCRecovery(tiny_model(), mode="denoise", noise_std=1.0, steps=2)
+    recovery = MDRCDefense(tiny_model(), mode="denoise", noise_std=1.0, steps=2)
     env = TransformedEnv(SerialEnv(2, MockSignalEnv), Compose(SensorFailureAttack(("N",)), recovery))
     try:
         last = feed(env)
@@ -327,7 +329,7 @@ def test_mdrc_history_continues_in_one_sub_env_and_warm_starts_in_the_reset_one(
 
 def test_mdrc_histories_survive_the_other_sub_envs_auto_resets_in_a_rollout():
     short, long = (functools.partial(MockSignalEnv, episode_decisions=n) for n in (3, 5))
-    env = TransformedEnv(SerialEnv(2, [short, long]), MDRCRecovery(tiny_model(), mode="denoise", noise_std=1.0, steps=2))
+    env = TransformedEnv(SerialEnv(2, [short, long]), MDRCDefense(tiny_model(), mode="denoise", noise_std=1.0, steps=2))
     try:
         rollout = env.rollout(7, break_when_any_done=False)
     finally:
@@ -342,11 +344,11 @@ def test_mdrc_histories_survive_the_other_sub_envs_auto_resets_in_a_rollout():
 
 # ------------------------------------------------------------------ MDRC and the env's features
 def test_mdrc_refuses_a_model_trained_on_other_features_of_the_same_count():
-    env = TransformedEnv(MockSignalEnv(n_features=2), MDRCRecovery(tiny_model(("queue", "count"))))
+    env = TransformedEnv(MockSignalEnv(n_features=2), MDRCDefense(tiny_model(("queue", "count"))))
     with pytest.raises(ValueError, match=r"\['queue', 'count'\].*\['pressure', 'running'\]"):
         env.reset()
     # A direct call sees only the tensor: the count fits, the names cannot be checked.
-    out = MDRCRecovery(tiny_model(("queue", "count")))(MockSignalEnv().reset())
+    out = MDRCDefense(tiny_model(("queue", "count")))(MockSignalEnv().reset())
     assert out[keys.OBSERVATION].shape == (4, 12, 2)
     with pytest.raises(ValueError, match=r"trained on 2 features: queue, count.*got \(4, 12, 3\)"):
-        MDRCRecovery(tiny_model(("queue", "count")))(MockSignalEnv(n_features=3).reset())
+        MDRCDefense(tiny_model(("queue", "count")))(MockSignalEnv(n_features=3).reset())

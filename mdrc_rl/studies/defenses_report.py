@@ -1,7 +1,7 @@
 """``mdrc defenses-report``: MDRC against the defenses it is compared with, on the same cells.
 
 Every defense is a config of the ``defense`` group (:mod:`mdrc_rl.transforms.defense_factory`):
-RobustLight, DMBP and the ablations are :class:`~mdrc_rl.transforms.MDRCRecovery`
+RobustLight, DMBP and the ablations are :class:`~mdrc_rl.transforms.MDRCDefense`
 configurations, the classical estimators are their own transforms. A defense spec of the
 experiment may name two models that depend on the city it runs in:
 

@@ -9,6 +9,8 @@ Examples:
 from mdrc_rl.diffusion.checkpoint import load_recovery, save_recovery
 from mdrc_rl.transforms import attacks
 from mdrc_rl.transforms.attacks import *  # noqa: F403 - the attacks are this package's API
+from mdrc_rl.transforms.history import RecordRecovered, RecoveryHistory
+from mdrc_rl.transforms.mdrc import MDRCDefense
 from mdrc_rl.transforms.recovery import MDRCRecovery
 from mdrc_rl.transforms.recovery_baselines import (
     KalmanRecovery,
@@ -17,8 +19,10 @@ from mdrc_rl.transforms.recovery_baselines import (
     ZeroFill,
 )
 from mdrc_rl.transforms.sanity import SensorSanityCheck
+from mdrc_rl.transforms.trust import ConsistencyCheck, StuckZeroCheck, TrustBox
 
 __all__ = [
-    *attacks.__all__, "KalmanRecovery", "LastValueHold", "MDRCRecovery", "SensorSanityCheck", "load_recovery", "save_recovery",
+    *attacks.__all__, "ConsistencyCheck", "KalmanRecovery", "LastValueHold", "MDRCDefense", "MDRCRecovery", "RecordRecovered",
+    "RecoveryHistory", "SensorSanityCheck", "StuckZeroCheck", "TrustBox", "load_recovery", "save_recovery",
     "UpstreamInterpolation", "ZeroFill",
 ]

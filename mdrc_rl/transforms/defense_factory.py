@@ -1,12 +1,13 @@
 """Defenses from config (the ``defense`` config group, :mod:`mdrc_rl.configs.groups`): :func:`make_defense`.
 
-``name: none`` is no defense; ``name: mdrc`` is :class:`MDRCRecovery` with a model given
+``name: none`` is no defense; ``name: mdrc`` is :class:`~mdrc_rl.transforms.MDRCDefense` (the
+history, the checks its options switch on, :class:`MDRCRecovery` and the trust box) with a model given
 by ``model``: a shipped model's city (``jinan_2``) or a checkpoint path. The baselines:
 ``name: last_value`` (or ``hold``: :class:`LastValueHold`), ``zero_fill`` (:class:`ZeroFill`),
 ``interp`` (:class:`UpstreamInterpolation`) and ``name: kalman``
 (:class:`KalmanRecovery`, its process variance from ``model``'s training data, its noise
 variance ``noise_std`` squared, at least 1e-2). The diffusion baselines and ablations are
-:class:`MDRCRecovery` configurations (docs/defenses.md):
+:class:`~mdrc_rl.transforms.MDRCDefense` configurations (docs/defenses.md):
 
 - ``robustlight``: a model of the target city only (``model`` is required), DDPM from the
   start step :func:`robustlight_depth` gives, every step, averaged over ``repeats`` copies
@@ -53,7 +54,7 @@ from torchrl.envs import Compose
 from mdrc_rl.configs import attack_config
 from mdrc_rl.configs.groups import DEFENSE_OPTIONS, MDRCConfig
 from mdrc_rl.diffusion.checkpoint import load_recovery, recovery_path
-from mdrc_rl.transforms.recovery import MDRCRecovery
+from mdrc_rl.transforms.mdrc import MDRCDefense
 from mdrc_rl.transforms.recovery_baselines import (
     KalmanRecovery,
     LastValueHold,
@@ -68,7 +69,7 @@ from mdrc_rl.transforms.sanity import SensorSanityCheck
 #: worse there (MAE 0.80 -> 0.91, ATT 307.0 -> 310.1 s) and would change every stored defended
 #: record under noise. ``sanity: [negative, over_capacity]`` asks for them (docs/sensing.md).
 DEFAULT_CHECKS: tuple[str, ...] = ()
-#: The options an MDRC-family defense passes to :class:`MDRCRecovery`: the fields of its config
+#: The options an MDRC-family defense passes to :class:`MDRCDefense`: the fields of its config
 #: dataclass but those the factory reads itself, and the seed of its draws.
 _OPTIONS = (*(f.name for f in dataclasses.fields(MDRCConfig) if f.name not in ("name", "model", "noise_std", "sanity")), "seed")
 #: What ``quiet: auto`` and ``noise_window: auto`` mean when the noise level is estimated
@@ -161,9 +162,31 @@ def make_defense(cfg, features: Sequence[str], attack: Mapping | None = None, se
     name = cfg.pop("name")
     if name == "none":
         return None
+    if name not in DEFENSES:
+        raise ValueError(f"unknown defense {name!r}; expected one of {['none', *DEFENSES]}")
+    cfg = {**config_defaults(DEFENSES[name].config), **cfg}  # the config dataclass: the one source of defaults
     checks = sanity_checks(cfg.pop("sanity", True))
     recovery = _recovery(name, cfg, features, attack, seed)
     return recovery if checks is None else Compose(SensorSanityCheck(features, checks=checks), recovery)
+
+
+def config_defaults(config: type) -> dict:
+    """The options of a defense config dataclass at their defaults (``name`` left out).
+
+    Examples:
+        >>> from mdrc_rl.configs.groups import DEFENSE_OPTIONS
+        >>> config_defaults(DEFENSE_OPTIONS["mdrc_ddpm"])["sampler"], config_defaults(DEFENSE_OPTIONS["robustlight"])["repeats"]
+        ('ddpm', 50)
+    """
+    out = {}
+    for field in dataclasses.fields(config):
+        if field.name == "name":
+            continue
+        if field.default is not dataclasses.MISSING:
+            out[field.name] = field.default
+        elif field.default_factory is not dataclasses.MISSING:
+            out[field.name] = field.default_factory()
+    return out
 
 
 def sanity_checks(option) -> tuple[str, ...] | None:
@@ -186,8 +209,13 @@ def sanity_checks(option) -> tuple[str, ...] | None:
 
 
 def recovery_of(defense):
-    """The recovery of a defense :func:`make_defense` built (itself when it has no sanity check)."""
-    return defense[-1] if isinstance(defense, Compose) else defense
+    """The recovery of a defense :func:`make_defense` built (itself when it has no sanity check).
+
+    For MDRC that is the whole :class:`MDRCDefense` chain (history, checks, recovery, box).
+    """
+    if isinstance(defense, Compose) and not isinstance(defense, MDRCDefense):
+        return defense[-1]
+    return defense
 
 
 def sanity_check_of(defense) -> SensorSanityCheck | None:
@@ -232,7 +260,7 @@ def _kalman(name: str, cfg: dict, model, features, attack, seed) -> KalmanRecove
     return KalmanRecovery(float(model.clean_change_ms) * float(model.scale) ** 2, max(std**2, 1e-2))
 
 
-def _mdrc(name: str, cfg: dict, model, features, attack, seed) -> MDRCRecovery:
+def _mdrc(name: str, cfg: dict, model, features, attack, seed) -> MDRCDefense:
     noise_std = _noise_option(cfg, attack)
     unknown = sorted(set(cfg) - set(_OPTIONS))
     if unknown:
@@ -243,7 +271,7 @@ def _mdrc(name: str, cfg: dict, model, features, attack, seed) -> MDRCRecovery:
         cfg["quiet"] = BLIND_QUIET if blind else 0.0
     if cfg.get("noise_window", "auto") == "auto":
         cfg["noise_window"] = BLIND_WINDOW if blind else 1
-    return MDRCRecovery(model, noise_std=noise_std, **cfg)
+    return MDRCDefense(model, noise_std=noise_std, **cfg)
 
 
 for _name in ("mdrc", "ddim_target", "mdrc_ddpm"):
@@ -251,7 +279,7 @@ for _name in ("mdrc", "ddim_target", "mdrc_ddpm"):
 
 
 @register_defense("dmbp", DEFENSE_OPTIONS["dmbp"], per_city=True)
-def _dmbp(name: str, cfg: dict, model, features, attack, seed) -> MDRCRecovery:
+def _dmbp(name: str, cfg: dict, model, features, attack, seed) -> MDRCDefense:
     """DDPM from the noise level's step, one copy; DDPM RePaint over every step."""
     noise = cfg.pop("noise_std", "from_attack")
     unknown = sorted(set(cfg) - {"resamples", "seed"})
@@ -263,8 +291,8 @@ def _dmbp(name: str, cfg: dict, model, features, attack, seed) -> MDRCRecovery:
 
 
 @register_defense("robustlight", DEFENSE_OPTIONS["robustlight"], per_city=True)
-def _robustlight(name: str, cfg: dict, model, features, attack: Mapping | None, seed: int | None) -> MDRCRecovery:
-    """RobustLight as an :class:`MDRCRecovery`: DDPM from its depth rule's step, ``repeats`` copies averaged."""
+def _robustlight(name: str, cfg: dict, model, features, attack: Mapping | None, seed: int | None) -> MDRCDefense:
+    """RobustLight as an :class:`MDRCDefense`: DDPM from its depth rule's step, ``repeats`` copies averaged."""
     unknown = sorted(set(cfg) - {"repeats", "depth", "resamples", "seed"})
     if unknown:
         raise ValueError(f"defense 'robustlight' takes model, repeats, depth, resamples, got unknown {unknown}")
@@ -279,6 +307,6 @@ def _robustlight(name: str, cfg: dict, model, features, attack: Mapping | None, 
         raise ValueError(f"robustlight depth must be 'rule' or a step in [0, {model.diffusion_steps}], got {depth!r}")
     # noise_std only decides whether to denoise (mode auto); the start step is k.
     noise_std = noise_std_of(attack) if k > 0 else 0.0
-    return MDRCRecovery(model, noise_std=noise_std, start_step=k, sampler="ddpm", ensemble=repeats,
+    return MDRCDefense(model, noise_std=noise_std, start_step=k, sampler="ddpm", ensemble=repeats,
                         repaint_steps=model.diffusion_steps, resamples=int(cfg.get("resamples", 1)),
                         seed=cfg.get("seed", seed))  # fmt: skip

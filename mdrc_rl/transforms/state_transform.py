@@ -96,6 +96,36 @@ def env_features(env) -> tuple[str, ...] | None:
     return None if names is None else tuple(names)
 
 
+def sensed(td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(received, trusted)``: the observation with non-finite values at 0, and the sensor
+    mask (all True when absent) less every channel with a non-finite reading.
+
+    A non-finite reading is a failed sensor for the decision: every stage of a recovery sees
+    it so, whether or not a :class:`~mdrc_rl.transforms.SensorSanityCheck` ran in front.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> obs = torch.tensor([[[1.0], [float("nan")]] + [[0.0]] * 10])
+        >>> received, trusted = sensed(TensorDict({keys.OBSERVATION: obs}, []))
+        >>> received[0, 1].item(), trusted[0, :2].tolist()
+        (0.0, [True, False])
+    """
+    received = td.get(keys.OBSERVATION)
+    mask = td.get(keys.SENSOR_MASK, None)
+    trusted = torch.ones_like(received[..., 0], dtype=torch.bool) if mask is None else mask.bool()
+    if not bool(received.isfinite().all()):
+        finite = received.isfinite()
+        trusted = trusted & finite.all(-1)
+        received = torch.where(finite, received, torch.zeros_like(received))
+    return received, trusted
+
+
+def valid_of(td: TensorDictBase, like: torch.Tensor) -> torch.Tensor:
+    """The channels that exist (``("agents", "valid")``, all when absent), bool like ``like``."""
+    valid = td.get(keys.VALID, None)
+    return torch.ones_like(like, dtype=torch.bool) if valid is None else valid.bool()
+
+
 class StateTransform(Transform):
     """Routes step, reset and direct calls to :meth:`transform_state`, input checked once."""
 

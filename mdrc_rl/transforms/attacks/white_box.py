@@ -201,7 +201,7 @@ class WhiteBoxPGDAttack(ObservationAttack):
             learned ones are).
         scale: Radius k of the l-infinity ball (sensor units).
         defense: The defense in front of the controller (a transform called directly:
-            :class:`~mdrc_rl.transforms.MDRCRecovery`, maybe behind a sanity check), or None
+            :class:`~mdrc_rl.transforms.MDRCDefense`, maybe behind a sanity check), or None
             to attack the controller alone.
         steps: Gradient steps per decision.
         step_size: Size of a signed step (None: 2.5 * scale / steps).
