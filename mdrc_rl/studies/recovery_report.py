@@ -36,7 +36,7 @@ from mdrc_rl.runs.grid import defense_identity, mean_std, run_grid
 from mdrc_rl.runs.store import ResultStore, canonical, with_store
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.scenarios.load import scenario_label
-from mdrc_rl.studies.prose import prose
+from mdrc_rl.studies.prose import phrase, prose
 from mdrc_rl.transforms import attack_label, make_attack
 
 FIDELITY = "fidelity"
@@ -166,17 +166,16 @@ def trained_on(defense_spec: str, scenarios) -> list[str]:
     model = str(option_from_spec("defense", defense_spec).get("model", ""))
     known = {info.name for info in list_scenarios()}
     if model not in known:
-        return [f"The defense's model is `{model}`."]
+        return prose("recovery_report", "model", model=model)
     network = get_scenario(model).network
     same = [s for s in scenarios if s in known and get_scenario(s).network == network]
     other = [s for s in scenarios if s not in same]
     parts = []
     if other:
-        parts.append(f"{', '.join(other)} {'is a road network' if len(other) == 1 else 'are road networks'} it never saw")
+        parts.append(phrase("recovery_report", "unseen_network" if len(other) == 1 else "unseen_networks", cities=", ".join(other)))
     if same:
-        parts.append(f"{', '.join(same)} {'shares' if len(same) == 1 else 'share'} its road network (another demand, not another city)")
-    return [f"The defense's model was trained on {model} only (`mdrc train-recovery --scenario {model}`),",
-            "so " + "; ".join(parts) + "."]
+        parts.append(phrase("recovery_report", "same_network" if len(same) == 1 else "same_networks", cities=", ".join(same)))
+    return prose("recovery_report", "trained_on", model=model, transfers="; ".join(parts))
 
 
 def render(fidelity: dict, closed: list[dict], scenarios, attack_specs, closed_specs, defenses: Mapping[str, str],
@@ -200,22 +199,13 @@ def render(fidelity: dict, closed: list[dict], scenarios, attack_specs, closed_s
                 r = fidelity.get((scenario, canonical(a), d))
                 cells.append("–" if r is None else f"{r['observed_mae']:.2f} / {r['observed_rmse']:.2f} / {r['observed_psnr']:.1f}")
             table.append([describe(a), *cells])
-        lines += [f"### {scenario}", "", *markdown_table(["attack", *columns], table), ""]
+        lines += [*prose("recovery_report", "scenario", scenario=scenario), *markdown_table(["attack", *columns], table), ""]
     groups: dict = {}
     for r in closed:
         if r["seed"] in seeds:
             key = (r["scenario"], r["controller"], canonical(r["config"]["attack"]), canonical(r["config"]["defense"]))
             groups.setdefault(key, []).append(r["att"])
-    lines += [
-        "## Closed loop: ATT (s) with MDRC in front, oracle and blind",
-        "",
-        f"Seeds {', '.join(map(str, seeds))}, mean ± sample std; in brackets the ratio to the clean ATT.",
-        "MAD and MinQ query the controller (the attacker does not know the defense), except in",
-        "the rows marked \"knows the defense\", where they query MDRC (the oracle or the blind one",
-        "of the column) followed by the controller. The clean row is no attack: the defense's cost",
-        "when nothing is wrong (the oracle is told noise 0 and changes nothing).",
-        "",
-    ]
+    lines += prose("recovery_report", "closed_loop", seeds=", ".join(map(str, seeds)))
     none_key = canonical({"name": "none"})
     for scenario in scenarios:
         header = [h for c in controllers for h in (f"{c} no defense", *(f"{c} + {label}" for label in closed_columns))]
@@ -231,7 +221,7 @@ def render(fidelity: dict, closed: list[dict], scenarios, attack_specs, closed_s
                         continue
                     cells.append(f"{mean_std(att)} ({statistics.fmean(att) / statistics.fmean(clean):.2f}×)" + ("" if len(att) == len(seeds) else f" [{len(att)} seed]"))
             table.append(["clean" if a["name"] == "none" else describe(a), *cells])
-        lines += [f"### {scenario}", "", *markdown_table(["attack", *header], table), ""]
+        lines += [*prose("recovery_report", "scenario", scenario=scenario), *markdown_table(["attack", *header], table), ""]
     lines += blind_gaps(groups, scenarios, controllers, closed_attacks, closed_columns)
     return "\n".join(lines) + "\n"
 
@@ -253,11 +243,12 @@ def blind_gaps(groups: dict, scenarios, controllers, attacks, columns: Mapping[s
     if not gaps:
         return []
     gaps.sort(reverse=True)
-    worst = "; ".join(f"{s}, {c}, {a}: {g:+.1%}" for g, s, c, a in gaps[:3])
-    best = gaps[-1]
+    def cell(gap, scenario, controller, attack) -> str:
+        return phrase("recovery_report", "gap", city=scenario, controller=controller, attack=attack, gap=f"{gap:+.1%}")
+
     within = sum(abs(g) <= 0.02 for g, *_ in gaps)
-    return [f"**Blind against oracle** (mean ATT over the seeds, blind / oracle - 1): within 2% in {within} of {len(gaps)}"
-            f" cells. Largest: {worst}. Smallest: {best[1]}, {best[2]}, {best[3]}: {best[0]:+.1%}.", ""]  # fmt: skip
+    return prose("recovery_report", "blind_gaps", within=within, cells=len(gaps), largest="; ".join(cell(*g) for g in gaps[:3]),
+                 smallest=cell(*gaps[-1]))  # fmt: skip
 
 
 def report(store: ResultStore, cfg, command: str) -> str:
