@@ -137,9 +137,9 @@ def render(scenarios, controllers, attacks, seeds, results, figures_dir, command
                     cell += f" [{len(rows)} seed{'s' if len(rows) > 1 else ''}]"
                 cells.append(cell)
             table.append([describe(a), *cells])
-        lines += [f"## {scenario}", "", *markdown_table(["attack", *present], table), ""]
+        lines += [*prose("attacks_report", "scenario", scenario=scenario), *markdown_table(["attack", *present], table), ""]
     figure = plot_ratios(means, scenarios, controllers, attacks, Path(figures_dir) / "attacks_ratio.png")
-    lines += [f"![ATT under attack / clean ATT]({Path(figure).relative_to(Path(figures_dir).parent).as_posix()})", ""]
+    lines += prose("attacks_report", "figure", figure=Path(figure).relative_to(Path(figures_dir).parent).as_posix())
     return "\n".join(lines) + "\n"
 
 

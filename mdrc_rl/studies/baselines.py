@@ -59,14 +59,7 @@ def render(results: Sequence[dict], command: str, scenarios: Sequence[str], cont
                 continue
             rows.append([scenario, controller, ",".join(map(str, row["seeds"])), *(row[m] for m in METRICS), f"{row['wall_seconds']:.0f}"])
     lines += markdown_table(head, rows)
-    lines += [
-        "",
-        "## Beside the paper's CityFlow figures",
-        "",
-        "The paper ran CityFlow; we run SUMO, which models car following, lane changes and",
-        "junction conflicts in more detail, so absolute seconds differ: compare ratios.",
-        "",
-    ]
+    lines += prose("baselines", "paper")
     head = ["scenario", "FixedTime ATT bench, ours (SUMO)", "FixedTime, paper (CityFlow)", "FixedTime ATT, ours",
             "FixedTime ATT, CityFlow's own", "MaxPressure ATT bench, ours", "MaxPressure, CityFlow"]  # fmt: skip
     rows = []

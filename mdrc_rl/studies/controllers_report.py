@@ -85,10 +85,7 @@ def render(
                 rows.setdefault(r["controller"], []).append(r)
         amp = rows.get("advanced_max_pressure")
         amp_att = statistics.fmean(r["att"] for r in amp) if amp else float("nan")
-        lines += [
-            f"## {scenario}",
-            "",
-        ]
+        lines += prose("controllers_report", "scenario", scenario=scenario)
         histories, references, table = {}, {}, []
         for controller in (*reference, *[c for s, c, _ in runs if s == scenario]):
             if controller not in rows:
@@ -108,8 +105,7 @@ def render(
         lines += markdown_table(["controller", "ATT (s)", "ATT bench (s)", "throughput", "waiting veh.", "ATT / Adv-MP",
                                  "rounds × updates", "training wall-clock"], table)  # fmt: skip
         figure = plot_learning_curves(scenario, histories, references, Path(figures_dir) / f"learning_{scenario}.png")
-        lines += ["", "Training curves are ATT of the epsilon-greedy training episodes (epsilon >= 0.2), so",
-                  "they sit above the greedy evaluation in the table.", f"![learning curves]({Path(figure).relative_to(Path(figures_dir).parent).as_posix()})", ""]
+        lines += prose("controllers_report", "curves", figure=Path(figure).relative_to(Path(figures_dir).parent).as_posix())
     return "\n".join(lines) + "\n"
 
 
