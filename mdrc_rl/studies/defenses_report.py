@@ -35,7 +35,7 @@ from mdrc_rl.runs.store import ResultStore, canonical, with_store
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.studies.attacks_report import describe
 from mdrc_rl.studies.meta_report import fidelity_cell
-from mdrc_rl.studies.prose import prose
+from mdrc_rl.studies.prose import phrase, prose
 from mdrc_rl.studies.recovery_report import run_fidelity
 from mdrc_rl.studies.render_only import require_records
 
@@ -167,10 +167,10 @@ def _training_cost(models: dict[str, str]) -> list[list[str]]:
 
 def _bench_lines(path: Path) -> list[str]:
     if not path.is_file():
-        return [f"No latency table yet: run `python benchmarks/bench_defenses.py` (it writes `{path}`).", ""]
+        return prose("defenses_report", "no_bench", path=path)
     text = path.read_text().strip().splitlines()
     body = [line for line in text if not line.startswith("# ")]
-    return [f"From `{path}` (`benchmarks/bench_defenses.py`; every defense timed side by side in one run):", "", *body, ""]
+    return [*prose("defenses_report", "bench", path=path), *body, ""]
 
 
 def render(cfg, runs: dict, command: str) -> str:
@@ -178,16 +178,16 @@ def render(cfg, runs: dict, command: str) -> str:
     attacks = [option_from_spec("attack", s) for s in cfg.attacks]
     lines = prose("defenses_report", command=command, model_store=cfg.model_store, data_seed=cfg.data_seed, target_epochs=cfg.target_epochs, machine=platform.machine(), python=platform.python_version())
     for city, r in runs.items():
-        lines += [f"## {city}", "", "### Training cost", "",
+        lines += [*prose("defenses_report", "city", city=city),
                   *markdown_table(["model", "file", "training"], _training_cost({"mdrc (shipped)": "jinan_2", **r["models"]})), ""]
         ids = {label: _plain(defense_identity(option_from_spec("defense", spec))) for label, spec in r["defenses"].items()}
         by_plain = {(k[1], _plain(json.loads(k[2]))): v for k, v in r["fidelity"].items()}
         table = [[label, *(fidelity_cell(by_plain.get((canonical(a), ids[label])), a["name"] == "sensor_failure") for a in attacks)]
                  for label in r["defenses"]]  # fmt: skip
-        lines += ["### Fidelity (MAE / RMSE / PSNR against the clean state; under masks, the failed channels' MAE)", "",
+        lines += [*prose("defenses_report", "fidelity"),
                   *markdown_table(["defense", *(describe(a) for a in attacks)], table), ""]
         lines += _closed_tables(cfg, city, r, attacks, ids)
-    lines += ["## Latency per control step", ""] + _bench_lines(Path(cfg.bench))
+    lines += prose("defenses_report", "latency") + _bench_lines(Path(cfg.bench))
     return "\n".join(lines) + "\n"
 
 
@@ -218,21 +218,21 @@ def _closed_tables(cfg, city: str, r: dict, attacks: list[dict], ids: dict) -> l
                 clear = abs(values["mdrc"] - values["robustlight"]) > _spread(m) + _spread(b)
                 gains["masks" if a["name"] == "sensor_failure" else "attacks"].append((values["mdrc"], values["robustlight"], clear))
                 if values["robustlight"] < values["mdrc"]:
-                    row[labels.index("robustlight")] += " **RobustLight wins**" + ("" if clear else " (within the seed spread)")
+                    row[labels.index("robustlight")] += " " + phrase("defenses_report", "robustlight_wins" if clear else "robustlight_wins_within_spread")
             table.append([describe(a), *row])
-        lines += [f"### Closed loop, {controller} (ATT s, mean ± std over seeds {', '.join(map(str, cfg.seeds))}; × clean)", "",
-                  f"Clean, undefended: {mean_std(clean) if clean else '–'} s.", "", *markdown_table(["attack", *labels], table), ""]  # fmt: skip
+        lines += [*prose("defenses_report", "closed_loop", controller=controller, seeds=", ".join(map(str, cfg.seeds)),
+                         clean=mean_std(clean) if clean else "–"), *markdown_table(["attack", *labels], table), ""]  # fmt: skip
         for kind, pairs in gains.items():
             gain = mean_gain([(m, b) for m, b, _ in pairs])
             wins = sum(1 for m, b, clear in pairs if clear and m < b), sum(1 for m, b, clear in pairs if clear and b < m)
-            text = "not measured yet" if gain is None else (
-                f"{gain:+.2f}% over {len(pairs)} cells (beyond the seed spread: MDRC lower in {wins[0]}, RobustLight in {wins[1]})")
-            lines.append(f"- MDRC vs RobustLight under {kind}, {city}, {controller}: mean relative ATT difference {text} "
-                         f"(paper: {PAPER_GAIN[kind]:.2f}% lower with MDRC).")  # fmt: skip
+            text = phrase("defenses_report", "gain_not_measured") if gain is None else phrase(
+                "defenses_report", "gain_measured", gain=f"{gain:+.2f}", cells=len(pairs), mdrc_lower=wins[0], robustlight_lower=wins[1])
+            lines += prose("defenses_report", "gain", kind=kind, city=city, controller=controller, difference=text,
+                           paper=f"{PAPER_GAIN[kind]:.2f}")  # fmt: skip
         if (gap := largest_gap(blind)) is not None:
             within = sum(1 for _, o, b in blind if abs(b - o) <= 0.02 * o)
-            lines.append(f"- {BLIND} against mdrc (oracle), {city}, {controller}: within 2% in {within} of {len(blind)} cells "
-                         f"(issue 12's target: all); the largest difference {gap[1]:+.1f}% ({gap[0]}).")  # fmt: skip
+            lines += prose("defenses_report", "blind", blind=BLIND, city=city, controller=controller, within=within, cells=len(blind),
+                           largest=f"{gap[1]:+.1f}", attack=gap[0])  # fmt: skip
         lines.append("")
     return lines + _summary(cfg, cells, attacks, ids, labels, none_id)
 
@@ -256,7 +256,7 @@ def _summary(cfg, cells: dict, attacks: list[dict], ids: dict, labels: list[str]
                           if clean and len(att := cells.get((controller, canonical(a), ids[label]), [])) == len(cfg.seeds)]  # fmt: skip
                 row.append(f"{statistics.fmean(ratios):.3f}× ({len(ratios)})" if ratios else "–")
         table.append([label, *row])
-    return ["Mean ATT / clean over the cells every seed finished (their number in brackets):", "",
+    return [*prose("defenses_report", "summary"),
             *markdown_table(["defense", *header], table), ""]
 
 

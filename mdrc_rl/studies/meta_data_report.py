@@ -38,7 +38,7 @@ from mdrc_rl.scenarios.load import scenario_label
 from mdrc_rl.studies.attacks_report import describe
 from mdrc_rl.studies.meta_models import city_recording, meta_model, meta_model_of, train_artefact
 from mdrc_rl.studies.meta_report import fidelity_cell
-from mdrc_rl.studies.prose import prose
+from mdrc_rl.studies.prose import phrase, prose
 from mdrc_rl.studies.recovery_report import run_fidelity
 from mdrc_rl.studies.render_only import require_records
 
@@ -135,7 +135,7 @@ def _fidelity_tables(cfg, run_: dict, target: str) -> list[str]:
     for recorded_by, results in run_["fidelity"].items():
         table = [[label, *(fidelity_cell(results.get((target, canonical(a), ids[label])), a["name"] == "sensor_failure")
                            for a in attacks)] for label in run_["defenses"]]  # fmt: skip
-        lines += [f"#### Replayed {recorded_by} episode (seed 0): MAE / RMSE / PSNR against the clean state", "",
+        lines += [*prose("meta_data_report", "fidelity", recorded_by=recorded_by),
                   *markdown_table(["model", *(describe(a) for a in attacks)], table), ""]
     return lines
 
@@ -159,8 +159,8 @@ def _closed_loop(cfg, run_: dict) -> list[str]:
                 att = groups.get((controller, a, model))
                 cells.append(f"{mean_std(att)} ({statistics.fmean(att) / base:.2f}×)" if att else "–")
             table.append([describe(option_from_spec("attack", spec)), *cells])
-        lines += [f"#### Closed loop, {controller}: ATT (s, mean ± std over seeds {', '.join(map(str, cfg.seeds))}), and / clean",
-                  "", f"Clean: {mean_std(clean)} s.", "", *markdown_table(["attack", "undefended", *labels], table), ""]  # fmt: skip
+        lines += [*prose("meta_data_report", "closed_loop", controller=controller, seeds=", ".join(map(str, cfg.seeds)),
+                         clean=mean_std(clean)), *markdown_table(["attack", "undefended", *labels], table), ""]  # fmt: skip
     return lines
 
 
@@ -169,9 +169,9 @@ def comparisons(cfg, runs: dict) -> list[tuple[str, str, int, int, float]]:
     attacks = [canonical(option_from_spec("attack", s)) for s in cfg.fidelity_attacks]
     out = []
     for method in cfg.methods:
-        questions = [(f"wide data ({e} meta-epochs) instead of light", "light, shared", f"wide ({e} ep.), shared")
-                     for e in cfg.wide_meta_epochs]
-        questions.append(("per-city scaling instead of shared", "light, shared", "light, per-city"))
+        questions = [(phrase("meta_data_report", "wide_question", meta_epochs=e), "light, shared", f"wide ({e} ep.), shared")
+                     for e in cfg.wide_meta_epochs]  # fmt: skip
+        questions.append((phrase("meta_data_report", "per_city_question"), "light, shared", "light, per-city"))
         for question, base, other in questions:
             wins, total, change = 0, 0, []
             for run_ in runs.values():
@@ -195,16 +195,15 @@ def render(cfg, runs: dict, command: str) -> str:
     episodes = "; ".join(_episode_text(e) for e in cfg.wide_episodes)
     lines = prose("meta_data_report", command=command, model_store=cfg.model_store, source_seed=cfg.source_seed, meta_epochs=cfg.meta_epochs, wide_episodes=len(cfg.wide_episodes), episodes=episodes, wide_meta_epochs=' or '.join(str(e) for e in cfg.wide_meta_epochs), samples=cfg.samples, data_seed=cfg.data_seed, machine=platform.machine(), python=platform.python_version())
     lines += [
-        "## Summary over every fidelity cell (both replays, every attack, every held-out city)",
-        "",
+        *prose("meta_data_report", "summary"),
         *markdown_table(["question", "method", "alternative has lower MAE", "mean MAE change (sensor units)"],
                         [[q, m, f"{wins} of {total}", f"{change:+.2f}"] for q, m, wins, total, change in comparisons(cfg, runs)]),
         "",
     ]
     for name, run_ in runs.items():
         target = scenario_label(run_["held"]["target"])
-        lines += [f"## Held out: {name} (target {target}; sources "
-                  f"{', '.join(scenario_label(s) for s in run_['held']['sources'])})", ""]  # fmt: skip
+        lines += prose("meta_data_report", "held_out", name=name, target=target,
+                       sources=", ".join(scenario_label(s) for s in run_["held"]["sources"]))  # fmt: skip
         lines += _fidelity_tables(cfg, run_, target)
         lines += _closed_loop(cfg, run_)
     return "\n".join(lines) + "\n"
@@ -213,10 +212,10 @@ def render(cfg, runs: dict, command: str) -> str:
 def _episode_text(episode) -> str:
     parts = [str(episode["controller"])]
     if float(episode.get("epsilon", 0.0)):
-        parts.append(f"epsilon {episode['epsilon']}")
+        parts.append(phrase("meta_data_report", "epsilon", epsilon=episode["epsilon"]))
     if episode.get("attack"):
-        parts.append(f"clean copy under {episode['attack']}")
-    return f"{', '.join(parts)}, seed {episode['seed']}"
+        parts.append(phrase("meta_data_report", "clean_copy", attack=episode["attack"]))
+    return phrase("meta_data_report", "episode", episode=", ".join(parts), seed=episode["seed"])
 
 
 def report(store: ResultStore, cfg, command: str) -> str:

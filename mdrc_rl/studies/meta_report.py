@@ -38,7 +38,7 @@ from mdrc_rl.studies.any_city_report import controller_from_spec, controller_tit
 from mdrc_rl.studies.attacks_report import describe
 from mdrc_rl.studies.figures import figures_dir, save_figure
 from mdrc_rl.studies.meta_models import few_shot_model, meta_model, target_model
-from mdrc_rl.studies.prose import prose
+from mdrc_rl.studies.prose import phrase, prose
 from mdrc_rl.studies.recovery_report import blind_spec, run_fidelity
 from mdrc_rl.studies.render_only import require_records
 
@@ -170,16 +170,16 @@ def render(cfg, runs: dict, command: str) -> str:
         held = run_["held"]
         target = scenario_label(held["target"])
         same_network = _same_network(str(cfg.single_source), target)
-        lines += [f"## Held out: {name} (target {target}; sources {', '.join(scenario_label(s) for s in held['sources'])})", ""]
+        lines += prose("meta_report", "held_out", name=name, target=target, sources=", ".join(scenario_label(s) for s in held["sources"]))
         if same_network:
-            lines += [f"The single-source model `{cfg.single_source}` was trained on this target's network: not a transfer.", ""]
+            lines += prose("meta_report", "same_network", model=cfg.single_source)
         attacks = [option_from_spec("attack", s) for s in cfg.fidelity_attacks]
         from mdrc_rl.runs.grid import defense_identity
 
         ids = {label: canonical(defense_identity(option_from_spec("defense", spec))) for label, spec in run_["defenses"].items()}
         table = [[label, *(fidelity_cell(run_["fidelity"].get((target, canonical(a), ids[label])), a["name"] == "sensor_failure")
                            for a in attacks)] for label in run_["defenses"]]  # fmt: skip
-        lines += ["### Fidelity (MAE / RMSE / PSNR against the clean state; lower MAE is better)", "",
+        lines += [*prose("meta_report", "fidelity"),
                   *markdown_table(["model", *(describe(a) for a in attacks)], table), ""]
         first = canonical(attacks[0])
         mae = {label: (run_["fidelity"].get((target, first, ids[label])) or {}).get("observed_mae") for label in ids}
@@ -190,8 +190,8 @@ def render(cfg, runs: dict, command: str) -> str:
         lines += _verdict(cfg, run_, target, ids, attacks)
     if shot_plot:
         figure = plot_shots(shot_plot, list(cfg.shots), figures_dir(cfg) / "meta_fewshot.png")
-        lines += [f"![Fidelity MAE under {describe(option_from_spec('attack', cfg.fidelity_attacks[0]))} vs K]"
-                  f"({figure.relative_to(figures_dir(cfg).parent).as_posix()})", ""]  # fmt: skip
+        lines += prose("meta_report", "figure", attack=describe(option_from_spec("attack", cfg.fidelity_attacks[0])),
+                       figure=figure.relative_to(figures_dir(cfg).parent).as_posix())  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
@@ -214,13 +214,13 @@ def _summary(cfg, runs: dict, seeds) -> list[str]:
                 ratios = [statistics.fmean(groups[k]) / statistics.fmean(clean) for k in keys_ if clean and k in groups]
                 cells.append(f"{statistics.fmean(ratios):.2f}×" if len(ratios) == len(keys_) else "–")
             table.append([name, *cells])
-        lines += [f"## Summary, {controller}: mean ATT / clean over the {len(cfg.attacks)} closed-loop attacks (seeds "
-                  f"{', '.join(map(str, seeds))})", "", *markdown_table(["held out", *labels], table), ""]  # fmt: skip
+        lines += [*prose("meta_report", "summary", controller=controller, attacks=len(cfg.attacks), seeds=", ".join(map(str, seeds))),
+                  *markdown_table(["held out", *labels], table), ""]  # fmt: skip
     transferred = [f"{name} ({controller_title(c)})" for name, run_ in runs.items()
                    for c in (controller_from_spec(x) for x in run_["held"].get("controllers", []))
                    if c.get("transfer_from")]  # fmt: skip
-    note = f"Zero-shot learned controllers: {', '.join(transferred)}; elsewhere the learned one is shipped for the target. " if transferred else ""
-    return [*lines, note + "Per-attack cells, their spread over seeds and the fidelity tables follow.", ""]
+    note = phrase("meta_report", "zero_shot", controllers=", ".join(transferred)) + " " if transferred else ""
+    return [*lines, *prose("meta_report", "follows", zero_shot=note)]
 
 
 def _same_network(model: str, target: str) -> bool:
@@ -252,7 +252,7 @@ def _closed_loop(cfg, run_: dict, target: str, seeds) -> list[str]:
                 att = groups.get((controller, a, column))
                 cells.append(f"{mean_std(att)} ({statistics.fmean(att) / base:.2f}×)" if att else "–")
             table.append([describe(option_from_spec("attack", spec)), *cells])
-        lines += [f"### Closed loop, {titles[controller]}: ATT (s), and / clean", "", f"Clean: {mean_std(clean)} s.", "",
+        lines += [*prose("meta_report", "closed_loop", controller=titles[controller], clean=mean_std(clean)),
                   *markdown_table(["attack", *columns], table), ""]  # fmt: skip
     return lines
 
@@ -270,13 +270,12 @@ def _verdict(cfg, run_: dict, target: str, ids: dict, attacks) -> list[str]:
                 if r1["observed_mae"] < r2["observed_mae"]:
                     wins += 1
                 else:
-                    losses.append(f"{mine} under {describe(a)} ({r1['observed_mae']:.2f} vs {r2['observed_mae']:.2f})")
+                    losses.append(phrase("meta_report", "loss", model=mine, attack=describe(a), mae=f"{r1['observed_mae']:.2f}",
+                                         pooled_mae=f"{r2['observed_mae']:.2f}"))  # fmt: skip
     if not total:
         return []
-    text = f"**Reptile vs pooled on {target}:** lower fidelity MAE in {wins} of {total} cells."
-    if losses:
-        text += " Pooling is as good or better for: " + "; ".join(losses) + "."
-    return [text, ""]
+    pooled = " " + phrase("meta_report", "pooled_better", cells="; ".join(losses)) if losses else ""
+    return prose("meta_report", "verdict", target=target, wins=wins, cells=total, pooled_better=pooled)
 
 
 def report(store: ResultStore, cfg, command: str) -> str:
