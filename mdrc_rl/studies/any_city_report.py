@@ -30,7 +30,7 @@ from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.scenarios.load import scenario_label
 from mdrc_rl.studies.attacks_report import describe
 from mdrc_rl.studies.figures import figures_dir, save_figure
-from mdrc_rl.studies.prose import prose
+from mdrc_rl.studies.prose import phrase, prose
 from mdrc_rl.studies.recovery_report import blind_gaps, closed_loop_defenses
 from mdrc_rl.studies.render_only import require_records
 
@@ -147,10 +147,7 @@ def seed_check_table(check: dict, results, attack_controllers, defense_spec: str
         if r["seed"] in seeds and scenario_label(r["config"]["scenario"]) == city:
             att.setdefault(_key(r)[1:], {})[r["seed"]] = r["att"]
     labels = list(columns)
-    lines = [f"## More seeds: {city}", "",
-             f"The cells above on seeds {seeds[0]}-{seeds[-1]} ({len(seeds)} seeds; `seed_check` in the experiment). A "
-             "difference between two columns is real only where it stands out of the seed-to-seed spread: the last column "
-             "is blind minus oracle on the same seed (t: its mean over its standard error).", ""]  # fmt: skip
+    lines = prose("any_city_report", "seed_check", city=city, first=seeds[0], last=seeds[-1], seeds=len(seeds))
     table = []
     for ctrl in attack_controllers:
         for a in check["attacks"]:
@@ -229,17 +226,7 @@ def render(cities_info, controllers, attack_controllers, attacks, seeds, results
             table.append(["", f"not mapped: {c['unmapped']}", *[""] * 7])
     lines += markdown_table(["city", "files", "signals", "existing channels", "signals missing an approach",
                              "(signal, phase) pairs unavailable", "vehicles planned", "build (s)", "open env (s)"], table)  # fmt: skip
-    lines += [
-        "",
-        "Build = reading the files and writing the plan of vehicles into a fresh cache; open env =",
-        "SUMO's check of the inputs in a subprocess, libsumo start and reading every signal's links.",
-        "A phase is unavailable at a signal where it gives green to no existing movement (a T-junction",
-        "has no through pair on its stem); the controllers never choose it. Each signal's channels:",
-        "`mdrc scenarios inspect <city>.sumocfg`; the rules: `docs/channel_mapping.md`.",
-        "",
-        "## Clean ATT",
-        "",
-    ]
+    lines += prose("any_city_report", "cities")
     table = []
     for ctrl in controllers:
         cells = []
@@ -249,31 +236,10 @@ def render(cities_info, controllers, attack_controllers, attacks, seeds, results
             cells.append(f"{mean_std([r['att'] for r in rows])} ({wall:.1f} s/episode)" if rows else "–")
         table.append([controller_title(ctrl), *cells])
     lines += markdown_table(["controller", *(c["name"] for c in cities_info)], table)
-    lines += [
-        "",
-        "The time in brackets is the wall clock of one 3,600 s episode (240 decisions) on this machine.",
-        "",
-        "In the attack tables the ratio is to the same controller's clean ATT over the same seeds. With",
-        "the oracle noise level, MDRC on a clean run starts at step 0 and changes nothing, so its clean",
-        "row equals the undefended one; blind MDRC leaves an intersection it estimates quiet as received,",
-        "and its clean row is what it costs when nothing is wrong. The 50% mask fails the W and E sensors;",
-        "where an approach is missing, the next present one fails instead (W -> E -> N -> S), so about half",
-        "of the *existing* channels fail (`docs/channel_mapping.md`).",
-        "",
-    ]
+    lines += prose("any_city_report", "clean_att")
     first = cities_info[0]["path"] if cities_info else "<city>.sumocfg"
-    lines += [
-        "## The commands",
-        "",
-        "```bash",
-        "mdrc any-city-report                          # this page: runs only what the store lacks, then renders",
-        *(f"mdrc scenarios inspect {c['path']}" for c in cities_info),
-        "# one cell by hand, e.g. zero-shot MPLight under MinQ 3.5 with MDRC, seed 0:",
-        f"mdrc simulate --scenario {first} --controller advanced_mplight controller.transfer_from=hangzhou_1 \\",
-        "    attack=minq attack.scale=3.5 defense=mdrc --seed 0",
-        "```",
-        "",
-    ]
+    inspect = "\n".join(phrase("any_city_report", "inspect", path=c["path"]) for c in cities_info)
+    lines += prose("any_city_report", "commands", inspect=inspect, first=first)
     ratios, atts = {}, {}
     for c in cities_info:
         for ctrl in attack_controllers:
@@ -295,14 +261,14 @@ def render(cities_info, controllers, attack_controllers, attacks, seeds, results
                     if a["name"] != "none":
                         ratios.setdefault((c["name"], controller_title(ctrl), describe(a)), dict.fromkeys(columns))[label] = mean / base_att
                 table.append([describe(a), *cells])
-            lines += [f"## {c['name']}, {controller_title(ctrl)}: attacks, undefended and with MDRC (oracle and blind)", "",
+            lines += [*prose("any_city_report", "attacks", city=c["name"], controller=controller_title(ctrl)),
                       *markdown_table(["attack", *columns], table), ""]  # fmt: skip
     pair = {label.removeprefix("+ "): d for label, d in columns.items() if label != "undefended"}
     lines += blind_gaps(atts, [c["name"] for c in cities_info], [controller_title(c) for c in attack_controllers], attacks, pair)
     ratios = {k: v for k, v in ratios.items() if None not in v.values()}
     if ratios:
         figure = plot(ratios, Path(figures_dir) / "any_city_ratio.png")
-        lines += [f"![ATT / clean ATT, undefended and with MDRC, oracle and blind]({figure.relative_to(Path(figures_dir).parent).as_posix()})", ""]
+        lines += prose("any_city_report", "figure", figure=figure.relative_to(Path(figures_dir).parent).as_posix())
     return "\n".join(lines) + "\n"
 
 
