@@ -31,7 +31,7 @@ from mdrc_rl.runs.grid import mean_std, run_grid
 from mdrc_rl.runs.store import ResultStore, canonical, with_store
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.studies.attacks_report import describe
-from mdrc_rl.studies.prose import prose
+from mdrc_rl.studies.prose import phrase, prose
 from mdrc_rl.studies.render_only import require_records
 
 
@@ -47,9 +47,9 @@ def _title(attack: dict) -> str:
     detector = attack.get("detector")
     text = describe(attack)
     if detector:
-        text += f", detector recall {detector['recall']:g} / precision {detector['precision']:g}"
+        text += ", " + phrase("blind_report", "detector", recall=f"{detector['recall']:g}", precision=f"{detector['precision']:g}")
     elif attack["name"] in ("sensor_failure", "intersection_failure", "random_channel_failure"):
-        text += ", perfect detector"
+        text += ", " + phrase("blind_report", "perfect_detector")
     return text
 
 
@@ -112,12 +112,7 @@ def forecast_residuals(recordings, model_spec: str = "jinan_2", seed: int = 0) -
 def _residual_table(residuals: dict) -> list[str]:
     if not residuals:
         return []
-    lines = ["## What a temporal check must tell an attack from", "",
-             "On recorded clean episodes (seed 0), per existing channel and decision: the largest feature's distance",
-             "(sensor units) from the reading to the model's forecast from the 4 clean states before it (as the",
-             "consistency check makes it) and to the last value. Percentiles 50 / 90 / 99 / 99.9. A perturbation of",
-             "4.0 is about the 99th percentile of clean traffic under Advanced-MaxPressure on jinan_1, and well inside",
-             "the spread of FixedTime's jams.", ""]  # fmt: skip
+    lines = prose("blind_report", "residuals")
     table = [[name, *(" / ".join(f"{v:.2f}" for v in rows[k]) for k in ("forecast", "last value"))] for name, rows in residuals.items()]
     return [*lines, *markdown_table(["recording", "forecast", "last value"], table), ""]
 
@@ -145,9 +140,7 @@ def _jam_table(cfg, fidelity: dict) -> list[str]:
         return []
     defenses = {"corrupted input": "none", **OmegaConf.to_container(cfg.defenses, resolve=True)}
     attacks = [option_from_spec("attack", a) for a in cfg.jam_attacks]
-    lines = [f"## Jams: a replayed {cfg.jam_recorded_by} episode (seed 0)", "",
-             "MAE / RMSE / PSNR of what the controller would see, against the clean state (FixedTime jams reach pressure",
-             "50 on jinan_1 and 86 on hangzhou_1, far beyond the jinan_2 model's training bound of about 14.5).", ""]  # fmt: skip
+    lines = prose("blind_report", "jams", recorded_by=cfg.jam_recorded_by)
     table = []
     for scenario in cfg.scenarios:
         for label, spec in defenses.items():
@@ -222,12 +215,8 @@ def _few_cells_tables(cfg, groups) -> list[str]:
         plain = _plain(item["defense"])
         ref = _plain(_defense(cfg.defenses[item["against"]])) if item["against"] else None
         head = ["city, controller", "attack", "undefended", *([item["against"]] if ref else []), item["label"], "shares"]
-        seeds = "the seeds" if item["seeds"] == list(cfg.seeds) else "seed" + ("s " if len(item["seeds"]) > 1 else " ") \
-            + ", ".join(map(str, item["seeds"])) + " only"
-        lines += [f"## {item['label']}", "", f"`{item['spec']}`. ATT / clean undefended (mean ± std over {seeds}; the other",
-                  "columns over all the report's seeds); shares as in the tables above, and where the delivered readings"
-                  " were off along the phase in force, what the controller saw was off along it (`observed_phase_bias`,"
-                  " sensor units: + on the served lanes, - elsewhere; the phase-aware pattern delivers its scale).", ""]  # fmt: skip
+        seeds = phrase("blind_report", "all_seeds") if item["seeds"] == list(cfg.seeds) else _only(item["seeds"])
+        lines += prose("blind_report", "few_cells", label=item["label"], spec=item["spec"], seeds=seeds)
         table = []
         for scenario in item["scenarios"]:
             for controller in item["controllers"]:
@@ -240,12 +229,16 @@ def _few_cells_tables(cfg, groups) -> list[str]:
                     cells = [_cell(groups.get((scenario, controller, a, none)), base)]
                     cells += [_cell(groups.get((scenario, controller, a, ref)), base)] if ref else []
                     missing = runs and len(runs) < len(item["seeds"])  # a cell short of seeds says which it has
-                    have = ", ".join(str(r["config"]["seed"]) for r in runs or [])
-                    cells += [_cell(runs, base) + (f" (seed{'s' if len(runs) > 1 else ''} {have} only)" if missing else ""),
-                              _shares(runs)]  # fmt: skip
+                    have = [r["config"]["seed"] for r in runs or []]
+                    cells += [_cell(runs, base) + (f" ({_only(have)})" if missing else ""), _shares(runs)]
                     table.append([f"{scenario}, {controller}", title, *cells])
         lines += [*markdown_table(head, table), ""]
     return lines
+
+
+def _only(seeds) -> str:
+    """``seed 1 only`` / ``seeds 1, 2 only``."""
+    return phrase("blind_report", "one_seed" if len(seeds) == 1 else "some_seeds", seeds=", ".join(map(str, seeds)))
 
 
 def _groups(results) -> dict:
@@ -304,14 +297,11 @@ def render(cfg, results: list[dict], command: str, calib: dict, jams: dict | Non
     blind = {label: _defense(d) for label, d in OmegaConf.to_container(cfg.detector_defenses, resolve=True).items()}
     none = canonical({"name": "none"})
     seeds = ", ".join(map(str, cfg.seeds))
-    lines = [f"# {cfg.title}", "", *(list(cfg.intro) + [""] if cfg.intro else [])]
+    lines = [*prose("blind_report", "title", title=cfg.title), *(list(cfg.intro) + [""] if cfg.intro else [])]
     lines += prose("blind_report", command=command, experiment_name=cfg.experiment_name, seeds=seeds, oracle_label=cfg.oracle_label, oracle_model=defenses[cfg.oracle_label]['model'], oracle_reach=f"{_reach(defenses[cfg.oracle_label]):.2f}", machine=platform.machine(), python=platform.python_version())
     if calib:
         levels = list(next(iter(calib.values())))
-        lines += ["## The estimate on clean and noisy traffic", "",
-                  "Percentiles 1 / 50 / 99 of the pooled per-intersection estimate (sensor units) on recorded clean episodes",
-                  "(Advanced-MaxPressure, seed 0), with noise added to every decision. The quiet level 1.5 sits above every clean",
-                  "99th percentile and below every 1st percentile at scale 3.5; noise of std 1.0 is mostly left alone.", "",
+        lines += [*prose("blind_report", "calibration"),
                   *markdown_table(["city", *levels], [[city, *(" / ".join(f"{v:.2f}" for v in rows[lv]) for lv in levels)]
                                                       for city, rows in calib.items()]), ""]  # fmt: skip
     lines += _targets(cfg, groups)
@@ -323,7 +313,7 @@ def render(cfg, results: list[dict], command: str, calib: dict, jams: dict | Non
             clean = groups.get((scenario, controller, none, none), [])
             base = statistics.fmean(r["att"] for r in clean) if clean else None
             labels = list(defenses)
-            lines += [f"## {scenario}, {controller}", "", f"Clean, undefended: {mean_std([r['att'] for r in clean]) if clean else '–'} s.", ""]  # fmt: skip
+            lines += prose("blind_report", "cell", city=scenario, controller=controller, clean=mean_std([r["att"] for r in clean]) if clean else "–")
             table, share_rows = [], []
             for attack in [{"name": "none"}, *attacks]:
                 a = canonical(resolve_option("attack", attack))
@@ -351,27 +341,19 @@ def render(cfg, results: list[dict], command: str, calib: dict, jams: dict | Non
                 table.append([_title(attack), *cells])
                 perfect = canonical(resolve_option("attack", {**attack, "detector": None}))
                 row[cfg.oracle_label] = groups.get((scenario, controller, perfect, _plain(defenses[cfg.oracle_label])))
-                verdicts += _verdict(cfg, scenario, controller, _title(attack) + " (oracle: the perfect detector)", row, base)
+                verdicts += _verdict(cfg, scenario, controller, phrase("blind_report", "oracle_detector", attack=_title(attack)), row, base)
             lines += markdown_table(["attack", "undefended", *labels], table)
             fixed = groups.get((scenario, controller, none, _plain(_defense(cfg.fixed_level_defense)))) if cfg.fixed_level_defense else None
             if fixed and base:
                 changed = statistics.fmean(r["decisions_changed"] for r in fixed)
-                lines += ["", f"On clean traffic, MDRC told a fixed noise level (`{cfg.fixed_level_defense}`, what an oracle "
-                          f"setting does when no attack is on): {_cell(fixed, base)}, {changed:.1%} of the decisions changed."]  # fmt: skip
+                lines += prose("blind_report", "fixed_level", defense=cfg.fixed_level_defense, cell=_cell(fixed, base), changed=f"{changed:.1%}")
             lines += ["", *markdown_table(["attack", *labels], share_rows), ""]
     lines += _check_table(cfg, groups, defenses, blind)
     lines += _few_cells_tables(cfg, groups)
     if verdicts:
-        lines += ["## Against the targets", "", *verdicts, ""]
+        lines += [*prose("blind_report", "verdicts"), *verdicts, ""]
         if detected and any("detector" in v and "missed" in v for v in verdicts):
-            lines += ["Why the imperfect detectors miss: a failed sensor the detector misses reads 0 and is trusted, so",
-                      "it is not inpainted and its 0 reaches the controller as an empty approach; the noise estimate is",
-                      "a median, and a few zeroed channels do not move it. False alarms (precision 0.8) cost little: a",
-                      "trusted channel inpainted. The simple consistency check above (a busy channel gone exactly to 0)",
-                      "does not close the gap: on clean traffic it fires on 3-5 channels per decision (busy channels do",
-                      "empty in 15 s), about as often as under the mask at recall 0.8, and its gains are within the seed",
-                      "spread but for one cell (jinan_1, Advanced-MaxPressure, recall 0.6: 1.61x to 1.51x). A check",
-                      "against the model's own prediction from the recovered history is what remains to try.", ""]  # fmt: skip
+            lines += prose("blind_report", "misses")
     return "\n".join(lines) + "\n"
 
 
@@ -386,9 +368,8 @@ def _targets(cfg, groups) -> list[str]:
     defenses = {label: _defense(d) for label, d in OmegaConf.to_container(cfg.defenses, resolve=True).items()}
     cities = list(cfg.scenarios)
     per_city = len(cities) > 1  # one row per attack and city; with one city the row is the attack's
-    scope = "per city" if per_city else ", ".join(cities)
-    lines = [f"## Against the targets: the worst ATT / clean over {', '.join(cfg.controllers)}, {scope}" if per_city
-             else f"## Against the targets: the worst ATT / clean over {scope} and {', '.join(cfg.controllers)}", ""]  # fmt: skip
+    lines = prose("blind_report", "targets_per_city" if per_city else "targets", controllers=", ".join(cfg.controllers),
+                  cities=", ".join(cities))  # fmt: skip
     table = []
     for spec, target in targets.items():
         a = canonical(_attack(spec))
@@ -402,7 +383,8 @@ def _targets(cfg, groups) -> list[str]:
                         if clean and runs:
                             ratio = statistics.fmean(r["att"] for r in runs) / statistics.fmean(r["att"] for r in clean)
                             worst = ratio if worst is None else max(worst, ratio)
-                cells.append("–" if worst is None else f"{worst:.2f}×" + ("" if d == none else (" met" if worst <= target else " **missed**")))
+                verdict = "" if d == none else " " + phrase("blind_report", "met" if worst <= target else "target_missed")
+                cells.append("–" if worst is None else f"{worst:.2f}×" + verdict)
             table.append([_title(_attack(spec)), *([rows[0]] if per_city else []), f"≤ {target:g}×", *cells])
     lines += markdown_table(["attack", *(["city"] if per_city else []), "target", "undefended", *defenses], table)
     worse = []
@@ -417,11 +399,11 @@ def _targets(cfg, groups) -> list[str]:
                         b, m = statistics.fmean(r["att"] for r in bare), statistics.fmean(r["att"] for r in runs)
                         spread = max(statistics.pstdev([r["att"] for r in bare]), statistics.pstdev([r["att"] for r in runs]))
                         if m - b > spread:
-                            worse.append(f"{label} under {_title(_attack(spec))} on {scenario}, {controller}: "
-                                         f"{m / b - 1:+.0%} against no defense")  # fmt: skip
+                            worse.append(phrase("blind_report", "worse_cell", defense=label, attack=_title(_attack(spec)), city=scenario,
+                                                controller=controller, change=f"{m / b - 1:+.0%}"))  # fmt: skip
     lines.append("")
     if worse:
-        lines += ["**Worse than no defense** (by more than the seed spread): " + "; ".join(worse) + "."]
+        lines += prose("blind_report", "worse", cells="; ".join(worse))
     return [*lines, ""]
 
 
@@ -435,11 +417,7 @@ def _check_table(cfg, groups, defenses: dict, blind: dict) -> list[str]:
     plain = _plain(defenses[cfg.blind_label])
     checked = _plain(_defense(cfg.check_defense))
     attacks = [_attack(a) for a in OmegaConf.to_container(cfg.check_attacks, resolve=True)]
-    lines = [f"## A consistency check for missed failures: `{cfg.check_defense}`", "",
-             "A trusted channel reading exactly 0 in every feature while its last recovered state held at least",
-             f"{_defense(cfg.check_defense).get('stuck_zero')} sensor units is taken as a failure the detector missed and",
-             "inpainted. ATT / clean (mean ± std over the seeds), blind MDRC without and with it, and how many channels",
-             "it caught per decision (over the whole city).", ""]  # fmt: skip
+    lines = prose("blind_report", "check", defense=cfg.check_defense, stuck_zero=_defense(cfg.check_defense).get("stuck_zero"))
     table = []
     for scenario in cfg.scenarios:
         for controller in cfg.controllers:
@@ -471,13 +449,13 @@ def _verdict(cfg, scenario: str, controller: str, title: str, row: dict, base: f
     if title == "clean":
         gap = b / base - 1.0
         ok = abs(gap) <= 0.01
-        return [f"- {scenario}, {controller}, clean: blind {gap:+.1%} against clean ATT (target within 1%): "
-                f"{'met' if ok else 'missed'}."]  # fmt: skip
+        return prose("blind_report", "verdict_clean", city=scenario, controller=controller, gap=f"{gap:+.1%}",
+                     verdict=phrase("blind_report", "met" if ok else "missed"))  # fmt: skip
     gap = b / o - 1.0
     spread = max(statistics.pstdev([r["att"] for r in oracle]), statistics.pstdev([r["att"] for r in blind])) / o
-    verdict = "met" if gap <= 0.02 else f"missed by {gap - 0.02:.1%}"
-    return [f"- {scenario}, {controller}, {title}: blind {gap:+.1%} against oracle (target at most +2%; seed spread "
-            f"{spread:.1%}): {verdict}."]  # fmt: skip
+    verdict = phrase("blind_report", "met") if gap <= 0.02 else phrase("blind_report", "missed_by", by=f"{gap - 0.02:.1%}")
+    return prose("blind_report", "verdict", city=scenario, controller=controller, attack=title, gap=f"{gap:+.1%}",
+                 spread=f"{spread:.1%}", verdict=verdict)  # fmt: skip
 
 
 def report(store: ResultStore, cfg, command: str) -> str:
