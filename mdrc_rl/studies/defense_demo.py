@@ -25,7 +25,7 @@ from mdrc_rl.configs.commands import Command, EpisodesCommand, group_defaults
 from mdrc_rl.configs.groups import ControllerConfig
 from mdrc_rl.io import write_json_atomic, write_text_atomic
 from mdrc_rl.runs.tables import markdown_table
-from mdrc_rl.studies.prose import prose
+from mdrc_rl.studies.prose import phrase, prose
 
 CONTROLLER = "advanced_max_pressure"
 
@@ -124,7 +124,7 @@ def run_demo(cfg, command: str = "mdrc defense-demo") -> str:
         table.append([label, f"{r['att']:.1f}", f"{r['att_bench']:.1f}", r["throughput"], f"{r['att'] / clean_att:.3f}", mae, ms])
     lines += markdown_table(["run", "ATT (s)", "ATT bench (s)", "throughput", "ATT / clean", "sensor MAE seen by the controller",
                              "recovery ms / decision"], table)  # fmt: skip
-    lines += ["", f"![recovered vs clean vs received]({figure.name})", ""]
+    lines += prose("defense_demo", "figure", figure=figure.name)
     text = "\n".join(lines) + "\n"
     write_json_atomic(out_dir / "demo.json", [dict(r, run=label) for label, r in runs])
     write_text_atomic(out_dir / "demo.md", text)
@@ -154,9 +154,9 @@ def _oracle_note(defense: dict) -> str:
     """
     noise = defense.get("noise_std")
     if noise == "from_attack":
-        return " (oracle: the defense is told the attack's noise level; `defense.noise_std=estimate` is the blind setting)."
+        return " " + phrase("defense_demo", "oracle")
     if noise == "estimate":
-        return " (blind: the noise level is estimated every step)."
+        return " " + phrase("defense_demo", "blind")
     return "."
 
 

@@ -111,10 +111,9 @@ def run_meta_demo(cfg, command: str = "mdrc demo") -> str:
     table = [[r["attack"], r["defense"], f"{r['att']:.1f}", f"{r['att'] / clean:.2f}",
               f"{r['recovery_ms']:.1f}" if r["defense"] not in ("none", "undefended") else "–"] for r in rows]  # fmt: skip
     lines += markdown_table(["attack", "defense", "ATT (s)", "/ clean", "recovery (ms / decision)"], table)
-    lines += ["", "Wall clock of this run (s; a rerun reuses collected buffers, trained models and stored episodes): "
-              + ", ".join(f"{k} {v:.0f}" for k, v in timings.items()) + ".", ""]  # fmt: skip
+    lines += prose("demo", "timings", timings=", ".join(f"{k} {v:.0f}" for k, v in timings.items()))
     if figure is not None:
-        lines += [f"![clean / received / recovered]({figure.name})", ""]
+        lines += prose("demo", "figure", figure=figure.name)
     text = "\n".join(lines) + "\n"
     write_text_atomic(out_dir / "meta_demo.md", text)
     write_json_atomic(out_dir / "meta_demo.json", {"rows": rows, "timings": timings, "models": models})
