@@ -89,3 +89,11 @@ def test_phrase_is_one_line():
         "jinan_1, fixed_time, Gaussian 3.5: +1.0%"  # fmt: skip
     assert phrase("recovery_report", "trained_on", model="jinan_2", transfers="t") == \
         "The defense's model was trained on jinan_2 only (`mdrc train-recovery --scenario jinan_2`), so t."  # fmt: skip
+
+
+def test_the_blind_report_finds_its_missed_failure_verdicts():
+    """blind_report adds "why the detectors miss" when a verdict holds both words: its blocks must keep them."""
+    for block in ("detector", "perfect_detector", "oracle_detector"):
+        assert "detector" in phrase("blind_report", block, recall="1", precision="1", attack="a")
+    for block in ("missed", "missed_by"):
+        assert "missed" in phrase("blind_report", block, by="1%")

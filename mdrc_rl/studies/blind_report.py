@@ -352,6 +352,7 @@ def render(cfg, results: list[dict], command: str, calib: dict, jams: dict | Non
     lines += _few_cells_tables(cfg, groups)
     if verdicts:
         lines += [*prose("blind_report", "verdicts"), *verdicts, ""]
+        # a failure cell's verdict missed: it reads the words of the template's detector and missed blocks
         if detected and any("detector" in v and "missed" in v for v in verdicts):
             lines += prose("blind_report", "misses")
     return "\n".join(lines) + "\n"
@@ -383,8 +384,11 @@ def _targets(cfg, groups) -> list[str]:
                         if clean and runs:
                             ratio = statistics.fmean(r["att"] for r in runs) / statistics.fmean(r["att"] for r in clean)
                             worst = ratio if worst is None else max(worst, ratio)
+                if worst is None:
+                    cells.append("–")
+                    continue
                 verdict = "" if d == none else " " + phrase("blind_report", "met" if worst <= target else "target_missed")
-                cells.append("–" if worst is None else f"{worst:.2f}×" + verdict)
+                cells.append(f"{worst:.2f}×" + verdict)
             table.append([_title(_attack(spec)), *([rows[0]] if per_city else []), f"≤ {target:g}×", *cells])
     lines += markdown_table(["attack", *(["city"] if per_city else []), "target", "undefended", *defenses], table)
     worse = []
