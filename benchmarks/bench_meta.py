@@ -42,7 +42,7 @@ start = time.perf_counter()
 trainer.train()
 wall = time.perf_counter() - start
 print(json.dumps({"wall_seconds": wall, "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-                  "windows": sum(s[0].shape[0] for s in trainer._scaled)}))
+                  "windows": sum(s.shape[0] for s in trainer._scaled)}))
 """
 
 

@@ -82,3 +82,13 @@ BUFFER_DECISION = "decision"
 BUFFER_NEXT_DONE = (NEXT, DONE)
 #: The city a replay-buffer sample comes from (its buffer's folder name), a string.
 BUFFER_CITY = "city"
+
+# Training windows (:mod:`mdrc_rl.collectors.windows`): ``history + window`` consecutive
+# decisions of one intersection, cut from a city's buffer; a TensorDict of windows has batch
+# (M,) and is what the trainers' replay buffers store and sample.
+#: The window's clean states, oldest first, float (L, 12, F) (in a trainer: in model units).
+WINDOW_STATES = "states"
+#: The phase in force at each of the window's decisions, one-hot (L, 8).
+WINDOW_PHASES = "phases"
+#: Which of the 12 channels exist at the window's intersection, bool (12,).
+WINDOW_VALID = "valid"

@@ -63,7 +63,7 @@ def test_each_city_adapts_on_its_own_windows_only(sources, tmp_path):
     assert trainer.cities == ["a", "b", "c"]
     # One shared scaling; each city's windows keep their own level (a's ~2, c's ~12).
     levels = [float((s * trainer.model.scale + trainer.model.feature_mean)[v.view(-1, 1, 12).expand_as(s[..., 0])].mean())
-              for s, _, v in trainer._scaled]  # fmt: skip
+              for s, v in ((w["states"], w["valid"]) for w in trainer._scaled)]  # fmt: skip
     assert levels[0] < levels[1] < levels[2]
     with pytest.raises(ValueError, match="another city"):
         ReptileTrainer(ReptileConfig(data=[sources[0], sources[0]], out_dir=str(tmp_path), **TINY))
@@ -164,7 +164,7 @@ def test_pooled_baseline_spends_reptiles_gradient_steps(sources, tmp_path):
 
     cfg = ReptileConfig(data=sources, meta_epochs=2, out_dir=str(tmp_path), **TINY)
     pooled, reptile = PooledTrainer(cfg), ReptileTrainer(cfg)
-    assert pooled.steps_per_epoch == sum(-(-s[0].shape[0] // 16) for s in reptile._scaled)
+    assert pooled.steps_per_epoch == sum(-(-s.shape[0] // 16) for s in reptile._scaled)
     start, other = pooled.model.state_dict(), reptile.model.state_dict()
     assert all(torch.equal(v, other[k]) for k, v in start.items())  # same initial weights and scaling
     rows = pooled.train()
@@ -184,8 +184,8 @@ def test_per_city_scaling_scales_each_source_by_its_own_statistics(sources, tmp_
         mask = valid.view(-1, 1, 12, 1).expand_as(scaled)
         return float(scaled[mask].mean()), float(scaled[mask].std())
 
-    shared_stats = [centre(s, v) for s, _, v in shared._scaled]
-    own_stats = [centre(s, v) for s, _, v in own._scaled]
+    shared_stats = [centre(w["states"], w["valid"]) for w in shared._scaled]
+    own_stats = [centre(w["states"], w["valid"]) for w in own._scaled]
     assert shared_stats[0][0] < -0.5 < 0.5 < shared_stats[2][0]  # levels 2 and 12 sit apart in shared units
     assert all(abs(m) < 0.05 and abs(sd - 1.0) < 0.1 for m, sd in own_stats)  # each city centred, unit spread
     assert own._clips[0] != own._clips[2] and own._clip == max(own._clips)

@@ -35,6 +35,8 @@ Examples:
     'grid2x2'
     >>> buffer.trajectories()["states"].shape       # (E, T, N, 12, F)
     torch.Size([1, 4, 2, 12, 2])
+    >>> buffer.windows(length=3, buffer=4)["states"].shape   # 2 starts x 2 intersections
+    torch.Size([4, 3, 12, 2])
 """
 
 from __future__ import annotations
@@ -419,6 +421,16 @@ class CityBuffer:
             "phases": torch.stack([d.get(keys.BUFFER_PHASE).clone() for d in data]),
             "valid": data[0].get(keys.BUFFER_VALID)[0].clone(),
         }
+
+    def windows(self, length: int, buffer: int, names: Sequence[str] | None = None) -> TensorDict:
+        """The training windows of the episodes ``names`` (all by default): see :func:`~mdrc_rl.collectors.windows.decision_windows`.
+
+        ``length`` consecutive decisions of one intersection, from its last ``buffer``
+        decisions, batch (M,): what the recovery trainers' replay buffers sample.
+        """
+        from mdrc_rl.collectors.windows import decision_windows
+
+        return decision_windows(self.trajectories(names), length, buffer)
 
     def summary(self) -> dict:
         """Episodes, transitions and the state range, as the ``collect`` command prints them."""

@@ -66,7 +66,7 @@ class FewShotFinetuner:
         self.samples = few_shot_samples(data, config)
         windows = training_windows(self.samples, config.history, config.window, config.samples)
         scaling = {"mean": model.feature_mean, "scale": float(model.scale)}
-        self._scaled, self._phases, self._valid = city_windows(windows, scaling)
+        self._scaled = city_windows(windows, scaling)  # the replay buffer's storage
         self.model = copy.deepcopy(model)
         self.schedule = make_schedule(model.schedule_name, model.diffusion_steps)
         self.seconds, self.losses = 0.0, []
@@ -78,9 +78,7 @@ class FewShotFinetuner:
         g = torch.Generator().manual_seed(cfg.seed)
         optimizer = torch.optim.Adam(self.model.denoiser.parameters(), lr=cfg.lr)
         clip = float(self.model.sample_clip) if torch.isfinite(self.model.sample_clip) else 6.0
-        n = self._scaled.shape[0]
-        windows = (self._scaled, self._phases, self._valid)
-        self.losses += fit_steps(self.model, optimizer, windows, random_batches(n, cfg.batch_size, cfg.steps, g),
+        self.losses += fit_steps(self.model, optimizer, random_batches(self._scaled, cfg.batch_size, cfg.steps, g),
                                  self.schedule, cfg.history, g, clip)  # fmt: skip
         self.seconds = time.perf_counter() - start
         return self.model.eval()

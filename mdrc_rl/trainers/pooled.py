@@ -25,14 +25,14 @@ class PooledTrainer(ReptileTrainer):
 
     def __init__(self, config) -> None:
         super().__init__(config)
-        self.pooled = tuple(torch.cat([part[i] for part in self._scaled]) for i in range(3))
+        self.pooled = torch.cat(self._scaled)  # one TensorDict of every source's windows
         self.optimizer = torch.optim.Adam(self.model.denoiser.parameters(), lr=config.lr)
 
     @property
     def steps_per_epoch(self) -> int:
         """What one Reptile meta-epoch spends: the inner steps of every adapted city."""
         cfg = self.config
-        per_city = [cfg.inner_steps or math.ceil(s[0].shape[0] / cfg.batch_size) for s in self._scaled]
+        per_city = [cfg.inner_steps or math.ceil(s.shape[0] / cfg.batch_size) for s in self._scaled]
         if cfg.cities_per_step is not None:  # the expected budget of a random subset
             return round(sum(per_city) * cfg.cities_per_step / len(per_city))
         return sum(per_city)
@@ -47,11 +47,10 @@ class PooledTrainer(ReptileTrainer):
     def meta_step(self) -> dict:
         cfg = self.config
         start = time.perf_counter()
-        scaled, phases, valid = self.pooled
         g = self._generator(self.meta_epoch, 2 * 10**6)
         steps = self.steps_per_epoch
-        batches = random_batches(scaled.shape[0], cfg.batch_size, steps, g)
-        total = sum(fit_steps(self.model, self.optimizer, self.pooled, batches, self.schedule, cfg.history, g, self._clip))
+        batches = random_batches(self.pooled, cfg.batch_size, steps, g)
+        total = sum(fit_steps(self.model, self.optimizer, batches, self.schedule, cfg.history, g, self._clip))
         self.model.eval()
         row = {"meta_epoch": self.meta_epoch + 1, "pooled_loss": total / steps, "meta_step_norm": 0.0, "steps": steps}
         self.meta_epoch += 1

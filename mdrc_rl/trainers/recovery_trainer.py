@@ -8,8 +8,9 @@ paper's buffer), cut into windows of ``history + window`` consecutive decisions 
 cross an episode boundary. Scaling (per-feature mean, one common scale) and the mean
 square of the clean change between decisions come from the same data.
 
-Loop: each epoch shuffles the windows (seeded from (seed, epoch)) and takes Adam steps on
-the non-Markovian loss over batches of ``batch_size`` windows; an exponential moving
+Loop: each epoch is one pass over the windows through a TorchRL replay buffer
+(:func:`~mdrc_rl.trainers.fit.epoch_batches`: a permutation seeded from (seed, epoch)) with
+Adam steps on the non-Markovian loss over batches of ``batch_size`` windows; an exponential moving
 average of the weights is what gets saved. Every epoch ends with an atomic training
 checkpoint, so ``resume=True`` continues a killed run and ends with exactly the
 parameters of an uninterrupted one.
@@ -22,37 +23,27 @@ import time
 from pathlib import Path
 
 import torch
+from tensordict import TensorDict
 from tqdm.auto import tqdm
 
 from mdrc_rl.collectors import load_training_data
+from mdrc_rl.collectors.windows import decision_windows
 from mdrc_rl.configs.training import RecoveryTrainConfig
 from mdrc_rl.diffusion import ConditionalDenoiser, make_schedule
 from mdrc_rl.diffusion.recovery import DiffusionRecovery
 from mdrc_rl.io import torch_save_atomic
 from mdrc_rl.trainers.denoiser_settings import new_model
 from mdrc_rl.trainers.fit import epoch_batches, fit_steps
+from mdrc_rl.trainers.windows import city_windows
 
 
-def training_windows(data: dict, history: int, window: int, buffer: int) -> dict[str, torch.Tensor]:
-    """Windows (M, L, 12, F) of the last ``buffer`` decisions per intersection, with phases and valid."""
-    states, phases, valid = data["states"], data["phases"], data["valid"]  # (E, T, N, ...)
-    episodes, steps = states.shape[:2]
-    length = history + window
-    keep = min(buffer, episodes * steps)
-    out_s, out_p = [], []
-    remaining, e = keep, episodes - 1
-    while remaining > 0 and e >= 0:
-        take = min(remaining, steps)
-        s, p = states[e, steps - take :], phases[e, steps - take :]  # (take, N, ...)
-        for start in range(0, take - length + 1):
-            out_s.append(s[start : start + length].transpose(0, 1))  # (N, L, 12, F)
-            out_p.append(p[start : start + length].transpose(0, 1))
-        remaining -= take
-        e -= 1
-    if not out_s:
-        raise ValueError(f"no window of {length} decisions fits in {keep} buffered decisions")
-    # Each element of out_s is (N, L, ...): the valid table repeats once per element.
-    return {"states": torch.cat(out_s), "phases": torch.cat(out_p), "valid": valid.bool().repeat(len(out_s), 1)}
+def training_windows(data: dict, history: int, window: int, buffer: int) -> TensorDict:
+    """The windows of ``history + window`` decisions a trainer samples, batch (M,) (``keys.WINDOW_*``).
+
+    Cut from the last ``buffer`` decisions per intersection by
+    :func:`~mdrc_rl.collectors.windows.decision_windows` (states (M, L, 12, F), phases, valid).
+    """
+    return decision_windows(data, history + window, buffer)
 
 
 def data_scaling(states: torch.Tensor, valid: torch.Tensor) -> dict[str, torch.Tensor | float]:
@@ -84,8 +75,7 @@ class RecoveryTrainer:
         self.optimizer = torch.optim.Adam(self.model.denoiser.parameters(), lr=config.lr)
         self.epoch, self.history, self.train_seconds, self.logger_id = 0, [], 0.0, None
         self.logger = None  # the run's logger once train() starts (finished by the command that saves the model)
-        self._scaled = (self.windows["states"] - scaling["mean"]) / scaling["scale"]
-        self._scaled = self._scaled * self.windows["valid"].view(-1, 1, 12, 1)
+        self._scaled = city_windows(self.windows, scaling)  # the replay buffer's storage, in model units
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict:
@@ -124,13 +114,11 @@ class RecoveryTrainer:
         cfg = self.config
         logger = self.logger = begin_run(self, resume, f"recovery_{cfg.name}")
         log_settings(logger, cfg)
-        n = self._scaled.shape[0]
         bar = tqdm(total=cfg.epochs, initial=self.epoch, desc=f"recovery {cfg.name}", disable=not cfg.progress, unit="epoch")
         while self.epoch < cfg.epochs:
             start = time.perf_counter()
             g = torch.Generator().manual_seed(cfg.seed * 100_003 + self.epoch)
-            windows = (self._scaled, self.windows["phases"], self.windows["valid"])
-            losses = fit_steps(self.model, self.optimizer, windows, epoch_batches(n, cfg.batch_size, g), self.schedule,
+            losses = fit_steps(self.model, self.optimizer, epoch_batches(self._scaled, cfg.batch_size, g), self.schedule,
                                cfg.history, g, self._clip, after_step=self._update_average)  # fmt: skip
             self.epoch += 1
             self.train_seconds += time.perf_counter() - start

@@ -2,7 +2,8 @@
 
 Each meta-epoch visits the source cities (all of them, or ``cities_per_step`` drawn at
 random); for each city i, ``inner_steps`` Adam steps of the same non-Markovian loss as the
-single-city trainer, from theta and on batches drawn from **that city's windows only**,
+single-city trainer, from theta and on batches drawn from **that city's windows only** (its
+own TorchRL replay buffer, :func:`~mdrc_rl.trainers.fit.random_batches`),
 give phi_i; then theta <- theta + (mu / n) * sum_i (phi_i - theta). The inner optimiser is
 fresh for every (meta-epoch, city), so nothing of one city's adaptation leaks into
 another's except through theta. With ``inner_steps=None`` a city's inner loop is one pass
@@ -144,14 +145,13 @@ class ReptileTrainer:
     def inner_loop(self, city: int, theta: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], float]:
         """Adapt a copy of theta to one city; its parameters and mean inner loss."""
         cfg = self.config
-        scaled, phases, valid = self._scaled[city]
-        n = scaled.shape[0]
-        steps = cfg.inner_steps or math.ceil(n / cfg.batch_size)
+        windows = self._scaled[city]
+        steps = cfg.inner_steps or math.ceil(windows.shape[0] / cfg.batch_size)
         self.model.load_state_dict(theta)
         optimizer = torch.optim.Adam(self.model.denoiser.parameters(), lr=cfg.lr)  # fresh for every city
         g = self._generator(self.meta_epoch, city)
-        losses = fit_steps(self.model, optimizer, (scaled, phases, valid), random_batches(n, cfg.batch_size, steps, g),
-                           self.schedule, cfg.history, g, self._clips[city])  # fmt: skip
+        losses = fit_steps(self.model, optimizer, random_batches(windows, cfg.batch_size, steps, g), self.schedule,
+                           cfg.history, g, self._clips[city])  # fmt: skip
         return {k: v.detach().clone() for k, v in self.model.state_dict().items()}, sum(losses) / steps
 
     def meta_step(self) -> dict:
@@ -220,5 +220,5 @@ class ReptileTrainer:
             "meta_epochs_trained": self.meta_epoch,
             "train_seconds": self.train_seconds,
             "history": list(self.history),
-            "windows": {c: int(s[0].shape[0]) for c, s in zip(self.cities, self._scaled, strict=True)},
+            "windows": {c: int(s.shape[0]) for c, s in zip(self.cities, self._scaled, strict=True)},
         }

@@ -2,7 +2,9 @@
 
 A source is read with :func:`mdrc_rl.collectors.buffers.load_training_data` (a city buffer
 folder or a trajectory file); both give the same dict (``scenario``, ``features``, ``states`` (E, T, N, 12, F), ``phases``,
-``valid``), cut into windows by :func:`~mdrc_rl.trainers.recovery_trainer.training_windows`.
+``valid``), cut into a TensorDict of windows by :func:`~mdrc_rl.collectors.windows.decision_windows`
+(:func:`~mdrc_rl.trainers.recovery_trainer.training_windows`), which :func:`city_windows` puts
+in a model's units for the trainers' replay buffers.
 """
 
 from __future__ import annotations
@@ -10,15 +12,28 @@ from __future__ import annotations
 import copy
 
 import torch
+from tensordict import TensorDictBase
+
+from mdrc_rl import keys
 
 #: Noise of the held-out fidelity check (sensor units): the paper's attack scale.
 HELD_OUT_NOISE = 3.5
 
 
-def city_windows(windows: dict[str, torch.Tensor], scaling: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """``(scaled states, phases, valid)`` of windows in a model's units (missing channels 0)."""
-    scaled = (windows["states"] - scaling["mean"]) / scaling["scale"]
-    return scaled * windows["valid"].view(-1, 1, 12, 1), windows["phases"], windows["valid"]
+def city_windows(windows: TensorDictBase, scaling: dict) -> TensorDictBase:
+    """The windows (batch (M,), ``keys.WINDOW_*``) in a model's units (missing channels 0): a shallow copy, states scaled.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> w = TensorDict({"states": torch.full((2, 3, 12, 1), 5.0), "phases": torch.zeros(2, 3, 8),
+        ...                 "valid": torch.ones(2, 12, dtype=torch.bool)}, batch_size=[2])
+        >>> city_windows(w, {"mean": torch.tensor([1.0]), "scale": 2.0})["states"].unique()
+        tensor([2.])
+    """
+    scaled = (windows[keys.WINDOW_STATES] - scaling["mean"]) / scaling["scale"]
+    out = windows.copy()
+    out.set(keys.WINDOW_STATES, scaled * windows[keys.WINDOW_VALID].view(-1, 1, 12, 1))
+    return out
 
 
 def held_out_fidelity(model, windows: dict[str, torch.Tensor], limit: int = 512, generator: torch.Generator | None = None) -> dict:
