@@ -187,16 +187,19 @@ def test_the_report_renders_defenses_tried_on_a_few_cells_beside_their_reference
 def test_the_forecast_residuals_of_a_committed_recording_are_finite_ordered_and_match_the_last_value():
     from pathlib import Path
 
-    from mdrc_rl.collectors import load_trajectories
+    from mdrc_rl.collectors import load_training_data
+    from mdrc_rl.collectors.recordings import stored_recordings
+    from mdrc_rl.runs.store import ResultStore
     from mdrc_rl.studies.blind_report import _residual_table, forecast_residuals
 
-    found = sorted(Path(__file__).resolve().parents[1].glob("docs/results/store/trajectories/hangzhou_1__advanced_max_pressure__seeds0--*.pt"))
+    store = ResultStore(Path(__file__).resolve().parents[1] / "docs/results/store")
+    found = stored_recordings(store, "hangzhou_1__advanced_max_pressure__seeds0--*")
     if not found:
         pytest.skip("the committed store has no such recording")
     rows = forecast_residuals(found[:1])["hangzhou_1, advanced_max_pressure"]
     for values in rows.values():
         assert all(torch.isfinite(torch.tensor(values))) and values == sorted(values)
-    data = load_trajectories(found[0])
+    data = load_training_data(found[0])
     states, valid = data["states"][0], data["valid"]
     change = (states[4:] - states[3:-1]).abs().amax(-1)[:, valid]
     assert rows["last value"][0] == pytest.approx(float(torch.quantile(change.flatten(), 0.5)))

@@ -12,7 +12,7 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.envs import Compose, SerialEnv, TransformedEnv, check_env_specs
 
 from mdrc_rl import keys
-from mdrc_rl.collectors import load_trajectories, save_trajectories
+from mdrc_rl.collectors import load_training_data, load_trajectories, save_trajectories
 from mdrc_rl.collectors.trajectories import FORMAT
 from mdrc_rl.controllers.rule_based import MaxPressure
 from mdrc_rl.diffusion import ConditionalDenoiser
@@ -217,14 +217,17 @@ def test_train_recovery_command_end_to_end(tmp_path, capsys):
     assert main(args) == 0
     model = load_recovery(tmp_path / "grid2x2" / "mdrc__grid2x2.pt", features=("pressure", "running"))
     assert model.denoiser.embed_dim == 16
-    (recorded,) = (tmp_path / "store" / "trajectories").glob("*.pt")
-    assert load_trajectories(recorded)["states"].shape[:3] == (1, 240, 4)
+    def recordings():  # a recording is a city buffer: a folder beside its record
+        return [p for p in (tmp_path / "store" / "trajectories").iterdir() if p.is_dir()]
+
+    (recorded,) = recordings()
+    assert load_training_data(recorded)["states"].shape[:3] == (1, 240, 4)
     assert recorded.name.startswith("grid2x2__advanced_max_pressure__seeds0--")
     stamp = recorded.stat().st_mtime_ns
     # The same recording settings reuse it; other seeds are another recording, never the old one.
     assert main([*args, "resume=true"]) == 0 and recorded.stat().st_mtime_ns == stamp
     assert main([*args, "collect_seeds=[1]", f"out_dir={tmp_path / 'other'}"]) == 0
-    assert len(list((tmp_path / "store" / "trajectories").glob("*.pt"))) == 2
+    assert len(recordings()) == 2
 
 
 # ------------------------------------------------------------------ defense configs and closed loop

@@ -57,13 +57,16 @@ def test_render_only_renders_a_complete_store_and_says_what_a_partial_one_lacks(
 
 
 def test_a_recording_that_may_not_be_collected_is_an_error_not_a_sumo_run(tmp_path, monkeypatch):
-    import mdrc_rl.collectors as collectors
+    import importlib
+
     from mdrc_rl.collectors.recordings import recording, recording_config
+
+    collect = importlib.import_module("mdrc_rl.collectors.collect")  # the module (the package exports a function of that name)
 
     def no_sumo(*args, **kwargs):
         raise AssertionError("collected under render_only")
 
-    monkeypatch.setattr(collectors, "collect_trajectories", no_sumo)
+    monkeypatch.setattr(collect, "collect_city", no_sumo)
     with pytest.raises(ValueError, match="holds no recording grid2x2__advanced_max_pressure__seeds0; run without render_only"):
         recording(ResultStore(tmp_path), recording_config("grid2x2", "advanced_max_pressure", [0]), collect=False)
     assert not tmp_path.joinpath("trajectories").exists()

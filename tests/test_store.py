@@ -178,3 +178,28 @@ def test_a_failed_commit_lookup_is_not_kept_for_the_whole_process(monkeypatch):
         assert store.provenance()["git_commit"] == "abc"  # found: kept
     finally:
         store._provenance.cache_clear()
+
+
+def test_a_folder_artefact_appears_whole_is_checked_file_by_file_and_replaces_a_file_artefact(tmp_path):
+    store = ResultStore(tmp_path)
+    cfg = {"kind": "trajectories", "seeds": [0]}
+    old = store.put_artefact("trajectories", cfg, lambda p: p.write_bytes(b"abc") and p, label="t")
+
+    def write(folder):
+        (folder / "episode").mkdir()
+        (folder / "episode" / "rows.memmap").write_bytes(b"123")
+
+    path = store.put_artefact("trajectories", cfg, write, label="t", folder=True)
+    assert path.is_dir() and path.name == old.stem and not old.exists()  # the file artefact gave way
+    assert store.artefact("trajectories", cfg) == path
+    assert sorted(p.name for p in (tmp_path / "trajectories").iterdir()) == sorted([path.name, old.with_suffix(".json").name])
+    (path / "episode" / "rows.memmap").write_bytes(b"124")
+    assert store.artefact("trajectories", cfg) is None
+
+    def fail(folder):
+        (folder / "half").write_bytes(b"x")
+        raise RuntimeError("killed")
+
+    with pytest.raises(RuntimeError):
+        store.put_artefact("trajectories", {"seeds": [1]}, fail, label="u", folder=True)
+    assert not any(p.name.startswith("u--") for p in (tmp_path / "trajectories").iterdir())  # nothing half-written

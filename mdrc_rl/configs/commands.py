@@ -174,7 +174,7 @@ class TrainRecoveryCommand(RecoveryTrainConfig):
     defaults: list[Any] = group_defaults(("scenario", "jinan_2"))
     scenario: Any = MISSING
     data: Any = None
-    """A trajectory file to train on; None: collected (or reused from the store)."""
+    """A city buffer folder or a (legacy) trajectory file to train on; None: a recording, collected (or reused from the store)."""
     name: Any = None
     """Run name; None: the scenario's name (``<method>__<scenario>`` for a baseline method)."""
     method: str = "mdrc"

@@ -8,9 +8,11 @@ and the run is computed again. A record is reused only when the config stored in
 equals the requested one; labels are for display only.
 
 Files: ``<root>/<kind>/<label>--<key[:16]>.json``, written atomically, so a killed grid
-resumes where it stopped and never leaves a half-written record. Large artefacts (recorded
-trajectories) live beside their record as ``<label>--<key[:16]>.pt``; the record holds the
-artefact's sha256, and an artefact that does not match is never reused.
+resumes where it stopped and never leaves a half-written record. Large artefacts live beside
+their record: a file ``<label>--<key[:16]>.pt`` (a model) or a folder ``<label>--<key[:16]>/``
+(a recording: a city buffer, built in a temporary folder and renamed into place); the
+record holds the artefact's sha256 (of a folder: :func:`folder_sha256`), and an artefact
+that does not match is never reused.
 
 Examples:
     >>> import tempfile
@@ -34,6 +36,7 @@ import json
 import math
 import os
 import re
+import shutil
 import subprocess
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -81,6 +84,25 @@ def file_sha256(path: str | Path, _mtime_ns: int | None = None) -> str:
     with open(path, "rb") as fh:
         for chunk in iter(lambda: fh.read(1 << 20), b""):
             digest.update(chunk)
+    return digest.hexdigest()
+
+
+def folder_sha256(path: str | Path) -> str:
+    """sha256 of a folder: of each file's path (relative, sorted) and its bytes' sha256.
+
+    Examples:
+        >>> import tempfile
+        >>> folder = Path(tempfile.mkdtemp())
+        >>> _ = (folder / "a").write_bytes(b"abc")
+        >>> before = folder_sha256(folder)
+        >>> _ = (folder / "b").write_bytes(b"")
+        >>> folder_sha256(folder) != before
+        True
+    """
+    path = Path(path)
+    digest = hashlib.sha256()
+    for file in sorted(p for p in path.rglob("*") if p.is_file()):
+        digest.update(f"{file.relative_to(path).as_posix()}\0{file_sha256(str(file), file.stat().st_mtime_ns)}\n".encode())
     return digest.hexdigest()
 
 
@@ -257,23 +279,78 @@ class ResultStore:
 
     # -------------------------------------------------------------- artefacts
     def artefact(self, kind: str, config: Mapping) -> Path | None:
-        """The artefact file of ``config`` if its record exists and its bytes match."""
+        """The artefact (a ``.pt`` file or a folder) of ``config`` if its record exists and its bytes match."""
         data = self.record(kind, config)
         if data is None:
             return None
-        path = self._find(kind, config).with_suffix(".pt")
-        if not path.is_file() or file_sha256(str(path), path.stat().st_mtime_ns) != data.get("artefact_sha256"):
+        path = artefact_path(self._find(kind, config))
+        if path is None or artefact_sha256(path) != data.get("artefact_sha256"):
             self._looked_up(kind, config, False)
             return None
         return path
 
-    def put_artefact(self, kind: str, config: Mapping, write: Callable[[Path], Path], label: str = "", summary=None) -> Path:
-        """Write an artefact with ``write(path)`` (atomic), then its record; return its path."""
-        path = self.path(kind, config, label, suffix=".pt")
+    def put_artefact(self, kind: str, config: Mapping, write: Callable[[Path], Path], label: str = "", summary=None,
+                     folder: bool = False) -> Path:  # fmt: skip
+        """Write an artefact with ``write(path)``, then its record; return its path.
+
+        A file (``<label>--<key>.pt``): ``write`` writes it atomically. A folder
+        (``folder=True``, ``<label>--<key>/``): ``write`` fills a fresh temporary folder,
+        which is then renamed into place, so the folder appears whole or not at all; it
+        replaces the config's earlier artefact, file or folder.
+
+        Examples:
+            >>> import tempfile
+            >>> store = ResultStore(tempfile.mkdtemp())
+            >>> path = store.put_artefact("demo", {"seed": 0}, lambda p: (p / "data").write_text("x"), folder=True)
+            >>> path.is_dir(), store.artefact("demo", {"seed": 0}) == path
+            (True, True)
+        """
+        path = self.path(kind, config, label, suffix="" if folder else ".pt")
         path.parent.mkdir(parents=True, exist_ok=True)
-        write(path)
-        self.put(kind, config, summary or {}, label, artefact_sha256=file_sha256(str(path), path.stat().st_mtime_ns))
+        old = self._find(kind, config)
+        old = artefact_path(old) if old is not None else None
+        if folder:
+            _replace_folder(path, write)
+        else:
+            write(path)
+        if old is not None and old != path:
+            _remove(old)
+        self.put(kind, config, summary or {}, label, artefact_sha256=artefact_sha256(path))
         return path
+
+
+def artefact_path(record: Path) -> Path | None:
+    """The artefact beside a record file: its folder, else its ``.pt`` file (None: neither)."""
+    folder, file = record.with_suffix(""), record.with_suffix(".pt")
+    return folder if folder.is_dir() else file if file.is_file() else None
+
+
+def artefact_sha256(path: Path) -> str:
+    """The sha256 a record holds for its artefact: of the file's bytes, or :func:`folder_sha256`."""
+    return folder_sha256(path) if path.is_dir() else file_sha256(str(path), path.stat().st_mtime_ns)
+
+
+def _replace_folder(path: Path, write: Callable[[Path], object]) -> None:
+    """Fill ``<path>.tmp-<pid>`` with ``write``, then rename it to ``path`` (an old ``path`` is removed after)."""
+    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+    old = path.with_name(f"{path.name}.old-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    try:
+        write(tmp)
+        if path.exists():
+            os.rename(path, old)
+        os.rename(tmp, path)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir():
+        shutil.rmtree(path)
+    else:
+        path.unlink(missing_ok=True)
 
 
 def with_store(report: Callable[[ResultStore, Any, str], str]) -> Callable[[Any, str], str]:

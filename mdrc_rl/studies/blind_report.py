@@ -19,12 +19,12 @@ from __future__ import annotations
 import platform
 import statistics
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import torch
 from omegaconf import MISSING
 
+from mdrc_rl.collectors.recordings import stored_recordings
 from mdrc_rl.configs import option_from_spec, resolve_option
 from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
 from mdrc_rl.runs.grid import mean_std, run_grid
@@ -58,16 +58,16 @@ def calibration(recordings, levels=(("clean", 0.0, "gaussian"), ("Gaussian 1.0",
                 window: int = 4, seed: int = 0) -> dict[str, dict[str, list[float]]]:  # fmt: skip
     """Percentiles (1, 50, 99) of the pooled per-intersection estimate on recorded clean episodes.
 
-    For each recording (a trajectory file) and level: noise of that kind is added to every
+    For each recording (a buffer folder or trajectory file) and level: noise of that kind is added to every
     decision's state, each intersection's robust estimate is taken against its previous clean
     state, and pooled as the root mean square over ``window`` decisions, as blind MDRC does.
     """
-    from mdrc_rl.collectors import load_trajectories
+    from mdrc_rl.collectors import load_training_data
     from mdrc_rl.diffusion.noise_level import robust_noise_level
 
     out: dict = {}
     for path in recordings:
-        data = load_trajectories(path)
+        data = load_training_data(path)
         states, valid = data["states"][0], data["valid"]  # (T, N, 12, F)
         g = torch.Generator().manual_seed(seed)
         rows = {}
@@ -85,13 +85,13 @@ def calibration(recordings, levels=(("clean", 0.0, "gaussian"), ("Gaussian 1.0",
 def forecast_residuals(recordings, model_spec: str = "jinan_2", seed: int = 0) -> dict[str, dict[str, list[float]]]:
     """Percentiles (50, 90, 99, 99.9) of clean readings' distance to the model's forecast and to the last value.
 
-    For every decision of each recording (a trajectory file) but the first H, per existing
+    For every decision of each recording (a buffer folder or trajectory file) but the first H, per existing
     channel, the largest feature's absolute difference between the reading and (a) the model's
     forecast from the H clean states before it and the phase (RePaint of every channel, as the
     consistency check makes it), (b) the state one decision before (the last value held). What a
     temporal check must tell an attack of 4.0 from.
     """
-    from mdrc_rl.collectors import load_trajectories
+    from mdrc_rl.collectors import load_training_data
     from mdrc_rl.diffusion.checkpoint import load_recovery, recovery_path
     from mdrc_rl.trainers.recovery_trainer import training_windows
 
@@ -99,7 +99,7 @@ def forecast_residuals(recordings, model_spec: str = "jinan_2", seed: int = 0) -
     H, q = model.history, torch.tensor([0.5, 0.9, 0.99, 0.999])
     out: dict = {}
     for path in recordings:
-        data = load_trajectories(path)
+        data = load_training_data(path)
         windows = training_windows(data, H, 1, data["states"].shape[1])  # (M, H + 1, 12, F): H states, then the reading
         hist, obs, v = windows["states"][:, :H], windows["states"][:, H], windows["valid"]
         forecast = model.inpaint(obs, torch.zeros_like(v), hist, windows["phases"][:, H], v,
@@ -486,10 +486,10 @@ def report(store: ResultStore, cfg, command: str) -> str:
     jam = jam_fidelity(cfg, store, compute=not cfg.render_only)
     if cfg.render_only:
         require_records(command, store)
-    calib = calibration(sorted(Path(cfg.store, "trajectories").glob(f"*__{cfg.calibration_controller}__seeds0--*.pt"))) \
+    calib = calibration(stored_recordings(store, f"*__{cfg.calibration_controller}__seeds0--*")) \
         if cfg.calibration_controller else {}
     residuals = forecast_residuals([p for c in cfg.get("residual_recordings", []) for p in
-                                    sorted(Path(cfg.store, "trajectories").glob(f"{c}__seeds0--*.pt"))]) \
+                                    stored_recordings(store, f"{c}__seeds0--*")]) \
         if cfg.get("residual_recordings") else {}  # fmt: skip
     return render(cfg, results, command, calib, jam, residuals)
 

@@ -69,7 +69,7 @@ def wide_buffers(cfg, sources, progress: bool, collect_missing: bool = True) -> 
 
 def rescaled_model(store: ResultStore, base: Path, target, cfg, train: bool = True) -> Path:
     """``base`` rescaled from the target's K clean samples (its weights unchanged), as an artefact."""
-    from mdrc_rl.collectors import load_trajectories
+    from mdrc_rl.collectors import load_training_data
     from mdrc_rl.diffusion.checkpoint import load_recovery
     from mdrc_rl.trainers.fewshot import FewShotConfig, few_shot_samples
     from mdrc_rl.trainers.recovery_trainer import training_windows
@@ -80,7 +80,7 @@ def rescaled_model(store: ResultStore, base: Path, target, cfg, train: bool = Tr
     key = {"method": "rescaled", "base": checkpoint_sha256(base), "target": rec, "samples": int(cfg.samples)}
 
     def fit():
-        samples = few_shot_samples(load_trajectories(path), shots)
+        samples = few_shot_samples(load_training_data(path), shots)
         model = rescaled(load_recovery(base), training_windows(samples, shots.history, shots.window, shots.samples))
         return model, {"rescaled_from": checkpoint_sha256(base), "samples": int(cfg.samples), "seed": int(cfg.data_seed)}
 

@@ -134,7 +134,7 @@ def fidelity_run(data: dict, attack: dict, defense: dict, seed: int = 0) -> dict
 def run_fidelity(store: ResultStore, scenarios, attack_specs, defenses: Mapping[str, str], recorded_by: str,
                  recorded_seed: int, episode_seconds=None, progress=True, compute=True) -> dict:  # fmt: skip
     """Every (scenario, attack, defense) fidelity result, keyed by canonical (attack, defense) configs."""
-    from mdrc_rl.collectors import load_trajectories
+    from mdrc_rl.collectors import load_training_data
 
     out, recordings = {}, {}
     jobs = [(s, a, d) for s in scenarios for a in attack_specs for d in defenses.values()]
@@ -145,7 +145,7 @@ def run_fidelity(store: ResultStore, scenarios, attack_specs, defenses: Mapping[
         result = store.get(FIDELITY, config)
         if result is None and compute:
             if scenario not in recordings:  # read (or collect) each city's recording once
-                recordings[scenario] = load_trajectories(recording(store, rec, progress))
+                recordings[scenario] = load_training_data(recording(store, rec, progress))
             plain = {k: v for k, v in defense.items() if k != "checkpoint_sha256"}
             result = fidelity_run(recordings[scenario], attack, plain)
             store.put(FIDELITY, config, result, f"{scenario_label(scenario)}__{attack_label(attack)}__{defense['name']}")

@@ -23,7 +23,7 @@ METHODS = ("mdrc", "ddim_target", "robustlight", "dmbp")
 
 
 def training_data(raw: dict, scenario) -> Path:
-    """The trajectory file to train on: ``data`` if given (it must be of ``scenario``), else a recording.
+    """The data to train on (a buffer folder, or a legacy trajectory file): ``data`` if given (it must be of ``scenario``), else a recording.
 
     The recording comes from the store (``raw["store"]``) when one with the same scenario,
     controller (and checkpoint), seeds and features exists, and is collected otherwise.
