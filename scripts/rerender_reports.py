@@ -3,9 +3,9 @@
 Each page under ``docs/results/`` names the command that made it (its ``Made by:`` line).
 This runs every such ``mdrc`` command that renders from the store (the demos, which run new
 episodes, and the benchmark pages are left out), then compares each page with its committed
-bytes (``git show HEAD:<page>``). Run it from the root of a checkout whose ``.venv`` is at
-``./.venv`` (keys of cities given by sumo-rl's files hold that relative path), ideally a fresh
-clone, so nothing uncommitted takes part.
+bytes (``git show HEAD:<page>``). Run it from the root of a checkout, ideally a fresh clone,
+so nothing uncommitted takes part; its venv may be anywhere (the store's keys hold the content
+of the files a run read, not their paths).
 
 Usage:
     python scripts/rerender_reports.py                 # every page; exit 1 if one differs

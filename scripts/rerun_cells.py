@@ -5,7 +5,10 @@ for each report, the cheapest stored episode of the kind that report shows (the 
 baselines, a learned controller, an attack, MDRC oracle and blind, a city given by its files,
 RobustLight / DMBP, an adaptive attack, a hardened defense, a meta-model, ...), runs that
 config again in this process and compares every metric the record holds, except the wall
-clock. Run it from a checkout whose ``.venv`` is at ``./.venv`` (see rerender_reports.py).
+clock. The cell's config is first resolved again here, from its parts (a sumo-rl file found
+in this installation of sumo-rl, wherever its venv is), and looked up in the store: the
+output says whether that finds the record (its key is the stored one: keys hold the content
+of the files a run reads, not their paths), and the rerun runs that config.
 
 Usage:
     python scripts/rerun_cells.py                       # one cell per report
@@ -80,6 +83,26 @@ def pick(report: str, found: list[dict]) -> dict | None:
     return min(matching, key=lambda r: float(r["result"].get("wall_seconds", math.inf)), default=None)
 
 
+def _here(name: str) -> str:
+    """A stored scenario path as it is in this layout: a file of sumo-rl found in this installation of it."""
+    from mdrc_rl.runs.config import sumo_rl_file
+
+    if "/sumo_rl/" in name and not Path(name).is_file():
+        return sumo_rl_file(name.split("/sumo_rl/", 1)[1])
+    return name
+
+
+def resolved_here(cfg: dict) -> dict:
+    """The config of a stored cell resolved again in this layout, from its parts."""
+    from mdrc_rl.runs.grid import episode_config, scenario_spec
+
+    scenario = {**scenario_spec(cfg["scenario"]), **{k: cfg["scenario"][k] for k in ("unmappable",) if k in cfg["scenario"]}}
+    scenario["name"] = _here(scenario["name"])
+    drop = ("checkpoint_sha256",)
+    return episode_config(scenario, {k: v for k, v in cfg["controller"].items() if k not in drop}, cfg["seed"], cfg["attack"],
+                          {k: v for k, v in cfg["defense"].items() if k not in drop}, cfg["env"])  # fmt: skip
+
+
 def differences(stored: dict, rerun: dict) -> dict[str, tuple]:
     """Metric -> (stored, rerun) for every stored metric the rerun does not reproduce exactly."""
     out = {}
@@ -103,8 +126,10 @@ def main(argv=None) -> int:
     import torch
 
     from mdrc_rl.runs.grid import run_config
+    from mdrc_rl.runs.store import ResultStore, config_key
 
     torch.set_num_threads(1)
+    store = ResultStore(STORE.parent)
     found, rows, failed = records(), [], False
     for report in args.reports:
         record = pick(report, found)
@@ -116,14 +141,18 @@ def main(argv=None) -> int:
             print(f"{report:12s} {float(record['result']['wall_seconds']):6.1f} s  {record['label']}")
             continue
         start = time.perf_counter()
-        rerun = json.loads(json.dumps(run_config(record["config"])))  # the stored form: floats as JSON keeps them
+        cfg = resolved_here(record["config"])
+        again = store.record("episode", cfg)
+        lookup = "key found" if again is not None and config_key(cfg) == record["key"] else "key NOT found"
+        rerun = json.loads(json.dumps(run_config(cfg)))  # the stored form: floats as JSON keeps them
         diff = differences(record["result"], rerun)
-        row = {"report": report, "label": record["label"], "seconds": round(time.perf_counter() - start, 1),
-               "att": record["result"]["att"], "verdict": "bit-identical" if not diff else f"{len(diff)} metrics differ",
+        row = {"report": report, "label": record["label"], "key": record["key"], "lookup": lookup,
+               "seconds": round(time.perf_counter() - start, 1), "att": record["result"]["att"],
+               "verdict": "bit-identical" if not diff else f"{len(diff)} metrics differ",
                "differences": {k: list(v) for k, v in diff.items()}, "made_by_commit": record.get("git_commit")}  # fmt: skip
         rows.append(row)
-        failed |= bool(diff)
-        print(f"{report:12s} {row['seconds']:6.1f} s  {row['verdict']:22s} {record['label']}", flush=True)
+        failed |= bool(diff) or again is None
+        print(f"{report:12s} {row['seconds']:6.1f} s  {lookup:13s} {row['verdict']:22s} {record['label']}", flush=True)
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(rows, indent=2) + "\n")

@@ -240,12 +240,14 @@ class CityBuffer:
             ValueError: ``<root>/<city>/`` holds a buffer of other settings (the message
                 names the differing keys), or something that is not a buffer.
         """
+        from mdrc_rl.runs.store import identity
+
         settings = buffer_settings(scenario, features, env)
         path = Path(root) / settings["city"]
         file = path / SETTINGS_FILE
         if file.is_file():
             found = cls.open(path).settings
-            differ = _differences(settings, found)
+            differ = _differences(identity(settings), identity(found))  # a city's files found elsewhere: the same buffer
             if differ:
                 raise ValueError(
                     f"the buffer {path} was collected with other settings ({', '.join(differ)} differ: "

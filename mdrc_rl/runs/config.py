@@ -89,7 +89,7 @@ def sumo_rl_file(relpath: str) -> str:
     """``${sumo_rl:nets/RESCO/grid4x4/grid4x4.sumocfg}``: a file of the installed sumo-rl package.
 
     Relative to the working directory when the package lies below it (a checkout's ``.venv``),
-    so the configs that name it, and the store keys made from them, are the same in every clone.
+    absolute otherwise; the store keys of the runs that read it hold its content, not this path.
     """
     path = sumo_rl_dir() / relpath
     if not path.is_file():

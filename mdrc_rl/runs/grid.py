@@ -58,8 +58,11 @@ def resolve_scenario(scenario) -> dict:
     ``scenario`` is a name, a ``.sumocfg``/``.net.xml`` path or a mapping (``name``,
     ``emergency_share``, ``routes``, ``begin``, ``duration``, ``unmappable``). Settings at
     their defaults are left out, so a bundled scenario's identity is what it was before
-    cities could be given by files; a city given by files adds ``files_sha256``, so an
-    edited file never reuses a stored result.
+    cities could be given by files; a city given by files adds ``files_sha256`` (the
+    ``.sumocfg`` itself, the network and every file SUMO reads, by file name), so an edited
+    file never reuses a stored result, while its path (``name``, as typed) is kept but is no
+    part of the record's key (:func:`~mdrc_rl.runs.store.identity`): the same files found
+    from another venv or working directory are the same record.
     """
     from mdrc_rl.scenarios import is_scenario_file
 
@@ -75,8 +78,8 @@ def resolve_scenario(scenario) -> dict:
     if full["unmappable"] != UNMAPPABLE[0]:
         out["unmappable"] = full["unmappable"]
     if is_scenario_file(full["name"]):
-        files = _input_files(canonical(scenario_spec(out)))
-        out["files_sha256"] = {f.name: file_sha256(str(f.resolve()), f.stat().st_mtime_ns) for f in files}
+        files = {f.resolve(): f for f in (Path(full["name"]), *_input_files(canonical(scenario_spec(out))))}
+        out["files_sha256"] = {f.name: file_sha256(str(f), f.stat().st_mtime_ns) for f in files}
     return out
 
 
@@ -130,6 +133,10 @@ def controller_identity(controller, scenario: str) -> dict:
 
 def defense_identity(defense) -> dict:
     """A defense config with every parameter and the sha256 of the model it loads.
+
+    A model given by its path keeps the path in the config, but the key holds only its
+    sha256 (:func:`~mdrc_rl.runs.store.identity`), so a copy of the file anywhere is the
+    same defense; a shipped model's name (``"jinan_2"``) stays part of the key.
 
     ``sanity`` and the blind-operation options are left out at their defaults
     (``IDENTITY_DEFAULTS`` of :mod:`mdrc_rl.transforms.defense_factory`), so the records of

@@ -2,10 +2,17 @@
 
 A record is one JSON file holding the config that produced it, the result, the package
 version and the git commit (when the package runs from a checkout). Its key is the sha256
-of the config's canonical JSON, so any setting that changes (an attack scale in the third
-decimal, an MDRC option, a checkpoint's content, an env setting, a seed) gives another key
-and the run is computed again. A record is reused only when the config stored inside it
-equals the requested one; labels are for display only.
+of the canonical JSON of the config's :func:`identity`, so any setting that changes (an
+attack scale in the third decimal, an MDRC option, a checkpoint's content, an env setting, a
+seed) gives another key and the run is computed again. A record is reused only when the
+identity of the config stored inside it equals the requested one's; labels are for display
+only.
+
+An input given by a file is known by its content, not by where it lies: a config holding a
+content hash keeps the path it was read from (for people, and to run the stored config again
+where that path holds), but the path is not part of its identity (:func:`identity`), so the
+same files under another venv, checkout or working directory find the same record, and an
+edited file gets another key.
 
 Files: ``<root>/<kind>/<label>--<key[:16]>.json``, written atomically, so a killed grid
 resumes where it stopped and never leaves a half-written record. Large artefacts (recorded
@@ -36,7 +43,7 @@ import os
 import re
 import subprocess
 from collections.abc import Callable, Mapping
-from pathlib import Path
+from pathlib import Path, PurePath
 from typing import Any
 
 from mdrc_rl.io import write_json_atomic
@@ -69,9 +76,54 @@ def canonical(config: Mapping) -> str:
     return json.dumps(_plain(config), sort_keys=True, separators=(",", ":"))
 
 
+#: A shipped name (``"jinan_2"``, ``"all_networks"``), as opposed to a path, where a config may hold either.
+_NAME = re.compile(r"[A-Za-z0-9_]+")
+
+
+def identity(config):
+    """What keys a config: the config without the paths its content hashes already stand for.
+
+    In a mapping holding ``files_sha256`` (a city given by files: the ``.sumocfg`` or
+    ``.net.xml`` and every file SUMO reads, by file name), ``name`` (the path as typed) is
+    left out and ``routes`` keep their file names only (their order matters to SUMO, their
+    content is in the hashes). In a mapping holding ``checkpoint_sha256``, ``checkpoint``
+    (a controller's file) is left out, and so are ``model`` (a defense's) and
+    ``transfer_from`` (a controller's source city) when they are paths rather than names.
+    Everything else is kept as it is, so a config that names no file has itself as identity
+    (and its key is what it always was).
+
+    Examples:
+        >>> a = {"scenario": {"name": ".venv/x/grid4x4.sumocfg", "files_sha256": {"grid4x4.sumocfg": "ab"}}}
+        >>> b = {"scenario": {"name": "/elsewhere/grid4x4.sumocfg", "files_sha256": {"grid4x4.sumocfg": "ab"}}}
+        >>> identity(a)
+        {'scenario': {'files_sha256': {'grid4x4.sumocfg': 'ab'}}}
+        >>> config_key(a) == config_key(b)
+        True
+        >>> identity({"name": "mdrc", "model": "docs/m--1f.pt", "checkpoint_sha256": "cd"})
+        {'name': 'mdrc', 'checkpoint_sha256': 'cd'}
+        >>> identity({"name": "mdrc", "model": "jinan_2", "checkpoint_sha256": "ef"})
+        {'name': 'mdrc', 'model': 'jinan_2', 'checkpoint_sha256': 'ef'}
+    """
+    if isinstance(config, Mapping):
+        out = {k: identity(v) for k, v in config.items()}
+        if "files_sha256" in out:
+            out.pop("name", None)
+            if isinstance(out.get("routes"), list):
+                out["routes"] = [PurePath(str(r)).name for r in out["routes"]]
+        if "checkpoint_sha256" in out:
+            out.pop("checkpoint", None)
+            for key in ("model", "transfer_from"):
+                if isinstance(out.get(key), str) and not _NAME.fullmatch(out[key]):
+                    del out[key]
+        return out
+    if isinstance(config, (list, tuple)):
+        return [identity(v) for v in config]
+    return config
+
+
 def config_key(config: Mapping) -> str:
-    """sha256 hex digest of the canonical config."""
-    return hashlib.sha256(canonical(config).encode()).hexdigest()
+    """sha256 hex digest of the canonical :func:`identity` of a config."""
+    return hashlib.sha256(canonical(identity(config)).encode()).hexdigest()
 
 
 @functools.cache
@@ -217,7 +269,7 @@ class ResultStore:
             return None  # unreadable: recomputed and rewritten
         if not isinstance(data, dict) or data.get("format") != FORMAT:
             return None
-        if canonical(data.get("config", {})) != canonical(config):
+        if canonical(identity(data.get("config", {}))) != canonical(identity(config)):
             return None  # same hash prefix, other settings: never reused
         return data
 
