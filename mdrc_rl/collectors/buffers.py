@@ -16,6 +16,10 @@ renamed into place when complete: a killed run leaves at most a ``.tmp-*`` folde
 on the next :meth:`CityBuffer.create`. One writer per city at a time (each city is
 collected by one process).
 
+Reading treats a buffer as untrusted (buffers are exchanged between machines):
+:meth:`CityBuffer.episode` checks every file of an episode before mapping it and never
+unpickles (:mod:`mdrc_rl.collectors.episode_files`).
+
 Each row is one (decision, intersection): the keys ``BUFFER_*`` of :mod:`mdrc_rl.keys`
 (clean state, phase in force, next clean state, action, whether it was explored, valid
 mask, intersection, episode id, decision index, ``("next", "done")`` on the last decision).
@@ -41,7 +45,6 @@ Examples:
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 from collections.abc import Mapping, Sequence
@@ -52,6 +55,12 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from mdrc_rl import keys
+from mdrc_rl.collectors.episode_files import (
+    check_episode_folder,
+    read_episode_folder,
+    read_json_file,
+    row_layout,
+)
 from mdrc_rl.envs import DEFAULT_FEATURES
 from mdrc_rl.io import write_json_atomic
 from mdrc_rl.layout import MAX_PHASES, N_CHANNELS
@@ -63,9 +72,7 @@ EPISODE_FILE = "episode.json"
 TMP_PREFIX = ".tmp-"
 #: Env settings that change the stored states (reward settings do not).
 _ENV_KEYS = ("n_phases", "decision_interval", "yellow", "episode_seconds", "time_to_teleport")
-_ROW_KEYS = (keys.BUFFER_STATE, keys.BUFFER_NEXT_STATE, keys.BUFFER_PHASE, keys.BUFFER_ACTION, keys.BUFFER_EXPLORED,
-             keys.BUFFER_VALID, keys.BUFFER_INTERSECTION, keys.BUFFER_EPISODE, keys.BUFFER_DECISION,
-             keys.BUFFER_NEXT_DONE)  # fmt: skip
+_ROW_KEYS = tuple(row_layout(1))
 
 
 def buffer_settings(scenario, features: Sequence[str] = DEFAULT_FEATURES, env: Mapping | None = None) -> dict:
@@ -275,13 +282,14 @@ class CityBuffer:
         file = path / SETTINGS_FILE
         if not file.is_file():
             raise ValueError(f"{path} is not a city buffer: no {SETTINGS_FILE} (collect one with `mdrc collect`)")
-        try:
-            settings = json.loads(file.read_text())
-        except (OSError, json.JSONDecodeError) as err:
-            raise ValueError(f"{file} is not readable JSON: {err}") from err
+        settings = read_json_file(file, SETTINGS_FILE)
         if settings.get("format") != FORMAT or settings.get("version") != FORMAT_VERSION:
             raise ValueError(f"{file} is not an mdrc_rl city buffer of version {FORMAT_VERSION} "
                              f"(format {settings.get('format')!r}, version {settings.get('version')!r})")  # fmt: skip
+        features, city = settings.get("features"), settings.get("city")
+        if not isinstance(features, list) or not features or not all(isinstance(f, str) for f in features) \
+                or not isinstance(city, str):  # fmt: skip
+            raise ValueError(f"{file}: features {features!r} and city {city!r}; expected a non-empty list of names and a name")
         return cls(path, settings)
 
     # ------------------------------------------------------------------ contents
@@ -294,22 +302,47 @@ class CityBuffer:
         return tuple(self.settings["features"])
 
     def episodes(self) -> dict[str, dict]:
-        """Every complete episode: name -> its ``episode.json`` (settings and summary), by name."""
+        """Every published episode: name -> its ``episode.json`` (settings and summary), by name.
+
+        Reading one (:meth:`episode`) checks that it is complete.
+
+        Raises:
+            ValueError: an ``episode.json`` that is not a small JSON object.
+        """
         out = {}
         for folder in sorted(p for p in self.path.iterdir() if p.is_dir() and not p.name.startswith(TMP_PREFIX)):
             file = folder / EPISODE_FILE
             if file.is_file():
-                out[folder.name] = json.loads(file.read_text())
+                out[folder.name] = read_json_file(file, EPISODE_FILE)
         return out
 
     def __contains__(self, name: str) -> bool:
-        return (self.path / name / EPISODE_FILE).is_file()
+        """Whether an episode of this name is published (its folder holds ``episode.json``)."""
+        return _plain_name(name) and (self.path / name / EPISODE_FILE).is_file()
 
-    def episode(self, name: str) -> TensorDictBase:
-        """One episode's rows, batch (T, N), memory-mapped from disk."""
+    def episode(self, name: str) -> TensorDict:
+        """One episode's rows, batch (T, N), memory-mapped read-only from disk after every file is checked.
+
+        Raises:
+            ValueError: no such episode, or an episode that is incomplete or not of this
+                buffer's layout (see :func:`~mdrc_rl.collectors.episode_files.check_episode_folder`).
+        """
         if name not in self:
             raise ValueError(f"no episode {name!r} in the buffer {self.path}; it holds {list(self.episodes())}")
-        return TensorDict.load_memmap(self.path / name)
+        try:
+            info = read_json_file(self.path / name / EPISODE_FILE, EPISODE_FILE)
+            return read_episode_folder(self.path / name, info.get("decisions"), info.get("intersections"), len(self.features))
+        except ValueError as err:
+            raise ValueError(f"the episode {name!r} of the buffer {self.path} is refused: {err}. Remove its folder, "
+                             "or collect into this buffer again (its writer replaces an episode it cannot read)") from err  # fmt: skip
+
+    def is_intact(self, name: str) -> bool:
+        """Whether the episode ``name`` is published and :meth:`episode` reads it (complete, of this layout, finite)."""
+        try:
+            self.episode(name)
+        except ValueError:
+            return False
+        return True
 
     def transitions(self) -> int:
         """Rows in the buffer: decisions x intersections, summed over episodes."""
@@ -319,14 +352,15 @@ class CityBuffer:
     def add_episode(self, settings: Mapping, rows: TensorDictBase, summary: Mapping | None = None) -> Path:
         """Write one episode's rows (batch (T, N), see :func:`episode_rows`) under its settings' name.
 
-        An episode that exists already is kept as it is (its folder is returned).
+        An intact episode that exists already is kept as it is (its folder is returned); one
+        that is not (incomplete, damaged) is replaced.
 
         Raises:
             ValueError: rows of another layout (keys, features, or (T, N) unlike the episodes present).
         """
         name = episode_name(settings)
         final = self.path / name
-        if name in self:
+        if self.is_intact(name):
             return final
         self._check_rows(rows)
         rows = rows.clone()
@@ -337,7 +371,11 @@ class CityBuffer:
         shutil.rmtree(tmp, ignore_errors=True)
         try:
             rows.memmap_(prefix=tmp)
-            write_json_atomic(tmp / EPISODE_FILE, info)
+            check_episode_folder(tmp, info["decisions"], info["intersections"], len(self.features))  # every memmap whole
+            write_json_atomic(tmp / EPISODE_FILE, info)  # last: its presence marks a complete episode
+            if final.exists():  # published but unreadable: replaced
+                os.rename(final, self.path / f"{TMP_PREFIX}incomplete-{name}-{os.getpid()}")
+                shutil.rmtree(self.path / f"{TMP_PREFIX}incomplete-{name}-{os.getpid()}")
             _publish(tmp, final)
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
@@ -412,6 +450,9 @@ class CityBuffer:
         if not names:
             raise ValueError(f"the buffer {self.path} holds no episodes yet; collect some with `mdrc collect`")
         data = [self.episode(n) for n in names]
+        shapes = sorted({tuple(d.batch_size) for d in data})
+        if len(shapes) > 1:
+            raise ValueError(f"the episodes of the buffer {self.path} have several (T, N): {shapes}; expected one")
         controllers = list(dict.fromkeys(episodes[n]["settings"]["controller"]["name"] for n in names))
         return {
             "format": TRAJECTORIES,
@@ -453,6 +494,12 @@ def _publish(tmp: Path, final: Path) -> None:
     except OSError:
         if not (final / EPISODE_FILE).is_file():  # another writer's complete copy is as good
             raise
+
+
+def _plain_name(name) -> bool:
+    """Whether ``name`` can be an episode folder of a buffer (one path part, not a writer's temporary)."""
+    return isinstance(name, str) and bool(name) and name not in (".", "..") and "/" not in name and "\\" not in name \
+        and not name.startswith(TMP_PREFIX)  # fmt: skip
 
 
 def _get(settings: Mapping, dotted: str):

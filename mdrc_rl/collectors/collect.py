@@ -127,7 +127,7 @@ def collect_city(
     """
     buffer = CityBuffer.create(root, scenario, features=features, env=_env_settings(env, episode_seconds))
     wanted = [episode_settings(controller, buffer.city, seed, epsilon, attack) for seed in seeds]
-    missing = [s for s in wanted if episode_name(s) not in buffer]
+    missing = [s for s in wanted if not buffer.is_intact(episode_name(s))]
     bar = tqdm(total=len(wanted), initial=len(wanted) - len(missing), desc=f"collect {buffer.city}", unit="episode",
                disable=not progress, position=position, leave=position is None)  # fmt: skip
     for settings in missing:
