@@ -16,6 +16,7 @@ Examples:
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import tempfile
@@ -109,3 +110,80 @@ def load_plain(path: str | Path, fmt: str, what: str) -> dict:
     if not isinstance(data, dict) or data.get("format") != fmt:
         raise ValueError(f"{path} is not an mdrc_rl {what} (format {fmt!r} expected)")
     return data
+
+
+class WriterLock:
+    """An exclusive, non-blocking ``flock`` on ``path``, held until :meth:`release` (or the process dies).
+
+    The file holds the holder's pid (for the refusal message) and is removed on release. The
+    lock is taken on an open file, so a holder killed with ``kill -9`` releases it at once;
+    its file stays behind, and the next writer locks and reuses it. Removing the file on
+    release is safe: a writer that locked the removed file sees that ``path`` is no longer
+    that file and locks again.
+
+    Args:
+        path: The lock file (created when missing; its folder must exist).
+        what: What the lock guards, for the refusal message.
+
+    Raises:
+        ValueError: another process (or another object of this one) holds the lock; the
+            message names its pid.
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> path = pathlib.Path(tempfile.mkdtemp()) / ".writer.lock"
+        >>> lock = WriterLock(path, "the buffer")
+        >>> WriterLock(path, "the buffer")
+        Traceback (most recent call last):
+        ...
+        ValueError: the buffer has a live writer (pid ...; lock file .../.writer.lock); one writer at a time: wait for it to finish or stop it
+        >>> lock.release(); path.exists()
+        False
+    """
+
+    def __init__(self, path: str | Path, what: str) -> None:
+        import fcntl
+
+        self.path, self._fd = Path(path), None
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+                os.close(fd)
+                raise ValueError(f"{what} has a live writer (pid {holder}; lock file {self.path}); "
+                                 "one writer at a time: wait for it to finish or stop it") from None  # fmt: skip
+            if self._is_ours(fd):
+                break
+            os.close(fd)  # its holder removed the file on release: lock the one now there
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        self._fd = fd
+
+    def _is_ours(self, fd: int) -> bool:
+        try:
+            here, held = os.stat(self.path, follow_symlinks=False), os.fstat(fd)
+        except FileNotFoundError:
+            return False
+        return (here.st_dev, here.st_ino) == (held.st_dev, held.st_ino)
+
+    @property
+    def held(self) -> bool:
+        """Whether this object still holds the lock."""
+        return self._fd is not None
+
+    def release(self) -> None:
+        """Remove the lock file and release the lock (idempotent)."""
+        if self._fd is None:
+            return
+        fd, self._fd = self._fd, None
+        try:
+            if self._is_ours(fd):
+                self.path.unlink()
+        finally:
+            os.close(fd)
+
+    def __del__(self) -> None:
+        with contextlib.suppress(OSError, TypeError):  # at interpreter exit: the process's end releases it anyway
+            self.release()

@@ -1,11 +1,18 @@
-"""City buffers as hostile input: pickled leaves, truncated or huge memmaps, incomplete episodes
-(docs/reliability/buffers.md lists them)."""
+"""City buffers as hostile input, and their writers: pickled leaves, truncated or huge memmaps, incomplete
+episodes, a second writer, a worker whose parent was killed (docs/reliability/buffers.md lists them)."""
 
 from __future__ import annotations
 
 import hashlib
+import importlib
 import json
+import os
 import pathlib
+import signal
+import subprocess
+import sys
+import textwrap
+import time
 
 import pytest
 import torch
@@ -19,9 +26,9 @@ T, N = 4, 2
 
 @pytest.fixture
 def buffer(tmp_path):
-    """A grid2x2 buffer holding one dummy episode."""
-    writer = CityBuffer.create(tmp_path / "root", "grid2x2", env={"episode_seconds": 60})
-    writer.add_episode(episode_settings("fixed_time", "grid2x2", seed=0), dummy_episode(T, N, 2))
+    """A grid2x2 buffer holding one dummy episode, its writer lock released."""
+    with CityBuffer.create(tmp_path / "root", "grid2x2", env={"episode_seconds": 60}) as writer:
+        writer.add_episode(episode_settings("fixed_time", "grid2x2", seed=0), dummy_episode(T, N, 2))
     return CityBuffer.open(writer.path)
 
 
@@ -127,8 +134,8 @@ def test_an_incomplete_published_episode_is_refused_then_replaced_by_its_writer(
     with pytest.raises(ValueError, match=rf"episode '{folder.name}' of the buffer .* is refused: .*{message}"):
         buffer.episode(folder.name)
     assert folder.name in buffer and not buffer.is_intact(folder.name)
-    writer = CityBuffer.create(buffer.path.parent, "grid2x2", env={"episode_seconds": 60})
-    writer.add_episode(episode_settings("fixed_time", "grid2x2", seed=0), dummy_episode(T, N, 2))
+    with CityBuffer.create(buffer.path.parent, "grid2x2", env={"episode_seconds": 60}) as writer:
+        writer.add_episode(episode_settings("fixed_time", "grid2x2", seed=0), dummy_episode(T, N, 2))
     assert torch.equal(buffer.episode(folder.name)[keys.BUFFER_STATE], dummy_episode(T, N, 2)[keys.BUFFER_STATE])
 
 
@@ -136,3 +143,81 @@ def test_bad_episode_names_are_refused(buffer):
     for name in ("..", "../root", "/etc", ".tmp-x", 3):
         with pytest.raises(ValueError, match="no episode"):
             buffer.episode(name)
+
+
+def test_a_second_writer_is_refused_while_the_first_holds_the_lock(buffer):
+    first = CityBuffer.create(buffer.path.parent, "grid2x2", env={"episode_seconds": 60})
+    live = buffer.path / f".tmp-{'x' * 8}-{os.getpid()}"  # the first writer's episode being written
+    live.mkdir()
+    with pytest.raises(ValueError, match=rf"has a live writer \(pid {os.getpid()}; lock file .*\.writer\.lock\)"):
+        CityBuffer.create(buffer.path.parent, "grid2x2", env={"episode_seconds": 60})
+    assert live.is_dir()  # the refused writer removed nothing
+    with pytest.raises(ValueError, match="not open for writing"):
+        buffer.add_episode(episode_settings("fixed_time", "grid2x2", seed=1), dummy_episode(T, N, 2))
+    first.close()
+    assert not (buffer.path / ".writer.lock").exists()  # a released buffer's folder is as it was
+    with CityBuffer.create(buffer.path.parent, "grid2x2", env={"episode_seconds": 60}) as second:
+        assert not live.exists()  # the lock holder removes what a dead writer left
+        second.add_episode(episode_settings("fixed_time", "grid2x2", seed=1), dummy_episode(T, N, 2))
+    assert len(buffer.episodes()) == 2
+
+
+ORPHAN = """
+import importlib, os, sys, time
+from pathlib import Path
+collect = importlib.import_module("mdrc_rl.collectors.collect")  # the module (the package exports a function of that name)
+
+def task(kwargs):  # stands for a city's collection: it would write episodes for minutes
+    Path(sys.argv[2]).write_text(str(os.getpid()))
+    time.sleep(120)
+
+if __name__ == "__main__":
+    collect._collect_task = task
+    collect.collect(["grid2x2"], "fixed_time", [0], root=sys.argv[1], workers=1, episode_seconds=60, progress=False)
+"""
+
+
+def alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] != "Z"  # a zombie has exited
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc; the parent-death signal is Linux's")
+def test_a_killed_collectors_worker_exits(tmp_path):
+    script, pidfile = tmp_path / "orphan.py", tmp_path / "worker.pid"
+    script.write_text(textwrap.dedent(ORPHAN))
+    parent = subprocess.Popen([sys.executable, script, tmp_path / "root", pidfile], stderr=subprocess.PIPE)
+    worker = None
+    try:
+        deadline = time.monotonic() + 120
+        while not pidfile.exists() or not pidfile.read_text():
+            assert parent.poll() is None and time.monotonic() < deadline, parent.stderr.read().decode()[-2000:]
+            time.sleep(0.2)
+        worker = int(pidfile.read_text())
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(10)
+        deadline = time.monotonic() + 10
+        while alive(worker) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not alive(worker), "the worker outlived its killed parent"
+    finally:
+        parent.kill()
+        parent.wait(10)
+        if worker is not None and alive(worker):
+            os.kill(worker, signal.SIGKILL)
+
+
+def test_an_orphaned_worker_exits_before_its_next_episode(monkeypatch):
+    collect = importlib.import_module("mdrc_rl.collectors.collect")
+
+    exits = []
+    monkeypatch.setattr(collect.os, "_exit", exits.append)
+    monkeypatch.setattr(collect, "_PARENT_PID", os.getppid())
+    collect._exit_if_orphaned()
+    assert exits == []
+    monkeypatch.setattr(collect, "_PARENT_PID", os.getppid() + 1)  # the parent is gone: init or a reaper adopted us
+    collect._exit_if_orphaned()
+    assert exits == [1]

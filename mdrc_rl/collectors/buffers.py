@@ -11,10 +11,13 @@ Layout, under ``<root>/<city>/`` (``<city>`` is the scenario's short name)::
 
 An episode's name is derived from its settings (``advanced_max_pressure__eps0.1__seed3--<hash>``,
 the hash being that of every setting), so a resumed collection skips the episodes that
-exist and writes the missing ones. An episode is written into ``.tmp-<name>-<pid>`` and
-renamed into place when complete: a killed run leaves at most a ``.tmp-*`` folder, removed
-on the next :meth:`CityBuffer.create`. One writer per city at a time (each city is
-collected by one process).
+exist and writes the missing ones. An episode is written into ``.tmp-<name>-<pid>``, checked
+complete (every memmap of its shape, then ``episode.json``) and renamed into place: a killed
+run leaves at most a ``.tmp-*`` folder. One writer per buffer at a time:
+:meth:`CityBuffer.create` takes the buffer's writer lock (``.writer.lock``, an ``flock``
+held until :meth:`CityBuffer.close`, the end of a ``with`` block, or the writer's death) and
+refuses a second writer; only the lock holder removes the ``.tmp-*`` folders a killed writer
+left, and replaces an episode found incomplete.
 
 Reading treats a buffer as untrusted (buffers are exchanged between machines):
 :meth:`CityBuffer.episode` checks every file of an episode before mapping it and never
@@ -41,6 +44,7 @@ Examples:
     torch.Size([1, 4, 2, 12, 2])
     >>> buffer.windows(length=3, buffer=4)["states"].shape   # 2 starts x 2 intersections
     torch.Size([4, 3, 12, 2])
+    >>> buffer.close()      # the writer lock is released: another writer may open it
 """
 
 from __future__ import annotations
@@ -62,7 +66,7 @@ from mdrc_rl.collectors.episode_files import (
     row_layout,
 )
 from mdrc_rl.envs import DEFAULT_FEATURES
-from mdrc_rl.io import write_json_atomic
+from mdrc_rl.io import WriterLock, write_json_atomic
 from mdrc_rl.layout import MAX_PHASES, N_CHANNELS
 
 FORMAT = "mdrc_rl.city_buffer"
@@ -70,6 +74,7 @@ FORMAT_VERSION = 1
 SETTINGS_FILE = "buffer.json"
 EPISODE_FILE = "episode.json"
 TMP_PREFIX = ".tmp-"
+LOCK_FILE = ".writer.lock"
 #: Env settings that change the stored states (reward settings do not).
 _ENV_KEYS = ("n_phases", "decision_interval", "yellow", "episode_seconds", "time_to_teleport")
 _ROW_KEYS = tuple(row_layout(1))
@@ -230,46 +235,54 @@ class CityBuffer:
     """One city's on-disk replay buffer (see the module docstring for the layout).
 
     Use :meth:`create` to collect into a buffer (it is created, or an existing one with the
-    same settings is reused; any other is refused) and :meth:`open` to read one.
+    same settings is reused; any other is refused; it holds the writer lock until
+    :meth:`close`, so use it in a ``with`` block) and :meth:`open` to read one.
     """
 
-    def __init__(self, path: Path, settings: dict) -> None:
+    def __init__(self, path: Path, settings: dict, lock: WriterLock | None = None) -> None:
         self.path = Path(path)
         self.settings = settings
+        self._lock = lock
+
+    def close(self) -> None:
+        """Release the writer lock (a buffer from :meth:`create`); it stays readable."""
+        if self._lock is not None:
+            self._lock.release()
+
+    def __enter__(self) -> CityBuffer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     # ------------------------------------------------------------------ opening
     @classmethod
     def create(cls, root: str | Path, scenario, *, features: Sequence[str] = DEFAULT_FEATURES,
                env: Mapping | None = None) -> CityBuffer:  # fmt: skip
-        """The buffer of ``scenario`` under ``root`` with these settings, created when missing.
+        """The buffer of ``scenario`` under ``root`` with these settings, created when missing, open for writing.
 
-        Removes the ``.tmp-*`` folders a killed collection left.
+        Takes the buffer's writer lock (held until :meth:`close` or the process ends), then
+        removes the ``.tmp-*`` folders a killed writer left.
 
         Raises:
             ValueError: ``<root>/<city>/`` holds a buffer of other settings (the message
-                names the differing keys), or something that is not a buffer.
+                names the differing keys), something that is not a buffer, or a buffer
+                another writer holds (the message names its pid).
         """
-        from mdrc_rl.runs.store import identity
-
         settings = buffer_settings(scenario, features, env)
         path = Path(root) / settings["city"]
-        file = path / SETTINGS_FILE
-        if file.is_file():
-            found = cls.open(path).settings
-            differ = _differences(identity(settings), identity(found))  # a city's files found elsewhere: the same buffer
-            if differ:
-                raise ValueError(
-                    f"the buffer {path} was collected with other settings ({', '.join(differ)} differ: "
-                    f"{', '.join(f'{k}={_get(found, k)!r}, requested {_get(settings, k)!r}' for k in differ)}); "
-                    "it is neither reused nor overwritten: collect into another root (--root) or remove it"
-                )
-        elif path.exists() and any(p for p in path.iterdir() if not p.name.startswith(TMP_PREFIX)):
+        if path.exists() and not (path / SETTINGS_FILE).is_file() and _foreign(path):
             raise ValueError(f"{path} exists and is not a city buffer (no {SETTINGS_FILE}); choose another root")
-        else:
-            write_json_atomic(file, settings)
-        for tmp in path.glob(TMP_PREFIX + "*"):
-            shutil.rmtree(tmp, ignore_errors=True)
-        return cls(path, settings)
+        path.mkdir(parents=True, exist_ok=True)
+        lock = WriterLock(path / LOCK_FILE, f"the buffer {path}")
+        try:
+            _settle_settings(path, settings)
+            for tmp in path.glob(TMP_PREFIX + "*"):  # no other writer lives: these are a killed one's
+                shutil.rmtree(tmp, ignore_errors=True)
+        except BaseException:
+            lock.release()
+            raise
+        return cls(path, settings, lock)
 
     @classmethod
     def open(cls, path: str | Path) -> CityBuffer:
@@ -356,8 +369,11 @@ class CityBuffer:
         that is not (incomplete, damaged) is replaced.
 
         Raises:
-            ValueError: rows of another layout (keys, features, or (T, N) unlike the episodes present).
+            ValueError: rows of another layout (keys, features, or (T, N) unlike the episodes
+                present), or a buffer not opened for writing (:meth:`create`).
         """
+        if self._lock is None or not self._lock.held:
+            raise ValueError(f"the buffer {self.path} is not open for writing: CityBuffer.create takes its writer lock")
         name = episode_name(settings)
         final = self.path / name
         if self.is_intact(name):
@@ -373,7 +389,7 @@ class CityBuffer:
             rows.memmap_(prefix=tmp)
             check_episode_folder(tmp, info["decisions"], info["intersections"], len(self.features))  # every memmap whole
             write_json_atomic(tmp / EPISODE_FILE, info)  # last: its presence marks a complete episode
-            if final.exists():  # published but unreadable: replaced
+            if final.exists():  # published but unreadable: only the lock holder gets here
                 os.rename(final, self.path / f"{TMP_PREFIX}incomplete-{name}-{os.getpid()}")
                 shutil.rmtree(self.path / f"{TMP_PREFIX}incomplete-{name}-{os.getpid()}")
             _publish(tmp, final)
@@ -489,11 +505,32 @@ class CityBuffer:
 
 def _publish(tmp: Path, final: Path) -> None:
     """Move a complete episode folder into place (one rename: it appears whole or not at all)."""
-    try:
-        os.rename(tmp, final)
-    except OSError:
-        if not (final / EPISODE_FILE).is_file():  # another writer's complete copy is as good
-            raise
+    os.rename(tmp, final)
+
+
+def _settle_settings(path: Path, settings: dict) -> None:
+    """Write a new buffer's settings, or check an existing buffer's against them (under the writer lock)."""
+    from mdrc_rl.runs.store import identity
+
+    file = path / SETTINGS_FILE
+    if not file.is_file():
+        if _foreign(path):
+            raise ValueError(f"{path} exists and is not a city buffer (no {SETTINGS_FILE}); choose another root")
+        write_json_atomic(file, settings)
+        return
+    found = CityBuffer.open(path).settings
+    differ = _differences(identity(settings), identity(found))  # a city's files found elsewhere: the same buffer
+    if differ:
+        raise ValueError(
+            f"the buffer {path} was collected with other settings ({', '.join(differ)} differ: "
+            f"{', '.join(f'{k}={_get(found, k)!r}, requested {_get(settings, k)!r}' for k in differ)}); "
+            "it is neither reused nor overwritten: collect into another root (--root) or remove it"
+        )
+
+
+def _foreign(path: Path) -> bool:
+    """Whether a folder without ``buffer.json`` holds anything a writer did not leave."""
+    return any(p for p in path.iterdir() if not p.name.startswith(TMP_PREFIX) and p.name != LOCK_FILE)
 
 
 def _plain_name(name) -> bool:

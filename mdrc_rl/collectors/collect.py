@@ -11,11 +11,21 @@ intersection takes a random *available* phase with that probability
 :func:`collect` runs several cities at once, each in its own process (libsumo holds one
 simulation per process): a ``spawn`` process pool (``backend="process"``), or Ray tasks on
 a local or connected Ray instance (``backend="ray"``, the optional extra ``mdrc_rl[ray]``).
+
+A worker process dies with the process that started it: on Linux the kernel sends it SIGKILL
+when its parent dies (``PR_SET_PDEATHSIG``, set as it starts), and everywhere it checks
+before each episode that its parent is still the one that started it (so a ``kill -9`` of
+``mdrc collect`` leaves no orphan writing episodes). A local Ray instance started here dies
+with its driver the same way (Ray starts its processes sharing the driver's fate); on a
+connected instance Ray ends a dead driver's tasks. Each city's buffer has one writer at a
+time (its writer lock, :meth:`CityBuffer.create`).
 """
 
 from __future__ import annotations
 
 import math
+import os
+import sys
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -125,17 +135,19 @@ def collect_city(
     Raises:
         ValueError: bad settings, or a buffer of other settings at ``<root>/<city>``.
     """
-    buffer = CityBuffer.create(root, scenario, features=features, env=_env_settings(env, episode_seconds))
-    wanted = [episode_settings(controller, buffer.city, seed, epsilon, attack) for seed in seeds]
-    missing = [s for s in wanted if not buffer.is_intact(episode_name(s))]
-    bar = tqdm(total=len(wanted), initial=len(wanted) - len(missing), desc=f"collect {buffer.city}", unit="episode",
-               disable=not progress, position=position, leave=position is None)  # fmt: skip
-    for settings in missing:
-        start = time.perf_counter()
-        rows, metrics = collect_episode(buffer, controller, settings, progress=progress, position=position)
-        buffer.add_episode(settings, rows, {"wall_seconds": time.perf_counter() - start, "metrics": metrics})
-        bar.update(1)
-    bar.close()
+    with CityBuffer.create(root, scenario, features=features, env=_env_settings(env, episode_seconds)) as buffer:
+        wanted = [episode_settings(controller, buffer.city, seed, epsilon, attack) for seed in seeds]
+        missing = [s for s in wanted if not buffer.is_intact(episode_name(s))]
+        bar = tqdm(total=len(wanted), initial=len(wanted) - len(missing), desc=f"collect {buffer.city}", unit="episode",
+                   disable=not progress, position=position, leave=position is None)  # fmt: skip
+        for settings in missing:
+            _exit_if_orphaned()
+            start = time.perf_counter()
+            rows, metrics = collect_episode(buffer, controller, settings, progress=progress, position=position)
+            _exit_if_orphaned()
+            buffer.add_episode(settings, rows, {"wall_seconds": time.perf_counter() - start, "metrics": metrics})
+            bar.update(1)
+        bar.close()
     return buffer
 
 
@@ -226,10 +238,44 @@ def _rows_of(batch: TensorDictBase, n_features: int, valid: torch.Tensor, what: 
 
 
 # ---------------------------------------------------------------------------- many cities
+#: The pid of the process that started this worker (None outside a worker of :func:`worker_pool`).
+_PARENT_PID: int | None = None
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """A worker's initializer: be killed when the parent dies (Linux), and exit now if it already has."""
+    import signal
+
+    global _PARENT_PID
+    _PARENT_PID = parent_pid
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) != 0:
+            raise OSError(ctypes.get_errno(), "prctl(PR_SET_PDEATHSIG) failed: a worker would outlive its parent")
+    _exit_if_orphaned()  # the parent died before the signal was asked for
+
+
+def _exit_if_orphaned() -> None:
+    """In a worker whose parent has died, exit at once (no episode is written by an orphan)."""
+    if _PARENT_PID is not None and os.getppid() != _PARENT_PID:
+        os._exit(1)
+
+
+def worker_pool(workers: int):
+    """A ``spawn`` process pool whose workers die with this process (see the module docstring)."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    context = multiprocessing.get_context("spawn")  # a fresh interpreter: no inherited libsumo state
+    return ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_die_with_parent,
+                               initargs=(os.getpid(),))  # fmt: skip
+
+
 def _collect_task(kwargs: dict) -> dict:
     """Run :func:`collect_city` in a worker process: the buffer's summary, with the worker's pid and times."""
-    import os
-
     torch.set_num_threads(1)  # one city per core: SUMO and a small policy
     started = time.time()
     summary = collect_city(**kwargs).summary()
@@ -281,7 +327,10 @@ def collect(
     if not cities:
         raise ValueError("collect needs at least one city")
     # Every city's buffer is opened (created, or checked against the settings) before any process starts.
-    names = [CityBuffer.create(root, c, features=features, env=_env_settings(env, episode_seconds)).city for c in cities]
+    names = []
+    for city in cities:
+        with CityBuffer.create(root, city, features=features, env=_env_settings(env, episode_seconds)) as buffer:
+            names.append(buffer.city)  # released at once: the worker takes the writer lock
     twice = sorted({n for n in names if names.count(n) > 1})
     if twice:
         raise ValueError(f"cities {twice} are given twice (each city's buffer has one writer); give each once")
@@ -302,12 +351,10 @@ def collect(
 
 
 def _run_processes(tasks: list[dict], names: list[str], workers: int, progress: bool):
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures import as_completed
 
     results, errors = {}, {}
-    context = multiprocessing.get_context("spawn")  # a fresh interpreter: no inherited libsumo state
-    with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=context) as pool:
+    with worker_pool(min(workers, len(tasks))) as pool:
         futures = {pool.submit(_collect_task, t): n for t, n in zip(tasks, names, strict=True)}
         with tqdm(total=len(tasks), desc="cities", unit="city", disable=not progress, position=0) as bar:
             for future in as_completed(futures):
