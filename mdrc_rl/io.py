@@ -1,4 +1,4 @@
-"""Atomic file writes and safe loads: a crash never leaves a half-written result.
+"""Atomic file writes, safe loads and a writer lock: a crash never leaves a half-written result.
 
 Every write goes to a temporary file in the target's directory, is flushed to disk, given
 the permissions a plain ``open()`` would give (``0o666`` minus the umask; the temporary
