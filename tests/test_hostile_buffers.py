@@ -162,6 +162,24 @@ def test_a_second_writer_is_refused_while_the_first_holds_the_lock(buffer):
     assert len(buffer.episodes()) == 2
 
 
+def test_an_episode_whose_folder_is_removed_while_written_is_not_published(buffer, monkeypatch):
+    import shutil
+
+    import mdrc_rl.collectors.buffers as buffers
+
+    write = buffers.write_json_atomic
+
+    def removed_then_written(path, data):  # the issue's forced interleaving: the folder goes, episode.json comes
+        shutil.rmtree(path.parent)
+        return write(path, data)
+
+    with CityBuffer.create(buffer.path.parent, "grid2x2", env={"episode_seconds": 60}) as writer:
+        monkeypatch.setattr(buffers, "write_json_atomic", removed_then_written)
+        with pytest.raises(ValueError, match=r"meta\.json is missing .*incomplete"):
+            writer.add_episode(episode_settings("fixed_time", "grid2x2", seed=1), dummy_episode(T, N, 2))
+    assert len(buffer.episodes()) == 1 and not list(buffer.path.glob(".tmp-*"))
+
+
 ORPHAN = """
 import importlib, os, sys, time
 from pathlib import Path

@@ -387,8 +387,8 @@ class CityBuffer:
         shutil.rmtree(tmp, ignore_errors=True)
         try:
             rows.memmap_(prefix=tmp)
-            check_episode_folder(tmp, info["decisions"], info["intersections"], len(self.features))  # every memmap whole
             write_json_atomic(tmp / EPISODE_FILE, info)  # last: its presence marks a complete episode
+            check_episode_folder(tmp, info["decisions"], info["intersections"], len(self.features))  # just before publishing
             if final.exists():  # published but unreadable: only the lock holder gets here
                 os.rename(final, self.path / f"{TMP_PREFIX}incomplete-{name}-{os.getpid()}")
                 shutil.rmtree(self.path / f"{TMP_PREFIX}incomplete-{name}-{os.getpid()}")
