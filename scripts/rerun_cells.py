@@ -125,7 +125,7 @@ def main(argv=None) -> int:
 
     import torch
 
-    from mdrc_rl.runs.grid import run_config
+    from mdrc_rl.runs.grid import CODE_VERSION, run_config
     from mdrc_rl.runs.store import ResultStore, config_key
 
     torch.set_num_threads(1)
@@ -142,7 +142,7 @@ def main(argv=None) -> int:
             continue
         start = time.perf_counter()
         cfg = resolved_here(record["config"])
-        again = store.record("episode", cfg)
+        again = store.record("episode", cfg, CODE_VERSION)
         lookup = "key found" if again is not None and config_key(cfg) == record["key"] else "key NOT found"
         rerun = json.loads(json.dumps(run_config(cfg)))  # the stored form: floats as JSON keeps them
         diff = differences(record["result"], rerun)

@@ -5,15 +5,18 @@ from __future__ import annotations
 import pytest
 
 from mdrc_rl.cli import main
+from mdrc_rl.runs.records import example_result
 from mdrc_rl.runs.store import ResultStore
 from mdrc_rl.studies.render_only import require_records
 
 GRID = ["--scenarios", "grid2x2", "--controllers", "advanced_max_pressure", "--seeds", "0", "env.episode_seconds=300", "--quiet"]
 
+EPISODE = example_result("episode")
+
 
 def test_require_records_counts_what_is_missing(tmp_path, capsys):
     store = ResultStore(tmp_path)
-    store.put("episode", {"seed": 0}, {"att": 1.0})
+    store.put("episode", {"seed": 0}, EPISODE)
     assert store.get("episode", {"seed": 0}) and store.get("episode", {"seed": 1}) is None
     require_records("mdrc x-report store=s --render-only", store)  # one of two found: rendered, with a warning
     assert "1 of the 2 records" in capsys.readouterr().err
@@ -21,7 +24,7 @@ def test_require_records_counts_what_is_missing(tmp_path, capsys):
     assert other.get("episode", {"seed": 0}) is None and other.get("episode", {"seed": 1}) is None
     with pytest.raises(ValueError, match=r"all 2 of the records .*2 of 2 episode records.*`mdrc x-report store=s`"):
         require_records("mdrc x-report store=s --render-only", other)
-    store.put("episode", {"seed": 1}, {"att": 2.0})  # stored since: found
+    store.put("episode", {"seed": 1}, example_result("episode", att=2.0))  # stored since: found
     require_records("mdrc x-report", store)
     store.get("fidelity", {"seed": 2})
     require_records("mdrc x-report", store, ignore=("fidelity",))

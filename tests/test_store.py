@@ -8,9 +8,13 @@ import pytest
 
 from mdrc_rl.runs import grid
 from mdrc_rl.runs.grid import episode_config, run_grid
+from mdrc_rl.runs.records import example_result
 from mdrc_rl.runs.store import ResultStore, canonical, config_key
 
 SHORT = {"episode_seconds": 30}
+
+EPISODE = example_result("episode")
+TRAJECTORIES = example_result("trajectories")
 
 
 @pytest.fixture
@@ -53,10 +57,10 @@ def test_canonical_form_and_key_ignore_order_not_values():
 def test_record_holds_config_version_commit_and_is_refused_if_edited(tmp_path):
     store = ResultStore(tmp_path)
     cfg = {"scenario": "grid2x2", "seed": 1}
-    record = store.put("episode", cfg, {"att": 1.0}, label="x")
+    record = store.put("episode", cfg, EPISODE, label="x")
     assert record["config"] == cfg and record["mdrc_rl_version"] and "git_commit" in record
     path = next((tmp_path / "episode").iterdir())
-    assert path.name.startswith("x--") and store.get("episode", cfg) == {"att": 1.0}
+    assert path.name.startswith("x--") and store.get("episode", cfg) == EPISODE
     # A record whose stored config is not the requested one is never reused.
     data = json.loads(path.read_text())
     data["config"]["seed"] = 2
@@ -69,7 +73,8 @@ def test_record_holds_config_version_commit_and_is_refused_if_edited(tmp_path):
 def test_artefact_is_refused_when_its_bytes_change(tmp_path):
     store = ResultStore(tmp_path)
     cfg = {"kind": "trajectories", "seeds": [0]}
-    path = store.put_artefact("trajectories", cfg, lambda p: p.write_bytes(b"abc") and p, label="t")
+    path = store.put_artefact("trajectories", cfg, lambda p: p.write_bytes(b"abc") and p, label="t",
+                              summary=example_result("trajectories"))  # fmt: skip
     assert store.artefact("trajectories", cfg) == path
     path.write_bytes(b"abd")
     assert store.artefact("trajectories", cfg) is None
@@ -183,13 +188,13 @@ def test_a_failed_commit_lookup_is_not_kept_for_the_whole_process(monkeypatch):
 def test_a_folder_artefact_appears_whole_is_checked_file_by_file_and_replaces_a_file_artefact(tmp_path):
     store = ResultStore(tmp_path)
     cfg = {"kind": "trajectories", "seeds": [0]}
-    old = store.put_artefact("trajectories", cfg, lambda p: p.write_bytes(b"abc") and p, label="t")
+    old = store.put_artefact("trajectories", cfg, lambda p: p.write_bytes(b"abc") and p, label="t", summary=TRAJECTORIES)
 
     def write(folder):
         (folder / "episode").mkdir()
         (folder / "episode" / "rows.memmap").write_bytes(b"123")
 
-    path = store.put_artefact("trajectories", cfg, write, label="t", folder=True)
+    path = store.put_artefact("trajectories", cfg, write, label="t", folder=True, summary=TRAJECTORIES)
     assert path.is_dir() and path.name == old.stem and not old.exists()  # the file artefact gave way
     assert store.artefact("trajectories", cfg) == path
     assert sorted(p.name for p in (tmp_path / "trajectories").iterdir()) == sorted([path.name, old.with_suffix(".json").name])
@@ -201,5 +206,5 @@ def test_a_folder_artefact_appears_whole_is_checked_file_by_file_and_replaces_a_
         raise RuntimeError("killed")
 
     with pytest.raises(RuntimeError):
-        store.put_artefact("trajectories", {"seeds": [1]}, fail, label="u", folder=True)
+        store.put_artefact("trajectories", {"seeds": [1]}, fail, label="u", folder=True, summary=TRAJECTORIES)
     assert not any(p.name.startswith("u--") for p in (tmp_path / "trajectories").iterdir())  # nothing half-written

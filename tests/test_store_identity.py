@@ -11,11 +11,14 @@ from pathlib import Path
 from test_store import small_checkpoint
 
 from mdrc_rl.runs.grid import defense_identity, episode_config
+from mdrc_rl.runs.records import example_result
 from mdrc_rl.runs.store import ResultStore, canonical, config_key, identity
 
 ROOT = Path(__file__).resolve().parents[1]
 SUMOCFG = ('<configuration><input><net-file value="city.net.xml"/><route-files value="vehicles.rou.xml"/></input>'
            '<time><begin value="0"/><end value="{end}"/></time></configuration>')  # fmt: skip
+
+EPISODE = example_result("episode")
 
 
 def city_folder(folder: Path, grid2x2, end: int = 300) -> Path:
@@ -35,10 +38,10 @@ def test_the_same_city_files_from_another_path_or_folder_are_one_record(tmp_path
     assert set(a["scenario"]["files_sha256"]) == {"city.sumocfg", "city.net.xml", "vehicles.rou.xml"}
     assert config_key(a) == config_key(b)
     store = ResultStore(tmp_path / "store")
-    store.put("episode", a, {"att": 1.0}, label="city")
-    assert store.get("episode", b) == {"att": 1.0}
+    store.put("episode", a, EPISODE, label="city")
+    assert store.get("episode", b) == EPISODE
     monkeypatch.chdir(there.parent)  # a relative path from another working directory
-    assert store.get("episode", episode_config("city.sumocfg", "fixed_time", 0)) == {"att": 1.0}
+    assert store.get("episode", episode_config("city.sumocfg", "fixed_time", 0)) == EPISODE
 
 
 def test_an_edited_city_file_is_another_record(tmp_path, grid2x2):
@@ -111,7 +114,7 @@ def test_migration_rekeys_moves_artefacts_and_is_idempotent(tmp_path, grid2x2, c
     old_cfg = json.loads(json.dumps(cfg))
     del old_cfg["scenario"]["files_sha256"]["city.sumocfg"]  # what resolve_scenario used to hash
     root = tmp_path / "store"
-    result = {"att": 123.456789012345, "waiting": [0.1, 1e-07]}
+    result = example_result("episode", att=123.456789012345, waiting=[0.1, 1e-07])
     old = _old_record(root, "episode", old_cfg, result, "city__fixed_time__seed0")
     old_text = old.read_text()
     old.with_suffix(".pt").write_bytes(b"artefact")
@@ -134,7 +137,7 @@ def test_migration_rekeys_moves_artefacts_and_is_idempotent(tmp_path, grid2x2, c
     assert "0 records were rekeyed" in capsys.readouterr().out
     # Another record that would land under the same new key is never overwritten.
     clash = _old_record(root, "episode", {**old_cfg, "defense": {**old_cfg["defense"], "model": "x/m.pt"}},
-                        {"att": 1.0}, "city__fixed_time__seed0")  # fmt: skip
+                        EPISODE, "city__fixed_time__seed0")  # fmt: skip
     assert migrate.main([str(root)]) == 1 and clash.exists() and ResultStore(root).get("episode", cfg) == result
 
 
@@ -142,7 +145,7 @@ def test_migration_refuses_a_city_whose_files_changed(tmp_path, grid2x2):
     sumocfg = city_folder(tmp_path / "nets", grid2x2)
     cfg = episode_config(str(sumocfg), "fixed_time", 0)
     cfg["scenario"]["files_sha256"]["city.net.xml"] = "0" * 64
-    old = _old_record(tmp_path / "store", "episode", cfg, {"att": 1.0}, "city")
+    old = _old_record(tmp_path / "store", "episode", cfg, EPISODE, "city")
     assert _migration().main([str(tmp_path / "store")]) == 1 and old.exists()
 
 
@@ -155,7 +158,7 @@ def test_migration_points_configs_at_moved_models(tmp_path, grid2x2):
     model_record = _old_record(models, kind, {"method": "target", "sources": [{"scenario": recording}]}, {}, "target__city")
     small_checkpoint(model_record.with_suffix(".pt"), seed=0)
     defense = defense_identity({"name": "mdrc", "model": str(model_record.with_suffix(".pt"))})
-    _old_record(tmp_path / "store", "episode", {"defense": defense, "seed": 0}, {"att": 2.0}, "ep")
+    _old_record(tmp_path / "store", "episode", {"defense": defense, "seed": 0}, example_result("episode", att=2.0), "ep")
     assert migrate.main([str(tmp_path / "store"), str(models)]) == 0
     moved = next((models / kind).glob("*.pt"))
     assert moved.name != model_record.with_suffix(".pt").name

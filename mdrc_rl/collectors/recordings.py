@@ -43,10 +43,13 @@ from mdrc_rl.runs.grid import (
     resolve_scenario,
     scenario_spec,
 )
-from mdrc_rl.runs.store import ResultStore
+from mdrc_rl.runs.store import ResultStore, read_record
 from mdrc_rl.scenarios.load import scenario_label
 
 KIND = "trajectories"
+#: The code version of a recording's states: bump it in the change that alters them,
+#: so the store computes the records older code made again instead of reusing them (``runs/store.py``).
+CODE_VERSION = 1
 #: What a converted buffer must equal in the trajectory file it replaces.
 _SAME = ("states", "phases", "valid", "scenario", "controller", "seeds", "features")
 
@@ -81,7 +84,7 @@ def recording(store: ResultStore, config: dict, progress: bool = True, collect: 
     Raises:
         ValueError: not in the store and not ``collect``.
     """
-    found = store.artefact(KIND, config)
+    found = store.artefact(KIND, config, CODE_VERSION)
     if found is not None:
         return found
     if not collect:
@@ -90,7 +93,8 @@ def recording(store: ResultStore, config: dict, progress: bool = True, collect: 
         buffer = collect_recording(config, scratch, progress)
         states = buffer.trajectories()["states"]
         summary = {"shape": list(states.shape), "max": float(states.max()), "min": float(states.min())}
-        return store.put_artefact(KIND, config, lambda tmp: _move_into(buffer.path, tmp), _label(config), summary, folder=True)
+        return store.put_artefact(KIND, config, lambda tmp: _move_into(buffer.path, tmp), _label(config), summary, folder=True,
+                                  code_version=CODE_VERSION)  # fmt: skip
 
 
 def collect_recording(config: Mapping, root: str | Path, progress: bool = True):
@@ -115,13 +119,13 @@ def convert_recording(store: ResultStore, config: dict, progress: bool = True) -
     """
     from mdrc_rl.collectors.trajectories import load_trajectories
 
-    found = store.artefact(KIND, config)
+    found = store.artefact(KIND, config, CODE_VERSION)
     if found is None:
         raise ValueError(f"the store {store.root} holds no intact recording {_label(config)}")
     if found.is_dir():
         return found, "buffer"
     old = load_trajectories(found)
-    record = store.record(KIND, config)
+    record = store.record(KIND, config, CODE_VERSION)
     with tempfile.TemporaryDirectory(dir=_scratch(store), prefix=".tmp-") as scratch:
         buffer = collect_recording(config, scratch, progress)
         new = buffer.trajectories()
@@ -129,7 +133,7 @@ def convert_recording(store: ResultStore, config: dict, progress: bool = True) -
         if differ:
             return found, f"kept: collected again, its {', '.join(differ)} differ from the file's"
         path = store.put_artefact(KIND, config, lambda tmp: _move_into(buffer.path, tmp), record["label"], record["result"],
-                                  folder=True)  # fmt: skip
+                                  folder=True, code_version=CODE_VERSION)  # fmt: skip
     return path, "converted"
 
 
@@ -139,22 +143,17 @@ def recording_configs(store: ResultStore, pattern: str = "*") -> list[dict]:
     Found by their kind (the records under ``<store>/trajectories/`` whose config is a
     recording's), so a rekeyed or relabelled store is read the same way.
     """
-    import json
-
     out = []
     for record in sorted((store.root / KIND).glob(f"{pattern}.json")):
-        try:
-            config = json.loads(record.read_text()).get("config", {})
-        except (OSError, json.JSONDecodeError):
-            continue  # unreadable: not a recording anyone can use
-        if isinstance(config, dict) and config.get("kind") == KIND:
-            out.append(config)
+        data = read_record(record, KIND)  # an invalid record is reported, and is no recording anyone can use
+        if data is not None and data["config"].get("kind") == KIND:
+            out.append(data["config"])
     return out
 
 
 def stored_recordings(store: ResultStore, pattern: str = "*") -> list[Path]:
     """The intact artefacts (buffer folders or trajectory files) of :func:`recording_configs`, in that order."""
-    return [p for p in (store.artefact(KIND, config) for config in recording_configs(store, pattern)) if p is not None]
+    return [p for p in (store.artefact(KIND, config, CODE_VERSION) for config in recording_configs(store, pattern)) if p is not None]
 
 
 def _equal(a, b) -> bool:

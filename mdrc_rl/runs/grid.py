@@ -33,6 +33,10 @@ from mdrc_rl.runs.store import ResultStore, canonical, checkpoint_sha256, file_s
 from mdrc_rl.scenarios.load import scenario_label
 
 KIND = "episode"
+#: The code version of an episode's results (everything ``run_config`` runs: env, controllers, attacks, defenses):
+#: bump it in the change that alters them, so the store computes the records older code made again
+#: instead of reusing them (``runs/store.py``).
+CODE_VERSION = 1
 _FILE_SETTINGS = ("routes", "begin", "duration")
 
 
@@ -79,7 +83,7 @@ def resolve_scenario(scenario) -> dict:
         out["unmappable"] = full["unmappable"]
     if is_scenario_file(full["name"]):
         files = {f.resolve(): f for f in (Path(full["name"]), *_input_files(canonical(scenario_spec(out))))}
-        out["files_sha256"] = {f.name: file_sha256(str(f), f.stat().st_mtime_ns) for f in files}
+        out["files_sha256"] = {f.name: file_sha256(f) for f in files}
     return out
 
 
@@ -222,11 +226,11 @@ def run_grid(
     bar = tqdm(configs, desc="grid", unit="episode", disable=not progress)
     for cfg in bar:
         label = episode_label(cfg)
-        result = store.get(KIND, cfg)
+        result = store.get(KIND, cfg, CODE_VERSION)
         if result is None and run:
             bar.set_postfix_str(label)
             result = run_config(cfg)
-            store.put(KIND, cfg, result, label)
+            store.put(KIND, cfg, result, label, CODE_VERSION)
         if result is not None:
             results.append({**result, "config": cfg})
     return results

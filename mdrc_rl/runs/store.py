@@ -21,13 +21,28 @@ their record: a file ``<label>--<key[:16]>.pt`` (a model) or a folder ``<label>-
 record holds the artefact's sha256 (of a folder: :func:`folder_sha256`), and an artefact
 that does not match is never reused.
 
+**What is read is checked, and so is the code that made it.** A record is data from disk:
+before it is reused it must pass its kind's schema (:mod:`mdrc_rl.runs.records`: the
+envelope, the result's required fields, finite non-negative metrics where they must be,
+types). A record that does not (unreadable, ``"att": -1``, a ``NaN``, no ``result``, a
+string result) is reported with a :class:`RecordWarning` naming its path and what is
+wrong, and treated as missing: computed again and replaced. Each kind has a **code
+version**, a constant beside the code that computes it (``runs.grid.CODE_VERSION`` for
+``episode``, ...), bumped by the change that alters its results; a record holds the version
+that made it (a record without one is version 1: every record made before versions existed)
+and is reused only by code of the same version; another version is reported
+(:class:`RecordWarning`) and computed again. ``git_commit`` is not compared (every commit
+would invalidate every record): it says which code made a record, for people
+(``scripts/store_provenance.py`` lists a store's records by kind, code version and commit).
+
 Examples:
     >>> import tempfile
+    >>> from mdrc_rl.runs.records import example_result
     >>> store = ResultStore(tempfile.mkdtemp())
     >>> cfg = {"scenario": "grid2x2", "seed": 0, "attack": {"name": "gaussian", "scale": 3.54}}
     >>> store.get("episode", cfg) is None
     True
-    >>> _ = store.put("episode", cfg, {"att": 101.5}, label="grid2x2__gaussian_3.5")
+    >>> _ = store.put("episode", cfg, example_result("episode", att=101.5), label="grid2x2__gaussian_3.5")
     >>> store.get("episode", cfg)["att"]
     101.5
     >>> store.get("episode", {**cfg, "attack": {"name": "gaussian", "scale": 3.5}}) is None
@@ -45,14 +60,18 @@ import os
 import re
 import shutil
 import subprocess
+import warnings
 from collections.abc import Callable, Mapping
 from pathlib import Path, PurePath
 from typing import Any
 
 from mdrc_rl.io import write_json_atomic
+from mdrc_rl.runs.records import FORMAT, FORMAT_VERSION, record_problems
 
-FORMAT = "mdrc_rl.record"
-FORMAT_VERSION = 1
+#: The code version of a kind whose computing code names none; every record made before code versions existed is one.
+BASE_CODE_VERSION = 1
+#: A record file larger than this is not read (the largest committed record is under 4 KB).
+MAX_RECORD_BYTES = 16 << 20
 _LABEL_SAFE = re.compile(r"[^A-Za-z0-9_.=+-]+")
 
 
@@ -129,9 +148,30 @@ def config_key(config: Mapping) -> str:
     return hashlib.sha256(canonical(identity(config)).encode()).hexdigest()
 
 
-@functools.cache
-def file_sha256(path: str | Path, _mtime_ns: int | None = None) -> str:
-    """sha256 hex digest of a file's bytes (cached per path and modification time)."""
+class RecordWarning(UserWarning):
+    """A stored record was not reused: invalid (its path and what is wrong), or made by another code version."""
+
+
+def file_sha256(path: str | Path) -> str:
+    """sha256 hex digest of a file's bytes.
+
+    Cached within a process on the file's path, size, modification and change times (ns)
+    and inode, so a file rewritten in place, even with its old modification time put back
+    (``os.utime``), is hashed again: its change time moved.
+
+    Examples:
+        >>> import tempfile
+        >>> path = Path(tempfile.mkdtemp()) / "m.pt"
+        >>> _ = path.write_bytes(b"old")
+        >>> file_sha256(path)[:12]
+        'cba06b5736fa'
+    """
+    stat = os.stat(path)
+    return _file_sha256(str(path), stat.st_size, stat.st_mtime_ns, stat.st_ino, stat.st_ctime_ns)
+
+
+@functools.lru_cache(maxsize=65536)
+def _file_sha256(path: str, size: int, mtime_ns: int, inode: int, ctime_ns: int) -> str:
     digest = hashlib.sha256()
     with open(path, "rb") as fh:
         for chunk in iter(lambda: fh.read(1 << 20), b""):
@@ -154,7 +194,7 @@ def folder_sha256(path: str | Path) -> str:
     path = Path(path)
     digest = hashlib.sha256()
     for file in sorted(p for p in path.rglob("*") if p.is_file()):
-        digest.update(f"{file.relative_to(path).as_posix()}\0{file_sha256(str(file), file.stat().st_mtime_ns)}\n".encode())
+        digest.update(f"{file.relative_to(path).as_posix()}\0{file_sha256(file)}\n".encode())
     return digest.hexdigest()
 
 
@@ -163,7 +203,7 @@ def checkpoint_sha256(path: str | Path) -> str:
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"no checkpoint at {path}")
-    return file_sha256(str(path.resolve()), path.stat().st_mtime_ns)
+    return file_sha256(path.resolve())
 
 
 #: Where the runs write (pages, records, model artefacts): a change there is output, not code,
@@ -236,6 +276,7 @@ class ResultStore:
         self.root = Path(root)
         self._asked: dict[str, set[str]] = {}
         self._absent: dict[str, set[str]] = {}
+        self._used: dict[str, dict[str, str | None]] = {}
 
     def _looked_up(self, kind: str, config: Mapping, found: bool) -> None:
         key, absent = config_key(config), self._absent.setdefault(kind, set())
@@ -253,10 +294,11 @@ class ResultStore:
 
         Examples:
             >>> import tempfile
+            >>> from mdrc_rl.runs.records import example_result
             >>> store = ResultStore(tempfile.mkdtemp())
             >>> store.get("episode", {"seed": 0}), store.get("episode", {"seed": 1})
             (None, None)
-            >>> _ = store.put("episode", {"seed": 1}, {"att": 1.0})
+            >>> _ = store.put("episode", {"seed": 1}, example_result("episode"))
             >>> store.absent()
             {'episode': (1, 2)}
         """
@@ -266,7 +308,7 @@ class ResultStore:
         """Where the record (or, with ``suffix='.pt'``, the artefact) of a config lives."""
         if not re.fullmatch(r"[a-z_]+", kind):
             raise ValueError(f"a record kind is lower-case letters and '_', got {kind!r}")
-        safe = _LABEL_SAFE.sub("_", label).strip("_")[:120]
+        safe = _LABEL_SAFE.sub("_", label).lstrip("._").rstrip("_")[:120]  # no hidden name, no ".."
         name = f"{safe}--{config_key(config)[:16]}" if safe else config_key(config)[:16]
         return self.root / kind / f"{name}{suffix}"
 
@@ -275,33 +317,43 @@ class ResultStore:
         matches = sorted((self.root / kind).glob(f"*{config_key(config)[:16]}.json"))
         return matches[0] if matches else None
 
-    def record(self, kind: str, config: Mapping) -> dict | None:
-        """The whole record of ``config`` (None when absent or made by another config)."""
-        data = self._read(kind, config)
+    def record(self, kind: str, config: Mapping, code_version: int = BASE_CODE_VERSION) -> dict | None:
+        """The whole record of ``config`` (None when absent, invalid, made by another config or code version)."""
+        data = self._read(kind, config, code_version)
         self._looked_up(kind, config, data is not None)
+        if data is not None:
+            self._used.setdefault(kind, {})[config_key(config)] = data.get("git_commit")
         return data
 
-    def _read(self, kind: str, config: Mapping) -> dict | None:
+    def _read(self, kind: str, config: Mapping, code_version: int) -> dict | None:
         path = self._find(kind, config)
         if path is None:
             return None
-        try:
-            data = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError):
-            return None  # unreadable: recomputed and rewritten
-        if not isinstance(data, dict) or data.get("format") != FORMAT:
-            return None
-        if canonical(identity(data.get("config", {}))) != canonical(identity(config)):
+        data = read_record(path, kind)
+        if data is None:
+            return None  # reported: recomputed and rewritten
+        if canonical(identity(data["config"])) != canonical(identity(config)):
             return None  # same hash prefix, other settings: never reused
+        made_by = data.get("code_version", BASE_CODE_VERSION)
+        if made_by != code_version:
+            warnings.warn(f"{path}: made by {kind} code version {made_by}, this code is version {code_version}: "
+                          "not reused, computed again", RecordWarning, stacklevel=4)  # fmt: skip
+            return None
         return data
 
-    def get(self, kind: str, config: Mapping) -> dict | None:
-        """The stored result of ``config``, or None."""
-        data = self.record(kind, config)
+    def get(self, kind: str, config: Mapping, code_version: int = BASE_CODE_VERSION):
+        """The stored result of ``config`` made by code of ``code_version``, or None."""
+        data = self.record(kind, config, code_version)
         return None if data is None else data["result"]
 
-    def put(self, kind: str, config: Mapping, result, label: str = "", **extra) -> dict:
-        """Store ``result`` for ``config`` (atomically, replacing any record of it)."""
+    def put(self, kind: str, config: Mapping, result, label: str = "", code_version: int = BASE_CODE_VERSION,
+            **extra) -> dict:  # fmt: skip
+        """Store ``result`` for ``config``, made by code of ``code_version`` (atomically, replacing any record of it).
+
+        Raises:
+            ValueError: the record would not pass its kind's schema (so it could never be
+                reused): a bug of the code that computed it, said before anything is written.
+        """
         record = {
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
@@ -309,10 +361,14 @@ class ResultStore:
             "label": label,
             "config": _plain(config),
             **provenance(),
+            "code_version": code_version,
             "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
             **extra,
             "result": result,
         }
+        problems = record_problems(kind, json.loads(json.dumps(record)))
+        if problems:
+            raise ValueError(f"refusing to store an invalid {kind} record {label or record['key'][:16]!r}: {'; '.join(problems)}")
         old = self._find(kind, config)
         path = write_json_atomic(self.path(kind, config, label), record)
         if old is not None and old != path:
@@ -320,29 +376,49 @@ class ResultStore:
         self._absent.get(kind, set()).discard(config_key(config))
         return record
 
-    def get_or_compute(self, kind: str, config: Mapping, compute: Callable[[], object], label: str = ""):
-        """The stored result of ``config``, computed and stored first when missing."""
-        found = self.get(kind, config)
+    def get_or_compute(self, kind: str, config: Mapping, compute: Callable[[], object], label: str = "",
+                       code_version: int = BASE_CODE_VERSION):  # fmt: skip
+        """The stored result of ``config``, computed and stored first when missing (or invalid, or of another code version)."""
+        found = self.get(kind, config, code_version)
         if found is not None:
             return found
         result = compute()
-        self.put(kind, config, result, label)
+        self.put(kind, config, result, label, code_version)
         return result
 
+    def commits(self) -> dict[str, dict[str | None, int]]:
+        """Per kind: how many of the records this store served each ``git_commit`` made (None: no commit known).
+
+        Examples:
+            >>> import tempfile
+            >>> from mdrc_rl.runs.records import example_result
+            >>> store = ResultStore(tempfile.mkdtemp())
+            >>> _ = store.put("episode", {"seed": 0}, example_result("episode"))
+            >>> _ = store.get("episode", {"seed": 0})
+            >>> sum(store.commits()["episode"].values())
+            1
+        """
+        out: dict[str, dict[str | None, int]] = {}
+        for kind, used in sorted(self._used.items()):
+            for commit in used.values():
+                out.setdefault(kind, {})[commit] = out.setdefault(kind, {}).get(commit, 0) + 1
+        return out
+
     # -------------------------------------------------------------- artefacts
-    def artefact(self, kind: str, config: Mapping) -> Path | None:
-        """The artefact (a ``.pt`` file or a folder) of ``config`` if its record exists and its bytes match."""
-        data = self.record(kind, config)
+    def artefact(self, kind: str, config: Mapping, code_version: int = BASE_CODE_VERSION) -> Path | None:
+        """The artefact (a ``.pt`` file or a folder) of ``config`` if its record is valid and its bytes match."""
+        data = self.record(kind, config, code_version)
         if data is None:
             return None
         path = artefact_path(self._find(kind, config))
         if path is None or artefact_sha256(path) != data.get("artefact_sha256"):
             self._looked_up(kind, config, False)
+            self._used.get(kind, {}).pop(config_key(config), None)
             return None
         return path
 
     def put_artefact(self, kind: str, config: Mapping, write: Callable[[Path], Path], label: str = "", summary=None,
-                     folder: bool = False) -> Path:  # fmt: skip
+                     folder: bool = False, code_version: int = BASE_CODE_VERSION) -> Path:  # fmt: skip
         """Write an artefact with ``write(path)``, then its record; return its path.
 
         A file (``<label>--<key>.pt``): ``write`` writes it atomically. A folder
@@ -367,8 +443,33 @@ class ResultStore:
             write(path)
         if old is not None and old != path:
             _remove(old)
-        self.put(kind, config, summary or {}, label, artefact_sha256=artefact_sha256(path))
+        self.put(kind, config, summary or {}, label, code_version, artefact_sha256=artefact_sha256(path))
         return path
+
+
+def read_record(path: str | Path, kind: str) -> dict | None:
+    """The record in the file ``path`` if it is valid for ``kind``; else None, with a :class:`RecordWarning` saying why.
+
+    Never raises for what the file holds: an unreadable, oversized, non-JSON or
+    schema-breaking record (:func:`mdrc_rl.runs.records.record_problems`), or one whose
+    ``key`` is not its ``config``'s, is reported by path and treated as missing.
+    """
+    path = Path(path)
+    try:
+        if path.stat().st_size > MAX_RECORD_BYTES:
+            problems = [f"the file is over {MAX_RECORD_BYTES} bytes"]
+        else:
+            data = json.loads(path.read_bytes().decode("utf-8"))
+            problems = record_problems(kind, data)
+            if not problems and data["key"] != config_key(data["config"]):
+                problems = [f"key {data['key'][:16]}... is not the key of its config ({config_key(data['config'])[:16]}...)"]
+    except (OSError, ValueError, TypeError, RecursionError) as err:  # unreadable, not UTF-8, not JSON, NaN in config
+        problems = [f"unreadable ({type(err).__name__}: {err})"]
+    if problems:
+        warnings.warn(f"{path}: invalid {kind} record, not reused (computed again): {'; '.join(problems)}", RecordWarning,
+                      stacklevel=5)  # fmt: skip
+        return None
+    return data
 
 
 def artefact_path(record: Path) -> Path | None:
@@ -379,7 +480,7 @@ def artefact_path(record: Path) -> Path | None:
 
 def artefact_sha256(path: Path) -> str:
     """The sha256 a record holds for its artefact: of the file's bytes, or :func:`folder_sha256`."""
-    return folder_sha256(path) if path.is_dir() else file_sha256(str(path), path.stat().st_mtime_ns)
+    return folder_sha256(path) if path.is_dir() else file_sha256(path)
 
 
 def _replace_folder(path: Path, write: Callable[[Path], object]) -> None:

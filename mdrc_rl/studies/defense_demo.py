@@ -87,7 +87,7 @@ def run_demo(cfg, command: str = "mdrc defense-demo") -> str:
     from omegaconf import OmegaConf
 
     from mdrc_rl.diffusion.checkpoint import recovery_path
-    from mdrc_rl.runs.grid import episode_config, episode_label, run_config
+    from mdrc_rl.runs.grid import CODE_VERSION, episode_config, episode_label, run_config
     from mdrc_rl.runs.store import ResultStore
     from mdrc_rl.trainers.recovery_run import train_recovery
 
@@ -107,7 +107,7 @@ def run_demo(cfg, command: str = "mdrc defense-demo") -> str:
                               (f"{describe_attack(attack)} + {defense['name'].upper()}", attack, defense, recorder)):  # fmt: skip
         config = episode_config(c["scenario"], controller, seed, a, d, c["env"])
         result = run_config(config, progress=progress, on_step=hook)
-        store.put("episode", config, result, episode_label(config))
+        store.put("episode", config, result, episode_label(config), CODE_VERSION)
         runs.append((label, result))
 
     traces = recorder.stacked()

@@ -153,12 +153,14 @@ def largest_gap(pairs: list[tuple[str, float, float]]) -> tuple[str, float] | No
 def _training_cost(models: dict[str, str]) -> list[list[str]]:
     """A row per model: its file and its training time (the store's record, else the checkpoint's provenance)."""
     from mdrc_rl.diffusion.checkpoint import read_recovery, recovery_path
+    from mdrc_rl.runs.store import read_record
 
     rows = []
     for label, model in models.items():
         path = recovery_path(model)
         record = path.with_suffix(".json")
-        seconds = json.loads(record.read_text()).get("result", {}).get("train_seconds") if record.is_file() else None
+        data = read_record(record, "recovery_model") if record.is_file() else None  # an invalid record is reported
+        seconds = data["result"].get("train_seconds") if data is not None else None
         if seconds is None and path.is_file():
             seconds = read_recovery(path).get("extra", {}).get("train_seconds")
         rows.append([label, f"`{path.name}`", f"{seconds:.0f} s" if seconds else "not recorded"])

@@ -43,7 +43,7 @@ def run_meta_demo(cfg, command: str = "mdrc demo") -> str:
 
     from mdrc_rl.collectors.collect import collect
     from mdrc_rl.configs import option_from_spec
-    from mdrc_rl.runs.grid import episode_config, episode_label, run_config
+    from mdrc_rl.runs.grid import CODE_VERSION, episode_config, episode_label, run_config
     from mdrc_rl.runs.store import ResultStore
     from mdrc_rl.scenarios.load import scenario_label
     from mdrc_rl.studies.attacks_report import describe
@@ -84,10 +84,10 @@ def run_meta_demo(cfg, command: str = "mdrc demo") -> str:
         defense = None if model is None else option_from_spec("defense", f"mdrc:model={model}")
         config = episode_config(target, CONTROLLER, c["seed"], attack, defense, c["env"])
         recorder = TraceRecorder() if (traces is None and model == str(adapted) and attack and attack["name"] == "gaussian") else None
-        result = store.get("episode", config) if recorder is None else None
+        result = store.get("episode", config, CODE_VERSION) if recorder is None else None
         if result is None:
             result = run_config(config, progress=c["progress"], on_step=recorder)
-            store.put("episode", config, result, episode_label(config))
+            store.put("episode", config, result, episode_label(config), CODE_VERSION)
         if recorder is not None:
             traces = (recorder.stacked(), result)
         rows.append({"attack": "clean" if attack is None else describe(attack), "defense": label or "none",

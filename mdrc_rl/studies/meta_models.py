@@ -22,6 +22,9 @@ from mdrc_rl.runs.store import ResultStore, checkpoint_sha256
 from mdrc_rl.scenarios.load import scenario_label
 
 KIND = "recovery_model"
+#: The code version of a trained model (the trainers' outputs): bump it in the change that alters them,
+#: so the store computes the records older code made again instead of reusing them (``runs/store.py``).
+CODE_VERSION = 1
 #: Controller of every recording the study trains on (clean, one episode per seed).
 RECORDED_BY = "advanced_max_pressure"
 
@@ -44,14 +47,14 @@ def train_artefact(store: ResultStore, key: dict, label: str, fit, train: bool =
     """The artefact of ``key``, trained with ``fit() -> (model, extra)`` when missing (unless ``train=False``)."""
     from mdrc_rl.diffusion.checkpoint import save_recovery
 
-    found = store.artefact(KIND, key)
+    found = store.artefact(KIND, key, CODE_VERSION)
     if found is not None:
         return found
     if not train:
         raise ValueError(f"model {label!r} is not in the model store {store.root}; run without render_only to train it")
     model, extra = fit()
     return store.put_artefact(KIND, key, lambda p: save_recovery(model, p, extra), label,
-                              {"train_seconds": extra.get("train_seconds")})  # fmt: skip
+                              {"train_seconds": extra.get("train_seconds")}, code_version=CODE_VERSION)  # fmt: skip
 
 
 def meta_model(store: ResultStore, method: str, sources: list, seed: int, config_kwargs: dict, progress: bool = True,

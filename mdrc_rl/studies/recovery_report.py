@@ -40,6 +40,10 @@ from mdrc_rl.studies.prose import phrase, prose
 from mdrc_rl.transforms import attack_label, make_attack
 
 FIDELITY = "fidelity"
+#: The code version of a fidelity run's results (``fidelity_run``: the replay, attacks, defenses):
+#: bump it in the change that alters them, so the store computes the records older code made again
+#: instead of reusing them (``runs/store.py``).
+FIDELITY_CODE_VERSION = 1
 #: The change that makes a defense spec blind: MDRC estimates the noise std instead of being told it.
 BLIND = "noise_std=estimate"
 
@@ -142,13 +146,14 @@ def run_fidelity(store: ResultStore, scenarios, attack_specs, defenses: Mapping[
         attack, defense = option_from_spec("attack", spec), defense_identity(option_from_spec("defense", d_spec))
         rec = recording_config(scenario, recorded_by, [recorded_seed], episode_seconds=episode_seconds)
         config = {"kind": FIDELITY, "recording": rec, "episode": 0, "attack": attack, "defense": defense, "seed": 0}
-        result = store.get(FIDELITY, config)
+        result = store.get(FIDELITY, config, FIDELITY_CODE_VERSION)
         if result is None and compute:
             if scenario not in recordings:  # read (or collect) each city's recording once
                 recordings[scenario] = load_training_data(recording(store, rec, progress))
             plain = {k: v for k, v in defense.items() if k != "checkpoint_sha256"}
             result = fidelity_run(recordings[scenario], attack, plain)
-            store.put(FIDELITY, config, result, f"{scenario_label(scenario)}__{attack_label(attack)}__{defense['name']}")
+            label = f"{scenario_label(scenario)}__{attack_label(attack)}__{defense['name']}"
+            store.put(FIDELITY, config, result, label, FIDELITY_CODE_VERSION)
         if result is not None:
             out[(scenario_label(scenario), canonical(attack), canonical(defense))] = result
     return out
