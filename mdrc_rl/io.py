@@ -1,9 +1,13 @@
-"""Atomic file writes and safe loads: a crash never leaves a half-written result.
+"""Atomic file writes, safe loads and safe names: a crash never leaves a half-written result.
 
 Every write goes to a temporary file in the target's directory, is flushed to disk, given
 the permissions a plain ``open()`` would give (``0o666`` minus the umask; the temporary
 file itself is private) and moved over the target with ``os.replace``. If anything fails
 on the way, the temporary file is removed and the old file is left as it was.
+
+A name a user gives that becomes part of a path (a run's ``--name``, a city's label, a
+shipped model's or controller's name) goes through :func:`safe_name` first: one file-name
+component, so it can never reach outside the folder it is joined to.
 
 Examples:
     >>> import tempfile, pathlib, torch
@@ -22,6 +26,9 @@ import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import BinaryIO
+
+#: The longest name :func:`safe_name` accepts (file systems allow 255 bytes; labels and suffixes are added).
+MAX_NAME = 120
 
 
 def current_umask() -> int:
@@ -109,3 +116,41 @@ def load_plain(path: str | Path, fmt: str, what: str) -> dict:
     if not isinstance(data, dict) or data.get("format") != fmt:
         raise ValueError(f"{path} is not an mdrc_rl {what} (format {fmt!r} expected)")
     return data
+
+
+def safe_name(value, option: str) -> str:
+    """``value`` if it is one safe file-name component, for the option ``option``.
+
+    A name that becomes part of a path under a chosen folder must stay in that folder: no
+    ``/`` or ``\\``, no NUL or other control character, not empty, at most :data:`MAX_NAME`
+    characters, and no leading ``.`` (so neither ``..`` nor a hidden name, such as the
+    ``.tmp-*`` folders of writes in progress).
+
+    Args:
+        value: The name as given.
+        option: The option that gave it, for the message (``"--name"``, ``"scenario"``).
+
+    Returns:
+        ``value``, unchanged.
+
+    Raises:
+        TypeError: ``value`` is not a string.
+        ValueError: ``value`` is not a safe file-name component (the message names
+            ``option``, the value and what is allowed).
+
+    Examples:
+        >>> safe_name("meta_jinan+hangzhou", "--name")
+        'meta_jinan+hangzhou'
+        >>> safe_name("../../evil", "--name")
+        Traceback (most recent call last):
+        ...
+        ValueError: --name must be a plain file name (1 to 120 characters, no '/', '\\', NUL or control characters, not starting with '.'), got '../../evil'
+    """
+    if not isinstance(value, str):
+        raise TypeError(f"{option} must be a string (a plain file name), got {type(value).__name__}: {value!r}")
+    bad = (not value or len(value) > MAX_NAME or value.startswith(".") or "/" in value or "\\" in value
+           or any(ord(c) < 32 or ord(c) == 127 for c in value))  # fmt: skip
+    if bad:
+        raise ValueError(f"{option} must be a plain file name (1 to {MAX_NAME} characters, no '/', '\\', NUL or "
+                         f"control characters, not starting with '.'), got {value!r}")  # fmt: skip
+    return value

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from mdrc_rl.configs.groups import LEARNED_CONTROLLERS
+from mdrc_rl.io import safe_name
 
 #: Samples (decisions) per simulated minute: one decision every 15 s.
 SAMPLE_SECONDS = 15
@@ -166,11 +167,12 @@ class RecoveryTrainConfig(DenoiserSettings):
     out_dir: str = "runs/recovery"
     """Checkpoints and logs go to out_dir/<name>/."""
     name: str = "jinan_2"
-    """Run name (the city by default)."""
+    """Run name (the city by default): a plain file name (no '/', not starting with '.')."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
         check_int(self, "epochs", 1, 100_000)
+        safe_name(self.name, "name")  # out_dir/<name>/ must stay in out_dir
         if not 0.0 <= float(self.ema_decay) < 1.0:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
 
@@ -239,11 +241,12 @@ class ReptileConfig(DenoiserSettings):
     out_dir: str = "runs/meta"
     """Checkpoints and logs go to out_dir/<name>/."""
     name: str = "meta"
-    """Run name."""
+    """Run name: a plain file name (no '/', not starting with '.')."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
         check_int(self, "meta_epochs", 1, 100_000)
+        safe_name(self.name, "name")  # out_dir/<name>/ and the shipped mdrc__<name>.pt must stay in their folders
         if self.inner_steps is not None:
             check_int(self, "inner_steps", 1, 10_000_000)
         if not 0.0 < float(self.meta_step) <= 1.0:

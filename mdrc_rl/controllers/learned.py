@@ -37,6 +37,7 @@ from mdrc_rl import keys
 from mdrc_rl.checkpoint_checks import check_keys, check_size, load_weights, read_checkpoint_file
 from mdrc_rl.controllers.colight import CoLightQNet, nearest_neighbours
 from mdrc_rl.controllers.mplight import FRAPQNet
+from mdrc_rl.io import safe_name
 from mdrc_rl.layout import MAX_PHASES, N_CHANNELS, phase_channels
 
 FORMAT = "mdrc_rl.controller"
@@ -318,8 +319,12 @@ def transfer_q_network(data: dict, env, source: str = "controller checkpoint") -
 
 
 def shipped_checkpoint(controller: str, scenario: str) -> Path:
-    """Path of the checkpoint shipped in the package for a controller and scenario."""
-    return CHECKPOINT_DIR / f"{controller}__{scenario}.pt"
+    """Path of the checkpoint shipped in the package for a controller and scenario.
+
+    Raises:
+        ValueError: either is not a plain file name (the file would lie outside the package).
+    """
+    return CHECKPOINT_DIR / f"{safe_name(controller, 'controller')}__{safe_name(scenario, 'scenario')}.pt"
 
 
 def transfer_checkpoint(name: str, transfer_from: str | Path) -> Path:
@@ -331,8 +336,11 @@ def transfer_checkpoint(name: str, transfer_from: str | Path) -> Path:
     """
     if Path(transfer_from).is_file():
         return Path(transfer_from)
-    path = shipped_checkpoint(name, str(transfer_from))
-    if not path.is_file():
+    try:
+        path = shipped_checkpoint(name, str(transfer_from))
+    except ValueError:  # a missing file's path, not a city's name
+        path = None
+    if path is None or not path.is_file():
         raise ValueError(
             f"transfer_from={str(transfer_from)!r} is neither a checkpoint file nor a city with a "
             f"shipped {name} checkpoint; shipped for: {_shipped_cities(name)}"

@@ -30,7 +30,7 @@ from mdrc_rl.checkpoint_checks import check_size, load_weights, read_checkpoint_
 from mdrc_rl.diffusion.denoiser import ConditionalDenoiser, check_denoiser_settings
 from mdrc_rl.diffusion.recovery import DiffusionRecovery
 from mdrc_rl.diffusion.schedules import SCHEDULES
-from mdrc_rl.io import torch_save_atomic
+from mdrc_rl.io import safe_name, torch_save_atomic
 
 FORMAT = "mdrc_rl.recovery"
 FORMAT_VERSION = 1
@@ -50,8 +50,12 @@ RECOVERY_CHECKPOINT_DIR = Path(str(resources.files("mdrc_rl.diffusion") / "check
 
 
 def shipped_recovery(scenario: str) -> Path:
-    """Where the shipped recovery model trained on ``scenario`` lives (it may not exist)."""
-    return RECOVERY_CHECKPOINT_DIR / f"mdrc__{scenario}.pt"
+    """Where the shipped recovery model trained on ``scenario`` lives (it may not exist).
+
+    Raises:
+        ValueError: ``scenario`` is not a plain file name (it would lie outside the package).
+    """
+    return RECOVERY_CHECKPOINT_DIR / f"mdrc__{safe_name(scenario, 'the shipped model name')}.pt"
 
 
 def recovery_path(model: str) -> Path:
@@ -66,7 +70,10 @@ def recovery_path(model: str) -> Path:
     candidate = Path(model)
     if candidate.suffix == ".pt" or candidate.exists():
         return candidate
-    return shipped_recovery(model)
+    try:
+        return shipped_recovery(model)
+    except ValueError:  # a path, not a name: the loader says that nothing is there
+        return candidate
 
 
 def recovery_dict(model: DiffusionRecovery, extra: dict | None = None) -> dict:

@@ -23,6 +23,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from pathlib import Path
 
+from mdrc_rl.io import safe_name
 from mdrc_rl.scenarios.build import build_scenario
 from mdrc_rl.scenarios.built import BuiltScenario
 from mdrc_rl.scenarios.files import is_scenario_file, scenario_from_files, scenario_name
@@ -83,7 +84,8 @@ def scenario_label(scenario) -> str:
     if isinstance(scenario, BuiltScenario):
         return scenario.name
     name = str(scenario["name"] if isinstance(scenario, Mapping) else scenario)
-    return scenario_name(name) if is_scenario_file(name) else name
+    # The label names folders and files (out_dir/<city>/, a buffer, a shipped model): one plain file name.
+    return safe_name(scenario_name(name) if is_scenario_file(name) else name, "scenario")
 
 
 def scenario_setting(scenario: Mapping):

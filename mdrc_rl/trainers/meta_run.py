@@ -17,6 +17,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from mdrc_rl.collectors.buffers import load_training_data
+from mdrc_rl.io import safe_name
 from mdrc_rl.runs.config import load_config
 from mdrc_rl.scenarios.load import scenario_label, scenario_setting
 from mdrc_rl.trainers.fewshot import FewShotConfig, FewShotFinetuner
@@ -50,6 +51,7 @@ def meta_train(cfg: DictConfig | Sequence[str]) -> dict:
     from mdrc_rl.diffusion.checkpoint import save_recovery, shipped_recovery
 
     raw = _split(cfg, "meta_train")
+    safe_name(raw["name"], "name")  # before any data is collected: out_dir/<name>/ must stay in out_dir
     resume, ship = bool(raw.pop("resume")), bool(raw.pop("ship"))
     where = {k: raw.pop(k) for k in ("buffers", "store", "collect_controller", "collect_seeds")}
     sources, held_out = list(raw.pop("sources")), raw.pop("held_out")
