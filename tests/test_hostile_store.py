@@ -202,3 +202,21 @@ def test_a_model_rewritten_with_its_old_mtime_gets_another_key(tmp_path):
     small_checkpoint(model, seed=1)
     os.utime(model, ns=(stat.st_atime_ns, stat.st_mtime_ns))
     assert config_key(grid.episode_config("grid2x2", "fixed_time", 0, defense=defense)) != first
+
+
+def test_store_provenance_lists_code_versions_commits_and_invalid_records(tmp_path, capsys):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("store_provenance", ROOT / "scripts/store_provenance.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    store, path = _stored(tmp_path)
+    _edit(path, lambda d: d.update(git_commit="abc123"))
+    store.put("episode", {"seed": 5}, example_result("episode"), code_version=2)
+    _edit(store._find("episode", {"seed": 5}), lambda d: d.update(git_commit=None))
+    (tmp_path / "episode" / "junk--0123456789abcdef.json").write_text("[]")
+    with pytest.warns(RecordWarning, match="junk--0123456789abcdef.json: invalid episode record"):
+        assert script.main([str(tmp_path)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0] == f"{tmp_path}/episode: 3 records, 1 invalid"
+    assert sorted(out[1:]) == ["       1  code version 1  commit abc123", "       1  code version 2  commit unknown"]

@@ -101,3 +101,11 @@ def test_store_labels_and_kinds_stay_in_the_store(tmp_path):
     assert [p.parent for p in (tmp_path / "store").rglob("*.json")] == [tmp_path / "store" / "episode"]
     with pytest.raises(ValueError, match="a record kind is lower-case letters"):
         store.path("../episode", {"seed": 0})
+
+
+def test_a_csv_log_name_stays_in_the_log_folder(tmp_path):
+    from mdrc_rl.trainers.loggers import make_logger
+
+    with pytest.raises(ValueError, match="the run's log name must be a plain file name"):
+        make_logger("csv", "meta_../../evil", tmp_path / "logs")
+    assert not (tmp_path / "logs").exists()

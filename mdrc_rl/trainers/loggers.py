@@ -21,6 +21,8 @@ import re
 from collections.abc import Mapping
 from pathlib import Path
 
+from mdrc_rl.io import safe_name
+
 LOGGERS = ("wandb", "csv", "none")
 
 
@@ -43,6 +45,7 @@ def make_logger(kind: str, exp_name: str, log_dir: str | Path, run_id: str | Non
         raise ValueError(f"unknown logger {kind!r}; expected one of {LOGGERS}")
     if kind == "none":
         return None
+    safe_name(exp_name, "the run's log name")  # a CSV logger writes log_dir/<exp_name>/
     log_dir = Path(log_dir)
     log_dir.mkdir(parents=True, exist_ok=True)
     if kind == "csv":
