@@ -9,3 +9,7 @@ Examples:
 MAX_EPISODE_SECONDS = 7 * 24 * 3600
 #: SUMO's ``--seed`` is a signed 32-bit integer.
 MAX_SEED = 2**31 - 1
+#: Most vehicles one city's demand may plan to depart within one episode (vehicles, trips and
+#: flows, a random flow by its expected count): far above any bundled city's (a few
+#: thousand an hour) and small enough for the plan to fit in memory (a row is ~0.3 KB).
+MAX_DEPARTURES_PER_EPISODE = 1_000_000

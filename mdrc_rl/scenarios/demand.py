@@ -15,6 +15,12 @@ files exactly as SUMO expands them:
   vClass) and the env adds each of their vehicles to the plan when SUMO creates it, at its
   departure step.
 
+Only the departures within the episode are listed (a flow's first one in it is found by
+bisection, not by counting up), and at most
+:data:`~mdrc_rl.limits.MAX_DEPARTURES_PER_EPISODE` of them over all the files, a random
+flow counted by its expected number: a flow that plans more is refused, named, before any
+departure is listed.
+
 Persons and containers are not vehicles and are skipped. vClasses come from the
 ``<vType>`` of each element (``passenger`` where none is set; a ``<vTypeDistribution>``
 takes its members' vClass when they share one).
@@ -40,6 +46,8 @@ import xml.etree.ElementTree as ET
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from mdrc_rl.limits import MAX_DEPARTURES_PER_EPISODE
 
 #: SUMO's vClass when a vType sets none.
 DEFAULT_VCLASS = "passenger"
@@ -77,13 +85,45 @@ def _text(value: float) -> str:
     return str(int(value)) if float(value).is_integer() else repr(round(value, 6))
 
 
-def _flow_departures(flow: ET.Element, where: str) -> list[float] | None:
-    """Departure times of a deterministic flow, or None for a random one."""
+def _first_at_least(begin: float, period: float, x: float) -> int:
+    """The first ``i >= 0`` with ``begin + i * period >= x`` (``period`` > 0, finite).
+
+    A bisection on the very expression of the expansion, so the index is the one counting
+    up from 0 would reach, without listing the departures before it.
+    """
+    if begin >= x:
+        return 0
+    high = max(1, math.ceil((x - begin) / period))
+    while begin + high * period < x:
+        high *= 2
+    low = 0
+    while low < high:
+        mid = (low + high) // 2
+        if begin + mid * period >= x:
+            high = mid
+        else:
+            low = mid + 1
+    return low
+
+
+@dataclass(frozen=True)
+class _Flow:
+    """A ``<flow>``'s timing: vehicle ``i < count`` departs at ``begin + i * period`` while before ``end``."""
+
+    begin: float
+    end: float
+    count: int | None
+    period: float | None
+    """None: a random flow (``probability``, ``exp(...)``, ``normc(...)``)."""
+    rate: float = 0.0
+    """A random flow's mean vehicles per second."""
+
+
+def _flow(flow: ET.Element, where: str) -> _Flow:
     fid = flow.get("id")
     begin = _seconds(flow.get("begin", "0"), f"flow {fid!r} begin", where)
     end = _seconds(flow.get("end", str(FLOW_DEFAULT_END)), f"flow {fid!r} end", where)
-    number = flow.get("number")
-    count = None
+    number, count = flow.get("number"), None
     if number is not None:
         try:
             count = int(number)
@@ -91,9 +131,14 @@ def _flow_departures(flow: ET.Element, where: str) -> list[float] | None:
             raise ValueError(f"{where}: flow {fid!r} has number {number!r}; expected an integer") from None
         if count < 0:
             raise ValueError(f"{where}: flow {fid!r} has a negative number {count}")
-    period_text, vph = flow.get("period"), flow.get("vehsPerHour")
-    if flow.get("probability") is not None or (period_text or "").startswith(("exp(", "normc(")):
-        return None
+    period_text, vph, probability = flow.get("period"), flow.get("vehsPerHour"), flow.get("probability")
+    if probability is not None:
+        return _Flow(begin, end, count, None, _rate(probability, f"flow {fid!r} probability", where))
+    if (period_text or "").startswith(("exp(", "normc(")):
+        # exp(r): r vehicles a second on average; normc(mean, ...): one every mean seconds
+        first = period_text[period_text.index("(") + 1 :].rstrip(")").split(",")[0]
+        value = _rate(first, f"flow {fid!r} period {period_text!r}", where)
+        return _Flow(begin, end, count, None, value if period_text.startswith("exp(") else 1.0 / max(value, 1e-300))
     if period_text is not None:
         period = _seconds(period_text, f"flow {fid!r} period", where)
     elif vph is not None:
@@ -108,12 +153,40 @@ def _flow_departures(flow: ET.Element, where: str) -> list[float] | None:
         )
     if period <= 0:
         raise ValueError(f"{where}: flow {fid!r} has a period of {period} s; expected more than 0")
-    times = []
-    i = 0
-    while (count is None or i < count) and begin + i * period < end:
-        times.append(begin + i * period)
-        i += 1
-    return times
+    return _Flow(begin, end, count, period)
+
+
+def _rate(text: str, what: str, where: str) -> float:
+    value = _seconds(text, what, where)
+    if value < 0:
+        raise ValueError(f"{where}: {what} is {text!r}; expected a number >= 0")
+    return value
+
+
+def _departing(flow: _Flow, begin: float, end: float) -> range:
+    """The indices of a deterministic flow's vehicles departing within ``[begin, end)``, none listed."""
+    if math.isinf(flow.period) or flow.count == 0:  # begin + 0 * inf is NaN: SUMO plans no vehicle
+        return range(0)
+    stop = _first_at_least(flow.begin, flow.period, min(flow.end, end))
+    if flow.count is not None:
+        stop = min(stop, flow.count)
+    return range(min(_first_at_least(flow.begin, flow.period, begin), stop), stop)
+
+
+def _expected(flow: _Flow, begin: float, end: float) -> float:
+    """About how many vehicles a random flow creates within ``[begin, end)`` (at most ``number``)."""
+    overlap = min(flow.end, end) - max(flow.begin, begin)
+    expected = flow.rate * overlap if overlap > 0 and flow.rate > 0 else 0.0
+    return expected if flow.count is None else min(expected, float(flow.count))
+
+
+def _check_budget(planned: float, where: str, element: str) -> None:
+    if planned > MAX_DEPARTURES_PER_EPISODE:
+        raise ValueError(
+            f"{where}: {element} brings the departures planned in the episode to {planned:.6g}, above "
+            f"the limit of {MAX_DEPARTURES_PER_EPISODE:,} (mdrc_rl.limits.MAX_DEPARTURES_PER_EPISODE); "
+            "expected a lower rate or number, or a shorter episode"
+        )
 
 
 def _vclasses(roots: Sequence[ET.Element]) -> dict[str, str]:
@@ -152,6 +225,7 @@ def planned_vehicles(files: Sequence[str | Path], begin: float, end: float) -> D
     vclass = _vclasses([root for _, root in roots])
     rows: list[tuple[float, int, str, str, str]] = []
     plan = DemandPlan()
+    planned = 0.0  # departures within the episode so far; a random flow's by expectation
     for where, root in roots:
         for element in root:
             if element.tag in _NOT_VEHICLES or element.tag not in ("vehicle", "trip", "flow"):
@@ -161,20 +235,27 @@ def planned_vehicles(files: Sequence[str | Path], begin: float, end: float) -> D
             if type_id not in vclass:
                 raise ValueError(f"{where}: {element.tag} {vid!r} has unknown type {type_id!r}")
             if element.tag == "flow":
-                times = _flow_departures(element, where)
-                if times is None:
-                    flow_begin = _seconds(element.get("begin", "0"), f"flow {vid!r} begin", where)
-                    flow_end = _seconds(element.get("end", str(FLOW_DEFAULT_END)), f"flow {vid!r} end", where)
-                    if flow_begin < end and flow_end > begin:  # it can plan vehicles in the window
+                flow = _flow(element, where)
+                if flow.period is None:
+                    expected = _expected(flow, begin, end)
+                    planned += expected
+                    _check_budget(planned, where, f"random flow {vid!r} (about {expected:.6g} vehicles)")
+                    if flow.begin < end and flow.end > begin:  # it can plan vehicles in the window
                         plan.random_flows[vid] = vclass[type_id]
                     continue
-                entries = [(f"{vid}.{i}", t, _text(t)) for i, t in enumerate(times)]
-            else:
-                text = element.get("depart")
-                entries = [(vid, _seconds(text, f"vehicle {vid!r} depart", where), text)]
-            for name, depart, text in entries:
-                if begin <= depart < end:
-                    rows.append((depart, len(rows), name, text, vclass[type_id]))
+                indices = _departing(flow, begin, end)
+                planned += len(indices)
+                _check_budget(planned, where, f"flow {vid!r} ({len(indices):,} vehicles)")
+                for i in indices:
+                    depart = flow.begin + i * flow.period
+                    rows.append((depart, len(rows), f"{vid}.{i}", _text(depart), vclass[type_id]))
+                continue
+            text = element.get("depart")
+            depart = _seconds(text, f"vehicle {vid!r} depart", where)
+            if begin <= depart < end:
+                planned += 1
+                _check_budget(planned, where, f"{element.tag} {vid!r}")
+                rows.append((depart, len(rows), vid, text, vclass[type_id]))
     rows.sort(key=lambda row: (row[0], row[1]))
     plan.vehicles = [(vid, text, cls) for _, _, vid, text, cls in rows]
     return plan
