@@ -372,7 +372,7 @@ def build_parser(commands: dict[str, Command] | None = None) -> argparse.Argumen
 
 
 def parse(argv: Sequence[str]) -> tuple[Command | None, object]:
-    """The command and its composed, checked config (``None`` for ``--show-config``)."""
+    """The command and its composed, checked config (``None`` for ``--show-config``, which is checked the same way)."""
     from mdrc_rl.configs.checks import check_command
 
     argv = list(argv)
@@ -389,13 +389,13 @@ def parse(argv: Sequence[str]) -> tuple[Command | None, object]:
     both = sorted(k for k in (f.split("=", 1)[0] for f in from_flags) if k in keys)
     if both:
         raise ValueError(f"{both} given both as a flag and as key=value; give each setting once")
-    cfg = load_command_config(found.name, [*from_flags, *overrides])
-    if args.show_config:
+    cfg = check_command(found.config_name, load_command_config(found.name, [*from_flags, *overrides]))
+    if args.show_config:  # checked first: what it prints is a config the run takes
         from omegaconf import OmegaConf
 
         print(OmegaConf.to_yaml(cfg), end="")
         return None, cfg
-    return found, check_command(found.config_name, cfg)
+    return found, cfg
 
 
 def _command_line(name: str) -> str:

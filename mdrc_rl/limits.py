@@ -13,3 +13,6 @@ MAX_SEED = 2**31 - 1
 #: flows, a random flow by its expected count): far above any bundled city's (a few
 #: thousand an hour) and small enough for the plan to fit in memory (a row is ~0.3 KB).
 MAX_DEPARTURES_PER_EPISODE = 1_000_000
+#: Largest attack scale (sensor units: vehicles): far beyond any lane's count, and small enough
+#: that squared errors of float32 readings stay finite (1e30 overflowed them to inf).
+MAX_ATTACK_SCALE = 1e6

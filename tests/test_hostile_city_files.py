@@ -135,3 +135,107 @@ def test_a_city_with_a_flood_flow_is_refused_when_loaded(tmp_path, grid2x2):
     routes = _routes(tmp_path, f'<flow id="flood" begin="0" end="86400" vehsPerHour="1e9" {EDGES}/>')
     with pytest.raises(ValueError, match="flood.*MAX_DEPARTURES_PER_EPISODE"):
         scenario_from_files(tmp_path / "city.net.xml", [routes], cache_dir=tmp_path / "cache")
+
+
+# ------------------------------------------------------------------------------- 9: what the CLI says
+def _mdrc(capsys, *argv: str) -> tuple[int, str]:
+    """``mdrc`` in this process: its exit code and stderr (which must hold no traceback)."""
+    from mdrc_rl.cli import main
+
+    code = main(list(argv))
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    return code, err
+
+
+@pytest.fixture()
+def net_city(tmp_path, grid2x2):
+    """A function making ``<folder>/city.sumocfg`` over grid2x2's demand with the network text given."""
+
+    def make(folder: str, net_text: str | None = None, routes_name: str = "v.rou.xml") -> Path:
+        where = tmp_path / folder
+        where.mkdir(parents=True)
+        if net_text is None:
+            shutil.copy(grid2x2.net_file, where / "city.net.xml")
+        else:
+            (where / "city.net.xml").write_text(net_text)
+        shutil.copy(grid2x2.route_file, where / routes_name)
+        (where / "city.sumocfg").write_text(
+            f'<configuration><input><net-file value="city.net.xml"/><route-files value=" {routes_name} "/>'
+            '</input><time><begin value="0"/><end value="60"/></time></configuration>'
+        )
+        return where / "city.sumocfg"
+
+    return make
+
+
+@pytest.mark.parametrize(
+    ("net", "said"),
+    [
+        ("<net><edge id='x'></net>", "is not well-formed XML"),
+        ('<!DOCTYPE net [<!ENTITY e SYSTEM "/etc/hostname">]><net>&e;</net>', "declares a DTD"),
+        ('<!DOCTYPE net SYSTEM "http://example.invalid/net.dtd"><net/>', "declares a DTD"),
+        ("<routes/>", "has root element <routes>; expected <net>"),
+    ],
+)
+def test_a_broken_network_is_a_clear_refusal(capsys, net_city, net, said):
+    cfg = net_city("bad", net)
+    code, err = _mdrc(capsys, "simulate", "--scenario", str(cfg), "--quiet")
+    assert code == 2 and said in err and str(cfg.parent / "city.net.xml") in err
+
+
+def test_a_network_sumo_refuses_exits_2_naming_the_files(capsys, net_city):
+    net = ('<net version="1.20"><edge id="x" from="a" to="b" priority="1">'
+           '<lane id="x_0" index="0" speed="1" length="10" shape="0,0 10,0"/></edge></net>')  # fmt: skip
+    cfg = net_city("sumo_refuses", net)
+    code, err = _mdrc(capsys, "simulate", "--scenario", str(cfg), "--quiet")
+    assert code == 2 and "Unknown from-node 'a'" in err and "city.net.xml" in err
+
+
+def test_a_non_ascii_path_with_spaces_and_a_route_file_with_a_space(capsys, net_city):
+    # Hydra's grammar took neither 'ü' nor a space unquoted; SUMO splits file lists at commas only.
+    cfg = net_city("ü city/it's", routes_name="my routes.rou.xml")
+    from mdrc_rl.scenarios.files import read_sumocfg
+
+    assert [p.name for p in read_sumocfg(cfg)["routes"]] == ["my routes.rou.xml"]
+    code, err = _mdrc(capsys, "simulate", "--scenario", str(cfg), "--quiet", "controller=fixed_time")
+    assert code == 0, err
+
+
+def test_a_comma_in_a_city_path_is_refused(tmp_path, net_city):
+    cfg = net_city("a,b")
+    with pytest.raises(ValueError, match="holds a comma"):
+        scenario_from_files(cfg, cache_dir=tmp_path / "cache")
+
+
+@pytest.mark.parametrize(
+    ("overrides", "said"),
+    [
+        (["attack=mask_50", "+attack.detector.recall=2.0"], "attack.detector.recall must be in [0, 1]"),
+        (["attack=mask_50", "attack.detector.recall=abc"], "'attack.detector.recall=abc'"),
+        (["attack=gaussian", "attack.detector.recall=0.5"], "attack 'gaussian' has no detector"),
+        (["attack=gaussian", "attack.scale=1e30"], "attack.scale must be a number in [0, 1e+06]"),
+        (["+defense.steps=8"], "defense 'none' takes ['name'], got unknown ['steps']"),
+    ],
+)
+@pytest.mark.parametrize("show", [True, False])
+def test_bad_attack_and_defense_values_exit_2_before_any_run_even_with_show_config(capsys, overrides, said, show):
+    argv = ["simulate", "--scenario", "grid2x2", "env.episode_seconds=60", *overrides, *(["--show-config"] if show else [])]
+    code, err = _mdrc(capsys, *argv)
+    assert code == 2 and said in err
+
+
+def test_a_detector_can_be_set_from_the_command_line(capsys):
+    from mdrc_rl.runs.config import load_config
+
+    for override in ("attack.detector.recall=0.5", "+attack.detector.recall=0.5", "attack.detector={recall:0.5}"):
+        cfg = load_config("simulate", ["attack=mask_50", override])
+        assert dict(cfg.attack.detector) == {"recall": 0.5, "precision": 1.0}, override
+    assert load_config("simulate", ["attack=mask_50"]).attack.detector is None
+
+
+def test_an_attack_scale_past_the_limit_is_refused_by_the_attack_too():
+    from mdrc_rl.transforms.attacks import make_attack
+
+    with pytest.raises(ValueError, match=r"attack scale must be a number in \[0, 1e\+06\]"):
+        make_attack({"name": "gaussian", "scale": 1e30}, seed=0)

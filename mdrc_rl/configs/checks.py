@@ -16,7 +16,8 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
-from mdrc_rl.limits import MAX_EPISODE_SECONDS, MAX_SEED
+from mdrc_rl.configs import resolve_option
+from mdrc_rl.limits import MAX_ATTACK_SCALE, MAX_EPISODE_SECONDS, MAX_SEED
 
 _OUTPUT_FILES = ("out", "report")
 _OUTPUT_DIRS = ("store", "figures_dir", "out_dir")
@@ -44,6 +45,28 @@ def check_env(env) -> None:
         raise ValueError("env.features must name at least one feature")
 
 
+def check_groups(cfg: DictConfig) -> None:
+    """The ``attack`` and ``defense`` options as the run builds them: their fields, types and ranges.
+
+    Checked here as well as where the objects are built, so ``--show-config`` refuses what
+    the run would (``+defense.steps=8`` with no defense, ``attack.scale=1e30``).
+    """
+    for group in ("attack", "defense"):
+        if group not in cfg or not isinstance(cfg[group], DictConfig):
+            continue
+        resolved = resolve_option(group, cfg[group])
+        if group != "attack":
+            continue
+        scale = resolved.get("scale")
+        if scale is not None and not 0 <= scale <= MAX_ATTACK_SCALE:
+            raise ValueError(f"attack.scale must be a number in [0, {MAX_ATTACK_SCALE:g}] (sensor units), got {scale:g}")
+        detector = resolved.get("detector") or {}
+        if not 0 <= detector.get("recall", 1.0) <= 1:
+            raise ValueError(f"attack.detector.recall must be in [0, 1] (a share of failed channels), got {detector['recall']}")
+        if not 0 < detector.get("precision", 1.0) <= 1:
+            raise ValueError(f"attack.detector.precision must be in (0, 1], got {detector['precision']}")
+
+
 def check_writable(key: str, path: str | None, directory: bool = False) -> None:
     """``path`` (a file, or a directory) can be written: checked before a long run, not after."""
     if path is None:
@@ -69,6 +92,7 @@ def check_command(command: str, cfg: DictConfig) -> DictConfig:
     """Every check that applies to the command's config; returns it unchanged."""
     if "env" in cfg:
         check_env(cfg.env)
+    check_groups(cfg)
     for key in ("seed", "recording_seed"):
         if key in cfg:
             check_seed(key, cfg[key])

@@ -2,7 +2,7 @@
 
 from mdrc_rl.envs.features import DEFAULT_FEATURES, FEATURES
 from mdrc_rl.envs.metrics import EpisodeMetrics
-from mdrc_rl.envs.simulation import SumoError, active_simulation
+from mdrc_rl.envs.simulation import SumoError, SumoInputError, active_simulation
 from mdrc_rl.envs.traffic_signal_env import TrafficSignalEnv
 from mdrc_rl.layout import CHANNEL_NAMES, PHASES_4, PHASES_8
 
@@ -14,6 +14,7 @@ __all__ = [
     "PHASES_8",
     "EpisodeMetrics",
     "SumoError",
+    "SumoInputError",
     "TrafficSignalEnv",
     "active_simulation",
 ]

@@ -24,6 +24,13 @@ class SumoError(RuntimeError):
     """SUMO refused to start or failed during a step; the message is SUMO's."""
 
 
+class SumoInputError(SumoError, ValueError):
+    """SUMO refused the input files before the simulation began: bad input, so also a ValueError.
+
+    The ``mdrc`` command then exits 2 with SUMO's message (it names the file and line).
+    """
+
+
 def _libsumo():
     # SUMO_HOME is taken from the eclipse-sumo package so nothing has to be set by hand.
     if "SUMO_HOME" not in os.environ:
@@ -63,12 +70,13 @@ def preflight(args: Sequence[str], inputs: Sequence[str | Path]) -> None:
     files is checked once per process.
 
     Raises:
-        SumoError: SUMO reported an error or crashed; the message is SUMO's.
+        SumoInputError: SUMO reported an error or crashed loading the inputs; the message is
+            SUMO's (for a crash, with the files that are not well-formed XML).
     """
     try:
         key = tuple((str(p), os.stat(p).st_size, os.stat(p).st_mtime_ns) for p in inputs)
     except OSError as err:
-        raise SumoError(f"SUMO failed to start: input file missing ({err})") from err
+        raise SumoInputError(f"SUMO failed to start: input file missing ({err})") from err
     if key in _PREFLIGHT_OK:
         return
     begin = args[args.index("-b") + 1] if "-b" in args else "0"
@@ -82,7 +90,7 @@ def preflight(args: Sequence[str], inputs: Sequence[str | Path]) -> None:
             message = f"sumo crashed ({sig}) loading the inputs. " + (
                 "; ".join(reasons) or message or "no message"
             )
-        raise SumoError(f"SUMO failed to start: {message}")
+        raise SumoInputError(f"SUMO failed to start on {[str(p) for p in inputs]}: {message}")
     _PREFLIGHT_OK.add(key)
 
 

@@ -17,6 +17,7 @@ Examples:
 from __future__ import annotations
 
 import os
+import re
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -29,6 +30,7 @@ from mdrc_rl.configs.groups import (
     CONTROLLER_NAMES,
     DEFENSE_OPTIONS,
     ControllerConfig,
+    DetectorConfig,
     ScenarioConfig,
 )
 from mdrc_rl.scenarios.files import is_scenario_file
@@ -42,6 +44,10 @@ CONFIG_PATH_ENV = "MDRC_CONFIG_PATH"
 _GROUPS = {"attack": ATTACK_OPTIONS, "defense": DEFENSE_OPTIONS}
 _registered = False
 _hydra = None
+#: Keys of an option that is null by default (no detector): Hydra cannot set a field of a
+#: null node (OmegaConf asserts), so these overrides are applied after composing.
+_QUOTES = ("'", '"')
+_NULL_NODES = {"attack.detector": DetectorConfig}
 #: Command config name -> its dataclass: the library's commands, and those registered since (the studies').
 _COMMANDS: dict[str, type] = dict(COMMANDS)
 
@@ -120,6 +126,8 @@ def load_config(command: str, overrides: Sequence[str] = ()) -> DictConfig:
     if command not in command_names():
         raise ValueError(f"no config for command {command!r}; expected one of {command_names()}")
     overrides = _with_search_path([_scenario_file_override(o) for o in overrides])
+    later = [o for o in overrides if o.lstrip("+~").split("=", 1)[0].startswith(tuple(_NULL_NODES))]
+    overrides = [o for o in overrides if o not in later]
     _initialise_hydra()
     try:
         cfg = compose(config_name=command, overrides=overrides)
@@ -129,7 +137,38 @@ def load_config(command: str, overrides: Sequence[str] = ()) -> DictConfig:
         where = f"override {bad!r}" if bad else f"overrides {overrides}"
         raise ValueError(f"bad {where} of `mdrc {command.replace('_', '-')}`: {reason(err)}") from err
     OmegaConf.set_readonly(cfg, False)
+    for override in later:
+        _set_in_null_node(cfg, override, command)
     return cfg
+
+
+def _set_in_null_node(cfg: DictConfig, override: str, command: str) -> None:
+    """Apply ``[+]attack.detector.recall=0.8`` or ``attack.detector={recall: 0.8}`` (a null node made its defaults first)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    bad = f"bad override {override!r} of `mdrc {command.replace('_', '-')}`"
+    try:
+        parsed = OverridesParser.create().parse_overrides([override])[0]
+    except HydraException as err:
+        raise ValueError(f"{bad}: {reason(err)}") from err
+    key = parsed.key_or_group
+    node_key = next(k for k in _NULL_NODES if key == k or key.startswith(k + "."))
+    parent, _, field = node_key.rpartition(".")
+    owner = OmegaConf.select(cfg, parent)
+    if owner is None or field not in owner:
+        name = owner.get("name") if isinstance(owner, DictConfig) else None
+        raise ValueError(f"{bad}: {parent} {name!r} has no {field} (it applies to sensor-failure attacks)")
+    if parsed.is_delete():
+        owner[field] = None
+        return
+    try:
+        if owner[field] is None:
+            owner[field] = _NULL_NODES[node_key]()
+        OmegaConf.update(cfg, key, parsed.value(), merge=True)
+    except (OmegaConfBaseException, ValueError, TypeError) as err:
+        raise ValueError(f"{bad}: {reason(err)}; expected fields {sorted(OmegaConf.structured(_NULL_NODES[node_key]()))}") from err
 
 
 def _initialise_hydra() -> None:
@@ -151,16 +190,30 @@ def _initialise_hydra() -> None:
 
 
 def _scenario_file_override(override: str) -> str:
-    """``scenario=city.sumocfg`` means the city's files, not an option of the scenario group.
+    """``scenario=city.sumocfg`` means the city's files, not an option of the scenario group; the path is quoted.
 
     Examples:
         >>> _scenario_file_override("scenario=nets/grid.sumocfg"), _scenario_file_override("scenario=jinan_1")
-        ('scenario.name=nets/grid.sumocfg', 'scenario=jinan_1')
+        ("scenario.name='nets/grid.sumocfg'", 'scenario=jinan_1')
     """
     key, eq, value = override.partition("=")
-    if eq and key == "scenario" and is_scenario_file(value.strip("'\"")):
-        return f"scenario.name={value}"
+    if eq and key in ("scenario", "scenario.name") and is_scenario_file(value.strip("'\"")):
+        return f"scenario.name={value if value[:1] in _QUOTES else _quoted(value)}"
     return override
+
+
+def _quoted(value: str) -> str:
+    """A path as a quoted Hydra string, so any character in it (non-ASCII, spaces, ``,``) is taken as it is.
+
+    In a quoted Hydra string only a quote, the backslashes before it and those at the end
+    are escaped; ``${...}`` still resolves (``${sumo_rl:...}``).
+
+    Examples:
+        >>> print(_quoted("/tmp/ü city/a.sumocfg"), _quoted("it's.sumocfg"))
+        '/tmp/ü city/a.sumocfg' 'it\\'s.sumocfg'
+    """
+    escaped = re.sub(r"(\\*)'", lambda m: m.group(1) * 2 + "\\'", value)
+    return "'" + re.sub(r"(\\+)$", lambda m: m.group(1) * 2, escaped) + "'"
 
 
 def _with_search_path(overrides: list[str]) -> list[str]:

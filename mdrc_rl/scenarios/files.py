@@ -36,6 +36,7 @@ from pathlib import Path
 from mdrc_rl.scenarios.built import BuiltScenario, write_vehicles_csv
 from mdrc_rl.scenarios.cache import cached_build, resolve_cache_dir
 from mdrc_rl.scenarios.demand import planned_vehicles
+from mdrc_rl.scenarios.sumo_xml import check_city_xml
 
 #: Endings of the files a city can be given by.
 CONFIG_SUFFIX = ".sumocfg"
@@ -44,6 +45,8 @@ NET_SUFFIXES = (".net.xml", ".net.xml.gz")
 DEFAULT_DURATION = 3600.0
 #: Bump when the plan written for the same files changes.
 PLAN_VERSION = 1
+#: What SUMO strips around each name of a file list (``StringUtils::prune``).
+_SUMO_BLANKS = " \t\n\r"
 _READ_OPTIONS = ("net-file", "route-files", "additional-files", "begin", "end")
 # Options that only shape SUMO's outputs or GUI; ignoring them changes no result.
 _HARMLESS = ("configuration", "input", "time", "output", "report", "gui_only", "processing")
@@ -85,13 +88,12 @@ def read_sumocfg(path: str | Path) -> dict:
 
     Raises:
         ValueError: The file is not XML, names no network, names a file that does not
-            exist, or has a non-numeric begin/end.
+            exist, or has a non-numeric begin/end. File lists are split as SUMO splits
+            them: at commas, so a name may hold spaces.
     """
     path = Path(path)
-    try:
-        root = ET.parse(path).getroot()
-    except ET.ParseError as err:
-        raise ValueError(f"{path} is not well-formed XML ({err})") from None
+    check_city_xml(path, "scenario file")
+    root = ET.parse(path).getroot()
     values, ignored = {}, []
     for element in root.iter():
         if element.get("value") is None:
@@ -104,7 +106,8 @@ def read_sumocfg(path: str | Path) -> dict:
         raise ValueError(f"{path} names no net-file; expected <net-file value=...> in <input>")
 
     def files(option: str) -> list[Path]:
-        names = values.get(option, "").replace(",", " ").split()
+        # As SUMO splits a file list: at commas, each name stripped; a space is part of a name.
+        names = [n.strip(_SUMO_BLANKS) for n in values.get(option, "").split(",") if n.strip(_SUMO_BLANKS)]
         return [_existing(path.parent / name, f"{path}: {option} entry") for name in names]
 
     window = {}
@@ -145,7 +148,8 @@ def scenario_from_files(
         cache_dir: Where the plan of vehicles is written (see :mod:`.cache`).
 
     Raises:
-        ValueError: A file is missing, of an unknown kind or malformed, a network comes
+        ValueError: A file is missing, of an unknown kind, malformed or declares a DTD, a
+            network's root is not ``<net>``, a path holds a comma, a network comes
             without demand, the window is empty, or no vehicle is planned in it. The
             message names the file.
     """
@@ -176,6 +180,11 @@ def scenario_from_files(
         raise ValueError(f"{path}: the episode [{begin}, {begin + duration}) is empty; expected a duration > 0 s")
     name = name or scenario_name(path)
     demand = [*routes, *extra]
+    for file in (net, *demand):
+        check_city_xml(file, "network" if file == net else "demand file" if file in routes else "additional file",
+                       root="net" if file == net else None)  # fmt: skip
+        if "," in str(file):  # SUMO's file lists are comma-separated: it would read two files
+            raise ValueError(f"{file}: SUMO cannot be given a file whose path holds a comma; rename it")
     plan = planned_vehicles(demand, begin, begin + duration)
     if not plan.vehicles and not plan.random_flows:
         raise ValueError(f"{path}: no vehicle departs within [{begin}, {begin + duration}) in {[str(d) for d in demand]}")

@@ -17,6 +17,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Composite
 
 from mdrc_rl import keys
+from mdrc_rl.limits import MAX_ATTACK_SCALE
 from mdrc_rl.transforms.state_transform import StateTransform
 
 
@@ -37,10 +38,10 @@ def make_generator(seed: int | None = None, generator: torch.Generator | None = 
 
 
 def check_scale(scale) -> float:
-    """An attack scale: a finite number >= 0."""
+    """An attack scale: a number in ``[0, MAX_ATTACK_SCALE]`` (:mod:`mdrc_rl.limits`)."""
     scale = float(scale)
-    if not scale >= 0 or scale == float("inf"):
-        raise ValueError(f"attack scale must be a finite number >= 0, got {scale}")
+    if not 0 <= scale <= MAX_ATTACK_SCALE:
+        raise ValueError(f"attack scale must be a number in [0, {MAX_ATTACK_SCALE:g}] (sensor units), got {scale:g}")
     return scale
 
 
