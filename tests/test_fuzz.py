@@ -16,6 +16,7 @@ import tempfile
 from pathlib import Path
 
 import pytest
+import hypothesis
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -140,12 +141,14 @@ def test_a_corrupted_buffer_is_refused_and_left_as_it_was(buffer_folder, tmp_pat
             buffer.episode(name).to_tensordict()
         load_training_data(copy)
 
-    accepted_or_refused(read)
+    hypothesis.event(accepted_or_refused(read))
     assert snapshot(copy) == before  # a read never writes
 
 
 # ------------------------------------------------------------------ city files
 HOSTILE_NUMBERS = ["1e9", "-5", "nan", "inf", "abc", "0", "1e308", "", "-1e9", "3600"]
+#: Values a city may well hold, so the fuzz also reaches files that load.
+PLAIN_NUMBERS = ["300", "5", "1", "0.1", "600"]
 
 
 @pytest.fixture(scope="module")
@@ -157,7 +160,8 @@ def city_folder(tmp_path_factory, grid2x2) -> Path:
 
 @FUZZ
 @given(attribute=st.sampled_from(["vehsPerHour", "number", "period", "probability", "begin", "end"]),
-       value=st.sampled_from(HOSTILE_NUMBERS), other=st.sampled_from(HOSTILE_NUMBERS), net_cut=st.one_of(st.none(), st.integers(0, 4000)))  # fmt: skip
+       value=st.sampled_from(HOSTILE_NUMBERS + PLAIN_NUMBERS), other=st.sampled_from(HOSTILE_NUMBERS + PLAIN_NUMBERS),
+       net_cut=st.one_of(st.just(None), st.just(None), st.integers(0, 4000)))  # fmt: skip
 def test_hostile_demand_and_net_files_are_refused_quickly(city_folder, tmp_path, attribute, value, other, net_cut):
     from mdrc_rl.runs.grid import resolve_scenario
     from mdrc_rl.scenarios import load_scenario
@@ -179,7 +183,7 @@ def test_hostile_demand_and_net_files_are_refused_quickly(city_folder, tmp_path,
         resolve_scenario(str(folder / "city.sumocfg"))
         load_scenario(str(folder / "city.sumocfg"))
 
-    accepted_or_refused(load, seconds=30)
+    hypothesis.event(accepted_or_refused(load, seconds=30))
 
 
 # ------------------------------------------------------------------ command-line overrides
