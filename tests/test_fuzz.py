@@ -15,8 +15,8 @@ import signal
 import tempfile
 from pathlib import Path
 
-import pytest
 import hypothesis
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
