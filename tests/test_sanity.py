@@ -129,7 +129,7 @@ def test_the_mask_is_anded_with_an_existing_one_and_missing_channels_are_never_f
     out = check._call(td)  # as inside an env: counted
     assert (~out["agents", "sensor_mask"]).nonzero().tolist() == [[0, 7], [1, 9]]
     assert out["agents", "observation"][0, 1, 0] == 0.0 and out["agents", "observation"].isfinite().all()
-    assert check.flag_counts == {"nan": 1, "+inf": 0, "-inf": 0, "negative": 0, "over_capacity": 0, "channels": 1}
+    assert check.flag_counts == {"nan": 1, "+inf": 0, "-inf": 0, "negative": 0, "over_capacity": 0, "absurd": 0, "channels": 1}
     check.reset_counts()
     assert set(check.flag_counts.values()) == {0}
 

@@ -27,6 +27,7 @@ from mdrc_rl.diffusion import ConditionalDenoiser
 from mdrc_rl.diffusion.recovery import DiffusionRecovery
 from mdrc_rl.testing import MockSignalEnv
 from mdrc_rl.transforms import (
+    AbsurdReadingClamp,
     ConstantBiasAttack,
     FaultDetector,
     GainAttack,
@@ -38,6 +39,7 @@ from mdrc_rl.transforms import (
     MADAttack,
     MDRCDefense,
     MinQAttack,
+    ModelFeatures,
     PhaseAwareAttack,
     RandomChannelFailureAttack,
     SensorFailureAttack,
@@ -108,6 +110,9 @@ CASES = {
     "zero_fill": lambda: ZeroFill(),
     "interp": lambda: UpstreamInterpolation(),
     "sanity": lambda: SensorSanityCheck(),
+    "absurd_clamp": lambda: AbsurdReadingClamp(),
+    "mdrc_fewer_features": lambda: ModelFeatures(MDRCDefense(tiny_model(("pressure",)), noise_std=1.0, steps=2, repaint_steps=4,
+                                                             resamples=1), ("pressure", "running"), ("pressure",)),  # fmt: skip
     "pgd_through_mdrc": lambda: WhiteBoxPGDAttack(max_pressure(), 4.0, defense=Compose(SensorSanityCheck(), toy_mdrc()),
                                                   steps=2, eot=2, seed=0),  # fmt: skip
     "pgd_alone": lambda: WhiteBoxPGDAttack(q_policy(LinearQNet(), 4, 4), 4.0, steps=2, loss="ce", seed=0),
@@ -120,7 +125,7 @@ CASES = {
                                                         steps=2, seed=0),  # fmt: skip
 }
 #: Those with per-episode state (a reset clears it, a step advances it).
-STATEFUL = ("intersection_failure", "mdrc", "mdrc_hardened", "robustlight", "dmbp", "last_value", "kalman", "interp", "history_drift",
+STATEFUL = ("intersection_failure", "mdrc", "mdrc_fewer_features", "mdrc_hardened", "robustlight", "dmbp", "last_value", "kalman", "interp", "history_drift",
             "history_lookahead")  # zero_fill keeps no state: it is held to the stateless contract
 #: Stateful attacks: their state is an attack's, not a recovery's.
 STATEFUL_ATTACKS = ("intersection_failure", "history_drift", "history_lookahead")
@@ -277,7 +282,7 @@ def test_stateless_transforms_keep_no_episode_state(name):
 def test_episode_state_reset_advanced_and_left_alone_by_direct_calls(name):
     transform = CASES[name]()
     env = TransformedEnv(MockSignalEnv(), transform)
-    assert isinstance(transform, (StatefulStateTransform, MDRCDefense)) or name in STATEFUL_ATTACKS
+    assert isinstance(transform, (StatefulStateTransform, MDRCDefense, ModelFeatures)) or name in STATEFUL_ATTACKS
     last = feed(env)
     state = {k: v.clone() for k, v in transform._episode.items()}
     transform(state_batch())  # a direct call reads the state, never changes it

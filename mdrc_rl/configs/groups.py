@@ -372,8 +372,8 @@ class LastValueConfig:
 
     name: str = "last_value"
     sanity: Any = True
-    """Flag impossible readings as failed sensors first: true (non-finite ones), false (no check), or a list
-    of the physical checks to add (negative, over_capacity)."""
+    """Flag impossible readings as failed sensors first: true (non-finite and absurd ones), false (no check),
+    or a list of the physical checks besides the finite one (negative, over_capacity, absurd)."""
 
 
 @defense_option("kalman")
@@ -387,8 +387,8 @@ class KalmanConfig:
     noise_std: Any = "from_attack"
     """from_attack (oracle: the attack's noise std) or a number."""
     sanity: Any = True
-    """Flag impossible readings as failed sensors first: true (non-finite ones), false (no check), or a list
-    of the physical checks to add (negative, over_capacity)."""
+    """Flag impossible readings as failed sensors first: true (non-finite and absurd ones), false (no check),
+    or a list of the physical checks besides the finite one (negative, over_capacity, absurd)."""
 
 
 @defense_option("mdrc")
@@ -447,8 +447,8 @@ class MDRCConfig:
     start_step: Any = None
     """A fixed start step k of the partial denoising for every intersection; None: from the noise std."""
     sanity: Any = True
-    """Flag impossible readings as failed sensors first: true (non-finite ones), false (no check), or a list
-    of the physical checks to add (negative, over_capacity)."""
+    """Flag impossible readings as failed sensors first: true (non-finite and absurd ones), false (no check),
+    or a list of the physical checks besides the finite one (negative, over_capacity, absurd)."""
 
 
 @defense_option("ddim_target")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -75,11 +76,17 @@ def run_episode(
         those whose noise level was beyond the schedule's reach, so denoising started at T);
         with a recovery that keeps what it received, ``decisions_changed``: the share of
         intersection-decisions where the controller's action on the recovered state differs
-        from its action on the delivered one.
+        from its action on the delivered one. Without a sanity check that flags absurd readings
+        (no defense, ``sanity: false``), an :class:`~mdrc_rl.transforms.sanity.AbsurdReadingClamp`
+        sits in front of the controller: ``absurd_clamped`` (only when > 0, with a
+        ``RuntimeWarning``) counts the readings it clamped. A defense whose model recovers fewer
+        features than the env observes reports the others as ``passed_through`` (and warns when
+        the controller reads one of them).
     """
     from mdrc_rl.transforms import attack_label, make_attack
     from mdrc_rl.transforms.attacks.factory import as_config_dict
     from mdrc_rl.transforms.defense_factory import make_defense, recovery_of, sanity_check_of
+    from mdrc_rl.transforms.sanity import AbsurdReadingClamp
 
     label = attack_label(attack)
     defense_cfg = as_config_dict(defense)
@@ -97,8 +104,10 @@ def run_episode(
         for role, transform in (("attack", attack_t), ("defense", defense_t)):
             if transform is not None:
                 timers[role] = _TimedTransform(transform)
-        if timers:
-            env = TransformedEnv(base_env, Compose(*timers.values()))
+        clamp = None if _checks_absurd(defense_t) else AbsurdReadingClamp(features)
+        stages = [*timers.values(), *([] if clamp is None else [clamp])]
+        if stages:
+            env = TransformedEnv(base_env, Compose(*stages))
         fidelity = Fidelity() if timers else None
         changed = _ChangedDecisions() if defense_t is not None else None
         n_decisions = int(base_env.episode_seconds // base_env.decision_interval)
@@ -146,7 +155,20 @@ def run_episode(
     check = sanity_check_of(defense_t)
     if check is not None:
         out["sanity_flags"] = dict(check.flag_counts)
+    if clamp is not None and clamp.clamped:
+        out["absurd_clamped"] = clamp.clamped
+        warnings.warn(f"{name} {controller}: {clamp.clamped} absurd sensor readings (beyond what the lanes could hold "
+                      "by far) reached the controller with no sanity check in front; clamped to the lanes' range "
+                      "(docs/sensing.md, 'Without a defense')", RuntimeWarning, stacklevel=2)  # fmt: skip
     recovery = recovery_of(defense_t) if defense_t is not None else None
+    passed = tuple(getattr(recovery, "passed_through", ()) or ())
+    if passed:
+        out["passed_through"] = list(passed)
+        read = [f for f in required_features(controller) if f in passed]
+        if read:
+            warnings.warn(f"{controller} reads {read}, which the defense's model does not recover: they reach it as "
+                          "received, undefended (docs/sensing.md, 'Features the model was not trained on')",
+                          RuntimeWarning, stacklevel=2)  # fmt: skip
     if isinstance(getattr(recovery, "stats", None), dict) and recovery.stats.get("intersection_decisions"):
         stats = recovery.stats
         out["denoised_share"] = stats["denoised"] / stats["intersection_decisions"]
@@ -160,6 +182,14 @@ def run_episode(
     if changed is not None and changed.total:
         out["decisions_changed"] = changed.changed / changed.total
     return out
+
+
+def _checks_absurd(defense) -> bool:
+    """Whether a defense's sanity check flags absurd readings (``absurd``, or the stricter ``over_capacity``)."""
+    from mdrc_rl.transforms.defense_factory import sanity_check_of
+
+    check = sanity_check_of(defense) if defense is not None else None
+    return check is not None and bool({"absurd", "over_capacity"} & set(check.checks))
 
 
 def _controller(cfg: dict, env):

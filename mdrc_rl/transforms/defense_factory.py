@@ -26,7 +26,7 @@ failures: 0), ``estimate`` estimates it every step, a number fixes it.
 
 ``sanity: true`` (the default of every defense but ``none``) puts a
 :class:`~mdrc_rl.transforms.SensorSanityCheck` in front of the recovery, flagging non-finite
-readings as failed sensors: the defense is then ``Compose(check, recovery)``
+and absurd readings (:data:`DEFAULT_CHECKS`) as failed sensors: the defense is then ``Compose(check, recovery)``
 (:func:`recovery_of` and :func:`sanity_check_of` take it apart); a list
 (``sanity: [negative, over_capacity]``) adds those physical checks; ``sanity: false`` gives
 the recovery alone.
@@ -38,7 +38,7 @@ Examples:
     True
     >>> defense = make_defense({"name": "last_value"}, ("pressure", "running"))
     >>> sanity_check_of(defense), recovery_of(defense)
-    (SensorSanityCheck(min_spacing_m=5.0, checks=()), LastValueHold())
+    (SensorSanityCheck(min_spacing_m=5.0, checks=('absurd',)), LastValueHold())
     >>> make_defense({"name": "last_value", "sanity": False}, ("pressure", "running"))
     LastValueHold()
 """
@@ -55,6 +55,7 @@ from mdrc_rl.configs import attack_config
 from mdrc_rl.configs.groups import DEFENSE_OPTIONS, MDRCConfig
 from mdrc_rl.diffusion.checkpoint import load_recovery, recovery_path
 from mdrc_rl.transforms.mdrc import MDRCDefense
+from mdrc_rl.transforms.projection import ModelFeatures, model_feature_indices
 from mdrc_rl.transforms.recovery_baselines import (
     KalmanRecovery,
     LastValueHold,
@@ -63,12 +64,17 @@ from mdrc_rl.transforms.recovery_baselines import (
 )
 from mdrc_rl.transforms.sanity import SensorSanityCheck
 
-#: The physical checks of the default sanity check: none, so only non-finite readings are
-#: flagged. Noise attacks push counts below 0 and past short lanes' capacity (14,933 channel
-#: readings of jinan_1's Gaussian 3.5 episode); treating those as failed sensors made recovery
-#: worse there (MAE 0.80 -> 0.91, ATT 307.0 -> 310.1 s) and would change every stored defended
-#: record under noise. ``sanity: [negative, over_capacity]`` asks for them (docs/sensing.md).
-DEFAULT_CHECKS: tuple[str, ...] = ()
+#: The physical checks of the default sanity check: ``absurd`` only (besides non-finite
+#: readings): a reading beyond twice what the lanes hold plus 40 sensor units, 10 x the
+#: largest noise budget of docs/results/attacks.md. The finer checks (``negative``,
+#: ``over_capacity``) stay off: noise attacks push counts below 0 and past short lanes'
+#: capacity (14,933 channel readings of jinan_1's Gaussian 3.5 episode), and treating those as
+#: failed sensors made recovery worse there (MAE 0.80 -> 0.91, ATT 307.0 -> 310.1 s).
+#: ``absurd`` never fires where a stored record was computed (every attack there is within
+#: 4.0 of the clean reading but Gaussian noise, whose draws, the same whatever the state, reach
+#: 18.3 units at most: docs/reliability/readings.md), so a defended episode is bit-identical
+#: with it and the default keeps its store identity (``sanity: true`` stays out of the key).
+DEFAULT_CHECKS: tuple[str, ...] = ("absurd",)
 #: The options an MDRC-family defense passes to :class:`MDRCDefense`: the fields of its config
 #: dataclass but those the factory reads itself, and the seed of its draws.
 _OPTIONS = (*(f.name for f in dataclasses.fields(MDRCConfig) if f.name not in ("name", "model", "noise_std", "sanity")), "seed")
@@ -154,7 +160,9 @@ def make_defense(cfg, features: Sequence[str], attack: Mapping | None = None, se
 
     Raises:
         ValueError: unknown name or option, ``sanity`` not a boolean, or a model trained on
-            other features.
+            a feature the env does not observe. A model trained on some of the env's features
+            recovers those and passes the others through
+            (:class:`~mdrc_rl.transforms.projection.ModelFeatures`).
     """
     from mdrc_rl.transforms.attacks.factory import as_config_dict
 
@@ -197,7 +205,7 @@ def sanity_checks(option) -> tuple[str, ...] | None:
 
     Examples:
         >>> sanity_checks(True), sanity_checks(False), sanity_checks(["negative", "over_capacity"])
-        ((), None, ('negative', 'over_capacity'))
+        (('absurd',), None, ('negative', 'over_capacity'))
     """
     from mdrc_rl.transforms.sanity import CHECKS
 
@@ -211,7 +219,9 @@ def sanity_checks(option) -> tuple[str, ...] | None:
 def recovery_of(defense):
     """The recovery of a defense :func:`make_defense` built (itself when it has no sanity check).
 
-    For MDRC that is the whole :class:`MDRCDefense` chain (history, checks, recovery, box).
+    For MDRC that is the whole :class:`MDRCDefense` chain (history, checks, recovery, box), or
+    the :class:`~mdrc_rl.transforms.projection.ModelFeatures` around it when the env observes
+    features the model was not trained on (it reads the chain's attributes through).
     """
     if isinstance(defense, Compose) and not isinstance(defense, MDRCDefense):
         return defense[-1]
@@ -236,8 +246,19 @@ def _recovery(name: str, cfg: dict, features: Sequence[str], attack: Mapping | N
             raise ValueError(f"defense {name!r} runs a model trained on the target city only: train it with "
                              f"`mdrc train-recovery --method {name} --scenario <city>` and give model=<its checkpoint>")  # fmt: skip
         raise ValueError(f"defense {name!r} needs a model (a shipped model's city or a checkpoint path)")
-    model = load_recovery(recovery_path(str(cfg.pop("model"))), features=features)
-    return entry.build(name, cfg, model, features, attack, seed)
+    path = recovery_path(str(cfg.pop("model")))
+    model = load_recovery(path)
+    model_feature_indices(features, model.features, f"{path} (defense {name!r})")  # refuses a feature it cannot see
+    recovery = entry.build(name, cfg, model, features, attack, seed)
+    if tuple(model.features) == tuple(features) or not _feature_bound(recovery):
+        return recovery
+    return ModelFeatures(recovery, features, model.features)
+
+
+def _feature_bound(recovery) -> bool:
+    """Whether a recovery works on its model's features only (the baselines work on any)."""
+    stages = recovery.transforms if isinstance(recovery, Compose) else [recovery]
+    return any(getattr(stage, "required_features", lambda: None)() is not None for stage in stages)
 
 
 for _name, _cls in (("last_value", LastValueHold), ("hold", LastValueHold), ("zero_fill", ZeroFill), ("interp", UpstreamInterpolation)):

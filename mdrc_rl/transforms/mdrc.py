@@ -41,11 +41,10 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import Compose
 
-from mdrc_rl import keys
 from mdrc_rl.diffusion.recovery import DiffusionRecovery
 from mdrc_rl.transforms.history import WARM_STARTS, RecoveryHistory
 from mdrc_rl.transforms.recovery import MDRCRecovery
-from mdrc_rl.transforms.state_transform import StateTransform
+from mdrc_rl.transforms.state_transform import StateTransform, state_and_next
 from mdrc_rl.transforms.trust import INCONSISTENT, ConsistencyCheck, StuckZeroCheck, TrustBox
 
 #: The recovery's options, read through the defense (``defense.steps``).
@@ -200,11 +199,7 @@ class MDRCDefense(Compose):
     # ------------------------------------------------------------------ direct calls
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """The chain on ``tensordict``, then on its ``next`` (a transition's two states)."""
-        tensordict = self._chain(tensordict)
-        nxt = tensordict.get(keys.NEXT, None)
-        if isinstance(nxt, TensorDictBase) and nxt.get(keys.OBSERVATION, None) is not None:
-            tensordict.set(keys.NEXT, self._chain(nxt))
-        return tensordict
+        return state_and_next(tensordict, self._chain)
 
     def _chain(self, td: TensorDictBase) -> TensorDictBase:
         for stage in self.transforms:

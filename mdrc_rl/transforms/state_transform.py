@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.envs import TransformedEnv
+from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.transforms import Transform
 from torchrl.envs.transforms.utils import _set_missing_tolerance
 
@@ -94,6 +94,29 @@ def env_features(env) -> tuple[str, ...] | None:
         env = env.base_env
     names = vars(env).get("features") if env is not None else None
     return None if names is None else tuple(names)
+
+
+def state_and_next(tensordict: TensorDictBase, fn) -> TensorDictBase:
+    """``fn`` on ``tensordict``, then on its ``next`` when that holds an observation (a transition's two states)."""
+    tensordict = fn(tensordict)
+    nxt = tensordict.get(keys.NEXT, None)
+    if isinstance(nxt, TensorDictBase) and nxt.get(keys.OBSERVATION, None) is not None:
+        tensordict.set(keys.NEXT, fn(nxt))
+    return tensordict
+
+
+def _observed_features(transform) -> tuple[str, ...] | None:
+    """The features a transform's input holds: its env's, or those of a Compose on its way there
+    that says it hands on fewer (``observes``: :class:`~mdrc_rl.transforms.projection.ModelFeatures`)."""
+    container = transform.__dict__.get("_container")
+    container = container() if container is not None else None
+    while container is not None and not isinstance(container, EnvBase):
+        observes = getattr(container, "__dict__", {}).get("observes")
+        if observes is not None:
+            return tuple(observes)
+        ref = container.__dict__.get("_container")
+        container = ref() if ref is not None else None
+    return env_features(container)
 
 
 def sensed(td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
@@ -193,7 +216,7 @@ class StateTransform(Transform):
             ValueError: naming both lists.
         """
         features = self.required_features()
-        observed = env_features(self.container) if features is not None else None
+        observed = _observed_features(self) if features is not None else None
         if observed is not None and observed != tuple(features):
             raise ValueError(
                 f"{type(self).__name__} was trained on {len(features)} features {list(features)}, "
