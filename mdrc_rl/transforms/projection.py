@@ -180,9 +180,8 @@ class ModelFeatures(Compose):
         projected = output_spec.clone()
         projected["full_observation_spec"] = self._narrowed(output_spec["full_observation_spec"])
         projected = self.inner.transform_output_spec(projected)
-        for key in ("full_reward_spec", "full_done_spec"):
-            if key in projected.keys():
-                output_spec[key] = projected[key]
+        for key in {"full_reward_spec", "full_done_spec"} & set(projected.keys()):
+            output_spec[key] = projected[key]
         output_spec["full_observation_spec"] = self._widened(output_spec["full_observation_spec"], projected["full_observation_spec"])
         return output_spec
 
