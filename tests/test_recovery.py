@@ -250,7 +250,7 @@ def test_defense_factory(tmp_path):
     bare = make_defense({"name": "mdrc", "model": str(path), "noise_std": "estimate", "sanity": False}, ("pressure", "running"))
     assert isinstance(bare, MDRCDefense) and bare.noise_std is None and sanity_check_of(bare) is None
     checked = make_defense({"name": "mdrc", "model": str(path), "sanity": ["negative"]}, ("pressure", "running"))
-    assert sanity_check_of(checked).checks == ("negative",) and sanity_check_of(d).checks == ()
+    assert sanity_check_of(checked).checks == ("negative",) and sanity_check_of(d).checks == ("absurd",)
     with pytest.raises(ValueError, match="sanity must be true, false or a list"):
         make_defense({"name": "mdrc", "model": str(path), "sanity": ["sometimes"]}, ("pressure", "running"))
     with pytest.raises(ValueError, match="sanity must be true, false or a list"):
