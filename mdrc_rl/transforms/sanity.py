@@ -25,10 +25,10 @@ readings is measured before the check.
 
 Bounds. Inside a :class:`~mdrc_rl.envs.TrafficSignalEnv` the capacity bounds are found at
 reset from the env's lanes; elsewhere (a direct call, the mock env, a replayed recording)
-only the finite and negative checks apply, unless ``bounds`` are given. Which features
-count vehicles comes from ``features``, or from the env's feature names at reset; with
-neither, only the finite check applies. ``checks`` limits the physical checks (negative,
-over capacity); non-finite readings are always flagged.
+only the finite, negative and bound-free absurd checks apply, unless ``bounds`` are given.
+Which features count vehicles comes from ``features``, or from the env's feature names at
+reset; with neither, only the finite check and the absurd magnitude apply. ``checks`` limits
+the physical checks (negative, over capacity, absurd); non-finite readings are always flagged.
 
 Counts. Inside an env every flagged channel is counted per kind in ``flag_counts``
 (a channel showing two kinds counts in both; ``"channels"`` counts each flagged channel
