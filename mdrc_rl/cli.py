@@ -100,17 +100,29 @@ def _mean_row(rows: list[dict]) -> dict:
 
 
 def _compare(cfg, command_line: str) -> str:
-    from mdrc_rl.controllers import required_features
+    from mdrc_rl.configs.checks import controller_specs
     from mdrc_rl.runs import format_metrics_table
+    from mdrc_rl.runs.grid import episode_config, run_config
 
-    for c in cfg.controllers:
-        required_features(c)
+    groups = [_plain(cfg[g]) for g in ("scenario", "attack", "defense", "env")]
+    # Every episode resolves (controllers, their checkpoints, attack, defense) before the first one runs.
+    plan = [[episode_config(groups[0], c, seed, *groups[1:]) for seed in cfg.seeds] for c in controller_specs(cfg)]
+    for episodes in plan:  # and each controller's defense builds (its model, on that controller's features)
+        _build_defense(episodes[0])
     results, table = [], []
-    for controller in cfg.controllers:
-        rows = [_episode(cfg, controller, seed) for seed in cfg.seeds]
+    for episodes in plan:
+        rows = [run_config(e, progress=bool(cfg.progress)) for e in episodes]
         results += rows
         table.append(_mean_row(rows) if len(rows) > 1 else rows[0])
     return format_metrics_table(table) + _write_metrics(cfg.out, results)
+
+
+def _build_defense(episode: dict) -> None:
+    """Build the defense of a resolved episode config once, so what only its build checks fails before any episode."""
+    from mdrc_rl.transforms.defense_factory import make_defense
+
+    defense = {k: v for k, v in episode["defense"].items() if k != "checkpoint_sha256"}
+    make_defense(defense, episode["env"]["features"], attack=episode["attack"], seed=episode["seed"])
 
 
 def _train_controller(cfg, command_line: str) -> dict:
@@ -144,10 +156,32 @@ def _collect(cfg, command_line: str) -> str:
     check_writable("root", cfg.root, directory=True)
     env = _plain(cfg.env)
     features = env.pop("features")
-    summaries = collect(list(cfg.scenarios), _plain(cfg.controller), list(cfg.seeds), epsilon=cfg.epsilon,
+    summaries = collect(_collect_cities(cfg), _plain(cfg.controller), list(cfg.seeds), epsilon=cfg.epsilon,
                         attack=None if cfg.attack_spec == "none" else cfg.attack_spec, features=features, env=env, root=cfg.root,
                         workers=cfg.workers, backend=cfg.backend, progress=cfg.progress)  # fmt: skip
     return format_buffer_summaries(summaries)
+
+
+def _collect_cities(cfg) -> list[dict]:
+    """The cities ``mdrc collect`` runs: its ``scenario`` group, or each spec of ``scenarios`` read as that group reads it.
+
+    Raises:
+        ValueError: both given (``scenario.*`` settings would be ignored), or a bad spec.
+    """
+    from mdrc_rl.configs.checks import check_scenario
+
+    if not cfg.scenarios:
+        return [_plain(cfg.scenario)]
+    if _plain(cfg.scenario) != _plain(load_command_config("collect").scenario):
+        raise ValueError(f"give one city with --scenario and its scenario.* settings, or several with --scenarios "
+                         f"{list(cfg.scenarios)} (each with its settings as a spec: my_city:unmappable=skip), not both")  # fmt: skip
+    cities = []
+    for spec in cfg.scenarios:
+        name, _, changes = str(spec).partition(":")
+        overrides = [f"scenario={name}", *(f"scenario.{c}" for c in changes.split(",") if c)]
+        cities.append(_plain(load_command_config("collect", overrides).scenario))
+        check_scenario(cities[-1])
+    return cities
 
 
 def format_buffer_summaries(summaries: dict[str, dict]) -> str:

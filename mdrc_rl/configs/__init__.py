@@ -18,14 +18,16 @@ from __future__ import annotations
 
 from omegaconf import DictConfig, OmegaConf
 
+from mdrc_rl.configs.checks import check_option
 from mdrc_rl.configs.groups import (
     ATTACK_OPTIONS,
+    CONTROLLER_OPTIONS,
     DEFENSE_OPTIONS,
 )
 
 __all__ = ["ATTACK_OPTIONS", "DEFENSE_OPTIONS", "attack_config", "env_kwargs", "option_from_spec", "reason", "resolve_option"]
 
-_GROUPS = {"attack": ATTACK_OPTIONS, "defense": DEFENSE_OPTIONS}
+_GROUPS = {"attack": ATTACK_OPTIONS, "defense": DEFENSE_OPTIONS, "controller": CONTROLLER_OPTIONS}
 
 
 def reason(err: BaseException) -> str:
@@ -40,13 +42,18 @@ def reason(err: BaseException) -> str:
 
 
 def option_from_spec(group: str, spec: str) -> dict:
-    """A config of the ``attack`` or ``defense`` group from ``name:key=value,key=value``.
+    """A config of the ``attack``, ``defense`` or ``controller`` group from ``name:key=value,key=value``.
 
     Every field of the option is filled in (its defaults), values are checked against the
-    field types, and an unknown key is an error.
+    field types and their ranges (:func:`~mdrc_rl.configs.checks.check_option`), and an
+    unknown key is an error.
+
+    Examples:
+        >>> option_from_spec("controller", "advanced_mplight:transfer_from=jinan_1")
+        {'name': 'advanced_mplight', 'checkpoint': None, 'transfer_from': 'jinan_1'}
 
     Raises:
-        ValueError: unknown option or key, or a value of the wrong type.
+        ValueError: unknown option or key, or a value of the wrong type or out of its range.
     """
     import yaml
     from omegaconf.errors import OmegaConfBaseException
@@ -66,7 +73,7 @@ def option_from_spec(group: str, spec: str) -> dict:
             node[key] = yaml.safe_load(value)
         except OmegaConfBaseException as err:
             raise ValueError(f"bad value in {change!r} of {group} {name!r}: {reason(err)}") from err
-    return OmegaConf.to_container(node, resolve=True)
+    return check_option(group, OmegaConf.to_container(node, resolve=True))
 
 
 def resolve_option(group: str, cfg) -> dict:
@@ -83,7 +90,8 @@ def resolve_option(group: str, cfg) -> dict:
         0.0
 
     Raises:
-        ValueError: unknown name or field, or a value of the wrong type.
+        ValueError: unknown name or field, or a value of the wrong type or out of its range
+            (:func:`~mdrc_rl.configs.checks.check_option`).
     """
     from omegaconf.errors import OmegaConfBaseException
 
@@ -104,7 +112,7 @@ def resolve_option(group: str, cfg) -> dict:
         merged = OmegaConf.merge(node, cfg)
     except OmegaConfBaseException as err:
         raise ValueError(f"bad {group} config {cfg}: {reason(err)}") from err
-    return OmegaConf.to_container(merged, resolve=True)
+    return check_option(group, OmegaConf.to_container(merged, resolve=True))
 
 
 def option_class(group: str, name: str) -> type:

@@ -10,13 +10,22 @@ Examples:
 
 from __future__ import annotations
 
+import json
+import math
 import os
 import tempfile
+from collections.abc import Mapping
 from pathlib import Path
 
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
-from mdrc_rl.limits import MAX_EPISODE_SECONDS, MAX_SEED
+from mdrc_rl.limits import (
+    MAX_ATTACK_SCALE,
+    MAX_DIFFUSION_STEPS,
+    MAX_EPISODE_SECONDS,
+    MAX_SAMPLES,
+    MAX_SEED,
+)
 
 _OUTPUT_FILES = ("out", "report")
 _OUTPUT_DIRS = ("store", "figures_dir", "out_dir")
@@ -28,20 +37,153 @@ def check_seed(key: str, value) -> None:
         raise ValueError(f"{key} must be an integer in [0, {MAX_SEED}] (SUMO's seed range), got {value!r}")
 
 
+def check_integer(key: str, value, low: int, high: int, what: str = "") -> None:
+    """``ValueError`` unless ``value`` is an integer (not a bool) in ``[low, high]``; ``what`` says what it is."""
+    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+        raise ValueError(f"{key} must be an integer in [{low}, {high}]{what}, got {value!r}")
+
+
+def check_number(key: str, value, low: float = -math.inf, high: float = math.inf, what: str = "",
+                 above: bool = False) -> None:  # fmt: skip
+    """``ValueError`` unless ``value`` is a finite number in ``[low, high]`` (``(low, high]`` when ``above``)."""
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if not ok or not (low < value if above else low <= value) or not value <= high:
+        bounds = (f"> {low:g}" if above else f">= {low:g}") if high == math.inf else f"in {'(' if above else '['}{low:g}, {high:g}]"
+        raise ValueError(f"{key} must be a finite number {bounds}{what}, got {value!r}")
+
+
+#: Integer fields of the attack options: (low, high, what they are).
+_ATTACK_INTEGERS = {
+    "queries": (1, 1_000_000, " (candidates per decision)"),
+    "rounds": (1, 10_000, " (rounds the query budget is spent over)"),
+    "pgd_steps": (1, 10_000, " (PGD steps)"),
+    "steps": (1, 10_000, " (gradient steps per decision)"),
+    "eot": (1, MAX_SAMPLES, " (defense draws averaged per step)"),
+    "ramp_decisions": (1, 1_000_000, " (decisions the budget takes to reach scale)"),
+}
+
+
+def check_attack(cfg: Mapping) -> None:
+    """An attack config's values in their ranges (the options of :mod:`mdrc_rl.configs.groups`).
+
+    Examples:
+        >>> check_attack({"name": "gaussian", "scale": 1e30})
+        Traceback (most recent call last):
+        ...
+        ValueError: attack.scale must be a finite number in [0, 1e+06] (sensor units), got 1e+30
+    """
+    if "scale" in cfg:
+        check_number("attack.scale", cfg["scale"], 0.0, MAX_ATTACK_SCALE, " (sensor units)")
+    for key, (low, high, what) in _ATTACK_INTEGERS.items():
+        if key in cfg:
+            check_integer(f"attack.{key}", cfg[key], low, high, what)
+    if "rate" in cfg:
+        check_number("attack.rate", cfg["rate"], 0.0, 1.0, " (a share of intersections or channels)")
+    if "gain" in cfg:
+        check_number("attack.gain", cfg["gain"], 0.0, MAX_ATTACK_SCALE, " (a factor on every reading)")
+    if "sign" in cfg and cfg["sign"] not in (1, -1):
+        raise ValueError(f"attack.sign must be 1 (readings too high) or -1 (too low), got {cfg['sign']!r}")
+    if cfg.get("step_size") is not None:
+        check_number("attack.step_size", cfg["step_size"], 0.0, MAX_ATTACK_SCALE, " or null (2.5 * scale / steps)", above=True)
+
+
+#: Integer fields of the defense options: (low, high, what they are).
+_DEFENSE_INTEGERS = {
+    "steps": (1, MAX_DIFFUSION_STEPS, " (strided DDIM steps of the partial denoising; 0 would switch it off)"),
+    "repaint_steps": (1, MAX_DIFFUSION_STEPS, " (RePaint's reverse steps)"),
+    "resamples": (1, MAX_SAMPLES, " (RePaint's U)"),
+    "ensemble": (1, MAX_SAMPLES, " (samples averaged per recovery)"),
+    "repeats": (1, MAX_SAMPLES, " (copies denoised and averaged)"),
+}
+#: Number fields of the defense options that are >= 0: (high, what they are).
+_DEFENSE_NUMBERS = {
+    "eta": (1.0, " (DDIM stochasticity: 0 deterministic, 1 DDPM-like)"),
+    "repaint_eta": (1.0, " (stochasticity of RePaint's reverse steps)"),
+    "consistency_share": (1.0, " (a share of an intersection's channels; 0: off)"),
+    "stuck_zero": (math.inf, " (sensor units; 0: off)"),
+    "consistency": (math.inf, " (sensor units; 0: off)"),
+    "trust_radius": (math.inf, " (sensor units; 0: off)"),
+}
+
+
+def check_defense(cfg: Mapping) -> None:
+    """A defense config's values in their ranges (the options of :mod:`mdrc_rl.configs.groups`).
+
+    A fixed ``start_step`` is bounded here by :data:`~mdrc_rl.limits.MAX_DIFFUSION_STEPS`, the
+    largest T a denoiser is trained with; the model's own T is known once it loads, and the
+    defense factory refuses a start step beyond it then, before the episode starts.
+
+    Examples:
+        >>> check_defense({"name": "mdrc", "steps": 0})
+        Traceback (most recent call last):
+        ...
+        ValueError: defense.steps must be an integer in [1, 1000] (strided DDIM steps of the partial denoising; 0 would switch it off), got 0
+    """
+    for key, (low, high, what) in _DEFENSE_INTEGERS.items():
+        if key in cfg:
+            check_integer(f"defense.{key}", cfg[key], low, high, what)
+    for key, (high, what) in _DEFENSE_NUMBERS.items():
+        if key in cfg:
+            check_number(f"defense.{key}", cfg[key], 0.0, high, what)
+    if cfg.get("start_step") is not None:
+        check_integer("defense.start_step", cfg["start_step"], 0, MAX_DIFFUSION_STEPS,
+                      " or null (from the noise level); at most the model's T")  # fmt: skip
+    if "depth" in cfg and cfg["depth"] != "rule":
+        check_integer("defense.depth", cfg["depth"], 0, MAX_DIFFUSION_STEPS, " or 'rule'; at most the model's T")
+    noise = cfg.get("noise_std", "from_attack")
+    if noise not in ("from_attack", "estimate"):
+        check_number("defense.noise_std", noise, 0.0, MAX_ATTACK_SCALE, " or from_attack (oracle) or estimate (blind)")
+    if cfg.get("quiet", "auto") != "auto":
+        check_number("defense.quiet", cfg["quiet"], 0.0, what=" or auto (sensor units)")
+    if cfg.get("noise_window", "auto") != "auto":
+        check_integer("defense.noise_window", cfg["noise_window"], 1, 1_000_000, " or auto (decisions)")
+
+
+def check_option(group: str, cfg: Mapping) -> Mapping:
+    """An option of the ``attack`` or ``defense`` group checked (:func:`check_attack`, :func:`check_defense`); returned unchanged.
+
+    A controller's settings are checked when they resolve (its checkpoint is read then).
+    """
+    check = {"attack": check_attack, "defense": check_defense}.get(group)
+    if check is not None:
+        check(cfg)
+    return cfg
+
+
+def check_scenario(scenario) -> None:
+    """Scenario settings a type cannot check: ``unmappable`` one of :data:`~mdrc_rl.configs.groups.UNMAPPABLE`."""
+    from mdrc_rl.configs.groups import UNMAPPABLE
+
+    if scenario["unmappable"] not in UNMAPPABLE:
+        raise ValueError(f"scenario.unmappable must be one of {UNMAPPABLE} (refuse the city, or leave those signals "
+                         f"their own program), got {scenario['unmappable']!r}")  # fmt: skip
+    share = scenario["emergency_share"]
+    if share is not None:
+        check_number("scenario.emergency_share", share, 0.0, 1.0, " or null (a share of the trips)")
+
+
 def check_env(env) -> None:
-    """Env settings in their ranges (decision interval, yellow, phases, episode length, features)."""
-    if not 1 <= env.decision_interval <= 3600:
-        raise ValueError(f"env.decision_interval must be in [1, 3600] s, got {env.decision_interval}")
-    if not 0 <= env.yellow < env.decision_interval:
-        raise ValueError(f"env.yellow must be >= 0 and below env.decision_interval ({env.decision_interval}), got {env.yellow}")
-    if not 2 <= env.n_phases <= 8:
-        raise ValueError(f"env.n_phases must be in [2, 8], got {env.n_phases}")
-    seconds = env.episode_seconds
-    if seconds is not None and not env.decision_interval <= seconds <= MAX_EPISODE_SECONDS:
+    """Env settings in their ranges (decision interval, yellow, phases, episode length, features, reward, teleports).
+
+    ``env`` is a mapping or an OmegaConf node of :class:`~mdrc_rl.configs.groups.EnvConfig`.
+    """
+    interval = env["decision_interval"]
+    if not 1 <= interval <= 3600:
+        raise ValueError(f"env.decision_interval must be in [1, 3600] s, got {interval}")
+    if not 0 <= env["yellow"] < interval:
+        raise ValueError(f"env.yellow must be >= 0 and below env.decision_interval ({interval}), got {env['yellow']}")
+    if not 2 <= env["n_phases"] <= 8:
+        raise ValueError(f"env.n_phases must be in [2, 8], got {env['n_phases']}")
+    seconds = env["episode_seconds"]
+    if seconds is not None and not interval <= seconds <= MAX_EPISODE_SECONDS:
         raise ValueError(f"env.episode_seconds must be null (the scenario's length) or between "
-                         f"{env.decision_interval} and {MAX_EPISODE_SECONDS} s, got {seconds}")  # fmt: skip
-    if not env.features:
+                         f"{interval} and {MAX_EPISODE_SECONDS} s, got {seconds}")  # fmt: skip
+    if not env["features"]:
         raise ValueError("env.features must name at least one feature")
+    check_number("env.reward_scale", env["reward_scale"], 0.0, what=" (the factor on the reward)", above=True)
+    teleport = env["time_to_teleport"]
+    if teleport != -1:
+        check_number("env.time_to_teleport", teleport, 0.0, MAX_EPISODE_SECONDS, " s, or -1 (no teleports)", above=True)
 
 
 def check_writable(key: str, path: str | None, directory: bool = False) -> None:
@@ -65,10 +207,46 @@ def check_writable(key: str, path: str | None, directory: bool = False) -> None:
         raise ValueError(f"{key}={path} cannot be written (the file is read-only)")
 
 
+def check_once(key: str, values, what: str, shown=None) -> None:
+    """``ValueError`` when a list repeats an entry: a repeated seed or controller would be run and averaged twice.
+
+    ``shown``: how each entry is named in the message (``values`` by default; the specs when
+    ``values`` are what they resolve to, so two spellings of one controller are a repeat).
+    """
+    seen, twice = [], []
+    for v, label in zip(values, values if shown is None else shown, strict=True):
+        if v in seen:
+            twice += [label] if label not in twice else []
+        seen.append(v)
+    if twice:
+        raise ValueError(f"{key} lists {', '.join(map(str, twice))} more than once; give each {what} once "
+                         f"(a repeat would run the same episodes again and weigh them twice in the means)")  # fmt: skip
+
+
 def check_command(command: str, cfg: DictConfig) -> DictConfig:
-    """Every check that applies to the command's config; returns it unchanged."""
+    """Every check that applies to the command's config; returns it unchanged.
+
+    The groups every command that runs a city shares are checked the same way wherever they
+    stand: ``env`` (:func:`check_env`), ``attack`` and ``defense`` (:func:`check_option`, also
+    an attack spec such as collect's ``attack_spec``), the seeds; a list of controller specs
+    (``controllers``) resolves here, so a bad one fails before the first episode.
+    """
+    from mdrc_rl.configs import option_from_spec, resolve_option
+
     if "env" in cfg:
         check_env(cfg.env)
+    if OmegaConf.is_dict(cfg.get("scenario")):
+        check_scenario(cfg.scenario)
+    for group in ("attack", "defense"):
+        if group in cfg and OmegaConf.is_dict(cfg[group]):
+            resolve_option(group, cfg[group])  # checks the values (check_option)
+    if "attack_spec" in cfg:
+        option_from_spec("attack", cfg.attack_spec)
+    if "controllers" in cfg:
+        if not cfg.controllers:
+            raise ValueError("controllers must list at least one controller")
+        resolved = [json.dumps(c, sort_keys=True) for c in controller_specs(cfg)]
+        check_once("controllers", resolved, "controller", shown=list(cfg.controllers))
     for key in ("seed", "recording_seed"):
         if key in cfg:
             check_seed(key, cfg[key])
@@ -78,6 +256,12 @@ def check_command(command: str, cfg: DictConfig) -> DictConfig:
                 raise ValueError(f"{key} must list at least one seed")
             for s in cfg[key]:
                 check_seed(key, s)
+            check_once(key, list(cfg[key]), "seed")
+    if command == "meta_train":
+        if len(cfg.sources) < 2:
+            raise ValueError(f"sources must list two or more source cities (names or files) or their data for "
+                             f"Reptile to meta-learn across, got {list(cfg.sources)}")  # fmt: skip
+        check_once("sources", list(cfg.sources), "source")
     for key in _OUTPUT_FILES:
         if key in cfg:
             check_writable(key, cfg[key])
@@ -89,3 +273,31 @@ def check_command(command: str, cfg: DictConfig) -> DictConfig:
         if seconds is not None and not 15 <= seconds <= MAX_EPISODE_SECONDS:
             raise ValueError(f"episode_seconds must be null or between 15 and {MAX_EPISODE_SECONDS} s, got {seconds}")
     return cfg
+
+
+def controller_specs(cfg: DictConfig) -> list[dict]:
+    """The controllers of a command with a ``controllers`` list (``name`` or ``name:key=value`` specs), as configs.
+
+    The command's ``controller`` group, when it has one, gives the ``checkpoint`` and
+    ``transfer_from`` of the entries of its name that set neither (``mdrc compare
+    --controllers advanced_mplight fixed_time controller=advanced_mplight
+    controller.transfer_from=hangzhou_1``).
+
+    Raises:
+        ValueError: an unknown controller or key, or ``controller`` settings that no entry takes.
+    """
+    from mdrc_rl.configs import option_from_spec
+
+    specs = [option_from_spec("controller", str(c)) for c in cfg.controllers]
+    group = cfg.get("controller")
+    if not OmegaConf.is_dict(group) or (group.checkpoint is None and group.transfer_from is None):
+        return specs
+    takes = [s for s in specs if s["name"] == group.name and s["checkpoint"] is None and s["transfer_from"] is None]
+    if not takes:
+        given = "controller.checkpoint" if group.checkpoint is not None else "controller.transfer_from"
+        raise ValueError(f"{given} is given for controller {group.name!r} (controller.name), but controllers "
+                         f"{list(cfg.controllers)} lists no {group.name} without its own settings; add it, or give "
+                         f"the settings in its spec ({group.name}:transfer_from=<city>)")  # fmt: skip
+    for s in takes:
+        s.update(checkpoint=group.checkpoint, transfer_from=group.transfer_from)
+    return specs

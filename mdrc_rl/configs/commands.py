@@ -110,8 +110,13 @@ class SimulateCommand(EpisodesCommand):
 class CompareCommand(EpisodesCommand):
     """``mdrc compare``: several controllers and seeds, one table."""
 
-    defaults: list[Any] = group_defaults(("scenario", "jinan_1"), ("attack", "none"), ("defense", "none"))
+    defaults: list[Any] = group_defaults(("scenario", "jinan_1"), ("controller", "advanced_max_pressure"),
+                                    ("attack", "none"), ("defense", "none"))  # fmt: skip
     controllers: list[str] = field(default_factory=lambda: ["advanced_max_pressure", "fixed_time"])
+    """Controllers compared: names, or specs with their settings (``advanced_mplight:transfer_from=hangzhou_1``)."""
+    controller: ControllerConfig = MISSING
+    """Settings of the entries of ``controllers`` named ``controller.name`` that give none of their own
+    (``controller=advanced_mplight controller.transfer_from=hangzhou_1``); settings no entry takes are an error."""
     seeds: list[int] = field(default_factory=lambda: [0])
     out: str | None = None
     """Write every run's metrics as a JSON list here."""
@@ -133,9 +138,12 @@ class ReportCommand:
 class CollectCommand:
     """``mdrc collect``: clean transitions of several cities, each into its own on-disk replay buffer."""
 
-    defaults: list[Any] = group_defaults(("controller", "advanced_max_pressure"))
-    scenarios: list[str] = field(default_factory=lambda: ["jinan_1"])
-    """Cities: bundled names or files (``.sumocfg``); each is collected in its own process."""
+    defaults: list[Any] = group_defaults(("scenario", "jinan_1"), ("controller", "advanced_max_pressure"))
+    scenario: ScenarioConfig = MISSING
+    """The city collected when ``scenarios`` is empty: the scenario group, as ``mdrc simulate`` reads it."""
+    scenarios: list[str] = field(default_factory=list)
+    """Several cities, each in its own process: as ``scenario=<entry>`` reads it (a bundled name, a city's files, an
+    option of $MDRC_CONFIG_PATH), with changes as a spec (``my_city:unmappable=skip``); empty: ``scenario``."""
     controller: ControllerConfig = MISSING
     epsilon: float = 0.0
     """Probability that an intersection takes a random available phase at a decision."""

@@ -52,6 +52,10 @@ def _option(options: dict, group: str, option: str):
     return register
 
 
+#: What ``scenario.unmappable`` may say of the signals the 12-channel layout cannot map.
+UNMAPPABLE = ("error", "skip")
+
+
 @dataclass
 class ScenarioConfig:
     """Which city runs."""
@@ -107,6 +111,8 @@ class ControllerConfig:
 #: The controllers trained by DQN (``mdrc train-controller``; :data:`mdrc_rl.controllers.LEARNED`).
 LEARNED_CONTROLLERS = ("advanced_mplight", "advanced_colight")
 CONTROLLER_NAMES = ("fixed_time", "max_pressure", "advanced_max_pressure", "advanced_mplight", "advanced_colight")
+#: Option name of the ``controller`` group -> its config (``name:transfer_from=city`` specs of ``mdrc compare``).
+CONTROLLER_OPTIONS: dict[str, Any] = {name: (lambda name=name: ControllerConfig(name=name)) for name in CONTROLLER_NAMES}
 
 
 # ----------------------------------------------------------------------------- attacks

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from mdrc_rl.configs.groups import LEARNED_CONTROLLERS
+from mdrc_rl.limits import MAX_DIFFUSION_STEPS
 
 #: Samples (decisions) per simulated minute: one decision every 15 s.
 SAMPLE_SECONDS = 15
@@ -136,7 +137,7 @@ class DenoiserSettings:
 
     def __post_init__(self) -> None:
         bounds = {"batch_size": (1, 65_536), "buffer_per_intersection": (2, 10_000_000), "history": (1, 64),
-                  "window": (1, 64), "diffusion_steps": (1, 1000), "embed_dim": (1, 4096), "hidden_dim": (1, 4096),
+                  "window": (1, 64), "diffusion_steps": (1, MAX_DIFFUSION_STEPS), "embed_dim": (1, 4096), "hidden_dim": (1, 4096),
                   "attention_dim": (1, 4096), "heads": (1, 64)}  # fmt: skip
         for key, (low, high) in bounds.items():
             check_int(self, key, low, high)

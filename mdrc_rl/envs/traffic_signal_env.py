@@ -24,6 +24,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import EnvBase
 
 from mdrc_rl import keys
+from mdrc_rl.configs.groups import UNMAPPABLE
 from mdrc_rl.envs.features import DEFAULT_FEATURES, MovementSensors, check_features
 from mdrc_rl.envs.metrics import EMERGENCY_CLASS, EpisodeMetrics
 from mdrc_rl.envs.simulation import SumoSimulation
@@ -41,7 +42,6 @@ from mdrc_rl.phases import phase_availability, phase_matrix
 
 REWARDS = ("queue", "pressure")
 #: What to do with signals the layout cannot map; the first is the default.
-UNMAPPABLE = ("error", "skip")
 
 
 class TrafficSignalEnv(EnvBase):

@@ -26,6 +26,7 @@ from omegaconf import OmegaConf
 from tqdm.auto import tqdm
 
 from mdrc_rl.configs import resolve_option
+from mdrc_rl.configs.checks import check_env, check_scenario
 from mdrc_rl.configs.groups import ControllerConfig, EnvConfig, ScenarioConfig
 from mdrc_rl.envs.traffic_signal_env import UNMAPPABLE
 from mdrc_rl.runs.episode import defense_label, episode_features, run_episode
@@ -37,7 +38,7 @@ _FILE_SETTINGS = ("routes", "begin", "duration")
 
 
 def resolve_env(env: Mapping | None = None) -> dict:
-    """Every env setting, defaults filled in and types checked (``ValueError`` otherwise)."""
+    """Every env setting, defaults filled in, types and ranges checked (``ValueError`` otherwise, :func:`~mdrc_rl.configs.checks.check_env`)."""
     from omegaconf.errors import OmegaConfBaseException
 
     env = dict(env or {})
@@ -47,9 +48,11 @@ def resolve_env(env: Mapping | None = None) -> dict:
     if "features" in env:
         env["features"] = list(env["features"])
     try:
-        return OmegaConf.to_container(OmegaConf.merge(OmegaConf.structured(EnvConfig), env), resolve=True)
+        full = OmegaConf.to_container(OmegaConf.merge(OmegaConf.structured(EnvConfig), env), resolve=True)
     except OmegaConfBaseException as err:
         raise ValueError(f"bad env settings {env}: {err}") from err
+    check_env(full)
+    return full
 
 
 def resolve_scenario(scenario) -> dict:
@@ -71,8 +74,7 @@ def resolve_scenario(scenario) -> dict:
     if OmegaConf.is_config(scenario):
         scenario = OmegaConf.to_container(scenario, resolve=True)
     full = OmegaConf.to_container(OmegaConf.merge(OmegaConf.structured(ScenarioConfig), dict(scenario)), resolve=True)
-    if full["unmappable"] not in UNMAPPABLE:
-        raise ValueError(f"scenario.unmappable must be one of {UNMAPPABLE}, got {full['unmappable']!r}")
+    check_scenario(full)
     out = {"name": full["name"], "emergency_share": full["emergency_share"]}
     out.update({k: full[k] for k in _FILE_SETTINGS if full[k] not in (None, [])})
     if full["unmappable"] != UNMAPPABLE[0]:

@@ -266,6 +266,10 @@ def _mdrc(name: str, cfg: dict, model, features, attack, seed) -> MDRCDefense:
     if unknown:
         raise ValueError(f"defense {name!r} takes model, noise_std and {list(_OPTIONS)}, got unknown {unknown}")
     cfg.setdefault("seed", seed)
+    start = cfg.get("start_step")
+    if start is not None and start > model.diffusion_steps:  # the config bounds it by MAX_DIFFUSION_STEPS only
+        raise ValueError(f"defense.start_step={start} is beyond the model's T={model.diffusion_steps} diffusion steps; "
+                         f"give a step in [0, {model.diffusion_steps}] or null (from the noise level)")  # fmt: skip
     blind = noise_std is None
     if cfg.get("quiet", "auto") == "auto":
         cfg["quiet"] = BLIND_QUIET if blind else 0.0
