@@ -214,7 +214,7 @@ def test_a_comma_in_a_city_path_is_refused(tmp_path, net_city):
         (["attack=mask_50", "+attack.detector.recall=2.0"], "attack.detector.recall must be in [0, 1]"),
         (["attack=mask_50", "attack.detector.recall=abc"], "'attack.detector.recall=abc'"),
         (["attack=gaussian", "attack.detector.recall=0.5"], "attack 'gaussian' has no detector"),
-        (["attack=gaussian", "attack.scale=1e30"], "attack.scale must be a number in [0, 1e+06]"),
+        (["attack=gaussian", "attack.scale=1e30"], "attack.scale must be a finite number in [0, 1e+06]"),
         (["+defense.steps=8"], "defense 'none' takes ['name'], got unknown ['steps']"),
     ],
 )
@@ -235,7 +235,9 @@ def test_a_detector_can_be_set_from_the_command_line(capsys):
 
 
 def test_an_attack_scale_past_the_limit_is_refused_by_the_attack_too():
-    from mdrc_rl.transforms.attacks import make_attack
+    from mdrc_rl.transforms.attacks import GaussianNoiseAttack, make_attack
 
+    with pytest.raises(ValueError, match=r"attack.scale must be a finite number in \[0, 1e\+06\]"):
+        make_attack({"name": "gaussian", "scale": 1e30}, seed=0)  # the config's check
     with pytest.raises(ValueError, match=r"attack scale must be a number in \[0, 1e\+06\]"):
-        make_attack({"name": "gaussian", "scale": 1e30}, seed=0)
+        GaussianNoiseAttack(1e30, seed=0)  # and the class's, built directly
