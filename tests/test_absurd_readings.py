@@ -99,7 +99,7 @@ def test_the_clamp_puts_an_absurd_reading_at_the_lanes_limit_and_counts_it():
 def test_an_absurd_gain_is_flagged_behind_mdrc_and_clamped_with_a_warning_without_a_defense(grid2x2):
     from mdrc_rl.runs.episode import run_episode
 
-    attack = {"name": "gain", "gain": 1e9}
+    attack = {"name": "gain", "gain": 1e6}  # the largest gain a config accepts: readings of a few vehicles become millions
     defended = run_episode(grid2x2, "advanced_max_pressure", 0, attack=attack, defense={"name": "mdrc", **FAST},
                            episode_seconds=120, progress=False)  # fmt: skip
     assert defended["sanity_flags"]["absurd"] > 0 and "absurd_clamped" not in defended
