@@ -85,6 +85,11 @@ def check_attack(cfg: Mapping) -> None:
         raise ValueError(f"attack.sign must be 1 (readings too high) or -1 (too low), got {cfg['sign']!r}")
     if cfg.get("step_size") is not None:
         check_number("attack.step_size", cfg["step_size"], 0.0, MAX_ATTACK_SCALE, " or null (2.5 * scale / steps)", above=True)
+    detector = cfg.get("detector") or {}
+    if not 0 <= detector.get("recall", 1.0) <= 1:
+        raise ValueError(f"attack.detector.recall must be in [0, 1] (a share of failed channels), got {detector['recall']}")
+    if not 0 < detector.get("precision", 1.0) <= 1:
+        raise ValueError(f"attack.detector.precision must be in (0, 1], got {detector['precision']}")
 
 
 #: Integer fields of the defense options: (low, high, what they are).
@@ -197,14 +202,7 @@ def check_groups(cfg: DictConfig) -> None:
     for group in ("attack", "defense"):
         if group not in cfg or not isinstance(cfg[group], DictConfig):
             continue
-        resolved = resolve_option(group, cfg[group])
-        if group != "attack":
-            continue
-        detector = resolved.get("detector") or {}
-        if not 0 <= detector.get("recall", 1.0) <= 1:
-            raise ValueError(f"attack.detector.recall must be in [0, 1] (a share of failed channels), got {detector['recall']}")
-        if not 0 < detector.get("precision", 1.0) <= 1:
-            raise ValueError(f"attack.detector.precision must be in (0, 1], got {detector['precision']}")
+        resolve_option(group, cfg[group])  # checks the values (check_attack / check_defense)
 
 
 def check_writable(key: str, path: str | None, directory: bool = False) -> None:
