@@ -40,7 +40,7 @@ def test_train_recovery_on_a_city_file(grid2x2, tmp_path):
     shutil.copy(grid2x2.route_file, tmp_path / "town.rou.xml")
     net = str(tmp_path / "town.net.xml")
     summary = train_recovery([f"scenario={net}", f"scenario.routes=[{tmp_path / 'town.rou.xml'}]", "scenario.duration=300",
-                              "epochs=1", "buffer_per_intersection=20", f"out_dir={tmp_path / 'runs'}",
+                              "epochs=1", "buffer_per_intersection=20", "val_fraction=0", f"out_dir={tmp_path / 'runs'}",
                               f"store={tmp_path / 'store'}", "progress=false", "logger=none"])  # fmt: skip
     assert summary["checkpoint"].endswith("mdrc__town.pt") and summary["epochs"] == 1
     with pytest.raises(ValueError, match="replaces a bundled scenario's shipped model"):

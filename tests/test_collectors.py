@@ -216,7 +216,7 @@ def test_trajectories_feed_the_recovery_trainer(tmp_path):
     legacy = load_trajectories(save_trajectories(data, tmp_path / "t.pt"))  # the legacy reader accepts it as it is
     assert sorted(legacy) == sorted(data) and torch.equal(legacy["states"], data["states"])
     config = RecoveryTrainConfig(data=str(buffer.path), epochs=1, logger="none", progress=False, buffer_per_intersection=16,
-                                 history=2, window=2, embed_dim=8, hidden_dim=16, attention_dim=8, heads=2,
+                                 val_fraction=0.0, history=2, window=2, embed_dim=8, hidden_dim=16, attention_dim=8, heads=2,
                                  out_dir=str(tmp_path / "runs"), name="g")  # fmt: skip
     trainer = RecoveryTrainer(config)
     assert trainer.source == {"scenario": "grid2x2", "controller": "fixed_time", "seeds": [0, 1]}

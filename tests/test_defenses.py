@@ -133,7 +133,7 @@ def test_train_recovery_method_names_the_checkpoint_and_records_it(tmp_path):
     save_trajectories(data, tmp_path / "t.pt")
     assert load_trajectories(tmp_path / "t.pt")["scenario"] == "jinan_1"
     overrides = ["scenario=jinan_1", f"data={tmp_path / 't.pt'}", "epochs=1", f"out_dir={tmp_path}", "logger=none",
-                 "progress=false", "buffer_per_intersection=20", "embed_dim=16", "hidden_dim=32", "attention_dim=16", "heads=2"]  # fmt: skip
+                 "progress=false", "buffer_per_intersection=20", "val_fraction=0", "embed_dim=16", "hidden_dim=32", "attention_dim=16", "heads=2"]  # fmt: skip
     with pytest.raises(ValueError, match="unknown method"):
         train_recovery([*overrides, "method=magic"])
     with pytest.raises(ValueError, match="--ship replaces the shipped MDRC model"):

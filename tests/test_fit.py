@@ -67,8 +67,9 @@ def test_windows_never_cross_episodes_and_come_last_episode_first():
         decision_windows({"states": states, "phases": phases, "valid": torch.ones(n, 12, dtype=torch.bool)}, 8, 7 + 5)
 
 
+#: No validation split (every window trained on), as the trainers ran then; the meta-trainers save theta (no average).
 TINY = {"embed_dim": 8, "hidden_dim": 16, "attention_dim": 8, "heads": 2, "diffusion_steps": 10,
-        "buffer_per_intersection": 40, "logger": "none", "progress": False}  # fmt: skip
+        "buffer_per_intersection": 40, "logger": "none", "progress": False, "val_fraction": 0.0}  # fmt: skip
 
 
 def city(path, name: str, level: float, seed: int) -> str:
@@ -109,7 +110,7 @@ def trained(tmp_path) -> dict:
     out = {}
     single = RecoveryTrainer(RecoveryTrainConfig(data=a, name="a", epochs=2, out_dir=str(tmp_path / "r"), **TINY))
     out["recovery"] = ([row["loss"] for row in single.train()], weight_sum(single.ema))
-    meta = ReptileConfig(data=[a, b], meta_epochs=2, out_dir=str(tmp_path / "m"), **TINY)
+    meta = ReptileConfig(data=[a, b], meta_epochs=2, out_dir=str(tmp_path / "m"), ema_decay=0.0, **TINY)
     reptile = ReptileTrainer(meta)
     out["reptile"] = ([row[f"inner_loss/{x}"] for row in reptile.train() for x in "ab"], weight_sum(reptile.model.state_dict()))
     pooled = PooledTrainer(ReptileConfig(**{**meta.__dict__, "out_dir": str(tmp_path / "p")}))

@@ -91,18 +91,27 @@ ReptileTrainer(cfg).train(resume=True)
 """
 
 
-def test_resume_after_kill_9_equals_an_uninterrupted_run(sources, tmp_path):
-    run, straight = tmp_path / "killed", tmp_path / "straight"
-    child = subprocess.Popen([sys.executable, "-c", _CHILD, ",".join(sources), str(run), repr(TINY)],
-                             env={**os.environ, "PYTHONHASHSEED": "0"})  # fmt: skip
-    state = run / "meta" / "training_state.pt"
+def run_until_killed(code: str, args: list[str], state, rounds: int) -> int:
+    """Run ``code`` in a child; kill -9 it once its checkpoint ``state`` holds ``rounds`` rounds; the rounds it saved.
+
+    The child computes with this process's number of threads (the commands set 1), as a
+    float sum over other threads may round otherwise and the runs compared would differ.
+    """
+    code = f"import torch\ntorch.set_num_threads({torch.get_num_threads()})\n{code}"
+    child = subprocess.Popen([sys.executable, "-c", code, *args], env={**os.environ, "PYTHONHASHSEED": "0"})
     deadline = time.time() + 120
-    while time.time() < deadline and not (state.exists() and load_training_state(state)["round"] >= 2):
+    while time.time() < deadline and not (state.exists() and load_training_state(state)["round"] >= rounds):
         time.sleep(0.05)
     child.send_signal(signal.SIGKILL)
     child.wait()
     done = load_training_state(state)["round"]
-    assert done >= 2
+    assert done >= rounds
+    return done
+
+
+def test_resume_after_kill_9_equals_an_uninterrupted_run(sources, tmp_path):
+    run, straight = tmp_path / "killed", tmp_path / "straight"
+    done = run_until_killed(_CHILD, [",".join(sources), str(run), repr(TINY)], run / "meta" / "training_state.pt", 2)
     target = done + 2
     resumed = ReptileTrainer(ReptileConfig(data=sources, meta_epochs=target, inner_steps=2, out_dir=str(run), **TINY))
     resumed.train(resume=True)

@@ -49,22 +49,54 @@ def decision_windows(data: Mapping, length: int, buffer: int) -> TensorDict:
         ValueError: no window of ``length`` decisions fits.
     """
     states, phases, valid = data["states"], data["phases"], data["valid"].bool()
-    episodes, steps = states.shape[:2]
-    keep = min(buffer, episodes * steps)
     out_s, out_p, out_v = [], [], []
-    remaining, e = keep, episodes - 1
+    for e, first, take in buffer_segments(states.shape[:2], length, buffer):
+        # (S, N, ..., L) -> (S * N, L, ...): start first, then intersection
+        s = states[e, first:].unfold(0, length, 1)
+        out_s.append(s.permute(0, 1, 4, 2, 3).reshape(-1, length, *states.shape[-2:]))
+        p = phases[e, first:].unfold(0, length, 1)
+        out_p.append(p.permute(0, 1, 3, 2).reshape(-1, length, phases.shape[-1]))
+        out_v.append(valid.repeat(take - length + 1, 1))
+    if not out_s:
+        raise ValueError(f"no window of {length} decisions fits in {min(buffer, states.shape[0] * states.shape[1])} buffered decisions")
+    s, p, v = torch.cat(out_s), torch.cat(out_p), torch.cat(out_v)
+    return TensorDict({keys.WINDOW_STATES: s, keys.WINDOW_PHASES: p, keys.WINDOW_VALID: v}, batch_size=[s.shape[0]])
+
+
+def buffer_segments(shape: tuple[int, int], length: int, buffer: int) -> list[tuple[int, int, int]]:
+    """``(episode, first decision, decisions)`` of each episode's part of the buffer that holds a window, in window order.
+
+    ``shape`` is (episodes, decisions per episode); the last episode comes first.
+
+    Examples:
+        >>> buffer_segments((2, 5), length=4, buffer=7)   # 5 decisions of episode 1, 2 of episode 0 (too few)
+        [(1, 0, 5)]
+    """
+    episodes, steps = shape
+    out, remaining, e = [], min(buffer, episodes * steps), episodes - 1
     while remaining > 0 and e >= 0:
         take = min(remaining, steps)
         if take >= length:
-            # (S, N, ..., L) -> (S * N, L, ...): start first, then intersection
-            s = states[e, steps - take :].unfold(0, length, 1)
-            out_s.append(s.permute(0, 1, 4, 2, 3).reshape(-1, length, *states.shape[-2:]))
-            p = phases[e, steps - take :].unfold(0, length, 1)
-            out_p.append(p.permute(0, 1, 3, 2).reshape(-1, length, phases.shape[-1]))
-            out_v.append(valid.repeat(take - length + 1, 1))
+            out.append((e, steps - take, take))
         remaining -= take
         e -= 1
-    if not out_s:
-        raise ValueError(f"no window of {length} decisions fits in {keep} buffered decisions")
-    s, p, v = torch.cat(out_s), torch.cat(out_p), torch.cat(out_v)
-    return TensorDict({keys.WINDOW_STATES: s, keys.WINDOW_PHASES: p, keys.WINDOW_VALID: v}, batch_size=[s.shape[0]])
+    return out
+
+
+def window_starts(data: Mapping, length: int, buffer: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The episode and the first decision of every window of :func:`decision_windows`, in its order: two (M,) tensors.
+
+    Examples:
+        >>> data = {"states": torch.zeros(1, 6, 2, 12, 1)}
+        >>> [t.tolist() for t in window_starts(data, length=5, buffer=6)]   # 2 starts x 2 intersections
+        [[0, 0, 0, 0], [0, 0, 1, 1]]
+    """
+    nodes = data["states"].shape[2]
+    episode, start = [], []
+    for e, first, take in buffer_segments(data["states"].shape[:2], length, buffer):
+        starts = torch.arange(first, first + take - length + 1).repeat_interleave(nodes)
+        start.append(starts)
+        episode.append(torch.full_like(starts, e))
+    if not start:
+        return torch.zeros(0, dtype=torch.long), torch.zeros(0, dtype=torch.long)
+    return torch.cat(episode), torch.cat(start)

@@ -103,8 +103,43 @@ class ControllerTrainConfig:
 SCHEDULES = ("paper", "linear", "cosine")
 
 
+#: What early stopping and the best state are judged by (:mod:`mdrc_rl.trainers.convergence`).
+VAL_METRICS = ("fidelity", "loss")
+
+
 @dataclass
-class DenoiserSettings:
+class ConvergenceSettings:
+    """Training to convergence: a weight average, a validation split, early stopping (every denoiser trainer)."""
+
+    ema_decay: float = 0.995
+    """Decay per gradient step of the weight average that is validated and saved; 0: the trained weights."""
+    val_fraction: float = 0.1
+    """Share of each source episode's buffered decisions held out (one contiguous block), never trained on; 0: no validation."""
+    val_every: int = 1
+    """Epochs (meta-epochs; few-shot: steps) between validations."""
+    val_metric: str = "fidelity"
+    """fidelity (one-step recovery MAE under Gaussian 3.5) or loss (the denoising loss at fixed steps and noise)."""
+    patience: int | None = 10
+    """Stop after this many validations without improvement; None: run every epoch (the best state is still saved)."""
+    min_delta: float = 0.0
+    """How much lower than the best a validation must be to count as an improvement."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= float(self.ema_decay) < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
+        if not 0.0 <= float(self.val_fraction) <= 0.5:
+            raise ValueError(f"val_fraction must be in [0, 0.5], got {self.val_fraction}")
+        check_int(self, "val_every", 1, 10_000_000)
+        if self.patience is not None:
+            check_int(self, "patience", 1, 1_000_000)
+        if not 0.0 <= float(self.min_delta) < 1e6:
+            raise ValueError(f"min_delta must be in [0, 1e6), got {self.min_delta}")
+        if self.val_metric not in VAL_METRICS:
+            raise ValueError(f"val_metric must be one of {VAL_METRICS}, got {self.val_metric!r}")
+
+
+@dataclass
+class DenoiserSettings(ConvergenceSettings):
     """Model and optimisation settings shared by the recovery trainers."""
 
     batch_size: int = 16
@@ -137,6 +172,7 @@ class DenoiserSettings:
     """Show a progress bar."""
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         bounds = {"batch_size": (1, 65_536), "buffer_per_intersection": (2, 10_000_000), "history": (1, 64),
                   "window": (1, 64), "diffusion_steps": (1, MAX_DIFFUSION_STEPS), "embed_dim": (1, 4096), "hidden_dim": (1, 4096),
                   "attention_dim": (1, 4096), "heads": (1, 64)}  # fmt: skip
@@ -163,8 +199,6 @@ class RecoveryTrainConfig(DenoiserSettings):
     """A city buffer folder (``runs/buffers/<city>``, from ``mdrc collect``) or a legacy trajectory file."""
     epochs: int = 90
     """Passes over the windows."""
-    ema_decay: float = 0.995
-    """Decay of the weight average that is saved."""
     out_dir: str = "runs/recovery"
     """Checkpoints and logs go to out_dir/<name>/."""
     name: str = "jinan_2"
@@ -174,8 +208,6 @@ class RecoveryTrainConfig(DenoiserSettings):
         super().__post_init__()
         check_int(self, "epochs", 1, 100_000)
         safe_name(self.name, "name")  # out_dir/<name>/ must stay in out_dir
-        if not 0.0 <= float(self.ema_decay) < 1.0:
-            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
 
     @property
     def run_dir(self) -> Path:
@@ -183,7 +215,7 @@ class RecoveryTrainConfig(DenoiserSettings):
 
 
 @dataclass
-class FewShotConfig:
+class FewShotConfig(ConvergenceSettings):
     """Settings of one few-shot adaptation."""
 
     samples: int = 100
@@ -203,8 +235,15 @@ class FewShotConfig:
     """Seed of batches, steps and noise."""
     eval_seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
     """Seeds the adapted model will be evaluated on: the samples may not come from them."""
+    ema_decay: float = 0.0
+    """Decay per step of the weight average that is validated and saved; 0 (default): the adapted weights."""
+    val_fraction: float = 0.0
+    """Share of the K samples held out for validation (one block of at least history + window decisions); 0 (default): none."""
+    val_every: int = 25
+    """Steps between validations."""
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         for key, (low, high) in {"samples": (1, 10_000_000), "start": (0, 10_000_000), "episode": (0, 100_000),
                                  "steps": (0, 10_000_000), "batch_size": (1, 65_536), "history": (1, 64),
                                  "window": (1, 64)}.items():  # fmt: skip

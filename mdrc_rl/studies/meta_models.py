@@ -27,6 +27,13 @@ KIND = "recovery_model"
 CODE_VERSION = 1
 #: Controller of every recording the study trains on (clean, one episode per seed).
 RECORDED_BY = "advanced_max_pressure"
+#: What the published studies' models were trained with, before training to convergence
+#: (``docs/meta_learning.md``): every window trained on, no early stopping, the meta-trainers
+#: saving theta itself. Their config_kwargs go over these, so a study that trains to
+#: convergence says so (``val_fraction``, ``ema_decay``, ``patience``) and the published ones
+#: keep their models (and store keys).
+PUBLISHED_META = {"val_fraction": 0.0, "ema_decay": 0.0}
+PUBLISHED_TARGET = {"val_fraction": 0.0}
 
 
 def city_recording(store: ResultStore, city, seed: int, progress: bool = True, collect: bool = True) -> tuple[dict, Path]:
@@ -35,12 +42,31 @@ def city_recording(store: ResultStore, city, seed: int, progress: bool = True, c
     return config, recording(store, config, progress=progress, collect=collect)
 
 
+#: Settings that change nothing without a validation split (``val_fraction=0``).
+_VALIDATION_ONLY = ("val_fraction", "val_every", "val_metric", "patience", "min_delta")
+
+
+def _without_what_older_code_lacked(out: dict, averaged: bool) -> dict:
+    """``out`` without the convergence settings at the values older code trained with, so older keys hold.
+
+    Older code had no validation split, and only the single-city trainer (``averaged``) had an average.
+    """
+    if not out.get("val_fraction"):
+        for key in _VALIDATION_ONLY:
+            out.pop(key, None)
+    if not averaged and not out.get("ema_decay"):
+        out.pop("ema_decay", None)
+    return out
+
+
 def _settings(config) -> dict:
-    """The training settings that key a model (``scaling`` only when not the default, so older keys hold)."""
+    """The training settings that key a model (``scaling`` and the convergence settings only when not what older code did)."""
+    from mdrc_rl.configs.training import RecoveryTrainConfig
+
     out = {k: v for k, v in dataclasses.asdict(config).items() if k not in ("data", "held_out", "out_dir", "name", "logger", "progress")}
     if out.get("scaling") == "shared":
         del out["scaling"]
-    return out
+    return _without_what_older_code_lacked(out, averaged=isinstance(config, RecoveryTrainConfig))
 
 
 def train_artefact(store: ResultStore, key: dict, label: str, fit, train: bool = True) -> Path:
@@ -73,7 +99,7 @@ def meta_model_of(store: ResultStore, method: str, data: list[tuple[dict, Path]]
     from mdrc_rl.trainers.pooled import PooledTrainer
     from mdrc_rl.trainers.reptile import ReptileConfig, ReptileTrainer
 
-    probe = ReptileConfig(data=[str(p) for _, p in data], **config_kwargs)
+    probe = ReptileConfig(data=[str(p) for _, p in data], **{**PUBLISHED_META, **config_kwargs})
     key = {"method": method, "sources": [identity for identity, _ in data], "settings": _settings(probe)}
 
     def fit():
@@ -93,7 +119,7 @@ def target_model(store: ResultStore, target, seed: int, config_kwargs: dict, pro
     from mdrc_rl.trainers.recovery_trainer import RecoveryTrainConfig, RecoveryTrainer
 
     rec, path = city_recording(store, target, seed, progress, collect=train)
-    probe = RecoveryTrainConfig(data=str(path), **config_kwargs)
+    probe = RecoveryTrainConfig(data=str(path), **{**PUBLISHED_TARGET, **config_kwargs})
     key = {"method": "target", "sources": [rec], "settings": _settings(probe)}
 
     def fit():
@@ -124,7 +150,8 @@ def few_shot_model_of(store: ResultStore, base: Path | str, identity: dict, path
 
     config = FewShotConfig(**fewshot_kwargs)
     base_id = "scratch" if base == "scratch" else checkpoint_sha256(base)
-    key = {"method": "few_shot", "base": base_id, "target": identity, "settings": dataclasses.asdict(config)}
+    key = {"method": "few_shot", "base": base_id, "target": identity,
+           "settings": _without_what_older_code_lacked(dataclasses.asdict(config), averaged=False)}  # fmt: skip
     name = "scratch" if base == "scratch" else Path(base).stem.split("--")[0]
 
     def fit():

@@ -11,6 +11,11 @@ with its scaling unchanged (so it still runs with the recovery transform as befo
 The samples' episode must come from a seed that no evaluation uses: the finetuner refuses
 data whose seed is one of ``eval_seeds``. Zero-shot is the model as it is, with no steps.
 
+Off by default, as the K samples are few: ``ema_decay > 0`` averages the adapted weights
+step by step, and ``val_fraction > 0`` holds one block of the K decisions out
+(:mod:`mdrc_rl.trainers.convergence`), validates the average every ``val_every`` steps, stops
+after ``patience`` validations without improvement and returns the best validated average.
+
 Examples:
     >>> FewShotConfig(samples=5)
     Traceback (most recent call last):
@@ -22,6 +27,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import itertools
 import time
 
 import torch
@@ -29,8 +35,14 @@ import torch
 from mdrc_rl.configs.training import FewShotConfig
 from mdrc_rl.diffusion import make_schedule
 from mdrc_rl.diffusion.recovery import DiffusionRecovery
+from mdrc_rl.trainers.convergence import (
+    Convergence,
+    Validation,
+    ema_update,
+    split_seed,
+    validation_split,
+)
 from mdrc_rl.trainers.fit import fit_steps, random_batches
-from mdrc_rl.trainers.recovery_trainer import training_windows
 from mdrc_rl.trainers.windows import city_windows
 
 
@@ -64,23 +76,51 @@ class FewShotFinetuner:
             raise ValueError(f"the target data observes {data['features']}, the model {list(model.features)}")
         self.config = config
         self.samples = few_shot_samples(data, config)
-        windows = training_windows(self.samples, config.history, config.window, config.samples)
+        city = str(self.samples["scenario"])
+        windows, val, split = validation_split(self.samples, config.history + config.window, config.samples,
+                                               float(config.val_fraction), split_seed(config.seed, city))  # fmt: skip
         scaling = {"mean": model.feature_mean, "scale": float(model.scale)}
         self._scaled = city_windows(windows, scaling)  # the replay buffer's storage
         self.model = copy.deepcopy(model)
         self.schedule = make_schedule(model.schedule_name, model.diffusion_steps)
-        self.seconds, self.losses = 0.0, []
+        self._clip = float(self.model.sample_clip) if torch.isfinite(self.model.sample_clip) else 6.0
+        validation = None if val is None else Validation([city], [val], [city_windows(val, scaling)], [self._clip],
+                                                         self.schedule, config.history)  # fmt: skip
+        self.convergence = Convergence(config, validation, {city: split}, "step")
+        self.ema = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
+        self._average = copy.deepcopy(self.model)
+        self.seconds, self.losses, self.history = 0.0, [], []
+
+    def average_model(self) -> DiffusionRecovery:
+        """The weight average now, in a model kept for validation (the next call overwrites it)."""
+        self._average.load_state_dict(self.ema)
+        return self._average.eval()
 
     def finetune(self) -> DiffusionRecovery:
-        """Run the steps; the adapted model (eval mode)."""
+        """Run the steps (in rounds of ``val_every`` when validating); the adapted model (eval mode).
+
+        The best validated weight average; without validation the last average (the
+        adapted weights themselves with ``ema_decay=0``).
+        """
         cfg = self.config
         start = time.perf_counter()
         g = torch.Generator().manual_seed(cfg.seed)
         optimizer = torch.optim.Adam(self.model.denoiser.parameters(), lr=cfg.lr)
-        clip = float(self.model.sample_clip) if torch.isfinite(self.model.sample_clip) else 6.0
-        self.losses += fit_steps(self.model, optimizer, random_batches(self._scaled, cfg.batch_size, cfg.steps, g),
-                                 self.schedule, cfg.history, g, clip)  # fmt: skip
+        weight = 1.0 - float(cfg.ema_decay)
+        batches = random_batches(self._scaled, cfg.batch_size, cfg.steps, g)  # one stream, however it is cut in rounds
+        chunk = cfg.val_every if self.convergence.validation is not None else max(cfg.steps, 1)
+        done = 0
+        while done < cfg.steps and self.convergence.stopped is None:
+            n = min(chunk, cfg.steps - done)
+            losses = fit_steps(self.model, optimizer, itertools.islice(batches, n), self.schedule, cfg.history, g, self._clip,
+                               after_step=lambda: ema_update(self.ema, self.model.state_dict(), weight))  # fmt: skip
+            done += n
+            self.losses += losses
+            row = {"step": done, "train_loss": sum(losses) / n, "seconds": time.perf_counter() - start}
+            self.convergence.end_round(row, done, n, self.average_model)
+            self.history.append(row)
         self.seconds = time.perf_counter() - start
+        self.model.load_state_dict(self.convergence.saved_state(self.ema))
         return self.model.eval()
 
     def provenance(self) -> dict:
@@ -92,4 +132,7 @@ class FewShotFinetuner:
             "config": dataclasses.asdict(self.config),
             "train_seconds": self.seconds,
             "final_loss": self.losses[-1] if self.losses else None,
+            "steps_taken": len(self.losses),
+            "history": list(self.history),
+            "convergence": self.convergence.provenance(len(self.losses), self.config.steps),
         }  # fmt: skip

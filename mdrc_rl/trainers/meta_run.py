@@ -22,7 +22,11 @@ from mdrc_rl.runs.config import load_config
 from mdrc_rl.scenarios.load import scenario_label, scenario_setting
 from mdrc_rl.trainers.fewshot import FewShotConfig, FewShotFinetuner
 from mdrc_rl.trainers.loggers import finish_run
+from mdrc_rl.trainers.pooled import PooledTrainer
 from mdrc_rl.trainers.reptile import ReptileConfig, ReptileTrainer
+
+#: What ``mdrc meta-train method=...`` trains with (same sources, settings and gradient steps).
+META_TRAINERS = {"reptile": ReptileTrainer, "pooled": PooledTrainer}
 
 
 def source_data(spec, buffers: str | Path, store: str | Path, controller: str, seeds: Sequence[int],
@@ -53,6 +57,9 @@ def meta_train(cfg: DictConfig | Sequence[str]) -> dict:
     raw = _split(cfg, "meta_train")
     safe_name(raw["name"], "name")  # before any data is collected: out_dir/<name>/ must stay in out_dir
     resume, ship = bool(raw.pop("resume")), bool(raw.pop("ship"))
+    method = str(raw.pop("method"))
+    if method not in META_TRAINERS:
+        raise ValueError(f"unknown method {method!r}; expected one of {sorted(META_TRAINERS)}")
     where = {k: raw.pop(k) for k in ("buffers", "store", "collect_controller", "collect_seeds")}
     sources, held_out = list(raw.pop("sources")), raw.pop("held_out")
     if not sources:
@@ -66,15 +73,15 @@ def meta_train(cfg: DictConfig | Sequence[str]) -> dict:
     config = ReptileConfig(**{k: v for k, v in raw.items() if k in fields and k not in ("data", "held_out")},
                            data=data, held_out=held_out)  # fmt: skip
     torch.set_num_threads(1)
-    trainer = ReptileTrainer(config)
+    trainer = META_TRAINERS[method](config)
     history = trainer.train(resume=resume)
     model, extra = trainer.trained_model(), trainer.provenance()
     out = save_recovery(model, config.run_dir / f"mdrc__{config.name}.pt", extra)
     shipped = save_recovery(model, shipped_recovery(config.name), extra) if ship else None
     finish_run(trainer.logger, out, f"mdrc__{config.name}", {"meta_epochs": trainer.meta_epoch, "cities": trainer.cities})
-    return {"checkpoint": str(out), "shipped": str(shipped) if shipped else None, "cities": trainer.cities,
+    return {"checkpoint": str(out), "shipped": str(shipped) if shipped else None, "method": method, "cities": trainer.cities,
             "meta_epochs": trainer.meta_epoch, "train_seconds": trainer.train_seconds,
-            "last": history[-1] if history else None}  # fmt: skip
+            **_stopping(extra["convergence"]), "last": history[-1] if history else None}  # fmt: skip
 
 
 def finetune(cfg: DictConfig | Sequence[str]) -> dict:
@@ -101,4 +108,9 @@ def finetune(cfg: DictConfig | Sequence[str]) -> dict:
     extra = {"adapted_from": str(model_path), **tuner.provenance()}
     save_recovery(adapted, out, extra)
     return {"checkpoint": str(out), "from": str(model_path), **tuner.provenance()["few_shot"],
-            "steps": config.steps, "train_seconds": tuner.seconds}  # fmt: skip
+            "steps": config.steps, "train_seconds": tuner.seconds, **_stopping(extra["convergence"])}  # fmt: skip
+
+
+def _stopping(convergence: dict) -> dict:
+    """What a command's summary says of convergence: the best round, its metric, why training stopped."""
+    return {"best_round": convergence["best_round"], "best": convergence["best"], "stopped": convergence["stopped"]}

@@ -4,7 +4,8 @@ Same sources, shared scaling, architecture, initial weights, batch size, learnin
 **number of gradient steps** as :class:`~mdrc_rl.trainers.reptile.ReptileTrainer`: each
 epoch takes as many Adam steps as a Reptile meta-epoch takes inner steps over all its
 cities, on batches drawn uniformly from the pooled windows, with one optimiser kept
-across epochs. Checkpoints, resume and logging are Reptile's.
+across epochs. The weight average moves after every step (``ema_decay``, as the single-city
+trainer's). Checkpoints, resume, validation, early stopping and logging are Reptile's.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import time
 
 import torch
 
+from mdrc_rl.trainers.convergence import ema_update
 from mdrc_rl.trainers.fit import fit_steps, random_batches
 from mdrc_rl.trainers.reptile import ReptileTrainer
 
@@ -50,9 +52,12 @@ class PooledTrainer(ReptileTrainer):
         g = self._generator(self.meta_epoch, 2 * 10**6)
         steps = self.steps_per_epoch
         batches = random_batches(self.pooled, cfg.batch_size, steps, g)
-        total = sum(fit_steps(self.model, self.optimizer, batches, self.schedule, cfg.history, g, self._clip))
+        weight = 1.0 - float(cfg.ema_decay)
+        total = sum(fit_steps(self.model, self.optimizer, batches, self.schedule, cfg.history, g, self._clip,
+                              after_step=lambda: ema_update(self.ema, self.model.state_dict(), weight)))  # fmt: skip
         self.model.eval()
         row = {"meta_epoch": self.meta_epoch + 1, "pooled_loss": total / steps, "meta_step_norm": 0.0, "steps": steps}
+        row["train_loss"] = row["pooled_loss"]
         self.meta_epoch += 1
         self.train_seconds += time.perf_counter() - start
         row["seconds"] = self.train_seconds

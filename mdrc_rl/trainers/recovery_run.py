@@ -90,5 +90,7 @@ def train_recovery(cfg: DictConfig | Sequence[str], resume: bool | None = None) 
         "data": config.data,
         "epochs": trainer.epoch,
         "train_seconds": trainer.train_seconds,
+        "best_epoch": extra["convergence"]["best_round"],
+        "stopped": extra["convergence"]["stopped"],
         "last_epoch": history[-1] if history else None,
     }

@@ -8,16 +8,21 @@ paper's buffer), cut into windows of ``history + window`` consecutive decisions 
 cross an episode boundary. Scaling (per-feature mean, one common scale) and the mean
 square of the clean change between decisions come from the same data.
 
-Loop: each epoch is one pass over the windows through a TorchRL replay buffer
+Loop: each epoch is one pass over the training windows through a TorchRL replay buffer
 (:func:`~mdrc_rl.trainers.fit.epoch_batches`: a permutation seeded from (seed, epoch)) with
-Adam steps on the non-Markovian loss over batches of ``batch_size`` windows; an exponential moving
-average of the weights is what gets saved. Every epoch ends with an atomic training
-checkpoint, so ``resume=True`` continues a killed run and ends with exactly the
+Adam steps on the non-Markovian loss over batches of ``batch_size`` windows, and an
+exponential moving average of the weights. With ``val_fraction > 0`` a block of each
+episode's decisions is held out (:mod:`mdrc_rl.trainers.convergence`), the average is
+validated every ``val_every`` epochs, training stops after ``patience`` validations without
+improvement, and the best validated average is what gets saved (else the last average).
+Every epoch ends with an atomic training checkpoint (weights, average, best state,
+patience), so ``resume=True`` continues a killed run and ends with exactly the
 parameters of an uninterrupted one.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import time
 from pathlib import Path
@@ -32,6 +37,13 @@ from mdrc_rl.configs.training import RecoveryTrainConfig
 from mdrc_rl.diffusion import ConditionalDenoiser, make_schedule
 from mdrc_rl.diffusion.recovery import DiffusionRecovery
 from mdrc_rl.io import torch_save_atomic
+from mdrc_rl.trainers.convergence import (
+    Convergence,
+    Validation,
+    ema_update,
+    split_seed,
+    validation_split,
+)
 from mdrc_rl.trainers.denoiser_settings import new_model
 from mdrc_rl.trainers.fit import epoch_batches, fit_steps
 from mdrc_rl.trainers.windows import city_windows
@@ -66,8 +78,10 @@ class RecoveryTrainer:
         data = load_training_data(config.data)  # a city buffer folder, or a (legacy) trajectory file
         self.features = tuple(data["features"])
         self.source = {k: data[k] for k in ("scenario", "controller", "seeds")}
-        self.windows = training_windows(data, config.history, config.window, config.buffer_per_intersection)
-        scaling = data_scaling(self.windows["states"], self.windows["valid"])
+        city = str(data["scenario"])
+        self.windows, val, split = validation_split(data, config.history + config.window, config.buffer_per_intersection,
+                                                    float(config.val_fraction), split_seed(config.seed, city))  # fmt: skip
+        scaling = data_scaling(self.windows["states"], self.windows["valid"])  # of the training windows only
         self.model = new_model(config, self.features, scaling)
         self._clip = scaling["sample_clip"]
         self.ema = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
@@ -76,6 +90,10 @@ class RecoveryTrainer:
         self.epoch, self.history, self.train_seconds, self.logger_id = 0, [], 0.0, None
         self.logger = None  # the run's logger once train() starts (finished by the command that saves the model)
         self._scaled = city_windows(self.windows, scaling)  # the replay buffer's storage, in model units
+        validation = None if val is None else Validation([city], [val], [city_windows(val, scaling)], [self._clip],
+                                                         self.schedule, config.history)  # fmt: skip
+        self.convergence = Convergence(config, validation, {city: split}, "epoch")
+        self._average = copy.deepcopy(self.model)  # holds the weight average while it is validated
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict:
@@ -88,6 +106,7 @@ class RecoveryTrainer:
             "history": list(self.history),
             "train_seconds": self.train_seconds,
             "logger_id": self.logger_id,
+            "convergence": self.convergence.state_dict(),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -101,6 +120,7 @@ class RecoveryTrainer:
         self.optimizer.load_state_dict(state["optimizer"])
         self.epoch, self.history = int(state["round"]), list(state["history"])
         self.train_seconds, self.logger_id = float(state["train_seconds"]), state["logger_id"]
+        self.convergence.load_state_dict(state["convergence"])
 
     @property
     def state_path(self) -> Path:
@@ -115,7 +135,7 @@ class RecoveryTrainer:
         logger = self.logger = begin_run(self, resume, f"recovery_{cfg.name}")
         log_settings(logger, cfg)
         bar = tqdm(total=cfg.epochs, initial=self.epoch, desc=f"recovery {cfg.name}", disable=not cfg.progress, unit="epoch")
-        while self.epoch < cfg.epochs:
+        while self.epoch < cfg.epochs and self.convergence.stopped is None:
             start = time.perf_counter()
             g = torch.Generator().manual_seed(cfg.seed * 100_003 + self.epoch)
             losses = fit_steps(self.model, self.optimizer, epoch_batches(self._scaled, cfg.batch_size, g), self.schedule,
@@ -123,31 +143,35 @@ class RecoveryTrainer:
             self.epoch += 1
             self.train_seconds += time.perf_counter() - start
             row = {"epoch": self.epoch, "loss": sum(losses) / len(losses), "seconds": self.train_seconds}
+            row["train_loss"] = row["loss"]
+            self.convergence.end_round(row, self.epoch, len(losses), self.average_model)
             self.history.append(row)
             if logger is not None:
-                logger.log_scalar("loss", row["loss"], step=self.epoch)
+                for key, value in row.items():
+                    if isinstance(value, float):
+                        logger.log_scalar(key, value, step=self.epoch)
             torch_save_atomic(self.state_dict(), self.state_path)
             bar.update(1)
             bar.set_postfix(loss=f"{row['loss']:.4f}")
         bar.close()
         return self.history
 
-    @torch.no_grad()
     def _update_average(self) -> None:
-        """The saved weights: an exponential moving average of the trained ones."""
-        for k, v in self.model.state_dict().items():
-            if v.is_floating_point():
-                self.ema[k].lerp_(v, 1.0 - self.config.ema_decay)
-            else:
-                self.ema[k].copy_(v)
+        """An exponential moving average of the trained weights, one update per gradient step."""
+        ema_update(self.ema, self.model.state_dict(), 1.0 - float(self.config.ema_decay))
+
+    def average_model(self) -> DiffusionRecovery:
+        """The weight average now, in a model kept for validation (eval mode; the next call overwrites it)."""
+        self._average.load_state_dict(self.ema)
+        return self._average.eval()
 
     def trained_model(self) -> DiffusionRecovery:
-        """The EMA weights in a fresh model (eval mode)."""
+        """The saved weights in a fresh model (eval mode): the best validated average, else the last average."""
         model = DiffusionRecovery(
             ConditionalDenoiser(**self.model.config()["denoiser"]), self.features,
             self.config.schedule, self.config.diffusion_steps,
         )  # fmt: skip
-        model.load_state_dict(self.ema)
+        model.load_state_dict(self.convergence.saved_state(self.ema))
         return model.eval()
 
     def provenance(self) -> dict:
@@ -159,4 +183,5 @@ class RecoveryTrainer:
             "train_seconds": self.train_seconds,
             "history": list(self.history),
             "windows": int(self._scaled.shape[0]),
+            "convergence": self.convergence.provenance(self.epoch, self.config.epochs),
         }

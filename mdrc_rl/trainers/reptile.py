@@ -21,9 +21,18 @@ default); in a new city it is then rescaled from that city's clean samples with
 Scaling from the *received* stream at run time is not offered: the attacker's noise would
 set the scale. ``docs/results/meta_data.md`` measures the two.
 
-Every meta-epoch ends with an atomic training checkpoint; ``train(resume=True)`` after a
-kill continues from the last one and ends with exactly the parameters of an uninterrupted
-run (all randomness is drawn from generators seeded by (seed, meta-epoch, city)).
+**Convergence** (:mod:`mdrc_rl.trainers.convergence`). With ``val_fraction > 0`` a block of
+each source episode's decisions is held out of training; theta's exponential moving
+average (``ema_decay`` per gradient step: a meta-epoch of k inner steps in all moves it
+``1 - ema_decay**k`` of the way to the new theta, so its horizon in gradient steps is the
+single-city and pooled trainers') is validated every ``val_every`` meta-epochs, training
+stops after ``patience`` validations without improvement, and the best validated average
+is what :meth:`ReptileTrainer.trained_model` gives (else the last average).
+
+Every meta-epoch ends with an atomic training checkpoint (theta, its average, the best
+state, patience); ``train(resume=True)`` after a kill continues from the last one and ends
+with exactly the parameters of an uninterrupted run (all randomness is drawn from
+generators seeded by (seed, meta-epoch, city)).
 
 Examples:
     >>> ReptileConfig(data=["a.pt"], meta_step=1.5)
@@ -34,6 +43,7 @@ Examples:
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import time
@@ -47,6 +57,13 @@ from mdrc_rl.configs.training import ReptileConfig
 from mdrc_rl.diffusion import make_schedule
 from mdrc_rl.diffusion.recovery import DiffusionRecovery
 from mdrc_rl.io import torch_save_atomic
+from mdrc_rl.trainers.convergence import (
+    Convergence,
+    Validation,
+    ema_update,
+    split_seed,
+    validation_split,
+)
 from mdrc_rl.trainers.denoiser_settings import new_model
 from mdrc_rl.trainers.fit import fit_steps, random_batches
 from mdrc_rl.trainers.recovery_trainer import data_scaling, training_windows
@@ -89,7 +106,10 @@ class ReptileTrainer:
         self.cities = [str(d["scenario"]) for d in datasets]
         if len(set(self.cities)) != len(self.cities):
             raise ValueError(f"each source must be another city, got {self.cities}")
-        self.windows = [training_windows(d, config.history, config.window, config.buffer_per_intersection) for d in datasets]
+        length, fraction = config.history + config.window, float(config.val_fraction)
+        splits = [validation_split(d, length, config.buffer_per_intersection, fraction, split_seed(config.seed, c))
+                  for d, c in zip(datasets, self.cities, strict=True)]  # fmt: skip
+        self.windows = [train for train, _, _ in splits]  # what is trained on (and scaled by)
         pooled_states = torch.cat([w["states"] for w in self.windows])
         pooled_valid = torch.cat([w["valid"] for w in self.windows])
         scaling = data_scaling(pooled_states, pooled_valid)  # shared over the source cities: the model's
@@ -97,8 +117,19 @@ class ReptileTrainer:
         own = [data_scaling(w["states"], w["valid"]) for w in self.windows] if config.scaling == "per_city" else None
         self._clips = [s["sample_clip"] for s in own] if own else [scaling["sample_clip"]] * len(self.windows)
         self._clip = max(self._clips)
-        self._scaled = [city_windows(w, s) for w, s in zip(self.windows, own or [scaling] * len(self.windows), strict=True)]
+        scalings = own or [scaling] * len(self.windows)
+        self._scaled = [city_windows(w, s) for w, s in zip(self.windows, scalings, strict=True)]
         self.schedule = make_schedule(config.schedule, config.diffusion_steps)
+        validation = None
+        if fraction > 0:
+            val = [v for _, v, _ in splits]
+            model_for = (lambda model, i: rescaled(model, self.windows[i])) if config.scaling == "per_city" else None
+            validation = Validation(self.cities, val, [city_windows(v, s) for v, s in zip(val, scalings, strict=True)],
+                                    self._clips, self.schedule, config.history, model_for)  # fmt: skip
+        self.convergence = Convergence(config, validation, {c: info for c, (_, _, info) in zip(self.cities, splits, strict=True)},
+                                       "meta_epoch")  # fmt: skip
+        self.ema = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
+        self._average = copy.deepcopy(self.model)  # holds the weight average while it is scored
         self.held_out = None
         if config.held_out is not None:
             held = load_training_data(config.held_out)
@@ -117,9 +148,11 @@ class ReptileTrainer:
             "config": dataclasses.asdict(self.config),
             "cities": list(self.cities),
             "model": self.model.state_dict(),
+            "ema": self.ema,
             "history": list(self.history),
             "train_seconds": self.train_seconds,
             "logger_id": self.logger_id,
+            "convergence": self.convergence.state_dict(),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -128,8 +161,10 @@ class ReptileTrainer:
         if changed or list(state["cities"]) != self.cities:
             raise ValueError(f"cannot resume: settings changed since the checkpoint: {changed or ['cities']}")
         self.model.load_state_dict(state["model"])
+        self.ema = {k: v.clone() for k, v in state["ema"].items()}
         self.meta_epoch, self.history = int(state["round"]), list(state["history"])
         self.train_seconds, self.logger_id = float(state["train_seconds"]), state["logger_id"]
+        self.convergence.load_state_dict(state["convergence"])
 
     @property
     def state_path(self) -> Path:
@@ -162,20 +197,19 @@ class ReptileTrainer:
         order = list(range(len(self.cities)))
         if cfg.cities_per_step is not None:
             order = torch.randperm(len(order), generator=self._generator(self.meta_epoch, 10**6))[: cfg.cities_per_step].tolist()
-        adapted, row = [], {"meta_epoch": self.meta_epoch + 1}
+        adapted, row, steps, total = [], {"meta_epoch": self.meta_epoch + 1}, 0, 0.0
         for city in order:
             phi, loss = self.inner_loop(city, theta)
             adapted.append(phi)
             row[f"inner_loss/{self.cities[city]}"] = loss
+            n = cfg.inner_steps or math.ceil(self._scaled[city].shape[0] / cfg.batch_size)
+            steps, total = steps + n, total + loss * n
         new = reptile_update(theta, adapted, float(cfg.meta_step))
         row["meta_step_norm"] = float(torch.sqrt(sum(((new[k] - theta[k]) ** 2).sum() for k in theta if theta[k].is_floating_point())))
+        row["steps"], row["train_loss"] = steps, total / steps
         self.model.load_state_dict(new)
         self.model.eval()
-        if self.held_out is not None:
-            name, windows = self.held_out
-            model = rescaled(self.model, windows) if cfg.scaling == "per_city" else self.model
-            row.update({f"held_out/{k}": v for k, v in held_out_fidelity(model, windows, generator=self._generator(0)).items()})
-            row["held_out/city"] = name
+        ema_update(self.ema, new, 1.0 - float(cfg.ema_decay) ** steps)
         self.meta_epoch += 1
         self.train_seconds += time.perf_counter() - start
         row["seconds"] = self.train_seconds
@@ -191,8 +225,10 @@ class ReptileTrainer:
         log_settings(logger, cfg)
         bar = tqdm(total=cfg.meta_epochs, initial=self.meta_epoch, desc=f"{self.method} {'+'.join(self.cities)}",
                    disable=not cfg.progress, unit="meta-epoch")  # fmt: skip
-        while self.meta_epoch < cfg.meta_epochs:
+        while self.meta_epoch < cfg.meta_epochs and self.convergence.stopped is None:
             row = self.meta_step()
+            self.convergence.end_round(row, self.meta_epoch, row["steps"], self.average_model)
+            self._score_held_out(row)
             self.history.append(row)
             if logger is not None:
                 for key, value in row.items():
@@ -204,11 +240,30 @@ class ReptileTrainer:
         bar.close()
         return self.history
 
+    def _score_held_out(self, row: dict) -> None:
+        """The held-out city's one-step fidelity of the weight average (``held_out/...``), when one is given."""
+        if self.held_out is None:
+            return
+        name, windows = self.held_out
+        model = self.average_model()
+        model = rescaled(model, windows) if self.config.scaling == "per_city" else model
+        row.update({f"held_out/{k}": v for k, v in held_out_fidelity(model, windows, generator=self._generator(0)).items()})
+        row["held_out/city"] = name
+
+    def average_model(self) -> DiffusionRecovery:
+        """theta's weight average now, in a model kept for scoring (eval mode; the next call overwrites it)."""
+        self._average.load_state_dict(self.ema)
+        return self._average.eval()
+
     def trained_model(self) -> DiffusionRecovery:
-        """theta in a fresh model (eval mode), loadable with ``load_recovery`` once saved."""
+        """The saved weights in a fresh model (eval mode), loadable with ``load_recovery`` once saved.
+
+        The best validated weight average of theta; without validation the last average
+        (theta itself with ``ema_decay=0``).
+        """
         model = DiffusionRecovery(type(self.model.denoiser)(**self.model.config()["denoiser"]), self.features,
                                   self.config.schedule, self.config.diffusion_steps)  # fmt: skip
-        model.load_state_dict(self.model.state_dict())
+        model.load_state_dict(self.convergence.saved_state(self.ema))
         return model.eval()
 
     def provenance(self) -> dict:
@@ -221,4 +276,5 @@ class ReptileTrainer:
             "train_seconds": self.train_seconds,
             "history": list(self.history),
             "windows": {c: int(s.shape[0]) for c, s in zip(self.cities, self._scaled, strict=True)},
+            "convergence": self.convergence.provenance(self.meta_epoch, self.config.meta_epochs),
         }
