@@ -36,8 +36,9 @@ import json, resource, sys, time, torch
 torch.set_num_threads(1)
 from mdrc_rl.trainers.reptile import ReptileConfig, ReptileTrainer
 data, steps, meta, inner, out = json.loads(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
+# the paper's meta-training alone: every window trained on, no validation rounds
 trainer = ReptileTrainer(ReptileConfig(data=data, diffusion_steps=steps, meta_epochs=meta, inner_steps=inner,
-                                       out_dir=out, logger="none", progress=False))
+                                       out_dir=out, logger="none", progress=False, val_fraction=0.0, ema_decay=0.0))
 start = time.perf_counter()
 trainer.train()
 wall = time.perf_counter() - start

@@ -31,6 +31,15 @@ def city_data(name: str, level: float, seed: int, episodes: int = 2, steps: int 
             "valid": valid}  # fmt: skip
 
 
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One thread, as the commands train: tiny models on a busy machine run many times faster so."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture
 def sources(tmp_path):
     return [str(save_trajectories(city_data(n, lvl, s), tmp_path / f"{n}.pt")) for n, lvl, s in (("a", 2.0, 0), ("b", 6.0, 1))]
@@ -186,11 +195,13 @@ def test_the_commands_take_the_settings_and_the_model_records_the_split_and_the_
     rows = extra["history"]
     assert all({"grad_steps", "seconds", "train_loss", "val/recovered_mae", "val/a/loss"} <= set(r) for r in rows)
     assert [r["grad_steps"] for r in rows] == [4, 8, 12]
-    pooled = ["meta-train", "--sources", *sources, "method=pooled", "meta_epochs=2", "inner_steps=2", f"out_dir={tmp_path / 'meta'}",
-              "--name", "p", *tiny]  # fmt: skip
-    assert main(pooled) == 0
-    pooled_extra = read_recovery(tmp_path / "meta" / "p" / "mdrc__p.pt")["extra"]
-    assert pooled_extra["source"]["method"] == "pooled" and pooled_extra["convergence"]["split"]["b"]["fraction"] == 0.1
+    for method in ("pooled", "fomaml"):
+        other = ["meta-train", "--sources", *sources, "--method", method, "meta_epochs=2", "inner_steps=2",
+                 f"out_dir={tmp_path / 'meta'}", "--name", method, *tiny]  # fmt: skip
+        assert main(other) == 0
+        made = read_recovery(tmp_path / "meta" / method / f"mdrc__{method}.pt")["extra"]
+        assert made["source"]["method"] == method and made["convergence"]["split"]["b"]["fraction"] == 0.1
+    assert main([*other, "--method", "maml", "--name", "maml"]) == 2 and not (tmp_path / "meta" / "maml").exists()
     out = tmp_path / "adapted.pt"
     assert main(["finetune", "--model", str(tmp_path / "meta" / "ab" / "mdrc__ab.pt"), "scenario.name=a", f"data={sources[0]}",
                  "--samples", "30", "steps=4", "val_every=2", "val_fraction=0.34", "eval_seeds=[5]", "--out", str(out),
@@ -202,3 +213,28 @@ def test_the_commands_take_the_settings_and_the_model_records_the_split_and_the_
     with pytest.raises(ValueError, match="no 'val/x'"):
         learning_curves({"reptile": rows}, tmp_path / "x.png", metric="val/x")
 
+
+
+# ------------------------------------------------------------------ first-order MAML
+def test_fomaml_takes_one_outer_adam_step_along_the_mean_query_gradient_and_resumes_exactly(sources, tmp_path):
+    from mdrc_rl.trainers.fomaml import FOMAMLTrainer
+
+    settings = {"inner_steps": 2, "lr": 1e-3, "val_fraction": 0.0, "ema_decay": 0.0, **TINY}
+    trainer = FOMAMLTrainer(ReptileConfig(data=sources, out_dir=str(tmp_path / "f"), **settings))
+    theta = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    grads = [trainer.inner_loop(i, theta)[0] for i in range(2)]  # what the meta-step will compute
+    trainer.model.load_state_dict(theta)
+    row = trainer.meta_step()
+    after = trainer.model.state_dict()
+    for name, _ in trainer.model.denoiser.named_parameters():
+        g = torch.stack([q[name] for q in grads]).mean(0)
+        expected = theta[f"denoiser.{name}"] - 1e-3 * g / (g.abs() + 1e-8)  # Adam's first step: lr * m / (sqrt(v) + eps)
+        assert torch.allclose(after[f"denoiser.{name}"], expected, atol=1e-6), name
+    assert row["steps"] == 2 * (2 + 1) and trainer.provenance()["source"]["method"] == "fomaml"
+    cfg = ReptileConfig(data=sources, meta_epochs=3, out_dir=str(tmp_path / "g"), **{**settings, "val_fraction": 0.2})
+    FOMAMLTrainer(ReptileConfig(**{**cfg.__dict__, "meta_epochs": 2})).train()
+    resumed, plain = FOMAMLTrainer(cfg), FOMAMLTrainer(ReptileConfig(**{**cfg.__dict__, "out_dir": str(tmp_path / "h")}))
+    resumed.train(resume=True)
+    plain.train()
+    assert all(torch.equal(v, plain.model.state_dict()[k]) for k, v in resumed.model.state_dict().items())
+    assert resumed.convergence.stopping.best_round == plain.convergence.stopping.best_round

@@ -216,7 +216,7 @@ class MetaTrainCommand(_CityData, ReptileConfig):
     sources: list[str] = field(default_factory=list)
     """Source cities (bundled names or files) or their data (buffer folders, trajectory files)."""
     method: str = "reptile"
-    """reptile, or pooled (plain training on the pooled source windows with Reptile's gradient steps)."""
+    """reptile; pooled (plain training on the pooled source windows with Reptile's gradient steps); fomaml (first-order MAML)."""
     held_out: Any = None
     """A city (or its data) kept out, whose one-step fidelity is logged every meta-epoch."""
     collect_seeds: list[int] = field(default_factory=lambda: [0])

@@ -93,11 +93,11 @@ def meta_model(store: ResultStore, method: str, sources: list, seed: int, config
 
 def meta_model_of(store: ResultStore, method: str, data: list[tuple[dict, Path]], config_kwargs: dict, label: str,
                   progress: bool = True, train: bool = True) -> Path:  # fmt: skip
-    """A Reptile or pooled model of prepared sources: ``(identity, path)`` per city (a recording or a buffer)."""
+    """A Reptile, pooled or FOMAML model of prepared sources: ``(identity, path)`` per city (a recording or a buffer)."""
     import tempfile
 
-    from mdrc_rl.trainers.pooled import PooledTrainer
-    from mdrc_rl.trainers.reptile import ReptileConfig, ReptileTrainer
+    from mdrc_rl.trainers.meta_run import META_TRAINERS
+    from mdrc_rl.trainers.reptile import ReptileConfig
 
     probe = ReptileConfig(data=[str(p) for _, p in data], **{**PUBLISHED_META, **config_kwargs})
     key = {"method": method, "sources": [identity for identity, _ in data], "settings": _settings(probe)}
@@ -105,7 +105,7 @@ def meta_model_of(store: ResultStore, method: str, data: list[tuple[dict, Path]]
     def fit():
         with tempfile.TemporaryDirectory() as out:
             cfg = dataclasses.replace(probe, out_dir=out, logger="none", progress=progress)
-            trainer = (ReptileTrainer if method == "reptile" else PooledTrainer)(cfg)
+            trainer = META_TRAINERS[method](cfg)
             trainer.train()
             return trainer.trained_model(), trainer.provenance()
 

@@ -10,6 +10,7 @@ episode (so no decision of any intersection is in both sets). A window lies whol
 block (validation), wholly outside it (training), or straddles an edge and is dropped: no
 decision of a validation window is ever in a training window. The same city and seed give
 the same split in every trainer (single-city, Reptile, pooled), whatever the other sources.
+Up to 512 validation windows per city are scored, evenly spread over its blocks.
 
 **The metrics** (:class:`Validation`), on the weight average, per city and pooled (the mean
 over cities, so a large network does not outweigh a small one): the denoising loss of
@@ -45,7 +46,7 @@ from mdrc_rl.collectors.windows import buffer_segments, decision_windows, window
 from mdrc_rl.diffusion import non_markovian_loss
 from mdrc_rl.trainers.windows import held_out_fidelity
 
-#: Validation windows scored per city (the first ones, in window order).
+#: Validation windows scored per city (evenly spread over the city's validation windows).
 VAL_LIMIT = 512
 #: Seed of the validation draws (diffusion steps, noise): the same at every evaluation.
 VAL_SEED = 20_251_218
@@ -117,7 +118,10 @@ class Validation:
 
     def __init__(self, cities, windows, scaled, clips, schedule, history: int,
                  model_for: Callable | None = None) -> None:  # fmt: skip
-        self.cities, self.windows, self.scaled, self.clips = list(cities), list(windows), list(scaled), list(clips)
+        spread = [torch.linspace(0, w.shape[0] - 1, min(VAL_LIMIT, w.shape[0])).round().long() for w in windows]
+        self.windows = [w[i] for w, i in zip(windows, spread, strict=True)]
+        self.scaled = [w[i] for w, i in zip(scaled, spread, strict=True)]
+        self.cities, self.clips = list(cities), list(clips)
         self.schedule, self.history, self.model_for = schedule, history, model_for
 
     @torch.no_grad()
@@ -127,11 +131,11 @@ class Validation:
         model.eval()
         out: dict[str, float] = {}
         for i, city in enumerate(self.cities):
-            s = self.scaled[i][:VAL_LIMIT]
+            s = self.scaled[i]
             g = torch.Generator().manual_seed(VAL_SEED)
             loss = non_markovian_loss(model.denoiser, s[keys.WINDOW_STATES], s[keys.WINDOW_PHASES], s[keys.WINDOW_VALID],
                                       self.schedule, self.history, g, self.clips[i])  # fmt: skip
-            w = self.windows[i][:VAL_LIMIT]
+            w = self.windows[i]
             one_step = {"states": w[keys.WINDOW_STATES][:, : self.history + 1], "phases": w[keys.WINDOW_PHASES][:, : self.history + 1],
                         "valid": w[keys.WINDOW_VALID]}  # fmt: skip
             scored = model if self.model_for is None else self.model_for(model, i)

@@ -21,12 +21,13 @@ from mdrc_rl.io import safe_name
 from mdrc_rl.runs.config import load_config
 from mdrc_rl.scenarios.load import scenario_label, scenario_setting
 from mdrc_rl.trainers.fewshot import FewShotConfig, FewShotFinetuner
+from mdrc_rl.trainers.fomaml import FOMAMLTrainer
 from mdrc_rl.trainers.loggers import finish_run
 from mdrc_rl.trainers.pooled import PooledTrainer
 from mdrc_rl.trainers.reptile import ReptileConfig, ReptileTrainer
 
-#: What ``mdrc meta-train method=...`` trains with (same sources, settings and gradient steps).
-META_TRAINERS = {"reptile": ReptileTrainer, "pooled": PooledTrainer}
+#: What ``mdrc meta-train method=...`` trains with (same sources and settings; pooled spends Reptile's gradient steps).
+META_TRAINERS = {"reptile": ReptileTrainer, "pooled": PooledTrainer, "fomaml": FOMAMLTrainer}
 
 
 def source_data(spec, buffers: str | Path, store: str | Path, controller: str, seeds: Sequence[int],

@@ -10,7 +10,6 @@ trainer's). Checkpoints, resume, validation, early stopping and logging are Rept
 
 from __future__ import annotations
 
-import math
 import time
 
 import torch
@@ -34,7 +33,7 @@ class PooledTrainer(ReptileTrainer):
     def steps_per_epoch(self) -> int:
         """What one Reptile meta-epoch spends: the inner steps of every adapted city."""
         cfg = self.config
-        per_city = [cfg.inner_steps or math.ceil(s.shape[0] / cfg.batch_size) for s in self._scaled]
+        per_city = [self.inner_steps(city) for city in range(len(self._scaled))]
         if cfg.cities_per_step is not None:  # the expected budget of a random subset
             return round(sum(per_city) * cfg.cities_per_step / len(per_city))
         return sum(per_city)

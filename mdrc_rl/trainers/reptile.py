@@ -181,13 +181,25 @@ class ReptileTrainer:
         """Adapt a copy of theta to one city; its parameters and mean inner loss."""
         cfg = self.config
         windows = self._scaled[city]
-        steps = cfg.inner_steps or math.ceil(windows.shape[0] / cfg.batch_size)
+        steps = self.inner_steps(city)
         self.model.load_state_dict(theta)
         optimizer = torch.optim.Adam(self.model.denoiser.parameters(), lr=cfg.lr)  # fresh for every city
         g = self._generator(self.meta_epoch, city)
         losses = fit_steps(self.model, optimizer, random_batches(windows, cfg.batch_size, steps, g), self.schedule,
                            cfg.history, g, self._clips[city])  # fmt: skip
         return {k: v.detach().clone() for k, v in self.model.state_dict().items()}, sum(losses) / steps
+
+    def inner_steps(self, city: int) -> int:
+        """Adam steps of one city's inner loop: ``inner_steps``, or one pass over its windows."""
+        return self.config.inner_steps or math.ceil(self._scaled[city].shape[0] / self.config.batch_size)
+
+    def city_steps(self, city: int) -> int:
+        """Gradient steps one city's adaptation takes in a meta-epoch (counted in ``grad_steps``)."""
+        return self.inner_steps(city)
+
+    def outer_update(self, theta: dict[str, torch.Tensor], adapted: list) -> dict[str, torch.Tensor]:
+        """The next theta from what :meth:`inner_loop` gave for each city: theta + mu * mean(phi_i - theta)."""
+        return reptile_update(theta, adapted, float(self.config.meta_step))
 
     def meta_step(self) -> dict:
         """One meta-epoch: adapt to the sampled cities, move theta; the logged row."""
@@ -202,9 +214,9 @@ class ReptileTrainer:
             phi, loss = self.inner_loop(city, theta)
             adapted.append(phi)
             row[f"inner_loss/{self.cities[city]}"] = loss
-            n = cfg.inner_steps or math.ceil(self._scaled[city].shape[0] / cfg.batch_size)
+            n = self.city_steps(city)
             steps, total = steps + n, total + loss * n
-        new = reptile_update(theta, adapted, float(cfg.meta_step))
+        new = self.outer_update(theta, adapted)
         row["meta_step_norm"] = float(torch.sqrt(sum(((new[k] - theta[k]) ** 2).sum() for k in theta if theta[k].is_floating_point())))
         row["steps"], row["train_loss"] = steps, total / steps
         self.model.load_state_dict(new)
