@@ -79,6 +79,9 @@ def test_trainers_hold_the_same_blocks_out_of_a_city_and_never_train_on_them(sou
     for train, val in zip(meta.windows, held, strict=True):
         assert not decisions(train) & decisions(val)
     assert decisions(single.windows) == decisions(meta.windows[0])
+    own = ReptileTrainer(ReptileConfig(data=sources, meta_epochs=1, inner_steps=1, scaling="per_city", val_fraction=0.2,
+                                       out_dir=str(tmp_path / "own"), **TINY))  # fmt: skip
+    assert own.train()[0]["val/b/recovered_mae"] > 0  # scored in each city's own units
     off = ReptileTrainer(ReptileConfig(data=sources, val_fraction=0.0, out_dir=str(tmp_path), **TINY))
     assert off.convergence.validation is None and sum(w.shape[0] for w in off.windows) > sum(w.shape[0] for w in meta.windows)
 
