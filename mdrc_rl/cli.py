@@ -157,9 +157,17 @@ def _collect(cfg, command_line: str) -> str:
     env = _plain(cfg.env)
     features = env.pop("features")
     summaries = collect(_collect_cities(cfg), _plain(cfg.controller), list(cfg.seeds), epsilon=cfg.epsilon,
-                        attack=None if cfg.attack_spec == "none" else cfg.attack_spec, features=features, env=env, root=cfg.root,
+                        attack=_collect_attack(cfg), features=features, env=env, root=cfg.root,
                         workers=cfg.workers, backend=cfg.backend, progress=cfg.progress)  # fmt: skip
     return format_buffer_summaries(summaries)
+
+
+def _collect_attack(cfg) -> dict | None:
+    """The attack ``mdrc collect`` runs (None: clean): its ``attack`` group, or the same attack given as ``attack_spec``."""
+    from mdrc_rl.configs import option_from_spec, resolve_option
+
+    attack = option_from_spec("attack", cfg.attack_spec) if cfg.attack_spec != "none" else resolve_option("attack", cfg.attack)
+    return None if attack["name"] == "none" else attack
 
 
 def _collect_cities(cfg) -> list[dict]:

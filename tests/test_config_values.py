@@ -22,7 +22,9 @@ REPO = Path(__file__).resolve().parents[1]
 def nothing_runs(monkeypatch):
     """Any episode, collection or training started fails the test: the refusal must come first."""
     import mdrc_rl.collectors
+    import mdrc_rl.trainers.controller_run
     import mdrc_rl.trainers.meta_run
+    import mdrc_rl.trainers.recovery_run
     from mdrc_rl.runs import grid
 
     def ran(*args, **kwargs):
@@ -30,7 +32,9 @@ def nothing_runs(monkeypatch):
 
     monkeypatch.setattr(grid, "run_config", ran)
     monkeypatch.setattr(mdrc_rl.collectors, "collect", ran)
-    monkeypatch.setattr(mdrc_rl.trainers.meta_run, "meta_train", ran)
+    for module, name in ((mdrc_rl.trainers.meta_run, "meta_train"), (mdrc_rl.trainers.meta_run, "finetune"),
+                         (mdrc_rl.trainers.controller_run, "ControllerTrainer"), (mdrc_rl.trainers.recovery_run, "training_data")):  # fmt: skip
+        monkeypatch.setattr(module, name, ran)
 
 
 def refused(argv, capsys) -> str:
@@ -76,6 +80,8 @@ def test_values_out_of_range_are_refused_before_anything_runs(argv, named, nothi
         ("attack", "gaussian", "scale", 1e30),
         ("attack", "mad", "queries", 0),
         ("attack", "kriging", "rate", 1.5),
+        ("defense", "mdrc", "mode", "fast"),
+        ("attack", "pgd", "loss", "l2"),
     ],
 )
 def test_every_command_refuses_a_value_the_same_way(group, option, key, value, nothing_runs, capsys):
@@ -90,6 +96,38 @@ def test_every_command_refuses_a_value_the_same_way(group, option, key, value, n
     for command in ("simulate", "compare"):
         err = refused([command, f"{group}={option}", f"{group}.{key}={value}"], capsys)
         assert message in err, (command, err)
+
+
+@pytest.mark.parametrize(
+    ("overrides", "named"),
+    [
+        (["defense=mdrc", "defense.mode=fast"], ["defense.mode", "'fast'", "('auto', 'denoise', 'inpaint', 'both')"]),
+        (["defense=mdrc", "defense.when=sometimes"], ["defense.when", "'sometimes'", "('always', 'flagged')"]),
+        (["defense=mdrc", "defense.bound=none"], ["defense.bound", "'none'", "('training', 'observation')"]),
+        (["defense=mdrc", "defense.sampler=dpm"], ["defense.sampler", "'dpm'", "('ddim', 'ddpm')"]),
+        (["defense=mdrc", "defense.warm_start=cold"], ["defense.warm_start", "'cold'", "('received', 'empty')"]),
+        (["defense=mdrc", "defense.inconsistent=kept"], ["defense.inconsistent", "'kept'", "('boxed', 'dropped')"]),
+        (["defense=mdrc", "defense.sanity=maybe"], ["defense.sanity", "'maybe'", "['negative', 'over_capacity', 'absurd']"]),
+        (["defense=last_value", "defense.sanity=[negative,loud]"], ["defense.sanity", "loud", "['negative', 'over_capacity', 'absurd']"]),
+        (["env.reward=speed"], ["env.reward", "'speed'", "('queue', 'pressure')"]),
+        (["env.features=[pressure,speed]"], ["env.features", "'speed'", "raw_pressure"]),
+        (["attack=mad", "attack.method=guess"], ["attack.method", "'guess'", "('query', 'pgd')"]),
+        (["attack=minq", "attack.objective=scores"], ["attack.objective", "'scores'", "('auto', 'q_values', 'action')"]),
+        (["attack=pgd", "attack.loss=l2"], ["attack.loss", "'l2'", "('margin', 'ce', 'minq')"]),
+        (["attack=kriging", "attack.resample=hourly"], ["attack.resample", "'hourly'", "('episode', 'step')"]),
+        (["attack=phase_aware", "attack.pattern=flip"], ["attack.pattern", "'flip'", "('hold', 'avoid')"]),
+        (["attack=history_poison", "attack.method=guess"], ["attack.method", "'guess'", "('drift', 'lookahead')"]),
+        (["attack=mask_25", "attack.directions=[W,X]"], ["attack.directions", "'X'", "('W', 'E', 'N', 'S')"]),
+    ],
+)
+def test_choice_fields_are_refused_with_the_accepted_values_before_anything_runs(overrides, named, nothing_runs, capsys):
+    """A choice field was checked only when its transform was built, after the run started."""
+    for command in ("simulate", "compare", "collect"):
+        if command == "collect" and overrides[0].startswith("defense"):
+            continue  # collect has no defense
+        err = refused([command, *overrides, "--quiet"], capsys)
+        for text in named:
+            assert text in err, (command, err)
 
 
 def test_a_valid_config_resolves_to_what_it_did():
@@ -133,6 +171,13 @@ def test_compare_takes_controller_specs_and_the_controller_group():
         (["compare", "controller=advanced_mplight", "controller.transfer_from=jinan_1"], "lists no advanced_mplight"),
         (["collect", "--scenarios", "grid2x2", "scenario.unmappable=skip"], "not both"),
         (["collect", "--scenarios", "grid2x2:unmappable=sometimes"], "unmappable"),
+        (["collect", "attack=gaussian", "attack.scale=1e30"], "attack.scale must be a finite number in [0, 1e+06]"),
+        (["collect", "--attack", "mad", "attack=gaussian"], "not both"),
+        (["train-controller", "env.features=[queue]"], "advanced_mplight trains on features ('pressure', 'running')"),
+        (["train-controller", "env.reward=pressure", "controller=advanced_colight"], "advanced_colight trains on features ('pressure', 'running') with reward 'queue'"),
+        (["train-controller", "episode_seconds=60", "env.episode_seconds=120"], "not both"),
+        (["train-recovery", "scenario.unmappable=sometimes"], "scenario.unmappable must be one of"),
+        (["finetune", "env.time_to_teleport=-10"], "env.time_to_teleport must be a finite number"),
     ],
 )
 def test_bad_groups_are_refused_before_the_first_episode(argv, named, nothing_runs, capsys):
@@ -164,6 +209,52 @@ def test_collect_takes_the_scenario_group(collected, tmp_path, monkeypatch):
     collected.clear()
     assert main(["collect", "--scenarios", "grid2x2:unmappable=skip", "jinan_1", root, "--quiet"]) == 0
     assert [(c["name"], c["unmappable"]) for c in collected] == [("grid2x2", "skip"), ("jinan_1", "error")]
+
+
+def test_collect_takes_the_attack_group(tmp_path, monkeypatch):
+    """``attack=gaussian attack.scale=2.0`` as ``mdrc simulate`` takes it; the spec spelling gives the same attack."""
+    import mdrc_rl.collectors
+
+    attacks = []
+    monkeypatch.setattr(mdrc_rl.collectors, "collect", lambda cities, *a, **k: attacks.append(k["attack"]) or {})
+    run = ["collect", "--scenario", "grid2x2", f"root={tmp_path / 'buffers'}", "--quiet"]
+    for given in (["attack=gaussian", "attack.scale=2.0"], ["--attack", "gaussian:scale=2.0"], ["--attack-spec", "gaussian:scale=2.0"],
+                  ["attack=mask_50", "+attack.detector.recall=0.5"], []):  # fmt: skip
+        assert main([*run, *given]) == 0, given
+    mask = {"name": "sensor_failure", "directions": ["W", "E"], "detector": {"recall": 0.5, "precision": 1.0}}
+    assert attacks == [{"name": "gaussian", "scale": 2.0}] * 3 + [mask, None]
+
+
+class EnvBuilt(Exception):
+    """Raised in place of building a trainer's env: what it was given is recorded, nothing simulates."""
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["train-controller", "logger=none", "out_dir={tmp}/controllers"],
+        ["train-recovery", "logger=none", "store={tmp}/store", "out_dir={tmp}/recovery"],
+        ["finetune", "store={tmp}/store", "buffers={tmp}/buffers", "out_dir={tmp}/finetune"],
+    ],
+)
+def test_the_trainers_build_their_env_from_the_scenario_and_env_groups(argv, tmp_path, monkeypatch):
+    """``scenario.unmappable=skip`` and the env group reach the env a trainer builds (they were dropped or refused)."""
+    import mdrc_rl.envs
+    from mdrc_rl.trainers import controller_dqn
+
+    built = []
+
+    def env(*args, **kwargs):
+        built.append(kwargs)
+        raise EnvBuilt
+
+    monkeypatch.setattr(controller_dqn, "TrafficSignalEnv", env)
+    monkeypatch.setattr(mdrc_rl.envs, "TrafficSignalEnv", env)  # the collector's, for a recording
+    with pytest.raises(EnvBuilt):
+        main([*(a.format(tmp=tmp_path) for a in argv), "--scenario", "grid2x2", "scenario.unmappable=skip",
+              "env.time_to_teleport=-1", "env.yellow=3", "--quiet"])  # fmt: skip
+    assert len(built) == 1
+    assert (built[0]["unmappable"], built[0]["time_to_teleport"], built[0]["yellow"]) == ("skip", -1, 3), built[0]
 
 
 def test_collect_takes_a_scenario_yaml_from_the_config_path(collected, tmp_path, monkeypatch):

@@ -41,7 +41,6 @@ from mdrc_rl.runs.grid import (
     controller_identity,
     resolve_env,
     resolve_scenario,
-    scenario_spec,
 )
 from mdrc_rl.runs.store import ResultStore, read_record
 from mdrc_rl.scenarios.load import scenario_label
@@ -54,17 +53,22 @@ CODE_VERSION = 1
 _SAME = ("states", "phases", "valid", "scenario", "controller", "seeds", "features")
 
 
-def recording_config(scenario, controller: str, seeds: Sequence[int], features: Sequence[str] = ("pressure", "running"),
-                     episode_seconds: float | None = None) -> dict:  # fmt: skip
-    """The full config of a recording: what its record is keyed by."""
+def recording_config(scenario, controller: str, seeds: Sequence[int], features: Sequence[str] | None = None,
+                     episode_seconds: float | None = None, env: Mapping | None = None) -> dict:  # fmt: skip
+    """The full config of a recording: what its record is keyed by.
+
+    ``env`` holds env settings (the env group, or some of it; the defaults fill in the rest);
+    ``features`` and ``episode_seconds``, when given, replace its own.
+    """
     from mdrc_rl.controllers import required_features
 
-    missing = [f for f in required_features(controller) if f not in features]
+    given = {"features": None if features is None else list(features), "episode_seconds": episode_seconds}
+    env = resolve_env({**dict(env or {}), **{k: v for k, v in given.items() if v is not None}})
+    missing = [f for f in required_features(controller) if f not in env["features"]]
     if missing:
-        raise ValueError(f"controller {controller!r} reads {missing}, which features {tuple(features)} lack")
+        raise ValueError(f"controller {controller!r} reads {missing}, which features {tuple(env['features'])} lack")
     if not seeds:
         raise ValueError("a recording needs at least one seed")
-    env = resolve_env({"features": list(features), "episode_seconds": episode_seconds})
     return {
         "kind": KIND,
         "scenario": resolve_scenario(scenario),
@@ -103,7 +107,8 @@ def collect_recording(config: Mapping, root: str | Path, progress: bool = True):
 
     env = dict(config["env"])
     features = env.pop("features")
-    return collect_city(scenario_spec(config["scenario"]), config["controller"]["name"], config["seeds"], features=features, env=env,
+    scenario = {k: v for k, v in config["scenario"].items() if k != "files_sha256"}  # unmappable too: the env reads it
+    return collect_city(scenario, config["controller"]["name"], config["seeds"], features=features, env=env,
                         root=root, progress=progress)  # fmt: skip
 
 

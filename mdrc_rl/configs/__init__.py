@@ -23,6 +23,7 @@ from mdrc_rl.configs.groups import (
     ATTACK_OPTIONS,
     CONTROLLER_OPTIONS,
     DEFENSE_OPTIONS,
+    option_class,
 )
 
 __all__ = ["ATTACK_OPTIONS", "DEFENSE_OPTIONS", "attack_config", "env_kwargs", "option_from_spec", "reason", "resolve_option"]
@@ -113,25 +114,6 @@ def resolve_option(group: str, cfg) -> dict:
     except OmegaConfBaseException as err:
         raise ValueError(f"bad {group} config {cfg}: {reason(err)}") from err
     return check_option(group, OmegaConf.to_container(merged, resolve=True))
-
-
-def option_class(group: str, name: str) -> type:
-    """The config dataclass of the ``attack`` or ``defense`` whose ``name`` field is ``name``.
-
-    Examples:
-        >>> option_class("attack", "uniform").__name__, option_class("attack", "sensor_failure").__name__
-        ('NoiseAttackConfig', 'SensorFailureConfig')
-
-    Raises:
-        ValueError: no option of the group has that name.
-    """
-    if group not in _GROUPS:
-        raise ValueError(f"no options for group {group!r}; expected one of {sorted(_GROUPS)}")
-    for make in _GROUPS[group].values():
-        node = make()
-        if node.name == name:
-            return type(node)
-    raise ValueError(f"unknown {group} {name!r}; expected one of {sorted({m().name for m in _GROUPS[group].values()})}")
 
 
 def attack_config(cfg):

@@ -19,6 +19,8 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
+from mdrc_rl.configs.groups import FEATURES, SANITY_CHECKS, EnvConfig, option_class
+from mdrc_rl.layout import APPROACHES
 from mdrc_rl.limits import (
     MAX_ATTACK_SCALE,
     MAX_DIFFUSION_STEPS,
@@ -52,6 +54,47 @@ def check_number(key: str, value, low: float = -math.inf, high: float = math.inf
         raise ValueError(f"{key} must be a finite number {bounds}{what}, got {value!r}")
 
 
+def check_features(features, key: str = "features") -> tuple[str, ...]:
+    """Feature names, some of :data:`~mdrc_rl.configs.groups.FEATURES` each once, as a tuple.
+
+    Examples:
+        >>> check_features(["pressure", "speed"], "env.features")
+        Traceback (most recent call last):
+        ...
+        ValueError: unknown feature 'speed' in env.features; expected some of ('pressure', 'running', 'queue', 'count', 'raw_pressure', 'outgoing_queue')
+    """
+    if isinstance(features, str):
+        raise TypeError(f"{key} must be a sequence of names, got the string {features!r}")
+    features = tuple(features)
+    if not features:
+        raise ValueError(f"{key} must name at least one of {FEATURES}")
+    for name in features:
+        if name not in FEATURES:
+            raise ValueError(f"unknown feature {name!r}{'' if key == 'features' else ' in ' + key}; expected some of {FEATURES}")
+    if len(set(features)) != len(features):
+        raise ValueError(f"{key} repeat a name: {features}")
+    return features
+
+
+def check_choices(group: str, cfg: Mapping, choices: Mapping[str, tuple]) -> None:
+    """``ValueError`` unless each choice field of ``cfg`` (``choices``: field -> accepted values) holds an accepted value.
+
+    Examples:
+        >>> check_choices("defense", {"mode": "fast"}, {"mode": ("auto", "denoise")})
+        Traceback (most recent call last):
+        ...
+        ValueError: defense.mode must be one of ('auto', 'denoise'), got 'fast'
+    """
+    for key, accepted in choices.items():
+        if key in cfg and (isinstance(cfg[key], bool) or cfg[key] not in accepted):
+            raise ValueError(f"{group}.{key} must be one of {accepted}, got {cfg[key]!r}")
+
+
+def option_choices(group: str, cfg: Mapping) -> dict[str, tuple]:
+    """The choice fields of the ``attack`` or ``defense`` option ``cfg`` names (its dataclass's ``choices``)."""
+    return getattr(option_class(group, cfg["name"]), "choices", {}) if "name" in cfg else {}
+
+
 #: Integer fields of the attack options: (low, high, what they are).
 _ATTACK_INTEGERS = {
     "queries": (1, 1_000_000, " (candidates per decision)"),
@@ -72,6 +115,11 @@ def check_attack(cfg: Mapping) -> None:
         ...
         ValueError: attack.scale must be a finite number in [0, 1e+06] (sensor units), got 1e+30
     """
+    check_choices("attack", cfg, option_choices("attack", cfg))
+    for direction in cfg.get("directions") or ():
+        if direction not in APPROACHES:
+            raise ValueError(f"attack.directions must name approaches among {APPROACHES} (a directional sensor each), "
+                             f"got {direction!r}")  # fmt: skip
     if "scale" in cfg:
         check_number("attack.scale", cfg["scale"], 0.0, MAX_ATTACK_SCALE, " (sensor units)")
     for key, (low, high, what) in _ATTACK_INTEGERS.items():
@@ -124,6 +172,12 @@ def check_defense(cfg: Mapping) -> None:
         ...
         ValueError: defense.steps must be an integer in [1, 1000] (strided DDIM steps of the partial denoising; 0 would switch it off), got 0
     """
+    check_choices("defense", cfg, option_choices("defense", cfg))
+    sanity = cfg.get("sanity", True)
+    if not isinstance(sanity, bool) and (isinstance(sanity, str) or not isinstance(sanity, (list, tuple))
+                                         or any(c not in SANITY_CHECKS for c in sanity)):  # fmt: skip
+        raise ValueError(f"defense.sanity must be true, false or a list of {list(SANITY_CHECKS)} (physical checks "
+                         f"besides the finite one), got {sanity!r}")  # fmt: skip
     for key, (low, high, what) in _DEFENSE_INTEGERS.items():
         if key in cfg:
             check_integer(f"defense.{key}", cfg[key], low, high, what)
@@ -183,8 +237,8 @@ def check_env(env) -> None:
     if seconds is not None and not interval <= seconds <= MAX_EPISODE_SECONDS:
         raise ValueError(f"env.episode_seconds must be null (the scenario's length) or between "
                          f"{interval} and {MAX_EPISODE_SECONDS} s, got {seconds}")  # fmt: skip
-    if not env["features"]:
-        raise ValueError("env.features must name at least one feature")
+    check_features(env["features"], "env.features")
+    check_choices("env", env, EnvConfig.choices)
     check_number("env.reward_scale", env["reward_scale"], 0.0, what=" (the factor on the reward)", above=True)
     teleport = env["time_to_teleport"]
     if teleport != -1:
@@ -259,6 +313,9 @@ def check_command(command: str, cfg: DictConfig) -> DictConfig:
     check_groups(cfg)  # attack and defense: fields, types and ranges (check_option), the scale, the detector
     if "attack_spec" in cfg:
         option_from_spec("attack", cfg.attack_spec)
+        if cfg.attack_spec != "none" and OmegaConf.is_dict(cfg.get("attack")) and cfg.attack.name != "none":
+            raise ValueError(f"give the attack as the attack group (attack={cfg.attack.name} attack.<key>=...) or as a "
+                             f"spec (--attack {cfg.attack_spec}), not both")  # fmt: skip
     if "controllers" in cfg:
         if not cfg.controllers:
             raise ValueError("controllers must list at least one controller")

@@ -138,7 +138,7 @@ class ReportCommand:
 class CollectCommand:
     """``mdrc collect``: clean transitions of several cities, each into its own on-disk replay buffer."""
 
-    defaults: list[Any] = group_defaults(("scenario", "jinan_1"), ("controller", "advanced_max_pressure"))
+    defaults: list[Any] = group_defaults(("scenario", "jinan_1"), ("controller", "advanced_max_pressure"), ("attack", "none"))
     scenario: ScenarioConfig = MISSING
     """The city collected when ``scenarios`` is empty: the scenario group, as ``mdrc simulate`` reads it."""
     scenarios: list[str] = field(default_factory=list)
@@ -149,9 +149,11 @@ class CollectCommand:
     """Probability that an intersection takes a random available phase at a decision."""
     seeds: list[int] = field(default_factory=lambda: [0])
     """One episode per seed and city (SUMO seed; attack and exploration draws too)."""
-    attack_spec: str = "none"
-    """An attack spec (``gaussian:scale=3.5``, an option of the attack group with changes): the
+    attack: Any = MISSING
+    """The attack group, as ``mdrc simulate`` reads it (``attack=gaussian attack.scale=3.5``): the
     controller acts on the attacked observation, the buffer keeps the clean states."""
+    attack_spec: str = "none"
+    """The attack as a spec instead (``--attack gaussian:scale=3.5``: the same attack); give one of the two."""
     env: EnvConfig = field(default_factory=EnvConfig)
     """Env settings; ``env.features`` are the features stored."""
     workers: int = 2
@@ -168,8 +170,12 @@ class TrainControllerCommand(ControllerTrainConfig):
     """``mdrc train-controller``: DQN training of a learned controller (the paper's settings)."""
 
     defaults: list[Any] = group_defaults(("scenario", "jinan_1"), ("controller", "advanced_mplight"))
-    scenario: Any = MISSING
+    scenario: ScenarioConfig = MISSING
+    """The city trained on: the scenario group, as ``mdrc simulate`` reads it."""
     controller: Any = MISSING
+    env: EnvConfig = field(default_factory=EnvConfig)
+    """Env settings, as ``mdrc simulate`` reads them; the features and reward are the controller's, and
+    ``env.episode_seconds`` is ``episode_seconds`` (give one)."""
     resume: bool = False
     """Continue the run in out_dir where it stopped."""
     ship: bool = False
@@ -180,7 +186,10 @@ class TrainRecoveryCommand(RecoveryTrainConfig):
     """``mdrc train-recovery``: single-city training of the MDRC denoiser."""
 
     defaults: list[Any] = group_defaults(("scenario", "jinan_2"))
-    scenario: Any = MISSING
+    scenario: ScenarioConfig = MISSING
+    """The city trained on: the scenario group, as ``mdrc simulate`` reads it."""
+    env: EnvConfig = field(default_factory=EnvConfig)
+    """Env settings of the recording (``env.features`` are the features recorded); unused with ``data``."""
     data: Any = None
     """A city buffer folder or a (legacy) trajectory file to train on; None: a recording, collected (or reused from the store)."""
     name: Any = None
@@ -229,7 +238,10 @@ class FinetuneCommand(_CityData, FewShotConfig):
     """``mdrc finetune``: adapt a recovery model to a target city on K clean samples."""
 
     defaults: list[Any] = group_defaults(("scenario", "jinan_1"))
-    scenario: Any = MISSING
+    scenario: ScenarioConfig = MISSING
+    """The target city: the scenario group, as ``mdrc simulate`` reads it."""
+    env: EnvConfig = field(default_factory=EnvConfig)
+    """Env settings of the target recording, when one is made (not with ``data`` or the city's buffer)."""
     model: str = "jinan_2"
     """The model to adapt: a shipped name (jinan_2, meta names) or a checkpoint file."""
     data: Any = None

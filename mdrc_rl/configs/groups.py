@@ -52,8 +52,62 @@ def _option(options: dict, group: str, option: str):
     return register
 
 
+def option_class(group: str, name: str) -> type:
+    """The config dataclass of the ``attack``, ``defense`` or ``controller`` option whose ``name`` field is ``name``.
+
+    Examples:
+        >>> option_class("attack", "uniform").__name__, option_class("attack", "sensor_failure").__name__
+        ('NoiseAttackConfig', 'SensorFailureConfig')
+
+    Raises:
+        ValueError: no option of the group has that name.
+    """
+    groups = {"attack": ATTACK_OPTIONS, "defense": DEFENSE_OPTIONS, "controller": CONTROLLER_OPTIONS}
+    if group not in groups:
+        raise ValueError(f"no options for group {group!r}; expected one of {sorted(groups)}")
+    for make in groups[group].values():
+        node = make()
+        if node.name == name:
+            return type(node)
+    raise ValueError(f"unknown {group} {name!r}; expected one of {sorted({m().name for m in groups[group].values()})}")
+
+
 #: What ``scenario.unmappable`` may say of the signals the 12-channel layout cannot map.
 UNMAPPABLE = ("error", "skip")
+
+# The values each choice field accepts: the one list, checked with the other values before a
+# run (:mod:`mdrc_rl.configs.checks`) and by the classes that take them.
+#: Per-channel sensor features (:mod:`mdrc_rl.envs.features` computes them).
+FEATURES = ("pressure", "running", "queue", "count", "raw_pressure", "outgoing_queue")
+#: ``env.reward``.
+REWARDS = ("queue", "pressure")
+#: ``method`` of ``mad`` / ``minq``.
+QUERY_METHODS = ("query", "pgd")
+#: ``objective`` of ``minq``.
+MINQ_OBJECTIVES = ("auto", "q_values", "action")
+#: ``resample`` of ``kriging``.
+RESAMPLES = ("episode", "step")
+#: ``loss`` of ``pgd``.
+PGD_LOSSES = ("margin", "ce", "minq")
+#: ``pattern`` of ``phase_aware``.
+PHASE_PATTERNS = ("hold", "avoid")
+#: ``method`` of ``history_poison``.
+POISON_METHODS = ("drift", "lookahead")
+#: ``mode`` of MDRC.
+RECOVERY_MODES = ("auto", "denoise", "inpaint", "both")
+#: ``when`` of MDRC.
+RECOVERY_WHEN = ("always", "flagged")
+#: ``bound`` of MDRC: how x_0 estimates are bounded while denoising (:meth:`~mdrc_rl.diffusion.DiffusionRecovery.denoise`).
+BOUNDS = ("training", "observation")
+#: ``sampler`` of MDRC: strided DDIM (Song et al. 2021) or ancestral DDPM over every step (Ho et al. 2020).
+SAMPLERS = ("ddim", "ddpm")
+#: ``warm_start`` of MDRC: the history at an episode's first decision is H copies of what was received, or an
+#: empty network (all zeros: every bundled scenario starts with no vehicle).
+WARM_STARTS = ("received", "empty")
+#: ``inconsistent`` of MDRC: what becomes of a channel the consistency check flags.
+INCONSISTENT = ("boxed", "dropped")
+#: The physical checks a defense's ``sanity`` list may name (the finite check always runs).
+SANITY_CHECKS = ("negative", "over_capacity", "absurd")
 
 
 @dataclass
@@ -79,7 +133,7 @@ class EnvConfig:
     """Settings of :class:`~mdrc_rl.envs.TrafficSignalEnv` (the controller's features are added)."""
 
     features: list[str] = field(default_factory=lambda: ["pressure", "running"])
-    """Per-channel sensor features: pressure, running, queue, count, raw_pressure, outgoing_queue."""
+    """Per-channel sensor features: some of pressure, running, queue, count, raw_pressure, outgoing_queue."""
     n_phases: int = 4
     """Phases per intersection."""
     decision_interval: int = 15
@@ -94,6 +148,9 @@ class EnvConfig:
     """Factor on the reward."""
     time_to_teleport: float = 300.0
     """SUMO's jam teleport threshold in s; -1 disables teleports."""
+
+    #: Choice field -> the values it accepts (checked before a run, :func:`~mdrc_rl.configs.checks.check_env`).
+    choices: ClassVar[dict[str, tuple]] = {"reward": REWARDS}
 
 
 @dataclass
@@ -167,11 +224,13 @@ class PolicyAwareAttackConfig:
     per_intersection: bool = True
     """Best candidate per intersection (true) or one for the whole network (false)."""
     objective: str = "auto"
-    """What MinQ minimises: auto, q_values or scores (see MinQAttack)."""
+    """What MinQ minimises: auto, q_values or action (see MinQAttack)."""
     knows_defense: bool = False
     """Query the defense followed by the controller (needs a defense)."""
 
     robustlight_divisor: ClassVar[float | None] = 0.05
+    #: Choice field -> the values it accepts (checked before a run, :func:`~mdrc_rl.configs.checks.check_option`).
+    choices: ClassVar[dict[str, tuple]] = {"method": QUERY_METHODS, "objective": MINQ_OBJECTIVES}
 
     def noise_std(self) -> float:
         """The scale: the corruptions of an l-inf attack sit on or near the ball's vertices."""
@@ -215,6 +274,7 @@ class IntersectionFailureConfig:
     detector: DetectorConfig | None = None
 
     robustlight_divisor: ClassVar[float | None] = None
+    choices: ClassVar[dict[str, tuple]] = {"resample": RESAMPLES}
 
     def noise_std(self) -> float:
         """0: a failure adds no noise (RePaint fills what it removes)."""
@@ -261,6 +321,7 @@ class WhiteBoxPGDConfig:
     """Differentiate through the defense when there is one (false: the controller alone, defense-unaware)."""
 
     robustlight_divisor: ClassVar[float | None] = 0.05
+    choices: ClassVar[dict[str, tuple]] = {"loss": PGD_LOSSES}
 
     def noise_std(self) -> float:
         """The scale: the corruptions of an l-inf attack sit on or near the ball's vertices."""
@@ -301,6 +362,7 @@ class PhaseAwareConfig:
     """Indices of the features the pattern is put on (None: all)."""
 
     robustlight_divisor: ClassVar[float | None] = 0.05
+    choices: ClassVar[dict[str, tuple]] = {"pattern": PHASE_PATTERNS}
 
     def noise_std(self) -> float:
         """The scale: the corruptions of an l-inf attack sit on or near the ball's vertices."""
@@ -333,6 +395,7 @@ class HistoryPoisoningConfig:
     """lookahead: draws of the defense's sampler noise averaged per step."""
 
     robustlight_divisor: ClassVar[float | None] = 0.05
+    choices: ClassVar[dict[str, tuple]] = {"method": POISON_METHODS}
 
     def noise_std(self) -> float:
         """The scale: the corruptions of an l-inf attack sit on or near the ball's vertices."""
@@ -455,6 +518,9 @@ class MDRCConfig:
     sanity: Any = True
     """Flag impossible readings as failed sensors first: true (non-finite and absurd ones), false (no check),
     or a list of the physical checks besides the finite one (negative, over_capacity, absurd)."""
+
+    choices: ClassVar[dict[str, tuple]] = {"mode": RECOVERY_MODES, "when": RECOVERY_WHEN, "bound": BOUNDS,
+                                           "inconsistent": INCONSISTENT, "warm_start": WARM_STARTS, "sampler": SAMPLERS}  # fmt: skip
 
 
 @defense_option("ddim_target")

@@ -18,11 +18,13 @@ Examples:
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mdrc_rl.configs.groups import LEARNED_CONTROLLERS
+from mdrc_rl.configs.checks import check_env
+from mdrc_rl.configs.groups import LEARNED_CONTROLLERS, EnvConfig
 from mdrc_rl.io import safe_name
 from mdrc_rl.limits import MAX_DIFFUSION_STEPS
 
@@ -30,6 +32,11 @@ from mdrc_rl.limits import MAX_DIFFUSION_STEPS
 SAMPLE_SECONDS = 15
 #: How a meta-model scales its source cities' data (see :mod:`mdrc_rl.trainers.reptile`).
 SCALINGS = ("shared", "per_city")
+
+
+#: The env settings a controller's training takes (:class:`~mdrc_rl.configs.groups.EnvConfig`'s, less the features
+#: and reward, which are the controller's, and the episode length, its own setting).
+CONTROLLER_ENV_SETTINGS = ("n_phases", "decision_interval", "yellow", "reward_scale", "time_to_teleport")
 
 
 def check_int(settings, key: str, low: int, high: int) -> None:
@@ -44,7 +51,8 @@ class ControllerTrainConfig:
     """Settings of one controller training run (defaults: the paper's table)."""
 
     scenario: Any = "jinan_1"
-    """Scenario to train on: a bundled name, a city's .sumocfg, or a mapping (name, routes, begin, duration)."""
+    """Scenario to train on: a bundled name, a city's .sumocfg, or a mapping (name, routes, begin, duration,
+    emergency_share, unmappable)."""
     controller: str = "advanced_mplight"
     """advanced_mplight or advanced_colight."""
     rounds: int = 80
@@ -71,6 +79,8 @@ class ControllerTrainConfig:
     """Exploration floor."""
     episode_seconds: float | None = None
     """Episode length (None: the scenario's 3,600 s)."""
+    env: dict = field(default_factory=dict)
+    """Other env settings (of :data:`CONTROLLER_ENV_SETTINGS`); the features and reward are the controller's."""
     out_dir: str = "runs/controllers"
     """Checkpoints and logs go to out_dir/<scenario>/<controller>/."""
     logger: str = "wandb"
@@ -88,6 +98,11 @@ class ControllerTrainConfig:
             raise ValueError(f"updates_per_round must be >= 0, got {self.updates_per_round}")
         if not 0.0 <= self.eps_min <= self.eps_init <= 1.0:
             raise ValueError(f"need 0 <= eps_min <= eps_init <= 1, got {self.eps_min}, {self.eps_init}")
+        unknown = sorted(set(self.env) - set(CONTROLLER_ENV_SETTINGS))
+        if unknown:
+            raise ValueError(f"env settings {unknown} are not for a controller's training; expected some of "
+                             f"{list(CONTROLLER_ENV_SETTINGS)} (the features and reward are the controller's)")  # fmt: skip
+        check_env({**dataclasses.asdict(EnvConfig()), **self.env})
 
     def epsilon(self, round_index: int) -> float:
         """Exploration rate of a round.

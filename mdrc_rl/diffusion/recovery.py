@@ -35,6 +35,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from mdrc_rl.configs.groups import BOUNDS
 from mdrc_rl.diffusion.denoiser import ConditionalDenoiser
 from mdrc_rl.diffusion.noise_level import robust_noise_level
 from mdrc_rl.diffusion.samplers import (
@@ -49,8 +50,6 @@ from mdrc_rl.diffusion.samplers import (
 from mdrc_rl.diffusion.schedules import make_schedule, step_for_noise_level
 from mdrc_rl.diffusion.straight_through import clamp
 
-#: How x_0 estimates are bounded while denoising (see :meth:`DiffusionRecovery.denoise`).
-BOUNDS = ("training", "observation")
 #: Features that count vehicles: never negative.
 COUNT_FEATURES = ("running", "queue", "count", "outgoing_queue")
 

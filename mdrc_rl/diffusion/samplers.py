@@ -19,12 +19,11 @@ from collections.abc import Callable
 
 import torch
 
+from mdrc_rl.configs.groups import SAMPLERS
 from mdrc_rl.diffusion.schedules import NoiseSchedule
 from mdrc_rl.diffusion.straight_through import clamp
 
 EpsFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
-#: Reverse processes: strided DDIM (Song et al. 2021) or ancestral DDPM over every step (Ho et al. 2020).
-SAMPLERS = ("ddim", "ddpm")
 
 
 def _per_sample(value: torch.Tensor, like: torch.Tensor) -> torch.Tensor:

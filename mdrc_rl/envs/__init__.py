@@ -1,6 +1,7 @@
 """SUMO environments: :class:`TrafficSignalEnv`, observation features and metrics."""
 
-from mdrc_rl.envs.features import DEFAULT_FEATURES, FEATURES
+from mdrc_rl.configs.groups import FEATURES
+from mdrc_rl.envs.features import DEFAULT_FEATURES
 from mdrc_rl.envs.metrics import EpisodeMetrics
 from mdrc_rl.envs.simulation import SumoError, SumoInputError, active_simulation
 from mdrc_rl.envs.traffic_signal_env import TrafficSignalEnv

@@ -29,28 +29,13 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from mdrc_rl.configs.checks import check_features
 from mdrc_rl.envs.topology import MovementTopology
 from mdrc_rl.layout import N_CHANNELS
 
-FEATURES = ("pressure", "running", "queue", "count", "raw_pressure", "outgoing_queue")
 DEFAULT_FEATURES = ("pressure", "running")
 #: Distance from the stop line within which moving vehicles count as "running".
 RUNNING_RANGE_M = 167.0
-
-
-def check_features(features: Sequence[str]) -> tuple[str, ...]:
-    """Validate a list of feature names and return it as a tuple."""
-    if isinstance(features, str):
-        raise TypeError(f"features must be a sequence of names, got the string {features!r}")
-    features = tuple(features)
-    if not features:
-        raise ValueError(f"features must name at least one of {FEATURES}")
-    for name in features:
-        if name not in FEATURES:
-            raise ValueError(f"unknown feature {name!r}; expected some of {FEATURES}")
-    if len(set(features)) != len(features):
-        raise ValueError(f"features repeat a name: {features}")
-    return features
 
 
 class MovementSensors:

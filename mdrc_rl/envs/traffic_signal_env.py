@@ -24,7 +24,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import EnvBase
 
 from mdrc_rl import keys
-from mdrc_rl.configs.groups import UNMAPPABLE
+from mdrc_rl.configs.groups import REWARDS, UNMAPPABLE
 from mdrc_rl.envs.features import DEFAULT_FEATURES, MovementSensors, check_features
 from mdrc_rl.envs.metrics import EMERGENCY_CLASS, EpisodeMetrics
 from mdrc_rl.envs.simulation import SumoSimulation
@@ -40,7 +40,6 @@ from mdrc_rl.layout import APPROACHES, MAX_PHASES, N_CHANNELS, phase_names
 from mdrc_rl.limits import MAX_EPISODE_SECONDS, MAX_SEED
 from mdrc_rl.phases import phase_availability, phase_matrix
 
-REWARDS = ("queue", "pressure")
 #: What to do with signals the layout cannot map; the first is the default.
 
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from pathlib import Path
 
+from mdrc_rl.configs.groups import UNMAPPABLE
 from mdrc_rl.io import safe_name
 from mdrc_rl.scenarios.build import build_scenario
 from mdrc_rl.scenarios.built import BuiltScenario
@@ -30,6 +31,8 @@ from mdrc_rl.scenarios.files import is_scenario_file, scenario_from_files, scena
 
 #: Fields of a scenario mapping that only a city given by files takes.
 FILE_FIELDS = ("routes", "begin", "duration", "additional")
+#: Fields of a scenario mapping that any city takes (kept by :func:`scenario_setting` when set).
+_SET_FIELDS = ("emergency_share", "unmappable")
 
 
 def load_scenario(
@@ -89,16 +92,39 @@ def scenario_label(scenario) -> str:
 
 
 def scenario_setting(scenario: Mapping):
-    """A ``scenario`` config as the trainers take it: a bundled name, or a city's files as a mapping of its set fields.
+    """A ``scenario`` config as the trainers take it: a bundled name, or a mapping of its set fields.
+
+    A bundled scenario at its defaults is its name (what a run's state and folders have always
+    held); ``emergency_share`` and ``unmappable`` are kept when set, a city's files always.
 
     Examples:
-        >>> scenario_setting({"name": "jinan_1", "routes": [], "begin": None})
+        >>> scenario_setting({"name": "jinan_1", "routes": [], "begin": None, "unmappable": "error"})
         'jinan_1'
+        >>> scenario_setting({"name": "jinan_1", "routes": [], "unmappable": "skip"})
+        {'name': 'jinan_1', 'unmappable': 'skip'}
         >>> scenario_setting({"name": "city.net.xml", "routes": ["a.rou.xml"], "begin": None})
         {'name': 'city.net.xml', 'routes': ['a.rou.xml']}
     """
+    kept = {k: scenario[k] for k in _SET_FIELDS if scenario.get(k) not in (None, UNMAPPABLE[0])}
     if not is_scenario_file(scenario["name"]):
         if any(scenario.get(k) not in (None, []) for k in FILE_FIELDS):
             raise ValueError(f"scenario settings {list(FILE_FIELDS)} apply to a city given by files, not to {scenario['name']!r}")
-        return scenario["name"]
-    return {k: v for k, v in scenario.items() if k in ("name", *FILE_FIELDS) and v not in (None, [])}
+        return {"name": scenario["name"], **kept} if kept else scenario["name"]
+    files = {k: v for k, v in scenario.items() if k in ("name", *FILE_FIELDS) and v not in (None, [])}
+    return {**files, **kept}
+
+
+def given_by_files(scenario) -> bool:
+    """Whether a scenario (a name, a path or a mapping) is a city given by its files, not a bundled one.
+
+    Examples:
+        >>> given_by_files("jinan_1"), given_by_files({"name": "jinan_1", "unmappable": "skip"}), given_by_files("a.sumocfg")
+        (False, False, True)
+    """
+    name = scenario["name"] if isinstance(scenario, Mapping) else scenario
+    return isinstance(name, Path) or is_scenario_file(str(name))
+
+
+def scenario_unmappable(scenario) -> str:
+    """What the env does with a scenario's signals the layout cannot map (``scenario.unmappable``, default ``error``)."""
+    return scenario.get("unmappable", UNMAPPABLE[0]) if isinstance(scenario, Mapping) else UNMAPPABLE[0]

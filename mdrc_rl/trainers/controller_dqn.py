@@ -38,7 +38,7 @@ from mdrc_rl.configs.training import ControllerTrainConfig
 from mdrc_rl.controllers.learned import LEARNED, checkpoint_dict, q_network_for_env, q_policy
 from mdrc_rl.envs import TrafficSignalEnv
 from mdrc_rl.io import torch_save_atomic, write_json_atomic
-from mdrc_rl.scenarios.load import scenario_label
+from mdrc_rl.scenarios.load import scenario_label, scenario_unmappable
 from mdrc_rl.trainers.checkpointing import load_training_state
 from mdrc_rl.trainers.loggers import finish_run, log_settings, make_logger
 
@@ -110,8 +110,9 @@ class ControllerTrainer:
         self.config = config
         features, reward = LEARNED[config.controller]
         self.env = env or TrafficSignalEnv(
-            config.scenario, features=features, reward=reward, episode_seconds=config.episode_seconds
-        )
+            config.scenario, features=features, reward=reward, episode_seconds=config.episode_seconds,
+            unmappable=scenario_unmappable(config.scenario), **config.env,
+        )  # fmt: skip
         if tuple(self.env.features) != features or self.env.reward_kind != reward:
             raise ValueError(
                 f"{config.controller} trains on features {features} with reward {reward!r}; the env "

@@ -8,10 +8,12 @@ from collections.abc import Sequence
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from mdrc_rl.controllers.learned import shipped_checkpoint
+from mdrc_rl.configs.groups import EnvConfig
+from mdrc_rl.configs.training import CONTROLLER_ENV_SETTINGS
+from mdrc_rl.controllers.learned import LEARNED, shipped_checkpoint
 from mdrc_rl.io import torch_save_atomic
 from mdrc_rl.runs.config import load_config
-from mdrc_rl.scenarios.load import scenario_label, scenario_setting
+from mdrc_rl.scenarios.load import given_by_files, scenario_label, scenario_setting
 from mdrc_rl.trainers.controller_dqn import ControllerTrainConfig, ControllerTrainer, run_dir
 from mdrc_rl.trainers.loggers import finish_run
 
@@ -30,8 +32,29 @@ def training_config(cfg: DictConfig | Sequence[str]) -> tuple[ControllerTrainCon
     ship, resume = bool(raw.pop("ship")), bool(raw.pop("resume"))
     raw["scenario"] = scenario_setting(raw["scenario"])
     raw["controller"] = raw["controller"]["name"]
+    if "env" in raw:
+        raw["env"], raw["episode_seconds"] = controller_env(raw["controller"], raw["env"], raw["episode_seconds"])
     known = {f.name for f in dataclasses.fields(ControllerTrainConfig)}
     return ControllerTrainConfig(**{k: v for k, v in raw.items() if k in known}), ship, resume
+
+
+def controller_env(controller: str, env: dict, episode_seconds: float | None) -> tuple[dict, float | None]:
+    """The env group of ``mdrc train-controller`` as the trainer takes it: the settings changed, and the episode length.
+
+    The features and reward are the controller's: ``env.features`` or ``env.reward`` naming others
+    is refused, as is an ``env.episode_seconds`` beside another ``episode_seconds``.
+    """
+    features, reward = LEARNED[controller]
+    default = EnvConfig()
+    if tuple(env["features"]) not in (tuple(default.features), features) or env["reward"] not in (default.reward, reward):
+        raise ValueError(f"{controller} trains on features {features} with reward {reward!r}; leave env.features and "
+                         f"env.reward out, got {list(env['features'])} and {env['reward']!r}")  # fmt: skip
+    given = env["episode_seconds"]
+    if given is not None and episode_seconds is not None and given != episode_seconds:
+        raise ValueError(f"give the episode length as episode_seconds or env.episode_seconds, not both "
+                         f"(got {episode_seconds} and {given})")  # fmt: skip
+    changed = {k: env[k] for k in CONTROLLER_ENV_SETTINGS if env[k] != getattr(default, k)}
+    return changed, episode_seconds if episode_seconds is not None else given
 
 
 def train_controller(cfg: DictConfig | Sequence[str], resume: bool | None = None, ship: bool | None = None) -> dict:
@@ -45,7 +68,7 @@ def train_controller(cfg: DictConfig | Sequence[str], resume: bool | None = None
     config, ship_cfg, resume_cfg = training_config(cfg)
     ship = ship_cfg if ship is None else ship
     resume = resume_cfg if resume is None else resume
-    if ship and not isinstance(config.scenario, str):
+    if ship and given_by_files(config.scenario):
         raise ValueError("--ship copies a controller into the package for a bundled scenario; a city given by "
                          "files keeps its checkpoint in out_dir (run it with controller.checkpoint=<file>)")
     torch.set_num_threads(1)  # small networks: one thread each lets two runs share 2 cores
@@ -59,7 +82,7 @@ def train_controller(cfg: DictConfig | Sequence[str], resume: bool | None = None
     finish_run(trainer.logger, out, f"{config.controller}__{scenario_label(config.scenario)}", {"rounds": trainer.round})
     shipped = None
     if ship:
-        shipped = torch_save_atomic(checkpoint, shipped_checkpoint(config.controller, config.scenario))
+        shipped = torch_save_atomic(checkpoint, shipped_checkpoint(config.controller, scenario_label(config.scenario)))
     return {
         "checkpoint": str(out),
         "shipped": str(shipped) if shipped else None,

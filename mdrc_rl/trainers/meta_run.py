@@ -10,7 +10,7 @@ buffer folder or a trajectory file). A city's data is, in this order: its buffer
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import torch
@@ -26,8 +26,8 @@ from mdrc_rl.trainers.reptile import ReptileConfig, ReptileTrainer
 
 
 def source_data(spec, buffers: str | Path, store: str | Path, controller: str, seeds: Sequence[int],
-                progress: bool = True) -> Path:  # fmt: skip
-    """The data file or folder of one source: a path as given, the city's buffer, or a stored recording."""
+                progress: bool = True, env: Mapping | None = None) -> Path:  # fmt: skip
+    """The data file or folder of one source: a path as given, the city's buffer, or a stored recording (``env``: its settings)."""
     from mdrc_rl.collectors.recordings import recording, recording_config
     from mdrc_rl.runs.store import ResultStore
 
@@ -36,7 +36,7 @@ def source_data(spec, buffers: str | Path, store: str | Path, controller: str, s
     buffer = Path(buffers) / scenario_label(spec)
     if (buffer / "buffer.json").is_file():
         return buffer
-    config = recording_config(spec, controller, list(seeds))
+    config = recording_config(spec, controller, list(seeds), env=env)
     return recording(ResultStore(store), config, progress=progress)
 
 
@@ -86,7 +86,8 @@ def finetune(cfg: DictConfig | Sequence[str]) -> dict:
     city = scenario_label(spec)
     data = raw.pop("data")
     if data is None:
-        data = source_data(spec, raw["buffers"], raw["store"], raw["collect_controller"], [raw["data_seed"]], raw["progress"])
+        data = source_data(spec, raw["buffers"], raw["store"], raw["collect_controller"], [raw["data_seed"]], raw["progress"],
+                           raw.get("env"))  # fmt: skip
     target = load_training_data(data)
     if target["scenario"] != city:
         raise ValueError(f"data={data} holds {target['scenario']!r}, not the target {city!r}")

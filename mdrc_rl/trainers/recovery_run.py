@@ -11,7 +11,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from mdrc_rl.runs.config import load_config
-from mdrc_rl.scenarios.load import scenario_label, scenario_setting
+from mdrc_rl.scenarios.load import given_by_files, scenario_label, scenario_setting
 from mdrc_rl.trainers.loggers import finish_run
 from mdrc_rl.trainers.recovery_trainer import RecoveryTrainConfig, RecoveryTrainer
 
@@ -39,7 +39,7 @@ def training_data(raw: dict, scenario) -> Path:
             raise ValueError(f"data={path} holds trajectories of {recorded!r}, not of scenario {label!r}; "
                              f"pass scenario={recorded} or a file recorded on {label}")  # fmt: skip
         return path
-    config = recording_config(scenario, raw["collect_controller"], raw["collect_seeds"])
+    config = recording_config(scenario, raw["collect_controller"], raw["collect_seeds"], env=raw.get("env"))
     return recording(ResultStore(raw["store"]), config, progress=bool(raw["progress"]))
 
 
@@ -65,7 +65,7 @@ def train_recovery(cfg: DictConfig | Sequence[str], resume: bool | None = None) 
     method = str(raw.pop("method", "mdrc"))
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; expected one of {list(METHODS)}")
-    if ship and not isinstance(scenario, str):
+    if ship and given_by_files(scenario):
         raise ValueError("--ship replaces a bundled scenario's shipped model; a city given by files keeps its model in out_dir")
     if ship and method != "mdrc":
         raise ValueError(f"--ship replaces the shipped MDRC model; a {method} model is kept in out_dir")

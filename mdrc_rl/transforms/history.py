@@ -33,11 +33,8 @@ from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
 
 from mdrc_rl import keys
+from mdrc_rl.configs.groups import WARM_STARTS
 from mdrc_rl.transforms.state_transform import StateTransform, fits, keep_rows, reset_rows, sensed
-
-#: How the history starts at an episode's first decision: H copies of what was received, or
-#: an empty network (all zeros: every bundled scenario starts with no vehicle).
-WARM_STARTS = ("received", "empty")
 
 
 class RecoveryHistory(StateTransform):

@@ -58,6 +58,7 @@ from torchrl.data import Binary, Composite
 from torchrl.envs import TransformedEnv
 
 from mdrc_rl import keys
+from mdrc_rl.configs.groups import SANITY_CHECKS as CHECKS
 from mdrc_rl.diffusion.recovery import COUNT_FEATURES
 from mdrc_rl.layout import N_CHANNELS
 from mdrc_rl.transforms.capacity import MIN_SPACING_M, env_bounds
@@ -65,8 +66,6 @@ from mdrc_rl.transforms.state_transform import StateTransform, env_features
 
 #: The kinds of impossible reading, as counted in ``flag_counts``.
 KINDS = ("nan", "+inf", "-inf", "negative", "over_capacity", "absurd")
-#: The checks that can be switched off; non-finite readings are always flagged.
-CHECKS = ("negative", "over_capacity", "absurd")
 #: Slack on the capacity bounds (vehicles) for the float rounding of shared-lane shares.
 TOLERANCE = 1e-3
 #: ``absurd``: a reading beyond this many times the capacity bounds (a factor 2 also covers a

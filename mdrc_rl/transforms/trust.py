@@ -41,13 +41,11 @@ from tensordict import TensorDictBase
 from torchrl.data import Binary, Composite
 
 from mdrc_rl import keys
+from mdrc_rl.configs.groups import INCONSISTENT
 from mdrc_rl.diffusion.recovery import DiffusionRecovery
 from mdrc_rl.diffusion.straight_through import clamp
 from mdrc_rl.layout import N_CHANNELS
 from mdrc_rl.transforms.state_transform import StatefulStateTransform, sensed, valid_of
-
-#: What becomes of a channel the consistency check flags.
-INCONSISTENT = ("boxed", "dropped")
 
 
 def _threshold(name: str, value, strict: bool = True) -> float:

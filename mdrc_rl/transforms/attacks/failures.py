@@ -38,6 +38,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Binary, Composite
 
 from mdrc_rl import keys
+from mdrc_rl.configs.groups import RESAMPLES as RESAMPLE
 from mdrc_rl.configs.groups import (
     IntersectionFailureConfig,
     RandomMissingConfig,
@@ -47,8 +48,6 @@ from mdrc_rl.layout import APPROACHES, N_CHANNELS, TURNS
 from mdrc_rl.transforms.attacks.base import ObservationAttack
 from mdrc_rl.transforms.attacks.registry import register_attack
 from mdrc_rl.transforms.state_transform import fits
-
-RESAMPLE = ("episode", "step")
 
 
 def check_rate(rate) -> float:

@@ -39,6 +39,7 @@ import torch
 from tensordict import TensorDictBase
 
 from mdrc_rl import keys
+from mdrc_rl.configs.groups import POISON_METHODS as METHODS
 from mdrc_rl.configs.groups import HistoryPoisoningConfig
 from mdrc_rl.transforms.attacks.base import ObservationAttack, check_scale, valid_channels
 from mdrc_rl.transforms.attacks.registry import register_attack
@@ -58,9 +59,6 @@ from mdrc_rl.transforms.attacks.white_box import (
     start_delta,
 )
 from mdrc_rl.transforms.state_transform import fits
-
-METHODS = ("drift", "lookahead")
-
 
 
 def _poison_label(cfg) -> str:

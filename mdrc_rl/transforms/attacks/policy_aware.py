@@ -50,6 +50,8 @@ import torch
 from tensordict import TensorDictBase
 
 from mdrc_rl import keys
+from mdrc_rl.configs.groups import MINQ_OBJECTIVES as OBJECTIVES
+from mdrc_rl.configs.groups import QUERY_METHODS as METHODS
 from mdrc_rl.configs.groups import PolicyAwareAttackConfig
 from mdrc_rl.transforms.attacks.base import (
     ObservationAttack,
@@ -59,13 +61,11 @@ from mdrc_rl.transforms.attacks.base import (
 )
 from mdrc_rl.transforms.attacks.registry import register_attack
 
-METHODS = ("query", "pgd")
 #: The keys a queried policy may read: the sensed state, clock, health mask and, for a
 #: defense in the policy, its stored history.
 _POLICY_INPUTS = (
     keys.OBSERVATION, keys.PHASE, keys.VALID, keys.SIM_TIME, keys.SENSOR_MASK, keys.RECOVERY_HISTORY,
 )  # fmt: skip
-OBJECTIVES = ("auto", "q_values", "action")
 
 
 def finite(values: torch.Tensor) -> torch.Tensor:

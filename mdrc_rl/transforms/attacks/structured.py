@@ -40,14 +40,13 @@ import torch
 from tensordict import TensorDictBase
 
 from mdrc_rl import keys
+from mdrc_rl.configs.groups import PHASE_PATTERNS as PATTERNS
 from mdrc_rl.configs.groups import ConstantBiasConfig, PhaseAwareConfig
 from mdrc_rl.layout import PHASES_8
 from mdrc_rl.phases import phase_matrix
 from mdrc_rl.transforms.attacks.base import ObservationAttack, check_scale, valid_channels
 from mdrc_rl.transforms.attacks.registry import register_attack
 from mdrc_rl.transforms.attacks.white_box import QUERY_INPUTS
-
-PATTERNS = ("hold", "avoid")
 
 
 def check_sign(sign) -> int:

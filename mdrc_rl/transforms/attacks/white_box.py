@@ -49,6 +49,7 @@ import torch
 from tensordict import TensorDictBase
 
 from mdrc_rl import keys
+from mdrc_rl.configs.groups import PGD_LOSSES as LOSSES
 from mdrc_rl.configs.groups import WhiteBoxPGDConfig
 from mdrc_rl.transforms.attacks.base import (
     ObservationAttack,
@@ -59,7 +60,6 @@ from mdrc_rl.transforms.attacks.base import (
 from mdrc_rl.transforms.attacks.policy_aware import _POLICY_INPUTS, finite
 from mdrc_rl.transforms.attacks.registry import register_attack
 
-LOSSES = ("margin", "ce", "minq")
 #: What a queried defense and controller may read (the policy-aware attacks' list).
 QUERY_INPUTS = _POLICY_INPUTS
 
