@@ -184,6 +184,39 @@ def _collect_cities(cfg) -> list[dict]:
     return cities
 
 
+def _corpus(cfg, command_line: str) -> str:
+    import time
+    from concurrent.futures.process import BrokenProcessPool
+
+    from mdrc_rl.scenarios.corpus import MANIFEST, format_corpus, generate_corpus
+
+    started = time.perf_counter()
+
+    def progress(entry: dict) -> None:
+        if cfg.progress:
+            what = f"dropped index {entry['dropped']['index']}" if "dropped" in entry else entry["name"]
+            print(f"[{time.perf_counter() - started:6.1f} s] {what}", file=sys.stderr, flush=True)
+
+    if not cfg.check:
+        manifest = generate_corpus(cfg.out, cfg.networks, cfg.seed, duration=cfg.duration, progress=progress)
+    else:
+        from mdrc_rl.collectors.collect import worker_pool
+        from mdrc_rl.envs.inspect import city_mapping
+
+        # libsumo holds one simulation per process: the cities' envs open, one after another, in a worker.
+        with worker_pool(1) as pool:
+            def check(path):
+                try:
+                    return pool.submit(city_mapping, str(path)).result()
+                except BrokenProcessPool as err:
+                    raise OSError(f"the env check's process died on {path} (SUMO crashed?)") from err
+
+            manifest = generate_corpus(cfg.out, cfg.networks, cfg.seed, duration=cfg.duration, check=check, progress=progress)
+    seconds = time.perf_counter() - started
+    return (format_corpus(manifest) + f"\n{len(manifest['cities'])} cities ({len(manifest['dropped'])} dropped) in "
+            f"{seconds:.0f} s; manifest {cfg.out}/{MANIFEST}")  # fmt: skip
+
+
 def format_buffer_summaries(summaries: dict[str, dict]) -> str:
     """Per city: the episodes present, transitions, and the range of every stored feature.
 
@@ -215,6 +248,7 @@ LIBRARY_COMMANDS: dict[str, Command] = {
         Command("simulate", command_configs.SimulateCommand, _simulate),
         Command("compare", command_configs.CompareCommand, _compare),
         Command("collect", command_configs.CollectCommand, _collect, flags={"--attack": "attack_spec"}),
+        Command("corpus", command_configs.CorpusCommand, _corpus),
         Command("train-controller", command_configs.TrainControllerCommand, _train_controller),
         Command("train-recovery", command_configs.TrainRecoveryCommand, _train_recovery),
         Command("meta-train", command_configs.MetaTrainCommand, _meta_train),

@@ -29,6 +29,8 @@ from mdrc_rl.limits import (
 
 _OUTPUT_FILES = ("out", "report")
 _OUTPUT_DIRS = ("store", "figures_dir", "out_dir")
+#: Commands whose ``out`` is a folder, not a file.
+_OUT_IS_DIR = ("corpus",)
 
 
 def check_seed(key: str, value) -> None:
@@ -279,10 +281,11 @@ def check_command(command: str, cfg: DictConfig) -> DictConfig:
             raise ValueError(f"sources must list two or more source cities (names or files) or their data for "
                              f"Reptile to meta-learn across, got {list(cfg.sources)}")  # fmt: skip
         check_once("sources", list(cfg.sources), "source")
+    dirs = (*_OUTPUT_DIRS, "out") if command in _OUT_IS_DIR else _OUTPUT_DIRS
     for key in _OUTPUT_FILES:
-        if key in cfg:
+        if key in cfg and key not in dirs:
             check_writable(key, cfg[key])
-    for key in _OUTPUT_DIRS:
+    for key in dirs:
         if key in cfg:
             check_writable(key, cfg[key], directory=True)
     if command in ("train_controller", "train_recovery") and "episode_seconds" in cfg:

@@ -164,6 +164,29 @@ class CollectCommand:
 
 
 @dataclass
+class CorpusCommand:
+    """``mdrc corpus``: generate a source corpus of SUMO cities (grids, spiders, random networks) with SUMO's own tools.
+
+    Each city is a folder with its ``.net.xml``, ``.rou.xml`` and ``.sumocfg``; ``corpus.json``
+    lists every parameter, the files' sha256 and what the env made of each city's signals. The
+    same seed gives the same files (docs/meta_learning.md, "The source corpus").
+    """
+
+    out: str = "runs/corpus"
+    """The corpus folder: one folder per city and corpus.json."""
+    networks: int = 30
+    """How many cities."""
+    seed: int = 0
+    """The corpus seed: every parameter and the tools' seeds are drawn from (seed, city index)."""
+    duration: float = 3600.0
+    """Episode length (s): the .sumocfg's end and the demand's."""
+    check: bool = True
+    """Build each city's env (its own process) and draw a city again where no signal maps (check=false: skip)."""
+    progress: bool = True
+    """Print each city as it is made."""
+
+
+@dataclass
 class TrainControllerCommand(ControllerTrainConfig):
     """``mdrc train-controller``: DQN training of a learned controller (the paper's settings)."""
 
@@ -248,6 +271,7 @@ COMMANDS: dict[str, type] = {
     "simulate": SimulateCommand,
     "compare": CompareCommand,
     "collect": CollectCommand,
+    "corpus": CorpusCommand,
     "train_controller": TrainControllerCommand,
     "train_recovery": TrainRecoveryCommand,
     "meta_train": MetaTrainCommand,

@@ -71,3 +71,46 @@ def format_signals(rows: list[dict]) -> str:
         if phases:
             lines.append(f"  phases: {phases}")
     return "\n".join(lines)
+
+
+def mapping_summary(rows: list[dict]) -> dict:
+    """How many signals of :func:`describe_signals` rows mapped, which were skipped and why, and their channel counts.
+
+    ``channels`` counts the mapped signals by how many of the 12 channels they have.
+
+    Examples:
+        >>> mapping_summary([{"tls": "J1", "channels": {"W_T": [], "E_T": []}}, {"tls": "J2", "channels": {}, "problem": "no links"}])
+        {'signals': 2, 'mapped': 1, 'skipped': {'J2': 'no links'}, 'channels': {'2': 1}, 'valid_channels': 2}
+    """
+    mapped = [r for r in rows if not r.get("problem")]
+    counts: dict[int, int] = {}
+    for r in mapped:
+        counts[len(r["channels"])] = counts.get(len(r["channels"]), 0) + 1
+    return {"signals": len(rows), "mapped": len(mapped), "skipped": {r["tls"]: r["problem"] for r in rows if r.get("problem")},
+            "channels": {str(k): v for k, v in sorted(counts.items())}, "valid_channels": sum(len(r["channels"]) for r in mapped)}  # fmt: skip
+
+
+def city_mapping(path: str) -> dict:
+    """Build the env of a city's files with unmappable signals skipped, reset it, and return its :func:`mapping_summary`.
+
+    Opens libsumo's one simulation of this process, and closes it: run it in a process of its own.
+
+    Raises:
+        ValueError: the env refuses the city (the message is the env's).
+    """
+    import warnings
+
+    from mdrc_rl.envs.simulation import SumoError
+    from mdrc_rl.envs.traffic_signal_env import TrafficSignalEnv
+    from mdrc_rl.scenarios import load_scenario
+
+    with warnings.catch_warnings():  # the skipped signals are in the summary, with their reasons
+        warnings.simplefilter("ignore")
+        env = TrafficSignalEnv(load_scenario(str(path)), unmappable="skip")
+    try:
+        env.reset()
+        return mapping_summary(describe_signals(env))
+    except SumoError as err:  # SUMO failed on the files once running: a city to draw again
+        raise ValueError(str(err)) from err
+    finally:
+        env.close()

@@ -1,4 +1,4 @@
-"""Finding and running SUMO's ``netconvert`` (from the ``eclipse-sumo`` package).
+"""Finding and running SUMO's tools (``netconvert``, ``netgenerate``; from the ``eclipse-sumo`` package).
 
 Examples:
     >>> netconvert_binary().name
@@ -26,28 +26,33 @@ BASE_OPTIONS = (
 
 
 def netconvert_binary() -> Path:
-    """The ``netconvert`` executable: ``$SUMO_HOME/bin``, the ``sumo`` package, or PATH.
+    """The ``netconvert`` executable (see :func:`sumo_tool`)."""
+    return sumo_tool("netconvert")
+
+
+def sumo_tool(name: str) -> Path:
+    """A SUMO executable (``netconvert``, ``netgenerate``, ``duarouter``): ``$SUMO_HOME/bin``, the ``sumo`` package, or PATH.
 
     Raises:
         ValueError: If none is found.
     """
     candidates = []
     if os.environ.get("SUMO_HOME"):
-        candidates.append(Path(os.environ["SUMO_HOME"]) / "bin" / "netconvert")
+        candidates.append(Path(os.environ["SUMO_HOME"]) / "bin" / name)
     try:
         import sumo  # the eclipse-sumo wheel; it only exposes SUMO_HOME
 
-        candidates.append(Path(sumo.SUMO_HOME) / "bin" / "netconvert")
+        candidates.append(Path(sumo.SUMO_HOME) / "bin" / name)
     except ImportError:
         pass
     for path in candidates:
         if path.is_file() and os.access(path, os.X_OK):
             return path
-    found = shutil.which("netconvert")
+    found = shutil.which(name)
     if found:
         return Path(found)
     raise ValueError(
-        f"netconvert not found (looked in {[str(p) for p in candidates]} and PATH); "
+        f"{name} not found (looked in {[str(p) for p in candidates]} and PATH); "
         "install eclipse-sumo==1.28.0"
     )
 
