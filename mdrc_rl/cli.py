@@ -163,20 +163,24 @@ def _collect(cfg, command_line: str) -> str:
 
 
 def _collect_cities(cfg) -> list[dict]:
-    """The cities ``mdrc collect`` runs: its ``scenario`` group, or each spec of ``scenarios`` read as that group reads it.
+    """The cities ``mdrc collect`` runs: its ``scenario`` group, or each spec of ``scenarios`` (then each city of
+    ``corpus``) read as that group reads it.
 
     Raises:
         ValueError: both given (``scenario.*`` settings would be ignored), or a bad spec.
     """
     from mdrc_rl.configs.checks import check_scenario
+    from mdrc_rl.scenarios.corpus import corpus_sumocfgs
 
-    if not cfg.scenarios:
+    specs = [*cfg.scenarios, *(f"{p}:unmappable=skip" for p in (corpus_sumocfgs(cfg.corpus) if cfg.corpus else ()))]
+    if not specs:
         return [_plain(cfg.scenario)]
     if _plain(cfg.scenario) != _plain(load_command_config("collect").scenario):
         raise ValueError(f"give one city with --scenario and its scenario.* settings, or several with --scenarios "
-                         f"{list(cfg.scenarios)} (each with its settings as a spec: my_city:unmappable=skip), not both")  # fmt: skip
+                         f"{list(cfg.scenarios)} or --corpus (each with its settings as a spec: my_city:unmappable=skip), "
+                         f"not both")  # fmt: skip
     cities = []
-    for spec in cfg.scenarios:
+    for spec in specs:
         name, _, changes = str(spec).partition(":")
         overrides = [f"scenario={name}", *(f"scenario.{c}" for c in changes.split(",") if c)]
         cities.append(_plain(load_command_config("collect", overrides).scenario))

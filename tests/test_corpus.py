@@ -101,3 +101,15 @@ def test_corpus_command_checks_the_mapping_in_a_worker(tmp_path, capsys):
     assert "corpus3_000_grid" in capsys.readouterr().out
     with pytest.raises(ValueError, match="networks must be an integer >= 1"):
         generate_corpus(out, 0)
+
+
+def test_collect_takes_every_city_of_a_corpus(corpus, tmp_path, monkeypatch):
+    import mdrc_rl.collectors
+
+    got = []
+    monkeypatch.setattr(mdrc_rl.collectors, "collect", lambda cities, *a, **k: got.extend(cities) or {})
+    assert main(["collect", "--corpus", str(corpus), "--scenarios", "grid2x2", f"root={tmp_path / 'b'}", "--quiet"]) == 0
+    assert [Path(c["name"]).name for c in got] == ["grid2x2", *(p.name for p in corpus_sumocfgs(corpus))]
+    assert [c["unmappable"] for c in got] == ["error", "skip", "skip", "skip"]
+    with pytest.raises(ValueError, match="holds no corpus.json"):
+        corpus_sumocfgs(tmp_path)

@@ -144,6 +144,8 @@ class CollectCommand:
     scenarios: list[str] = field(default_factory=list)
     """Several cities, each in its own process: as ``scenario=<entry>`` reads it (a bundled name, a city's files, an
     option of $MDRC_CONFIG_PATH), with changes as a spec (``my_city:unmappable=skip``); empty: ``scenario``."""
+    corpus: str | None = None
+    """A folder of ``mdrc corpus``: every city of its corpus.json, signals it cannot map skipped (after ``scenarios``)."""
     controller: ControllerConfig = MISSING
     epsilon: float = 0.0
     """Probability that an intersection takes a random available phase at a decision."""

@@ -58,9 +58,9 @@ MANIFEST = "corpus.json"
 MAX_ATTEMPTS = 3
 #: Vehicles per hour per signalized junction and lane at load 1.0 (about what a signal
 #: serves at saturation; measured in docs/meta_learning.md, "The source corpus").
-SATURATED_RATE = 300.0
+SATURATED_RATE = 200.0
 #: The most vehicles per hour a city is given, so a big network's episode stays short.
-MAX_RATE = 5000.0
+MAX_RATE = 3600.0
 #: A timestamp in a SUMO tool's header comment (``<!-- generated on <time> by Eclipse SUMO ...``).
 _HEADER_TIME = re.compile(rb"<!-- generated on [^\n]*? by Eclipse SUMO")
 
@@ -98,7 +98,7 @@ def draw_recipe(seed: int, index: int, attempt: int = 0) -> dict:
     network |= {"random_lanes": network["lanes"] > 1 and rng.random() < 0.3,
                 "left_turn_lanes": int(rng.random() < 0.25)}  # fmt: skip
     # Load 1.0 is about saturated under MaxPressure; log-uniform, so light and heavy traffic are as common.
-    load = round(math.exp(rng.uniform(math.log(0.1), math.log(1.5))), 3)
+    load = round(math.exp(rng.uniform(math.log(0.1), math.log(1.2))), 3)
     segments = rng.randint(3, 6)
     shape = rng.choice(("peak", "rise", "fall", "random"))
     profile = _profile(shape, segments, rng)
@@ -353,24 +353,29 @@ def corpus_sumocfgs(folder: str | Path) -> list[Path]:
 def format_corpus(manifest: dict) -> str:
     """One line per city of a manifest: kind, signals (mapped / skipped), junction arms, channels, demand.
 
+    ``arms`` counts the signals by how many roads enter them, ``channels`` the mapped ones by
+    how many of the 12 channels they have, and ``valid`` is the share of the mapped signals'
+    12 channels that exist.
+
     Examples:
         >>> city = {"name": "corpus0_000_grid", "kind": "grid", "signals": {"count": 4, "arms": {"3": 4}},
-        ...         "mapping": {"mapped": 4, "skipped": {}, "channels": {"8": 4}}, "demand": {"vehicles_per_hour": 900.0,
-        ...         "vehicles": 899, "shape": "peak"}}
+        ...         "mapping": {"mapped": 4, "skipped": {}, "channels": {"8": 4}, "valid_channels": 32},
+        ...         "demand": {"vehicles_per_hour": 900.0, "vehicles": 899, "shape": "peak"}}
         >>> print(format_corpus({"cities": [city], "dropped": []}))
-        city              kind  signals  mapped  skipped  arms  channels  veh/h  vehicles  profile
-        corpus0_000_grid  grid        4       4        0  3:4   8:4         900       899  peak
+        city              kind  signals  mapped  skipped  arms  channels  valid  veh/h  vehicles  profile
+        corpus0_000_grid  grid        4       4        0  3:4   8:4         67%    900       899  peak
     """
-    head = ["city", "kind", "signals", "mapped", "skipped", "arms", "channels", "veh/h", "vehicles", "profile"]
+    head = ["city", "kind", "signals", "mapped", "skipped", "arms", "channels", "valid", "veh/h", "vehicles", "profile"]
     rows = []
     for c in manifest["cities"]:
         m = c.get("mapping")
-        rows.append([c["name"], c["kind"], str(c["signals"]["count"]), str(m["mapped"]) if m else "-",
-                     str(len(m["skipped"])) if m else "-", " ".join(f"{k}:{v}" for k, v in c["signals"]["arms"].items()),
-                     " ".join(f"{k}:{v}" for k, v in m["channels"].items()) if m else "-",
+        checked = [str(m["mapped"]), str(len(m["skipped"])), " ".join(f"{k}:{v}" for k, v in m["channels"].items()),
+                   f"{m['valid_channels'] / (12 * m['mapped']):.0%}"] if m else ["-"] * 4  # fmt: skip
+        rows.append([c["name"], c["kind"], str(c["signals"]["count"]), *checked[:2],
+                     " ".join(f"{k}:{v}" for k, v in c["signals"]["arms"].items()), *checked[2:],
                      f"{c['demand']['vehicles_per_hour']:.0f}", str(c["demand"]["vehicles"]), c["demand"]["shape"]])  # fmt: skip
     widths = [max(len(x) for x in col) for col in zip(head, *rows, strict=True)]
-    right = {2, 3, 4, 7, 8}
+    right = {2, 3, 4, 7, 8, 9}
     lines = ["  ".join(c.rjust(w) if j in right else c.ljust(w) for j, (c, w) in enumerate(zip(r, widths, strict=True))).rstrip()
              for r in [head, *rows]]  # fmt: skip
     lines += [f"dropped index {d['index']}: " + "; ".join(a["reason"] for a in d["attempts"]) for d in manifest["dropped"]]
