@@ -56,9 +56,9 @@ KINDS = ("grid", "spider", "rand")
 MANIFEST = "corpus.json"
 #: Draws per index before the index is dropped.
 MAX_ATTEMPTS = 3
-#: Vehicles per hour per signalized junction and lane at load 1.0 (about what a signal
-#: serves at saturation; measured in docs/meta_learning.md, "The source corpus").
-SATURATED_RATE = 200.0
+#: Vehicles per hour per signalized junction at load 1.0 (about where MaxPressure stops
+#: keeping up; measured in docs/meta_learning.md, "The source corpus").
+SATURATED_RATE = 250.0
 #: The most vehicles per hour a city is given, so a big network's episode stays short.
 MAX_RATE = 3600.0
 #: A timestamp in a SUMO tool's header comment (``<!-- generated on <time> by Eclipse SUMO ...``).
@@ -95,8 +95,9 @@ def draw_recipe(seed: int, index: int, attempt: int = 0) -> dict:
         network |= {"iterations": rng.randint(8, 25), "min_distance": rng.randrange(100, 151, 10),
                     "max_distance": rng.randrange(250, 401, 10), "on_grid": rng.random() < 0.3,
                     "neighbors": [rng.randint(5, 15), rng.randint(5, 15), rng.randint(0, 3), rng.randint(0, 1)]}  # fmt: skip
-    network |= {"random_lanes": network["lanes"] > 1 and rng.random() < 0.3,
-                "left_turn_lanes": int(rng.random() < 0.25)}  # fmt: skip
+    # No dedicated turn lanes (netgenerate --turn-lanes): 5 of 6 such cities of a first corpus
+    # deadlocked under MaxPressure at light load (docs/meta_learning.md, "The source corpus").
+    network["random_lanes"] = network["lanes"] > 1 and rng.random() < 0.3
     # Load 1.0 is about saturated under MaxPressure; log-uniform, so light and heavy traffic are as common.
     load = round(math.exp(rng.uniform(math.log(0.1), math.log(1.2))), 3)
     segments = rng.randint(3, 6)
@@ -144,7 +145,7 @@ def _netgenerate_options(recipe: dict) -> list[str]:
                  "--rand.max-distance", n["max_distance"],
                  *(f"--rand.neighbor-dist{k}={v}" for k, v in zip((3, 4, 5, 6), n["neighbors"], strict=True)),
                  *(["--rand.grid"] if n["on_grid"] else [])]  # fmt: skip
-    rest = ["--default.lanenumber", n["lanes"], "--default.speed", n["speed"], "--turn-lanes", n["left_turn_lanes"],
+    rest = ["--default.lanenumber", n["lanes"], "--default.speed", n["speed"],
             *(["--random-lanenumber"] if n["random_lanes"] else []), "--default.junctions.type", "priority",
             "--no-turnarounds", "true", "--seed", recipe["tool_seed"]]  # fmt: skip
     return [str(x) for x in (*shape, *rest)]
@@ -180,7 +181,8 @@ def _build_network(recipe: dict, folder: Path) -> Path:
 
 def _demand_rate(recipe: dict, signals: int) -> float:
     """Vehicles per hour over the whole city at the recipe's load (before the profile)."""
-    return min(recipe["demand"]["load"] * SATURATED_RATE * signals * recipe["network"]["lanes"], MAX_RATE)
+    # Not per lane: the entries and the turns, not the lanes, limited the first corpus (3-lane grids gridlocked).
+    return min(recipe["demand"]["load"] * SATURATED_RATE * signals, MAX_RATE)
 
 
 def _build_demand(recipe: dict, folder: Path, net: Path, duration: float) -> tuple[Path, dict]:
