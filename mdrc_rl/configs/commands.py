@@ -167,7 +167,7 @@ class CollectCommand:
 
 @dataclass
 class CorpusCommand:
-    """``mdrc corpus``: generate a source corpus of SUMO cities (grids, spiders, random networks) with SUMO's own tools.
+    """``mdrc corpus``: generate SUMO cities (grids, spiders, random networks) with SUMO's own tools, the same files for the same seed (docs/meta_learning.md).
 
     Each city is a folder with its ``.net.xml``, ``.rou.xml`` and ``.sumocfg``; ``corpus.json``
     lists every parameter, the files' sha256 and what the env made of each city's signals. The

@@ -58,7 +58,7 @@ MANIFEST = "corpus.json"
 MAX_ATTEMPTS = 3
 #: Vehicles per hour per signalized junction at load 1.0 (about where MaxPressure stops
 #: keeping up; measured in docs/meta_learning.md, "The source corpus").
-SATURATED_RATE = 250.0
+SATURATED_RATE = 400.0
 #: The most vehicles per hour a city is given, so a big network's episode stays short.
 MAX_RATE = 3600.0
 #: A timestamp in a SUMO tool's header comment (``<!-- generated on <time> by Eclipse SUMO ...``).
@@ -99,7 +99,7 @@ def draw_recipe(seed: int, index: int, attempt: int = 0) -> dict:
     # deadlocked under MaxPressure at light load (docs/meta_learning.md, "The source corpus").
     network["random_lanes"] = network["lanes"] > 1 and rng.random() < 0.3
     # Load 1.0 is about saturated under MaxPressure; log-uniform, so light and heavy traffic are as common.
-    load = round(math.exp(rng.uniform(math.log(0.1), math.log(1.2))), 3)
+    load = round(math.exp(rng.uniform(math.log(0.15), math.log(1.3))), 3)
     segments = rng.randint(3, 6)
     shape = rng.choice(("peak", "rise", "fall", "random"))
     profile = _profile(shape, segments, rng)
