@@ -101,6 +101,9 @@ def test_corpus_command_checks_the_mapping_in_a_worker(tmp_path, capsys):
     assert "corpus3_000_grid" in capsys.readouterr().out
     with pytest.raises(ValueError, match="networks must be an integer >= 1"):
         generate_corpus(out, 0)
+    for bad in ("networks=0", "duration=0", f"out={tmp_path / 'cmd' / MANIFEST}"):  # refused before anything runs
+        assert main(["corpus", f"out={out}", bad] if not bad.startswith("out=") else ["corpus", bad]) == 2
+    assert "must be" in capsys.readouterr().err
 
 
 def test_collect_takes_every_city_of_a_corpus(corpus, tmp_path, monkeypatch):

@@ -288,6 +288,11 @@ def check_command(command: str, cfg: DictConfig) -> DictConfig:
     for key in dirs:
         if key in cfg:
             check_writable(key, cfg[key], directory=True)
+    if command == "corpus":
+        if cfg.networks < 1:
+            raise ValueError(f"networks must be an integer >= 1, got {cfg.networks}")
+        if not 0 < cfg.duration <= MAX_EPISODE_SECONDS:
+            raise ValueError(f"duration must be > 0 and at most {MAX_EPISODE_SECONDS} s, got {cfg.duration}")
     if command in ("train_controller", "train_recovery") and "episode_seconds" in cfg:
         seconds = cfg.episode_seconds
         if seconds is not None and not 15 <= seconds <= MAX_EPISODE_SECONDS:
