@@ -209,16 +209,34 @@ def _corpus(cfg, command_line: str) -> str:
 
         # libsumo holds one simulation per process: the cities' envs open, one after another, in a worker.
         with worker_pool(1) as pool:
-            def check(path):
+            def in_worker(task, path, *args):
                 try:
-                    return pool.submit(city_mapping, str(path)).result()
+                    return pool.submit(task, str(path), *args).result()
                 except BrokenProcessPool as err:
                     raise OSError(f"the env check's process died on {path} (SUMO crashed?)") from err
 
-            manifest = generate_corpus(cfg.out, cfg.networks, cfg.seed, duration=cfg.duration, check=check, progress=progress)
+            probe = None if cfg.probe == "none" else lambda path: in_worker(probe_city, path, cfg.probe)
+            manifest = generate_corpus(cfg.out, cfg.networks, cfg.seed, duration=cfg.duration, progress=progress,
+                                       check=lambda path: in_worker(city_mapping, path), probe=probe)  # fmt: skip
     seconds = time.perf_counter() - started
     return (format_corpus(manifest) + f"\n{len(manifest['cities'])} cities ({len(manifest['dropped'])} dropped) in "
             f"{seconds:.0f} s; manifest {cfg.out}/{MANIFEST}")  # fmt: skip
+
+
+def probe_city(path: str, controller: str) -> dict:
+    """One clean episode (seed 0) of a city's files under a rule-based controller: what ``mdrc corpus --probe`` keeps.
+
+    Returns:
+        ``{"controller", "seed", "att", "arrived" (share of planned vehicles), "teleports", "mean_waiting_vehicles"}``.
+    """
+    from mdrc_rl.configs import option_from_spec
+    from mdrc_rl.runs.grid import episode_config, run_config
+
+    scenario = _plain(load_command_config("collect", [f"scenario={path}", "scenario.unmappable=skip"]).scenario)
+    result = run_config(episode_config(scenario, option_from_spec("controller", controller), 0))
+    return {"controller": controller, "seed": 0, "att": round(result["att"], 2),
+            "arrived": round(result["throughput"] / max(result["vehicles_planned"], 1), 4), "teleports": result["teleports"],
+            "mean_waiting_vehicles": round(result["mean_waiting_vehicles"], 2)}  # fmt: skip
 
 
 def format_buffer_summaries(summaries: dict[str, dict]) -> str:

@@ -93,15 +93,17 @@ def test_refused_cities_are_drawn_again_then_dropped(tmp_path):
 
 def test_corpus_command_checks_the_mapping_in_a_worker(tmp_path, capsys):
     out = tmp_path / "cmd"
-    assert main(["corpus", "--out", str(out), "--networks", "1", "--seed", "3", f"duration={SECONDS}", "--quiet"]) == 0
+    assert main(["corpus", "--out", str(out), "--networks", "1", "--seed", "3", f"duration={SECONDS}", "--quiet",
+                 "probe=max_pressure"]) == 0  # fmt: skip
     manifest = json.loads((out / MANIFEST).read_text())
-    mapping = manifest["cities"][0]["mapping"]
+    mapping, probe = manifest["cities"][0]["mapping"], manifest["cities"][0]["probe"]
     assert manifest["checked"] and mapping["mapped"] + len(mapping["skipped"]) == mapping["signals"] >= 1
     assert sum(mapping["channels"].values()) == mapping["mapped"]
+    assert probe["controller"] == "max_pressure" and 0 < probe["arrived"] <= 1 and probe["att"] > 0
     assert "corpus3_000_grid" in capsys.readouterr().out
     with pytest.raises(ValueError, match="networks must be an integer >= 1"):
         generate_corpus(out, 0)
-    for bad in ("networks=0", "duration=0", f"out={tmp_path / 'cmd' / MANIFEST}"):  # refused before anything runs
+    for bad in ("networks=0", "duration=0", f"out={tmp_path / 'cmd' / MANIFEST}", "probe=advanced_mplight"):  # refused first
         assert main(["corpus", f"out={out}", bad] if not bad.startswith("out=") else ["corpus", bad]) == 2
     assert "must be" in capsys.readouterr().err
 

@@ -31,6 +31,8 @@ _OUTPUT_FILES = ("out", "report")
 _OUTPUT_DIRS = ("store", "figures_dir", "out_dir")
 #: Commands whose ``out`` is a folder, not a file.
 _OUT_IS_DIR = ("corpus",)
+#: What ``mdrc corpus --probe`` may run on a city nobody trained on.
+PROBE_CONTROLLERS = ("none", "fixed_time", "max_pressure", "advanced_max_pressure")
 
 
 def check_seed(key: str, value) -> None:
@@ -293,6 +295,11 @@ def check_command(command: str, cfg: DictConfig) -> DictConfig:
             raise ValueError(f"networks must be an integer >= 1, got {cfg.networks}")
         if not 0 < cfg.duration <= MAX_EPISODE_SECONDS:
             raise ValueError(f"duration must be > 0 and at most {MAX_EPISODE_SECONDS} s, got {cfg.duration}")
+        if cfg.probe not in PROBE_CONTROLLERS:
+            raise ValueError(f"probe must be one of {list(PROBE_CONTROLLERS)} (a learned controller has no checkpoint for a "
+                             f"generated city), got {cfg.probe!r}")  # fmt: skip
+        if cfg.probe != "none" and not cfg.check:
+            raise ValueError("probe runs in the env check's process; it needs check=true")
     if command in ("train_controller", "train_recovery") and "episode_seconds" in cfg:
         seconds = cfg.episode_seconds
         if seconds is not None and not 15 <= seconds <= MAX_EPISODE_SECONDS:

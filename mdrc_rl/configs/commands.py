@@ -184,6 +184,9 @@ class CorpusCommand:
     """Episode length (s): the .sumocfg's end and the demand's."""
     check: bool = True
     """Build each city's env (its own process) and draw a city again where no signal maps (check=false: skip)."""
+    probe: str = "none"
+    """A rule-based controller (max_pressure, advanced_max_pressure, fixed_time) run for one clean episode
+    (seed 0) of each checked city; its ATT, share of planned vehicles arrived and teleports go into corpus.json."""
     progress: bool = True
     """Print each city as it is made."""
 

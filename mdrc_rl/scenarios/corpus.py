@@ -279,6 +279,7 @@ def generate_corpus(
     *,
     duration: float = 3600.0,
     check: CityCheck | None = None,
+    probe: CityCheck | None = None,
     progress: Callable[[dict], None] | None = None,
 ) -> dict:
     """Generate ``networks`` cities under ``out`` and write ``out/corpus.json``; returns the manifest.
@@ -290,6 +291,8 @@ def generate_corpus(
         duration: Episode length (s): the ``.sumocfg``'s end and the demand's.
         check: What the env makes of a city (``mdrc_rl.envs.inspect.city_mapping`` in its own
             process); a city it refuses or where no signal maps is drawn again. None: unchecked.
+        probe: One closed-loop episode of a city that passed ``check``; what it returns is kept
+            under ``probe`` (a city is not drawn again for it). None: no episode.
         progress: Called with each city's manifest entry (or ``{"dropped": ...}``) as it is done.
 
     Raises:
@@ -317,6 +320,8 @@ def generate_corpus(
                 reasons.append({"attempt": attempt, "reason": str(err).strip().splitlines()[0][:300]})
                 shutil.rmtree(folder, ignore_errors=True)
                 continue
+            if probe is not None:
+                entry["probe"] = probe(folder / f"{recipe['name']}.sumocfg")
             entry["rejected_attempts"] = reasons
             cities.append(entry)
             break
@@ -353,21 +358,23 @@ def corpus_sumocfgs(folder: str | Path) -> list[Path]:
 
 
 def format_corpus(manifest: dict) -> str:
-    """One line per city of a manifest: kind, signals (mapped / skipped), junction arms, channels, demand.
+    """One line per city of a manifest: kind, signals (mapped / skipped), junction arms, channels, demand, probe.
 
     ``arms`` counts the signals by how many roads enter them, ``channels`` the mapped ones by
     how many of the 12 channels they have, and ``valid`` is the share of the mapped signals'
-    12 channels that exist.
+    12 channels that exist. ``ATT`` (s) and ``arrived`` (the share of planned vehicles) are the
+    probe episode's, where one was run.
 
     Examples:
         >>> city = {"name": "corpus0_000_grid", "kind": "grid", "signals": {"count": 4, "arms": {"3": 4}},
         ...         "mapping": {"mapped": 4, "skipped": {}, "channels": {"8": 4}, "valid_channels": 32},
         ...         "demand": {"vehicles_per_hour": 900.0, "vehicles": 899, "shape": "peak"}}
         >>> print(format_corpus({"cities": [city], "dropped": []}))
-        city              kind  signals  mapped  skipped  arms  channels  valid  veh/h  vehicles  profile
-        corpus0_000_grid  grid        4       4        0  3:4   8:4         67%    900       899  peak
+        city              kind  signals  mapped  skipped  arms  channels  valid  veh/h  vehicles  profile  ATT  arrived
+        corpus0_000_grid  grid        4       4        0  3:4   8:4         67%    900       899  peak       -        -
     """
-    head = ["city", "kind", "signals", "mapped", "skipped", "arms", "channels", "valid", "veh/h", "vehicles", "profile"]
+    head = ["city", "kind", "signals", "mapped", "skipped", "arms", "channels", "valid", "veh/h", "vehicles", "profile",
+            "ATT", "arrived"]  # fmt: skip
     rows = []
     for c in manifest["cities"]:
         m = c.get("mapping")
@@ -375,9 +382,10 @@ def format_corpus(manifest: dict) -> str:
                    f"{m['valid_channels'] / (12 * m['mapped']):.0%}"] if m else ["-"] * 4  # fmt: skip
         rows.append([c["name"], c["kind"], str(c["signals"]["count"]), *checked[:2],
                      " ".join(f"{k}:{v}" for k, v in c["signals"]["arms"].items()), *checked[2:],
-                     f"{c['demand']['vehicles_per_hour']:.0f}", str(c["demand"]["vehicles"]), c["demand"]["shape"]])  # fmt: skip
+                     f"{c['demand']['vehicles_per_hour']:.0f}", str(c["demand"]["vehicles"]), c["demand"]["shape"],
+                     *([f"{c['probe']['att']:.0f}", f"{c['probe']['arrived']:.0%}"] if "probe" in c else ["-", "-"])])  # fmt: skip
     widths = [max(len(x) for x in col) for col in zip(head, *rows, strict=True)]
-    right = {2, 3, 4, 7, 8, 9}
+    right = {2, 3, 4, 7, 8, 9, 11, 12}
     lines = ["  ".join(c.rjust(w) if j in right else c.ljust(w) for j, (c, w) in enumerate(zip(r, widths, strict=True))).rstrip()
              for r in [head, *rows]]  # fmt: skip
     lines += [f"dropped index {d['index']}: " + "; ".join(a["reason"] for a in d["attempts"]) for d in manifest["dropped"]]
