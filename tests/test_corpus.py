@@ -118,3 +118,7 @@ def test_collect_takes_every_city_of_a_corpus(corpus, tmp_path, monkeypatch):
     assert [c["unmappable"] for c in got] == ["error", "skip", "skip", "skip"]
     with pytest.raises(ValueError, match="holds no corpus.json"):
         corpus_sumocfgs(tmp_path)
+    for manifest in ("{", '{"cities": [{"name": "../../elsewhere"}]}', '{"cities": [{"name": "gone"}]}'):
+        (tmp_path / MANIFEST).write_text(manifest)
+        with pytest.raises(ValueError, match="not a corpus manifest|is missing"):
+            corpus_sumocfgs(tmp_path)

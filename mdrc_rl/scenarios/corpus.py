@@ -47,7 +47,7 @@ from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 
-from mdrc_rl.io import write_json_atomic, write_text_atomic
+from mdrc_rl.io import safe_name, write_json_atomic, write_text_atomic
 from mdrc_rl.scenarios.netconvert import BASE_OPTIONS, sumo_tool
 
 #: Bump when the same seed would give other files.
@@ -346,15 +346,28 @@ def generate_corpus(
 def corpus_sumocfgs(folder: str | Path) -> list[Path]:
     """The ``.sumocfg`` of every city of a corpus, in index order, from its manifest.
 
+    Each city is read by its name only, as ``<folder>/<name>/<name>.sumocfg``, so a manifest
+    cannot point outside its folder.
+
     Raises:
-        ValueError: ``folder`` holds no ``corpus.json``.
+        ValueError: ``folder`` holds no ``corpus.json``, or one that is not a manifest of
+            cities with plain names, or a city's ``.sumocfg`` is missing.
     """
     import json
 
     path = Path(folder) / MANIFEST
     if not path.is_file():
         raise ValueError(f"{folder} holds no {MANIFEST}; make one with mdrc corpus --out {folder}")
-    return [Path(folder) / c["sumocfg"] for c in json.loads(path.read_text())["cities"]]
+    try:
+        cities = json.loads(path.read_text())["cities"]
+        names = [safe_name(c["name"], f"a city name in {path}") for c in cities]
+    except (ValueError, TypeError, KeyError) as err:  # JSONDecodeError is a ValueError
+        raise ValueError(f"{path} is not a corpus manifest (a 'cities' list with plain 'name's): {err}") from err
+    configs = [Path(folder) / name / f"{name}.sumocfg" for name in names]
+    missing = [str(c) for c in configs if not c.is_file()]
+    if missing:
+        raise ValueError(f"{path} lists cities whose .sumocfg is missing: {missing[:3]}{' ...' if len(missing) > 3 else ''}")
+    return configs
 
 
 def format_corpus(manifest: dict) -> str:
