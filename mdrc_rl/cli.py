@@ -171,25 +171,80 @@ def _collect_attack(cfg) -> dict | None:
 
 
 def _collect_cities(cfg) -> list[dict]:
-    """The cities ``mdrc collect`` runs: its ``scenario`` group, or each spec of ``scenarios`` read as that group reads it.
+    """The cities ``mdrc collect`` runs: its ``scenario`` group, or each spec of ``scenarios`` (then each city of
+    ``corpus``) read as that group reads it.
 
     Raises:
         ValueError: both given (``scenario.*`` settings would be ignored), or a bad spec.
     """
     from mdrc_rl.configs.checks import check_scenario
+    from mdrc_rl.scenarios.corpus import corpus_sumocfgs
 
-    if not cfg.scenarios:
+    specs = [*cfg.scenarios, *(f"{p}:unmappable=skip" for p in (corpus_sumocfgs(cfg.corpus) if cfg.corpus else ()))]
+    if not specs:
         return [_plain(cfg.scenario)]
     if _plain(cfg.scenario) != _plain(load_command_config("collect").scenario):
         raise ValueError(f"give one city with --scenario and its scenario.* settings, or several with --scenarios "
-                         f"{list(cfg.scenarios)} (each with its settings as a spec: my_city:unmappable=skip), not both")  # fmt: skip
+                         f"{list(cfg.scenarios)} or --corpus (each with its settings as a spec: my_city:unmappable=skip), "
+                         f"not both")  # fmt: skip
     cities = []
-    for spec in cfg.scenarios:
+    for spec in specs:
         name, _, changes = str(spec).partition(":")
         overrides = [f"scenario={name}", *(f"scenario.{c}" for c in changes.split(",") if c)]
         cities.append(_plain(load_command_config("collect", overrides).scenario))
         check_scenario(cities[-1])
     return cities
+
+
+def _corpus(cfg, command_line: str) -> str:
+    import time
+    from concurrent.futures.process import BrokenProcessPool
+
+    from mdrc_rl.scenarios.corpus import MANIFEST, format_corpus, generate_corpus
+
+    started = time.perf_counter()
+
+    def progress(entry: dict) -> None:
+        if cfg.progress:
+            what = f"dropped index {entry['dropped']['index']}" if "dropped" in entry else entry["name"]
+            print(f"[{time.perf_counter() - started:6.1f} s] {what}", file=sys.stderr, flush=True)
+
+    if not cfg.check:
+        manifest = generate_corpus(cfg.out, cfg.networks, cfg.seed, duration=cfg.duration, progress=progress)
+    else:
+        from mdrc_rl.collectors.collect import worker_pool
+        from mdrc_rl.envs.inspect import city_mapping
+
+        # libsumo holds one simulation per process: the cities' envs open, one after another, in a worker.
+        with worker_pool(1) as pool:
+            def in_worker(task, path, *args):
+                try:
+                    return pool.submit(task, str(path), *args).result()
+                except BrokenProcessPool as err:
+                    raise OSError(f"the env check's process died on {path} (SUMO crashed?)") from err
+
+            probe = None if cfg.probe == "none" else lambda path: in_worker(probe_city, path, cfg.probe)
+            manifest = generate_corpus(cfg.out, cfg.networks, cfg.seed, duration=cfg.duration, progress=progress,
+                                       check=lambda path: in_worker(city_mapping, path), probe=probe)  # fmt: skip
+    seconds = time.perf_counter() - started
+    return (format_corpus(manifest) + f"\n{len(manifest['cities'])} cities ({len(manifest['dropped'])} dropped) in "
+            f"{seconds:.0f} s; manifest {cfg.out}/{MANIFEST}")  # fmt: skip
+
+
+def probe_city(path: str, controller: str) -> dict:
+    """One clean episode (seed 0) of a city's files under a rule-based controller: what ``mdrc corpus --probe`` keeps.
+
+    Returns:
+        ``{"controller", "seed", "att", "arrived" (share of planned vehicles), "teleports", "mean_waiting_vehicles"}``.
+    """
+    from mdrc_rl.configs import option_from_spec
+    from mdrc_rl.runs.grid import episode_config, run_config
+
+    scenario = _plain(load_command_config("collect", [f"scenario={path}", "scenario.unmappable=skip"]).scenario)
+    result = run_config(episode_config(scenario, option_from_spec("controller", controller), 0))
+    return {"controller": controller, "seed": 0, "att": round(result["att"], 2),
+            "arrived": round(result["throughput"] / max(result["vehicles_planned"], 1), 4), "teleports": result["teleports"],
+            "mean_waiting_vehicles": round(result["mean_waiting_vehicles"], 2)}  # fmt: skip
 
 
 def format_buffer_summaries(summaries: dict[str, dict]) -> str:
@@ -223,6 +278,7 @@ LIBRARY_COMMANDS: dict[str, Command] = {
         Command("simulate", command_configs.SimulateCommand, _simulate),
         Command("compare", command_configs.CompareCommand, _compare),
         Command("collect", command_configs.CollectCommand, _collect, flags={"--attack": "attack_spec"}),
+        Command("corpus", command_configs.CorpusCommand, _corpus),
         Command("train-controller", command_configs.TrainControllerCommand, _train_controller),
         Command("train-recovery", command_configs.TrainRecoveryCommand, _train_recovery),
         Command("meta-train", command_configs.MetaTrainCommand, _meta_train),

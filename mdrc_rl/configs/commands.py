@@ -144,6 +144,8 @@ class CollectCommand:
     scenarios: list[str] = field(default_factory=list)
     """Several cities, each in its own process: as ``scenario=<entry>`` reads it (a bundled name, a city's files, an
     option of $MDRC_CONFIG_PATH), with changes as a spec (``my_city:unmappable=skip``); empty: ``scenario``."""
+    corpus: str | None = None
+    """A folder of ``mdrc corpus``: every city of its corpus.json, signals it cannot map skipped (after ``scenarios``)."""
     controller: ControllerConfig = MISSING
     epsilon: float = 0.0
     """Probability that an intersection takes a random available phase at a decision."""
@@ -163,6 +165,32 @@ class CollectCommand:
     root: str = "runs/buffers"
     """One buffer per city under root/<city>/."""
     progress: bool = True
+
+
+@dataclass
+class CorpusCommand:
+    """``mdrc corpus``: generate SUMO cities (grids, spiders, random networks) with SUMO's own tools, the same files for the same seed (docs/meta_learning.md).
+
+    Each city is a folder with its ``.net.xml``, ``.rou.xml`` and ``.sumocfg``; ``corpus.json``
+    lists every parameter, the files' sha256 and what the env made of each city's signals. The
+    same seed gives the same files (docs/meta_learning.md, "The source corpus").
+    """
+
+    out: str = "runs/corpus"
+    """The corpus folder: one folder per city and corpus.json."""
+    networks: int = 30
+    """How many cities."""
+    seed: int = 0
+    """The corpus seed: every parameter and the tools' seeds are drawn from (seed, city index)."""
+    duration: float = 3600.0
+    """Episode length (s): the .sumocfg's end and the demand's."""
+    check: bool = True
+    """Build each city's env (its own process) and draw a city again where no signal maps (check=false: skip)."""
+    probe: str = "none"
+    """A rule-based controller (max_pressure, advanced_max_pressure, fixed_time) run for one clean episode
+    (seed 0) of each checked city; its ATT, share of planned vehicles arrived and teleports go into corpus.json."""
+    progress: bool = True
+    """Print each city as it is made."""
 
 
 @dataclass
@@ -262,6 +290,7 @@ COMMANDS: dict[str, type] = {
     "simulate": SimulateCommand,
     "compare": CompareCommand,
     "collect": CollectCommand,
+    "corpus": CorpusCommand,
     "train_controller": TrainControllerCommand,
     "train_recovery": TrainRecoveryCommand,
     "meta_train": MetaTrainCommand,
