@@ -10,7 +10,8 @@ from mdrc_rl import keys
 from mdrc_rl.controllers.rule_based import AdvancedMaxPressure
 from mdrc_rl.layout import PHASES_4
 from mdrc_rl.phases import phase_matrix
-from mdrc_rl.runs.episode import _action_on, _ChangedDecisions
+from mdrc_rl.runs.episode import _ChangedDecisions
+from mdrc_rl.runs.fidelity import action_on as _action_on
 
 N = 5
 

@@ -26,8 +26,12 @@ from torch import nn
 from mdrc_rl.controllers.inputs import check_finite
 
 
-def _phase_scores(per_channel: torch.Tensor, phase_matrix: torch.Tensor) -> torch.Tensor:
-    """Sum a per-channel quantity (..., N, 12) over each phase's channels -> (..., N, P)."""
+def phase_scores(per_channel: torch.Tensor, phase_matrix: torch.Tensor) -> torch.Tensor:
+    """Sum a per-channel quantity (..., N, 12) over each phase's channels -> (..., N, P).
+
+    A phase's pressure as MaxPressure and Advanced-MaxPressure compare it (and its running
+    demand, for the latter's keep rule); :mod:`mdrc_rl.runs.fidelity` measures recoveries by it.
+    """
     return per_channel @ phase_matrix.T
 
 
@@ -61,7 +65,7 @@ class MaxPressure(_MaskedPhases):
 
     def forward(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         check_finite(observation, type(self).__name__)
-        scores = self._mask(_phase_scores(observation[..., self.pressure_index], self.phase_matrix))
+        scores = self._mask(phase_scores(observation[..., self.pressure_index], self.phase_matrix))
         return scores, scores.argmax(dim=-1)
 
 
@@ -87,9 +91,9 @@ class AdvancedMaxPressure(_MaskedPhases):
     def forward(self, observation: torch.Tensor, phase: torch.Tensor):
         check_finite(observation, type(self).__name__)
         n_phases = self.phase_matrix.shape[0]
-        scores = self._mask(_phase_scores(observation[..., self.pressure_index], self.phase_matrix))
+        scores = self._mask(phase_scores(observation[..., self.pressure_index], self.phase_matrix))
         current = phase[..., :n_phases].argmax(dim=-1)
-        running = _phase_scores(observation[..., self.running_index], self.phase_matrix)
+        running = phase_scores(observation[..., self.running_index], self.phase_matrix)
         current_running = running.gather(-1, current.unsqueeze(-1)).squeeze(-1)
         keep = current_running >= scores.max(dim=-1).values
         return scores, torch.where(keep, current, scores.argmax(dim=-1))

@@ -9,7 +9,6 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import torch
-from tensordict.nn import TensorDictModule
 from torchrl.envs import Compose, TransformedEnv
 from tqdm.auto import tqdm
 
@@ -18,6 +17,13 @@ from mdrc_rl.controllers import make_controller, required_features
 from mdrc_rl.envs import DEFAULT_FEATURES, TrafficSignalEnv
 from mdrc_rl.layout import PHASES_8
 from mdrc_rl.phases import phase_matrix
+from mdrc_rl.runs.fidelity import (
+    ControlFidelity,
+    action_on,
+    policy_decider,
+    rule_based_deciders,
+    same_bits,
+)
 
 
 def episode_features(controller: str, features: Sequence[str] = DEFAULT_FEATURES) -> tuple[str, ...]:
@@ -108,7 +114,7 @@ def run_episode(
         stages = [*timers.values(), *([] if clamp is None else [clamp])]
         if stages:
             env = TransformedEnv(base_env, Compose(*stages))
-        fidelity = Fidelity() if timers else None
+        fidelity = Fidelity(episode_control_fidelity(base_env, controller, policy)) if timers else None
         changed = _ChangedDecisions() if defense_t is not None else None
         n_decisions = int(base_env.episode_seconds // base_env.decision_interval)
         start = time.perf_counter()
@@ -264,43 +270,9 @@ class _ChangedDecisions:
             return
         action = td.get(keys.ACTION)
         self.total += int(action.numel())
-        if _same_bits(received, td.get(keys.OBSERVATION)):
+        if same_bits(received, td.get(keys.OBSERVATION)):
             return
-        self.changed += int((_action_on(policy, td, received) != action).sum())
-
-
-def _action_on(policy, td, observation: torch.Tensor) -> torch.Tensor:
-    """The policy's action on ``td`` with ``observation`` in place of its own; ``td`` is untouched.
-
-    A plain ``TensorDictModule`` (the rule-based controllers) is asked through its module
-    directly, the very computation it makes on ``td``, without the TensorDict round trip.
-    """
-    if type(policy) is TensorDictModule and not getattr(policy, "_kwargs", None) and keys.ACTION in policy.out_keys:
-        inputs = [observation if key == keys.OBSERVATION else td.get(key) for key in policy.in_keys]
-        out = policy.module(*inputs)
-        return out[policy.out_keys.index(keys.ACTION)] if len(policy.out_keys) > 1 else out
-    probe = td.clone(False)  # new containers, the same tensors: the original is untouched
-    probe.set(keys.OBSERVATION, observation)
-    return policy(probe).get(keys.ACTION)
-
-
-def _same_bits(a: torch.Tensor, b: torch.Tensor) -> bool:
-    """Whether two tensors hold the same bytes (unlike ``==``, -0.0 is not 0.0).
-
-    Equal values are compared first (cheap, and false for nearly every recovered state), so
-    a NaN anywhere answers False: then the controller is asked, which is never wrong.
-
-    Examples:
-        >>> _same_bits(torch.tensor([0.0, 1.5]), torch.tensor([0.0, 1.5]))
-        True
-        >>> _same_bits(torch.tensor([0.0]), torch.tensor([-0.0]))
-        False
-    """
-    if a is b:
-        return True
-    if a.shape != b.shape or a.dtype != b.dtype or not torch.equal(a, b):
-        return False
-    return torch.equal(a.contiguous().view(torch.uint8), b.contiguous().view(torch.uint8))
+        self.changed += int((action_on(policy, td, received) != action).sum())
 
 
 class Fidelity:
@@ -317,9 +289,14 @@ class Fidelity:
     Reads ``observation`` (what the controller sees), ``observation_delivered`` or else
     ``observation_received`` (what the sensors delivered, before the sanity check and the
     recovery; the observation itself when there is no defense) and ``observation_clean``.
+
+    Args:
+        control: Optional :class:`~mdrc_rl.runs.fidelity.ControlFidelity`, given the same states
+            each decision: its bias, pressure-order and decision-agreement metrics join the summary.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, control: ControlFidelity | None = None) -> None:
+        self.control = control
         self.abs = {"observed": 0.0, "received": 0.0}
         self.sq = {"observed": 0.0, "received": 0.0}
         self.count, self.peak = 0, 0.0
@@ -352,6 +329,8 @@ class Fidelity:
             self.sq[role] += float((err**2).sum())
             if sign is not None:
                 self.phase_bias[role] += float((err * sign).sum())
+        if self.control is not None:
+            self.control.update(td, clean, {"observed": observed, "received": received})
         self.count += int(valid.sum())
         self.peak = max(self.peak, float(clean[valid].abs().max()) if valid.any() else 0.0)
         failed = td.get(keys.SENSOR_FAILED, None)
@@ -376,7 +355,20 @@ class Fidelity:
             mse = self.masked_sq / self.masked_count
             out["masked_mae"], out["masked_rmse"] = self.masked_abs / self.masked_count, math.sqrt(mse)
             out["masked_psnr"] = 10 * math.log10(self.peak**2 / mse) if mse > 0 and self.peak > 0 else float("inf")
+        if self.control is not None:
+            out.update(self.control.summary())
         return out
+
+
+def episode_control_fidelity(env, controller: str, policy) -> ControlFidelity:
+    """The control fidelity of a closed-loop episode: the pressure controllers its features allow and its own controller.
+
+    The episode's controller is asked through its TensorDictModule (learned ones included), so
+    its agreement is the share of its decisions the attack and defense left as on the clean state.
+    """
+    deciders = rule_based_deciders(env.phase_matrix, env.phase_available, env.features)
+    deciders[controller] = policy_decider(policy)
+    return ControlFidelity(env.phase_matrix, env.phase_available, env.features, deciders)
 
 
 class _TimedTransform(Compose):

@@ -15,6 +15,11 @@ The kinds and their results, as the committed stores (``docs/results/store``,
   the defense's shares (in [0, 1]) and sanity flags (counts).
 - ``fidelity``: one open-loop replay of a recording through an attack and a defense: MAE and
   RMSE (finite, >= 0), PSNR (finite or ``+inf``), phase bias (finite).
+- Both, in records made since the control fidelity (:mod:`mdrc_rl.runs.fidelity`; older
+  records lack these fields and stay valid): per-channel and per-phase-pressure signed
+  biases (lists of finite numbers, null where a channel or phase exists nowhere), their mean
+  absolute values (>= 0), the pressure-order share and the decision agreement per
+  controller (shares in [0, 1]).
 - ``trajectories``: a clean recording (an artefact): the states' ``shape`` (non-negative
   integers) and their finite ``min`` <= ``max``.
 - ``recovery_model``: a trained model (an artefact): ``train_seconds`` (finite, >= 0, or null).
@@ -73,6 +78,23 @@ def _psnr(value) -> str | None:
     return None if _number(value) and (math.isfinite(value) or value == math.inf) else "expected a finite number or +inf"
 
 
+def _shares(value) -> str | None:
+    if isinstance(value, Mapping) and all(isinstance(k, str) and _share(v) is None for k, v in value.items()):
+        return None
+    return "expected a mapping of controller name to a share in [0, 1]"
+
+
+def _signed_or_null(value) -> bool:
+    return value is None or _finite(value)
+
+
+def _biases(value) -> str | None:
+    """A per-phase list of finite numbers (null: the phase exists nowhere), or per channel a list of them per feature."""
+    ok = isinstance(value, list) and all(
+        _signed_or_null(v) or (isinstance(v, list) and all(_finite(x) for x in v)) for v in value)
+    return None if ok else "expected a list of finite numbers (or null), or of lists of them"
+
+
 def _text(value) -> str | None:
     return None if isinstance(value, str) else "expected a string"
 
@@ -116,6 +138,10 @@ def _fidelity_fields(prefixes: tuple[str, ...]) -> dict[str, Check]:
     for prefix in prefixes:
         out |= {f"{prefix}_mae": _non_negative, f"{prefix}_rmse": _non_negative, f"{prefix}_psnr": _psnr,
                 f"{prefix}_phase_bias": _signed}  # fmt: skip
+    for prefix in (p for p in prefixes if p != "masked"):  # the control fidelity (runs/fidelity.py), measured for observed and received
+        out |= {f"{prefix}_channel_bias": _biases, f"{prefix}_channel_bias_abs": _non_negative,
+                f"{prefix}_pressure_bias": _biases, f"{prefix}_pressure_bias_abs": _non_negative,
+                f"{prefix}_pressure_order": _share, f"{prefix}_agreement": _shares}  # fmt: skip
     return out
 
 

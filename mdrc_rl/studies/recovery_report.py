@@ -78,6 +78,15 @@ def closed_loop_defenses(spec: str) -> dict[str, str]:
     return {"MDRC oracle": spec, "MDRC blind": blind}
 
 
+def replay_layout(data: dict):
+    """The (P, 12) phase matrix and (N, P) phase availability of a recording, as the env builds them."""
+    from mdrc_rl.layout import phase_names
+    from mdrc_rl.phases import phase_availability, phase_matrix
+
+    matrix = phase_matrix(phase_names(4))  # the replay env's action space
+    return matrix, phase_availability(data["valid"], matrix)
+
+
 def replay_policy(data: dict):
     """The recording's rule-based controller, reading the replayed states: what a policy-aware attack queries.
 
@@ -90,12 +99,9 @@ def replay_policy(data: dict):
     from tensordict.nn import TensorDictModule
 
     from mdrc_rl.controllers.rule_based import AdvancedMaxPressure, MaxPressure
-    from mdrc_rl.layout import phase_names
-    from mdrc_rl.phases import phase_availability, phase_matrix
 
     name, features = data.get("controller"), list(data["features"])
-    matrix = phase_matrix(phase_names(4))  # the replay env's action space
-    available = phase_availability(data["valid"], matrix)
+    matrix, available = replay_layout(data)
     out_keys = [keys.ACTION_VALUE, keys.ACTION]
     if name == "advanced_max_pressure":
         module = AdvancedMaxPressure(matrix, features.index("pressure"), features.index("running"), phase_available=available)
@@ -107,13 +113,25 @@ def replay_policy(data: dict):
                      "only recordings of advanced_max_pressure or max_pressure can be attacked offline")  # fmt: skip
 
 
-def fidelity_run(data: dict, attack: dict, defense: dict, seed: int = 0) -> dict:
+def shipped_learned_controllers(scenario) -> dict:
+    """Name -> greedy policy of each learned controller shipped for ``scenario`` (none for other cities)."""
+    from mdrc_rl.controllers.learned import LEARNED, load_controller, shipped_checkpoint
+
+    name = scenario_label(scenario)
+    return {c: load_controller(c, name) for c in sorted(LEARNED) if shipped_checkpoint(c, name).is_file()}
+
+
+def fidelity_run(data: dict, attack: dict, defense: dict, seed: int = 0, controllers: Mapping | None = None) -> dict:
     """Replay episode 0 of ``data`` through the attack and defense; fidelity metrics.
 
     A policy-aware attack (MAD, MinQ) queries the recording's own controller
-    (:func:`replay_policy`) on the states it corrupts.
+    (:func:`replay_policy`) on the states it corrupts. Beside MAE / RMSE / PSNR, the control
+    fidelity (:mod:`mdrc_rl.runs.fidelity`): channel and phase-pressure biases, pressure order,
+    and the decision agreement of the pressure controllers the features allow and of
+    ``controllers`` (name -> policy, e.g. :func:`shipped_learned_controllers`).
     """
     from mdrc_rl.envs.replay import TrajectoryReplayEnv
+    from mdrc_rl.runs.fidelity import ControlFidelity, policy_decider, rule_based_deciders
     from mdrc_rl.transforms.attacks.factory import ATTACKS
     from mdrc_rl.transforms.defense_factory import make_defense
 
@@ -123,7 +141,10 @@ def fidelity_run(data: dict, attack: dict, defense: dict, seed: int = 0) -> dict
     parts = [make_attack(attack, seed=seed, policy=policy),
              make_defense(dict(defense), data["features"], attack=attack, seed=seed)]  # fmt: skip
     env = TransformedEnv(env, Compose(*[p for p in parts if p is not None]))
-    fidelity = Fidelity()
+    matrix, available = replay_layout(data)
+    deciders = rule_based_deciders(matrix, available, data["features"])
+    deciders |= {name: policy_decider(policy) for name, policy in (controllers or {}).items()}
+    fidelity = Fidelity(ControlFidelity(matrix, available, data["features"], deciders))
     td = env.reset()
     while True:
         fidelity.update(td)
@@ -136,22 +157,29 @@ def fidelity_run(data: dict, attack: dict, defense: dict, seed: int = 0) -> dict
 
 
 def run_fidelity(store: ResultStore, scenarios, attack_specs, defenses: Mapping[str, str], recorded_by: str,
-                 recorded_seed: int, episode_seconds=None, progress=True, compute=True) -> dict:  # fmt: skip
-    """Every (scenario, attack, defense) fidelity result, keyed by canonical (attack, defense) configs."""
+                 recorded_seed: int, episode_seconds=None, progress=True, compute=True, fields=()) -> dict:  # fmt: skip
+    """Every (scenario, attack, defense) fidelity result, keyed by canonical (attack, defense) configs.
+
+    A stored result lacking one of ``fields`` (made before that metric was recorded, e.g.
+    ``observed_agreement``) is computed again and replaced; by default every stored result is reused.
+    """
     from mdrc_rl.collectors import load_training_data
 
-    out, recordings = {}, {}
+    out, recordings, learned = {}, {}, {}
     jobs = [(s, a, d) for s in scenarios for a in attack_specs for d in defenses.values()]
     for scenario, spec, d_spec in tqdm(jobs, desc="fidelity", disable=not progress):
         attack, defense = option_from_spec("attack", spec), defense_identity(option_from_spec("defense", d_spec))
         rec = recording_config(scenario, recorded_by, [recorded_seed], episode_seconds=episode_seconds)
         config = {"kind": FIDELITY, "recording": rec, "episode": 0, "attack": attack, "defense": defense, "seed": 0}
         result = store.get(FIDELITY, config, FIDELITY_CODE_VERSION)
+        if result is not None and not set(fields) <= set(result):
+            result = None if compute else result
         if result is None and compute:
             if scenario not in recordings:  # read (or collect) each city's recording once
                 recordings[scenario] = load_training_data(recording(store, rec, progress))
+                learned[scenario] = shipped_learned_controllers(scenario)
             plain = {k: v for k, v in defense.items() if k != "checkpoint_sha256"}
-            result = fidelity_run(recordings[scenario], attack, plain)
+            result = fidelity_run(recordings[scenario], attack, plain, controllers=learned[scenario])
             label = f"{scenario_label(scenario)}__{attack_label(attack)}__{defense['name']}"
             store.put(FIDELITY, config, result, label, FIDELITY_CODE_VERSION)
         if result is not None:
