@@ -129,19 +129,22 @@ def ranking_table(cells, title: str) -> list[str]:
     return lines
 
 
-def per_attack(cells, metrics) -> list[str]:
-    """Mean within-cell Kendall tau per attack and metric (replay cells)."""
-    by_attack: dict[str, dict[CellKey, list]] = {}
+def split_table(cells, metrics, split, title: str) -> list[str]:
+    """Mean within-cell Kendall tau per group of cells (``split(key)`` names the group) and metric, cells in brackets."""
+    groups: dict[str, dict[CellKey, list]] = {}
     for key, members in cells.items():
-        by_attack.setdefault(attack_name(json.loads(key.attack)), {})[key] = members
-    lines = ["| attack | cells | " + " | ".join(metrics) + " |", "|---" * (len(metrics) + 2) + "|"]
-    for attack, group in sorted(by_attack.items()):
+        groups.setdefault(split(key), {})[key] = members
+    lines = [f"| {title} | cells | " + " | ".join(metrics) + " |", "|---" * (len(metrics) + 2) + "|"]
+    for name, group in sorted(groups.items()):
         rankings = [rank_against_att(group, m) for m in metrics]
         n = max(r.cells for r in rankings)
-        if not n:
-            continue
-        lines.append(f"| {attack} | {n} | " + " | ".join(f"{_fmt(r.kendall)} ({r.cells})" for r in rankings) + " |")
+        if n:
+            lines.append(f"| {name} | {n} | " + " | ".join(f"{_fmt(r.kendall)} ({r.cells})" for r in rankings) + " |")
     return lines
+
+
+def _attack_of(key: CellKey) -> str:
+    return attack_name(json.loads(key.attack)) if key.attack.startswith("{") else key.attack
 
 
 def scatter(cells, metrics, path: Path) -> Path:
@@ -197,6 +200,10 @@ def render(episode_c, replay_c, figure: Path, command: str) -> str:
         "",
         *ranking_table(episode_c, "closed loop"),
         "",
+        "Per controller (mean within-cell Kendall tau, cells in brackets):",
+        "",
+        *split_table(episode_c, ["mae", "rmse", "-psnr", "|phase_bias|"], lambda k: k.controller, "controller"),
+        "",
         "## Replay fidelity against closed-loop ATT",
         "",
         "Open-loop replays of each city's clean Advanced-MaxPressure recording (seed 0) through an attack and",
@@ -212,7 +219,12 @@ def render(episode_c, replay_c, figure: Path, command: str) -> str:
         "",
         "Mean within-cell Kendall tau per attack (cells in brackets), recomputed replay cells:",
         "",
-        *per_attack(new, ["mae", "rmse", "pressure_bias", "1-pressure_order", "1-agreement(own)", "1-agreement(top1)"]),
+        *split_table(new, ["mae", "rmse", "channel_bias", "pressure_bias", "1-pressure_order", "1-agreement(own)",
+                           "1-agreement(top1)"], _attack_of, "attack"),
+        "",
+        "Per city:",
+        "",
+        *split_table(new, ["mae", "rmse", "pressure_bias", "1-agreement(own)"], lambda k: k.scenario, "city"),
         "",
         f"![metric against ATT]({figure.name if figure.parent.name != 'figures' else 'figures/' + figure.name})",
         "",
@@ -220,7 +232,7 @@ def render(episode_c, replay_c, figure: Path, command: str) -> str:
         "",
         "| city | attack | defenses | seeds |",
         "|---|---|---|---|",
-        *[f"| {k.scenario} | {attack_name(json.loads(k.attack))} | {len(v)} | {k.detail.removeprefix('seeds ')} |"
+        *[f"| {k.scenario} | {_attack_of(k)} | {len(v)} | {k.detail.removeprefix('seeds ')} |"
           for k, v in sorted(new.items())],
         "",
     ]  # fmt: skip

@@ -44,6 +44,10 @@ def held_out_fidelity(model, windows: dict[str, torch.Tensor], limit: int = 512,
     the oracle noise level. Returns the MAE (sensor units, existing channels) of the noisy
     and of the recovered state against the clean one: a cheap, fixed check of how theta
     transfers, logged every meta-epoch (the closed-loop evaluation is ``mdrc meta-report``).
+    With the ``pressure`` and ``running`` features, also what predicts control
+    (:mod:`mdrc_rl.runs.fidelity`): ``*_pressure_bias_abs``, the mean |signed bias| of each
+    phase's pressure, and ``*_agreement_amp``, the share of Advanced-MaxPressure decisions
+    as on the clean state.
     """
     states, phases, valid = windows["states"][:limit], windows["phases"][:limit], windows["valid"][:limit]
     history, clean = states[:, :-1], states[:, -1]
@@ -52,10 +56,34 @@ def held_out_fidelity(model, windows: dict[str, torch.Tensor], limit: int = 512,
     noisy = clean + noise
     recovered = model.denoise(noisy, history, phases[:, -1], valid, noise_std=HELD_OUT_NOISE)
     count = mask.sum().clamp(min=1)
-    return {
+    out = {
         "noisy_mae": float(((noisy - clean).abs() * mask).sum() / count),
         "recovered_mae": float(((recovered - clean).abs() * mask).sum() / count),
     }
+    features = tuple(getattr(model, "features", ()))
+    if "pressure" in features and "running" in features:
+        out |= _control_fidelity(features, clean, {"noisy": noisy, "recovered": recovered}, phases[:, -1], valid)
+    return out
+
+
+def _control_fidelity(features, clean, states: dict, phase, valid) -> dict:
+    """Per state: mean |phase-pressure bias| and Advanced-MaxPressure decision agreement with the clean state."""
+    from mdrc_rl.controllers.rule_based import AdvancedMaxPressure
+    from mdrc_rl.layout import PHASES_4
+    from mdrc_rl.phases import phase_availability, phase_matrix
+    from mdrc_rl.runs.fidelity import decision_agreement, phase_pressure_bias
+
+    matrix = phase_matrix(PHASES_4)
+    available = phase_availability(valid, matrix)
+    pressure = features.index("pressure")
+    amp = AdvancedMaxPressure(matrix, pressure, features.index("running"), phase_available=available)
+    on_clean = amp(clean, phase)[1]
+    out = {}
+    for role, state in states.items():
+        bias = phase_pressure_bias(clean, state, matrix, pressure, available)
+        out[f"{role}_pressure_bias_abs"] = float(bias[~bias.isnan()].abs().mean())
+        out[f"{role}_agreement_amp"] = decision_agreement(on_clean, amp(state, phase)[1])
+    return out
 
 
 def rescaled(model, windows: dict[str, torch.Tensor]):
