@@ -69,8 +69,10 @@ def attack_name(attack: Mapping) -> str:
     return next((name for name, cfg in ATTACKS.items() if canonical(cfg) == canonical(attack)), canonical(attack))
 
 
-def recompute_replays(store: ResultStore, fidelity: list[dict], episodes: list[dict], cities, attacks, models) -> int:
-    """Replay again, with the control fidelity, every fidelity record of a replay cell of ``cities`` x ``attacks``."""
+def recompute_replays(store: ResultStore, fidelity: list[dict], episodes: list[dict], cities, attacks, models,
+                      per_cell: int | None = None) -> int:  # fmt: skip
+    """Replay again, with the control fidelity, the fidelity records of the replay cells of ``cities`` x ``attacks``
+    (at most ``per_cell`` not yet recomputed of each cell)."""
     from mdrc_rl.collectors import load_training_data
     from mdrc_rl.collectors.recordings import recording
     from mdrc_rl.scenarios.load import scenario_label
@@ -85,6 +87,18 @@ def recompute_replays(store: ResultStore, fidelity: list[dict], episodes: list[d
     joined = {id(result) for members in replay_cells(fidelity, episodes).values() for result, _ in members}
     todo = [r for r in fidelity if id(r["result"]) in joined and scenario_label(r["config"]["recording"]["scenario"]) in cities
             and canonical(r["config"]["attack"]) in wanted and not set(NEW_FIELDS) <= set(r["result"])]  # fmt: skip
+    if per_cell is not None:  # the undefended and the shipped model first, then the rest by label and key
+        cell_of = {id(result): key for key, members in replay_cells(fidelity, episodes).items() for result, _ in members}
+        todo.sort(key=lambda r: (r["config"]["defense"]["name"] != "none", r["config"]["defense"].get("model") != "jinan_2",
+                                 r["label"], r["key"]))  # fmt: skip
+        taken: dict = {}
+        kept = []
+        for record in todo:
+            cell = cell_of[id(record["result"])]
+            taken[cell] = taken.get(cell, 0) + 1
+            if taken[cell] <= per_cell:
+                kept.append(record)
+        todo = kept
     print(f"{len(todo)} replays to compute", file=sys.stderr)
     data, learned, done = {}, {}, 0
     for i, record in enumerate(todo):
@@ -96,12 +110,13 @@ def recompute_replays(store: ResultStore, fidelity: list[dict], episodes: list[d
                 print(f"skip {record['label']}: no model with sha256 {sha[:16]}", file=sys.stderr)
                 continue
             defense["model"] = str(models[sha])
-        city = scenario_label(rec["scenario"])
-        if city not in data:
-            data[city] = load_training_data(recording(store, rec, progress=False, collect=False))
+        city, which = scenario_label(rec["scenario"]), canonical(rec)
+        if which not in data:  # a city may have several recordings (controllers, seeds)
+            data[which] = load_training_data(recording(store, rec, progress=False, collect=False))
+        if city not in learned:
             learned[city] = shipped_learned_controllers(city)
         start = time.perf_counter()
-        result = fidelity_run(data[city], config["attack"], defense, seed=config.get("seed", 0), controllers=learned[city])
+        result = fidelity_run(data[which], config["attack"], defense, seed=config.get("seed", 0), controllers=learned[city])
         moved = {k: (record["result"][k], result[k]) for k in OLD_FIELDS if k in record["result"]
                  and not math.isclose(record["result"][k], result[k], rel_tol=1e-9, abs_tol=1e-12)}  # fmt: skip
         if moved:
@@ -109,6 +124,39 @@ def recompute_replays(store: ResultStore, fidelity: list[dict], episodes: list[d
         store.put(FIDELITY, config, result, record["label"], FIDELITY_CODE_VERSION)
         done += 1
         print(f"[{i + 1}/{len(todo)}] {record['label']} {time.perf_counter() - start:.1f} s", file=sys.stderr)
+    return done
+
+
+#: The closed-loop defenses ``--closed-loop`` runs (defense group specs), beside no defense.
+CLOSED_LOOP_DEFENSES = ("none", "mdrc", "mdrc:noise_std=estimate", "mdrc:model=all_networks", "kalman")
+CLOSED_LOOP_ATTACKS = ("gaussian:scale=3.5", "uniform:scale=3.5", "minq:scale=4.0", "mask_50")
+
+
+def recompute_episodes(store: ResultStore, cities, seeds, controller: str = "advanced_max_pressure") -> int:
+    """Run again (or for the first time) the closed-loop cells of ``cities``, so their records hold the control fidelity.
+
+    A stored episode is replaced only by the same config's episode; its ATT is compared with the stored one.
+    """
+    from mdrc_rl.configs import option_from_spec
+    from mdrc_rl.runs.grid import CODE_VERSION, KIND, episode_config, episode_label, run_config
+
+    done = 0
+    for city in cities:
+        for attack in CLOSED_LOOP_ATTACKS:
+            for defense in CLOSED_LOOP_DEFENSES:
+                for seed in seeds:
+                    cfg = episode_config(city, controller, seed, option_from_spec("attack", attack),
+                                         option_from_spec("defense", defense))  # fmt: skip
+                    old = store.get(KIND, cfg, CODE_VERSION)
+                    if old is not None and set(NEW_FIELDS) <= set(old):
+                        continue
+                    start = time.perf_counter()
+                    result = run_config(cfg)
+                    if old is not None and not math.isclose(old["att"], result["att"], rel_tol=1e-9):
+                        print(f"  {episode_label(cfg)}: stored ATT {old['att']} recomputed {result['att']}", file=sys.stderr)
+                    store.put(KIND, cfg, result, episode_label(cfg), CODE_VERSION)
+                    done += 1
+                    print(f"{episode_label(cfg)} {time.perf_counter() - start:.1f} s", file=sys.stderr)
     return done
 
 
@@ -172,6 +220,12 @@ def scatter(cells, metrics, path: Path) -> Path:
     return save_figure(fig, path)
 
 
+def verdict(cells, title: str) -> str:
+    """One line: the metrics in order of their mean within-cell Kendall tau on ``cells``."""
+    rankings = sorted((r for r in (rank_against_att(cells, m) for m in METRICS) if r.cells), key=lambda r: -r.kendall)
+    return f"{title}: " + ", ".join(f"`{r.metric}` {_fmt(r.kendall)} ({r.cells} cells)" for r in rankings) + "."
+
+
 def render(episode_c, replay_c, figure: Path, command: str) -> str:
     measured = {k: v for k, v in replay_c.items() if any("observed_agreement" in r for r, _ in v)}
     new = {k: [(r, a) for r, a in v if "observed_agreement" in r] for k, v in measured.items()}
@@ -192,6 +246,24 @@ def render(episode_c, replay_c, figure: Path, command: str) -> str:
         "Metrics (of what the controller saw, against the clean state; `mdrc_rl/runs/fidelity.py`):",
         "",
         *[f"- `{name}`: {what}" for name, (what, _) in METRICS.items()],
+        "",
+        "Metrics in order of their mean within-cell Kendall tau (best first):",
+        "",
+        "- " + verdict(episode_c, "closed loop, every attacked episode"),
+        "- " + verdict(new, "replays computed with the control fidelity"),
+        "",
+        "Two caveats. The replay's decision agreement is open loop: the recording's phases are those of the",
+        "clean run, so Advanced-MaxPressure's keep rule is asked about phases the defended run may not have",
+        "been in; and the recording is one light clean episode, so a state the defended loop never leaves",
+        "(a jam that grows because a failed approach reads zero) is not in it: under the 50% mask the",
+        "undefended replay can look close to clean while its closed loop is the worst of its cell (the mask",
+        "row below). Closed-loop records measure the metric on the states the defended loop itself reached.",
+        "And MAE / RMSE / PSNR differ from cell to cell mostly by the attack, which is why the pooled rho can",
+        "be high where the within-cell tau is not.",
+        "",
+        "Records: the control fidelity is added to episode and fidelity results without a code-version bump",
+        "(it changes no value an older record holds; `docs/results/store/README.md`). Older records lack it",
+        "and count as not measured; `--replay` and `--closed-loop` computed the cells above again.",
         "",
         "## Closed loop: metric and ATT of the same episode",
         "",
@@ -247,16 +319,23 @@ def main(argv=None) -> int:
     parser.add_argument("--replay", action="store_true", help="compute the chosen replays again with the new metrics")
     parser.add_argument("--cities", nargs="*", default=["jinan_1", "cologne8"])
     parser.add_argument("--attacks", nargs="*", default=list(ATTACKS), choices=list(ATTACKS))
+    parser.add_argument("--closed-loop", nargs="*", default=[], metavar="CITY",
+                        help="run the closed-loop cells of these cities (Advanced-MaxPressure, the four attacks, "
+                             f"defenses {', '.join(CLOSED_LOOP_DEFENSES)}) so their records hold the control fidelity")
+    parser.add_argument("--per-cell", type=int, default=None, help="with --replay: at most this many replays per cell")
+    parser.add_argument("--seeds", type=int, nargs="*", default=[0])
     parser.add_argument("--report", type=Path, default=Path("docs/results/fidelity_metrics.md"))
     parser.add_argument("--figure", type=Path, default=Path("docs/results/figures/fidelity_metrics.png"))
     args = parser.parse_args(argv)
     import torch
 
     torch.set_num_threads(1)  # tiny controllers and a small denoiser: threads only contend on a shared machine
+    if args.closed_loop:
+        recompute_episodes(ResultStore(args.store), args.closed_loop, args.seeds)
     episodes, fidelity = read_kind(args.store, "episode"), read_kind(args.store, "fidelity")
     if args.replay:
         store = ResultStore(args.store)
-        recompute_replays(store, fidelity, episodes, set(args.cities), args.attacks, model_index(*args.models))
+        recompute_replays(store, fidelity, episodes, set(args.cities), args.attacks, model_index(*args.models), args.per_cell)
         fidelity = read_kind(args.store, "fidelity")
     episode_c, replay_c = episode_cells(episodes), replay_cells(fidelity, episodes)
     new = {k: [(r, a) for r, a in v if "observed_agreement" in r] for k, v in replay_c.items()}

@@ -241,3 +241,32 @@ def test_the_held_out_fidelity_of_training_says_what_predicts_control():
     out = held_out_fidelity(Perfect(), windows, generator=torch.Generator().manual_seed(0))
     assert out["recovered_mae"] == 0.0 and out["recovered_pressure_bias_abs"] == 0.0 and out["recovered_agreement_amp"] == 1.0
     assert out["noisy_agreement_amp"] < 1.0 and out["noisy_pressure_bias_abs"] > 0.0
+
+
+def test_run_fidelity_computes_again_a_stored_result_that_lacks_a_field(tmp_path, monkeypatch):
+    import mdrc_rl.collectors
+    from mdrc_rl.studies import recovery_report
+
+    calls = []
+
+    def replay(data, attack, defense, seed=0, controllers=None):
+        calls.append(attack["name"])
+        return example_result("fidelity", observed_agreement={"advanced_max_pressure": 0.5})
+
+    monkeypatch.setattr(recovery_report, "fidelity_run", replay)
+    monkeypatch.setattr(recovery_report, "recording", lambda store, rec, progress: tmp_path)
+    monkeypatch.setattr(recovery_report, "shipped_learned_controllers", lambda scenario: {})
+    monkeypatch.setattr(mdrc_rl.collectors, "load_training_data", lambda path: {})
+    store = ResultStore(tmp_path)
+    args = (store, ["jinan_1"], ["gaussian:scale=3.5"], {"none": "none"}, "advanced_max_pressure", 0)
+    first = recovery_report.run_fidelity(*args, progress=False)
+    (config_result,) = first.values()
+    assert calls == ["gaussian"] and "observed_agreement" in config_result
+    old = example_result("fidelity")  # a record made before the control fidelity
+    path = next((tmp_path / "fidelity").glob("*.json"))
+    record = json.loads(path.read_text())
+    path.write_text(json.dumps({**record, "result": old}))
+    assert list(recovery_report.run_fidelity(*args, progress=False).values()) == [old]  # reused as it is
+    assert calls == ["gaussian"]
+    again = recovery_report.run_fidelity(*args, progress=False, fields=("observed_agreement",))
+    assert calls == ["gaussian", "gaussian"] and "observed_agreement" in next(iter(again.values()))
