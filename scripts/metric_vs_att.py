@@ -49,6 +49,24 @@ ATTACKS = {
     "50% mask": {"detector": None, "directions": ["W", "E"], "name": "sensor_failure"},
 }
 NEW_FIELDS = ("observed_agreement", "observed_pressure_bias_abs", "observed_channel_bias_abs")
+#: The fields of the control fidelity (``runs/fidelity.py``), per role.
+CONTROL_FIELDS = tuple(f"{role}_{name}" for role in ("observed", "received") for name in
+                       ("channel_bias", "channel_bias_abs", "pressure_bias", "pressure_bias_abs", "pressure_order", "agreement"))
+
+
+def with_control(old: Mapping | None, new: Mapping) -> dict:
+    """A stored result with the control fidelity of ``new`` added, every value it held kept as it was.
+
+    So the pages that print a stored record render byte for byte as before (a recomputed
+    result also brings fields that newer code adds, such as ``masked_*``, and float noise).
+
+    Examples:
+        >>> with_control({"observed_mae": 1.0}, {"observed_mae": 1.0000001, "masked_mae": 2.0, "observed_agreement": {}})
+        {'observed_mae': 1.0, 'observed_agreement': {}}
+    """
+    if old is None:
+        return dict(new)
+    return {**old, **{k: new[k] for k in CONTROL_FIELDS if k in new}}
 OLD_FIELDS = ("observed_mae", "observed_rmse", "observed_psnr", "received_mae", "received_rmse", "received_psnr")
 
 
@@ -121,7 +139,7 @@ def recompute_replays(store: ResultStore, fidelity: list[dict], episodes: list[d
                  and not math.isclose(record["result"][k], result[k], rel_tol=1e-9, abs_tol=1e-12)}  # fmt: skip
         if moved:
             print(f"  {record['label']}: stored values differ from the recomputed ones {moved}", file=sys.stderr)
-        store.put(FIDELITY, config, result, record["label"], FIDELITY_CODE_VERSION)
+        store.put(FIDELITY, config, with_control(record["result"], result), record["label"], FIDELITY_CODE_VERSION)
         done += 1
         print(f"[{i + 1}/{len(todo)}] {record['label']} {time.perf_counter() - start:.1f} s", file=sys.stderr)
     return done
@@ -154,7 +172,7 @@ def recompute_episodes(store: ResultStore, cities, seeds, controller: str = "adv
                     result = run_config(cfg)
                     if old is not None and not math.isclose(old["att"], result["att"], rel_tol=1e-9):
                         print(f"  {episode_label(cfg)}: stored ATT {old['att']} recomputed {result['att']}", file=sys.stderr)
-                    store.put(KIND, cfg, result, episode_label(cfg), CODE_VERSION)
+                    store.put(KIND, cfg, with_control(old, result), episode_label(cfg), CODE_VERSION)
                     done += 1
                     print(f"{episode_label(cfg)} {time.perf_counter() - start:.1f} s", file=sys.stderr)
     return done
@@ -191,6 +209,15 @@ def split_table(cells, metrics, split, title: str) -> list[str]:
     return lines
 
 
+def cell_list(cells) -> list[str]:
+    """A table of cells: city, controller, attack, how many defenses, seeds."""
+    rows = []
+    for key, members in sorted(cells.items()):
+        seeds = key.detail.removeprefix("seeds ") if key.detail.startswith("seeds ") else json.loads(key.detail).get("seed")
+        rows.append(f"| {key.scenario} | {key.controller} | {_attack_of(key)} | {len(members)} | {seeds} |")
+    return ["| city | controller | attack | defenses | seeds |", "|---|---|---|---|---|", *rows]
+
+
 def _attack_of(key: CellKey) -> str:
     return attack_name(json.loads(key.attack)) if key.attack.startswith("{") else key.attack
 
@@ -220,6 +247,12 @@ def scatter(cells, metrics, path: Path) -> Path:
     return save_figure(fig, path)
 
 
+def _with_control(cells):
+    """The cells' members measured with the control fidelity (cells with none left out)."""
+    out = {k: [(r, a) for r, a in v if "observed_agreement" in r] for k, v in cells.items()}
+    return {k: v for k, v in out.items() if v}
+
+
 def verdict(cells, title: str) -> str:
     """One line: the metrics in order of their mean within-cell Kendall tau on ``cells``."""
     rankings = sorted((r for r in (rank_against_att(cells, m) for m in METRICS) if r.cells), key=lambda r: -r.kendall)
@@ -227,8 +260,8 @@ def verdict(cells, title: str) -> str:
 
 
 def render(episode_c, replay_c, figure: Path, command: str) -> str:
-    measured = {k: v for k, v in replay_c.items() if any("observed_agreement" in r for r, _ in v)}
-    new = {k: [(r, a) for r, a in v if "observed_agreement" in r] for k, v in measured.items()}
+    new = _with_control(replay_c)
+    closed_new = _with_control(episode_c)
     lines = [
         "# Which fidelity metric predicts control?",
         "",
@@ -249,7 +282,7 @@ def render(episode_c, replay_c, figure: Path, command: str) -> str:
         "",
         "Metrics in order of their mean within-cell Kendall tau (best first):",
         "",
-        "- " + verdict(episode_c, "closed loop, every attacked episode"),
+        "- " + verdict(closed_new, "closed loop, episodes with the control fidelity"),
         "- " + verdict(new, "replays computed with the control fidelity"),
         "",
         "Two caveats. The replay's decision agreement is open loop: the recording's phases are those of the",
@@ -275,6 +308,13 @@ def render(episode_c, replay_c, figure: Path, command: str) -> str:
         "Per controller (mean within-cell Kendall tau, cells in brackets):",
         "",
         *split_table(episode_c, ["mae", "rmse", "-psnr", "|phase_bias|"], lambda k: k.controller, "controller"),
+        "",
+        f"The closed-loop cells whose episodes hold the control fidelity ({len(closed_new)} cells,",
+        f"{sum(len(v) for v in closed_new.values())} episodes: `--closed-loop`), every metric on the same episodes:",
+        "",
+        *ranking_table(closed_new, "closed loop, with control fidelity"),
+        "",
+        *cell_list(closed_new),
         "",
         "## Replay fidelity against closed-loop ATT",
         "",
@@ -302,10 +342,7 @@ def render(episode_c, replay_c, figure: Path, command: str) -> str:
         "",
         "Cells of the recomputed replays:",
         "",
-        "| city | attack | defenses | seeds |",
-        "|---|---|---|---|",
-        *[f"| {k.scenario} | {_attack_of(k)} | {len(v)} | {k.detail.removeprefix('seeds ')} |"
-          for k, v in sorted(new.items())],
+        *cell_list(new),
         "",
     ]  # fmt: skip
     return "\n".join(lines)
