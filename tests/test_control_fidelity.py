@@ -144,13 +144,14 @@ def test_the_summary_is_a_valid_record_and_old_records_stay_valid():
     assert "observed_agreement" in record_problems("fidelity", {**record, "result": bad})[0]
 
 
-def test_a_closed_loop_episode_records_its_controllers_agreement(grid2x2):
+@pytest.mark.parametrize("controller", ["advanced_max_pressure", "advanced_mplight"])
+def test_a_closed_loop_episode_records_its_controllers_agreement(grid2x2, controller):
     from mdrc_rl.runs.episode import run_episode
 
-    out = run_episode(grid2x2, "advanced_max_pressure", 0, attack={"name": "gaussian", "scale": 3.5}, progress=False,
-                      episode_seconds=150)  # fmt: skip
-    assert set(out["observed_agreement"]) == {"advanced_max_pressure", "pressure_top1"}
-    assert 0.0 <= out["observed_agreement"]["advanced_max_pressure"] < 1.0
+    spec = controller if controller == "advanced_max_pressure" else {"name": controller, "transfer_from": "jinan_1"}
+    out = run_episode(grid2x2, spec, 0, attack={"name": "gaussian", "scale": 3.5}, progress=False, episode_seconds=150)
+    assert set(out["observed_agreement"]) == {"advanced_max_pressure", "pressure_top1", controller}
+    assert 0.0 <= out["observed_agreement"][controller] < 1.0
     assert out["observed_agreement"] == out["received_agreement"]  # no defense: the controller saw what was received
     assert len(out["observed_pressure_bias"]) == 4 and len(out["observed_channel_bias"]) == 12
     record = {"format": "mdrc_rl.record", "format_version": 1, "key": "0" * 64, "config": {}, "result": out}

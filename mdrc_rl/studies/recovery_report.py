@@ -4,8 +4,9 @@ Fidelity (open loop): a clean recorded episode of each city (the ``recovery`` ex
 recording controller and seed; a store artefact, collected when missing) is replayed
 through each attack and each defense of the experiment (none = the corrupted input, last
 value held, per-channel Kalman filter, MDRC); MAE / RMSE / PSNR of what the controller would
-see against the clean state. Replaying the same recording makes the defenses directly
-comparable.
+see against the clean state, and (in records made since) the control fidelity of
+:mod:`mdrc_rl.runs.fidelity`: signed biases, pressure order, decision agreement per controller.
+Replaying the same recording makes the defenses directly comparable.
 
 ATT (closed loop): the experiment's controllers with its closed-loop defense in front under
 each attack, MAD and MinQ included, next to their clean and undefended ATTs. An MDRC defense
