@@ -36,6 +36,8 @@ from mdrc_rl.configs.commands import Command, Report
 _OVERRIDE = re.compile(r"^(\+{1,2}|~)?[A-Za-z_][\w.]*=")
 #: Config fields that select an option of a config group: their flag value is not quoted.
 _GROUP_FIELDS = ("scenario", "controller", "attack", "defense")
+#: The training commands: settings given that their trainer would not use are refused (:mod:`mdrc_rl.trainers.given`).
+TRAINING_COMMANDS = ("train_controller", "train_recovery", "meta_train", "finetune")
 #: The package the studies' commands are found in (by module name: ``meta-report`` is ``meta_report``).
 STUDIES = "mdrc_rl.studies"
 
@@ -177,7 +179,7 @@ def _collect_cities(cfg) -> list[dict]:
     Raises:
         ValueError: both given (``scenario.*`` settings would be ignored), or a bad spec.
     """
-    from mdrc_rl.configs.checks import check_scenario
+    from mdrc_rl.runs.config import scenario_from_spec
     from mdrc_rl.scenarios.corpus import corpus_sumocfgs
 
     specs = [*cfg.scenarios, *(f"{p}:unmappable=skip" for p in (corpus_sumocfgs(cfg.corpus) if cfg.corpus else ()))]
@@ -187,13 +189,7 @@ def _collect_cities(cfg) -> list[dict]:
         raise ValueError(f"give one city with --scenario and its scenario.* settings, or several with --scenarios "
                          f"{list(cfg.scenarios)} or --corpus (each with its settings as a spec: my_city:unmappable=skip), "
                          f"not both")  # fmt: skip
-    cities = []
-    for spec in specs:
-        name, _, changes = str(spec).partition(":")
-        overrides = [f"scenario={name}", *(f"scenario.{c}" for c in changes.split(",") if c)]
-        cities.append(_plain(load_command_config("collect", overrides).scenario))
-        check_scenario(cities[-1])
-    return cities
+    return [scenario_from_spec(spec) for spec in specs]
 
 
 def _corpus(cfg, command_line: str) -> str:
@@ -488,6 +484,10 @@ def parse(argv: Sequence[str]) -> tuple[Command | None, object]:
     if both:
         raise ValueError(f"{both} given both as a flag and as key=value; give each setting once")
     cfg = check_command(found.config_name, load_command_config(found.name, [*from_flags, *overrides]))
+    if found.config_name in TRAINING_COMMANDS:  # what only the command line tells: which settings were given
+        from mdrc_rl.trainers.given import check_given
+
+        check_given(found.config_name, cfg, [*from_flags, *overrides])
     if args.show_config:  # checked first: what it prints is a config the run takes
         from omegaconf import OmegaConf
 

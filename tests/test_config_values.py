@@ -178,6 +178,13 @@ def test_compare_takes_controller_specs_and_the_controller_group():
         (["train-controller", "episode_seconds=60", "env.episode_seconds=120"], "not both"),
         (["train-recovery", "scenario.unmappable=sometimes"], "scenario.unmappable must be one of"),
         (["finetune", "env.time_to_teleport=-10"], "env.time_to_teleport must be a finite number"),
+        (["meta-train", "--sources", "grid2x2:unmappable=sometimes", "jinan_1"], "scenario.unmappable must be one of"),
+        (["meta-train", "--sources", "grid2x2:colour=red", "jinan_1"], "'grid2x2:colour=red'"),
+        (["meta-train", "--sources", "grid2x2", "atlantis:unmappable=skip"], "'atlantis:unmappable=skip'"),
+        (["meta-train", "--sources", "grid2x2", "jinan_1", "held_out='jinan_2:unmappable=maybe'"], "scenario.unmappable"),
+        (["train-recovery", "data=/nowhere/grid2x2", "env.yellow=3"], "env.yellow has no effect with data=/nowhere/grid2x2"),
+        (["finetune", "data=/nowhere/grid2x2", "scenario.unmappable=skip"], "scenario.unmappable has no effect with data="),
+        (["train-controller", "env.reward=queue"], "advanced_mplight trains on features ('pressure', 'running') with reward 'pressure'"),
     ],
 )
 def test_bad_groups_are_refused_before_the_first_episode(argv, named, nothing_runs, capsys):
@@ -255,6 +262,76 @@ def test_the_trainers_build_their_env_from_the_scenario_and_env_groups(argv, tmp
               "env.time_to_teleport=-1", "env.yellow=3", "--quiet"])  # fmt: skip
     assert len(built) == 1
     assert (built[0]["unmappable"], built[0]["time_to_teleport"], built[0]["yellow"]) == ("skip", -1, 3), built[0]
+
+
+class Recorded(Exception):
+    """Raised in place of meta-training: the recordings asked for are kept, nothing simulates."""
+
+
+def test_meta_train_records_its_named_sources_with_their_scenario_specs(tmp_path, monkeypatch):
+    """``--sources grid2x2:unmappable=skip`` as ``mdrc collect --scenarios`` reads it; the setting reaches the recording."""
+    import mdrc_rl.collectors.recordings
+    from mdrc_rl.trainers import meta_run
+
+    recorded = []
+
+    def trainer(config):
+        raise Recorded
+
+    monkeypatch.setattr(mdrc_rl.collectors.recordings, "recording", lambda store, config, **k: recorded.append(config) or tmp_path)
+    monkeypatch.setitem(meta_run.META_TRAINERS, "reptile", trainer)
+    (tmp_path / "scenario").mkdir()
+    (tmp_path / "scenario" / "my_city.yaml").write_text("name: jinan_1\nunmappable: skip\n")
+    monkeypatch.setenv("MDRC_CONFIG_PATH", str(tmp_path))
+    with pytest.raises(Recorded):
+        main(["meta-train", "--sources", "grid2x2:unmappable=skip", "my_city", "hangzhou_1", f"buffers={tmp_path / 'b'}",
+              f"store={tmp_path / 's'}", f"out_dir={tmp_path / 'm'}", "logger=none", "--quiet"])  # fmt: skip
+    scenarios = [c["scenario"] for c in recorded]
+    assert [(s["name"], s.get("unmappable")) for s in scenarios] == [("grid2x2", "skip"), ("jinan_1", "skip"), ("hangzhou_1", None)]
+    from mdrc_rl.collectors.recordings import recording_config
+
+    assert recorded[2] == recording_config("hangzhou_1", "advanced_max_pressure", [0])  # a plain name keeps its store key
+
+
+def test_a_source_spec_its_buffer_was_not_collected_with_is_refused(tmp_path, nothing_runs, capsys):
+    """A named source with a buffer is read from it: a setting its spec gives must be the buffer's."""
+    from mdrc_rl.collectors.buffers import CityBuffer
+    from mdrc_rl.trainers.given import check_given
+
+    CityBuffer.create(tmp_path / "buffers", "grid2x2").close()
+    buffers = f"buffers={tmp_path / 'buffers'}"
+    err = refused(["meta-train", "--sources", "grid2x2:unmappable=skip", "jinan_1", buffers, "--quiet"], capsys)
+    assert f"is read from its buffer {tmp_path / 'buffers' / 'grid2x2'}, collected with unmappable='error'" in err, err
+    for sources in (["grid2x2", "jinan_1"], ["grid2x2:unmappable=error", "jinan_1:unmappable=skip"]):
+        overrides = [f"sources={sources}", buffers]
+        check_given("meta_train", load_command_config("meta-train", overrides), overrides)
+
+
+def test_settings_the_data_make_unused_are_refused_only_when_changed(tmp_path, nothing_runs, capsys):
+    """With data= or a city buffer no env is built: a changed env.* or scenario.* is refused; a default or the data's own is not."""
+    from mdrc_rl.collectors.buffers import CityBuffer
+    from mdrc_rl.trainers.given import check_given
+
+    CityBuffer.create(tmp_path / "buffers", "grid2x2", env={"yellow": 3}).close()
+    buffers = f"buffers={tmp_path / 'buffers'}"
+    err = refused(["finetune", "--scenario", "grid2x2", buffers, "env.decision_interval=20", "--quiet"], capsys)
+    assert f"env.decision_interval has no effect with the city's buffer {tmp_path / 'buffers' / 'grid2x2'}" in err, err
+    assert "recorded with env.decision_interval=15" in err, err
+    for given in (["env.yellow=3"], ["env.decision_interval=15"], []):  # the buffer's own, a default: nothing unused
+        overrides = ["scenario=grid2x2", buffers, *given]
+        check_given("finetune", load_command_config("finetune", overrides), overrides)
+    overrides = ["scenario=grid2x2", "data=/nowhere/grid2x2", "env.yellow=5"]
+    check_given("train_recovery", load_command_config("train-recovery", overrides), overrides)
+
+
+def test_train_controller_refuses_a_reward_given_that_is_not_the_controllers(nothing_runs, capsys):
+    """``env.reward=queue`` is the default: given on the command line, it is told from not given."""
+    from mdrc_rl.trainers.given import check_given
+
+    err = refused(["train-controller", "controller=advanced_mplight", "env.reward=queue", "--quiet"], capsys)
+    assert "got ['pressure', 'running'] and 'queue'" in err, err
+    for overrides in (["controller=advanced_colight", "env.reward=queue"], ["controller=advanced_mplight", "env.reward=pressure"], []):
+        check_given("train_controller", load_command_config("train-controller", overrides), overrides)
 
 
 def test_collect_takes_a_scenario_yaml_from_the_config_path(collected, tmp_path, monkeypatch):

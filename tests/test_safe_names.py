@@ -43,7 +43,7 @@ def _nothing_written(tmp_path, before: set) -> None:
 def test_meta_train_name_is_refused_before_any_work(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     out = tmp_path / "out"
-    argv = ["meta-train", "--sources", "grid2x2", "grid4x4", "--out-dir", str(out), "--name", "../../evil", "--ship"]
+    argv = ["meta-train", "--sources", "grid2x2", "jinan_1", "--out-dir", str(out), "--name", "../../evil", "--ship"]
     assert main(argv) == 2
     assert "mdrc: error: name must be a plain file name" in capsys.readouterr().err
     _nothing_written(tmp_path, set())

@@ -217,7 +217,8 @@ class TrainRecoveryCommand(RecoveryTrainConfig):
     scenario: ScenarioConfig = MISSING
     """The city trained on: the scenario group, as ``mdrc simulate`` reads it."""
     env: EnvConfig = field(default_factory=EnvConfig)
-    """Env settings of the recording (``env.features`` are the features recorded); unused with ``data``."""
+    """Env settings of the recording (``env.features`` are the features recorded); with ``data``, a setting given
+    that the data were not recorded with is refused (no env is built)."""
     data: Any = None
     """A city buffer folder or a (legacy) trajectory file to train on; None: a recording, collected (or reused from the store)."""
     name: Any = None
@@ -251,11 +252,13 @@ class MetaTrainCommand(_CityData, ReptileConfig):
     """``mdrc meta-train``: Reptile across source cities (the paper's settings)."""
 
     sources: list[str] = field(default_factory=list)
-    """Source cities (bundled names or files) or their data (buffer folders, trajectory files)."""
+    """Source cities, as ``mdrc collect --scenarios`` takes them (a bundled name, a city's files, an option of
+    $MDRC_CONFIG_PATH, with changes as a spec: ``my_city:unmappable=skip``), or their data (buffer folders,
+    trajectory files). A city without a buffer is recorded with its settings."""
     method: str = "reptile"
     """reptile; pooled (plain training on the pooled source windows with Reptile's gradient steps); fomaml (first-order MAML)."""
     held_out: Any = None
-    """A city (or its data) kept out, whose one-step fidelity is logged every meta-epoch."""
+    """A city (a spec, as ``sources``) or its data kept out, whose one-step fidelity is logged every meta-epoch."""
     collect_seeds: list[int] = field(default_factory=lambda: [0])
     """Seeds of the recordings of named cities without a buffer (one episode each)."""
     resume: bool = False
@@ -271,7 +274,8 @@ class FinetuneCommand(_CityData, FewShotConfig):
     scenario: ScenarioConfig = MISSING
     """The target city: the scenario group, as ``mdrc simulate`` reads it."""
     env: EnvConfig = field(default_factory=EnvConfig)
-    """Env settings of the target recording, when one is made (not with ``data`` or the city's buffer)."""
+    """Env settings of the target recording, when one is made; with ``data`` or the city's buffer, a setting given
+    that the data were not recorded with is refused (no env is built)."""
     model: str = "jinan_2"
     """The model to adapt: a shipped name (jinan_2, meta names) or a checkpoint file."""
     data: Any = None

@@ -16,6 +16,7 @@ Examples:
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import re
 from collections.abc import Sequence
@@ -37,7 +38,7 @@ from mdrc_rl.scenarios.files import is_scenario_file
 from mdrc_rl.scenarios.registry import list_scenarios
 from mdrc_rl.scenarios.vendored import sumo_rl_dir
 
-__all__ = ["CONFIG_PATH_ENV", "command_names", "load_config", "register_command", "sumo_rl_file"]
+__all__ = ["CONFIG_PATH_ENV", "command_names", "load_config", "register_command", "scenario_from_spec", "sumo_rl_file"]
 
 #: Environment variable with extra config folders (e.g. holding ``scenario/my_city.yaml``).
 CONFIG_PATH_ENV = "MDRC_CONFIG_PATH"
@@ -140,6 +141,37 @@ def load_config(command: str, overrides: Sequence[str] = ()) -> DictConfig:
     for override in later:
         _set_in_null_node(cfg, override, command)
     return cfg
+
+
+def scenario_from_spec(spec: str) -> dict:
+    """A city given as a scenario spec, ``name:key=value,...``, read as ``scenario=<name> scenario.<key>=<value>`` reads it.
+
+    ``name`` is a bundled scenario, a city's files or an option of ``$MDRC_CONFIG_PATH``; the
+    settings are checked (``mdrc collect --scenarios``, ``mdrc meta-train --sources``).
+
+    Examples:
+        >>> scenario_from_spec("grid2x2:unmappable=skip")["unmappable"]
+        'skip'
+
+    Raises:
+        ValueError: naming the spec: an unknown city or key, or a bad value.
+    """
+    from mdrc_rl.configs.checks import check_scenario
+
+    bad = f"bad scenario spec {spec!r} (name:key=value,...)"
+    name, _, changes = str(spec).partition(":")
+    changes = [c for c in changes.split(",") if c]
+    keys = [f.name for f in dataclasses.fields(ScenarioConfig) if f.name != "name"]
+    for change in changes:
+        if change.partition("=")[0] not in keys or "=" not in change:
+            raise ValueError(f"{bad}: {change!r} is not key=value with a key among {keys}")
+    try:
+        scenario = OmegaConf.to_container(load_config("collect", [f"scenario={name}", *(f"scenario.{c}" for c in changes)]).scenario,
+                                          resolve=True)  # fmt: skip
+        check_scenario(scenario)
+    except ValueError as err:  # the Hydra error itself: the override's command is not the one typed
+        raise ValueError(f"{bad}: {reason(err.__cause__) if err.__cause__ is not None else err}") from err
+    return scenario
 
 
 def _set_in_null_node(cfg: DictConfig, override: str, command: str) -> None:

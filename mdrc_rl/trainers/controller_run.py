@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 
 import torch
 from omegaconf import DictConfig, OmegaConf
@@ -38,15 +38,20 @@ def training_config(cfg: DictConfig | Sequence[str]) -> tuple[ControllerTrainCon
     return ControllerTrainConfig(**{k: v for k, v in raw.items() if k in known}), ship, resume
 
 
-def controller_env(controller: str, env: dict, episode_seconds: float | None) -> tuple[dict, float | None]:
+def controller_env(controller: str, env: dict, episode_seconds: float | None,
+                   given: Collection[str] = ()) -> tuple[dict, float | None]:  # fmt: skip
     """The env group of ``mdrc train-controller`` as the trainer takes it: the settings changed, and the episode length.
 
     The features and reward are the controller's: ``env.features`` or ``env.reward`` naming others
-    is refused, as is an ``env.episode_seconds`` beside another ``episode_seconds``.
+    is refused, as is an ``env.episode_seconds`` beside another ``episode_seconds``. At its default
+    a setting looks the same given or not; ``given`` (the keys given on the command line) tells them
+    apart, so ``env.reward=queue`` given is refused for a controller trained on ``pressure``.
     """
     features, reward = LEARNED[controller]
     default = EnvConfig()
-    if tuple(env["features"]) not in (tuple(default.features), features) or env["reward"] not in (default.reward, reward):
+    takes_features = (features,) if "env.features" in given else (tuple(default.features), features)
+    takes_reward = (reward,) if "env.reward" in given else (default.reward, reward)
+    if tuple(env["features"]) not in takes_features or env["reward"] not in takes_reward:
         raise ValueError(f"{controller} trains on features {features} with reward {reward!r}; leave env.features and "
                          f"env.reward out, got {list(env['features'])} and {env['reward']!r}")  # fmt: skip
     given = env["episode_seconds"]

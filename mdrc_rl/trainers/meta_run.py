@@ -1,10 +1,11 @@
 """``mdrc meta-train`` and ``mdrc finetune``: configs -> a meta-trained or adapted recovery model.
 
-A source (or target) is given as a city (a bundled name or a city's files) or as data (a
-buffer folder or a trajectory file). A city's data is, in this order: its buffer
-``<buffers>/<city>/`` when ``mdrc collect`` made one; else a clean recording of
-``collect_controller`` on ``collect_seeds`` from the store (collected when missing, as
-``mdrc train-recovery`` does).
+A source (or target) is given as a city (a bundled name, a city's files or an option of
+``$MDRC_CONFIG_PATH``, with its settings as a spec as ``mdrc collect --scenarios`` takes it:
+``my_city:unmappable=skip``) or as data (a buffer folder or a trajectory file). A city's data
+is, in this order: its buffer ``<buffers>/<city>/`` when ``mdrc collect`` made one; else a
+clean recording of ``collect_controller`` on ``collect_seeds`` from the store, recorded with
+the city's settings (collected when missing, as ``mdrc train-recovery`` does).
 """
 
 from __future__ import annotations
@@ -30,16 +31,60 @@ from mdrc_rl.trainers.reptile import ReptileConfig, ReptileTrainer
 META_TRAINERS = {"reptile": ReptileTrainer, "pooled": PooledTrainer, "fomaml": FOMAMLTrainer}
 
 
+def is_data(spec) -> bool:
+    """Whether a source is given as data (an existing buffer folder or trajectory file), not as a city."""
+    return isinstance(spec, str) and Path(spec).exists() and not spec.endswith((".sumocfg", ".net.xml"))
+
+
+def source_city(spec: str, buffers: str | Path | None = None):
+    """A source given as a city: its scenario as the trainers take it (:func:`scenario_setting`) from a scenario spec;
+    a source given as data: the spec unchanged.
+
+    A city with a buffer under ``buffers`` is read from it, so a setting the spec gives must be the buffer's.
+
+    Raises:
+        ValueError: a bad spec (unknown city or key, bad value), or a setting its buffer was not collected with.
+    """
+    from mdrc_rl.runs.config import scenario_from_spec
+
+    if is_data(spec):
+        return spec
+    city = scenario_setting(scenario_from_spec(spec))
+    given = [c.partition("=")[0] for c in spec.partition(":")[2].split(",") if c]
+    buffer = None if buffers is None or not given else city_buffer(buffers, city)
+    if buffer is not None:
+        from mdrc_rl.collectors.buffers import CityBuffer
+        from mdrc_rl.configs.groups import ScenarioConfig
+        from mdrc_rl.runs.grid import resolve_scenario
+
+        wanted, found = resolve_scenario(city), CityBuffer.open(buffer).settings["scenario"]
+        differ = [k for k in given if wanted.get(k) != found.get(k)]
+        if differ:
+            had = ", ".join(f"{k}={found.get(k, getattr(ScenarioConfig(), k))!r}" for k in differ)
+            raise ValueError(f"source {spec!r} is read from its buffer {buffer}, collected with {had}; collect it again "
+                             f"with these settings (mdrc collect --scenarios {spec}) or leave them out")  # fmt: skip
+    return city
+
+
+def city_buffer(buffers: str | Path, scenario) -> Path | None:
+    """The buffer ``mdrc collect`` made of a city under ``buffers``, or None."""
+    buffer = Path(buffers) / scenario_label(scenario)
+    return buffer if (buffer / "buffer.json").is_file() else None
+
+
 def source_data(spec, buffers: str | Path, store: str | Path, controller: str, seeds: Sequence[int],
                 progress: bool = True, env: Mapping | None = None) -> Path:  # fmt: skip
-    """The data file or folder of one source: a path as given, the city's buffer, or a stored recording (``env``: its settings)."""
+    """The data file or folder of one source: a path as given, the city's buffer, or a stored recording (``env``: its settings).
+
+    ``spec`` is data, or a city as :func:`source_city` gives it (a name, or a mapping with its settings).
+    """
     from mdrc_rl.collectors.recordings import recording, recording_config
     from mdrc_rl.runs.store import ResultStore
 
-    if isinstance(spec, str) and Path(spec).exists() and not spec.endswith((".sumocfg", ".net.xml")):
+    if is_data(spec):
         return Path(spec)
-    buffer = Path(buffers) / scenario_label(spec)
-    if (buffer / "buffer.json").is_file():
+    buffer = city_buffer(buffers, spec)
+    if buffer is not None:
         return buffer
     config = recording_config(spec, controller, list(seeds), env=env)
     return recording(ResultStore(store), config, progress=progress)
@@ -65,8 +110,10 @@ def meta_train(cfg: DictConfig | Sequence[str]) -> dict:
     sources, held_out = list(raw.pop("sources")), raw.pop("held_out")
     if not sources:
         raise ValueError("meta-train needs --sources: two or more cities (names or files) or their data")
-    data = [str(source_data(s, where["buffers"], where["store"], where["collect_controller"], where["collect_seeds"],
-                            raw["progress"])) for s in sources]  # fmt: skip
+    cities = [source_city(str(s), where["buffers"]) for s in sources]  # every spec checked before any data is collected
+    held_out = None if held_out is None else source_city(str(held_out), where["buffers"])
+    data = [str(source_data(c, where["buffers"], where["store"], where["collect_controller"], where["collect_seeds"],
+                            raw["progress"])) for c in cities]  # fmt: skip
     if held_out is not None:
         held_out = str(source_data(held_out, where["buffers"], where["store"], where["collect_controller"],
                                    where["collect_seeds"], raw["progress"]))  # fmt: skip
