@@ -46,7 +46,9 @@ OLD_FLAGS = {
     "defenses-report": ["--cities", "--seeds", "--store", "--report", "--fidelity-only", "--render-only", "--quiet"],
     "meta-data-report": ["--seeds", "--store", "--report", "--render-only", "--quiet"],
     "any-city-report": ["--cities", "--seeds", "--store", "--figures-dir", "--report", "--render-only", "--quiet"],
-    "collect": ["--scenarios", "--controller", "--epsilon", "--seeds", "--attack", "--workers", "--backend", "--root", "--quiet"],
+    "collect": ["--scenarios", "--corpus", "--controller", "--epsilon", "--seeds", "--attack", "--workers", "--backend", "--root",
+                "--quiet"],
+    "corpus": ["--out", "--networks", "--seed", "--duration", "--quiet"],
 }  # fmt: skip
 
 
