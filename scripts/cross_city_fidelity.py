@@ -19,6 +19,7 @@ Usage:
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import statistics
 import sys
@@ -131,19 +132,29 @@ def main(argv=None) -> int:
     return 0
 
 
-def _matches(canonical_attack: str, spec: str) -> bool:
+@functools.cache
+def _attack_key(spec: str) -> str:
     from mdrc_rl.configs import option_from_spec
     from mdrc_rl.runs.store import canonical
 
-    return canonical_attack == canonical(option_from_spec("attack", spec))
+    return canonical(option_from_spec("attack", spec))
 
 
-def _matches_defense(canonical_defense: str, spec: str) -> bool:
+@functools.cache
+def _defense_key(spec: str) -> str:
     from mdrc_rl.configs import option_from_spec
     from mdrc_rl.runs.grid import defense_identity
     from mdrc_rl.runs.store import canonical
 
-    return canonical_defense == canonical(defense_identity(option_from_spec("defense", spec)))
+    return canonical(defense_identity(option_from_spec("defense", spec)))
+
+
+def _matches(canonical_attack: str, spec: str) -> bool:
+    return canonical_attack == _attack_key(spec)
+
+
+def _matches_defense(canonical_defense: str, spec: str) -> bool:
+    return canonical_defense == _defense_key(spec)
 
 
 if __name__ == "__main__":
