@@ -206,3 +206,20 @@ def test_per_city_scaling_scales_each_source_by_its_own_statistics(sources, tmp_
                                                                torch.tensor(0.0), atol=0.3)  # fmt: skip
     with pytest.raises(ValueError, match="scaling must be one of"):
         ReptileConfig(data=sources, scaling="stream")
+
+
+def test_balanced_scaling_is_not_set_by_one_jammed_source(tmp_path):
+    """Two light cities and one ten times as loaded: the pooled scaling follows the jam, the balanced one the median city."""
+    from mdrc_rl.trainers.recovery_trainer import data_scaling
+
+    data = [city(tmp_path, "a", 2.0, 0), city(tmp_path, "b", 2.5, 1), city(tmp_path, "jam", 40.0, 2)]
+    pooled = ReptileTrainer(ReptileConfig(data=data, inner_steps=1, out_dir=str(tmp_path), **TINY))
+    balanced = ReptileTrainer(ReptileConfig(data=data, inner_steps=1, scaling="balanced", out_dir=str(tmp_path), **TINY))
+    own = [data_scaling(w["states"], w["valid"]) for w in balanced.windows]
+    median = sorted(s["scale"] for s in own)[1]
+    assert float(balanced.model.scale) == pytest.approx(median, rel=1e-6)
+    assert float(pooled.model.scale) > 3 * float(balanced.model.scale)  # the jam sets the pooled units
+    assert torch.allclose(balanced.model.feature_mean, torch.stack([s["mean"] for s in own]).median(0).values)
+    assert balanced.provenance()["source"]["scaling"] == "balanced"
+    with pytest.raises(ValueError, match="scaling must be one of"):
+        ReptileConfig(data=data, scaling="median")

@@ -31,7 +31,7 @@ from mdrc_rl.limits import MAX_DIFFUSION_STEPS
 #: Samples (decisions) per simulated minute: one decision every 15 s.
 SAMPLE_SECONDS = 15
 #: How a meta-model scales its source cities' data (see :mod:`mdrc_rl.trainers.reptile`).
-SCALINGS = ("shared", "per_city")
+SCALINGS = ("shared", "balanced", "per_city")
 
 
 #: The env settings a controller's training takes (:class:`~mdrc_rl.configs.groups.EnvConfig`'s, less the features
@@ -292,7 +292,8 @@ class ReptileConfig(DenoiserSettings):
     cities_per_step: int | None = None
     """Cities adapted per meta-epoch, drawn without replacement; None: every source."""
     scaling: str = "shared"
-    """shared: one scaling from the pooled source windows; per_city: each source scaled by its own."""
+    """shared: one scaling from the pooled source windows; balanced: one shared scaling, each feature's mean and the
+    scale the median of the sources' own (a few jammed sources do not set it); per_city: each source scaled by its own."""
     out_dir: str = "runs/meta"
     """Checkpoints and logs go to out_dir/<name>/."""
     name: str = "meta"

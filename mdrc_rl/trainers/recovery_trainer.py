@@ -63,11 +63,37 @@ def data_scaling(states: torch.Tensor, valid: torch.Tensor) -> dict[str, torch.T
     mask = valid.view(-1, 1, 12, 1).expand_as(states)
     per_feature = torch.stack([states[..., f][mask[..., f]] for f in range(states.shape[-1])], dim=-1)
     mean = per_feature.mean(0)
-    scale = float((per_feature - mean).std().clamp(min=1e-3))
+    return _in_units(states, valid, mean, float((per_feature - mean).std().clamp(min=1e-3)))
+
+
+def _in_units(states: torch.Tensor, valid: torch.Tensor, mean: torch.Tensor, scale: float) -> dict[str, torch.Tensor | float]:
+    """A scaling (mean, scale) with the clean change mean square and sample clip of windows in its units."""
+    mask = valid.view(-1, 1, 12, 1).expand_as(states)
     z = (states - mean) / scale * mask
     change = (z[:, 1:] - z[:, :-1]) ** 2
     clean_change_ms = float(change.sum() / mask[:, 1:].sum().clamp(min=1))
     return {"mean": mean, "scale": scale, "clean_change_ms": clean_change_ms, "sample_clip": 1.5 * float(z.abs().max())}
+
+
+def balanced_scaling(windows: list) -> dict[str, torch.Tensor | float]:
+    """One scaling shared over several cities in which each city counts once, whatever its traffic.
+
+    Each feature's mean and the common scale are the medians of the cities' own
+    (:func:`data_scaling` of each), so a few jammed or gridlocked sources do not set the units of
+    every other city, as they do in the scaling of the pooled windows; the clean change mean
+    square and the sample clip are then those of the pooled windows in these units.
+
+    Examples:
+        >>> calm = {"states": torch.randn(64, 3, 12, 1, generator=torch.Generator().manual_seed(0)), "valid": torch.ones(64, 12, dtype=torch.bool)}
+        >>> jam = {"states": 40.0 * calm["states"] + 10.0, "valid": calm["valid"]}
+        >>> s = balanced_scaling([calm, calm, jam])
+        >>> round(s["scale"], 2) == round(data_scaling(calm["states"], calm["valid"])["scale"], 2)
+        True
+    """
+    own = [data_scaling(w["states"], w["valid"]) for w in windows]
+    mean = torch.stack([s["mean"] for s in own]).median(0).values
+    scale = float(torch.tensor([s["scale"] for s in own]).median())
+    return _in_units(torch.cat([w["states"] for w in windows]), torch.cat([w["valid"] for w in windows]), mean, scale)
 
 
 class RecoveryTrainer:

@@ -14,7 +14,10 @@ data 25 times, the paper's "25 meta epochs".
 common scale. By default (``scaling="shared"``) a meta-model's scaling is **shared over the
 source cities**: computed once from their pooled windows and stored in the model, as a
 single-city model's is, so the recovery transform, its noise-level estimate and the DDIM
-start step work unchanged in any city. ``scaling="per_city"`` scales each source's windows
+start step work unchanged in any city. ``scaling="balanced"`` is shared too, but each
+feature's mean and the scale are the medians of the sources' own, so a few jammed sources do
+not set every city's units (:func:`~mdrc_rl.trainers.recovery_trainer.balanced_scaling`,
+``docs/results/cross_city.md``). ``scaling="per_city"`` scales each source's windows
 by that city's own statistics during training (the model stores the pooled scaling as a
 default); in a new city it is then rescaled from that city's clean samples with
 :func:`~mdrc_rl.trainers.windows.rescaled` (the few-shot samples: no evaluation data).
@@ -66,7 +69,7 @@ from mdrc_rl.trainers.convergence import (
 )
 from mdrc_rl.trainers.denoiser_settings import new_model
 from mdrc_rl.trainers.fit import fit_steps, random_batches
-from mdrc_rl.trainers.recovery_trainer import data_scaling, training_windows
+from mdrc_rl.trainers.recovery_trainer import balanced_scaling, data_scaling, training_windows
 from mdrc_rl.trainers.windows import city_windows, held_out_fidelity, rescaled
 
 
@@ -112,7 +115,10 @@ class ReptileTrainer:
         self.windows = [train for train, _, _ in splits]  # what is trained on (and scaled by)
         pooled_states = torch.cat([w["states"] for w in self.windows])
         pooled_valid = torch.cat([w["valid"] for w in self.windows])
-        scaling = data_scaling(pooled_states, pooled_valid)  # shared over the source cities: the model's
+        if config.scaling == "balanced":  # shared, each source counted once (the median of their own)
+            scaling = balanced_scaling(self.windows)
+        else:  # shared over the pooled source windows: the model's
+            scaling = data_scaling(pooled_states, pooled_valid)
         self.model = new_model(config, self.features, scaling)
         own = [data_scaling(w["states"], w["valid"]) for w in self.windows] if config.scaling == "per_city" else None
         self._clips = [s["sample_clip"] for s in own] if own else [scaling["sample_clip"]] * len(self.windows)
