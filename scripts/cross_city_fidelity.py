@@ -52,23 +52,24 @@ def held_out_networks(corpus: Path) -> list[str]:
 
 def trained_cities(model: str) -> list[str]:
     """The source cities a model's provenance names (a shipped name or a checkpoint path)."""
-    from mdrc_rl.diffusion.checkpoint import recovery_path
+    from mdrc_rl.diffusion.checkpoint import read_recovery, recovery_path
 
-    extra = torch.load(recovery_path(model), weights_only=True).get("extra") or {}
+    extra = read_recovery(recovery_path(model)).get("extra") or {}
     source = extra.get("source") or {}
     cities = source.get("cities") or [source.get("scenario")]
     return [str(c) for c in cities if c]
 
 
 def network(city: str) -> str:
-    """The road network of a city label: the bundled JiNan, HangZhou and New York cities share one each.
+    """The road network of a city label: the registry's for a bundled city (jinan_1/2/3 share one), else the label.
 
     Examples:
         >>> network("jinan_2"), network("cologne8"), network("corpus1000_000_grid")
         ('jinan', 'cologne8', 'corpus1000_000_grid')
     """
-    head, _, tail = city.rpartition("_")
-    return head if head in ("jinan", "hangzhou", "newyork") and tail.isdigit() else city
+    from mdrc_rl.scenarios import get_scenario, list_scenarios
+
+    return get_scenario(city).network if city in {info.name for info in list_scenarios()} else city
 
 
 def value(result: dict, field: str) -> float | None:
