@@ -122,3 +122,18 @@ def test_collect_takes_every_city_of_a_corpus(corpus, tmp_path, monkeypatch):
         (tmp_path / MANIFEST).write_text(manifest)
         with pytest.raises(ValueError, match="not a corpus manifest|is missing"):
             corpus_sumocfgs(tmp_path)
+
+
+def test_a_model_s_sources_name_their_corpus(corpus, tmp_path):
+    """A source buffer of a corpus city names the corpus (folder, seed, manifest sha256) in a model's provenance."""
+    from mdrc_rl.collectors.buffers import source_network
+
+    city = corpus_sumocfgs(corpus)[0]
+    root = tmp_path / "buffers"
+    assert main(["collect", "--scenarios", f"{city}:unmappable=skip", "--seeds", "0", f"root={root}", "--quiet"]) == 0
+    network = source_network(root / city.stem)
+    assert network["city"] == city.stem
+    assert network["corpus"] == {"folder": str(corpus), "seed": 7,
+                                 "manifest_sha256": hashlib.sha256((corpus / MANIFEST).read_bytes()).hexdigest()}  # fmt: skip
+    assert network["scenario"]["files_sha256"][f"{city.stem}.net.xml"] == hashlib.sha256(
+        city.with_name(f"{city.stem}.net.xml").read_bytes()).hexdigest()  # fmt: skip

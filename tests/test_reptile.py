@@ -223,3 +223,22 @@ def test_balanced_scaling_is_not_set_by_one_jammed_source(tmp_path):
     assert balanced.provenance()["source"]["scaling"] == "balanced"
     with pytest.raises(ValueError, match="scaling must be one of"):
         ReptileConfig(data=data, scaling="median")
+
+
+def test_a_fixed_scale_sets_the_units_and_keeps_the_rule_s_means(tmp_path):
+    """``scale=`` fixes the model's unit in vehicles; the means stay those of ``scaling``; the model records it."""
+    data = [city(tmp_path, "a", 2.0, 0), city(tmp_path, "b", 2.5, 1), city(tmp_path, "jam", 40.0, 2)]
+    measured = ReptileTrainer(ReptileConfig(data=data, inner_steps=1, scaling="balanced", out_dir=str(tmp_path), **TINY))
+    fixed = ReptileTrainer(ReptileConfig(data=data, inner_steps=1, scaling="balanced", scale=0.88, out_dir=str(tmp_path),
+                                         **TINY))  # fmt: skip
+    assert float(fixed.model.scale) == pytest.approx(0.88)
+    assert float(measured.model.scale) != pytest.approx(0.88)
+    assert torch.equal(fixed.model.feature_mean, measured.model.feature_mean)
+    z = fixed.model.to_model(fixed.windows[0]["states"])  # the trained-on windows are in the fixed units
+    assert torch.allclose(z, (fixed.windows[0]["states"] - fixed.model.feature_mean) / 0.88, atol=1e-5)
+    assert fixed.provenance()["source"]["scale"] == 0.88 and measured.provenance()["source"]["scale"] is None
+    for bad in (0.0, -1.0, "1", True, float("nan")):
+        with pytest.raises(ValueError, match="scale must be a number of vehicles"):
+            ReptileConfig(data=data, scale=bad)
+    with pytest.raises(ValueError, match="cannot be given with scaling='per_city'"):
+        ReptileConfig(data=data, scale=1.0, scaling="per_city")

@@ -545,6 +545,32 @@ def _get(settings: Mapping, dotted: str):
     return settings
 
 
+def source_network(path: str | Path) -> dict:
+    """What a training source's road network is, for a model's provenance.
+
+    The city, and for a city buffer its scenario (the files and their sha256, as the buffer
+    recorded them); for a city of a generated corpus (``mdrc corpus``) also that corpus: its
+    folder, seed and the sha256 of its ``corpus.json``. A trajectory file gives its city only.
+    """
+    import hashlib
+    import json
+
+    from mdrc_rl.scenarios.corpus import MANIFEST
+
+    path = Path(path)
+    if not (path / SETTINGS_FILE).is_file():
+        return {"city": str(load_training_data(path)["scenario"])}
+    settings = json.loads((path / SETTINGS_FILE).read_text())
+    out = {"city": settings["city"], "scenario": settings["scenario"]}
+    name = Path(str(settings["scenario"].get("name", "")))
+    manifest = name.parent.parent / MANIFEST
+    if name.suffix == ".sumocfg" and manifest.is_file():
+        data = manifest.read_bytes()
+        out["corpus"] = {"folder": str(manifest.parent), "seed": json.loads(data)["seed"],
+                         "manifest_sha256": hashlib.sha256(data).hexdigest()}  # fmt: skip
+    return out
+
+
 def load_training_data(path: str | Path) -> dict:
     """Trajectories to train on: a city buffer folder read through :class:`CityBuffer`, or a trajectory file.
 

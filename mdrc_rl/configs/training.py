@@ -294,6 +294,10 @@ class ReptileConfig(DenoiserSettings):
     scaling: str = "shared"
     """shared: one scaling from the pooled source windows; balanced: one shared scaling, each feature's mean and the
     scale the median of the sources' own (a few jammed sources do not set it); per_city: each source scaled by its own."""
+    scale: float | None = None
+    """The model's common scale in sensor units (vehicles), fixed instead of measured; the feature means still come
+    from ``scaling`` (shared or balanced, not per_city). None: the scale ``scaling`` measures. A unit fixed in
+    vehicles is the same in every city whatever the sources' traffic (``docs/results/cross_city.md``)."""
     out_dir: str = "runs/meta"
     """Checkpoints and logs go to out_dir/<name>/."""
     name: str = "meta"
@@ -314,6 +318,12 @@ class ReptileConfig(DenoiserSettings):
             check_int(self, "cities_per_step", 1, len(self.data))
         if self.scaling not in SCALINGS:
             raise ValueError(f"scaling must be one of {SCALINGS}, got {self.scaling!r}")
+        if self.scale is not None:
+            if isinstance(self.scale, bool) or not isinstance(self.scale, (int, float)) or not 1e-3 <= float(self.scale) <= 1e3:
+                raise ValueError(f"scale must be a number of vehicles in [0.001, 1000] or None, got {self.scale!r}")
+            if self.scaling == "per_city":
+                raise ValueError("scale fixes one common unit for every city; it cannot be given with scaling='per_city'")
+            self.scale = float(self.scale)
 
     @property
     def run_dir(self) -> Path:

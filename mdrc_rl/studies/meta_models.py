@@ -60,12 +60,14 @@ def _without_what_older_code_lacked(out: dict, averaged: bool) -> dict:
 
 
 def _settings(config) -> dict:
-    """The training settings that key a model (``scaling`` and the convergence settings only when not what older code did)."""
+    """The training settings that key a model (``scaling``, ``scale`` and the convergence settings only when not what older code did)."""
     from mdrc_rl.configs.training import RecoveryTrainConfig
 
     out = {k: v for k, v in dataclasses.asdict(config).items() if k not in ("data", "held_out", "out_dir", "name", "logger", "progress")}
     if out.get("scaling") == "shared":
         del out["scaling"]
+    if out.get("scale", 0) is None:  # measured, as older code always did
+        del out["scale"]
     return _without_what_older_code_lacked(out, averaged=isinstance(config, RecoveryTrainConfig))
 
 

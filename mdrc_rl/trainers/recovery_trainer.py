@@ -63,10 +63,10 @@ def data_scaling(states: torch.Tensor, valid: torch.Tensor) -> dict[str, torch.T
     mask = valid.view(-1, 1, 12, 1).expand_as(states)
     per_feature = torch.stack([states[..., f][mask[..., f]] for f in range(states.shape[-1])], dim=-1)
     mean = per_feature.mean(0)
-    return _in_units(states, valid, mean, float((per_feature - mean).std().clamp(min=1e-3)))
+    return in_units(states, valid, mean, float((per_feature - mean).std().clamp(min=1e-3)))
 
 
-def _in_units(states: torch.Tensor, valid: torch.Tensor, mean: torch.Tensor, scale: float) -> dict[str, torch.Tensor | float]:
+def in_units(states: torch.Tensor, valid: torch.Tensor, mean: torch.Tensor, scale: float) -> dict[str, torch.Tensor | float]:
     """A scaling (mean, scale) with the clean change mean square and sample clip of windows in its units."""
     mask = valid.view(-1, 1, 12, 1).expand_as(states)
     z = (states - mean) / scale * mask
@@ -93,7 +93,7 @@ def balanced_scaling(windows: list) -> dict[str, torch.Tensor | float]:
     own = [data_scaling(w["states"], w["valid"]) for w in windows]
     mean = torch.stack([s["mean"] for s in own]).median(0).values
     scale = float(torch.tensor([s["scale"] for s in own]).median())
-    return _in_units(torch.cat([w["states"] for w in windows]), torch.cat([w["valid"] for w in windows]), mean, scale)
+    return in_units(torch.cat([w["states"] for w in windows]), torch.cat([w["valid"] for w in windows]), mean, scale)
 
 
 class RecoveryTrainer:

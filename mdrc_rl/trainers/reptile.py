@@ -55,7 +55,7 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
-from mdrc_rl.collectors.buffers import load_training_data
+from mdrc_rl.collectors.buffers import load_training_data, source_network
 from mdrc_rl.configs.training import ReptileConfig
 from mdrc_rl.diffusion import make_schedule
 from mdrc_rl.diffusion.recovery import DiffusionRecovery
@@ -69,7 +69,7 @@ from mdrc_rl.trainers.convergence import (
 )
 from mdrc_rl.trainers.denoiser_settings import new_model
 from mdrc_rl.trainers.fit import fit_steps, random_batches
-from mdrc_rl.trainers.recovery_trainer import balanced_scaling, data_scaling, training_windows
+from mdrc_rl.trainers.recovery_trainer import in_units, balanced_scaling, data_scaling, training_windows
 from mdrc_rl.trainers.windows import city_windows, held_out_fidelity, rescaled
 
 
@@ -119,6 +119,8 @@ class ReptileTrainer:
             scaling = balanced_scaling(self.windows)
         else:  # shared over the pooled source windows: the model's
             scaling = data_scaling(pooled_states, pooled_valid)
+        if config.scale is not None:  # one unit fixed in vehicles; the means stay the rule's
+            scaling = in_units(pooled_states, pooled_valid, scaling["mean"], config.scale)
         self.model = new_model(config, self.features, scaling)
         own = [data_scaling(w["states"], w["valid"]) for w in self.windows] if config.scaling == "per_city" else None
         self._clips = [s["sample_clip"] for s in own] if own else [scaling["sample_clip"]] * len(self.windows)
@@ -288,7 +290,8 @@ class ReptileTrainer:
         """What a saved meta-model records about its training."""
         return {
             "source": {"cities": list(self.cities), "data": list(self.config.data), "method": self.method,
-                       "scaling": self.config.scaling},
+                       "scaling": self.config.scaling, "scale": self.config.scale,
+                       "networks": [source_network(path) for path in self.config.data]},
             "config": dataclasses.asdict(self.config),
             "meta_epochs_trained": self.meta_epoch,
             "train_seconds": self.train_seconds,
