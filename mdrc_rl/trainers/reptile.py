@@ -69,7 +69,12 @@ from mdrc_rl.trainers.convergence import (
 )
 from mdrc_rl.trainers.denoiser_settings import new_model
 from mdrc_rl.trainers.fit import fit_steps, random_batches
-from mdrc_rl.trainers.recovery_trainer import in_units, balanced_scaling, data_scaling, training_windows
+from mdrc_rl.trainers.recovery_trainer import (
+    balanced_scaling,
+    data_scaling,
+    in_units,
+    training_windows,
+)
 from mdrc_rl.trainers.windows import city_windows, held_out_fidelity, rescaled
 
 
