@@ -120,6 +120,24 @@ def test_invalid_channels_are_left_out():
     assert "observed_agreement" not in summary  # no decider, nothing claimed
 
 
+def test_a_recovery_that_shrinks_has_a_gain_below_one():
+    from mdrc_rl.runs.fidelity import gain_and_spread, moment_sums
+
+    g = torch.Generator().manual_seed(0)
+    clean = torch.rand(50, 3, 12, 2, generator=g) * 5
+    valid = torch.ones(3, 12, dtype=torch.bool)
+    valid[0, :4] = False
+    shrunk = 0.3 * clean + 0.7 * clean.mean()
+    shrunk[:, 0, :4] = 99.0  # missing channels do not count
+    gain, spread = gain_and_spread(moment_sums(clean, shrunk, valid))
+    assert gain == pytest.approx([0.3, 0.3], abs=1e-4) and spread == pytest.approx([0.3, 0.3], abs=1e-4)
+    assert gain_and_spread(moment_sums(torch.ones(2, 3, 12, 2), clean[:2], valid)) == ([None, None], [None, None])
+    record = {"format": "mdrc_rl.record", "format_version": 1, "key": "0" * 64, "config": {},
+              "result": {**example_result("episode"), "observed_gain": [0.3, None], "observed_spread": [0.3, None]}}  # fmt: skip
+    assert record_problems("episode", record) == []
+    assert "observed_gain" in record_problems("episode", {**record, "result": {**record["result"], "observed_gain": [math.nan]}})[0]
+
+
 def test_shapes_that_disagree_are_refused():
     clean, valid = _states()
     with pytest.raises(ValueError, match="expected the same shape"):
@@ -154,6 +172,8 @@ def test_a_closed_loop_episode_records_its_controllers_agreement(grid2x2, contro
     assert 0.0 <= out["observed_agreement"][controller] < 1.0
     assert out["observed_agreement"] == out["received_agreement"]  # no defense: the controller saw what was received
     assert len(out["observed_pressure_bias"]) == 4 and len(out["observed_channel_bias"]) == 12
+    # noise of 3.5 on light traffic: what the controller reads spreads far more than the clean state
+    assert len(out["observed_gain"]) == 2 and all(s > 2.0 for s in out["observed_spread"])
     record = {"format": "mdrc_rl.record", "format_version": 1, "key": "0" * 64, "config": {}, "result": out}
     assert record_problems("episode", json.loads(json.dumps(record))) == []
 

@@ -20,6 +20,8 @@ from mdrc_rl.phases import phase_matrix
 from mdrc_rl.runs.fidelity import (
     ControlFidelity,
     action_on,
+    gain_and_spread,
+    moment_sums,
     policy_decider,
     rule_based_deciders,
     same_bits,
@@ -286,6 +288,8 @@ class Fidelity:
     + on the channels that phase serves and - on every other existing channel, over all features.
     Positive: the phase in force looks more loaded against the others than it is, which keeps a
     pressure controller on it (the phase-aware ``hold`` pattern at scale s delivers exactly s).
+    ``*_gain`` and ``*_spread`` (per feature, :func:`~mdrc_rl.runs.fidelity.gain_and_spread`): how
+    much of the clean state's variation reaches the controller, and the spread of what it reads.
     Reads ``observation`` (what the controller sees), ``observation_delivered`` or else
     ``observation_received`` (what the sensors delivered, before the sanity check and the
     recovery; the observation itself when there is no defense) and ``observation_clean``.
@@ -304,6 +308,7 @@ class Fidelity:
         self.phase_bias = {"observed": 0.0, "received": 0.0}
         self._served = phase_matrix(PHASES_8).bool()  # the phase bits are one-hot over the 8-phase order
         self._phase_seen = False
+        self.moments = {"observed": 0.0, "received": 0.0}  # per-feature sums of gain_and_spread
 
     def update(self, td) -> None:
         delivered = td.get(keys.OBSERVATION_DELIVERED, None)  # before a sanity check, if any
@@ -329,6 +334,7 @@ class Fidelity:
             self.sq[role] += float((err**2).sum())
             if sign is not None:
                 self.phase_bias[role] += float((err * sign).sum())
+            self.moments[role] = self.moments[role] + moment_sums(clean, value, td.get(keys.VALID))
         if self.control is not None:
             self.control.update(td, clean, {"observed": observed, "received": received})
         self.count += int(valid.sum())
@@ -351,6 +357,8 @@ class Fidelity:
             out[f"{role}_psnr"] = 10 * math.log10(self.peak**2 / mse) if mse > 0 and self.peak > 0 else float("inf")
             if self._phase_seen:
                 out[f"{role}_phase_bias"] = self.phase_bias[role] / n
+            if torch.is_tensor(self.moments[role]):
+                out[f"{role}_gain"], out[f"{role}_spread"] = gain_and_spread(self.moments[role])
         if self.masked_count:
             mse = self.masked_sq / self.masked_count
             out["masked_mae"], out["masked_rmse"] = self.masked_abs / self.masked_count, math.sqrt(mse)

@@ -262,6 +262,43 @@ def rule_based_deciders(matrix: torch.Tensor, available: torch.Tensor | None, fe
     return {name: policy_decider(module) for name, module in modules.items()}
 
 
+def moment_sums(clean: torch.Tensor, value: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Per feature (F, 6): count, sum of clean, of value, of clean^2, of value^2 and of value x clean over existing channels.
+
+    Summed over decisions, they give :func:`gain_and_spread`.
+    """
+    _check_same(clean, value)
+    mask = _expanded_valid(valid, clean).unsqueeze(-1).expand_as(clean).to(clean.dtype)
+    c, v = (clean * mask).flatten(0, -2), (value * mask).flatten(0, -2)
+    return torch.stack([mask.flatten(0, -2).sum(0), c.sum(0), v.sum(0), (c * c).sum(0), (v * v).sum(0), (v * c).sum(0)], dim=-1)
+
+
+def gain_and_spread(sums: torch.Tensor) -> tuple[list[float | None], list[float | None]]:
+    """Per feature, the gain cov(value, clean) / var(clean) and the spread std(value) / std(clean).
+
+    The gain is how much of a change of the true state reaches what the controller reads (1: all
+    of it; a recovery that shrinks towards its training data's typical state has gain < 1); the
+    spread above the gain is noise passed on. None where the clean feature does not vary.
+
+    Examples:
+        >>> clean = torch.arange(12.0).view(1, 12, 1)
+        >>> gain, spread = gain_and_spread(moment_sums(clean, 0.5 * clean + 3.0, torch.ones(1, 12, dtype=torch.bool)))
+        >>> round(gain[0], 3), round(spread[0], 3)
+        (0.5, 0.5)
+    """
+    gains, spreads = [], []
+    for n, sc, sv, scc, svv, svc in sums.double().tolist():
+        var_c = scc / n - (sc / n) ** 2 if n else 0.0
+        if var_c <= 1e-12:
+            gains.append(None), spreads.append(None)
+            continue
+        cov = svc / n - (sc / n) * (sv / n)
+        var_v = max(svv / n - (sv / n) ** 2, 0.0)
+        gains.append(cov / var_c)
+        spreads.append(math.sqrt(var_v / var_c))
+    return gains, spreads
+
+
 def _mean_or_none(total: float, count: float) -> float | None:
     return total / count if count else None
 

@@ -141,7 +141,8 @@ def _fidelity_fields(prefixes: tuple[str, ...]) -> dict[str, Check]:
     for prefix in (p for p in prefixes if p != "masked"):  # the control fidelity (runs/fidelity.py), measured for observed and received
         out |= {f"{prefix}_channel_bias": _biases, f"{prefix}_channel_bias_abs": _non_negative,
                 f"{prefix}_pressure_bias": _biases, f"{prefix}_pressure_bias_abs": _non_negative,
-                f"{prefix}_pressure_order": _share, f"{prefix}_agreement": _shares}  # fmt: skip
+                f"{prefix}_pressure_order": _share, f"{prefix}_agreement": _shares,
+                f"{prefix}_gain": _biases, f"{prefix}_spread": _biases}  # fmt: skip
     return out
 
 
