@@ -31,6 +31,8 @@ from mdrc_rl.scenarios.load import scenario_label
 CONTROLLER = "advanced_max_pressure"
 #: The target-trained model's epochs and the few-shot steps: those of ``mdrc meta-report``.
 TARGET_EPOCHS, FEWSHOT_STEPS = 90, 300
+#: The features the env observes by default, in the order of the records' per-feature lists.
+FEATURE_NAMES = ("pressure", "running")
 
 
 def controller_for(name: str, city: str, transfer_from: str | None):
@@ -92,6 +94,19 @@ def ratio(results: list[dict], clean: float | None) -> float | None:
     return statistics.fmean(float(r["att"]) for r in results) / clean if results and clean else None
 
 
+def gain_cell(results: list[dict]) -> str:
+    """Mean over seeds of each feature's gain / spread of what the controller read (records that carry them)."""
+    found = [r for r in results if r.get("observed_gain")]
+    if not found:
+        return "–"
+    cells = []
+    for f in range(len(found[0]["observed_gain"])):
+        gains = [r["observed_gain"][f] for r in found if r["observed_gain"][f] is not None]
+        spreads = [r["observed_spread"][f] for r in found if r["observed_spread"][f] is not None]
+        cells.append(f"{statistics.fmean(gains):.2f} / {statistics.fmean(spreads):.2f}" if gains else "–")
+    return ", ".join(cells)
+
+
 def plot_shots(path: Path, curves: dict, shots: list[int], base: str) -> None:
     """ATT / clean against K per network (K = 0: the base zero-shot), with the target-trained model and no defense."""
     import matplotlib
@@ -151,7 +166,7 @@ def main(argv=None) -> int:
         parser.error(f"--fewshot-from {args.fewshot_from!r} is not a label of --models {sorted(models)}")
     attacks = {spec: option_from_spec("attack", spec) for spec in args.attacks}
     run = not args.render_only
-    rows, summary, curves = [], [], {}
+    rows, summary, curves, gains = [], [], {}, []
     for city in map(city_spec, args.cities):
         label = scenario_label(city)
         controller = controller_for(args.controller, city, args.transfer_from)
@@ -164,15 +179,21 @@ def main(argv=None) -> int:
         clean_att = statistics.fmean(float(r["att"]) for r in clean) if len(clean) == len(args.seeds) else None
         rows.append([label, "clean", "–", att_cell(clean, None)])
         ratios = {"undefended": [], **{name: [] for name in defenses}}
+        gain_row = [label]
         for spec, attack in attacks.items():
             undefended = run_grid(store, [city], [controller], args.seeds, attacks=[attack], run=run, progress=run)
             rows.append([label, "undefended", spec, att_cell(undefended, clean_att)])
             ratios["undefended"].append(ratio(undefended, clean_att) if len(undefended) == len(args.seeds) else None)
+            if spec == args.attacks[0]:
+                gain_row.append(gain_cell(undefended))
             for name, defense in defenses.items():
                 defended = run_grid(store, [city], [controller], args.seeds, attacks=[attack], defenses=[defense],
                                     run=run, progress=run)  # fmt: skip
                 rows.append([label, name, spec, att_cell(defended, clean_att)])
                 ratios[name].append(ratio(defended, clean_att) if len(defended) == len(args.seeds) else None)
+                if spec == args.attacks[0]:
+                    gain_row.append(gain_cell(defended))
+        gains.append(gain_row)
         means = {name: (statistics.fmean(v) if v and None not in v else None) for name, v in ratios.items()}
         summary.append([label, *(f"{means[n]:.3f}" if means[n] is not None else "–" for n in means)])
         curves[label] = {"undefended": means["undefended"], "target": means.get("target oracle"),
@@ -190,6 +211,12 @@ def main(argv=None) -> int:
              f"episode ({FEWSHOT_STEPS} steps).", "",
              "## Mean ATT / clean over the attacks", "",
              *markdown_table(["network", *names], summary), "",
+             f"## Gain / spread of what the controller read under {args.attacks[0]} (per feature: "
+             f"{', '.join(FEATURE_NAMES)})", "",
+             "Gain: cov(read, clean) / var(clean), how much of the true state's variation reaches the controller; "
+             "spread: std(read) / std(clean). Mean over the seeds whose records carry them (episodes run since "
+             "these fields were added); `–`: none do.", "",
+             *markdown_table(["network", *names], gains), "",
              "## Every cell", "",
              *markdown_table(["network", "defense", "attack", "ATT"], rows), ""]  # fmt: skip
     text = "\n".join(lines)
