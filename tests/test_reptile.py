@@ -160,8 +160,9 @@ def test_meta_train_and_finetune_commands(sources, tmp_path):
     assert main(args) == 2  # a second run into the same folder needs --resume
     assert main([*args, "--resume", "meta_epochs=3"]) == 0 and read_recovery(path)["extra"]["meta_epochs_trained"] == 3
     out = tmp_path / "adapted.pt"
-    assert main(["finetune", "--model", str(path), "scenario.name=c", f"data={sources[2]}", "--samples", "12",
-                 "steps=3", "eval_seeds=[5]", "--out", str(out), "--quiet"]) == 0  # fmt: skip
+    with pytest.warns(UserWarning, match="few-shot on 12 decisions"):  # measured to hurt: the user is told
+        assert main(["finetune", "--model", str(path), "scenario.name=c", f"data={sources[2]}", "--samples", "12",
+                     "steps=3", "eval_seeds=[5]", "--out", str(out), "--quiet"]) == 0  # fmt: skip
     adapted = read_recovery(out)["extra"]
     assert adapted["few_shot"]["city"] == "c" and adapted["adapted_from"] == str(path)
     assert isinstance(MDRCDefense(load_recovery(out), noise_std=3.5), MDRCDefense)

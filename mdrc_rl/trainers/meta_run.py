@@ -11,6 +11,7 @@ the city's settings (collected when missing, as ``mdrc train-recovery`` does).
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -29,6 +30,9 @@ from mdrc_rl.trainers.reptile import ReptileConfig, ReptileTrainer
 
 #: What ``mdrc meta-train method=...`` trains with (same sources and settings; pooled spends Reptile's gradient steps).
 META_TRAINERS = {"reptile": ReptileTrainer, "pooled": PooledTrainer, "fomaml": FOMAMLTrainer}
+#: Below this many samples, few-shot adaptation made the defense worse than the zero-shot model on most networks
+#: measured, and worse than no defense on some (docs/results/cross_city_fewshot.md).
+FEW_SAMPLES = 100
 
 
 def is_data(spec) -> bool:
@@ -150,6 +154,11 @@ def finetune(cfg: DictConfig | Sequence[str]) -> dict:
     model = load_recovery(model_path)
     fields = {f.name for f in dataclasses.fields(FewShotConfig)}
     config = FewShotConfig(**{k: v for k, v in raw.items() if k in fields})
+    if config.samples < FEW_SAMPLES and config.steps > 0:
+        warnings.warn(f"few-shot on {config.samples} decisions (< {FEW_SAMPLES}): on the networks measured, adapting on "
+                      "this few made the defense worse than the model it starts from, and on some worse than no defense "
+                      "(docs/results/cross_city_fewshot.md); compare both in closed loop before deploying the adapted one",
+                      UserWarning, stacklevel=2)  # fmt: skip
     torch.set_num_threads(1)
     tuner = FewShotFinetuner(model, target, config)
     adapted = tuner.finetune()
