@@ -31,8 +31,6 @@ from mdrc_rl.scenarios.load import scenario_label
 CONTROLLER = "advanced_max_pressure"
 #: The target-trained model's epochs and the few-shot steps: those of ``mdrc meta-report``.
 TARGET_EPOCHS, FEWSHOT_STEPS = 90, 300
-#: The features the env observes by default, in the order of the records' per-feature lists.
-FEATURE_NAMES = ("pressure", "running")
 
 
 def controller_for(name: str, city: str, transfer_from: str | None):
@@ -166,7 +164,7 @@ def main(argv=None) -> int:
         parser.error(f"--fewshot-from {args.fewshot_from!r} is not a label of --models {sorted(models)}")
     attacks = {spec: option_from_spec("attack", spec) for spec in args.attacks}
     run = not args.render_only
-    rows, summary, curves, gains = [], [], {}, []
+    rows, summary, curves, gains, features = [], [], {}, [], None
     for city in map(city_spec, args.cities):
         label = scenario_label(city)
         controller = controller_for(args.controller, city, args.transfer_from)
@@ -176,6 +174,7 @@ def main(argv=None) -> int:
             if args.blind:
                 defenses[f"{name} blind"] = option_from_spec("defense", f"mdrc:model={model},noise_std=estimate")
         clean = run_grid(store, [city], [controller], args.seeds, attacks=[None], run=run, progress=run)
+        features = features or next((r["config"]["env"]["features"] for r in clean), None)  # the per-feature lists' order
         clean_att = statistics.fmean(float(r["att"]) for r in clean) if len(clean) == len(args.seeds) else None
         rows.append([label, "clean", "–", att_cell(clean, None)])
         ratios = {"undefended": [], **{name: [] for name in defenses}}
@@ -212,7 +211,7 @@ def main(argv=None) -> int:
              "## Mean ATT / clean over the attacks", "",
              *markdown_table(["network", *names], summary), "",
              f"## Gain / spread of what the controller read under {args.attacks[0]} (per feature: "
-             f"{', '.join(FEATURE_NAMES)})", "",
+             f"{', '.join(features or ['?'])})", "",
              "Gain: cov(read, clean) / var(clean), how much of the true state's variation reaches the controller; "
              "spread: std(read) / std(clean). Mean over the seeds whose records carry them (episodes run since "
              "these fields were added); `–`: none do.", "",

@@ -12,7 +12,8 @@ what is missing):
 3. ``mdrc meta-train --method pooled`` on every city whose MaxPressure probe episode arrived at
    least ``--min-arrived`` of its planned vehicles: a gridlocked source sets every city's units
    (``docs/results/cross_city.md``), at the budget of the second round (100 meta-epochs x 6 cities
-   x 50 steps; fewer cities per meta-epoch when fewer are kept), ``--resume`` when its run folder holds a checkpoint.
+   x 50 steps; fewer cities per meta-epoch when fewer are kept), always ``--resume`` (a fresh start where
+   no checkpoint is).
 
 ``OUT/pipeline.json`` records, per invocation, each step's command and wall seconds (atomically, after each
 step) and the cities left out.
@@ -103,12 +104,10 @@ def main(argv=None) -> int:
         raise SystemExit(f"{len(keep)} corpus cities delivered {args.min_arrived:.0%} of their vehicles under MaxPressure "
                          f"(left out: {drop}); pooled training needs two or more")  # fmt: skip
     run["left_out"] = drop
-    out_dir = next((o.split("=", 1)[1] for o in args.train if o.startswith("out_dir=")), "runs/meta")
-    run_dir = Path(out_dir) / args.name
-    resume = ["--resume"] if (run_dir / "training_state.pt").is_file() else []
+    # always --resume: it continues a killed run and starts afresh where no checkpoint is
     step("meta-train", ["meta-train", "--sources", *(str(buffers / c) for c in keep), "--name", args.name,
                         "--method", "pooled", *TRAIN, f"cities_per_step={min(CITIES_PER_STEP, len(keep))}", *args.train,
-                        *resume])  # fmt: skip
+                        "--resume"])  # fmt: skip
     print(json.dumps(log, indent=2))
     return 0
 

@@ -545,12 +545,13 @@ def _get(settings: Mapping, dotted: str):
     return settings
 
 
-def source_network(path: str | Path) -> dict:
+def source_network(path: str | Path, city: str | None = None) -> dict:
     """What a training source's road network is, for a model's provenance.
 
     The city, and for a city buffer its scenario (the files and their sha256, as the buffer
     recorded them); for a city of a generated corpus (``mdrc corpus``) also that corpus: its
-    folder, seed and the sha256 of its ``corpus.json``. A trajectory file gives its city only.
+    folder, seed and the sha256 of its ``corpus.json``. A trajectory file gives its city only
+    (``city`` when the caller has read the file already, else read from it).
     """
     import hashlib
     import json
@@ -559,8 +560,8 @@ def source_network(path: str | Path) -> dict:
 
     path = Path(path)
     if not (path / SETTINGS_FILE).is_file():
-        return {"city": str(load_training_data(path)["scenario"])}
-    settings = json.loads((path / SETTINGS_FILE).read_text())
+        return {"city": city if city is not None else str(load_training_data(path)["scenario"])}
+    settings = CityBuffer.open(path).settings
     out = {"city": settings["city"], "scenario": settings["scenario"]}
     name = Path(str(settings["scenario"].get("name", "")))
     manifest = name.parent.parent / MANIFEST

@@ -296,7 +296,7 @@ class ReptileTrainer:
         return {
             "source": {"cities": list(self.cities), "data": list(self.config.data), "method": self.method,
                        "scaling": self.config.scaling, "scale": self.config.scale,
-                       "networks": [source_network(path) for path in self.config.data]},
+                       "networks": [source_network(path, city) for path, city in zip(self.config.data, self.cities, strict=True)]},
             "config": dataclasses.asdict(self.config),
             "meta_epochs_trained": self.meta_epoch,
             "train_seconds": self.train_seconds,
