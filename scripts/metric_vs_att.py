@@ -253,6 +253,12 @@ def _with_control(cells):
     return {k: v for k, v in out.items() if v}
 
 
+def _defended(cells):
+    """The cells without their undefended member (cells left with fewer than 3 members drop out in the ranking)."""
+    out = {k: [(r, a) for r, a in v if r.get("defense", "none") != "none"] for k, v in cells.items()}
+    return {k: v for k, v in out.items() if v}
+
+
 def verdict(cells, title: str) -> str:
     """One line: the metrics in order of their mean within-cell Kendall tau on ``cells``."""
     rankings = sorted((r for r in (rank_against_att(cells, m) for m in METRICS) if r.cells), key=lambda r: -r.kendall)
@@ -283,6 +289,7 @@ def render(episode_c, replay_c, figure: Path, command: str) -> str:
         "Metrics in order of their mean within-cell Kendall tau (best first):",
         "",
         "- " + verdict(closed_new, "closed loop, episodes with the control fidelity"),
+        "- " + verdict(_defended(closed_new), "the same, defenses only (the undefended run left out)"),
         "- " + verdict(new, "replays computed with the control fidelity"),
         "",
         "Two caveats. The replay's decision agreement is open loop: the recording's phases are those of the",
@@ -313,6 +320,17 @@ def render(episode_c, replay_c, figure: Path, command: str) -> str:
         f"{sum(len(v) for v in closed_new.values())} episodes: `--closed-loop`), every metric on the same episodes:",
         "",
         *ranking_table(closed_new, "closed loop, with control fidelity"),
+        "",
+        "The same cells **without the undefended member**: which metric tells the better of two defenses",
+        "(what selecting a recovery model needs; with the undefended run in a cell, every error metric",
+        "ranks it last under noise, and the correlation partly measures that):",
+        "",
+        *ranking_table(_defended(closed_new), "closed loop, defenses only"),
+        "",
+        "Per attack, defenses only (mean within-cell Kendall tau, cells in brackets):",
+        "",
+        *split_table(_defended(closed_new), ["mae", "rmse", "pressure_bias", "1-agreement(own)", "|1-gain|",
+                                             "|log spread|"], _attack_of, "attack"),
         "",
         *cell_list(closed_new),
         "",

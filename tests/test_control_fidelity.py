@@ -215,6 +215,19 @@ def test_ranking_over_a_small_store(tmp_path):
         rank_against_att(cells, "nope")
 
 
+def test_gain_and_spread_rank_as_their_distance_from_passing_the_state_at_its_size():
+    from mdrc_rl.runs.metric_ranking import METRICS
+
+    gain, spread = METRICS["|1-gain|"][1], METRICS["|log spread|"][1]
+    assert gain({"observed_gain": [1.0, 1.0]}, "amp") == 0.0
+    assert gain({"observed_gain": [0.2, 1.4]}, "amp") == pytest.approx(0.6)  # shrinking and amplifying both count
+    assert spread({"observed_spread": [0.5, 2.0]}, "amp") == pytest.approx(math.log(2.0))  # half and double: equally far
+    assert spread({"observed_spread": [0.0, 1.0]}, "amp") is None  # a constant reading has no log spread: not measured
+    assert gain({"observed_mae": 1.0}, "amp") is None and gain({"observed_gain": [float("nan")]}, "amp") is None
+    cells = {CellKey("jinan_1", "amp", "gaussian"): [({"observed_gain": [g]}, att) for g, att in ((0.2, 130.0), (0.9, 110.0), (1.6, 120.0))]}
+    assert rank_against_att(cells, "|1-gain|").kendall == pytest.approx(1.0)
+
+
 def test_replay_cells_join_on_the_defense_and_average_the_seeds(tmp_path):
     store = ResultStore(tmp_path)
     episodes = [_episode(store, "jinan_1", "gaussian", d, s, att + s, 0.0, 1.0)
@@ -240,6 +253,8 @@ def test_the_script_writes_the_page_from_a_store(tmp_path):
     assert script.main(["--store", str(tmp_path / "store"), "--report", str(report), "--figure", str(figure)]) == 0
     page = report.read_text()
     assert "| mae | 2 | 6 | +1.00 | +1.00 | +1.00 | 100% |" in page
+    # Without the undefended member a cell keeps 2 defenses: too few to rank, so the defenses-only table is empty.
+    assert "| mae | 0 | 0 | – | – | – | – | – |" in page.split("without the undefended member")[1]
     assert figure.is_file()
 
 

@@ -23,7 +23,7 @@ def _net_sha(city: str) -> str:
     return hashlib.sha256(Path(load_scenario(spec).net_file).read_bytes()).hexdigest()
 
 
-@pytest.mark.parametrize("model", ["mdrc__cc_pooled_real.pt", "mdrc__cc_pooled_heavy7.pt"])
+@pytest.mark.parametrize("model", ["mdrc__cc_pooled_real.pt", "mdrc__cc_pooled_heavy7.pt", "mdrc__cc_p27_small.pt", "mdrc__cc_p27_large.pt"])
 def test_no_source_is_a_held_out_network(model):
     from mdrc_rl.diffusion.checkpoint import read_recovery
 

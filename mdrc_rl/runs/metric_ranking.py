@@ -55,6 +55,25 @@ def _disagreement(controller: str | None = None) -> Callable[[Mapping, str], flo
     return get
 
 
+def _per_feature(name: str, error: Callable[[float], float], positive: bool = False) -> Callable[[Mapping, str], float | None]:
+    """The mean over features of ``error(value)`` of a per-feature list field (``observed_gain``, ``observed_spread``).
+
+    A result without the field, or with a value that is not a finite number (and > 0 if
+    ``positive``), counts as not measured.
+    """
+
+    def get(result: Mapping, controller: str) -> float | None:
+        values = result.get(name)
+        if not isinstance(values, (list, tuple)) or not values:
+            return None
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and (v > 0 or not positive)
+                   for v in values):  # fmt: skip
+            return None
+        return statistics.fmean(error(float(v)) for v in values)
+
+    return get
+
+
 #: Metric name -> (what it is, the error it reads from a result given the cell's controller).
 METRICS: dict[str, tuple[str, Callable[[Mapping, str], float | None]]] = {
     "mae": ("MAE of what the controller saw", _field("observed_mae")),
@@ -67,6 +86,10 @@ METRICS: dict[str, tuple[str, Callable[[Mapping, str], float | None]]] = {
     "1-agreement(own)": ("share of the cell's controller's decisions unlike on the clean state", _disagreement()),
     "1-agreement(AMP)": ("the same for Advanced-MaxPressure", _disagreement("advanced_max_pressure")),
     "1-agreement(top1)": ("the same for the top phase by pressure", _disagreement("pressure_top1")),
+    "|1-gain|": ("|1 - cov(read, clean) / var(clean)|, mean over features: 0 when the true variation passes at its size",
+                 _per_feature("observed_gain", lambda v: abs(1.0 - v))),
+    "|log spread|": ("|log std(read) / std(clean)|, mean over features: 0 when what was read varies as much as the truth",
+                     _per_feature("observed_spread", lambda v: abs(math.log(v)), positive=True)),
 }
 
 
