@@ -10,6 +10,10 @@ Usage:
         --models pooled=docs/results/models/cross_city/mdrc__cc_pooled.pt jinan_2=jinan_2 \
         --attacks gaussian:scale=3.5 --seeds 0 1
     python scripts/cross_city_closed_loop.py ... --render-only --out docs/results/cross_city_closed_loop.md
+
+A model trained with ``scaling=per_city`` is named in ``--rescaled``: in each city it then runs
+rescaled from that city's ``--rescale-samples`` clean decisions of ``--data-seed`` (the few-shot
+samples, never an evaluation seed; its weights unchanged), an artefact of the model store.
 """
 
 from __future__ import annotations
@@ -69,8 +73,10 @@ def city_models(args, city: str, models: dict, model_store: ResultStore, run: bo
     from mdrc_rl.diffusion.checkpoint import recovery_path
     from mdrc_rl.studies.meta_models import few_shot_model, target_model
 
-    out = dict(models)
+    out = {name: model for name, model in models.items() if name not in args.rescaled}  # never the un-rescaled one
     try:
+        for name in args.rescaled:
+            out[name] = rescaled_spec(args, city, models[name], model_store, run)
         if args.target:
             out["target"] = str(target_model(model_store, city, args.data_seed, {"epochs": TARGET_EPOCHS}, run, run))
         if args.ks:
@@ -85,6 +91,18 @@ def city_models(args, city: str, models: dict, model_store: ResultStore, run: bo
             raise
         print(f"{scenario_label(city)}: {err}", file=sys.stderr)
     return out
+
+
+def rescaled_spec(args, city: str, spec: str, model_store: ResultStore, run: bool) -> str:
+    """``spec`` (``path[,defense options]``) with its model rescaled from ``city``'s clean few-shot samples."""
+    from types import SimpleNamespace
+
+    from mdrc_rl.studies.meta_data_report import rescaled_model
+
+    path, _, options = spec.partition(",")
+    cfg = SimpleNamespace(data_seed=args.data_seed, samples=args.rescale_samples, seeds=list(args.seeds), progress=run)
+    new = str(rescaled_model(model_store, Path(path), city, cfg, train=run))
+    return f"{new},{options}" if options else new
 
 
 def ratio(results: list[dict], clean: float | None) -> float | None:
@@ -146,7 +164,10 @@ def main(argv=None) -> int:
     parser.add_argument("--target", action="store_true", help="add each city's model trained on its own episode")
     parser.add_argument("--fewshot-from", default=None, help="the label of --models that --ks adapts")
     parser.add_argument("--ks", nargs="*", type=int, default=[], help="few-shot sample counts K")
-    parser.add_argument("--data-seed", type=int, default=100, help="the target episode of --target and --ks")
+    parser.add_argument("--data-seed", type=int, default=100, help="the target episode of --target, --ks and --rescaled")
+    parser.add_argument("--rescaled", nargs="*", default=[],
+                        help="labels of --models (scaling=per_city) to rescale in each city from its clean samples")
+    parser.add_argument("--rescale-samples", type=int, default=100, help="K clean decisions of --rescaled")
     parser.add_argument("--model-store", type=Path, default=Path("docs/results/models"))
     parser.add_argument("--plot", type=Path, default=None, help="ATT / clean against K (with --ks)")
     parser.add_argument("--store", type=Path, default=Path("docs/results/store"))
@@ -162,6 +183,14 @@ def main(argv=None) -> int:
     models = dict(m.split("=", 1) for m in args.models)
     if args.fewshot_from is not None and args.fewshot_from not in models:
         parser.error(f"--fewshot-from {args.fewshot_from!r} is not a label of --models {sorted(models)}")
+    unknown = sorted(set(args.rescaled) - set(models))
+    if unknown:
+        parser.error(f"--rescaled {unknown} are not labels of --models {sorted(models)}")
+    not_files = [name for name in args.rescaled if not models[name].partition(",")[0].endswith(".pt")]
+    if not_files:
+        parser.error(f"--rescaled {not_files} must name model files (.pt), not shipped names")
+    if args.rescale_samples < 1:
+        parser.error(f"--rescale-samples must be a positive count, got {args.rescale_samples}")
     attacks = {spec: option_from_spec("attack", spec) for spec in args.attacks}
     run = not args.render_only
     rows, summary, curves, gains, features = [], [], {}, [], None
@@ -207,7 +236,9 @@ def main(argv=None) -> int:
              f"{', '.join(map(str, args.seeds))}; ATT mean ± std over seeds (s), and / the clean ATT. MDRC with the "
              "oracle noise level unless marked blind. `target`: the network's own model (its clean episode of seed "
              f"{args.data_seed}, {TARGET_EPOCHS} epochs); `few-shot K`: the model named adapted on K decisions of that "
-             f"episode ({FEWSHOT_STEPS} steps).", "",
+             f"episode ({FEWSHOT_STEPS} steps)." + (f" Rescaled in each network from {args.rescale_samples} clean decisions "
+             f"of that episode (per-city scaling, weights zero-shot): {', '.join(args.rescaled)}." if args.rescaled else ""),
+             "",
              "## Mean ATT / clean over the attacks", "",
              *markdown_table(["network", *names], summary), "",
              f"## Gain / spread of what the controller read under {args.attacks[0]} (per feature: "

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 from pathlib import Path
 
 import pytest
 import torch
+from repo_scripts import load_script
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
@@ -246,9 +246,7 @@ def test_the_script_writes_the_page_from_a_store(tmp_path):
     for city in ("jinan_1", "cologne8"):
         for defense, att, mae in (("none", 300.0, 3.0), ("mdrc", 200.0, 1.0), ("kalman", 250.0, 2.0)):
             _episode(store, city, "gaussian", defense, 0, att, mae, 1.0 - mae / 10)
-    spec = importlib.util.spec_from_file_location("metric_vs_att", ROOT / "scripts/metric_vs_att.py")
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    script = load_script("metric_vs_att")
     report, figure = tmp_path / "page.md", tmp_path / "figures" / "f.png"
     assert script.main(["--store", str(tmp_path / "store"), "--report", str(report), "--figure", str(figure)]) == 0
     page = report.read_text()

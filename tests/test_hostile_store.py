@@ -205,11 +205,9 @@ def test_a_model_rewritten_with_its_old_mtime_gets_another_key(tmp_path):
 
 
 def test_store_provenance_lists_code_versions_commits_and_invalid_records(tmp_path, capsys):
-    import importlib.util
+    from repo_scripts import load_script
 
-    spec = importlib.util.spec_from_file_location("store_provenance", ROOT / "scripts/store_provenance.py")
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    script = load_script("store_provenance")
     store, path = _stored(tmp_path)
     _edit(path, lambda d: d.update(git_commit="abc123"))
     store.put("episode", {"seed": 5}, example_result("episode"), code_version=2)

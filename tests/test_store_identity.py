@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import hashlib
-import importlib.util
 import json
 import shutil
 from pathlib import Path
 
+from repo_scripts import load_script
 from test_store import small_checkpoint
 
 from mdrc_rl.runs.grid import defense_identity, episode_config
@@ -89,10 +89,7 @@ def test_committed_records_that_name_no_file_keep_their_key():
 
 
 def _migration():
-    spec = importlib.util.spec_from_file_location("migrate_store_keys", ROOT / "scripts" / "migrate_store_keys.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("migrate_store_keys")
 
 
 def _old_record(root: Path, kind: str, config: dict, result, label: str, **extra) -> Path:
