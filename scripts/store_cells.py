@@ -1,0 +1,187 @@
+"""ATT / clean of stored episodes, chosen by their config, without the files that made them.
+
+``scripts/cross_city_closed_loop.py --render-only`` rebuilds each cell's config, so it needs
+the city and model files (their sha256 are in the key). This page reads the episode records
+themselves: a defense is chosen by fields of its stored config (``model=...``, ``repaint_eta=...``,
+any of them), so a table can be rendered after the models and networks it ran on are gone.
+
+Usage:
+    python scripts/store_cells.py --scenarios corpus2000_000_grid corpus2000_001_spider \
+        --attacks gaussian_3.5 mask=sensor_failure_WE \
+        --defense jinan_2=model=jinan_2,repaint_eta=1.0 \
+        --seeds 0 1 --out docs/results/some_page.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import fnmatch
+import shlex
+import statistics
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+from mdrc_rl.io import write_text_atomic
+from mdrc_rl.runs.store import read_record
+from mdrc_rl.runs.tables import markdown_table
+
+UNDEFENDED = "undefended"
+
+
+def parse_labelled(text: str, what: str) -> tuple[str, str]:
+    """``label=value`` -> (label, value); a bare ``value`` is its own label.
+
+    Examples:
+        >>> parse_labelled("mask=sensor_failure_WE", "attack")
+        ('mask', 'sensor_failure_WE')
+        >>> parse_labelled("gaussian_3.5", "attack")
+        ('gaussian_3.5', 'gaussian_3.5')
+    """
+    label, sep, value = text.partition("=")
+    if not sep:
+        return text, text
+    if not label or not value:
+        raise ValueError(f"{what} {text!r}: expected LABEL=VALUE or VALUE")
+    return label, value
+
+
+def parse_defense(text: str) -> tuple[str, dict[str, str]]:
+    """``label=field=value,field=value`` -> (label, {field: value}), the fields a stored defense config must have.
+
+    Examples:
+        >>> parse_defense("shared=model=runs/keep/a.pt,repaint_eta=0.0")
+        ('shared', {'model': 'runs/keep/a.pt', 'repaint_eta': '0.0'})
+    """
+    label, sep, rest = text.partition("=")
+    fields = {}
+    for part in rest.split(",") if sep else []:
+        key, eq, value = part.partition("=")
+        if not eq or not key:
+            raise ValueError(f"--defense {text!r}: each field is FIELD=VALUE, got {part!r}")
+        fields[key] = value
+    if not label or not fields:
+        raise ValueError(f"--defense {text!r}: expected LABEL=FIELD=VALUE[,FIELD=VALUE...]")
+    return label, fields
+
+
+def matches(defense: dict, fields: dict[str, str]) -> bool:
+    """Whether a stored defense config has every field at the value given (as text; ``*`` and ``?`` are wildcards).
+
+    Examples:
+        >>> matches({"name": "mdrc", "model": "jinan_2", "repaint_eta": 1.0}, {"model": "jinan_2", "repaint_eta": "1.0"})
+        True
+        >>> matches({"name": "mdrc", "model": "jinan_2"}, {"model": "jinan_2", "repaint_eta": "1.0"})
+        False
+        >>> matches({"model": "runs/models/rescaled100__m__city_a.pt"}, {"model": "runs/models/rescaled100__m__*"})
+        True
+    """
+    return all(key in defense and fnmatch.fnmatchcase(str(defense[key]), value) for key, value in fields.items())
+
+
+def collect(store: Path, scenarios: list[str], controller: str, attacks: dict[str, str], defenses: dict[str, dict],
+            seeds: list[int]) -> dict[tuple[str, str, str], dict[int, float]]:  # fmt: skip
+    """(scenario, attack label, defense label) -> {seed: ATT} of the matching episode records.
+
+    The clean cell is (scenario, "clean", UNDEFENDED). A record two defenses both match, or two
+    records one defense matches for the same cell and seed, are refused: the fields given would
+    not say which run a number belongs to.
+    """
+    wanted_attacks = {value: label for label, value in attacks.items()}
+    cells: dict[tuple[str, str, str], dict[int, float]] = defaultdict(dict)
+    for scenario in scenarios:
+        for path in sorted((store / "episode").glob(f"{scenario}__{controller}__*.json")):
+            record = read_record(path, "episode")
+            if record is None:
+                continue
+            result, config = record["result"], record["config"]
+            if result.get("scenario") != scenario or int(result["seed"]) not in seeds:
+                continue
+            attack = result.get("attack", "none")
+            attack_label = "clean" if attack == "none" else wanted_attacks.get(attack)
+            if attack_label is None:
+                continue
+            defense = config.get("defense")
+            if not defense or defense.get("name") == "none":
+                labels = [UNDEFENDED]
+            else:
+                labels = [label for label, fields in defenses.items() if matches(defense, fields)]
+            if len(labels) > 1:
+                raise ValueError(f"{path}: matched by defenses {labels}; give fields that tell them apart")
+            if labels and (attack_label != "clean" or labels == [UNDEFENDED]):
+                cell, seed = cells[(scenario, attack_label, labels[0])], int(result["seed"])
+                if seed in cell:
+                    raise ValueError(f"{path}: a second record of {labels[0]!r} for {scenario} {attack_label} seed {seed} "
+                                     f"(defense {defense}); give fields that pick one")  # fmt: skip
+                cell[seed] = float(result["att"])
+    return cells
+
+
+def render(cells, scenarios: list[str], attacks: list[str], defenses: list[str], seeds: list[int], command: str,
+           title: str = "Stored episodes: ATT / clean") -> str:
+    """The page: mean ATT/clean over the attacks per network and defense, then every cell."""
+    columns = [UNDEFENDED, *defenses]
+    lines = [
+        f"# {title}",
+        "",
+        f"Made by: `{command}` (episode records of the store; a cell is the mean over the seeds it has).",
+        "",
+        "## Mean ATT / clean over the attacks (a network missing any cell of a column shows –)",
+        "",
+    ]
+    summary, detail = [], []
+    for scenario in scenarios:
+        clean_atts = list(cells.get((scenario, "clean", UNDEFENDED), {}).values())
+        clean = statistics.fmean(clean_atts) if clean_atts else None
+        row = [scenario]
+        for defense in columns:
+            ratios = []
+            for attack in attacks:
+                atts = [cells.get((scenario, attack, defense), {}).get(s) for s in seeds]
+                atts = [a for a in atts if a is not None]
+                if atts and clean:
+                    ratios.append(statistics.fmean(atts) / clean)
+                    spread = statistics.stdev(atts) if len(atts) > 1 else 0.0
+                    detail.append([scenario, attack, defense, f"{statistics.fmean(atts):.1f} ± {spread:.1f}",
+                                   f"{statistics.fmean(atts) / clean:.3f}", str(len(atts))])  # fmt: skip
+            row.append(f"{statistics.fmean(ratios):.3f}" if clean and len(ratios) == len(attacks) else "–")
+        summary.append(row)
+    lines += markdown_table(["network", *columns], summary)
+    lines += ["", "## Every cell (ATT mean ± std over seeds)", ""]
+    lines += markdown_table(["network", "attack", "defense", "ATT (s)", "/ clean", "seeds"], detail)
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--store", type=Path, default=Path("docs/results/store"))
+    parser.add_argument("--scenarios", nargs="+", required=True, help="scenario labels as the records name them")
+    parser.add_argument("--controller", default="advanced_max_pressure")
+    parser.add_argument("--attacks", nargs="+", required=True, help="LABEL=ATTACK or ATTACK, as the records name it")
+    parser.add_argument("--defense", nargs="+", required=True, help="LABEL=FIELD=VALUE[,FIELD=VALUE...]")
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--out", type=Path, help="write the page here (else print it)")
+    parser.add_argument("--title", default="Stored episodes: ATT / clean", help="the page's heading")
+    args = parser.parse_args(argv)
+    try:
+        attacks = dict(parse_labelled(a, "--attacks") for a in args.attacks)
+        defenses = dict(parse_defense(d) for d in args.defense)
+    except ValueError as err:
+        parser.error(str(err))
+    if UNDEFENDED in defenses:
+        parser.error(f"{UNDEFENDED!r} is the records without a defense; name the defenses otherwise")
+    if not (args.store / "episode").is_dir():
+        parser.error(f"{args.store} has no episode records (expected {args.store / 'episode'})")
+    cells = collect(args.store, args.scenarios, args.controller, attacks, defenses, args.seeds)
+    command = "python scripts/store_cells.py " + shlex.join(argv if argv is not None else sys.argv[1:])
+    page = render(cells, args.scenarios, list(attacks), list(defenses), args.seeds, command, args.title)
+    if args.out:
+        write_text_atomic(args.out, page)
+        print(f"wrote {args.out}")
+    else:
+        print(page, end="")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
