@@ -2,8 +2,9 @@
 
 ``scripts/cross_city_closed_loop.py --render-only`` rebuilds each cell's config, so it needs
 the city and model files (their sha256 are in the key). This page reads the episode records
-themselves: a defense is chosen by fields of its stored config (``model=...``, ``repaint_eta=...``,
-any of them), so a table can be rendered after the models and networks it ran on are gone.
+themselves (``mdrc_rl.runs.stored_cells``): a defense is chosen by fields of its stored config
+(``model=...``, ``repaint_eta=...``, any of them; wildcards), so a table can be rendered after
+the models and networks it ran on are gone.
 
 Usage:
     python scripts/store_cells.py --scenarios corpus2000_000_grid corpus2000_001_spider \
@@ -15,18 +16,14 @@ Usage:
 from __future__ import annotations
 
 import argparse
-import fnmatch
 import shlex
 import statistics
 import sys
-from collections import defaultdict
 from pathlib import Path
 
 from mdrc_rl.io import write_text_atomic
-from mdrc_rl.runs.store import read_record
+from mdrc_rl.runs.stored_cells import CLEAN, UNDEFENDED, collect, parse_defense
 from mdrc_rl.runs.tables import markdown_table
-
-UNDEFENDED = "undefended"
 
 
 def parse_labelled(text: str, what: str) -> tuple[str, str]:
@@ -46,77 +43,6 @@ def parse_labelled(text: str, what: str) -> tuple[str, str]:
     return label, value
 
 
-def parse_defense(text: str) -> tuple[str, dict[str, str]]:
-    """``label=field=value,field=value`` -> (label, {field: value}), the fields a stored defense config must have.
-
-    Examples:
-        >>> parse_defense("shared=model=runs/keep/a.pt,repaint_eta=0.0")
-        ('shared', {'model': 'runs/keep/a.pt', 'repaint_eta': '0.0'})
-    """
-    label, sep, rest = text.partition("=")
-    fields = {}
-    for part in rest.split(",") if sep else []:
-        key, eq, value = part.partition("=")
-        if not eq or not key:
-            raise ValueError(f"--defense {text!r}: each field is FIELD=VALUE, got {part!r}")
-        fields[key] = value
-    if not label or not fields:
-        raise ValueError(f"--defense {text!r}: expected LABEL=FIELD=VALUE[,FIELD=VALUE...]")
-    return label, fields
-
-
-def matches(defense: dict, fields: dict[str, str]) -> bool:
-    """Whether a stored defense config has every field at the value given (as text; ``*`` and ``?`` are wildcards).
-
-    Examples:
-        >>> matches({"name": "mdrc", "model": "jinan_2", "repaint_eta": 1.0}, {"model": "jinan_2", "repaint_eta": "1.0"})
-        True
-        >>> matches({"name": "mdrc", "model": "jinan_2"}, {"model": "jinan_2", "repaint_eta": "1.0"})
-        False
-        >>> matches({"model": "runs/models/rescaled100__m__city_a.pt"}, {"model": "runs/models/rescaled100__m__*"})
-        True
-    """
-    return all(key in defense and fnmatch.fnmatchcase(str(defense[key]), value) for key, value in fields.items())
-
-
-def collect(store: Path, scenarios: list[str], controller: str, attacks: dict[str, str], defenses: dict[str, dict],
-            seeds: list[int]) -> dict[tuple[str, str, str], dict[int, float]]:  # fmt: skip
-    """(scenario, attack label, defense label) -> {seed: ATT} of the matching episode records.
-
-    The clean cell is (scenario, "clean", UNDEFENDED). A record two defenses both match, or two
-    records one defense matches for the same cell and seed, are refused: the fields given would
-    not say which run a number belongs to.
-    """
-    wanted_attacks = {value: label for label, value in attacks.items()}
-    cells: dict[tuple[str, str, str], dict[int, float]] = defaultdict(dict)
-    for scenario in scenarios:
-        for path in sorted((store / "episode").glob(f"{scenario}__{controller}__*.json")):
-            record = read_record(path, "episode")
-            if record is None:
-                continue
-            result, config = record["result"], record["config"]
-            if result.get("scenario") != scenario or int(result["seed"]) not in seeds:
-                continue
-            attack = result.get("attack", "none")
-            attack_label = "clean" if attack == "none" else wanted_attacks.get(attack)
-            if attack_label is None:
-                continue
-            defense = config.get("defense")
-            if not defense or defense.get("name") == "none":
-                labels = [UNDEFENDED]
-            else:
-                labels = [label for label, fields in defenses.items() if matches(defense, fields)]
-            if len(labels) > 1:
-                raise ValueError(f"{path}: matched by defenses {labels}; give fields that tell them apart")
-            if labels and (attack_label != "clean" or labels == [UNDEFENDED]):
-                cell, seed = cells[(scenario, attack_label, labels[0])], int(result["seed"])
-                if seed in cell:
-                    raise ValueError(f"{path}: a second record of {labels[0]!r} for {scenario} {attack_label} seed {seed} "
-                                     f"(defense {defense}); give fields that pick one")  # fmt: skip
-                cell[seed] = float(result["att"])
-    return cells
-
-
 def render(cells, scenarios: list[str], attacks: list[str], defenses: list[str], seeds: list[int], command: str,
            title: str = "Stored episodes: ATT / clean") -> str:
     """The page: mean ATT/clean over the attacks per network and defense, then every cell."""
@@ -131,7 +57,7 @@ def render(cells, scenarios: list[str], attacks: list[str], defenses: list[str],
     ]
     summary, detail = [], []
     for scenario in scenarios:
-        clean_atts = list(cells.get((scenario, "clean", UNDEFENDED), {}).values())
+        clean_atts = list(cells.get((scenario, CLEAN, UNDEFENDED), {}).values())
         clean = statistics.fmean(clean_atts) if clean_atts else None
         row = [scenario]
         for defense in columns:

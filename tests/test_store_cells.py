@@ -1,4 +1,4 @@
-"""scripts/store_cells.py: a table from the committed episode records, without their model or network files."""
+"""mdrc_rl.runs.stored_cells and scripts/store_cells.py: a table from the committed episode records, without their model or network files."""
 
 from __future__ import annotations
 
@@ -6,6 +6,8 @@ from pathlib import Path
 
 import pytest
 from repo_scripts import load_script
+
+from mdrc_rl.runs import stored_cells
 
 STORE = Path(__file__).resolve().parents[1] / "docs" / "results" / "store"
 GRID = "corpus2000_000_grid"
@@ -33,13 +35,13 @@ def test_a_selection_that_matches_two_runs_is_refused(script):
     loose = "jinan_2=model=jinan_2,steps=4,repaint_eta=1.0,resamples=2"
     cells = {"g": "gaussian_3.5"}
     with pytest.raises(ValueError, match="second record"):
-        script.collect(STORE, [GRID], "advanced_max_pressure", cells, dict([script.parse_defense(loose)]), [0, 1])
+        stored_cells.collect(STORE, [GRID], "advanced_max_pressure", cells, dict([stored_cells.parse_defense(loose)]), [0, 1])
 
 
 @pytest.mark.parametrize("bad", ["jinan_2", "jinan_2=model", "=model=x", "a=model=x,steps"])
 def test_bad_defense_specs_say_what_is_expected(script, bad):
     with pytest.raises(ValueError, match="FIELD=VALUE"):
-        script.parse_defense(bad)
+        stored_cells.parse_defense(bad)
 
 
 def test_undefended_is_not_a_defense_label(script, capsys):
