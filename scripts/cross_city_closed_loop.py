@@ -80,12 +80,12 @@ def city_models(args, city: str, models: dict, model_store: ResultStore, run: bo
         if args.target:
             out["target"] = str(target_model(model_store, city, args.data_seed, {"epochs": TARGET_EPOCHS}, run, run))
         if args.ks:
-            base = models[args.fewshot_from]
+            base, _, options = models[args.fewshot_from].partition(",")  # the adapted model runs with the base's options
             base = str(base if base.endswith(".pt") else recovery_path(base))
             for k in args.ks:
                 shot = {"samples": int(k), "steps": FEWSHOT_STEPS, "eval_seeds": list(args.seeds)}
-                out[f"{args.fewshot_from} few-shot {k}"] = str(few_shot_model(model_store, base, city, args.data_seed, shot,
-                                                                               run, run))  # fmt: skip
+                adapted = str(few_shot_model(model_store, base, city, args.data_seed, shot, run, run))
+                out[f"{args.fewshot_from} few-shot {k}"] = f"{adapted},{options}" if options else adapted
     except ValueError as err:  # render-only and a model not trained yet
         if run:
             raise

@@ -44,3 +44,23 @@ def test_rescaled_spec_keeps_the_defense_options_and_renders_without_the_artefac
     page = (tmp_path / "page.md").read_text()
     assert "Rescaled in each network from 100 clean decisions" in page and ": pc." in page
     assert "| pc oracle" not in page  # left out, never run or shown un-rescaled
+
+
+def test_a_few_shot_model_is_adapted_from_the_base_file_and_runs_with_its_options(tmp_path, monkeypatch):
+    import argparse
+
+    from mdrc_rl.studies import meta_models
+
+    script = _script()
+    bases = []
+
+    def adapted(store, base, city, data_seed, shot, train, collect):
+        bases.append(base)
+        return tmp_path / f"adapted_{shot['samples']}.pt"
+
+    monkeypatch.setattr(meta_models, "few_shot_model", adapted)
+    args = argparse.Namespace(rescaled=[], target=False, ks=[50], fewshot_from="cc", data_seed=100, seeds=[0])
+    models = {"cc": "some/model.pt,repaint_eta=0.0,resamples=1"}
+    out = script.city_models(args, "jinan_1", models, None, run=True)
+    assert bases == ["some/model.pt"]  # the file, not the spec
+    assert out["cc few-shot 50"] == f"{tmp_path / 'adapted_50.pt'},repaint_eta=0.0,resamples=1"
