@@ -49,6 +49,12 @@ AGENT_DONE = (AGENTS, "done")
 AGENT_TERMINATED = (AGENTS, "terminated")
 AGENT_TRUNCATED = (AGENTS, "truncated")
 
+#: Road flows (``road_flows=True``), a group with a leading dimension R (roads of the controlled
+#: intersections, ``mdrc_rl.envs.flows``): per interval ``entered``, ``left``, ``departed``,
+#: ``arrived``, ``teleported_in``, ``teleported_out``, the vehicles ``on`` each road at the
+#: decision, and the static ``upstream``, ``downstream`` and ``approach``; int64 (R,) each.
+ROADS = "roads"
+
 DONE = "done"
 TERMINATED = "terminated"
 TRUNCATED = "truncated"

@@ -11,22 +11,33 @@ from __future__ import annotations
 import torch
 from torchrl.data import Binary, Categorical, Composite, Unbounded
 
+from mdrc_rl import keys
 from mdrc_rl.layout import MAX_PHASES, N_CHANNELS
 
 
-def signal_specs(n_agents: int, n_features: int, n_phases: int) -> dict[str, Composite]:
-    """Observation, action, reward and done specs for N intersections and F features."""
+def signal_specs(n_agents: int, n_features: int, n_phases: int, n_roads: int | None = None) -> dict[str, Composite]:
+    """Observation, action, reward and done specs for N intersections and F features.
+
+    ``n_roads``: the env counts road flows (``road_flows=True``): a ``"roads"`` group of R roads.
+    """
     n = n_agents
-    return {
-        "observation": Composite(
-            agents=Composite(
-                observation=Unbounded((n, N_CHANNELS, n_features), dtype=torch.float32),
-                phase=Binary(n=MAX_PHASES, shape=(n, MAX_PHASES), dtype=torch.float32),
-                valid=Binary(n=N_CHANNELS, shape=(n, N_CHANNELS), dtype=torch.bool),
-                shape=(n,),
-            ),
-            sim_time=Unbounded((), dtype=torch.int64),
+    observation = Composite(
+        agents=Composite(
+            observation=Unbounded((n, N_CHANNELS, n_features), dtype=torch.float32),
+            phase=Binary(n=MAX_PHASES, shape=(n, MAX_PHASES), dtype=torch.float32),
+            valid=Binary(n=N_CHANNELS, shape=(n, N_CHANNELS), dtype=torch.bool),
+            shape=(n,),
         ),
+        sim_time=Unbounded((), dtype=torch.int64),
+    )
+    if n_roads is not None:
+        from mdrc_rl.envs.flows import COUNTS, RELATIONS
+
+        observation[keys.ROADS] = Composite(
+            {name: Unbounded((n_roads,), dtype=torch.int64) for name in ("on", *COUNTS, *RELATIONS)}, shape=(n_roads,)
+        )
+    return {
+        "observation": observation,
         "action": Composite(
             agents=Composite(action=Categorical(n_phases, shape=(n,), dtype=torch.int64), shape=(n,))
         ),
@@ -39,9 +50,9 @@ def signal_specs(n_agents: int, n_features: int, n_phases: int) -> dict[str, Com
     }
 
 
-def assign_specs(env, n_agents: int, n_features: int, n_phases: int) -> None:
+def assign_specs(env, n_agents: int, n_features: int, n_phases: int, n_roads: int | None = None) -> None:
     """Set ``env``'s four specs (call from ``_make_spec``)."""
-    specs = signal_specs(n_agents, n_features, n_phases)
+    specs = signal_specs(n_agents, n_features, n_phases, n_roads)
     env.observation_spec = specs["observation"]
     env.action_spec = specs["action"]
     env.reward_spec = specs["reward"]

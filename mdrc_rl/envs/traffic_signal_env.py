@@ -26,6 +26,7 @@ from torchrl.envs import EnvBase
 from mdrc_rl import keys
 from mdrc_rl.configs.groups import REWARDS, UNMAPPABLE
 from mdrc_rl.envs.features import DEFAULT_FEATURES, MovementSensors, check_features
+from mdrc_rl.envs.flows import RoadFlowSensors
 from mdrc_rl.envs.metrics import EMERGENCY_CLASS, EpisodeMetrics
 from mdrc_rl.envs.simulation import SumoSimulation
 from mdrc_rl.envs.specs import assign_specs
@@ -72,6 +73,10 @@ class TrafficSignalEnv(EnvBase):
             on the network's own program, listed in ``unmapped_signals``.
         cache_dir: Where converted scenarios are built.
         sumo_options: Extra SUMO command-line options.
+        road_flows: Also count, each decision interval, the vehicles crossing both ends of
+            every road of the controlled intersections (the ``"roads"`` group, see
+            :mod:`mdrc_rl.envs.flows`): what a deployment's stop-bar and entry loops read.
+            Off by default: it reads every road each simulated second.
         device: Torch device of the output tensors.
 
     Examples:
@@ -101,6 +106,7 @@ class TrafficSignalEnv(EnvBase):
         unmappable: str = "error",
         cache_dir=None,
         sumo_options: Sequence[str] = (),
+        road_flows: bool = False,
         device: str | torch.device = "cpu",
     ) -> None:
         self.features = check_features(features)
@@ -134,6 +140,9 @@ class TrafficSignalEnv(EnvBase):
         self.reward_scale = float(reward_scale)
         self.time_to_teleport = float(time_to_teleport)
         self.sumo_options = tuple(sumo_options)
+        if not isinstance(road_flows, bool):
+            raise TypeError(f"road_flows must be True or False, got {road_flows!r}")
+        self._road_flows = road_flows
         self._seed = int(seed)
         self._planned = scenario.planned_departures()
         self._emergency = {v for v, _, c in self._planned if c == EMERGENCY_CLASS}
@@ -222,6 +231,7 @@ class TrafficSignalEnv(EnvBase):
         self.positions = torch.tensor(np.array([np.mean(e, axis=0) for e in ends]), dtype=torch.float32)
         self.n_agents = len(topologies)
         self.sensors = MovementSensors(topologies, self.features, lane_lengths, edge_lanes)
+        self.flows = RoadFlowSensors(topologies) if self._road_flows else None
         self.valid = torch.tensor(np.stack([t.valid for t in topologies]), dtype=torch.bool)
         self._green = [[t.green_state(p) for p in self.phase_names] for t in topologies]
         self._incoming_edges = tuple(sorted({lane.rsplit("_", 1)[0] for lane in self.sensors.in_lanes}))
@@ -290,7 +300,8 @@ class TrafficSignalEnv(EnvBase):
         return relation
 
     def _make_spec(self) -> None:
-        assign_specs(self, self.n_agents, len(self.features), len(self.phase_names))
+        assign_specs(self, self.n_agents, len(self.features), len(self.phase_names),
+                     n_roads=None if self.flows is None else self.flows.n_roads)  # fmt: skip
 
     def _set_seed(self, seed: int | None) -> None:
         # SUMO draws its randomness from --seed; it takes effect at the next reset.
@@ -318,6 +329,8 @@ class TrafficSignalEnv(EnvBase):
             for i, tls in enumerate(self.tls_ids):
                 sumo.trafficlight.setRedYellowGreenState(tls, self._green[i][0])
             values = self.sensors.read(sumo)
+            if self.flows is not None:
+                self.flows.start(sumo)
         except self._sim.errors as err:
             raise self._sim.guard(err, "reset") from err
         return self._observation(values, reward=None)
@@ -361,11 +374,14 @@ class TrafficSignalEnv(EnvBase):
         simulation = sumo.simulation
         for _ in range(int(seconds)):
             sumo.simulationStep()
+            departed, arrived = simulation.getDepartedIDList(), simulation.getArrivedIDList()
+            if self.flows is not None:
+                self.flows.observe(sumo, departed, arrived)
             # SUMO stamps a step's departures and arrivals with the time the step began.
             self.metrics.record_step(
                 simulation.getTime() - 1.0,
-                simulation.getDepartedIDList(),
-                simulation.getArrivedIDList(),
+                departed,
+                arrived,
                 halting=sum(map(edge.getLastStepHaltingNumber, self._all_edges)),
                 on_incoming=sum(map(edge.getLastStepVehicleNumber, self._incoming_edges)),
                 teleports=simulation.getStartingTeleportNumber(),
@@ -425,6 +441,10 @@ class TrafficSignalEnv(EnvBase):
             batch_size=(),
             device=self.device,
         )
+        if self.flows is not None:
+            roads = {**self.flows.read(), **self.flows.relations()}
+            out[keys.ROADS] = TensorDict({k: torch.as_tensor(v) for k, v in roads.items()},
+                                         batch_size=(self.flows.n_roads,), device=self.device)  # fmt: skip
         return out
 
     # ------------------------------------------------------------------ results

@@ -1,0 +1,123 @@
+"""Vehicle flows at both ends of every road of the controlled intersections: the conservation sensors.
+
+A road is a SUMO edge that feeds a controlled intersection's approach or that one of its
+movements feeds. Two detectors sit on every road, as a deployment has them: an **entry**
+(exit/advance) loop at its upstream end and a **stop-bar** loop at its downstream end. Over
+each decision interval they count
+
+- ``entered``: vehicles that came onto the road across its upstream end (from the junction
+  before it);
+- ``left``: vehicles that left it across its downstream end (into the junction after it);
+
+and at the decision the road holds ``on`` vehicles. What no loop sees is counted apart, so
+that every term of the balance is known here and a deployment's blind spots can be measured:
+``departed`` (inserted on the road: a parking place or a border source), ``arrived`` (ended
+its trip on it), ``teleported_in`` / ``teleported_out`` (SUMO's jam teleports). Over any
+interval, exactly::
+
+    on(t1) - on(t0) = entered - left + departed - arrived + teleported_in - teleported_out
+
+The loops are emulated from SUMO's vehicle lists each simulated second (a vehicle counts where
+it first appears on, or disappears from, the road), so they count without error; a real loop's
+miss rate is not modelled. The road relations (``upstream``, ``downstream``, ``approach``) say
+which intersection is at either end: ``-1`` where none is controlled (a border road, or one
+reached through an unsignalized junction), the roads a conservation check cannot close.
+
+Examples:
+    >>> from mdrc_rl.envs.traffic_signal_env import TrafficSignalEnv
+    >>> env = TrafficSignalEnv("grid2x2", episode_seconds=60, road_flows=True)
+    >>> td = env.rollout(2, break_when_any_done=False)
+    >>> roads = td["next", "roads"]
+    >>> gone = roads["left"] + roads["arrived"] + roads["teleported_out"]
+    >>> came = roads["entered"] + roads["departed"] + roads["teleported_in"]
+    >>> bool((roads["on"][1] - roads["on"][0] == came[1] - gone[1]).all())
+    True
+    >>> env.close()
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+
+import numpy as np
+
+from mdrc_rl.envs.topology import MovementTopology
+
+#: The per-interval counts of every road, in this order (the ``"roads"`` group's entries besides ``on``).
+COUNTS = ("entered", "left", "departed", "arrived", "teleported_in", "teleported_out")
+#: The static relations of every road: the controlled intersection at each end (-1: none) and the approach.
+RELATIONS = ("upstream", "downstream", "approach")
+
+
+class RoadFlowSensors:
+    """Counts, per simulated second, the vehicles crossing each end of every road.
+
+    Args:
+        topologies: One :class:`MovementTopology` per controlled intersection, in env order.
+
+    Attributes:
+        edges: The roads' SUMO edge ids, sorted.
+        upstream: (R,) int64, the intersection whose movements feed the road, -1 if none.
+        downstream: (R,) int64, the intersection the road is an approach of, -1 if none.
+        approach: (R,) int64, that approach (0-3: W, E, N, S), -1 if none.
+    """
+
+    def __init__(self, topologies: Sequence[MovementTopology]) -> None:
+        up: dict[str, int] = {}
+        down: dict[str, tuple[int, int]] = {}
+        for i, topo in enumerate(topologies):
+            for c, lanes in enumerate(topo.channel_in_lanes):
+                for edge in {lane.rsplit("_", 1)[0] for lane in lanes}:  # a SUMO lane id is <edge>_<index>
+                    down[edge] = (i, c // 3)
+            for edges in topo.channel_out_edges:
+                for edge in edges:
+                    up[edge] = i
+        self.edges = tuple(sorted(set(up) | set(down)))
+        self.upstream = np.array([up.get(e, -1) for e in self.edges], dtype=np.int64)
+        self.downstream = np.array([down.get(e, (-1, -1))[0] for e in self.edges], dtype=np.int64)
+        self.approach = np.array([down.get(e, (-1, -1))[1] for e in self.edges], dtype=np.int64)
+        self._on: list[set[str]] = [set() for _ in self.edges]
+        self._counts = np.zeros((len(COUNTS), len(self.edges)), dtype=np.int64)
+
+    @property
+    def n_roads(self) -> int:
+        return len(self.edges)
+
+    def start(self, sumo) -> None:
+        """Take the vehicles on every road now as the start of the first interval; counts at zero."""
+        self._on = [set(sumo.edge.getLastStepVehicleIDs(e)) for e in self.edges]
+        self._counts[:] = 0
+
+    def observe(self, sumo, departed: Iterable[str], arrived: Iterable[str]) -> None:
+        """After one ``simulationStep``: classify every vehicle that came onto or left each road.
+
+        Args:
+            sumo: The libsumo module.
+            departed: The step's departed vehicles (``simulation.getDepartedIDList()``).
+            arrived: The step's arrived vehicles (``simulation.getArrivedIDList()``).
+        """
+        simulation = sumo.simulation
+        departed, arrived = set(departed), set(arrived)
+        tp_out = set(simulation.getStartingTeleportIDList())
+        tp_in = set(simulation.getEndingTeleportIDList())
+        counts = self._counts
+        for r, edge in enumerate(self.edges):
+            now = set(sumo.edge.getLastStepVehicleIDs(edge))
+            before = self._on[r]
+            if now != before:
+                for vid in now - before:
+                    counts[2 if vid in departed else 4 if vid in tp_in else 0, r] += 1
+                for vid in before - now:
+                    counts[3 if vid in arrived else 5 if vid in tp_out else 1, r] += 1
+                self._on[r] = now
+
+    def read(self) -> dict[str, np.ndarray]:
+        """The interval's counts and the vehicles on each road now, (R,) each; starts the next interval."""
+        out = {name: self._counts[k].copy() for k, name in enumerate(COUNTS)}
+        out["on"] = np.array([len(s) for s in self._on], dtype=np.int64)
+        self._counts[:] = 0
+        return out
+
+    def relations(self) -> dict[str, np.ndarray]:
+        """The static road relations, (R,) int64 each (copies)."""
+        return {"upstream": self.upstream.copy(), "downstream": self.downstream.copy(), "approach": self.approach.copy()}
