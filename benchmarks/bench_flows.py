@@ -14,6 +14,7 @@ Usage:
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import time
 
@@ -70,7 +71,9 @@ def page(result: dict) -> str:
         "per run; runs alternate with and without flows.",
         "",
         f"- Wall time per episode: {result['wall_flows']:.1f} s with road flows, {result['wall_plain']:.1f} s without: "
-        f"**{result['ratio']:.2f}x** ({result['roads']} roads read every simulated second).",
+        f"**{result['ratio']:.2f}x** ({result['roads']} roads read every simulated second). Load average at the start / "
+        f"end: {result['load'][0]:.1f} / {result['load'][1]:.1f} on {result['cores']} cores (a ratio measured above about "
+        "one job per core is not the cost).",
         f"- The simulation is unchanged: ATT {result['att_flows']:.2f} s with, {result['att_plain']:.2f} s without.",
         "",
         "| road | roads | entered (entry loop) | left (stop-bar loop) | departed on it | arrived on it | teleported in / out | "
@@ -95,6 +98,7 @@ def main(argv=None) -> int:
     if args.repeats < 1:
         parser.error("--repeats must be >= 1")
     walls = {True: [], False: []}
+    load_start = os.getloadavg()[0]
     for _ in range(args.repeats):
         for flows in (True, False):
             wall, metrics, roads = run(args.scenario, flows, args.seed)
@@ -108,7 +112,7 @@ def main(argv=None) -> int:
         "machine": f"{platform.machine()}, {platform.processor() or 'cpu'}", "torch": torch.__version__,
         "wall_flows": min(walls[True]), "wall_plain": min(walls[False]), "ratio": min(walls[True]) / min(walls[False]),
         "roads": int(flows_roads["on"].shape[1]), "att_flows": flows_metrics["att"], "att_plain": plain_metrics["att"],
-        "kinds": road_kinds(flows_roads),
+        "kinds": road_kinds(flows_roads), "load": [load_start, os.getloadavg()[0]], "cores": os.cpu_count(),
     }  # fmt: skip
     print(page(result))
     if args.out:
