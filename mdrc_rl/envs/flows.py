@@ -17,7 +17,7 @@ interval, exactly::
 
     on(t1) - on(t0) = entered - left + departed - arrived + teleported_in - teleported_out
 
-The loops are emulated from SUMO's vehicle lists each simulated second (a vehicle counts where
+The loops are emulated from SUMO's vehicle lists each simulated second (one subscription) (a vehicle counts where
 it first appears on, or disappears from, the road), so they count without error; a real loop's
 miss rate is not modelled. The road relations (``upstream``, ``downstream``, ``approach``) say
 which intersection is at either end: ``-1`` where none is controlled (a border road, or one
@@ -77,6 +77,7 @@ class RoadFlowSensors:
         self.downstream = np.array([down.get(e, (-1, -1))[0] for e in self.edges], dtype=np.int64)
         self.approach = np.array([down.get(e, (-1, -1))[1] for e in self.edges], dtype=np.int64)
         self._on: list[set[str]] = [set() for _ in self.edges]
+        self._last: list[tuple[str, ...]] = [() for _ in self.edges]
         self._counts = np.zeros((len(COUNTS), len(self.edges)), dtype=np.int64)
 
     @property
@@ -84,8 +85,16 @@ class RoadFlowSensors:
         return len(self.edges)
 
     def start(self, sumo) -> None:
-        """Take the vehicles on every road now as the start of the first interval; counts at zero."""
-        self._on = [set(sumo.edge.getLastStepVehicleIDs(e)) for e in self.edges]
+        """Subscribe to every road's vehicle list and take the vehicles on it now as the start; counts at zero.
+
+        A subscription delivers all roads' lists in one call per step (``observe``); SUMO drops
+        it when the simulation restarts, so every episode subscribes again.
+        """
+        self._list = sumo.constants.LAST_STEP_VEHICLE_ID_LIST
+        for edge in self.edges:
+            sumo.edge.subscribe(edge, [self._list])
+        self._last = [tuple(sumo.edge.getLastStepVehicleIDs(e)) for e in self.edges]
+        self._on = [set(ids) for ids in self._last]
         self._counts[:] = 0
 
     def observe(self, sumo, departed: Iterable[str], arrived: Iterable[str]) -> None:
@@ -101,8 +110,14 @@ class RoadFlowSensors:
         tp_out = set(simulation.getStartingTeleportIDList())
         tp_in = set(simulation.getEndingTeleportIDList())
         counts = self._counts
+        lists = sumo.edge.getAllSubscriptionResults()
+        last = self._last
         for r, edge in enumerate(self.edges):
-            now = set(sumo.edge.getLastStepVehicleIDs(edge))
+            ids = lists[edge][self._list]
+            if ids == last[r]:  # the same vehicles in the same order: nothing came or went
+                continue
+            last[r] = ids
+            now = set(ids)
             before = self._on[r]
             if now != before:
                 for vid in now - before:
