@@ -24,6 +24,7 @@ import torch
 from mdrc_rl import keys
 from mdrc_rl.controllers import make_controller
 from mdrc_rl.envs import TrafficSignalEnv
+from mdrc_rl.envs.flows import COUNTS
 from mdrc_rl.io import write_json_atomic, write_text_atomic
 
 
@@ -51,7 +52,7 @@ def road_kinds(roads: dict) -> dict[str, dict]:
              "out (none downstream)": down < 0}  # fmt: skip
     out = {}
     for name, sel in kinds.items():
-        tot = {k: int(roads[k][:, sel].sum()) for k in ("entered", "left", "departed", "arrived", "teleported_in", "teleported_out")}
+        tot = {k: int(roads[k][:, sel].sum()) for k in COUNTS}
         came = tot["entered"] + tot["departed"] + tot["teleported_in"]
         gone = tot["left"] + tot["arrived"] + tot["teleported_out"]
         unseen = roads["departed"][:, sel] + roads["teleported_in"][:, sel] - roads["arrived"][:, sel] - roads["teleported_out"][:, sel]

@@ -27,7 +27,7 @@ from pathlib import Path
 from mdrc_rl.diffusion.checkpoint import read_recovery, shipped_recovery
 from mdrc_rl.io import torch_save_atomic
 from mdrc_rl.runs.store import file_sha256
-from mdrc_rl.runs.stored_cells import collect, mean_ratio, parse_defense
+from mdrc_rl.runs.stored_cells import UNDEFENDED, collect, mean_ratio, parse_defense
 
 #: The cross-city study's test networks (``docs/results/cross_city.md``), never trained on.
 TEST_NETWORKS = ("corpus1000_000_grid", "corpus1000_001_spider", "corpus1000_002_rand", "cologne8", "grid4x4",
@@ -62,7 +62,7 @@ def held_out_results(store: Path, model: str) -> dict:
     cells = collect(store, list(TEST_NETWORKS), "advanced_max_pressure", ATTACKS, defenses, list(SEEDS))
     out = {}
     for network in TEST_NETWORKS:
-        row = {label: mean_ratio(cells, network, list(ATTACKS), label, SEEDS) for label in ("undefended", "model", "jinan_2")}
+        row = {label: mean_ratio(cells, network, list(ATTACKS), label, SEEDS) for label in (UNDEFENDED, "model", "jinan_2")}
         if None in row.values():
             raise ValueError(f"{store} lacks a held-out cell of {network} ({row}); run the test contest first")
         out[network] = {k: round(v, 4) for k, v in row.items()}

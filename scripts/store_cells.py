@@ -22,7 +22,7 @@ import sys
 from pathlib import Path
 
 from mdrc_rl.io import write_text_atomic
-from mdrc_rl.runs.stored_cells import CLEAN, UNDEFENDED, collect, parse_defense
+from mdrc_rl.runs.stored_cells import CLEAN, UNDEFENDED, collect, mean_ratio, parse_defense
 from mdrc_rl.runs.tables import markdown_table
 
 
@@ -61,16 +61,15 @@ def render(cells, scenarios: list[str], attacks: list[str], defenses: list[str],
         clean = statistics.fmean(clean_atts) if clean_atts else None
         row = [scenario]
         for defense in columns:
-            ratios = []
             for attack in attacks:
                 atts = [cells.get((scenario, attack, defense), {}).get(s) for s in seeds]
                 atts = [a for a in atts if a is not None]
                 if atts and clean:
-                    ratios.append(statistics.fmean(atts) / clean)
                     spread = statistics.stdev(atts) if len(atts) > 1 else 0.0
                     detail.append([scenario, attack, defense, f"{statistics.fmean(atts):.1f} ± {spread:.1f}",
                                    f"{statistics.fmean(atts) / clean:.3f}", str(len(atts))])  # fmt: skip
-            row.append(f"{statistics.fmean(ratios):.3f}" if clean and len(ratios) == len(attacks) else "–")
+            mean = mean_ratio(cells, scenario, attacks, defense, seeds)
+            row.append("–" if mean is None else f"{mean:.3f}")
         summary.append(row)
     lines += markdown_table(["network", *columns], summary)
     lines += ["", "## Every cell (ATT mean ± std over seeds)", ""]

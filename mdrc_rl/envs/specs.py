@@ -12,6 +12,7 @@ import torch
 from torchrl.data import Binary, Categorical, Composite, Unbounded
 
 from mdrc_rl import keys
+from mdrc_rl.envs.flows import COUNTS, RELATIONS
 from mdrc_rl.layout import MAX_PHASES, N_CHANNELS
 
 
@@ -31,8 +32,6 @@ def signal_specs(n_agents: int, n_features: int, n_phases: int, n_roads: int | N
         sim_time=Unbounded((), dtype=torch.int64),
     )
     if n_roads is not None:
-        from mdrc_rl.envs.flows import COUNTS, RELATIONS
-
         observation[keys.ROADS] = Composite(
             {name: Unbounded((n_roads,), dtype=torch.int64) for name in ("on", *COUNTS, *RELATIONS)}, shape=(n_roads,)
         )
