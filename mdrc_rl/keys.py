@@ -54,6 +54,18 @@ AGENT_TRUNCATED = (AGENTS, "truncated")
 #: ``arrived``, ``teleported_in``, ``teleported_out``, the vehicles ``on`` each road at the
 #: decision, and the static ``upstream``, ``downstream`` and ``approach``; int64 (R,) each.
 ROADS = "roads"
+#: The entries of :data:`ROADS` the defense's conservation stages read (``mdrc_rl.transforms.conservation``).
+ROAD_ENTERED = (ROADS, "entered")
+ROAD_LEFT = (ROADS, "left")
+ROAD_ARRIVED = (ROADS, "arrived")
+ROAD_UPSTREAM = (ROADS, "upstream")
+ROAD_DOWNSTREAM = (ROADS, "downstream")
+ROAD_APPROACH = (ROADS, "approach")
+#: The vehicles on each approach by the loops' balance, float (N, 4) (W, E, N, S): NaN where an
+#: approach has a road without an upstream loop (a border road). Written by ``RoadAnchor``.
+ROAD_COUNT = (AGENTS, "road_count")
+#: Of those, how many have been on the road for at least the anchor's ``age``, float (N, 4).
+ROAD_COUNT_OLD = (AGENTS, "road_count_old")
 
 DONE = "done"
 TERMINATED = "terminated"

@@ -511,6 +511,10 @@ class MDRCConfig:
     delivered (the l-inf budget defended against); 0: off."""
     warm_start: str = "received"
     """The history at an episode's first decision: received (copies of the first observation) or empty."""
+    conservation: float = 0.0
+    """Hardening: read the loops at both ends of every road (the env counts road flows): an approach reading 0
+    while its loops count busy traffic is inpainted, and the recovered vehicles of each approach are cut to the
+    loops' count plus this tolerance (vehicles); roads without an upstream loop are left alone; 0: off."""
     sampler: str = "ddim"
     """ddim (strided, the paper's) or ddpm (ancestral, every step: the slow sampler of the ablation)."""
     start_step: Any = None

@@ -101,6 +101,8 @@ def run_episode(
     controller_cfg = {"name": controller} if isinstance(controller, str) else dict(controller)
     controller = controller_cfg["name"]
     features = episode_features(controller, env_cfg.pop("features", DEFAULT_FEATURES))
+    if defense_cfg.get("conservation"):  # the defense reads the loops at both ends of every road
+        env_cfg["road_flows"] = True
     base_env = TrafficSignalEnv(scenario, seed=seed, features=features, **env_cfg)
     env = base_env
     try:
@@ -187,6 +189,8 @@ def run_episode(
             out["inconsistent"] = stats["inconsistent"]
         if getattr(recovery, "trust_radius", 0.0):
             out["trust_clamped"] = stats["trust_clamped"]
+        if getattr(recovery, "conservation", 0.0):
+            out.update({k: stats[k] for k in ("silent_busy", "conservation_cut", "loop_tamper")})
     if changed is not None and changed.total:
         out["decisions_changed"] = changed.changed / changed.total
     return out
@@ -237,6 +241,8 @@ def defense_label(cfg: dict) -> str:
         label += f"_whole{float(cfg['consistency_share']):g}"
     if cfg.get("trust_radius"):
         label += f"_trust{float(cfg['trust_radius']):g}"
+    if cfg.get("conservation"):
+        label += f"_conserve{float(cfg['conservation']):g}"
     if cfg.get("eta"):
         label += f"_eta{float(cfg['eta']):g}"
     if int(cfg.get("ensemble", 1)) > 1:

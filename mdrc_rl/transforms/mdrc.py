@@ -4,14 +4,19 @@ The chain, in the order a decision passes it:
 
 1. :class:`~mdrc_rl.transforms.history.RecoveryHistory`: the recovered history the decision
    is conditioned on (FIFO, or the warm start);
-2. :class:`~mdrc_rl.transforms.trust.StuckZeroCheck` (``stuck_zero > 0``) and
+2. :class:`~mdrc_rl.transforms.conservation.RoadAnchor` and
+   :class:`~mdrc_rl.transforms.conservation.SilentApproachCheck` (``conservation > 0``: the
+   loops' vehicle counts, and an approach silent while they say it is busy),
+   :class:`~mdrc_rl.transforms.trust.StuckZeroCheck` (``stuck_zero > 0``) and
    :class:`~mdrc_rl.transforms.trust.ConsistencyCheck` (``consistency > 0``): what to trust,
    written to the sensor mask;
 3. :class:`~mdrc_rl.transforms.MDRCRecovery`: the diffusion recovery itself (DDIM denoising,
    RePaint of untrusted channels);
 4. :class:`~mdrc_rl.transforms.trust.TrustBox` (``trust_radius > 0``): the projection onto the
    box around what working sensors delivered;
-5. :class:`~mdrc_rl.transforms.history.RecordRecovered`: what the controller gets enters the
+5. :class:`~mdrc_rl.transforms.conservation.ConservationBox` (``conservation > 0``): the
+   projection onto what the loops allow each approach to hold;
+6. :class:`~mdrc_rl.transforms.history.RecordRecovered`: what the controller gets enters the
    history.
 
 It is a TorchRL ``Compose``: ``defense[i]`` is a stage, and the ``defense=mdrc`` config
@@ -24,6 +29,7 @@ Examples:
     >>> from torchrl.envs import TransformedEnv
     >>> from mdrc_rl.diffusion import ConditionalDenoiser
     >>> from mdrc_rl.diffusion.recovery import DiffusionRecovery
+from mdrc_rl.transforms.conservation import ConservationBox, RoadAnchor, SilentApproachCheck
     >>> from mdrc_rl.testing import MockSignalEnv
     >>> model = DiffusionRecovery(ConditionalDenoiser(n_features=2, hidden_dim=16), ("pressure", "running"))
     >>> defense = MDRCDefense(model, noise_std=1.0, trust_radius=2.0, warm_start="empty")
@@ -42,6 +48,7 @@ from tensordict import TensorDictBase
 from torchrl.envs import Compose
 
 from mdrc_rl.diffusion.recovery import DiffusionRecovery
+from mdrc_rl.transforms.conservation import ConservationBox, RoadAnchor, SilentApproachCheck
 from mdrc_rl.transforms.history import WARM_STARTS, RecoveryHistory
 from mdrc_rl.transforms.recovery import MDRCRecovery
 from mdrc_rl.transforms.state_transform import StateTransform, state_and_next
@@ -51,7 +58,8 @@ from mdrc_rl.transforms.trust import INCONSISTENT, ConsistencyCheck, StuckZeroCh
 _RECOVERY_OPTIONS = ("model", "mode", "noise_std", "steps", "repaint_steps", "resamples", "eta", "repaint_eta", "ensemble",
                      "when", "quiet", "noise_window", "bound", "sampler", "start_step", "generator")  # fmt: skip
 #: Every count a stage keeps, in one dict (0 for a stage the chain does not have).
-_STATS = ("intersection_decisions", "denoised", "capped", "stuck_zero", "inconsistent", "trust_clamped")
+_STATS = ("intersection_decisions", "denoised", "capped", "stuck_zero", "inconsistent", "trust_clamped", "silent_busy",
+          "conservation_cut", "loop_tamper")  # fmt: skip
 
 
 def _off_or_positive(name: str, value) -> float:
@@ -80,6 +88,10 @@ class MDRCDefense(Compose):
         trust_radius: Every channel a working sensor delivered is recovered to within this
             distance (sensor units, per element) of its reading. 0: off.
         warm_start: ``received`` (H copies of the first observation) or ``empty`` (zeros).
+        conservation: Read the env's road flows (``road_flows=True``): an approach reading 0
+            everywhere while its loops count busy traffic is inpainted, and the recovered
+            vehicles of each approach are cut to the loops' count plus this many (the loops'
+            error allowed). 0: off.
         **recovery: The options of :class:`MDRCRecovery` (``noise_std``, ``steps``, ``seed``, ...).
 
     Raises:
@@ -89,7 +101,8 @@ class MDRCDefense(Compose):
 
     def __init__(self, model: DiffusionRecovery, *, stuck_zero: float = 0.0, consistency: float = 0.0,
                  inconsistent: str = "boxed", consistency_share: float = 0.0, trust_radius: float = 0.0,
-                 warm_start: str = "received", **recovery) -> None:  # fmt: skip
+                 warm_start: str = "received", conservation: float = 0.0, **recovery) -> None:  # fmt: skip
+        conservation = _off_or_positive("conservation", conservation)
         stuck_zero, consistency = _off_or_positive("stuck_zero", stuck_zero), _off_or_positive("consistency", consistency)
         trust_radius = _off_or_positive("trust_radius", trust_radius)
         if inconsistent not in INCONSISTENT:
@@ -102,6 +115,8 @@ class MDRCDefense(Compose):
         core = MDRCRecovery(model, **recovery)
         history = RecoveryHistory(model.history, warm_start, features=tuple(model.features))
         stages: list[StateTransform] = [history]
+        if conservation:
+            stages += [RoadAnchor(), SilentApproachCheck()]
         if stuck_zero:
             stages.append(StuckZeroCheck(stuck_zero))
         if consistency:
@@ -111,6 +126,8 @@ class MDRCDefense(Compose):
         stages.append(core)
         if trust_radius:
             stages.append(TrustBox(trust_radius))
+        if conservation:
+            stages.append(ConservationBox(tuple(model.features), conservation))
         stages.append(history.recorder())
         super().__init__(*stages)
         self.inconsistent, self.consistency_share = inconsistent, float(share)
@@ -152,6 +169,16 @@ class MDRCDefense(Compose):
     def trust_radius(self) -> float:
         stage = self._stage(TrustBox)
         return 0.0 if stage is None else stage.radius
+
+    @property
+    def conservation(self) -> float:
+        stage = self._stage(ConservationBox)
+        return 0.0 if stage is None else stage.tolerance
+
+    @property
+    def needs_road_flows(self) -> bool:
+        """Whether the env must count road flows (``road_flows=True``) for this defense."""
+        return bool(self.conservation)
 
     @property
     def warm_start(self) -> str:
@@ -217,6 +244,7 @@ class MDRCDefense(Compose):
         extra += "" if not self.consistency_share else f", consistency_share={self.consistency_share}"
         extra += "" if not self.trust_radius else f", trust_radius={self.trust_radius}"
         extra += "" if self.warm_start == "received" else f", warm_start={self.warm_start!r}"
+        extra += "" if not self.conservation else f", conservation={self.conservation}"
         extra += "" if core.sampler == "ddim" else f", sampler={core.sampler!r}"
         extra += "" if core.start_step is None else f", start_step={core.start_step}"
         return f"MDRCDefense(mode={core.mode!r}, noise_std={core.noise_std}, steps={core.steps}, when={core.when!r}{blind}{extra})"

@@ -65,6 +65,7 @@ from mdrc_rl.transforms.attacks.registry import register_attack
 #: defense in the policy, its stored history.
 _POLICY_INPUTS = (
     keys.OBSERVATION, keys.PHASE, keys.VALID, keys.SIM_TIME, keys.SENSOR_MASK, keys.RECOVERY_HISTORY,
+    keys.ROADS,  # the loops' counts, for a defense that reads them (conservation)
 )  # fmt: skip
 
 
