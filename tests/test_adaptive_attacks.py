@@ -439,3 +439,23 @@ def test_bad_types_and_features_out_of_range():
         HistoryPoisoningAttack(1.0, defense="mdrc")
     with pytest.raises(ValueError, match="feature index 2 out of range"):
         ConstantBiasAttack(1.0, features=[2])(busy_state(4))
+
+
+def test_sparse_pgd_touches_at_most_k_elements_per_intersection_and_stays_under_the_blind_estimate():
+    """``pgd:sparse=k``: inside the l-inf budget, at most k of each intersection's 24 elements changed per decision,
+    so the blind noise estimate (a median of the changes) barely moves and blind MDRC denoises less of it."""
+    env = MockSignalEnv()
+    defense = MDRCDefense(tiny_model(), noise_std=None, quiet=1.5, noise_window=2, steps=2)
+    attack = WhiteBoxPGDAttack(max_pressure(env), 2.0, defense=defense, steps=3, sparse=5, seed=0)
+    rollout = TransformedEnv(MockSignalEnv(), Compose(attack, defense)).rollout(6)
+    delta = rollout[keys.OBSERVATION_RECEIVED] - rollout[keys.OBSERVATION_CLEAN]
+    assert delta.abs().max() <= 2.0 + 1e-5
+    changed = (delta != 0).flatten(-2).sum(-1)  # (T, N)
+    assert changed.max() <= 5 and changed.sum() > 0
+    dense = MDRCDefense(tiny_model(), noise_std=None, quiet=1.5, noise_window=2, steps=2)
+    TransformedEnv(MockSignalEnv(), Compose(WhiteBoxPGDAttack(max_pressure(env), 2.0, defense=dense, steps=3, seed=0),
+                                            dense)).rollout(6)  # fmt: skip
+    assert defense.stats["denoised"] < dense.stats["denoised"] / 1.5  # the same attack dense is seen more (mock: 11 vs 20)
+    assert attack_label({"name": "pgd", "sparse": 5}) == "pgd_4.0_s20_k5"
+    with pytest.raises(ValueError, match="sparse"):
+        WhiteBoxPGDAttack(max_pressure(env), 2.0, sparse=-1)

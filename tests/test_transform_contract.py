@@ -66,7 +66,7 @@ def toy_mdrc() -> MDRCDefense:
 
 
 def max_pressure() -> TensorDictModule:
-    env = MockSignalEnv()
+    env = mock_env()
     return TensorDictModule(
         MaxPressure(env.phase_matrix, 0, env.phase_available),
         in_keys=[keys.OBSERVATION],
@@ -86,6 +86,11 @@ class LinearQNet(nn.Module):
         return self.linear(observation.flatten(-2))
 
 
+def mock_env(**kwargs) -> MockSignalEnv:
+    """The mock env with its road flows (the conservation stages read them; every other transform ignores them)."""
+    return MockSignalEnv(road_flows=True, **kwargs)
+
+
 #: One builder per concrete transform (and per mode that keeps other state).
 CASES = {
     "gaussian": lambda: GaussianNoiseAttack(3.5, seed=0),
@@ -101,6 +106,8 @@ CASES = {
     "mdrc": lambda: MDRCDefense(tiny_model(), noise_std=1.0, steps=2, repaint_steps=4, resamples=1),
     "mdrc_hardened": lambda: MDRCDefense(tiny_model(), noise_std=None, steps=2, repaint_steps=2, resamples=1, quiet=0.5,
                                           consistency=2.0, trust_radius=4.0, warm_start="empty", stuck_zero=1.0),  # fmt: skip
+    "mdrc_conservation": lambda: MDRCDefense(tiny_model(), noise_std=None, steps=2, repaint_steps=2, resamples=1, quiet=0.5,
+                                              trust_radius=4.0, warm_start="empty", conservation=2.0),  # fmt: skip
     # RobustLight / DMBP / MDRC-DDPM as the defense factory builds them (DDPM, fixed depth, repeated copies)
     "robustlight": lambda: MDRCDefense(tiny_model(), noise_std=1.0, sampler="ddpm", start_step=3, ensemble=3,
                                         repaint_steps=100, resamples=1),  # fmt: skip
@@ -125,7 +132,7 @@ CASES = {
                                                         steps=2, seed=0),  # fmt: skip
 }
 #: Those with per-episode state (a reset clears it, a step advances it).
-STATEFUL = ("intersection_failure", "mdrc", "mdrc_fewer_features", "mdrc_hardened", "robustlight", "dmbp", "last_value", "kalman", "interp", "history_drift",
+STATEFUL = ("intersection_failure", "mdrc", "mdrc_fewer_features", "mdrc_hardened", "mdrc_conservation", "robustlight", "dmbp", "last_value", "kalman", "interp", "history_drift",
             "history_lookahead")  # zero_fill keeps no state: it is held to the stateless contract
 #: Stateful attacks: their state is an attack's, not a recovery's.
 STATEFUL_ATTACKS = ("intersection_failure", "history_drift", "history_lookahead")
@@ -163,7 +170,7 @@ def feed(env) -> TensorDict:
 
 def state_batch() -> TensorDict:
     """Four transitions of the clean mock env, with their ``next``."""
-    return MockSignalEnv(seed=3).rollout(4)
+    return mock_env(seed=3).rollout(4)
 
 
 # ------------------------------------------------------------------ TorchRL's contract
@@ -183,7 +190,7 @@ def test_alone_and_in_compose_without_env(name):
 @pytest.mark.parametrize("name", CASES)
 def test_in_an_env_reset_and_step(name):
     transform = CASES[name]()
-    env = TransformedEnv(MockSignalEnv(), transform)
+    env = TransformedEnv(mock_env(), transform)
     check_env_specs(env)
     for td in (env.reset(), feed(env)):  # applied on reset and on every step
         for key in transform.out_keys:
@@ -194,15 +201,15 @@ def test_in_an_env_reset_and_step(name):
 
 @pytest.mark.parametrize("name", CASES)
 def test_in_compose_inside_an_env(name):
-    env = TransformedEnv(MockSignalEnv(), Compose(SensorFailureAttack(("W",)), CASES[name]()))
+    env = TransformedEnv(mock_env(), Compose(SensorFailureAttack(("W",)), CASES[name]()))
     check_env_specs(env)
     assert env.rollout(3)[keys.SENSOR_FAILED][:, 1:, :3].all()  # the upstream failure is kept
 
 
 @pytest.mark.parametrize("name", CASES)
 def test_in_serial_envs(name):
-    outside = TransformedEnv(SerialEnv(2, MockSignalEnv), CASES[name]())
-    inside = SerialEnv(2, lambda: TransformedEnv(MockSignalEnv(), CASES[name]()))
+    outside = TransformedEnv(SerialEnv(2, mock_env), CASES[name]())
+    inside = SerialEnv(2, lambda: TransformedEnv(mock_env(), CASES[name]()))
     for env in (outside, inside):
         try:
             check_env_specs(env)
@@ -231,8 +238,8 @@ def test_declared_keys_are_ours_and_read_only_keys_keep_their_specs(name):
     transform = CASES[name]()
     assert keys.OBSERVATION in transform.in_keys
     assert set(transform.in_keys) | set(transform.out_keys) <= ALL_KEYS
-    base = MockSignalEnv()
-    env = TransformedEnv(MockSignalEnv(), transform)
+    base = mock_env()
+    env = TransformedEnv(mock_env(), transform)
     for key in set(transform.in_keys) - set(transform.out_keys):
         if key in base.observation_spec.keys(True, True):
             assert env.observation_spec[key] == base.observation_spec[key], key
@@ -241,7 +248,7 @@ def test_declared_keys_are_ours_and_read_only_keys_keep_their_specs(name):
 @pytest.mark.parametrize("name", CASES)
 def test_one_input_check_for_every_transform(name):
     transform = CASES[name]()
-    td = MockSignalEnv().reset()
+    td = mock_env().reset()
     with pytest.raises(KeyError, match="observation"):
         transform(td.exclude(keys.OBSERVATION))
     bad = td.clone()
@@ -255,7 +262,7 @@ def test_one_input_check_for_every_transform(name):
 
 @pytest.mark.parametrize("name", CASES)
 def test_nn_module_apply_visits_every_module(name):
-    env = TransformedEnv(MockSignalEnv(), Compose(GaussianNoiseAttack(1.0, seed=0), CASES[name]()))
+    env = TransformedEnv(mock_env(), Compose(GaussianNoiseAttack(1.0, seed=0), CASES[name]()))
     seen = []
     assert env.apply(lambda module: seen.append(type(module))) is env
     assert type(env.transform[1]) in seen and GaussianNoiseAttack in seen and Compose in seen
@@ -263,7 +270,7 @@ def test_nn_module_apply_visits_every_module(name):
 
 
 def test_apply_reaches_the_denoiser_inside_mdrc():
-    env = TransformedEnv(MockSignalEnv(), Compose(GaussianNoiseAttack(3.5, seed=0), MDRCDefense(tiny_model())))
+    env = TransformedEnv(mock_env(), Compose(GaussianNoiseAttack(3.5, seed=0), MDRCDefense(tiny_model())))
     linears = []
     env.apply(lambda m: isinstance(m, nn.Linear) and linears.append(nn.init.zeros_(m.weight)))
     model_linears = [m for m in env.transform[1].model.modules() if isinstance(m, nn.Linear)]
@@ -273,7 +280,7 @@ def test_apply_reaches_the_denoiser_inside_mdrc():
 
 @pytest.mark.parametrize("name", [n for n in CASES if n not in STATEFUL])
 def test_stateless_transforms_keep_no_episode_state(name):
-    env = TransformedEnv(MockSignalEnv(), CASES[name]())
+    env = TransformedEnv(mock_env(), CASES[name]())
     feed(env)
     assert env.transform._episode is None
 
@@ -281,7 +288,7 @@ def test_stateless_transforms_keep_no_episode_state(name):
 @pytest.mark.parametrize("name", STATEFUL)
 def test_episode_state_reset_advanced_and_left_alone_by_direct_calls(name):
     transform = CASES[name]()
-    env = TransformedEnv(MockSignalEnv(), transform)
+    env = TransformedEnv(mock_env(), transform)
     assert isinstance(transform, (StatefulStateTransform, MDRCDefense, ModelFeatures)) or name in STATEFUL_ATTACKS
     last = feed(env)
     state = {k: v.clone() for k, v in transform._episode.items()}
@@ -296,7 +303,7 @@ def test_episode_state_reset_advanced_and_left_alone_by_direct_calls(name):
 def test_a_partial_reset_restarts_only_the_reset_sub_env(name):
     transform = CASES[name]()
     # 12 intersections: a fresh draw of the failed half repeats the old one 1 time in 924.
-    twelve = functools.partial(MockSignalEnv, n_agents=12)
+    twelve = functools.partial(mock_env, n_agents=12)
     env = TransformedEnv(SerialEnv(2, twelve), Compose(RandomChannelFailureAttack(0.3, seed=1), transform))
     try:
         last = feed(env)
@@ -349,11 +356,11 @@ def test_mdrc_histories_survive_the_other_sub_envs_auto_resets_in_a_rollout():
 
 # ------------------------------------------------------------------ MDRC and the env's features
 def test_mdrc_refuses_a_model_trained_on_other_features_of_the_same_count():
-    env = TransformedEnv(MockSignalEnv(n_features=2), MDRCDefense(tiny_model(("queue", "count"))))
+    env = TransformedEnv(mock_env(n_features=2), MDRCDefense(tiny_model(("queue", "count"))))
     with pytest.raises(ValueError, match=r"\['queue', 'count'\].*\['pressure', 'running'\]"):
         env.reset()
     # A direct call sees only the tensor: the count fits, the names cannot be checked.
-    out = MDRCDefense(tiny_model(("queue", "count")))(MockSignalEnv().reset())
+    out = MDRCDefense(tiny_model(("queue", "count")))(mock_env().reset())
     assert out[keys.OBSERVATION].shape == (4, 12, 2)
     with pytest.raises(ValueError, match=r"trained on 2 features: queue, count.*got \(4, 12, 3\)"):
-        MDRCDefense(tiny_model(("queue", "count")))(MockSignalEnv(n_features=3).reset())
+        MDRCDefense(tiny_model(("queue", "count")))(mock_env(n_features=3).reset())

@@ -317,6 +317,9 @@ class WhiteBoxPGDConfig:
     """margin (best other action's value minus the clean choice's), ce (cross-entropy) or minq."""
     per_intersection: bool = True
     """Best iterate per intersection (true) or one for the whole network (false)."""
+    sparse: int = 0
+    """At most this many elements per intersection perturbed, the largest steps kept (0: every element). Below
+    half of an intersection's elements the blind noise estimate (a median of the changes) does not see it."""
     through_defense: bool = True
     """Differentiate through the defense when there is one (false: the controller alone, defense-unaware)."""
 

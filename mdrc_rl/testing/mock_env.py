@@ -20,6 +20,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import EnvBase
 
 from mdrc_rl import keys
+from mdrc_rl.envs.flows import COUNTS
 from mdrc_rl.envs.specs import assign_specs
 from mdrc_rl.envs.topology import (
     APPROACHES,
@@ -40,6 +41,11 @@ class MockSignalEnv(EnvBase):
         episode_decisions: Decisions per episode.
         decision_interval: Seconds per decision (for ``sim_time``).
         seed: Seed of the arrivals.
+        road_flows: Also a ``"roads"`` group as ``TrafficSignalEnv``'s: one road per existing
+            approach, its upstream end the corridor's neighbour (W: i - 1, E: i + 1; N, S and the
+            ends: none); per decision ``entered`` is its arrivals and ``left`` what was served,
+            so every road balances. The arrivals do not come from the neighbour, so the
+            junctions' balances do not close (a conservation check may flag them).
     """
 
     def __init__(
@@ -49,8 +55,10 @@ class MockSignalEnv(EnvBase):
         episode_decisions: int = 20,
         decision_interval: int = 15,
         seed: int = 0,
+        road_flows: bool = False,
     ) -> None:
         super().__init__(batch_size=torch.Size(()))
+        self.road_flows = bool(road_flows)
         self.n_agents, self.n_features = int(n_agents), int(n_features)
         self.episode_decisions, self.decision_interval = int(episode_decisions), int(decision_interval)
         self.phase_names = phase_names(4)
@@ -60,6 +68,12 @@ class MockSignalEnv(EnvBase):
         self.valid[0, :3] = False  # a T-junction: no west approach
         self.phase_available = phase_availability(self.valid, self.phase_matrix)
         self.generator = torch.Generator().manual_seed(int(seed))
+        exists = self.valid.view(self.n_agents, len(APPROACHES), -1).any(-1)
+        self._road_slots = exists.flatten().nonzero().squeeze(-1)  # road r feeds approach slot = 4 i + a
+        i, a = self._road_slots // len(APPROACHES), self._road_slots % len(APPROACHES)
+        west, east = a == APPROACHES.index("W"), a == APPROACHES.index("E")
+        up = torch.where(west & (i > 0), i - 1, torch.where(east & (i < self.n_agents - 1), i + 1, -1))
+        self._relations = {"upstream": up, "downstream": i, "approach": a}
         self._make_spec()
 
     @property
@@ -92,7 +106,8 @@ class MockSignalEnv(EnvBase):
         return relation & fed[:, :, None, None] & self.valid[None, None]
 
     def _make_spec(self) -> None:
-        assign_specs(self, self.n_agents, self.n_features, len(self.phase_names))
+        assign_specs(self, self.n_agents, self.n_features, len(self.phase_names),
+                     len(self._road_slots) if self.road_flows else None)  # fmt: skip
 
     def _set_seed(self, seed: int | None) -> None:
         if seed is not None:
@@ -106,12 +121,19 @@ class MockSignalEnv(EnvBase):
         self._queue = self._arrivals() * 2
         self._phase = torch.zeros(self.n_agents, dtype=torch.int64)
         self._decision = 0
+        self._flows = {"entered": self._per_road(self._queue), "left": torch.zeros(len(self._road_slots))}
         return self._observation(reward=None)
+
+    def _per_road(self, per_channel: torch.Tensor) -> torch.Tensor:
+        return per_channel.view(self.n_agents * len(APPROACHES), -1).sum(-1)[self._road_slots]
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get(keys.ACTION).reshape(self.n_agents).long()
         served = self.phase_matrix[action]  # (N, 12)
-        self._queue = (self._queue - 4.0 * served).clamp(min=0.0) + self._arrivals()
+        kept = (self._queue - 4.0 * served).clamp(min=0.0)
+        arrivals = self._arrivals()
+        self._flows = {"entered": self._per_road(arrivals), "left": self._per_road(self._queue - kept)}
+        self._queue = kept + arrivals
         self._phase = action
         self._decision += 1
         return self._observation(reward=-0.25 * self._queue.sum(-1, keepdim=True))
@@ -125,7 +147,7 @@ class MockSignalEnv(EnvBase):
         if reward is not None:
             agents["reward"] = reward
         done = torch.tensor([self._decision >= self.episode_decisions])
-        return TensorDict(
+        out = TensorDict(
             {
                 keys.AGENTS: TensorDict(agents, batch_size=(self.n_agents,)),
                 keys.SIM_TIME: torch.tensor(self._decision * self.decision_interval),
@@ -135,3 +157,9 @@ class MockSignalEnv(EnvBase):
             },
             batch_size=(),
         )
+        if self.road_flows:
+            zeros = torch.zeros(len(self._road_slots), dtype=torch.int64)
+            roads = {name: zeros for name in COUNTS} | {k: v.long() for k, v in self._flows.items()}
+            roads |= {"on": self._per_road(self._queue).long(), **self._relations}
+            out[keys.ROADS] = TensorDict(roads, batch_size=(len(self._road_slots),))
+        return out

@@ -52,7 +52,7 @@ import math
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.data import Composite, Unbounded
+from torchrl.data import Binary, Composite, Unbounded
 
 from mdrc_rl import keys
 from mdrc_rl.layout import APPROACHES, TURNS
@@ -141,14 +141,14 @@ class RoadAnchor(StatefulStateTransform):
         n_agents = observation.shape[-3]
         up, down, approach = (_static(td.get(k)) for k in (keys.ROAD_UPSTREAM, keys.ROAD_DOWNSTREAM, keys.ROAD_APPROACH))
         state = self._episode
-        if state is None or not fits(state["anchors"].shape[1:], entered.shape):
-            zeros = torch.zeros((self.lag + 1, *entered.shape), dtype=torch.float32, device=entered.device)
-            state = {"anchors": zeros, "crossed": zeros[1:].clone(), "balance": zeros.new_zeros(n_agents),
-                     "suspect": torch.zeros(entered.shape[-1], dtype=torch.bool, device=entered.device)}  # fmt: skip
+        if state is None or not fits(state["suspect"].shape, entered.shape):
+            zeros = torch.zeros((*entered.shape[:-1], self.lag + 1, entered.shape[-1]), dtype=torch.float32, device=entered.device)
+            state = {"anchors": zeros, "crossed": zeros[..., 1:, :].clone(), "balance": zeros.new_zeros((*entered.shape[:-1], n_agents)),
+                     "suspect": torch.zeros(entered.shape, dtype=torch.bool, device=entered.device)}  # fmt: skip
+        # anchors (..., lag + 1, R): the counts at the last lag + 1 decisions, oldest first; crossed: the stop-bar counts of the last lag
         anchors, past = state["anchors"], state["crossed"]
-        # anchors: the counts at the last lag + 1 decisions, oldest first; past: the stop-bar counts of the last lag
-        now = (anchors[-1] + entered - crossed).clamp(min=0.0)
-        old = (anchors[1] - past[1:].sum(0) - crossed).clamp(min=0.0)  # on the road lag decisions ago, less all gone since
+        now = (anchors[..., -1, :] + entered - crossed).clamp(min=0.0)
+        old = (anchors[..., 1, :] - past[..., 1:, :].sum(-2) - crossed).clamp(min=0.0)  # on the road lag decisions ago, less all gone since
         # Each junction: what its stop-bar loops let in, less what its exits' entry loops counted, is what is inside it (>= 0)
         into = crossed.new_zeros((*crossed.shape[:-1], n_agents)).index_add_(-1, down[down >= 0], crossed[..., down >= 0])
         out_of = crossed.new_zeros((*crossed.shape[:-1], n_agents)).index_add_(-1, up[up >= 0], entered[..., up >= 0])
@@ -157,8 +157,8 @@ class RoadAnchor(StatefulStateTransform):
         suspect = state["suspect"] | ((down >= 0) & tampered[..., down.clamp(min=0)]) | ((up >= 0) & tampered[..., up.clamp(min=0)])
         if update:
             self.stats["loop_tamper"] += int((suspect & ~state["suspect"]).sum())
-            self._episode = {"anchors": torch.cat([anchors[1:], now.detach().unsqueeze(0)]),
-                             "crossed": torch.cat([past[1:], crossed.unsqueeze(0)]),
+            self._episode = {"anchors": torch.cat([anchors[..., 1:, :], now.detach().unsqueeze(-2)], -2),
+                             "crossed": torch.cat([past[..., 1:, :], crossed.unsqueeze(-2)], -2),
                              "balance": balance.detach(), "suspect": suspect}  # fmt: skip
         count, count_old = self._per_approach(observation.shape[:-3], n_agents, now, old, up, down, approach, suspect)
         return td.set(keys.ROAD_COUNT, count).set(keys.ROAD_COUNT_OLD, count_old)
@@ -226,9 +226,15 @@ class SilentApproachCheck(StatefulStateTransform):
         if update:
             self.stats["silent_busy"] += int((failed & trusted).sum())
         held = td.get(keys.HELD_TO_READING, None)
-        if held is not None:
-            td.set(keys.HELD_TO_READING, held.bool() & ~failed)
-        return td.set(keys.SENSOR_MASK, trusted & ~failed)
+        held = trusted & valid if held is None else held.bool()  # absent: the box holds every trusted channel
+        return td.set(keys.HELD_TO_READING, held & ~failed).set(keys.SENSOR_MASK, trusted & ~failed)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        shape = observation_spec[keys.OBSERVATION].shape[:-1]
+        for key in (keys.SENSOR_MASK, keys.HELD_TO_READING):
+            if key not in observation_spec.keys(True, True):
+                observation_spec[key] = Binary(n=shape[-1], shape=shape, dtype=torch.bool)
+        return observation_spec
 
     def __repr__(self) -> str:
         return f"SilentApproachCheck(busy={self.busy})"

@@ -107,6 +107,22 @@ def project(delta: torch.Tensor, radius, valid: torch.Tensor) -> torch.Tensor:
     return delta.clamp(-radius, radius) * valid
 
 
+def keep_largest(delta: torch.Tensor, k: int) -> torch.Tensor:
+    """``delta`` (…, N, 12, F) with all but its ``k`` largest elements (absolute) per intersection at 0; k = 0: as it is.
+
+    Examples:
+        >>> keep_largest(torch.tensor([[[1.0], [-3.0], [2.0]] + [[0.0]] * 9]), 2)[0, :3, 0].tolist()
+        [0.0, -3.0, 2.0]
+    """
+    if not k:
+        return delta
+    flat = delta.flatten(-2)
+    if k >= flat.shape[-1]:
+        return delta
+    kept = torch.zeros_like(flat, dtype=torch.bool).scatter_(-1, flat.abs().topk(k, dim=-1).indices, True)
+    return (flat * kept).reshape(delta.shape)
+
+
 def signed_gradient_ascent(
     objective: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]],
     delta: torch.Tensor,
@@ -115,11 +131,13 @@ def signed_gradient_ascent(
     steps: int,
     step_size: float,
     per_intersection: bool = True,
+    sparse: int = 0,
 ) -> torch.Tensor:
     """PGD from ``delta``: ``steps`` signed-gradient steps of ``objective``, projected; the best iterate.
 
     ``objective(delta)`` returns ``(loss, score)``, each (…, N): the loss is ascended, the
-    score ranks iterates (higher is better). Every iterate, the last included, is scored,
+    score ranks iterates (higher is better). With ``sparse`` k, every iterate keeps only its k
+    largest elements per intersection (:func:`keep_largest`). Every iterate, the last included, is scored,
     so ``steps`` steps cost ``steps`` forward-backward passes and one more forward pass.
 
     Raises:
@@ -148,7 +166,7 @@ def signed_gradient_ascent(
             better = (score > best_score)[..., None, None]
             best, best_score = torch.where(better, current.detach(), best), torch.maximum(score, best_score)
         if not last:
-            delta = project(current.detach() + step_size * grad.sign(), radius, valid)
+            delta = keep_largest(project(current.detach() + step_size * grad.sign(), radius, valid), sparse)
     return best
 
 
@@ -188,6 +206,8 @@ def _pgd_label(cfg) -> str:
         label += "_zerostart"
     if not cfg.get("per_intersection", True):
         label += "_joint"
+    if int(cfg.get("sparse", 0)):
+        label += f"_k{int(cfg['sparse'])}"
     return label + ("" if cfg.get("through_defense", True) else "_unaware")
 
 
@@ -209,6 +229,8 @@ class WhiteBoxPGDAttack(ObservationAttack):
         eot: Draws of the defense's sampler noise averaged per step (1: none).
         loss: ``margin``, ``ce`` or ``minq`` (module docstring).
         per_intersection: Keep the best iterate per intersection (else one for all).
+        sparse: At most this many elements per intersection perturbed (0: all of them): an
+            attack on the blind noise estimate, a median that half the elements unchanged hold.
         seed: Seed of the random start and of the EOT draws.
         generator: A ``torch.Generator`` instead of a seed.
     """
@@ -226,11 +248,15 @@ class WhiteBoxPGDAttack(ObservationAttack):
         eot: int = 1,
         loss: str = "margin",
         per_intersection: bool = True,
+        sparse: int = 0,
         seed: int | None = None,
         generator: torch.Generator | None = None,
     ) -> None:
         super().__init__(seed=seed, generator=generator)
         check_policy(policy)
+        if isinstance(sparse, bool) or not isinstance(sparse, int) or sparse < 0:
+            raise ValueError(f"sparse must be a whole number of elements >= 0 (0: all), got {sparse!r}")
+        self.sparse = sparse
         if loss not in LOSSES:
             raise ValueError(f"unknown loss {loss!r}; expected one of {LOSSES}")
         self.policy, self.defense, self.scale = policy, check_defense(defense), check_scale(scale)
@@ -253,14 +279,16 @@ class WhiteBoxPGDAttack(ObservationAttack):
             tie = loss.detach()
             return loss, left + 0.5 * tie / (1.0 + tie.abs())
 
-        start = start_delta(self, observation, valid, self.scale)
-        delta = signed_gradient_ascent(objective, start, self.scale, valid, self.steps, self.step_size, self.per_intersection)
+        start = keep_largest(start_delta(self, observation, valid, self.scale), self.sparse)
+        delta = signed_gradient_ascent(objective, start, self.scale, valid, self.steps, self.step_size,
+                                       self.per_intersection, self.sparse)  # fmt: skip
         td.set(keys.OBSERVATION, observation + delta)
         return td
 
     def __repr__(self) -> str:
         defense = "none" if self.defense is None else type(self.defense).__name__
-        return (f"WhiteBoxPGDAttack(scale={self.scale}, steps={self.steps}, eot={self.eot}, loss={self.loss!r}, "
+        sparse = f", sparse={self.sparse}" if self.sparse else ""
+        return (f"WhiteBoxPGDAttack(scale={self.scale}, steps={self.steps}, eot={self.eot}, loss={self.loss!r}{sparse}, "
                 f"defense={defense})")  # fmt: skip
 
 
