@@ -45,7 +45,8 @@ def reason(err: BaseException) -> str:
 def option_from_spec(group: str, spec: str) -> dict:
     """A config of the ``attack``, ``defense`` or ``controller`` group from ``name:key=value,key=value``.
 
-    Every field of the option is filled in (its defaults), values are checked against the
+    Every field of the option is filled in (its defaults; for an attack, but those of
+    :data:`ATTACK_IDENTITY_OPTIONAL` at theirs), values are checked against the
     field types and their ranges (:func:`~mdrc_rl.configs.checks.check_option`), and an
     unknown key is an error.
 
@@ -74,7 +75,12 @@ def option_from_spec(group: str, spec: str) -> dict:
             node[key] = yaml.safe_load(value)
         except OmegaConfBaseException as err:
             raise ValueError(f"bad value in {change!r} of {group} {name!r}: {reason(err)}") from err
-    return check_option(group, OmegaConf.to_container(node, resolve=True))
+    return _identity(group, check_option(group, OmegaConf.to_container(node, resolve=True)))
+
+
+#: Attack fields added after records were made with that attack: a resolved config leaves them out at these
+#: defaults (the older records ran as these defaults, and keep their keys), and holds them otherwise.
+ATTACK_IDENTITY_OPTIONAL: dict[str, dict[str, object]] = {"pgd": {"sparse": 0}}
 
 
 def resolve_option(group: str, cfg) -> dict:
@@ -82,13 +88,16 @@ def resolve_option(group: str, cfg) -> dict:
 
     ``cfg`` is a mapping (or OmegaConf node, or None for ``none``) with the option's
     ``name`` (``sensor_failure``, not ``mask_25``) and any of its fields; the missing fields
-    get their defaults, so two configs that mean the same run resolve to the same dict.
+    get their defaults, so two configs that mean the same run resolve to the same dict (an
+    attack's fields of :data:`ATTACK_IDENTITY_OPTIONAL` at their defaults are left out).
 
     Examples:
         >>> resolve_option("attack", {"name": "sensor_failure", "directions": ["W", "E"]})["detector"] is None
         True
         >>> resolve_option("defense", {"name": "mdrc", "steps": 8})["eta"]
         0.0
+        >>> "sparse" in resolve_option("attack", {"name": "pgd"}), resolve_option("attack", {"name": "pgd", "sparse": 8})["sparse"]
+        (False, 8)
 
     Raises:
         ValueError: unknown name or field, or a value of the wrong type or out of its range
@@ -113,7 +122,13 @@ def resolve_option(group: str, cfg) -> dict:
         merged = OmegaConf.merge(node, cfg)
     except OmegaConfBaseException as err:
         raise ValueError(f"bad {group} config {cfg}: {reason(err)}") from err
-    return check_option(group, OmegaConf.to_container(merged, resolve=True))
+    return _identity(group, check_option(group, OmegaConf.to_container(merged, resolve=True)))
+
+
+def _identity(group: str, resolved: dict) -> dict:
+    """``resolved`` less the attack fields of :data:`ATTACK_IDENTITY_OPTIONAL` at their defaults."""
+    optional = ATTACK_IDENTITY_OPTIONAL.get(resolved["name"], {}) if group == "attack" else {}
+    return {k: v for k, v in resolved.items() if not (k in optional and v == optional[k])}
 
 
 def attack_config(cfg):

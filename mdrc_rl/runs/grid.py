@@ -162,29 +162,13 @@ def defense_identity(defense) -> dict:
     return cfg
 
 
-#: Attack fields added after records were made with that attack: left out of its identity at these defaults
-#: (the older records ran as these defaults), part of it otherwise.
-ATTACK_IDENTITY_OPTIONAL: dict[str, dict[str, object]] = {"pgd": {"sparse": 0}}
-
-
-def attack_identity(cfg: dict) -> dict:
-    """A resolved attack config less the fields :data:`ATTACK_IDENTITY_OPTIONAL` leaves out at their defaults.
-
-    Examples:
-        >>> "sparse" in attack_identity({"name": "pgd", "scale": 4.0, "sparse": 0})
-        False
-    """
-    optional = ATTACK_IDENTITY_OPTIONAL.get(cfg.get("name"), {})
-    return {k: v for k, v in cfg.items() if not (k in optional and v == optional[k])}
-
-
 def episode_config(scenario, controller: str, seed: int, attack=None, defense=None, env: Mapping | None = None) -> dict:
     """The fully resolved config of one closed-loop episode: what its record is keyed by."""
     scen = resolve_scenario(scenario)
     env_cfg = resolve_env(env)
     controller_cfg = controller_identity(controller, scenario_label(scen))
     env_cfg["features"] = list(episode_features(controller_cfg["name"], env_cfg["features"]))
-    attack_cfg = attack_identity(resolve_option("attack", attack))
+    attack_cfg = resolve_option("attack", attack)
     defense_cfg = defense_identity(defense)
     if attack_cfg.get("knows_defense") and defense_cfg["name"] == "none":
         raise ValueError(f"attack {attack_cfg['name']!r} has knows_defense: true but no defense was given to query")

@@ -58,6 +58,8 @@ def describe(cfg: dict) -> str:
         text += f" ({cfg.get('pattern', 'hold')})"
     if name == "pgd" and int(cfg.get("eot", 1)) > 1:
         text += f" (EOT {int(cfg['eot'])})"
+    if name == "pgd" and int(cfg.get("sparse", 0)):
+        text += f" (sparse: {int(cfg['sparse'])} elements per intersection)"
     if name in ("mad", "minq"):
         how = f"{cfg.get('queries', 32)} queries" if cfg.get("method", "query") == "query" else "white-box PGD"
         if cfg.get("knows_defense"):

@@ -350,7 +350,7 @@ def render(cfg, results: list[dict], command: str, calib: dict, jams: dict | Non
             lines += ["", *markdown_table(["attack", *labels], share_rows), ""]
     lines += _check_table(cfg, groups, defenses, blind)
     lines += _few_cells_tables(cfg, groups)
-    if verdicts:
+    if verdicts and cfg.blind_verdicts:
         lines += [*prose("blind_report", "verdicts"), *verdicts, ""]
         # a failure cell's verdict missed: it reads the words of the template's detector and missed blocks
         if detected and any("detector" in v and "missed" in v for v in verdicts):
@@ -515,6 +515,8 @@ class BlindReportCommand(ReportCommand):
     experiment_name: str = "blind"
     oracle_label: str = "MDRC oracle"
     blind_label: str = "MDRC blind"
+    blind_verdicts: bool = True
+    """Judge the blind column against the oracle one, cell by cell (false where the two columns are not that pair)."""
     calibration_controller: str = "advanced_max_pressure"
     """The estimate's calibration uses the store's recordings of this controller (seed 0)."""
     report: str = "docs/results/blind.md"

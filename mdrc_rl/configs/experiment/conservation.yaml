@@ -38,9 +38,18 @@ detector_defenses:
 fixed_level_defense: ""
 calibration_controller: ""
 residual_recordings: []
-few_cells: []
+# Sparse white-box PGD: at most 8 of an intersection's 24 elements changed per decision, so the blind noise
+# estimate (a median of the changes) stays near the clean level: an attack aimed at the estimate's threshold.
+# Its undefended and hardened cells are read from the store (scripts/conservation_sparse_refs.py runs them).
+few_cells:
+  - label: "hardened + conservation 2"
+    defense: "mdrc:noise_std=estimate,warm_start=empty,trust_radius=4.0,conservation=2.0"
+    attacks: ["pgd:sparse=8"]
+    against: hardened
+    scenarios: [jinan_1]
 oracle_label: hardened
 blind_label: hardened + conservation 2
+blind_verdicts: false  # both columns are blind: the recall-0.8 rows are read against the perfect-detector row instead
 ratio_targets:
   pgd: 1.5
   bias: 1.15

@@ -97,7 +97,7 @@ def make_attack(cfg, policy=None, seed: int | None = None, defense=None):
 
             policy = TensorDictSequential(defense, policy)
     given = {"policy": policy, "defense": defense if cfg.get("through_defense", True) else None}
-    kwargs = {k: cfg[k] for k in entry.arguments}
+    kwargs = {k: cfg[k] for k in entry.arguments if k in cfg}  # a field left out at its default (ATTACK_IDENTITY_OPTIONAL) is the default
     if "directions" in kwargs:
         kwargs["directions"] = tuple(kwargs["directions"])
     if entry.seeded:
