@@ -47,6 +47,7 @@ few_cells:
     attacks: ["pgd:sparse=8"]
     against: hardened
     scenarios: [jinan_1]
+    seeds: [0, 1]  # sparse PGD through the hardened defense takes 3-8 min an episode here (the top-k projection every step)
 oracle_label: hardened
 blind_label: hardened + conservation 2
 blind_verdicts: false  # both columns are blind: the recall-0.8 rows are read against the perfect-detector row instead
