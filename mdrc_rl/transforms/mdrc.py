@@ -29,7 +29,6 @@ Examples:
     >>> from torchrl.envs import TransformedEnv
     >>> from mdrc_rl.diffusion import ConditionalDenoiser
     >>> from mdrc_rl.diffusion.recovery import DiffusionRecovery
-from mdrc_rl.transforms.conservation import ConservationBox, RoadAnchor, SilentApproachCheck
     >>> from mdrc_rl.testing import MockSignalEnv
     >>> model = DiffusionRecovery(ConditionalDenoiser(n_features=2, hidden_dim=16), ("pressure", "running"))
     >>> defense = MDRCDefense(model, noise_std=1.0, trust_radius=2.0, warm_start="empty")
