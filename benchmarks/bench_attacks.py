@@ -36,9 +36,9 @@ ATTACKS = (
 CONTROLLERS = ("advanced_max_pressure", "advanced_mplight", "advanced_colight")
 
 
-def record_states(scenario: str, decisions: int):
-    """States of ``decisions`` decisions under Adv-MP, plus a policy per controller."""
-    env = TrafficSignalEnv(scenario)
+def record_states(scenario: str, decisions: int, road_flows: bool = False):
+    """States of ``decisions`` decisions under Adv-MP, plus a policy per controller (``road_flows``: with the loops' counts)."""
+    env = TrafficSignalEnv(scenario, road_flows=road_flows)
     try:
         policies = {}
         for name in CONTROLLERS:

@@ -8,7 +8,9 @@ scenario, alternating within every pass, on the same states:
   noise window 4, as ``defense=mdrc defense.noise_std=estimate`` builds it;
 - ``blind + empty start + trust 4``: the hardened defense of docs/results/hardening.md;
 - ``... + consistency 3.0``: plus a forecast (RePaint of every channel) per step;
-- ``... randomized (eta 1)``: stochastic DDIM steps instead of deterministic ones.
+- ``... randomized (eta 1)``: stochastic DDIM steps instead of deterministic ones;
+- ``... + conservation 2``: the hardened defense reading the loops at both ends of every road
+  (the states are recorded with ``road_flows=True``; the other methods ignore those counts).
 
 Each method runs as a stateful step (``_call``: the FIFO advances), as inside an env.
 
@@ -46,6 +48,7 @@ def methods() -> dict[str, dict]:
         "blind + empty start + trust 4": {**blind, **HARDENED},
         "... + consistency 3.0": {**blind, **HARDENED, "consistency": 3.0},
         "... randomized (eta 1)": {**blind, **HARDENED, "eta": 1.0},
+        "... + conservation 2": {**blind, **HARDENED, "conservation": 2.0},
     }
 
 
@@ -58,7 +61,7 @@ def timed(recovery: MDRCDefense, states) -> float:
 
 
 def bench(scenario: str, decisions: int, repeats: int, model_path: Path) -> list[dict]:
-    states, _policies, n_agents = record_states(scenario, decisions)
+    states, _policies, n_agents = record_states(scenario, decisions, road_flows=True)
     model = load_recovery(model_path)
     noisy = [GaussianNoiseAttack(4.0, seed=i)(td.clone()) for i, td in enumerate(states)]
     recoveries = {name: MDRCDefense(model, **options) for name, options in methods().items()}
