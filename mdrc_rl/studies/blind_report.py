@@ -31,6 +31,7 @@ from mdrc_rl.runs.grid import mean_std, run_grid
 from mdrc_rl.runs.store import ResultStore, canonical, with_store
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.studies.attacks_report import describe
+from mdrc_rl.studies.figures import figures_dir, save_figure
 from mdrc_rl.studies.prose import phrase, prose
 from mdrc_rl.studies.render_only import require_records
 
@@ -371,11 +372,11 @@ def _targets(cfg, groups) -> list[str]:
     per_city = len(cities) > 1  # one row per attack and city; with one city the row is the attack's
     lines = prose("blind_report", "targets_per_city" if per_city else "targets", controllers=", ".join(cfg.controllers),
                   cities=", ".join(cities))  # fmt: skip
-    table = []
+    table, bars = [], []
     for spec, target in targets.items():
         a = canonical(_attack(spec))
         for rows in ([[c] for c in cities] if per_city else [cities]):
-            cells = []
+            cells, values = [], []
             for d in [none, *(_plain(x) for x in defenses.values())]:
                 worst = None
                 for scenario in rows:
@@ -384,13 +385,18 @@ def _targets(cfg, groups) -> list[str]:
                         if clean and runs:
                             ratio = statistics.fmean(r["att"] for r in runs) / statistics.fmean(r["att"] for r in clean)
                             worst = ratio if worst is None else max(worst, ratio)
+                values.append(worst)
                 if worst is None:
                     cells.append("–")
                     continue
                 verdict = "" if d == none else " " + phrase("blind_report", "met" if worst <= target else "target_missed")
                 cells.append(f"{worst:.2f}×" + verdict)
             table.append([_title(_attack(spec)), *([rows[0]] if per_city else []), f"≤ {target:g}×", *cells])
+            bars.append((_title(_attack(spec)) + (f", {rows[0]}" if per_city else ""), target, values))
     lines += markdown_table(["attack", *(["city"] if per_city else []), "target", "undefended", *defenses], table)
+    if cfg.targets_figure:
+        path = _targets_plot(bars, ["undefended", *defenses], figures_dir(cfg) / cfg.targets_figure)
+        lines += ["", f"![worst ATT / clean per attack and defense]({path.relative_to(figures_dir(cfg).parent).as_posix()})"]
     worse = []
     for spec in targets:
         a = canonical(_attack(spec))
@@ -409,6 +415,28 @@ def _targets(cfg, groups) -> list[str]:
     if worse:
         lines += prose("blind_report", "worse", cells="; ".join(worse))
     return [*lines, ""]
+
+
+def _targets_plot(bars, columns, path):
+    """Horizontal bars of the targets table (one group per attack and city), each target a tick; the PNG's path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 0.55 * len(bars) * len(columns) / 2 + 1.5))
+    height = 0.8 / len(columns)
+    for k, column in enumerate(columns):
+        ys = [i + k * height for i in range(len(bars))]
+        ax.barh(ys, [v[k] or 0.0 for _, _, v in bars], height=height, label=column)
+    for i, (_, target, _) in enumerate(bars):
+        ax.plot([target, target], [i - height / 2, i + 0.8 - height / 2], color="black", lw=1.5)
+    ax.set_yticks([i + 0.4 - height / 2 for i in range(len(bars))], [name for name, _, _ in bars], fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlim(left=0.9)
+    ax.set_xlabel("worst ATT / clean over the controllers (black: the target)")
+    ax.legend(fontsize=8, loc="lower right")
+    return save_figure(fig, path)
 
 
 def _check_table(cfg, groups, defenses: dict, blind: dict) -> list[str]:
@@ -515,6 +543,10 @@ class BlindReportCommand(ReportCommand):
     experiment_name: str = "blind"
     oracle_label: str = "MDRC oracle"
     blind_label: str = "MDRC blind"
+    targets_figure: str = ""
+    """A PNG of the targets table, written under ``figures_dir`` (empty: none)."""
+    figures_dir: str | None = None
+    """Where figures go; None: ``figures/`` beside the report."""
     blind_verdicts: bool = True
     """Judge the blind column against the oracle one, cell by cell (false where the two columns are not that pair)."""
     calibration_controller: str = "advanced_max_pressure"

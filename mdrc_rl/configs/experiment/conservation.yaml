@@ -57,3 +57,4 @@ ratio_targets:
   phase_aware: 1.15
   history_poison: 1.15
   history_lookahead: 1.15
+targets_figure: conservation_targets.png
