@@ -395,7 +395,7 @@ def test_every_attack_config_builds(option):
     from omegaconf import OmegaConf
 
     cfg = OmegaConf.structured(ATTACK_OPTIONS[option]())
-    env = MockSignalEnv()
+    env = MockSignalEnv(road_flows=True)  # loop_tamper attacks the loops
     attack = make_attack(cfg, policy=max_pressure_policy(env), seed=0)
     assert (attack is None) == (cfg.name == "none")
     if attack is not None:

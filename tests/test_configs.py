@@ -82,7 +82,7 @@ def test_configs_resolve_from_the_package_location_in_another_directory(tmp_path
 
 
 def test_group_options_and_specs():
-    assert sorted(ATTACK_OPTIONS) == ["bias", "gain", "gaussian", "history_lookahead", "history_poison", "kriging", "mad", "mask_25",
+    assert sorted(ATTACK_OPTIONS) == ["bias", "gain", "gaussian", "history_lookahead", "history_poison", "kriging", "loop_tamper", "mad", "mask_25",
                                       "mask_50", "minq", "none", "pgd", "phase_aware", "random_missing", "uniform"]  # fmt: skip
     assert sorted(DEFENSE_OPTIONS) == ["ddim_target", "dmbp", "hold", "interp", "kalman", "last_value", "mdrc", "mdrc_ddpm",
                                        "none", "robustlight", "zero_fill"]  # fmt: skip

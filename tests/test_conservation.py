@@ -239,3 +239,16 @@ def test_attacks_that_query_the_defense_see_the_loops_too(attack):
     out = run_episode("grid2x2", "advanced_max_pressure", seed=0, episode_seconds=60, defense=cfg, attack=attack,
                       progress=False)  # fmt: skip
     assert out["decisions"] == 4 and out["loop_tamper"] == 0  # the attacks touch lane sensors only
+
+
+def test_over_counting_stop_bars_pass_the_junction_balance_and_empty_the_anchor(episode):
+    """The anchor's open side, as the ``loop_tamper`` attack uses it: nothing trips, every anchored count falls to 0."""
+    from mdrc_rl.transforms.attacks.loops import LoopTamperAttack
+
+    tamper = LoopTamperAttack(3.0)
+    anchor, counts = _replay(_states(episode), lambda t, state: tamper(state))
+    assert anchor.stats["loop_tamper"] == 0
+    anchored = ~counts[-1].isnan()
+    assert anchored.sum() == 8 and (counts[-1][anchored] == 0).all()
+    with pytest.raises(ValueError, match="scale"):
+        LoopTamperAttack(-1.0)

@@ -49,6 +49,7 @@ from mdrc_rl.transforms import (
     WhiteBoxPGDAttack,
     ZeroFill,
 )
+from mdrc_rl.transforms.attacks.loops import LoopTamperAttack
 from mdrc_rl.transforms.state_transform import StatefulStateTransform, StateTransform
 
 SMALL = {"embed_dim": 16, "hidden_dim": 32, "attention_dim": 16, "heads": 2}
@@ -103,6 +104,7 @@ CASES = {
     "intersection_failure_step": lambda: IntersectionFailureAttack(0.5, resample="step", seed=0),
     "random_channel_failure": lambda: RandomChannelFailureAttack(0.25, seed=0),
     "detector": lambda: FaultDetector(0.8, 0.9, seed=0),
+    "loop_tamper": lambda: LoopTamperAttack(2.0),
     "mdrc": lambda: MDRCDefense(tiny_model(), noise_std=1.0, steps=2, repaint_steps=4, resamples=1),
     "mdrc_hardened": lambda: MDRCDefense(tiny_model(), noise_std=None, steps=2, repaint_steps=2, resamples=1, quiet=0.5,
                                           consistency=2.0, trust_radius=4.0, warm_start="empty", stuck_zero=1.0),  # fmt: skip

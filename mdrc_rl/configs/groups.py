@@ -421,6 +421,21 @@ class GainAttackConfig:
         return 0.0
 
 
+@attack_option("loop_tamper")
+@dataclass
+class LoopTamperConfig:
+    """``loop_tamper``: the stop-bar loop of every road with loops at both ends counts ``scale`` vehicles too many
+    per decision (the lane sensors are untouched): an attack on the conservation anchor, not on the controller."""
+
+    name: str = "loop_tamper"
+    scale: float = 2.0
+    """Vehicles added to each such road's stop-bar count per decision (>= 0)."""
+
+    def noise_std(self) -> float:
+        """0: the readings the controller gets are not touched."""
+        return 0.0
+
+
 # The other options of the attack group: presets of the configs above.
 ATTACK_OPTIONS["uniform"] = lambda: NoiseAttackConfig(name="uniform")
 ATTACK_OPTIONS["minq"] = lambda: PolicyAwareAttackConfig(name="minq")

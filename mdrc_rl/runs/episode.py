@@ -101,7 +101,7 @@ def run_episode(
     controller_cfg = {"name": controller} if isinstance(controller, str) else dict(controller)
     controller = controller_cfg["name"]
     features = episode_features(controller, env_cfg.pop("features", DEFAULT_FEATURES))
-    if defense_cfg.get("conservation"):  # the defense reads the loops at both ends of every road
+    if defense_cfg.get("conservation") or as_config_dict(attack).get("name") == "loop_tamper":  # the loops are read
         env_cfg["road_flows"] = True
     base_env = TrafficSignalEnv(scenario, seed=seed, features=features, **env_cfg)
     env = base_env

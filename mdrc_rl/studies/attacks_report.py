@@ -48,7 +48,8 @@ def describe(cfg: dict) -> str:
     if name == "random_missing":
         return f"random missing {100 * cfg['rate']:g}%"
     titles = {"gaussian": "Gaussian", "uniform": "uniform", "mad": "MAD", "minq": "MinQ", "pgd": "white-box PGD",
-              "bias": "constant bias", "phase_aware": "phase-aware pattern", "history_poison": "history poisoning"}  # fmt: skip
+              "bias": "constant bias", "phase_aware": "phase-aware pattern", "history_poison": "history poisoning",
+              "loop_tamper": "stop-bar loops over-counting by"}  # fmt: skip
     title = titles.get(name, name)
     text = f"{title} {float(cfg['scale'])!r}"
     if name == "history_poison":

@@ -48,6 +48,14 @@ few_cells:
     against: hardened
     scenarios: [jinan_1]
     seeds: [0, 1]  # sparse PGD through the hardened defense takes 3-8 min an episode here (the top-k projection every step)
+  # The loops themselves attacked: every stop-bar loop with loops at both ends of its road counts 2 vehicles too
+  # many per decision. No check trips (a junction's balance has no upper check), and the anchor falls to 0, so
+  # the box cuts true vehicles: an attack that does nothing to a defense that does not read the loops.
+  - label: "hardened + conservation 2"
+    defense: "mdrc:noise_std=estimate,warm_start=empty,trust_radius=4.0,conservation=2.0"
+    attacks: [loop_tamper]
+    against: hardened
+    scenarios: [jinan_1]
 oracle_label: hardened
 blind_label: hardened + conservation 2
 blind_verdicts: false  # both columns are blind: the recall-0.8 rows are read against the perfect-detector row instead
