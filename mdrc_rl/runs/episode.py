@@ -101,13 +101,13 @@ def run_episode(
     controller_cfg = {"name": controller} if isinstance(controller, str) else dict(controller)
     controller = controller_cfg["name"]
     features = episode_features(controller, env_cfg.pop("features", DEFAULT_FEATURES))
-    if defense_cfg.get("conservation") or as_config_dict(attack).get("name") == "loop_tamper":  # the loops are read
+    attack_cfg = as_config_dict(attack)
+    if defense_cfg.get("conservation") or attack_cfg.get("name") == "loop_tamper":  # the loops are read
         env_cfg["road_flows"] = True
     base_env = TrafficSignalEnv(scenario, seed=seed, features=features, **env_cfg)
     env = base_env
     try:
         policy = _controller(controller_cfg, base_env)
-        attack_cfg = as_config_dict(attack)
         defense_t = make_defense(defense_cfg, features, attack=attack_cfg, seed=seed)
         attack_t = make_attack(attack_cfg, policy=policy, seed=seed, defense=defense_t)
         timers = {}

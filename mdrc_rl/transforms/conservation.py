@@ -52,11 +52,12 @@ import math
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.data import Binary, Composite, Unbounded
+from torchrl.data import Composite, Unbounded
 
 from mdrc_rl import keys
 from mdrc_rl.layout import APPROACHES, TURNS
 from mdrc_rl.transforms.state_transform import StatefulStateTransform, fits, sensed, valid_of
+from mdrc_rl.transforms.trust import mask_spec
 
 #: The features whose positive parts bound the vehicles of a channel, tried in this order:
 #: ``count`` alone, else ``running`` plus the first halting feature present.
@@ -230,11 +231,7 @@ class SilentApproachCheck(StatefulStateTransform):
         return td.set(keys.HELD_TO_READING, held & ~failed).set(keys.SENSOR_MASK, trusted & ~failed)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        shape = observation_spec[keys.OBSERVATION].shape[:-1]
-        for key in (keys.SENSOR_MASK, keys.HELD_TO_READING):
-            if key not in observation_spec.keys(True, True):
-                observation_spec[key] = Binary(n=shape[-1], shape=shape, dtype=torch.bool)
-        return observation_spec
+        return mask_spec(observation_spec, keys.SENSOR_MASK, keys.HELD_TO_READING)
 
     def __repr__(self) -> str:
         return f"SilentApproachCheck(busy={self.busy})"

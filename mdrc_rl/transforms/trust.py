@@ -59,7 +59,8 @@ def _held(td: TensorDictBase, trusted: torch.Tensor, valid: torch.Tensor) -> tor
     return trusted & valid if held is None else held.bool()
 
 
-def _mask_spec(observation_spec: Composite, *names) -> Composite:
+def mask_spec(observation_spec: Composite, *names) -> Composite:
+    """``names`` (bool per channel, the observation's shape less its features) added to the spec where missing."""
     shape = observation_spec[keys.OBSERVATION].shape[:-1]
     for name in names:
         if name not in observation_spec.keys(True, True):
@@ -101,7 +102,7 @@ class StuckZeroCheck(StatefulStateTransform):
         return td.set(keys.SENSOR_MASK, trusted & ~stuck)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        return _mask_spec(observation_spec, keys.SENSOR_MASK)
+        return mask_spec(observation_spec, keys.SENSOR_MASK)
 
     def __repr__(self) -> str:
         return f"StuckZeroCheck(threshold={self.threshold})"
@@ -172,7 +173,7 @@ class ConsistencyCheck(StatefulStateTransform):
         return td.set(keys.SENSOR_MASK, (trusted_f & ~far).reshape(trusted.shape))
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        return _mask_spec(observation_spec, keys.SENSOR_MASK, keys.HELD_TO_READING)
+        return mask_spec(observation_spec, keys.SENSOR_MASK, keys.HELD_TO_READING)
 
     def __repr__(self) -> str:
         extra = "" if self.inconsistent == "boxed" else f", inconsistent={self.inconsistent!r}"

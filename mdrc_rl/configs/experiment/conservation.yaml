@@ -40,7 +40,7 @@ calibration_controller: ""
 residual_recordings: []
 # Sparse white-box PGD: at most 8 of an intersection's 24 elements changed per decision, so the blind noise
 # estimate (a median of the changes) stays near the clean level: an attack aimed at the estimate's threshold.
-# Its undefended and hardened cells are read from the store (scripts/conservation_sparse_refs.py runs them).
+# Its undefended and hardened cells are read from the store (scripts/conservation_refs.py runs them).
 few_cells:
   - label: "hardened + conservation 2"
     defense: "mdrc:noise_std=estimate,warm_start=empty,trust_radius=4.0,conservation=2.0"

@@ -3,7 +3,7 @@
 The ``few_cells`` tables of ``experiment=conservation`` (sparse PGD, tampered loops) read them from the
 store: a few-cell item runs only its own column. Sparse PGD through the hardened defense takes 3-8 min
 an episode here, so it has seeds 0-1 (as the conservation column); the rest has seeds 0-2. Run:
-    python scripts/conservation_sparse_refs.py [--store docs/results/store]
+    python scripts/conservation_refs.py [--store docs/results/store]
 """
 
 from __future__ import annotations
