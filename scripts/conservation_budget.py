@@ -105,7 +105,8 @@ def render(rows: list[dict], tolerance: float, command: str) -> str:
               "Approach-decisions where an anchored approach reads exactly 0 in every channel and feature while the loops",
               "say at least *busy* vehicles have been on it for *age* seconds (out of those that read all zero).",
               f"The defaults (age {DEFAULT_AGE:g} s, busy {DEFAULT_BUSY:g}) were chosen on {' and '.join(SELECTION)} only: the",
-              "smallest age and count with no false alarm there.", "",
+              "smallest age and count with no false alarm there. jinan_1 shares jinan_2's road network, so its row is",
+              "not held-out evidence; hangzhou_1's is.", "",
               "| city | all-zero | " + " | ".join(f"age {a:g} s, busy {b:g}" for a in AGES for b in BUSY) + " |",
               "|---|---|" + "---|" * (len(AGES) * len(BUSY))]  # fmt: skip
     for r in rows:
