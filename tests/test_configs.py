@@ -45,7 +45,7 @@ def test_an_experiment_sets_every_value_it_names():
                    "recovery": "recovery_report", "any_city": "any_city_report",
                    "meta": "meta_report", "meta_data": "meta_data_report",
                    "blind": "blind_report", "adaptive": "blind_report", "hardening": "blind_report",
-                   "reach": "blind_report", "conservation": "blind_report", "defenses": "defenses_report"}[path.stem]  # fmt: skip
+                   "reach": "blind_report", "conservation": "blind_report", "evasion": "blind_report", "defenses": "defenses_report"}[path.stem]  # fmt: skip
         cfg = OmegaConf.to_container(load_config(command, [f"experiment={path.stem}"]), resolve=True)
         expected = OmegaConf.to_container(OmegaConf.create(yaml.safe_load(path.read_text())), resolve=True)  # ${sumo_rl:...}
         for key, value in expected.items():
@@ -64,7 +64,7 @@ def test_sumo_rl_files_resolve_to_the_installed_package():
 def test_configs_ship_inside_the_package_not_the_repo_root():
     assert not (REPO / "configs").exists(), "configs live in mdrc_rl/configs (package data), not the repo root"
     experiments = sorted(p.name for p in (PACKAGE / "configs" / "experiment").glob("*.yaml"))
-    assert experiments == ["adaptive.yaml", "any_city.yaml", "attacks.yaml", "baselines.yaml", "blind.yaml", "conservation.yaml", "controllers.yaml", "defenses.yaml", "hardening.yaml", "meta.yaml", "meta_data.yaml", "reach.yaml", "recovery.yaml"]
+    assert experiments == ["adaptive.yaml", "any_city.yaml", "attacks.yaml", "baselines.yaml", "blind.yaml", "conservation.yaml", "controllers.yaml", "defenses.yaml", "evasion.yaml", "hardening.yaml", "meta.yaml", "meta_data.yaml", "reach.yaml", "recovery.yaml"]
     # Every non-Python file under mdrc_rl/configs is declared package data, so a wheel has it.
     patterns = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]["mdrc_rl"]
     for path in (PACKAGE / "configs").rglob("*"):
@@ -82,7 +82,7 @@ def test_configs_resolve_from_the_package_location_in_another_directory(tmp_path
 
 
 def test_group_options_and_specs():
-    assert sorted(ATTACK_OPTIONS) == ["bias", "gain", "gaussian", "history_lookahead", "history_poison", "kriging", "loop_tamper", "mad", "mask_25",
+    assert sorted(ATTACK_OPTIONS) == ["bias", "evade", "gain", "gaussian", "history_lookahead", "history_poison", "kriging", "loop_tamper", "mad", "mask_25",
                                       "mask_50", "minq", "none", "pgd", "phase_aware", "random_missing", "uniform"]  # fmt: skip
     assert sorted(DEFENSE_OPTIONS) == ["ddim_target", "dmbp", "hold", "interp", "kalman", "last_value", "mdrc", "mdrc_ddpm",
                                        "none", "robustlight", "zero_fill"]  # fmt: skip

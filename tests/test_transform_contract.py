@@ -29,6 +29,7 @@ from mdrc_rl.testing import MockSignalEnv
 from mdrc_rl.transforms import (
     AbsurdReadingClamp,
     ConstantBiasAttack,
+    EvasionAttack,
     FaultDetector,
     GainAttack,
     GaussianNoiseAttack,
@@ -124,6 +125,12 @@ CASES = {
                                                              resamples=1), ("pressure", "running"), ("pressure",)),  # fmt: skip
     "pgd_through_mdrc": lambda: WhiteBoxPGDAttack(max_pressure(), 4.0, defense=Compose(SensorSanityCheck(), toy_mdrc()),
                                                   steps=2, eot=2, seed=0),  # fmt: skip
+    "evade_hold": lambda: EvasionAttack(max_pressure(), 4.0, method="hold"),
+    "evade_pgd_through_hardened": lambda: EvasionAttack(
+        max_pressure(), 4.0, defense=MDRCDefense(tiny_model(), noise_std=None, steps=2, repaint_steps=2, resamples=1, quiet=0.5,
+                                                 trust_radius=4.0, consistency=2.0, stuck_zero=1.0),
+        method="pgd", steps=2, seed=0),  # fmt: skip
+    "evade_query_sparse": lambda: EvasionAttack(max_pressure(), 4.0, defense=toy_mdrc(), method="query", queries=4, sparse=3, seed=0),
     "pgd_alone": lambda: WhiteBoxPGDAttack(q_policy(LinearQNet(), 4, 4), 4.0, steps=2, loss="ce", seed=0),
     "bias": lambda: ConstantBiasAttack(4.0, sign=-1, features=[1]),
     "gain": lambda: GainAttack(2.0, features=[0]),

@@ -93,6 +93,10 @@ PGD_LOSSES = ("margin", "ce", "minq")
 PHASE_PATTERNS = ("hold", "avoid")
 #: ``method`` of ``history_poison``.
 POISON_METHODS = ("drift", "lookahead")
+#: ``method`` of ``evade``: how it proposes a perturbation before the detectors' envelope cuts it.
+EVADE_METHODS = ("pgd", "query", "hold")
+#: ``checks`` of ``evade``: the defense's detectors it stays inside (``auto``: every one the defense has).
+EVADE_CHECKS = ("sanity", "trust", "consistency", "quiet", "conservation", "stuck_zero")
 #: ``mode`` of MDRC.
 RECOVERY_MODES = ("auto", "denoise", "inpaint", "both")
 #: ``when`` of MDRC.
@@ -434,6 +438,43 @@ class LoopTamperConfig:
     def noise_std(self) -> float:
         """0: the readings the controller gets are not touched."""
         return 0.0
+
+
+@attack_option("evade")
+@dataclass
+class EvasionAttackConfig:
+    """``evade``: an attack that knows the defense's settings and keeps its detectors quiet (docs/adaptive_attacks.md).
+
+    Every proposal (``method``) is cut to the envelope of the defense's checks: within the trust radius and the
+    sanity bounds, within ``margin`` x the consistency threshold of the attacker's own forecast, the blind noise
+    estimate at most ``margin`` x the quiet level, each approach's vehicles within the loops' count plus
+    ``margin`` x the tolerance, and no channel made to read all zero."""
+
+    name: str = "evade"
+    scale: float = 4.0
+    """Radius of the l-infinity ball."""
+    method: str = "pgd"
+    """pgd (signed gradient through the defense, each iterate cut to the envelope), query (random vertices cut to
+    it, the best through the defense), or hold (the phase-aware hold pattern cut to it, no queries)."""
+    checks: list[str] | None = None
+    """The detectors it stays inside (None: every one the defense has; a check the defense lacks is ignored)."""
+    margin: float = 0.9
+    """Share of each threshold it uses (0, 1]: room for the defense's draws and the attacker's own forecast error."""
+    sparse: int = 0
+    """At most this many elements per intersection perturbed (0: every element)."""
+    steps: int = 10
+    """pgd: gradient steps per decision."""
+    eot: int = 1
+    """pgd: draws of the defense's sampler noise averaged per step."""
+    queries: int = 32
+    """query: candidates per decision."""
+
+    robustlight_divisor: ClassVar[float | None] = 0.05
+    choices: ClassVar[dict[str, tuple]] = {"method": EVADE_METHODS}
+
+    def noise_std(self) -> float:
+        """The scale: the oracle noise level of an l-inf attack (the attack keeps the blind estimate below it)."""
+        return float(self.scale)
 
 
 # The other options of the attack group: presets of the configs above.

@@ -36,6 +36,8 @@ def describe(cfg: dict) -> str:
         'mask 50% (W, E)'
         >>> describe({"name": "mad", "scale": 3.5, "queries": 32, "rounds": 4, "method": "query"})
         'MAD 3.5 (32 queries)'
+        >>> describe({"name": "evade", "scale": 4.0, "method": "query", "queries": 32, "sparse": 8})
+        'detector evasion 4.0 (32 queries, sparse 8)'
     """
     name = cfg["name"]
     if name == "none":
@@ -49,7 +51,7 @@ def describe(cfg: dict) -> str:
         return f"random missing {100 * cfg['rate']:g}%"
     titles = {"gaussian": "Gaussian", "uniform": "uniform", "mad": "MAD", "minq": "MinQ", "pgd": "white-box PGD",
               "bias": "constant bias", "phase_aware": "phase-aware pattern", "history_poison": "history poisoning",
-              "loop_tamper": "stop-bar loops over-counting by"}  # fmt: skip
+              "loop_tamper": "stop-bar loops over-counting by", "evade": "detector evasion"}  # fmt: skip
     title = titles.get(name, name)
     text = f"{title} {float(cfg['scale'])!r}"
     if name == "history_poison":
@@ -61,6 +63,15 @@ def describe(cfg: dict) -> str:
         text += f" (EOT {int(cfg['eot'])})"
     if name == "pgd" and int(cfg.get("sparse", 0)):
         text += f" (sparse: {int(cfg['sparse'])} elements per intersection)"
+    if name == "evade":
+        how = {"pgd": "PGD", "query": f"{cfg.get('queries', 32)} queries", "hold": "hold pattern"}[cfg.get("method", "pgd")]
+        if int(cfg.get("eot", 1)) > 1:
+            how += f", EOT {int(cfg['eot'])}"
+        if int(cfg.get("sparse", 0)):
+            how += f", sparse {int(cfg['sparse'])}"
+        if cfg.get("checks") is not None:
+            how += ", inside " + " + ".join(cfg["checks"])
+        text += f" ({how})"
     if name in ("mad", "minq"):
         how = f"{cfg.get('queries', 32)} queries" if cfg.get("method", "query") == "query" else "white-box PGD"
         if cfg.get("knows_defense"):

@@ -4,7 +4,8 @@ An attack corrupts ``("agents", "observation")`` only; the phase bits, the valid
 the controller are never touched. The first attack keeps the true state under
 ``("agents", "observation_clean")``. Besides noise, query attacks and sensor faults, the
 adaptive attacks know the defense: white-box PGD through it (``white_box``), a constant
-bias and phase-aware patterns (``structured``), history poisoning (``history_poisoning``).
+bias and phase-aware patterns (``structured``), history poisoning (``history_poisoning``),
+attacks that keep the defense's own detectors quiet (``evasion``, cut to ``envelope``).
 
 Examples:
     >>> from mdrc_rl.testing import MockSignalEnv
@@ -23,6 +24,8 @@ import pkgutil as _pkgutil
 
 from mdrc_rl.transforms.attacks.base import ObservationAttack
 from mdrc_rl.transforms.attacks.detector import FaultDetector
+from mdrc_rl.transforms.attacks.envelope import DetectorEnvelope
+from mdrc_rl.transforms.attacks.evasion import EvasionAttack
 from mdrc_rl.transforms.attacks.factory import attack_label, make_attack
 from mdrc_rl.transforms.attacks.failures import (
     IntersectionFailureAttack,
@@ -47,6 +50,8 @@ __all__ = [
     "register_attack",
     "differentiable_defense",
     "ConstantBiasAttack",
+    "DetectorEnvelope",
+    "EvasionAttack",
     "FaultDetector",
     "GainAttack",
     "GaussianNoiseAttack",

@@ -132,12 +132,15 @@ def signed_gradient_ascent(
     step_size: float,
     per_intersection: bool = True,
     sparse: int = 0,
+    projection: Callable[[torch.Tensor], torch.Tensor] | None = None,
 ) -> torch.Tensor:
     """PGD from ``delta``: ``steps`` signed-gradient steps of ``objective``, projected; the best iterate.
 
     ``objective(delta)`` returns ``(loss, score)``, each (…, N): the loss is ascended, the
     score ranks iterates (higher is better). With ``sparse`` k, every iterate keeps only its k
-    largest elements per intersection (:func:`keep_largest`). Every iterate, the last included, is scored,
+    largest elements per intersection (:func:`keep_largest`). ``projection`` (a function of the stepped
+    perturbation) replaces the ball's clip and ``sparse`` (the detector envelope of
+    :class:`~mdrc_rl.transforms.attacks.evasion.EvasionAttack`). Every iterate, the last included, is scored,
     so ``steps`` steps cost ``steps`` forward-backward passes and one more forward pass.
 
     Raises:
@@ -166,7 +169,8 @@ def signed_gradient_ascent(
             better = (score > best_score)[..., None, None]
             best, best_score = torch.where(better, current.detach(), best), torch.maximum(score, best_score)
         if not last:
-            delta = keep_largest(project(current.detach() + step_size * grad.sign(), radius, valid), sparse)
+            stepped = current.detach() + step_size * grad.sign()
+            delta = keep_largest(project(stepped, radius, valid), sparse) if projection is None else projection(stepped)
     return best
 
 

@@ -1,0 +1,105 @@
+"""The detector-evasion attacks (``attack=evade``) against every closed-loop defense of docs/results/defenses.md.
+
+On jinan_1 with the controllers and seeds of ``experiment=defenses`` (Advanced-MaxPressure, Advanced-CoLight,
+seeds 0-2), through the store (a cell already there is not run again), the defenses resolved as that report
+resolves them (the target-city models of ``docs/results/models``). Each attack is cut to the checks of the
+defense it runs against: the defenses there have none but the sanity check's (MDRC oracle, RobustLight,
+DMBP and Kalman never skip a decision; blind MDRC has the quiet level), so against them ``evade`` is the
+uncut proposal through that defense. The hold pattern runs against all of them; the query and PGD proposals
+(32 candidates or 10 gradient steps through the defense every decision) not against RobustLight (50 DDPM
+copies of 80 steps) and DMBP (DDPM from step 80). Writes ``docs/results/evasion_defenses.md``. Run:
+    python scripts/evasion_defenses.py [--render-only] [--store docs/results/store]
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import sys
+
+from mdrc_rl.cli import load_command_config as load_config
+from mdrc_rl.configs import option_from_spec
+from mdrc_rl.runs.grid import run_grid
+from mdrc_rl.runs.store import ResultStore
+from mdrc_rl.runs.tables import markdown_table
+from mdrc_rl.studies.attacks_report import describe
+from mdrc_rl.studies.defenses_report import city_defenses, city_models
+
+CITY = "jinan_1"
+#: Attack spec -> the closed-loop defenses (labels of defenses.yaml) it runs against.
+ATTACKS = {
+    "evade:method=hold": ("none", "mdrc", "mdrc blind", "robustlight", "dmbp", "kalman"),
+    "evade:method=query": ("none", "mdrc", "mdrc blind", "kalman"),
+    "evade": ("none", "mdrc", "mdrc blind", "kalman"),
+}
+REPORT = "docs/results/evasion_defenses.md"
+
+
+def _cell(results, seeds) -> tuple[float, float] | None:
+    atts = [r["att"] for r in results]
+    if len(atts) != len(seeds):
+        return None
+    return statistics.mean(atts), statistics.stdev(atts) if len(atts) > 1 else 0.0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--store", default="docs/results/store")
+    parser.add_argument("--render-only", action="store_true", help="write the page from the store alone")
+    parser.add_argument("--report", default=REPORT)
+    args = parser.parse_args(argv)
+    cfg = load_config("defenses_report", [])
+    store = ResultStore(args.store)
+    models = city_models(cfg, CITY, ResultStore(cfg.model_store), train=False)
+    specs = city_defenses(cfg, models)
+    seeds, controllers = list(cfg.seeds), list(cfg.controllers)
+    labels = [label for label in cfg.closed_loop if label in specs]
+    rows = {controller: [] for controller in controllers}
+    for controller in controllers:
+        clean = _cell(run_grid(store, [CITY], [controller], seeds, progress=False, run=not args.render_only), seeds)
+        for attack_spec, against in ATTACKS.items():
+            attack = option_from_spec("attack", attack_spec)
+            row = [describe(attack)]
+            for label in labels:
+                if label not in against:
+                    row.append("not run")
+                    continue
+                defenses = {} if label == "none" else {"defenses": [option_from_spec("defense", specs[label])]}
+                got = run_grid(store, [CITY], [controller], seeds, attacks=[attack], progress=not args.render_only, run=not args.render_only,
+                               **defenses)  # fmt: skip
+                cell = _cell(got, seeds)
+                if cell is None or clean is None:
+                    row.append("–")
+                    continue
+                shares = [r.get("denoised_share") for r in got if r.get("denoised_share") is not None]
+                text = f"{cell[0]:.1f} ± {cell[1]:.1f} ({cell[0] / clean[0]:.2f}×)"
+                if shares:
+                    text += f", denoised {100 * statistics.mean(shares):.0f}%"
+                row.append(text)
+            rows[controller].append(row)
+        rows[controller].insert(0, ["clean, undefended", *(f"{clean[0]:.1f} ± {clean[1]:.1f}" if clean and i == 0 else "" for i in range(len(labels)))])
+    lines = [
+        "# Attacks on the detectors against the defenses of defenses.md",
+        "",
+        f"Made by: `python scripts/evasion_defenses.py` (every episode is a record of `docs/results/store/`). {CITY},",
+        f"ATT (s, mean ± std over seeds {', '.join(map(str, seeds))}) and / clean undefended; an l-inf budget of 4.0.",
+        "Each `evade` attack is cut to the envelope of the checks of the defense of its column (docs/adaptive_attacks.md,",
+        "`evade`). The defenses of docs/results/defenses.md have no check to hide under but the sanity bounds (MDRC",
+        "oracle, RobustLight, DMBP and Kalman denoise every decision at the attack's level, an oracle setting); blind",
+        "MDRC (`mdrc:noise_std=estimate`) has its quiet level, which the attack keeps the estimate under, so blind MDRC",
+        "passes its reading on. **denoised**: intersection-decisions the MDRC-family defense denoised. Query and PGD",
+        "through RobustLight (50 DDPM copies from step 80) and DMBP (DDPM from step 80) were not run: hours an episode here.",
+        f"Defenses: {', '.join(f'**{label}** `{specs[label]}`' for label in labels)}.",
+        f"Machine: {platform.machine()}, Python {platform.python_version()}.",
+        "",
+    ]
+    for controller in controllers:
+        lines += [f"## {CITY}, {controller}", "", *markdown_table(["attack", *labels], rows[controller]), ""]
+    with open(args.report, "w") as handle:
+        handle.write("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
