@@ -252,3 +252,59 @@ def test_over_counting_stop_bars_pass_the_junction_balance_and_empty_the_anchor(
     assert anchored.sum() == 8 and (counts[-1][anchored] == 0).all()
     with pytest.raises(ValueError, match="scale"):
         LoopTamperAttack(-1.0)
+
+
+def test_the_stop_bar_loops_never_call_a_clean_approach_silent():
+    """``SilentCrossingCheck`` on a whole clean grid2x2 episode, with thresholds looser than its defaults: no flag."""
+    from mdrc_rl.transforms.conservation import SilentCrossingCheck
+
+    env = TrafficSignalEnv("grid2x2", features=FEATURES, road_flows=True)
+    try:
+        check = SilentCrossingCheck(window=3, crossed=3)
+        tenv = TransformedEnv(env, check)
+        with torch.no_grad():
+            td = tenv.rollout(10_000, make_controller("advanced_max_pressure", env), break_when_any_done=True)
+    finally:
+        env.close()
+    assert not any(bool((~s[keys.SENSOR_MASK] & s[keys.VALID].bool()).any()) for s in _states(td))
+    assert check.stats["silent_crossing"] == 0
+
+
+def test_the_stop_bar_loops_catch_a_failure_the_detector_missed_on_unanchored_approaches():
+    """West sensors failed, a detector that misses every failure: the check flags failed channels only, on
+    approaches without an entry loop (the mock's roads have none), once silent for the window with crossings."""
+    from torchrl.envs import Compose
+
+    from mdrc_rl.testing import MockSignalEnv
+    from mdrc_rl.transforms import FaultDetector, SensorFailureAttack
+    from mdrc_rl.transforms.conservation import SilentCrossingCheck
+
+    check = SilentCrossingCheck(window=2, crossed=1)
+    tenv = TransformedEnv(MockSignalEnv(road_flows=True), Compose(SensorFailureAttack(("W",)), FaultDetector(recall=0.0),
+                                                                  RoadAnchor(), check))  # fmt: skip
+    td = tenv.rollout(8)
+    states = [td[0].exclude(keys.NEXT), *td[keys.NEXT].unbind(0)]
+    flagged = torch.stack([~s[keys.SENSOR_MASK] & s[keys.VALID].bool() for s in states])
+    truth = torch.stack([s[keys.SENSOR_FAILED] for s in states])
+    assert bool(flagged.any()) and not bool((flagged & ~truth).any())
+    assert not bool(flagged[0].any())  # one decision is not the window
+    assert bool(torch.stack([s[keys.ROAD_COUNT].isnan().all() for s in states]).all())  # none of them anchored
+    assert check.stats["silent_crossing"] == int(flagged[1:].sum())
+
+
+def test_silent_crossing_settings_and_direct_calls():
+    from mdrc_rl.transforms.conservation import SilentCrossingCheck
+
+    with pytest.raises(ValueError, match="window"):
+        SilentCrossingCheck(window=0)
+    with pytest.raises(ValueError, match="crossed"):
+        SilentCrossingCheck(crossed=0)
+    from mdrc_rl.transforms.defense_factory import make_defense, recovery_of
+
+    with pytest.raises(ValueError, match="silent_window"):
+        make_defense({"name": "mdrc", "silent_window": -1}, FEATURES)
+    defense = recovery_of(make_defense({"name": "mdrc", "noise_std": "estimate", "silent_window": 6}, FEATURES))
+    assert defense.needs_road_flows and defense.silent_window == 6 and "SilentCrossingCheck" in [type(s).__name__ for s in defense]
+    check = SilentCrossingCheck(window=2, crossed=1)
+    with pytest.raises(KeyError, match="road_flows=True"):
+        check(TensorDict({keys.OBSERVATION: torch.zeros(1, 12, 2)}, []))

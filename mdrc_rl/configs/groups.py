@@ -574,6 +574,10 @@ class MDRCConfig:
     """Hardening: read the loops at both ends of every road (the env counts road flows): an approach reading 0
     while its loops count busy traffic is inpainted, and the recovered vehicles of each approach are cut to the
     loops' count plus this tolerance (vehicles); roads without an upstream loop are left alone; 0: off."""
+    silent_window: int = 0
+    """Hardening: read the stop-bar loops (the env counts road flows): an approach, border ones included, reading 0
+    everywhere for this many decisions while at least 8 vehicles crossed its stop bars is a failed sensor
+    (inpainted); 0: off."""
     sampler: str = "ddim"
     """ddim (strided, the paper's) or ddpm (ancestral, every step: the slow sampler of the ablation)."""
     start_step: Any = None

@@ -102,7 +102,7 @@ def run_episode(
     controller = controller_cfg["name"]
     features = episode_features(controller, env_cfg.pop("features", DEFAULT_FEATURES))
     attack_cfg = as_config_dict(attack)
-    if defense_cfg.get("conservation") or attack_cfg.get("name") == "loop_tamper":  # the loops are read
+    if defense_cfg.get("conservation") or defense_cfg.get("silent_window") or attack_cfg.get("name") == "loop_tamper":  # the loops are read
         env_cfg["road_flows"] = True
     base_env = TrafficSignalEnv(scenario, seed=seed, features=features, **env_cfg)
     env = base_env
@@ -191,6 +191,8 @@ def run_episode(
             out["trust_clamped"] = stats["trust_clamped"]
         if getattr(recovery, "conservation", 0.0):
             out.update({k: stats[k] for k in ("silent_busy", "conservation_cut", "loop_tamper")})
+        if getattr(recovery, "silent_window", 0):
+            out["silent_crossing"] = stats["silent_crossing"]
     if changed is not None and changed.total:
         out["decisions_changed"] = changed.changed / changed.total
     return out
@@ -243,6 +245,8 @@ def defense_label(cfg: dict) -> str:
         label += f"_trust{float(cfg['trust_radius']):g}"
     if cfg.get("conservation"):
         label += f"_conserve{float(cfg['conservation']):g}"
+    if cfg.get("silent_window"):
+        label += f"_silent{int(cfg['silent_window'])}"
     if cfg.get("eta"):
         label += f"_eta{float(cfg['eta']):g}"
     if int(cfg.get("ensemble", 1)) > 1:

@@ -155,7 +155,7 @@ SCHEMAS: dict[str, tuple[tuple[str, ...], dict[str, Check]]] = {
             **dict.fromkeys(("scenario", "controller", "attack", "defense"), _text),
             **dict.fromkeys(("seed", "decisions", "throughput", "teleports", "vehicles_planned", "vehicles_entered",
                              "trust_clamped", "inconsistent", "stuck_zero", "silent_busy", "conservation_cut",
-                             "loop_tamper"), _count),  # fmt: skip
+                             "loop_tamper", "silent_crossing"), _count),  # fmt: skip
             **dict.fromkeys(("att", "att_bench", "sumo_duration_arrived", "mean_waiting_vehicles", "awt", "sim_seconds",
                              "wall_seconds", "attack_seconds_per_decision", "defense_seconds_per_decision"),
                             _non_negative),  # fmt: skip

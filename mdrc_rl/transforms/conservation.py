@@ -19,6 +19,9 @@ perturb both loops, consistently, across time. Three stages of
   feature while the loops say at least ``busy`` vehicles have been on it for ``age`` seconds
   (long enough to reach the stop line's 167 m or to halt) is a sensor failure: all its
   channels are untrusted and inpainted. This is the check a missed failure cannot pass.
+- :class:`SilentCrossingCheck` (``silent_window``): the same for every approach, border ones
+  included, from the stop-bar loops alone: all zero for ``window`` decisions while ``crossed``
+  vehicles crossed its stop bars is a failed sensor (a missed failure on a border approach).
 - :class:`ConservationBox`: after the recovery, each anchored approach's vehicles as the
   features count them (per channel, the positive parts of ``running`` and of one halting
   feature: ``queue``, else ``pressure``, else ``raw_pressure``; or ``count`` alone) are cut to
@@ -66,6 +69,10 @@ HALTING = ("queue", "pressure", "raw_pressure")
 #: test cities): vehicles on a road for 60 s are within 167 m of the stop line or halted, and no
 #: approach of those two reads all zero while 3 such vehicles are on it (docs/results/conservation.md).
 DEFAULT_AGE, DEFAULT_BUSY = 60.0, 3.0
+#: :class:`SilentCrossingCheck`'s: chosen on clean hours of jinan_2 and cologne8 (Advanced-MaxPressure, seed 0; never on
+#: the test cities). All zero for 6 decisions while 8 vehicles crossed the stop bars: 0 false alarms on jinan_2, 2
+#: approach-decisions of 7,712 on cologne8 (whose lanes some movements bypass); 4 decisions and 8 vehicles: 0 and 3.
+DEFAULT_SILENT_WINDOW, DEFAULT_SILENT_CROSSED = 6, 8.0
 N_APPROACHES = len(APPROACHES)
 #: A junction whose stop-bar loops have let in fewer vehicles than its exits' entry loops counted, by more than
 #: this, has a tampered (or broken) loop: every road at it is left unanchored for the rest of the episode. On
@@ -235,6 +242,68 @@ class SilentApproachCheck(StatefulStateTransform):
 
     def __repr__(self) -> str:
         return f"SilentApproachCheck(busy={self.busy})"
+
+
+class SilentCrossingCheck(StatefulStateTransform):
+    """An approach, anchored or not, silent for ``window`` decisions while its stop-bar loops counted ``crossed`` vehicles: failed.
+
+    The stop-bar loops exist on every road into a controlled intersection, border roads included,
+    so this check covers the approaches :class:`SilentApproachCheck` cannot (no entry loop): a
+    vehicle that crosses the stop bar drove through the lane sensors' range first, so an approach
+    whose every channel and feature has read exactly 0 at each of the last ``window`` decisions
+    while at least ``crossed`` vehicles crossed its stop bars over them has a failed sensor. Its
+    channels are untrusted and not held (inpainted) for as long as both hold.
+
+    Args:
+        window: Decisions the approach must have read all zero (>= 1).
+        crossed: Vehicles over those decisions (> 0).
+    """
+
+    reads = (keys.OBSERVATION, keys.SENSOR_MASK, keys.VALID, keys.HELD_TO_READING, keys.ROAD_LEFT, keys.ROAD_ARRIVED,
+             keys.ROAD_DOWNSTREAM, keys.ROAD_APPROACH)  # fmt: skip
+    writes = (keys.SENSOR_MASK, keys.HELD_TO_READING)
+
+    def __init__(self, window: int = DEFAULT_SILENT_WINDOW, crossed: float = DEFAULT_SILENT_CROSSED) -> None:
+        super().__init__()
+        if isinstance(window, bool) or not isinstance(window, int) or window < 1:
+            raise ValueError(f"window must be a whole number of decisions >= 1, got {window!r}")
+        if isinstance(crossed, bool) or not isinstance(crossed, (int, float)) or not crossed > 0:
+            raise ValueError(f"crossed must be a number of vehicles > 0, got {crossed!r}")
+        self.window, self.crossed = window, float(crossed)
+        self.stats = {"silent_crossing": 0}
+
+    def recover(self, td: TensorDictBase, update: bool) -> TensorDictBase:
+        received, trusted = sensed(td)
+        valid = valid_of(td, trusted)
+        if td.get(keys.ROADS, None) is None:
+            raise KeyError(f"{type(self).__name__} needs the road flows ({keys.ROADS!r}): make the env with road_flows=True")
+        lead, n_agents = received.shape[:-3], received.shape[-3]
+        by_approach = lambda x: x.reshape(*lead, n_agents, N_APPROACHES, len(TURNS))  # noqa: E731
+        silent = by_approach((received == 0).all(-1) | ~valid).all(-1) & by_approach(valid).any(-1)  # (…, N, 4)
+        left = td.get(keys.ROAD_LEFT).to(torch.float32) + td.get(keys.ROAD_ARRIVED).to(torch.float32)
+        down, approach = _static(td.get(keys.ROAD_DOWNSTREAM)), _static(td.get(keys.ROAD_APPROACH))
+        feeds = down >= 0
+        now = left.new_zeros((*left.shape[:-1], n_agents * N_APPROACHES)).index_add_(
+            -1, (down * N_APPROACHES + approach)[feeds], left[..., feeds]).reshape(*left.shape[:-1], n_agents, N_APPROACHES)  # fmt: skip
+        state = self._episode
+        if state is None or not fits(state["silent_runs"].shape, silent.shape):
+            state = {"silent_runs": torch.zeros(silent.shape, device=silent.device),
+                     "silent_crossings": now.new_zeros((*now.shape[:-2], self.window - 1, n_agents, N_APPROACHES))}  # fmt: skip
+        runs = torch.where(silent, state["silent_runs"] + 1, torch.zeros_like(silent, dtype=torch.float32))
+        over = state["silent_crossings"].sum(-3) + now
+        failed = _per_channel((runs >= self.window) & (over >= self.crossed)) & valid
+        if update:
+            self.stats["silent_crossing"] += int((failed & trusted).sum())
+            self._episode = {"silent_runs": runs, "silent_crossings": torch.cat([state["silent_crossings"], now.unsqueeze(-3)], -3)[..., 1:, :, :]}
+        held = td.get(keys.HELD_TO_READING, None)
+        held = trusted & valid if held is None else held.bool()
+        return td.set(keys.HELD_TO_READING, held & ~failed).set(keys.SENSOR_MASK, trusted & ~failed)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        return mask_spec(observation_spec, keys.SENSOR_MASK, keys.HELD_TO_READING)
+
+    def __repr__(self) -> str:
+        return f"SilentCrossingCheck(window={self.window}, crossed={self.crossed})"
 
 
 def project_positive_sum(values: torch.Tensor, limit: torch.Tensor) -> torch.Tensor:

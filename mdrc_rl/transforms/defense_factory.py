@@ -87,7 +87,8 @@ BLIND_QUIET, BLIND_WINDOW = 1.5, 4
 #: Defense options added after the first records were made: left out of a defense's store
 #: identity at MDRC's defaults (those records behave as these defaults), part of it otherwise.
 IDENTITY_OPTIONAL = ("quiet", "noise_window", "bound", "stuck_zero", "consistency", "trust_radius", "warm_start",
-                     "sampler", "start_step", "inconsistent", "consistency_share", "conservation")  # fmt: skip
+                     "sampler", "start_step", "inconsistent", "consistency_share", "conservation",
+                     "silent_window")  # fmt: skip
 #: Those options at their defaults: MDRC's (an ablation with another default, as ``mdrc_ddpm``'s
 #: sampler, keeps it in its identity), and the sanity check's.
 IDENTITY_DEFAULTS = {"sanity": True, **{k: getattr(MDRCConfig, k) for k in IDENTITY_OPTIONAL}}

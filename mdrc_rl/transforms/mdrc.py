@@ -47,7 +47,12 @@ from tensordict import TensorDictBase
 from torchrl.envs import Compose
 
 from mdrc_rl.diffusion.recovery import DiffusionRecovery
-from mdrc_rl.transforms.conservation import ConservationBox, RoadAnchor, SilentApproachCheck
+from mdrc_rl.transforms.conservation import (
+    ConservationBox,
+    RoadAnchor,
+    SilentApproachCheck,
+    SilentCrossingCheck,
+)
 from mdrc_rl.transforms.history import WARM_STARTS, RecoveryHistory
 from mdrc_rl.transforms.recovery import MDRCRecovery
 from mdrc_rl.transforms.state_transform import StateTransform, state_and_next
@@ -58,7 +63,7 @@ _RECOVERY_OPTIONS = ("model", "mode", "noise_std", "steps", "repaint_steps", "re
                      "when", "quiet", "noise_window", "bound", "sampler", "start_step", "generator")  # fmt: skip
 #: Every count a stage keeps, in one dict (0 for a stage the chain does not have).
 _STATS = ("intersection_decisions", "denoised", "capped", "stuck_zero", "inconsistent", "trust_clamped", "silent_busy",
-          "conservation_cut", "loop_tamper")  # fmt: skip
+          "conservation_cut", "loop_tamper", "silent_crossing")  # fmt: skip
 
 
 def _off_or_positive(name: str, value) -> float:
@@ -91,6 +96,9 @@ class MDRCDefense(Compose):
             everywhere while its loops count busy traffic is inpainted, and the recovered
             vehicles of each approach are cut to the loops' count plus this many (the loops'
             error allowed). 0: off.
+        silent_window: Read the env's road flows: an approach, border ones included, reading 0 everywhere
+            for this many decisions while its stop-bar loops counted at least 8 vehicles over them is
+            inpainted (:class:`~mdrc_rl.transforms.conservation.SilentCrossingCheck`). 0: off.
         **recovery: The options of :class:`MDRCRecovery` (``noise_std``, ``steps``, ``seed``, ...).
 
     Raises:
@@ -100,8 +108,10 @@ class MDRCDefense(Compose):
 
     def __init__(self, model: DiffusionRecovery, *, stuck_zero: float = 0.0, consistency: float = 0.0,
                  inconsistent: str = "boxed", consistency_share: float = 0.0, trust_radius: float = 0.0,
-                 warm_start: str = "received", conservation: float = 0.0, **recovery) -> None:  # fmt: skip
+                 warm_start: str = "received", conservation: float = 0.0, silent_window: int = 0, **recovery) -> None:  # fmt: skip
         conservation = _off_or_positive("conservation", conservation)
+        if isinstance(silent_window, bool) or not isinstance(silent_window, int) or silent_window < 0:
+            raise ValueError(f"silent_window must be a whole number of decisions >= 0 (0: off), got {silent_window!r}")
         stuck_zero, consistency = _off_or_positive("stuck_zero", stuck_zero), _off_or_positive("consistency", consistency)
         trust_radius = _off_or_positive("trust_radius", trust_radius)
         if inconsistent not in INCONSISTENT:
@@ -116,6 +126,8 @@ class MDRCDefense(Compose):
         stages: list[StateTransform] = [history]
         if conservation:
             stages += [RoadAnchor(), SilentApproachCheck()]
+        if silent_window:
+            stages.append(SilentCrossingCheck(silent_window))
         if stuck_zero:
             stages.append(StuckZeroCheck(stuck_zero))
         if consistency:
@@ -177,7 +189,12 @@ class MDRCDefense(Compose):
     @property
     def needs_road_flows(self) -> bool:
         """Whether the env must count road flows (``road_flows=True``) for this defense."""
-        return bool(self.conservation)
+        return bool(self.conservation) or bool(self.silent_window)
+
+    @property
+    def silent_window(self) -> int:
+        stage = self._stage(SilentCrossingCheck)
+        return 0 if stage is None else stage.window
 
     @property
     def warm_start(self) -> str:
