@@ -1,13 +1,13 @@
 """The detector-evasion attacks (``attack=evade``) against every closed-loop defense of docs/results/defenses.md.
 
-On jinan_1 with the controllers and seeds of ``experiment=defenses`` (Advanced-MaxPressure, Advanced-CoLight,
-seeds 0-2), through the store (a cell already there is not run again), the defenses resolved as that report
+On jinan_1 with the first controller and the seeds of ``experiment=defenses`` (Advanced-MaxPressure, seeds 0-2;
+RobustLight under the hold pattern takes 5 min an episode here, so Advanced-CoLight was left out), through the store (a cell already there is not run again), the defenses resolved as that report
 resolves them (the target-city models of ``docs/results/models``). Each attack is cut to the checks of the
 defense it runs against: the defenses there have none but the sanity check's (MDRC oracle, RobustLight,
 DMBP and Kalman never skip a decision; blind MDRC has the quiet level), so against them ``evade`` is the
-uncut proposal through that defense. The hold pattern runs against all of them; the query and PGD proposals
-(32 candidates or 10 gradient steps through the defense every decision) not against RobustLight (50 DDPM
-copies of 80 steps) and DMBP (DDPM from step 80). Writes ``docs/results/evasion_defenses.md``. Run:
+uncut proposal through that defense. The hold pattern runs against all of them; the query proposal (32
+candidates through the defense every decision) not against RobustLight (50 DDPM copies of 80 steps) and DMBP
+(DDPM from step 80). PGD through these defenses is ``attack=pgd``'s (docs/results/hardening.md, adaptive.md). Writes ``docs/results/evasion_defenses.md``. Run:
     python scripts/evasion_defenses.py [--render-only] [--store docs/results/store]
 """
 
@@ -31,7 +31,6 @@ CITY = "jinan_1"
 ATTACKS = {
     "evade:method=hold": ("none", "mdrc", "mdrc blind", "robustlight", "dmbp", "kalman"),
     "evade:method=query": ("none", "mdrc", "mdrc blind", "kalman"),
-    "evade": ("none", "mdrc", "mdrc blind", "kalman"),
 }
 REPORT = "docs/results/evasion_defenses.md"
 
@@ -53,7 +52,7 @@ def main(argv=None) -> int:
     store = ResultStore(args.store)
     models = city_models(cfg, CITY, ResultStore(cfg.model_store), train=False)
     specs = city_defenses(cfg, models)
-    seeds, controllers = list(cfg.seeds), list(cfg.controllers)
+    seeds, controllers = list(cfg.seeds), list(cfg.controllers)[:1]  # Advanced-MaxPressure: RobustLight costs 5 min an episode
     labels = [label for label in cfg.closed_loop if label in specs]
     rows = {controller: [] for controller in controllers}
     for controller in controllers:
@@ -88,8 +87,9 @@ def main(argv=None) -> int:
         "`evade`). The defenses of docs/results/defenses.md have no check to hide under but the sanity bounds (MDRC",
         "oracle, RobustLight, DMBP and Kalman denoise every decision at the attack's level, an oracle setting); blind",
         "MDRC (`mdrc:noise_std=estimate`) has its quiet level, which the attack keeps the estimate under, so blind MDRC",
-        "passes its reading on. **denoised**: intersection-decisions the MDRC-family defense denoised. Query and PGD",
-        "through RobustLight (50 DDPM copies from step 80) and DMBP (DDPM from step 80) were not run: hours an episode here.",
+        "passes its reading on. **denoised**: intersection-decisions the MDRC-family defense denoised. The query attack",
+        "through RobustLight (50 DDPM copies from step 80) and DMBP (DDPM from step 80) was not run: hours an episode",
+        "here. PGD through these defenses is `attack=pgd`'s (docs/results/hardening.md, docs/results/adaptive.md).",
         f"Defenses: {', '.join(f'**{label}** `{specs[label]}`' for label in labels)}.",
         f"Machine: {platform.machine()}, Python {platform.python_version()}.",
         "",

@@ -72,7 +72,7 @@ DEFAULT_AGE, DEFAULT_BUSY = 60.0, 3.0
 #: :class:`SilentCrossingCheck`'s: chosen on clean hours of jinan_2 and cologne8 (Advanced-MaxPressure, seed 0; never on
 #: the test cities). All zero for 6 decisions while 8 vehicles crossed the stop bars: 0 false alarms on jinan_2, 2
 #: approach-decisions of 7,712 on cologne8 (whose lanes some movements bypass); 4 decisions and 8 vehicles: 0 and 3.
-DEFAULT_SILENT_WINDOW, DEFAULT_SILENT_CROSSED = 6, 8.0
+DEFAULT_SILENT_WINDOW, DEFAULT_SILENT_CROSSED = 6, 8.0  # scripts/silent_crossing_tuning.py
 N_APPROACHES = len(APPROACHES)
 #: A junction whose stop-bar loops have let in fewer vehicles than its exits' entry loops counted, by more than
 #: this, has a tampered (or broken) loop: every road at it is left unanchored for the rest of the episode. On

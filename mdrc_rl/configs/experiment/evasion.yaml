@@ -28,7 +28,6 @@ attacks:
   - "evade:method=query"
   - "evade:method=query,sparse=8"
   - evade
-  - "evade:sparse=8"
 defenses:
   hardened: "mdrc:noise_std=estimate,warm_start=empty,trust_radius=4.0"
   hardened + conservation 2: "mdrc:noise_std=estimate,warm_start=empty,trust_radius=4.0,conservation=2.0"
@@ -42,7 +41,20 @@ few_cells:
   # (eta 1) are one more threshold for the envelope; PGD through it costs about 0.8 s a decision here.
   - label: "all of it"
     defense: "mdrc:model=jinan_2_T150,noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0,eta=1.0"
-    attacks: ["evade:method=hold", "evade:method=query", evade]
+    attacks: ["evade:method=hold", "evade:method=query"]
+    against: hardened
+    scenarios: [jinan_1]
+  - label: "all of it, PGD"
+    defense: "mdrc:model=jinan_2_T150,noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0,eta=1.0"
+    attacks: [evade]
+    against: hardened
+    scenarios: [jinan_1]
+    seeds: [0]  # 0.8 s a decision through the consistency check's RePaint: one seed
+  # No threshold at all: denoise every decision at the defended budget (the noise level a deployment designs for,
+  # not the attack's), the trust box around the reading. The envelope is then the ball (and the sanity bounds).
+  - label: "always on: fixed level 4.0 + trust 4"
+    defense: "mdrc:noise_std=4.0,trust_radius=4.0"
+    attacks: ["evade:method=hold", "evade:method=query"]
     against: hardened
     scenarios: [jinan_1]
   # One check at a time: the hold pattern kept inside the quiet level only (the conservation box then cuts it),
