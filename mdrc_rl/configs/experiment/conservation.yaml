@@ -35,9 +35,6 @@ detector_attacks:
 detector_defenses:
   hardened: "mdrc:noise_std=estimate,warm_start=empty,trust_radius=4.0"
   hardened + conservation 2: "mdrc:noise_std=estimate,warm_start=empty,trust_radius=4.0,conservation=2.0"
-  # The stop-bar loops of every approach, border ones included (silent_window, issue 26 item 3): all zero for 6
-  # decisions while 8 vehicles crossed its stop bars is a failed sensor the detector missed.
-  + silent 6: "mdrc:noise_std=estimate,warm_start=empty,trust_radius=4.0,conservation=2.0,silent_window=6"
 fixed_level_defense: ""
 calibration_controller: ""
 residual_recordings: []
