@@ -54,7 +54,7 @@ few_cells:
   # not the attack's), the trust box around the reading. The envelope is then the ball (and the sanity bounds).
   - label: "always on: fixed level 4.0 + trust 4"
     defense: "mdrc:noise_std=4.0,trust_radius=4.0"
-    attacks: ["evade:method=hold", "evade:method=query"]
+    attacks: ["evade:method=hold", "evade:method=query", evade]
     against: hardened
     scenarios: [jinan_1]
   # One check at a time: the hold pattern kept inside the quiet level only (the conservation box then cuts it),
@@ -62,11 +62,13 @@ few_cells:
   - label: "+ conservation 2, one check evaded"
     defense: "mdrc:noise_std=estimate,warm_start=empty,trust_radius=4.0,conservation=2.0"
     attacks: [{name: evade, method: hold, checks: [quiet]}, {name: evade, method: hold, checks: [conservation]}]
-    against: hardened + conservation 2
     scenarios: [jinan_1]
 oracle_label: hardened
 blind_label: hardened + conservation 2
 blind_verdicts: false  # both columns are blind
-ratio_targets:
+ratio_targets:  # issue 26: every detector-threshold attack <= 1.5x clean; the hold pattern is the phase-aware one (<= 1.15x)
+  "evade:method=hold": 1.15
+  "evade:method=query": 1.5
+  "evade:method=query,sparse=8": 1.5
   evade: 1.5
 targets_figure: evasion_targets.png
