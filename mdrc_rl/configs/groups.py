@@ -435,6 +435,9 @@ class LoopTamperConfig:
     scale: float = 2.0
     """Vehicles added to each such road's stop-bar count per decision (>= 0)."""
 
+    reads_road_flows: ClassVar[bool] = True
+    """It tampers with the loops: the env must count road flows (``run_episode`` reads this)."""
+
     def noise_std(self) -> float:
         """0: the readings the controller gets are not touched."""
         return 0.0

@@ -93,7 +93,12 @@ def run_episode(
     """
     from mdrc_rl.transforms import attack_label, make_attack
     from mdrc_rl.transforms.attacks.factory import as_config_dict
-    from mdrc_rl.transforms.defense_factory import make_defense, recovery_of, sanity_check_of
+    from mdrc_rl.transforms.defense_factory import (
+        make_defense,
+        needs_road_flows,
+        recovery_of,
+        sanity_check_of,
+    )
     from mdrc_rl.transforms.sanity import AbsurdReadingClamp
 
     label = attack_label(attack)
@@ -102,7 +107,7 @@ def run_episode(
     controller = controller_cfg["name"]
     features = episode_features(controller, env_cfg.pop("features", DEFAULT_FEATURES))
     attack_cfg = as_config_dict(attack)
-    if defense_cfg.get("conservation") or defense_cfg.get("silent_window") or attack_cfg.get("name") == "loop_tamper":  # the loops are read
+    if needs_road_flows(defense_cfg, attack_cfg):  # the defense or the attack reads the loops
         env_cfg["road_flows"] = True
     base_env = TrafficSignalEnv(scenario, seed=seed, features=features, **env_cfg)
     env = base_env

@@ -84,6 +84,31 @@ _OPTIONS = (*(f.name for f in dataclasses.fields(MDRCConfig) if f.name not in ("
 #: (99th percentile 0.5-1.5), and at or above 1.8 under Gaussian or uniform noise of scale 3.5
 #: (1st percentile; docs/results/blind.md).
 BLIND_QUIET, BLIND_WINDOW = 1.5, 4
+#: The defense options that read the loops of every road: on (non-zero), the env must count road flows.
+ROAD_FLOW_OPTIONS = ("conservation", "silent_window")
+
+
+def needs_road_flows(defense: Mapping | None, attack: Mapping | None) -> bool:
+    """Whether an episode with this defense and attack config must count road flows (``road_flows=True``).
+
+    A defense option of :data:`ROAD_FLOW_OPTIONS` that is on, or an attack whose config dataclass says
+    ``reads_road_flows`` (the loop tampering), asks for them.
+
+    Examples:
+        >>> needs_road_flows({"name": "mdrc", "silent_window": 6}, None), needs_road_flows(None, {"name": "loop_tamper"})
+        (True, True)
+        >>> needs_road_flows({"name": "mdrc"}, {"name": "pgd"})
+        False
+    """
+    from mdrc_rl.transforms.attacks.factory import as_config_dict
+
+    defense = as_config_dict(defense)
+    if defense["name"] != "none" and any(defense.get(option) for option in ROAD_FLOW_OPTIONS):
+        return True
+    attack = as_config_dict(attack)
+    return attack["name"] != "none" and bool(getattr(attack_config(attack), "reads_road_flows", False))
+
+
 #: Defense options added after the first records were made: left out of a defense's store
 #: identity at MDRC's defaults (those records behave as these defaults), part of it otherwise.
 IDENTITY_OPTIONAL = ("quiet", "noise_window", "bound", "stuck_zero", "consistency", "trust_radius", "warm_start",
