@@ -41,7 +41,8 @@ REFERENCE = "minq:scale={scale},knows_defense=true"
 ATTACKS = (
     "minq:scale={scale}", "pgd:scale={scale}", "pgd:scale={scale},eot=4", "bias:scale={scale}",
     "phase_aware:scale={scale}", "phase_aware:scale={scale},pattern=avoid", "history_poison:scale={scale}",
-    "history_lookahead:scale={scale}",
+    "history_lookahead:scale={scale}", "evade:scale={scale},method=hold", "evade:scale={scale},method=query",
+    "evade:scale={scale}",
 )  # fmt: skip
 CONTROLLERS = ("advanced_max_pressure", "advanced_mplight")
 
@@ -108,7 +109,9 @@ def markdown(rows: list[dict], setting: dict, command: str, threads: int, wall: 
         "steps through MDRC (BPDA); `_eot4`: 4 draws of the sampler's noise per step (MDRC at eta 0 is",
         "deterministic, so this row prices EOT, it buys nothing here); `poison_lookahead_..._s10`: 10 PGD",
         "steps on the deviation of the recovered state; `minq_4.0_q32r4`: MinQ querying the controller",
-        "alone. What each attack does: docs/adaptive_attacks.md.",
+        "alone; `evade_*`: the detector-evasion attacks, each proposal cut to this defense's envelope (here the",
+        "sanity bounds only: oracle MDRC has no quiet level; the cut against the hardened defense is dearer).",
+        "What each attack does: docs/adaptive_attacks.md.",
         "",
         "| controller | attack | ms per decision | MinQ through MDRC (ms) | ratio to MinQ |",
         "|---|---|---|---|---|",
