@@ -20,7 +20,7 @@ import sys
 
 from mdrc_rl.cli import load_command_config as load_config
 from mdrc_rl.configs import option_from_spec
-from mdrc_rl.runs.grid import run_grid
+from mdrc_rl.runs.grid import mean_std, run_grid
 from mdrc_rl.runs.store import ResultStore
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.studies.attacks_report import describe
@@ -35,11 +35,9 @@ ATTACKS = {
 REPORT = "docs/results/evasion_defenses.md"
 
 
-def _cell(results, seeds) -> tuple[float, float] | None:
-    atts = [r["att"] for r in results]
-    if len(atts) != len(seeds):
-        return None
-    return statistics.mean(atts), statistics.stdev(atts) if len(atts) > 1 else 0.0
+def _atts(results, seeds) -> list[float] | None:
+    """The episodes' ATTs, None unless every seed is there."""
+    return [r["att"] for r in results] if len(results) == len(seeds) else None
 
 
 def main(argv=None) -> int:
@@ -56,7 +54,7 @@ def main(argv=None) -> int:
     labels = [label for label in cfg.closed_loop if label in specs]
     rows = {controller: [] for controller in controllers}
     for controller in controllers:
-        clean = _cell(run_grid(store, [CITY], [controller], seeds, progress=False, run=not args.render_only), seeds)
+        clean = _atts(run_grid(store, [CITY], [controller], seeds, progress=False, run=not args.render_only), seeds)
         for attack_spec, against in ATTACKS.items():
             attack = option_from_spec("attack", attack_spec)
             row = [describe(attack)]
@@ -67,17 +65,17 @@ def main(argv=None) -> int:
                 defenses = {} if label == "none" else {"defenses": [option_from_spec("defense", specs[label])]}
                 got = run_grid(store, [CITY], [controller], seeds, attacks=[attack], progress=not args.render_only, run=not args.render_only,
                                **defenses)  # fmt: skip
-                cell = _cell(got, seeds)
-                if cell is None or clean is None:
+                atts = _atts(got, seeds)
+                if atts is None or clean is None:
                     row.append("–")
                     continue
                 shares = [r.get("denoised_share") for r in got if r.get("denoised_share") is not None]
-                text = f"{cell[0]:.1f} ± {cell[1]:.1f} ({cell[0] / clean[0]:.2f}×)"
+                text = f"{mean_std(atts)} ({statistics.fmean(atts) / statistics.fmean(clean):.2f}×)"
                 if shares:
                     text += f", denoised {100 * statistics.mean(shares):.0f}%"
                 row.append(text)
             rows[controller].append(row)
-        rows[controller].insert(0, ["clean, undefended", *(f"{clean[0]:.1f} ± {clean[1]:.1f}" if clean and i == 0 else "" for i in range(len(labels)))])
+        rows[controller].insert(0, ["clean, undefended", mean_std(clean) if clean else "–", *[""] * (len(labels) - 1)])
     lines = [
         "# Attacks on the detectors against the defenses of defenses.md",
         "",

@@ -17,7 +17,7 @@ import statistics
 import sys
 
 from mdrc_rl.configs import option_from_spec, resolve_option
-from mdrc_rl.runs.grid import run_grid
+from mdrc_rl.runs.grid import mean_std, run_grid
 from mdrc_rl.runs.store import ResultStore
 from mdrc_rl.runs.tables import markdown_table
 
@@ -84,10 +84,7 @@ def main(argv=None) -> int:
 
 
 def _att(results) -> str:
-    if len(results) != len(SEEDS):
-        return "–"
-    atts = [r["att"] for r in results]
-    return f"{statistics.mean(atts):.1f} ± {statistics.stdev(atts):.1f}"
+    return mean_std([r["att"] for r in results]) if len(results) == len(SEEDS) else "–"
 
 
 if __name__ == "__main__":

@@ -168,6 +168,9 @@ class DetectorEnvelope:
         have = available_checks(defense)
         self.checks = have if checks is None else tuple(c for c in have if c in checks)
         self.scale, self.margin, self.generator = float(scale), float(margin), generator
+        #: The conservation box's counted elements, among the model's features and among the observed ones.
+        self._counted = [] if "conservation" not in self.checks else list(bound_elements(self.chain._stage(ConservationBox).features))
+        self._counted_observed = self._counted if self.index is None else [self.index[i] for i in self._counted]
 
     # ------------------------------------------------------------------ per decision
     def _model_view(self, x: torch.Tensor) -> torch.Tensor:
@@ -193,8 +196,7 @@ class DetectorEnvelope:
         ctx = EnvelopeContext(clean=clean, valid=valid, trusted=trusted, low=low, high=high, td=td)
         if self.chain is None:
             return ctx
-        view = td.select(*[k for k in td.keys(True, True) if k != keys.OBSERVATION], strict=False)
-        view.set(keys.OBSERVATION, self._model_view(clean))
+        view = td.select(keys.SENSOR_MASK, keys.RECOVERY_HISTORY, strict=False).set(keys.OBSERVATION, self._model_view(clean))
         history = self.chain.history.read(view)
         ctx.history = history
         lead = clean.shape[:-2]
@@ -275,17 +277,12 @@ class DetectorEnvelope:
 
     def _rows(self, x: torch.Tensor) -> torch.Tensor:
         """(…, N, 4, 3 * E): each approach's counted elements (the box's), from a full reading."""
-        counted = self._model_view(x)[..., list(bound_elements(self._box().features))]
+        counted = self._model_view(x)[..., self._counted]
         return counted.reshape(*x.shape[:-2], N_APPROACHES, len(TURNS) * counted.shape[-1])
-
-    def _box(self) -> ConservationBox:
-        return self.chain._stage(ConservationBox)
 
     def _counted_mask(self, like: torch.Tensor) -> torch.Tensor:
         mask = torch.zeros(like.shape[-1], dtype=torch.bool, device=like.device)
-        idx = list(bound_elements(self._box().features))
-        model_idx = idx if self.index is None else [self.index[i] for i in idx]
-        mask[model_idx] = True
+        mask[self._counted_observed] = True
         return mask
 
     def _conserve(self, ctx, y, clean):

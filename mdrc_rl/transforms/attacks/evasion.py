@@ -54,12 +54,13 @@ from mdrc_rl.transforms.attacks.base import (
 from mdrc_rl.transforms.attacks.envelope import DetectorEnvelope
 from mdrc_rl.transforms.attacks.policy_aware import finite
 from mdrc_rl.transforms.attacks.registry import register_attack
-from mdrc_rl.transforms.attacks.structured import phase_channel_matrix
+from mdrc_rl.transforms.attacks.structured import phase_channel_matrix, served_signs
 from mdrc_rl.transforms.attacks.white_box import (
     QUERY_INPUTS,
     check_count,
     check_defense,
     choice_loss,
+    default_step_size,
     differentiable_defense,
     query,
     signed_gradient_ascent,
@@ -131,8 +132,8 @@ class EvasionAttack(ObservationAttack):
         return self.envelope.project(ctx, observation + delta, free.reshape(delta.shape)) - observation
 
     def _hold(self, td, observation, valid) -> torch.Tensor:
-        served = self.phase_matrix.to(observation)[td.get(keys.PHASE).argmax(-1)]  # (…, N, 12)
-        return self.scale * (2.0 * served - 1.0).unsqueeze(-1).expand_as(observation) * valid
+        signs = served_signs(self.phase_matrix, td.get(keys.PHASE).argmax(-1), observation)  # the phase in force
+        return self.scale * signs.unsqueeze(-1).expand_as(observation) * valid
 
     def _search(self, ctx, base, observation, valid, a0, q0) -> torch.Tensor:
         shape = (self.queries, *observation.shape)
@@ -162,7 +163,7 @@ class EvasionAttack(ObservationAttack):
             return loss, left + 0.5 * tie / (1.0 + tie.abs())
 
         start = self._cut(ctx, observation, self.scale * (2.0 * self.draw("uniform", observation.shape, observation) - 1.0) * valid)
-        return signed_gradient_ascent(objective, start, self.scale, valid, self.steps, 2.5 * self.scale / self.steps,
+        return signed_gradient_ascent(objective, start, self.scale, valid, self.steps, default_step_size(None, self.scale, self.steps),
                                       projection=lambda d: self._cut(ctx, observation, d))  # fmt: skip
 
     # ------------------------------------------------------------------ the attack

@@ -92,6 +92,16 @@ def phase_channel_matrix() -> torch.Tensor:
     return phase_matrix(PHASES_8)
 
 
+def served_signs(matrix: torch.Tensor, target: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """(…, N, 12): +1 on the channels phase ``target`` (…, N) serves, -1 elsewhere (``matrix``: :func:`phase_channel_matrix`).
+
+    Examples:
+        >>> served_signs(phase_channel_matrix(), torch.tensor([2]), torch.zeros(1))[0, :4].tolist()
+        [1.0, -1.0, -1.0, 1.0]
+    """
+    return 2.0 * matrix.to(like)[target] - 1.0
+
+
 
 def features_label(cfg) -> str:
     features = cfg.get("features")
@@ -164,8 +174,7 @@ class PhaseAwareAttack(ObservationAttack):
 
     def corrupt(self, td: TensorDictBase) -> TensorDictBase:
         observation = td.get(keys.OBSERVATION)
-        served = self.phase_matrix.to(observation)[self.target(td)]  # (…, N, 12)
-        signs = (2.0 * served - 1.0) * (1.0 if self.pattern == "hold" else -1.0)
+        signs = served_signs(self.phase_matrix, self.target(td), observation) * (1.0 if self.pattern == "hold" else -1.0)
         delta = self.scale * signs.unsqueeze(-1) * feature_mask(self.features, observation)
         td.set(keys.OBSERVATION, observation + delta * valid_channels(td, observation))
         return td
