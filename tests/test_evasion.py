@@ -186,6 +186,7 @@ def test_config_label_and_bad_settings():
     assert attack_label({"name": "evade", "method": "query", "checks": ["quiet"], "sparse": 8}) == "evade_query_4.0_k8_quiet"
     assert option_from_spec("attack", "evade:method=hold")["margin"] == 0.9
     assert resolve_option("attack", {"name": "evade"})["checks"] is None
+    assert DetectorEnvelope(blind(silent_window=6), 4.0).checks == ("trust", "quiet", "stuck_zero")  # the stop-bar silence check
     with pytest.raises(ValueError, match="unknown detector checks"):
         DetectorEnvelope(defense, 4.0, checks=["median"])
     with pytest.raises(ValueError, match="margin"):

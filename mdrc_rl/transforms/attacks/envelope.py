@@ -106,7 +106,8 @@ def available_checks(defense) -> tuple[str, ...]:
         have["consistency"] = bool(chain.consistency)
         have["quiet"] = core.noise_std is None and core.start_step is None and core.quiet > 0
         have["conservation"] = bool(chain.conservation)
-        have["stuck_zero"] = bool(chain.stuck_zero) or bool(chain.conservation)  # the silent-approach check
+        # the stuck-zero, silent-approach and stop-bar silence checks all look for a channel gone to exactly 0
+        have["stuck_zero"] = bool(chain.stuck_zero) or bool(chain.conservation) or bool(chain.silent_window)
     return tuple(c for c in EVADE_CHECKS if have.get(c, False))
 
 
