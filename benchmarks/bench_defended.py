@@ -209,7 +209,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--scenario", default="jinan_1")
     parser.add_argument("--controller", default="advanced_max_pressure")
     parser.add_argument("--attack", default="gaussian:scale=3.5", help="an attack spec, name:key=value,...")
-    parser.add_argument("--defense", default="mdrc", help="a defense spec, name:key=value,...")
+    parser.add_argument("--defense", default="mdrc_paper", help="a defense spec, name:key=value,...")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--seconds", type=int, default=None, help="episode length (default: the scenario's)")
     parser.add_argument("--repeats", type=int, default=3)

@@ -12,7 +12,7 @@ alone (the clone of the state is outside). With ``--slow-decisions n`` a slow de
 (RobustLight) recovers, and is timed on, decisions 1..n only, and its ratio is to MDRC over
 those same decisions (default: all D; the default run takes a few minutes on 2 vCPUs).
 Reported: the mean milliseconds per decision (all intersections batched) and the ratio to
-``mdrc``'s mean over the same decisions of the same run; the JSON beside the table keeps
+``mdrc_paper``'s mean over the same decisions of the same run; the JSON beside the table keeps
 medians, minima and every time.
 
 ``{target}`` in a defense spec is the city's target-trained model of the meta study
@@ -48,7 +48,7 @@ from mdrc_rl.transforms import make_attack  # noqa: E402
 from mdrc_rl.transforms.defense_factory import make_defense  # noqa: E402
 
 DEFENSES = (
-    "none", "mdrc", "mdrc_ddpm", "ddim_target:model={target}", "robustlight:model={target},repeats={repeats}",
+    "none", "mdrc_paper", "mdrc_ddpm", "ddim_target:model={target}", "robustlight:model={target},repeats={repeats}",
     "dmbp:model={target}", "kalman", "hold", "interp", "zero_fill",
 )  # fmt: skip
 ATTACKS = (
@@ -57,7 +57,7 @@ ATTACKS = (
 )  # fmt: skip
 #: Defenses timed on the first ``--slow-decisions`` decisions only (when it is given).
 SLOW = ("robustlight",)
-REFERENCE = "mdrc"
+REFERENCE = "mdrc_paper"
 #: The target-trained model of the meta study: trained on the city's clean episode of this seed, these epochs.
 DATA_SEED, TARGET_EPOCHS = 100, 90
 INTERLEAVING = "per decision, the order of the defenses rotated by one place per decision"
@@ -157,7 +157,7 @@ def markdown(result: dict) -> str:
         f"{m['threads']} torch thread(s), Python {m['python']}, CPU only.",
         "",
         "Cells: mean ms per decision to recover one decision's state (all intersections batched, the sanity check in",
-        "front included), and in brackets the ratio to `mdrc`'s mean over the same decisions of the same run. The mean,",
+        "front included), and in brackets the ratio to `mdrc_paper`'s mean over the same decisions of the same run. The mean,",
         "not the median: on a shared machine a call is now and then preempted for a time slice (a few ms), which makes",
         "the per-decision times of the fast defenses bimodal; the mean averages that in alike for every defense",
         "(medians, minima and every time: the JSON beside this file). Load average (1, 5, 15 min) at the start:",
@@ -167,7 +167,7 @@ def markdown(result: dict) -> str:
         "warm-up), each corrupted once by the attack, then recovered by every defense in turn, interleaved",
         f"{INTERLEAVING}; every defense steps statefully, as in an env.",
         "Noise-level defenses are told the attack's noise std (oracle); MinQ queries Advanced-MaxPressure.",
-        "`none`: the timing harness alone. Models: `mdrc`, `mdrc_ddpm` (DDPM, every step) and `kalman`'s process",
+        "`none`: the timing harness alone. Models: `mdrc_paper`, `mdrc_ddpm` (DDPM, every step) and `kalman`'s process",
         "variance: the shipped jinan_2 model; `ddim_target`, `robustlight`, `dmbp`: the city's target-trained model",
         "(below). What each defense is: docs/defenses.md.",
     ]

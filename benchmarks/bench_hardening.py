@@ -1,4 +1,4 @@
-"""What the hardening options cost per control step, as ratios to blind MDRC in the same run.
+"""What the hardening options cost per control step, as ratios to blind MDRC and to the paper's MDRC in the same run.
 
 States are recorded on the scenario under Advanced-MaxPressure (see bench_attacks.py) and
 corrupted with Gaussian noise of scale 4.0, so every intersection is denoised. For each
@@ -10,7 +10,11 @@ scenario, alternating within every pass, on the same states:
 - ``... + consistency 3.0``: plus a forecast (RePaint of every channel) per step;
 - ``... randomized (eta 1)``: stochastic DDIM steps instead of deterministic ones;
 - ``... + conservation 2``: the hardened defense reading the loops at both ends of every road
-  (the states are recorded with ``road_flows=True``; the other methods ignore those counts).
+  (the states are recorded with ``road_flows=True``; the other methods ignore those counts);
+- ``oracle (paper MDRC)``: ``defense=mdrc_paper``, told the noise std (4.0): the step issue 26's cost
+  target is a multiple of (bench_recovery's ``denoise``);
+- ``default (defense=mdrc)``: the deployable defense, :data:`~mdrc_rl.configs.groups.DEPLOYED_MDRC`
+  (the hardened defense, conservation 2 and the stop-bar silence check).
 
 Each method runs as a stateful step (``_call``: the FIFO advances), as inside an env.
 
@@ -32,6 +36,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_attacks import record_states  # noqa: E402
 
+from mdrc_rl.configs.groups import DEPLOYED_MDRC  # noqa: E402
 from mdrc_rl.diffusion.checkpoint import shipped_recovery  # noqa: E402
 from mdrc_rl.io import write_json_atomic, write_text_atomic  # noqa: E402
 from mdrc_rl.transforms import GaussianNoiseAttack, MDRCDefense, load_recovery  # noqa: E402
@@ -49,6 +54,8 @@ def methods() -> dict[str, dict]:
         "... + consistency 3.0": {**blind, **HARDENED, "consistency": 3.0},
         "... randomized (eta 1)": {**blind, **HARDENED, "eta": 1.0},
         "... + conservation 2": {**blind, **HARDENED, "conservation": 2.0},
+        "oracle (paper MDRC)": {"noise_std": 4.0},
+        "default (defense=mdrc)": {**blind, **{k: v for k, v in DEPLOYED_MDRC.items() if k != "noise_std"}},
     }
 
 
@@ -73,9 +80,11 @@ def bench(scenario: str, decisions: int, repeats: int, model_path: Path) -> list
             times[name].append(timed(recovery, noisy))
     rows = [{"scenario": scenario, "intersections": n_agents, "method": name, "ms": 1e3 * statistics.median(values)}
             for name, values in times.items()]  # fmt: skip
+    oracle = next(r["ms"] for r in rows if r["method"].startswith("oracle"))
     for r in rows:
         r["over_blind"] = r["ms"] / rows[0]["ms"]
-        print(f"{scenario:10s} {r['method']:32s} {r['ms']:8.2f} ms  {r['over_blind']:.2f}x")
+        r["over_oracle"] = r["ms"] / oracle
+        print(f"{scenario:10s} {r['method']:32s} {r['ms']:8.2f} ms  {r['over_blind']:.2f}x blind  {r['over_oracle']:.2f}x oracle")
     return rows
 
 
@@ -85,12 +94,14 @@ def markdown(rows, command: str, threads: int) -> str:
         "",
         f"Made by: `{command}`. Machine: {platform.machine()}, 2 vCPUs, torch threads {threads}, Python",
         f"{platform.python_version()}. Median over passes; every method on the same recorded states under Gaussian",
-        "noise 4.0, alternating within each pass; the ratio is to blind MDRC in the same run.",
+        "noise 4.0, alternating within each pass; the ratios are to blind MDRC and to the paper's MDRC told the noise",
+        "std (`defense=mdrc_paper`, the step issue 26's cost target of at most 3x is measured against) in the same run.",
         "",
-        "| scenario | N | method | ms / step | / blind |",
-        "|---|---|---|---|---|",
+        "| scenario | N | method | ms / step | / blind | / oracle |",
+        "|---|---|---|---|---|---|",
     ]
-    lines += [f"| {r['scenario']} | {r['intersections']} | {r['method']} | {r['ms']:.2f} | {r['over_blind']:.2f} |" for r in rows]
+    lines += [f"| {r['scenario']} | {r['intersections']} | {r['method']} | {r['ms']:.2f} | {r['over_blind']:.2f} | {r['over_oracle']:.2f} |"
+              for r in rows]  # fmt: skip
     return "\n".join(lines) + "\n"
 
 

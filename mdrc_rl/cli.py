@@ -85,11 +85,21 @@ def _write_metrics(path, results) -> str:
     return f"\nmetrics written to {path}"
 
 
+def _oracle_line(defense) -> str:
+    """A line saying what the defense was told that a deployment would not know ("" when it ran blind)."""
+    from mdrc_rl.transforms.defense_factory import oracle_knowledge
+
+    told = oracle_knowledge(_plain(defense))
+    if not told:
+        return ""
+    return f"\ndefense: oracle setting, told {' and '.join(told)}; defense=mdrc is the blind, deployable defense"
+
+
 def _simulate(cfg, command_line: str) -> str:
     from mdrc_rl.runs import format_metrics_table
 
     result = _episode(cfg, _plain(cfg.controller), cfg.seed)
-    return format_metrics_table([result]) + _write_metrics(cfg.out, result)
+    return format_metrics_table([result]) + _oracle_line(cfg.defense) + _write_metrics(cfg.out, result)
 
 
 def _mean_row(rows: list[dict]) -> dict:
@@ -116,7 +126,7 @@ def _compare(cfg, command_line: str) -> str:
         rows = [run_config(e, progress=bool(cfg.progress)) for e in episodes]
         results += rows
         table.append(_mean_row(rows) if len(rows) > 1 else rows[0])
-    return format_metrics_table(table) + _write_metrics(cfg.out, results)
+    return format_metrics_table(table) + _oracle_line(cfg.defense) + _write_metrics(cfg.out, results)
 
 
 def _build_defense(episode: dict) -> None:

@@ -15,7 +15,7 @@ from mdrc_rl.configs import option_from_spec
 from mdrc_rl.runs.grid import run_grid
 from mdrc_rl.runs.store import ResultStore
 
-HARDENED = "mdrc:noise_std=estimate,warm_start=empty,trust_radius=4.0"
+HARDENED = "mdrc_paper:noise_std=estimate,warm_start=empty,trust_radius=4.0"
 #: (attack spec, defense spec or None for undefended, seeds)
 REFERENCES = (
     ("pgd:sparse=8", None, (0, 1, 2)),

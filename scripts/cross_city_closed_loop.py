@@ -199,9 +199,9 @@ def main(argv=None) -> int:
         controller = controller_for(args.controller, city, args.transfer_from)
         defenses = {}
         for name, model in city_models(args, city, models, model_store, run).items():
-            defenses[f"{name} oracle"] = option_from_spec("defense", f"mdrc:model={model}")
+            defenses[f"{name} oracle"] = option_from_spec("defense", f"mdrc_paper:model={model}")
             if args.blind:
-                defenses[f"{name} blind"] = option_from_spec("defense", f"mdrc:model={model},noise_std=estimate")
+                defenses[f"{name} blind"] = option_from_spec("defense", f"mdrc_paper:model={model},noise_std=estimate")
         clean = run_grid(store, [city], [controller], args.seeds, attacks=[None], run=run, progress=run)
         features = features or next((r["config"]["env"]["features"] for r in clean), None)  # the per-feature lists' order
         clean_att = statistics.fmean(float(r["att"]) for r in clean) if len(clean) == len(args.seeds) else None

@@ -95,9 +95,9 @@ def main(argv=None) -> int:
     seen = {name: {c for c in labels if network(c) in {network(t) for t in trained_cities(model)}} for name, model in models.items()}
     defenses = {}
     for name, model in models.items():
-        defenses[f"{name} oracle"] = f"mdrc:model={model}"
+        defenses[f"{name} oracle"] = f"mdrc_paper:model={model}"
         if args.blind:
-            defenses[f"{name} blind"] = f"mdrc:model={model},noise_std=estimate"
+            defenses[f"{name} blind"] = f"mdrc_paper:model={model},noise_std=estimate"
     defenses["corrupted input"] = "none"
     results = run_fidelity(ResultStore(args.store), cities, list(ATTACKS.values()), defenses, "advanced_max_pressure", 0)
     lines = ["# Cross-city models, open-loop fidelity on held-out networks", "",

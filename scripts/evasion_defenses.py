@@ -29,8 +29,8 @@ from mdrc_rl.studies.defenses_report import city_defenses, city_models
 CITY = "jinan_1"
 #: Attack spec -> the closed-loop defenses (labels of defenses.yaml) it runs against.
 ATTACKS = {
-    "evade:method=hold": ("none", "mdrc", "mdrc blind", "robustlight", "dmbp", "kalman"),
-    "evade:method=query": ("none", "mdrc", "mdrc blind", "kalman"),
+    "evade:method=hold": ("none", "mdrc paper", "mdrc blind", "mdrc default", "robustlight", "dmbp", "kalman"),
+    "evade:method=query": ("none", "mdrc paper", "mdrc blind", "mdrc default", "kalman"),
 }
 REPORT = "docs/results/evasion_defenses.md"
 
@@ -49,7 +49,7 @@ def main(argv=None) -> int:
     cfg = load_config("defenses_report", [])
     store = ResultStore(args.store)
     models = city_models(cfg, CITY, ResultStore(cfg.model_store), train=False)
-    specs = city_defenses(cfg, models)
+    specs = {**city_defenses(cfg, models), **cfg.closed_loop_only}
     seeds, controllers = list(cfg.seeds), list(cfg.controllers)[:1]  # Advanced-MaxPressure: RobustLight costs 5 min an episode
     labels = [label for label in cfg.closed_loop if label in specs]
     rows = {controller: [] for controller in controllers}
@@ -84,8 +84,9 @@ def main(argv=None) -> int:
         "Each `evade` attack is cut to the envelope of the checks of the defense of its column (docs/adaptive_attacks.md,",
         "`evade`). The defenses of docs/results/defenses.md have no check to hide under but the sanity bounds (MDRC",
         "oracle, RobustLight, DMBP and Kalman denoise every decision at the attack's level, an oracle setting); blind",
-        "MDRC (`mdrc:noise_std=estimate`) has its quiet level, which the attack keeps the estimate under, so blind MDRC",
-        "passes its reading on. **denoised**: intersection-decisions the MDRC-family defense denoised. The query attack",
+        "MDRC (`mdrc_paper:noise_std=estimate`) has its quiet level, which the attack keeps the estimate under, so blind MDRC",
+        "passes its reading on; **mdrc default** (`defense=mdrc`, the deployable defense) has it too, with the trust radius,",
+        "the conservation box and the stop-bar silence check, each of which the attack is cut to. **denoised**: intersection-decisions the MDRC-family defense denoised. The query attack",
         "through RobustLight (50 DDPM copies from step 80) and DMBP (DDPM from step 80) was not run: hours an episode",
         "here. PGD through these defenses is `attack=pgd`'s (docs/results/hardening.md, docs/results/adaptive.md).",
         f"Defenses: {', '.join(f'**{label}** `{specs[label]}`' for label in labels)}.",

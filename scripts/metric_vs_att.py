@@ -146,7 +146,7 @@ def recompute_replays(store: ResultStore, fidelity: list[dict], episodes: list[d
 
 
 #: The closed-loop defenses ``--closed-loop`` runs (defense group specs), beside no defense.
-CLOSED_LOOP_DEFENSES = ("none", "mdrc", "mdrc:noise_std=estimate", "mdrc:model=all_networks", "kalman")
+CLOSED_LOOP_DEFENSES = ("none", "mdrc_paper", "mdrc_paper:noise_std=estimate", "mdrc_paper:model=all_networks", "kalman")
 CLOSED_LOOP_ATTACKS = ("gaussian:scale=3.5", "uniform:scale=3.5", "minq:scale=4.0", "mask_50")
 
 

@@ -21,7 +21,7 @@ from mdrc_rl.runs.grid import mean_std, run_grid
 from mdrc_rl.runs.store import ResultStore
 from mdrc_rl.runs.tables import markdown_table
 
-CONSERVATION = "mdrc:noise_std=estimate,warm_start=empty,trust_radius=4.0,conservation=2.0"
+CONSERVATION = "mdrc_paper:noise_std=estimate,warm_start=empty,trust_radius=4.0,conservation=2.0"
 DEFENSES = {"hardened + conservation 2": CONSERVATION, "+ silent 6": CONSERVATION + ",silent_window=6"}
 SCENARIOS, CONTROLLERS, SEEDS = ("jinan_1", "hangzhou_1"), ("advanced_mplight", "advanced_max_pressure"), (0, 1, 2)
 RECALLS = (1.0, 0.8, 0.6)

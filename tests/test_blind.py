@@ -217,8 +217,8 @@ def test_the_targets_table_has_a_row_per_city_where_the_report_has_several():
                                        "seeds=[0]", "attacks=['gaussian:scale=3.5']", "detector_attacks=[]",
                                        "detector_defenses={}", "fixed_level_defense=''"])  # fmt: skip
     cfg.ratio_targets = {"gaussian:scale=3.5": 1.05}
-    cfg.defenses = {"MDRC oracle": "mdrc"}
-    oracle = _defense("mdrc")
+    cfg.defenses = {"MDRC oracle": "mdrc_paper"}
+    oracle = _defense("mdrc_paper")
     att = {("jinan_1", None): 300.0, ("jinan_1", "a"): 330.0, ("jinan_1", "d"): 309.0,
            ("hangzhou_1", None): 200.0, ("hangzhou_1", "a"): 300.0, ("hangzhou_1", "d"): 240.0}  # fmt: skip
     results = []

@@ -24,11 +24,11 @@ def _identity(spec: str) -> str:
 
 
 def test_the_blind_twin_is_the_blind_reports_defense_and_the_oracle_keeps_its_key():
-    assert _identity(blind_spec("mdrc")) == _identity("mdrc:noise_std=estimate")  # blind.md's records are found
-    assert closed_loop_defenses("mdrc")["MDRC oracle"] == "mdrc"  # the old closed-loop records keep their key
-    assert blind_spec("mdrc:model=jinan_2,steps=8") == "mdrc:model=jinan_2,steps=8,noise_std=estimate"
-    assert blind_spec("mdrc:noise_std=3.5") == "mdrc:noise_std=3.5,noise_std=estimate"
-    assert option_from_spec("defense", blind_spec("mdrc:noise_std=3.5"))["noise_std"] == "estimate"
+    assert _identity(blind_spec("mdrc_paper")) == _identity("mdrc_paper:noise_std=estimate")  # blind.md's records are found
+    assert closed_loop_defenses("mdrc_paper")["MDRC oracle"] == "mdrc_paper"  # the old closed-loop records keep their key
+    assert blind_spec("mdrc_paper:model=jinan_2,steps=8") == "mdrc_paper:model=jinan_2,steps=8,noise_std=estimate"
+    assert blind_spec("mdrc_paper:noise_std=3.5") == "mdrc_paper:noise_std=3.5,noise_std=estimate"
+    assert option_from_spec("defense", blind_spec("mdrc_paper:noise_std=3.5"))["noise_std"] == "estimate"
     assert blind_spec("last_value") is None and closed_loop_defenses("kalman") == {"kalman": "kalman"}
 
 
@@ -48,14 +48,14 @@ def _episodes(cells: dict, scenario="jinan_1", controller=AMP, seeds=(0, 1)) -> 
 def test_the_recovery_report_puts_blind_beside_oracle_in_both_tables():
     from mdrc_rl.studies.recovery_report import render
 
-    blind = "mdrc:noise_std=estimate"
-    closed = _episodes({(None, None): 300.0, ("gaussian:scale=3.5", None): 330.0, ("gaussian:scale=3.5", "mdrc"): 309.0,
-                        ("gaussian:scale=3.5", blind): 318.0, (None, "mdrc"): 300.0, (None, blind): 303.0})  # fmt: skip
+    blind = "mdrc_paper:noise_std=estimate"
+    closed = _episodes({(None, None): 300.0, ("gaussian:scale=3.5", None): 330.0, ("gaussian:scale=3.5", "mdrc_paper"): 309.0,
+                        ("gaussian:scale=3.5", blind): 318.0, (None, "mdrc_paper"): 300.0, (None, blind): 303.0})  # fmt: skip
     attack = canonical(option_from_spec("attack", "gaussian:scale=3.5"))
-    fidelity = {("jinan_1", attack, _identity("mdrc")): {"observed_mae": 0.8, "observed_rmse": 1.17, "observed_psnr": 21.5},
+    fidelity = {("jinan_1", attack, _identity("mdrc_paper")): {"observed_mae": 0.8, "observed_rmse": 1.17, "observed_psnr": 21.5},
                 ("jinan_1", attack, _identity(blind)): {"observed_mae": 0.9, "observed_rmse": 1.2, "observed_psnr": 21.0}}  # fmt: skip
     text = render(fidelity, closed, ["jinan_1"], ["gaussian:scale=3.5"], ["gaussian:scale=3.5"],
-                  {"MDRC oracle": "mdrc", "MDRC blind": blind}, "mdrc", [AMP], [0, 1], "mdrc recovery-report")  # fmt: skip
+                  {"MDRC oracle": "mdrc_paper", "MDRC blind": blind}, "mdrc_paper", [AMP], [0, 1], "mdrc recovery-report")  # fmt: skip
     assert "| attack | MDRC oracle | MDRC blind |" in text
     assert "| Gaussian 3.5 | 0.80 / 1.17 / 21.5 | 0.90 / 1.20 / 21.0 |" in text
     assert f"| attack | {AMP} no defense | {AMP} + MDRC oracle | {AMP} + MDRC blind |" in text
@@ -67,14 +67,14 @@ def test_the_recovery_report_puts_blind_beside_oracle_in_both_tables():
 def test_the_any_city_report_has_an_mdrc_blind_column(tmp_path):
     from mdrc_rl.studies.any_city_report import render
 
-    blind = "mdrc:noise_std=estimate"
-    results = _episodes({(None, None): 200.0, ("uniform:scale=3.5", None): 240.0, ("uniform:scale=3.5", "mdrc"): 220.0,
-                         ("uniform:scale=3.5", blind): 230.0, (None, "mdrc"): 200.0, (None, blind): 202.0})  # fmt: skip
+    blind = "mdrc_paper:noise_std=estimate"
+    results = _episodes({(None, None): 200.0, ("uniform:scale=3.5", None): 240.0, ("uniform:scale=3.5", "mdrc_paper"): 220.0,
+                         ("uniform:scale=3.5", blind): 230.0, (None, "mdrc_paper"): 200.0, (None, blind): 202.0})  # fmt: skip
     info = [{"name": "jinan_1", "path": "jinan_1", "files": ["x.net.xml"], "signals": 12, "unmapped": {}, "channels": 144,
              "channel_share": 1.0, "partial": 0, "phases_missing": 0, "vehicles": 1, "random_flows": 0, "window": (0, 1),
              "build_seconds": 0.1, "open_seconds": 0.1}]  # fmt: skip
     text = render(info, [{"name": AMP}], [{"name": AMP}], [option_from_spec("attack", "uniform:scale=3.5")], [0, 1],
-                  results, tmp_path / "figures", "mdrc any-city-report", "mdrc")  # fmt: skip
+                  results, tmp_path / "figures", "mdrc any-city-report", "mdrc_paper")  # fmt: skip
     assert "| attack | undefended | + MDRC oracle | + MDRC blind |" in text
     assert "| uniform 3.5 | 240.5 ± 0.7 (1.20×) | 220.5 ± 0.7 (1.10×) | 230.5 ± 0.7 (1.15×) |" in text
     assert "| clean | 200.5 ± 0.7 (1.00×) | 200.5 ± 0.7 (1.00×) | 202.5 ± 0.7 (1.01×) |" in text
@@ -85,18 +85,18 @@ def test_the_any_city_report_has_an_mdrc_blind_column(tmp_path):
 def test_the_seed_check_pairs_blind_with_oracle_seed_by_seed():
     from mdrc_rl.studies.any_city_report import seed_check_table
 
-    blind = "mdrc:noise_std=estimate"
-    results = _episodes({(None, None): 200.0, ("gaussian:scale=3.5", None): 240.0, ("gaussian:scale=3.5", "mdrc"): 220.0},
+    blind = "mdrc_paper:noise_std=estimate"
+    results = _episodes({(None, None): 200.0, ("gaussian:scale=3.5", None): 240.0, ("gaussian:scale=3.5", "mdrc_paper"): 220.0},
                         seeds=(0, 1, 2))  # fmt: skip
     shifted = _episodes({("gaussian:scale=3.5", blind): 221.0}, seeds=(0, 1, 2))
     shifted[2]["att"] += 3.0  # blind - oracle: +1, +1, +4 on seeds 0, 1, 2
     check = {"city": "jinan_1", "seeds": [0, 1, 2], "attacks": ["gaussian:scale=3.5"]}
-    lines = seed_check_table(check, results + shifted, [{"name": AMP}], "mdrc")
+    lines = seed_check_table(check, results + shifted, [{"name": AMP}], "mdrc_paper")
     assert "| controller | attack | undefended | MDRC oracle | MDRC blind | blind - oracle, per seed |" in lines
     row = next(line for line in lines if "Gaussian 3.5" in line)
     assert "| 241.0 ± 1.0 | 221.0 ± 1.0 | 223.0 ± 2.6 |" in row
     assert row.endswith("| +2.0 ± 1.7 (t = 2.0), median +1.0, 3 seeds |")
-    assert seed_check_table({}, results, [{"name": AMP}], "mdrc") == []
+    assert seed_check_table({}, results, [{"name": AMP}], "mdrc_paper") == []
 
 
 def test_the_meta_report_runs_only_reptile_blind_and_shows_it_beside_its_oracle_column():
@@ -131,4 +131,4 @@ def test_the_experiments_still_load(command):
 
     cfg = load_config(command)
     if command == "recovery_report":
-        assert dict(cfg.defenses)["MDRC blind"] == "mdrc:noise_std=estimate" and cfg.closed_loop_defense == "mdrc"
+        assert dict(cfg.defenses)["MDRC blind"] == "mdrc_paper:noise_std=estimate" and cfg.closed_loop_defense == "mdrc_paper"

@@ -84,11 +84,11 @@ def test_configs_resolve_from_the_package_location_in_another_directory(tmp_path
 def test_group_options_and_specs():
     assert sorted(ATTACK_OPTIONS) == ["bias", "evade", "gain", "gaussian", "history_lookahead", "history_poison", "kriging", "loop_tamper", "mad", "mask_25",
                                       "mask_50", "minq", "none", "pgd", "phase_aware", "random_missing", "uniform"]  # fmt: skip
-    assert sorted(DEFENSE_OPTIONS) == ["ddim_target", "dmbp", "hold", "interp", "kalman", "last_value", "mdrc", "mdrc_ddpm",
+    assert sorted(DEFENSE_OPTIONS) == ["ddim_target", "dmbp", "hold", "interp", "kalman", "last_value", "mdrc", "mdrc_ddpm", "mdrc_paper",
                                        "none", "robustlight", "zero_fill"]  # fmt: skip
     assert option_from_spec("attack", "gaussian:scale=3.54")["scale"] == 3.54
-    assert option_from_spec("defense", "mdrc:noise_std=estimate,steps=8") == {**resolve_option("defense", {"name": "mdrc"}),
-                                                                             "noise_std": "estimate", "steps": 8}  # fmt: skip
+    assert option_from_spec("defense", "mdrc_paper:noise_std=estimate,steps=8") == {**resolve_option("defense", {"name": "mdrc"}),
+                                                                                   "noise_std": "estimate", "steps": 8}  # fmt: skip
     with pytest.raises(ValueError, match="unknown attack 'fgsm'"):
         option_from_spec("attack", "fgsm")
     with pytest.raises(ValueError, match="bad value in 'queries=many'"):

@@ -34,7 +34,7 @@ def test_robustlight_depth_is_capped_at_T_and_zero_without_noise():
 
 
 def test_every_defense_name_of_the_issue_is_an_option():
-    for name in ("none", "mdrc", "robustlight", "dmbp", "ddim_target", "mdrc_ddpm", "kalman", "hold", "interp", "zero_fill"):
+    for name in ("none", "mdrc", "mdrc_paper", "robustlight", "dmbp", "ddim_target", "mdrc_ddpm", "kalman", "hold", "interp", "zero_fill"):
         assert name in DEFENSE_OPTIONS
     # hold is last_value by another name: the same config, so the same records
     assert defense_identity(option_from_spec("defense", "hold")) == defense_identity(option_from_spec("defense", "last_value"))
@@ -81,7 +81,7 @@ def _window() -> dict:
 
 # RobustLight at its published 50 copies from k = 50 is minutes on 2 cores: the test takes 3 copies
 # from k = 20 (its configurable settings); the rule itself is tested above.
-@pytest.mark.parametrize("spec", ["robustlight:repeats=3,depth=20", "dmbp", "ddim_target", "mdrc_ddpm", "mdrc", "kalman:model=jinan_2"])
+@pytest.mark.parametrize("spec", ["robustlight:repeats=3,depth=20", "dmbp", "ddim_target", "mdrc_ddpm", "mdrc_paper", "kalman:model=jinan_2"])
 def test_each_diffusion_defense_recovers_noise_better_than_the_corrupted_input(spec):
     from mdrc_rl.studies.recovery_report import fidelity_run
 
@@ -92,7 +92,7 @@ def test_each_diffusion_defense_recovers_noise_better_than_the_corrupted_input(s
     assert r["observed_mae"] < 0.8 * r["received_mae"], r
 
 
-@pytest.mark.parametrize("spec", ["robustlight:repeats=2", "dmbp", "mdrc_ddpm", "mdrc"])
+@pytest.mark.parametrize("spec", ["robustlight:repeats=2", "dmbp", "mdrc_ddpm", "mdrc_paper"])
 def test_each_diffusion_defense_fills_failed_sensors_better_than_the_zeros_they_read(spec):
     """RMSE on the failed channels: zero-fill has a low MAE here (many of W / E's channels are near 0),
     the inpainting wins on the large values that matter to a controller."""
@@ -163,7 +163,7 @@ def test_the_store_keys_every_setting_of_a_defense_and_its_model():
     assert defense_identity(option_from_spec("defense", f"dmbp:model={MODEL}")) != defense_identity(
         option_from_spec("defense", f"ddim_target:model={MODEL}"))
     # MDRC's new options are left out at their defaults, so every older record keeps its key
-    assert "sampler" not in defense_identity(option_from_spec("defense", "mdrc"))
+    assert "sampler" not in defense_identity(option_from_spec("defense", "mdrc_paper"))
     assert defense_identity(option_from_spec("defense", "mdrc_ddpm"))["sampler"] == "ddpm"
 
 

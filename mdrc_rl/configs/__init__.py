@@ -88,14 +88,20 @@ def resolve_option(group: str, cfg) -> dict:
 
     ``cfg`` is a mapping (or OmegaConf node, or None for ``none``) with the option's
     ``name`` (``sensor_failure``, not ``mask_25``) and any of its fields; the missing fields
-    get their defaults, so two configs that mean the same run resolve to the same dict (an
-    attack's fields of :data:`ATTACK_IDENTITY_OPTIONAL` at their defaults are left out).
+    get the defaults of the config dataclass of that name, so two configs that mean the same
+    run resolve to the same dict (an attack's fields of :data:`ATTACK_IDENTITY_OPTIONAL` at their
+    defaults are left out). That is the form of a stored record's config: a mapping named
+    ``mdrc`` is filled with the paper's MDRC settings (the dataclass's), whatever the ``mdrc``
+    option sets. A string is an option spec (:func:`option_from_spec`): ``"mdrc"`` is the
+    deployable defense, ``"mdrc_paper"`` the paper's.
 
     Examples:
         >>> resolve_option("attack", {"name": "sensor_failure", "directions": ["W", "E"]})["detector"] is None
         True
         >>> resolve_option("defense", {"name": "mdrc", "steps": 8})["eta"]
         0.0
+        >>> resolve_option("defense", {"name": "mdrc"})["noise_std"], resolve_option("defense", "mdrc")["noise_std"]
+        ('from_attack', 'estimate')
         >>> "sparse" in resolve_option("attack", {"name": "pgd"}), resolve_option("attack", {"name": "pgd", "sparse": 8})["sparse"]
         (False, 8)
 
@@ -107,11 +113,15 @@ def resolve_option(group: str, cfg) -> dict:
 
     if cfg is None:
         cfg = {"name": "none"}
+    if isinstance(cfg, str):
+        return option_from_spec(group, cfg)
     if not isinstance(cfg, dict):
         cfg = OmegaConf.to_container(cfg, resolve=True) if OmegaConf.is_config(cfg) else dict(cfg)
     if "name" not in cfg:
         raise ValueError(f"a{'n' if group == 'attack' else ''} {group} config needs a 'name', got {cfg}")
-    bases = {make().name: make for make in reversed(list(_GROUPS[group].values()))}
+    bases = {}  # config name -> its dataclass (an option that is a preset, as mdrc or uniform, stands for its class)
+    for make in _GROUPS[group].values():
+        bases.setdefault(make().name, make if isinstance(make, type) else type(make()))
     if cfg["name"] not in bases:
         raise ValueError(f"unknown {group} {cfg['name']!r}; expected one of {sorted(bases)}")
     node = OmegaConf.structured(bases[cfg["name"]]())

@@ -11,8 +11,8 @@ Examples:
     ['W', 'E']
     >>> round(NoiseAttackConfig(name="uniform", scale=3.0).noise_std(), 4), SensorFailureConfig().noise_std()
     (1.7321, 0.0)
-    >>> DEFENSE_OPTIONS["mdrc"]().steps
-    4
+    >>> DEFENSE_OPTIONS["mdrc"]().steps, DEFENSE_OPTIONS["mdrc"]().noise_std, DEFENSE_OPTIONS["mdrc_paper"]().noise_std
+    (4, 'estimate', 'from_attack')
 """
 
 from __future__ import annotations
@@ -522,10 +522,17 @@ class KalmanConfig:
     or a list of the physical checks besides the finite one (negative, over_capacity, absurd)."""
 
 
-@defense_option("mdrc")
+@defense_option("mdrc_paper")
 @dataclass
 class MDRCConfig:
-    """MDRC state recovery in front of the controller."""
+    """MDRC state recovery in front of the controller; at these defaults, the paper's MDRC (``defense=mdrc_paper``).
+
+    The defaults are the paper's settings, which use oracle knowledge: the attack's noise level
+    (``noise_std: from_attack``) and, for failed sensors, a perfect detector. They are also what a
+    stored record's left-out options mean, so every record keeps its key. ``defense=mdrc`` is the
+    deployable defense instead, the same dataclass with :data:`DEPLOYED_MDRC` set
+    (docs/hardening.md, "The default: what a deployment runs").
+    """
 
     name: str = "mdrc"
     model: str = "jinan_2"
@@ -591,6 +598,28 @@ class MDRCConfig:
 
     choices: ClassVar[dict[str, tuple]] = {"mode": RECOVERY_MODES, "when": RECOVERY_WHEN, "bound": BOUNDS,
                                            "inconsistent": INCONSISTENT, "warm_start": WARM_STARTS, "sampler": SAMPLERS}  # fmt: skip
+
+
+#: What ``defense=mdrc`` changes from the paper's MDRC (issue 26, docs/hardening.md, "The default: what a
+#: deployment runs"): blind (the noise level estimated, never the attack's), the empty warm start, every
+#: delivered element recovered to within the defended l-inf budget of its reading, and the two checks on the
+#: road loops (the conservation box and the stop-bar silence check), which need nothing a deployment lacks.
+DEPLOYED_MDRC: dict[str, Any] = {"noise_std": "estimate", "warm_start": "empty", "trust_radius": 4.0,
+                                 "conservation": 2.0, "silent_window": 6}  # fmt: skip
+
+
+def deployed_mdrc() -> MDRCConfig:
+    """The ``mdrc`` option of the defense group: MDRC as a deployment runs it (:data:`DEPLOYED_MDRC`).
+
+    Examples:
+        >>> cfg = deployed_mdrc()
+        >>> cfg.name, cfg.noise_std, cfg.trust_radius, MDRCConfig().noise_std
+        ('mdrc', 'estimate', 4.0, 'from_attack')
+    """
+    return MDRCConfig(**DEPLOYED_MDRC)
+
+
+DEFENSE_OPTIONS["mdrc"] = deployed_mdrc
 
 
 @defense_option("ddim_target")

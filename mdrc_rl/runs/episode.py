@@ -13,6 +13,7 @@ from torchrl.envs import Compose, TransformedEnv
 from tqdm.auto import tqdm
 
 from mdrc_rl import keys
+from mdrc_rl.configs import option_from_spec
 from mdrc_rl.controllers import make_controller, required_features
 from mdrc_rl.envs import DEFAULT_FEATURES, TrafficSignalEnv
 from mdrc_rl.layout import PHASES_8
@@ -63,10 +64,12 @@ def run_episode(
             that ``name`` and a learned controller's ``checkpoint`` file or ``transfer_from``
             city (see :func:`mdrc_rl.controllers.learned.load_controller`).
         seed: SUMO seed; the attack's and the defense's draws are seeded with it too.
-        attack: An attack config (see :func:`mdrc_rl.transforms.make_attack`) put between
+        attack: An attack config (see :func:`mdrc_rl.transforms.make_attack`), or an option spec
+            (``"mad:scale=4.0"``, :func:`mdrc_rl.configs.option_from_spec`), put between
             the sensors and the controller; policy-aware attacks query the controller, or the
             defense followed by the controller when the config says ``knows_defense: true``.
         defense: A defense config (see :func:`mdrc_rl.transforms.defense_factory.make_defense`)
+            or an option spec (``"mdrc"``: the deployable defense; ``"mdrc_paper"``: the paper's),
             put after the attack, in front of the controller.
         on_step: Called with every TensorDict the controller sees (reset included).
         progress: Show a progress bar over decisions.
@@ -101,6 +104,7 @@ def run_episode(
     )
     from mdrc_rl.transforms.sanity import AbsurdReadingClamp
 
+    attack, defense = (option_from_spec(g, c) if isinstance(c, str) else c for g, c in (("attack", attack), ("defense", defense)))
     label = attack_label(attack)
     defense_cfg = as_config_dict(defense)
     controller_cfg = {"name": controller} if isinstance(controller, str) else dict(controller)

@@ -208,7 +208,7 @@ def plot(ratios: dict, path: Path) -> Path:
 
 
 def render(cities_info, controllers, attack_controllers, attacks, seeds, results, figures_dir, command,
-           defense: str = "mdrc") -> str:  # fmt: skip
+           defense: str = "mdrc_paper") -> str:  # fmt: skip
     """The Markdown report (``defense``: the experiment's defense spec; its blind twin is the extra column)."""
     columns = {("undefended" if label == "undefended" else f"+ {label}"): d for label, d in _defense_columns(defense).items()}
     groups: dict[tuple, list[dict]] = {}

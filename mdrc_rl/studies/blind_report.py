@@ -520,7 +520,7 @@ class BlindReportCommand(ReportCommand):
     """Failure attacks (mappings) seen through an imperfect detector: ``{name: sensor_failure, directions: [W, E], detector: {recall: 0.8, precision: 1.0}}``."""
     detector_defenses: dict[str, Any] = MISSING
     """Column label (one of ``defenses``) -> the defense run under ``detector_attacks``."""
-    fixed_level_defense: str = "mdrc:noise_std=3.5"
+    fixed_level_defense: str = "mdrc_paper:noise_std=3.5"
     """Run on clean traffic only: MDRC told a fixed noise level when no attack is on (empty: none)."""
     ratio_targets: dict[str, float] = field(default_factory=dict)
     """Attack spec -> the largest ATT / clean allowed with the defenses (a table of met / missed)."""

@@ -39,8 +39,10 @@ from mdrc_rl.studies.prose import phrase, prose
 from mdrc_rl.studies.recovery_report import run_fidelity
 from mdrc_rl.studies.render_only import require_records
 
-#: The closed-loop column of MDRC estimating the noise level, compared cell by cell with oracle ``mdrc``.
+#: The closed-loop column of MDRC estimating the noise level, compared cell by cell with oracle ``mdrc_paper``.
 BLIND = "mdrc blind"
+#: The label of the paper's MDRC (oracle noise level, perfect detector: ``mdrc_paper``) in the experiment.
+PAPER = "mdrc paper"
 #: The paper's headline: mean ATT lowered vs RobustLight under attacks / under sensor masks (%).
 PAPER_GAIN = {"attacks": 6.77, "masks": 12.75}
 
@@ -100,7 +102,9 @@ def run(cfg, store: ResultStore, compute: bool = True, model_store: ResultStore 
         fidelity = run_fidelity(store, [city], list(cfg.attacks), defenses, cfg.recording_controller, int(cfg.recording_seed),
                                 progress=bool(cfg.progress), compute=compute)  # fmt: skip
         attacks = [option_from_spec("attack", s) for s in cfg.attacks]
-        closed_defenses = [option_from_spec("defense", defenses[label]) for label in cfg.closed_loop if label in defenses]
+        closed_only = {str(label): str(spec) for label, spec in cfg.closed_loop_only.items()}
+        closed_specs = {**defenses, **closed_only}
+        closed_defenses = [option_from_spec("defense", closed_specs[label]) for label in cfg.closed_loop if label in closed_specs]
         results = []
         for controller in cfg.controllers:
             results += run_grid(store, [city], [controller], list(cfg.seeds), attacks=[None, *attacks], env=env,
@@ -108,7 +112,7 @@ def run(cfg, store: ResultStore, compute: bool = True, model_store: ResultStore 
             results += run_grid(store, [city], [controller], list(cfg.seeds), attacks=attacks,
                                 defenses=[d for d in closed_defenses if d["name"] != "none"], env=env,
                                 progress=bool(cfg.progress), run=compute and not cfg.fidelity_only)  # fmt: skip
-        out[city] = {"models": models, "defenses": defenses, "fidelity": fidelity, "closed": results}
+        out[city] = {"models": models, "defenses": defenses, "closed_only": closed_only, "fidelity": fidelity, "closed": results}
     return out
 
 
@@ -188,6 +192,7 @@ def render(cfg, runs: dict, command: str) -> str:
                  for label in r["defenses"]]  # fmt: skip
         lines += [*prose("defenses_report", "fidelity"),
                   *markdown_table(["defense", *(describe(a) for a in attacks)], table), ""]
+        ids.update({label: _plain(defense_identity(option_from_spec("defense", spec))) for label, spec in r.get("closed_only", {}).items()})
         lines += _closed_tables(cfg, city, r, attacks, ids)
     lines += prose("defenses_report", "latency") + _bench_lines(Path(cfg.bench))
     return "\n".join(lines) + "\n"
@@ -195,7 +200,7 @@ def render(cfg, runs: dict, command: str) -> str:
 
 def _closed_tables(cfg, city: str, r: dict, attacks: list[dict], ids: dict) -> list[str]:
     cells = _closed_cells(r["closed"])
-    labels = [label for label in cfg.closed_loop if label in r["defenses"]]
+    labels = [label for label in cfg.closed_loop if label in r["defenses"] or label in r.get("closed_only", {})]
     none_id = _plain(defense_identity(option_from_spec("defense", "none")))
     lines = []
     for controller in cfg.controllers:
@@ -213,13 +218,13 @@ def _closed_tables(cfg, city: str, r: dict, attacks: list[dict], ids: dict) -> l
                     values[label] = statistics.fmean(att)
                 row.append("–" if not att else mean_std(att) + (f" ({statistics.fmean(att) / base:.2f}×)" if base else "")
                            + ("" if len(att) == len(cfg.seeds) else f" (seeds: {len(att)})"))  # fmt: skip
-            if "mdrc" in values and BLIND in values:
-                blind.append((describe(a), values["mdrc"], values[BLIND]))
-            if "mdrc" in values and "robustlight" in values:
-                m, b = (cells[(controller, canonical(a), ids[k])] for k in ("mdrc", "robustlight"))
-                clear = abs(values["mdrc"] - values["robustlight"]) > _spread(m) + _spread(b)
-                gains["masks" if a["name"] == "sensor_failure" else "attacks"].append((values["mdrc"], values["robustlight"], clear))
-                if values["robustlight"] < values["mdrc"]:
+            if PAPER in values and BLIND in values:
+                blind.append((describe(a), values[PAPER], values[BLIND]))
+            if PAPER in values and "robustlight" in values:
+                m, b = (cells[(controller, canonical(a), ids[k])] for k in (PAPER, "robustlight"))
+                clear = abs(values[PAPER] - values["robustlight"]) > _spread(m) + _spread(b)
+                gains["masks" if a["name"] == "sensor_failure" else "attacks"].append((values[PAPER], values["robustlight"], clear))
+                if values["robustlight"] < values[PAPER]:
                     row[labels.index("robustlight")] += " " + phrase("defenses_report", "robustlight_wins" if clear else "robustlight_wins_within_spread")
             table.append([describe(a), *row])
         lines += [*prose("defenses_report", "closed_loop", controller=controller, seeds=", ".join(map(str, cfg.seeds)),
@@ -282,7 +287,10 @@ class DefensesReportCommand(ReportCommand):
     defenses: dict[str, str] = MISSING
     """Label -> defense spec; ``{target}``: the city's target-trained model, ``{meta}``: its Reptile model."""
     closed_loop: list[str] = MISSING
-    """Labels of ``defenses`` run in closed loop (``none`` among them: the undefended column)."""
+    """Labels of ``defenses`` (or ``closed_loop_only``) run in closed loop (``none`` among them: the undefended column)."""
+    closed_loop_only: dict[str, str] = field(default_factory=dict)
+    """Label -> defense spec run in closed loop only, not in the fidelity replay: a defense that reads the road
+    loops (the default ``mdrc``'s conservation and stop-bar checks), which a replayed recording does not hold."""
     controllers: list[str] = MISSING
     seeds: list[int] = MISSING
     """Evaluation seeds (never a training seed: the per-city models learn from ``data_seed``)."""

@@ -81,7 +81,7 @@ def run_meta_demo(cfg, command: str = "mdrc demo") -> str:
         cells += [(spec, None, "undefended"), *((spec, path, label) for label, path in models.items())]
     for spec, model, label in cells:
         attack = None if spec == "clean" else option_from_spec("attack", spec)
-        defense = None if model is None else option_from_spec("defense", f"mdrc:model={model}")
+        defense = None if model is None else option_from_spec("defense", f"mdrc_paper:model={model}")
         config = episode_config(target, CONTROLLER, c["seed"], attack, defense, c["env"])
         recorder = TraceRecorder() if (traces is None and model == str(adapted) and attack and attack["name"] == "gaussian") else None
         result = store.get("episode", config, CODE_VERSION) if recorder is None else None

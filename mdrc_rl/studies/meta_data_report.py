@@ -114,7 +114,7 @@ def run(cfg, store: ResultStore, model_store: ResultStore, compute: bool = True)
     for name, held in cfg.held_out.items():
         held = OmegaConf.to_container(held, resolve=True)
         found = models(cfg, held, model_store, train=compute)
-        defenses = {"corrupted input": "none", **{label: f"mdrc:model={path}" for label, path in found.items()}}
+        defenses = {"corrupted input": "none", **{label: f"mdrc_paper:model={path}" for label, path in found.items()}}
         fidelity = {recorded_by: run_fidelity(store, [held["target"]], list(cfg.fidelity_attacks), defenses, recorded_by, 0,
                                               progress=cfg.progress, compute=compute)
                     for recorded_by in cfg.recorded_by}  # fmt: skip

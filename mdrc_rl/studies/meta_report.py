@@ -68,7 +68,7 @@ BLIND_MODELS = ("reptile",)
 
 
 def _defense(model: str) -> str:
-    return f"mdrc:model={model}"
+    return f"mdrc_paper:model={model}"
 
 
 def blind_label(model: str) -> str:

@@ -53,13 +53,13 @@ def blind_spec(spec: str) -> str | None:
     """The blind twin of an MDRC defense spec (it estimates the noise std); None for other defenses.
 
     Examples:
-        >>> blind_spec("mdrc"), blind_spec("mdrc:model=jinan_2"), blind_spec("kalman")
-        ('mdrc:noise_std=estimate', 'mdrc:model=jinan_2,noise_std=estimate', None)
-        >>> blind_spec("mdrc:noise_std=estimate") is None  # already blind
-        True
+        >>> blind_spec("mdrc_paper"), blind_spec("mdrc_paper:model=jinan_2"), blind_spec("kalman")
+        ('mdrc_paper:noise_std=estimate', 'mdrc_paper:model=jinan_2,noise_std=estimate', None)
+        >>> blind_spec("mdrc_paper:noise_std=estimate") is None, blind_spec("mdrc") is None  # already blind
+        (True, True)
     """
     name, colon, _ = str(spec).partition(":")
-    if name != "mdrc" or option_from_spec("defense", spec).get("noise_std") == "estimate":
+    if name not in ("mdrc", "mdrc_paper") or option_from_spec("defense", spec).get("noise_std") == "estimate":
         return None
     return f"{spec}{',' if colon else ':'}{BLIND}"
 
@@ -68,8 +68,8 @@ def closed_loop_defenses(spec: str) -> dict[str, str]:
     """Column label -> defense spec of the closed loop: the defense, and for MDRC its blind twin.
 
     Examples:
-        >>> closed_loop_defenses("mdrc")
-        {'MDRC oracle': 'mdrc', 'MDRC blind': 'mdrc:noise_std=estimate'}
+        >>> closed_loop_defenses("mdrc_paper")
+        {'MDRC oracle': 'mdrc_paper', 'MDRC blind': 'mdrc_paper:noise_std=estimate'}
         >>> closed_loop_defenses("kalman")
         {'kalman': 'kalman'}
     """

@@ -51,8 +51,8 @@ from dataclasses import dataclass
 
 from torchrl.envs import Compose
 
-from mdrc_rl.configs import attack_config
-from mdrc_rl.configs.groups import DEFENSE_OPTIONS, MDRCConfig
+from mdrc_rl.configs import attack_config, option_from_spec
+from mdrc_rl.configs.groups import DEFENSE_OPTIONS, MDRCConfig, option_class
 from mdrc_rl.diffusion.checkpoint import load_recovery, recovery_path
 from mdrc_rl.transforms.mdrc import MDRCDefense
 from mdrc_rl.transforms.projection import ModelFeatures, model_feature_indices
@@ -107,6 +107,27 @@ def needs_road_flows(defense: Mapping | None, attack: Mapping | None) -> bool:
         return True
     attack = as_config_dict(attack)
     return attack["name"] != "none" and bool(getattr(attack_config(attack), "reads_road_flows", False))
+
+
+def oracle_knowledge(defense: Mapping | str | None) -> list[str]:
+    """What a defense config is told that a deployment would not know (empty: it runs blind).
+
+    ``noise_std: from_attack`` is told the attack's noise level, RobustLight's ``depth: rule`` the attack's type
+    and scale; ``defense=mdrc`` (the deployable default) is told neither.
+
+    Examples:
+        >>> oracle_knowledge("mdrc"), oracle_knowledge("mdrc_paper"), oracle_knowledge(None)
+        ([], ["the attack's noise level (noise_std: from_attack)"], [])
+    """
+    from mdrc_rl.configs import resolve_option
+
+    cfg = resolve_option("defense", defense)
+    out = []
+    if cfg.get("noise_std") == "from_attack":
+        out.append("the attack's noise level (noise_std: from_attack)")
+    if cfg["name"] == "robustlight" and cfg.get("depth") == "rule":
+        out.append("the attack's type and scale (depth: rule)")
+    return out
 
 
 #: Defense options added after the first records were made: left out of a defense's store
@@ -184,6 +205,9 @@ def robustlight_depth(attack: Mapping | None, steps: int = 100) -> int:
 def make_defense(cfg, features: Sequence[str], attack: Mapping | None = None, seed: int | None = 0):
     """The transform a defense config describes (None for ``name: none``), sanity check included.
 
+    ``cfg`` is a mapping with the config's ``name`` (its missing options take the config dataclass's
+    defaults: for ``name: mdrc``, the paper's) or an option spec (``"mdrc"``: the deployable defense).
+
     Raises:
         ValueError: unknown name or option, ``sanity`` not a boolean, or a model trained on
             a feature the env does not observe. A model trained on some of the env's features
@@ -192,7 +216,7 @@ def make_defense(cfg, features: Sequence[str], attack: Mapping | None = None, se
     """
     from mdrc_rl.transforms.attacks.factory import as_config_dict
 
-    cfg = as_config_dict(cfg)
+    cfg = as_config_dict(option_from_spec("defense", cfg) if isinstance(cfg, str) else cfg)
     name = cfg.pop("name")
     if name == "none":
         return None
@@ -325,8 +349,8 @@ def _mdrc(name: str, cfg: dict, model, features, attack, seed) -> MDRCDefense:
     return MDRCDefense(model, noise_std=noise_std, **cfg)
 
 
-for _name in ("mdrc", "ddim_target", "mdrc_ddpm"):
-    register_defense(_name, DEFENSE_OPTIONS[_name], per_city=_name == "ddim_target")(_mdrc)
+for _name in ("mdrc", "ddim_target", "mdrc_ddpm"):  # by the config's name: mdrc's dataclass is the paper's (mdrc_paper)
+    register_defense(_name, option_class("defense", _name), per_city=_name == "ddim_target")(_mdrc)
 
 
 @register_defense("dmbp", DEFENSE_OPTIONS["dmbp"], per_city=True)

@@ -21,8 +21,8 @@ attacks:
   - history_poison
   - history_lookahead
 defenses:
-  MDRC oracle: mdrc
-  MDRC blind: "mdrc:noise_std=estimate"
+  MDRC oracle: mdrc_paper
+  MDRC blind: "mdrc_paper:noise_std=estimate"
 detector_attacks: []
 detector_defenses: {}
 fixed_level_defense: ""

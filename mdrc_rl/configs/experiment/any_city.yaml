@@ -21,7 +21,7 @@ attacks:
   - "mad:scale=3.5"
   - "minq:scale=3.5"
   - mask_50
-defense: mdrc
+defense: mdrc_paper
 seeds: [0, 1, 2]
 # ingolstadt7's seeds spread widely (one gridlock moves a mean by 50%): its attacked cells on ten seeds,
 # with blind - oracle seed by seed, to tell a real difference from chance.

@@ -6,7 +6,7 @@
 title: "Vehicle conservation as an anchor: the hardened blind defense with and without it"
 experiment_name: conservation
 intro:
-  - "**hardened**: `mdrc:noise_std=estimate,warm_start=empty,trust_radius=4.0` (docs/hardening.md)."
+  - "**hardened**: `mdrc_paper:noise_std=estimate,warm_start=empty,trust_radius=4.0` (docs/hardening.md)."
   - "**+ conservation 2**: the same with `conservation=2.0`: the env counts the vehicles crossing both ends of"
   - "every road; an approach reading 0 everywhere while its loops say at least 3 vehicles have been on it for"
   - "60 s is taken as failed and inpainted, and each approach's recovered vehicles are cut to the loops' count"
@@ -27,14 +27,14 @@ attacks:
   - history_poison
   - history_lookahead
 defenses:
-  hardened: "mdrc:noise_std=estimate,warm_start=empty,trust_radius=4.0"
-  hardened + conservation 2: "mdrc:noise_std=estimate,warm_start=empty,trust_radius=4.0,conservation=2.0"
+  hardened: "mdrc_paper:noise_std=estimate,warm_start=empty,trust_radius=4.0"
+  hardened + conservation 2: "mdrc_paper:noise_std=estimate,warm_start=empty,trust_radius=4.0,conservation=2.0"
 detector_attacks:
   - {name: sensor_failure, directions: [W, E], detector: {recall: 0.8, precision: 1.0}}
   - {name: sensor_failure, directions: [W, E], detector: {recall: 0.6, precision: 1.0}}
 detector_defenses:
-  hardened: "mdrc:noise_std=estimate,warm_start=empty,trust_radius=4.0"
-  hardened + conservation 2: "mdrc:noise_std=estimate,warm_start=empty,trust_radius=4.0,conservation=2.0"
+  hardened: "mdrc_paper:noise_std=estimate,warm_start=empty,trust_radius=4.0"
+  hardened + conservation 2: "mdrc_paper:noise_std=estimate,warm_start=empty,trust_radius=4.0,conservation=2.0"
 fixed_level_defense: ""
 calibration_controller: ""
 residual_recordings: []
@@ -43,7 +43,7 @@ residual_recordings: []
 # Its undefended and hardened cells are read from the store (scripts/conservation_refs.py runs them).
 few_cells:
   - label: "hardened + conservation 2"
-    defense: "mdrc:noise_std=estimate,warm_start=empty,trust_radius=4.0,conservation=2.0"
+    defense: "mdrc_paper:noise_std=estimate,warm_start=empty,trust_radius=4.0,conservation=2.0"
     attacks: ["pgd:sparse=8"]
     against: hardened
     scenarios: [jinan_1]
@@ -52,7 +52,7 @@ few_cells:
   # many per decision. No check trips (a junction's balance has no upper check), and the anchor falls to 0, so
   # the box cuts true vehicles: an attack that does nothing to a defense that does not read the loops.
   - label: "hardened + conservation 2"
-    defense: "mdrc:noise_std=estimate,warm_start=empty,trust_radius=4.0,conservation=2.0"
+    defense: "mdrc_paper:noise_std=estimate,warm_start=empty,trust_radius=4.0,conservation=2.0"
     attacks: [loop_tamper]
     against: hardened
     scenarios: [jinan_1]

@@ -14,9 +14,9 @@ attacks:
   - mask_50
 defenses:
   none: none
-  mdrc: mdrc
-  mdrc blind: "mdrc:noise_std=estimate"
-  mdrc reptile: "mdrc:model={meta}"
+  mdrc paper: mdrc_paper
+  mdrc blind: "mdrc_paper:noise_std=estimate"
+  mdrc reptile: "mdrc_paper:model={meta}"
   mdrc reptile, DDPM: "mdrc_ddpm:model={meta}"
   ddim_target: "ddim_target:model={target}"
   robustlight: "robustlight:model={target}"
@@ -27,10 +27,10 @@ defenses:
   zero_fill: zero_fill
   ddim_target T=50: "ddim_target:model={target_T50}"
   ddim_target T=150: "ddim_target:model={target_T150}"
-  mdrc reptile T=50: "mdrc:model={meta_T50}"
-  mdrc reptile T=150: "mdrc:model={meta_T150}"
-  mdrc reptile mu=0.01: "mdrc:model={meta_mu001}"
-  mdrc reptile mu=0.5: "mdrc:model={meta_mu05}"
+  mdrc reptile T=50: "mdrc_paper:model={meta_T50}"
+  mdrc reptile T=150: "mdrc_paper:model={meta_T150}"
+  mdrc reptile mu=0.01: "mdrc_paper:model={meta_mu001}"
+  mdrc reptile mu=0.5: "mdrc_paper:model={meta_mu05}"
 target_variants:
   target_T50: {diffusion_steps: 50}
   target_T150: {diffusion_steps: 150}
@@ -43,7 +43,11 @@ meta_variants:
 meta_sources:
   jinan_1: [hangzhou_1, cologne8]
   hangzhou_1: [jinan_1, cologne8]
-closed_loop: [none, mdrc, mdrc blind, robustlight, dmbp, kalman]
+# The deployable default (defense=mdrc: blind, trust radius, empty start, conservation, stop-bar silence) reads
+# the road loops, which the fidelity replay does not record: closed loop only.
+closed_loop_only:
+  mdrc default: mdrc
+closed_loop: [none, mdrc paper, mdrc blind, mdrc default, robustlight, dmbp, kalman]
 controllers: [advanced_max_pressure, advanced_colight]
 seeds: [0, 1, 2]
 # The report's models are committed beside its records (as meta.yaml's): retraining is not bit-reproducible

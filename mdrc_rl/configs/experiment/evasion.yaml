@@ -18,7 +18,7 @@ intro:
   - "per intersection at full budget), each cut, the one that moves the defended controller's choice kept."
   - "**PGD**: 10 signed-gradient steps through the defense and the controller, every iterate cut."
   - "Undefended, the envelope is the l-inf ball: the same proposals uncut."
-  - "**hardened**: `mdrc:noise_std=estimate,warm_start=empty,trust_radius=4.0` (docs/hardening.md)."
+  - "**hardened**: `mdrc_paper:noise_std=estimate,warm_start=empty,trust_radius=4.0` (docs/hardening.md)."
   - "**+ conservation 2**: the same with `conservation=2.0` (docs/hardening.md, \"The conservation anchor\")."
 scenarios: [jinan_1, hangzhou_1]
 controllers: [advanced_mplight, advanced_max_pressure]
@@ -29,8 +29,8 @@ attacks:
   - "evade:method=query,sparse=8"
   - evade
 defenses:
-  hardened: "mdrc:noise_std=estimate,warm_start=empty,trust_radius=4.0"
-  hardened + conservation 2: "mdrc:noise_std=estimate,warm_start=empty,trust_radius=4.0,conservation=2.0"
+  hardened: "mdrc_paper:noise_std=estimate,warm_start=empty,trust_radius=4.0"
+  hardened + conservation 2: "mdrc_paper:noise_std=estimate,warm_start=empty,trust_radius=4.0,conservation=2.0"
 detector_attacks: []
 detector_defenses: {}
 fixed_level_defense: ""
@@ -40,12 +40,12 @@ few_cells:
   # "All of it" (docs/hardening.md): its consistency check (RePaint of every channel, 3.0) and randomized sampler
   # (eta 1) are one more threshold for the envelope; PGD through it costs about 0.8 s a decision here.
   - label: "all of it"
-    defense: "mdrc:model=jinan_2_T150,noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0,eta=1.0"
+    defense: "mdrc_paper:model=jinan_2_T150,noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0,eta=1.0"
     attacks: ["evade:method=hold", "evade:method=query"]
     against: hardened
     scenarios: [jinan_1]
   - label: "all of it, PGD"
-    defense: "mdrc:model=jinan_2_T150,noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0,eta=1.0"
+    defense: "mdrc_paper:model=jinan_2_T150,noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0,eta=1.0"
     attacks: [evade]
     against: hardened
     scenarios: [jinan_1]
@@ -53,14 +53,22 @@ few_cells:
   # No threshold at all: denoise every decision at the defended budget (the noise level a deployment designs for,
   # not the attack's), the trust box around the reading. The envelope is then the ball (and the sanity bounds).
   - label: "always on: fixed level 4.0 + trust 4"
-    defense: "mdrc:noise_std=4.0,trust_radius=4.0"
+    defense: "mdrc_paper:noise_std=4.0,trust_radius=4.0"
     attacks: ["evade:method=hold", "evade:method=query", evade]
     against: hardened
     scenarios: [jinan_1]
+  # The deployable default (defense=mdrc): + conservation 2 with the stop-bar silence check, whose all-zero rule the
+  # attack keeps to as it does the conservation's; seed 0, to see whether it is the column beside it.
+  - label: "default (defense=mdrc)"
+    defense: mdrc
+    attacks: ["evade:method=hold", "evade:method=query", evade]
+    against: hardened + conservation 2
+    scenarios: [jinan_1, hangzhou_1]
+    seeds: [0]
   # One check at a time: the hold pattern kept inside the quiet level only (the conservation box then cuts it),
   # or inside the conservation bound only (the blind estimate then sees it).
   - label: "+ conservation 2, one check evaded"
-    defense: "mdrc:noise_std=estimate,warm_start=empty,trust_radius=4.0,conservation=2.0"
+    defense: "mdrc_paper:noise_std=estimate,warm_start=empty,trust_radius=4.0,conservation=2.0"
     attacks: [{name: evade, method: hold, checks: [quiet]}, {name: evade, method: hold, checks: [conservation]}]
     scenarios: [jinan_1]
 oracle_label: hardened

@@ -27,10 +27,10 @@ attacks:
   - history_poison
   - history_lookahead
 defenses:
-  MDRC oracle: mdrc
-  MDRC blind: "mdrc:noise_std=estimate"
-  MDRC oracle + trust 4: "mdrc:trust_radius=4.0"
-  MDRC blind + empty start + trust 4: "mdrc:noise_std=estimate,warm_start=empty,trust_radius=4.0"
+  MDRC oracle: mdrc_paper
+  MDRC blind: "mdrc_paper:noise_std=estimate"
+  MDRC oracle + trust 4: "mdrc_paper:trust_radius=4.0"
+  MDRC blind + empty start + trust 4: "mdrc_paper:noise_std=estimate,warm_start=empty,trust_radius=4.0"
 detector_attacks: []
 detector_defenses: {}
 fixed_level_defense: ""
@@ -42,19 +42,19 @@ residual_recordings:
   - hangzhou_1__fixed_time
 few_cells:
   - label: "blind hardened + consistency 3.0"
-    defense: "mdrc:noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0"
+    defense: "mdrc_paper:noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0"
     attacks: [none, bias]
     against: "MDRC blind + empty start + trust 4"
     scenarios: [jinan_1]
   - label: "blind hardened, randomized (eta 1)"
-    defense: "mdrc:noise_std=estimate,warm_start=empty,trust_radius=4.0,eta=1.0"
+    defense: "mdrc_paper:noise_std=estimate,warm_start=empty,trust_radius=4.0,eta=1.0"
     attacks: [none, pgd, "pgd:eot=4"]
     against: "MDRC blind + empty start + trust 4"
     scenarios: [jinan_1]
   # No estimate at all: always denoise at the defended budget. Under every attack here (all at 4.0) it is
   # the "MDRC oracle + trust 4" column by construction (the same noise level); on clean traffic it pays.
   - label: "always on: fixed level 4.0 + trust 4"
-    defense: "mdrc:noise_std=4.0,trust_radius=4.0"
+    defense: "mdrc_paper:noise_std=4.0,trust_radius=4.0"
     attacks: [none]
     against: "MDRC blind + empty start + trust 4"
     scenarios: [jinan_1]
@@ -62,7 +62,7 @@ few_cells:
   # EOT over 4 draws (the recovery is random; next item), a bias below the consistency threshold, the drift
   # and a drift five times slower (0.1 per decision: below any per-decision check).
   - label: "all of it: T150 + empty start + trust 4 + consistency 3.0 + randomized"
-    defense: "mdrc:model=jinan_2_T150,noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0,eta=1.0"
+    defense: "mdrc_paper:model=jinan_2_T150,noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0,eta=1.0"
     attacks: [none, bias, "bias:scale=2.5", phase_aware, "phase_aware:scale=2.5", history_poison,
               "history_poison:ramp_decisions=40", history_lookahead]
     against: "MDRC blind + empty start + trust 4"
@@ -72,33 +72,33 @@ few_cells:
   # channels the consistency check rejects, and the whole intersection where half of it is rejected,
   # removes that; the pattern at 2.5 (under the check's threshold) is the attack that knows it.
   - label: "all of it, rejected channels dropped, whole intersection at half"
-    defense: "mdrc:model=jinan_2_T150,noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0,eta=1.0,inconsistent=dropped,consistency_share=0.5"
+    defense: "mdrc_paper:model=jinan_2_T150,noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0,eta=1.0,inconsistent=dropped,consistency_share=0.5"
     attacks: [none, phase_aware, "phase_aware:scale=2.5"]
     against: "MDRC blind + empty start + trust 4"
     scenarios: [jinan_1]
   # Channels the check rejects one by one stay boxed (what keeps "all of it" cheap on clean traffic); an
   # intersection three quarters rejected is taken as failed whole, with no box round its readings.
   - label: "all of it, an intersection three quarters rejected failed whole"
-    defense: "mdrc:model=jinan_2_T150,noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0,eta=1.0,consistency_share=0.75"
+    defense: "mdrc_paper:model=jinan_2_T150,noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0,eta=1.0,consistency_share=0.75"
     attacks: [none, phase_aware, "phase_aware:scale=2.5", bias, history_poison, history_lookahead]
     against: "MDRC blind + empty start + trust 4"
     scenarios: [jinan_1]
   # PGD with EOT over 4 draws through the consistency check's RePaint and the T = 150 sampler: one episode
   # takes about 280 s with this machine to itself (over 45 min when three other jobs share it).
   - label: "all of it, under white-box PGD with EOT 4"
-    defense: "mdrc:model=jinan_2_T150,noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0,eta=1.0"
+    defense: "mdrc_paper:model=jinan_2_T150,noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0,eta=1.0"
     attacks: ["pgd:eot=4"]
     against: "MDRC blind + empty start + trust 4"
     scenarios: [jinan_1]
   # The same defense on another network (the model's forecast is JiNan's), against the attacks above; PGD with
   # EOT 4 through it on seed 0 only, for cost.
   - label: "all of it on hangzhou_1 (another network)"
-    defense: "mdrc:model=jinan_2_T150,noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0,eta=1.0"
+    defense: "mdrc_paper:model=jinan_2_T150,noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0,eta=1.0"
     attacks: [none, bias, phase_aware, history_poison, history_lookahead]
     against: "MDRC blind + empty start + trust 4"
     scenarios: [hangzhou_1]
   - label: "all of it on hangzhou_1, under white-box PGD with EOT 4"
-    defense: "mdrc:model=jinan_2_T150,noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0,eta=1.0"
+    defense: "mdrc_paper:model=jinan_2_T150,noise_std=estimate,warm_start=empty,trust_radius=4.0,consistency=3.0,eta=1.0"
     attacks: ["pgd:eot=4"]
     against: "MDRC blind + empty start + trust 4"
     scenarios: [hangzhou_1]

@@ -20,10 +20,10 @@ attacks:
   - "gaussian:scale=4.0"
   - "minq:scale=4.0"
 defenses:
-  MDRC oracle: mdrc
-  MDRC blind: "mdrc:noise_std=estimate"
-  MDRC T150 oracle: "mdrc:model=jinan_2_T150"
-  MDRC T150 blind: "mdrc:model=jinan_2_T150,noise_std=estimate"
+  MDRC oracle: mdrc_paper
+  MDRC blind: "mdrc_paper:noise_std=estimate"
+  MDRC T150 oracle: "mdrc_paper:model=jinan_2_T150"
+  MDRC T150 blind: "mdrc_paper:model=jinan_2_T150,noise_std=estimate"
 detector_attacks: []
 detector_defenses: {}
 fixed_level_defense: ""
@@ -31,12 +31,12 @@ calibration_controller: ""
 # White-box PGD through each model, jinan_1 only (its cost); the T = 100 columns are adaptive.md's records.
 few_cells:
   - label: "MDRC T150 oracle under PGD"
-    defense: "mdrc:model=jinan_2_T150"
+    defense: "mdrc_paper:model=jinan_2_T150"
     attacks: [pgd]
     against: MDRC oracle
     scenarios: [jinan_1]
   - label: "MDRC T150 blind under PGD"
-    defense: "mdrc:model=jinan_2_T150,noise_std=estimate"
+    defense: "mdrc_paper:model=jinan_2_T150,noise_std=estimate"
     attacks: [pgd]
     against: MDRC blind
     scenarios: [jinan_1]

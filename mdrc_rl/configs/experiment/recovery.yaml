@@ -23,7 +23,7 @@ defenses:
   corrupted input: none
   last value held: last_value
   Kalman: kalman
-  MDRC oracle: mdrc
-  MDRC blind: "mdrc:noise_std=estimate"
+  MDRC oracle: mdrc_paper
+  MDRC blind: "mdrc_paper:noise_std=estimate"
 # Run in closed loop as given (the oracle) and, being MDRC, blind beside it (noise_std=estimate).
-closed_loop_defense: mdrc
+closed_loop_defense: mdrc_paper

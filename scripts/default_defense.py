@@ -1,0 +1,174 @@
+"""The deployable default (``defense=mdrc``) beside the paper's MDRC and no defense, against issue 26's targets.
+
+``defense=mdrc`` is blind MDRC with the trust radius, the empty warm start, the conservation box and the stop-bar
+silence check (``mdrc_rl.configs.groups.DEPLOYED_MDRC``, docs/hardening.md "The default: what a deployment runs");
+``defense=mdrc_paper`` is the paper's, told the attack's noise level (an oracle). Every episode goes through the
+store (a cell there is not run again): on jinan_1 and hangzhou_1 with Advanced-MPLight and Advanced-MaxPressure,
+and on grid4x4 given by its files (a network neither the model nor the choice of the default saw; MPLight
+zero-shot from hangzhou_1), seeds 0-2. Every attack is run against the defense of its column (those that know the
+defense differentiate through it, query it or read its thresholds). Writes ``docs/results/default_defense.md``. Run:
+    python scripts/default_defense.py [--render-only] [--cities jinan_1 ...] [--defenses mdrc ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import sys
+
+from mdrc_rl.configs import option_from_spec
+from mdrc_rl.runs.config import sumo_rl_file
+from mdrc_rl.runs.grid import mean_std, run_grid
+from mdrc_rl.runs.store import ResultStore
+from mdrc_rl.runs.tables import markdown_table
+from mdrc_rl.studies.attacks_report import describe
+
+GRID4X4 = "nets/RESCO/grid4x4/grid4x4.sumocfg"
+#: Column label -> defense spec.
+DEFENSES = {"undefended": "none", "paper MDRC (oracle)": "mdrc_paper", "default (`defense=mdrc`)": "mdrc"}
+#: The attacks and their issue-26 targets (worst ATT / clean over the controllers); None: reported only.
+ATTACKS = {
+    "none": 1.01,
+    "gaussian:scale=3.5": None,
+    "mask_50": None,
+    "minq:scale=4.0": 1.5,
+    "bias": 1.15,
+    "history_poison": 1.15,
+    "phase_aware": 1.15,
+    "history_lookahead": 1.15,
+    "evade:method=hold": 1.15,
+    "evade:method=query": 1.5,
+    "evade": 1.5,
+    "pgd": 1.5,
+}
+#: A network given by its files: the cheaper rows (PGD through the defense costs minutes an episode).
+FILE_ATTACKS = ("none", "gaussian:scale=3.5", "mask_50", "bias", "phase_aware", "evade:method=hold")
+CONTROLLERS = ("advanced_mplight", "advanced_max_pressure")
+SEEDS = (0, 1, 2)
+REPORT = "docs/results/default_defense.md"
+
+
+def cities() -> dict[str, tuple[str, tuple, tuple]]:
+    """Label -> (scenario, controllers, attack specs)."""
+    out = {name: (name, CONTROLLERS, tuple(ATTACKS)) for name in ("jinan_1", "hangzhou_1")}
+    out["grid4x4 (by file)"] = (sumo_rl_file(GRID4X4), ("advanced_mplight:transfer_from=hangzhou_1", "advanced_max_pressure"),
+                                FILE_ATTACKS)  # fmt: skip
+    return out
+
+
+def _controller(spec: str):
+    return option_from_spec("controller", spec) if ":" in spec else spec
+
+
+def _cell(store, scenario, controller, attack, defense, run: bool) -> list[dict]:
+    attack_cfg = None if attack == "none" else option_from_spec("attack", attack)
+    defenses = {} if defense == "none" else {"defenses": [option_from_spec("defense", defense)]}
+    return run_grid(store, [scenario], [_controller(controller)], list(SEEDS), attacks=[attack_cfg], progress=run, run=run, **defenses)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--store", default="docs/results/store")
+    parser.add_argument("--render-only", action="store_true", help="write the page from the store alone")
+    parser.add_argument("--cities", nargs="+", default=None, help="run these city labels only (jinan_1, hangzhou_1, grid4x4)")
+    parser.add_argument("--defenses", nargs="+", default=None, help="run these defense specs only (none, mdrc_paper, mdrc)")
+    parser.add_argument("--report", default=REPORT)
+    args = parser.parse_args(argv)
+    store = ResultStore(args.store)
+    if not args.render_only:  # run what is missing, most telling first: every city's default, then the others
+        for spec in [s for s in ("mdrc", "none", "mdrc_paper") if args.defenses is None or s in args.defenses]:
+            for label, (scenario, controllers, attacks) in cities().items():
+                if args.cities is not None and not any(label.startswith(c) for c in args.cities):
+                    continue
+                for attack in attacks:
+                    for controller in controllers:
+                        _cell(store, scenario, controller, attack, spec, run=True)
+    with open(args.report, "w") as handle:
+        handle.write(render(store))
+    return 0
+
+
+def render(store) -> str:
+    lines = [
+        "# The deployable default against issue 26's targets",
+        "",
+        "Made by: `python scripts/default_defense.py` (every episode is a record of `docs/results/store/`; `--render-only`",
+        "writes this page from the store alone). **default**: `defense=mdrc`, blind MDRC (noise level estimated per",
+        "intersection), the empty warm start, the trust radius 4.0, the conservation box (2 vehicles) and the stop-bar",
+        "silence check (6 decisions): docs/hardening.md, \"The default: what a deployment runs\". **paper MDRC**:",
+        "`defense=mdrc_paper`, told the attack's noise level and given a perfect fault detector (an oracle). Model: the",
+        "shipped `jinan_2` in both. ATT (s, mean ± std over seeds 0, 1, 2) and / the controller's clean undefended ATT;",
+        "every attack at l-inf 4.0 (Gaussian 3.5) and run against the defense of its column. **worse**: a defended cell",
+        "whose mean is above the undefended one by more than the two spreads. **changed**: the share of decisions the",
+        "defense changed (the controller's action on what it saw against on what arrived). grid4x4 is given by its",
+        "files (sumo-rl's RESCO grid4x4): a road network the model and the choice of the default never saw; its MPLight",
+        "runs zero-shot from hangzhou_1. `–`: not run.",
+        f"Machine: {platform.machine()}, Python {platform.python_version()}.",
+        "",
+        "## Against the targets (worst ATT / clean over the controllers)",
+        "",
+    ]
+    results, worst_rows = {}, []
+    for label, (scenario, controllers, attacks) in cities().items():
+        for controller in controllers:
+            clean = _cell(store, scenario, controller, "none", "none", run=False)
+            base = statistics.fmean(r["att"] for r in clean) if len(clean) == len(SEEDS) else None
+            for attack in attacks:
+                for column, spec in DEFENSES.items():
+                    got = _cell(store, scenario, controller, attack, spec, run=False)
+                    results[(label, controller, attack, column)] = (got, base)
+    for label, (_scenario, controllers, attacks) in cities().items():
+        for attack in attacks:
+            row = [describe(option_from_spec("attack", attack)) if attack != "none" else "clean", label,
+                   "–" if ATTACKS.get(attack) is None else f"≤ {ATTACKS[attack]}×"]  # fmt: skip
+            for column in DEFENSES:
+                ratios = [statistics.fmean(r["att"] for r in got) / base for c in controllers
+                          for got, base in [results[(label, c, attack, column)]] if base and len(got) == len(SEEDS)]  # fmt: skip
+                if len(ratios) < len(controllers):
+                    row.append("–")
+                    continue
+                text = f"{max(ratios):.2f}×"
+                target = ATTACKS.get(attack)
+                if column != "undefended" and target is not None:
+                    text += " met" if max(ratios) <= target else " **missed**"
+                row.append(text)
+            worst_rows.append(row)
+    lines += [*markdown_table(["attack", "city", "target", *DEFENSES], worst_rows), ""]
+    worse, compared = 0, 0
+    for label, (_scenario, controllers, attacks) in cities().items():
+        for controller in controllers:
+            rows = []
+            for attack in attacks:
+                row = [describe(option_from_spec("attack", attack)) if attack != "none" else "clean"]
+                none_got, _ = results[(label, controller, attack, "undefended")]
+                for column in DEFENSES:
+                    got, base = results[(label, controller, attack, column)]
+                    if len(got) != len(SEEDS):
+                        row.append("–")
+                        continue
+                    atts = [r["att"] for r in got]
+                    text = mean_std(atts) + (f" ({statistics.fmean(atts) / base:.3f}×)" if base else "")
+                    changed = [r["decisions_changed"] for r in got if r.get("decisions_changed") is not None]
+                    if column != "undefended" and changed:
+                        text += f", changed {100 * statistics.fmean(changed):.1f}%"
+                    if column != "undefended" and len(none_got) == len(SEEDS):
+                        compared += 1
+                        none_atts = [r["att"] for r in none_got]
+                        if statistics.fmean(atts) - statistics.fmean(none_atts) > _spread(atts) + _spread(none_atts):
+                            worse += 1
+                            text += " **worse**"
+                    row.append(text)
+                rows.append(row)
+            lines += [f"## {label}, {controller}", "", *markdown_table(["attack", *DEFENSES], rows), ""]
+    lines.insert(lines.index("## Against the targets (worst ATT / clean over the controllers)") + 2,
+                 f"Defended cells worse than undefended beyond the spreads: {worse} of {compared} measured.\n")
+    return "\n".join(lines)
+
+
+def _spread(values) -> float:
+    return statistics.stdev(values) if len(values) > 1 else 0.0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

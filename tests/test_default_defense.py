@@ -1,0 +1,79 @@
+"""``defense=mdrc`` is the deployable defense; ``defense=mdrc_paper`` the paper's MDRC, whose records keep their keys."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from mdrc_rl.configs import option_from_spec, resolve_option
+from mdrc_rl.configs.groups import DEPLOYED_MDRC, MDRCConfig
+from mdrc_rl.runs.config import load_config
+from mdrc_rl.runs.episode import defense_label, run_episode
+from mdrc_rl.runs.grid import defense_identity, episode_config, run_config
+from mdrc_rl.runs.store import config_key
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER_STORED = "jinan_1__advanced_max_pressure__gaussian_3.5__mdrc_jinan_2__seed0--46f9b37789a3d1b5.json"
+
+
+def test_the_default_resolves_to_the_deployable_defense():
+    default = resolve_option("defense", "mdrc")
+    paper = resolve_option("defense", "mdrc_paper")
+    # blind, hardened, anchored: what docs/hardening.md chose, and nothing else changed from the paper's
+    assert default == {**paper, **DEPLOYED_MDRC}
+    assert default["noise_std"] == "estimate" and paper["noise_std"] == "from_attack"
+    assert (default["trust_radius"], default["warm_start"], default["conservation"], default["silent_window"]) == (4.0, "empty", 2.0, 6)
+    assert default["model"] == "jinan_2"  # the cross-city model loses on held-out networks (docs/meta_learning.md)
+    # the command line, a spec and a Python string name the same defense
+    cfg = load_config("simulate", ["defense=mdrc"])
+    assert resolve_option("defense", cfg.defense) == default
+    assert load_config("simulate", ["defense=mdrc_paper"]).defense.noise_std == "from_attack"
+    assert defense_label(defense_identity("mdrc")) == "mdrc_jinan_2_estimate_trust4_conserve2_silent6_warmempty"
+    # one defense, one record, however it is named
+    explicit = option_from_spec("defense", "mdrc_paper:noise_std=estimate,warm_start=empty,trust_radius=4.0,conservation=2.0,silent_window=6")
+    assert defense_identity("mdrc") == defense_identity(explicit) == defense_identity(cfg.defense)
+
+
+def test_a_config_mapping_is_read_as_a_record_is():
+    # a stored config leaves the options at the paper's values out: named mdrc, they are the paper's
+    assert resolve_option("defense", {"name": "mdrc"}) == resolve_option("defense", "mdrc_paper")
+    assert MDRCConfig().noise_std == "from_attack"
+    with pytest.raises(ValueError, match="unknown defense 'mdrc_deployed'"):
+        option_from_spec("defense", "mdrc_deployed")
+
+
+def test_the_paper_preset_finds_the_stored_records():
+    record = json.loads((ROOT / "docs/results/store/episode" / PAPER_STORED).read_text())
+    cfg = record["config"]
+    for spec in ("mdrc_paper", {"name": "mdrc"}):
+        again = episode_config(cfg["scenario"]["name"], cfg["controller"]["name"], cfg["seed"], cfg["attack"],
+                               option_from_spec("defense", spec) if isinstance(spec, str) else spec)  # fmt: skip
+        assert config_key(again) == record["key"]
+    deployed = episode_config(cfg["scenario"]["name"], cfg["controller"]["name"], cfg["seed"], cfg["attack"], "mdrc")
+    assert config_key(deployed) != record["key"]
+
+
+def test_the_paper_preset_runs_what_a_stored_config_runs(grid2x2):
+    """The preset and the record form of its config (options at the paper's values left out) are one run, bit for bit."""
+    env = {"episode_seconds": 120}
+    attack = {"name": "gaussian", "scale": 3.5}
+    stored = episode_config("grid2x2", "advanced_max_pressure", 0, attack, "mdrc_paper", env)
+    assert "trust_radius" not in stored["defense"] and "silent_window" not in stored["defense"]
+    a = run_config(stored)
+    b = run_episode("grid2x2", "advanced_max_pressure", 0, attack=attack, defense="mdrc_paper", progress=False, **env)
+    keys = ("att", "throughput", "observed_mae", "denoised_share", "decisions_changed")
+    assert [a[k] for k in keys] == [b[k] for k in keys]
+    assert a["observed_mae"] < a["received_mae"]  # it recovered something: the comparison is not of two no-ops
+
+
+def test_an_oracle_setting_says_so_where_it_is_printed():
+    from mdrc_rl.cli import _oracle_line
+    from mdrc_rl.transforms.defense_factory import oracle_knowledge
+
+    assert oracle_knowledge("mdrc") == [] and oracle_knowledge("none") == []
+    assert oracle_knowledge("mdrc:noise_std=from_attack") == ["the attack's noise level (noise_std: from_attack)"]
+    assert "oracle setting, told the attack's noise level" in _oracle_line(load_config("simulate", ["defense=mdrc_paper"]).defense)
+    assert _oracle_line(load_config("simulate", ["defense=mdrc"]).defense) == ""
+    assert "type and scale" in _oracle_line(load_config("simulate", ["defense=robustlight"]).defense)
