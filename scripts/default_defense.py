@@ -135,7 +135,7 @@ def render(store) -> str:
                 row.append(text)
             worst_rows.append(row)
     lines += [*markdown_table(["attack", "city", "target", *DEFENSES], worst_rows), ""]
-    worse, compared = 0, 0
+    worse, compared = dict.fromkeys(DEFENSES, 0), dict.fromkeys(DEFENSES, 0)
     for label, (_scenario, controllers, attacks) in cities().items():
         for controller in controllers:
             rows = []
@@ -153,16 +153,17 @@ def render(store) -> str:
                     if column != "undefended" and changed:
                         text += f", changed {100 * statistics.fmean(changed):.1f}%"
                     if column != "undefended" and len(none_got) == len(SEEDS):
-                        compared += 1
+                        compared[column] += 1
                         none_atts = [r["att"] for r in none_got]
                         if statistics.fmean(atts) - statistics.fmean(none_atts) > _spread(atts) + _spread(none_atts):
-                            worse += 1
+                            worse[column] += 1
                             text += " **worse**"
                     row.append(text)
                 rows.append(row)
             lines += [f"## {label}, {controller}", "", *markdown_table(["attack", *DEFENSES], rows), ""]
     lines.insert(lines.index("## Against the targets (worst ATT / clean over the controllers)") + 2,
-                 f"Defended cells worse than undefended beyond the spreads: {worse} of {compared} measured.\n")
+                 "Cells worse than undefended beyond the spreads (city, controller and attack; clean included): "
+                 + "; ".join(f"{column}: {worse[column]} of {compared[column]}" for column in list(DEFENSES)[1:]) + ".\n")
     return "\n".join(lines)
 
 

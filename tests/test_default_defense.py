@@ -77,3 +77,13 @@ def test_an_oracle_setting_says_so_where_it_is_printed():
     assert "oracle setting, told the attack's noise level" in _oracle_line(load_config("simulate", ["defense=mdrc_paper"]).defense)
     assert _oracle_line(load_config("simulate", ["defense=mdrc"]).defense) == ""
     assert "type and scale" in _oracle_line(load_config("simulate", ["defense=robustlight"]).defense)
+
+
+def test_the_default_defense_page_renders_from_any_store(tmp_path):
+    from repo_scripts import load_script
+
+    from mdrc_rl.runs.store import ResultStore
+
+    page = load_script("default_defense").render(ResultStore(tmp_path / "empty"))
+    assert "| attack | city | target | undefended | paper MDRC (oracle) | default (`defense=mdrc`) |" in page
+    assert "default (`defense=mdrc`): 0 of 0" in page and "| clean | grid4x4 (by file) | ≤ 1.01× | – | – | – |" in page
