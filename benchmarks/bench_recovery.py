@@ -10,7 +10,10 @@ failed) for RePaint. For each scenario, alternating within every pass:
 - ``repaint``: MDRCDefense in inpaint mode (10 strided steps x U = 2 resamples);
 - ``repaint floor``: the 20 bare forward passes RePaint makes;
 - ``DDPM reference``: what the public reference code does per step: k ancestral DDPM steps
-  (every step from k, k = the same start step) on 50 repeated copies of every state.
+  (every step from k, k = the same start step) on 50 repeated copies of every state;
+- ``default (defense=mdrc)``: the deployable defense (blind, trust radius, empty start, conservation,
+  stop-bar silence: ``DEPLOYED_MDRC``) on the same noisy states, whose recording counts road flows;
+  its ratio to ``denoise`` (the paper's oracle step) is issue 26's cost target (at most 3x).
 
 The peak resident memory of the process is reported at the end (it includes SUMO's, from
 the recording).
@@ -35,10 +38,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_attacks import record_states  # noqa: E402
 
 from mdrc_rl import keys  # noqa: E402
+from mdrc_rl.configs.groups import DEPLOYED_MDRC  # noqa: E402
 from mdrc_rl.diffusion import ddpm_step  # noqa: E402
 from mdrc_rl.diffusion.checkpoint import shipped_recovery  # noqa: E402
 from mdrc_rl.io import write_json_atomic, write_text_atomic  # noqa: E402
 from mdrc_rl.transforms import GaussianNoiseAttack, MDRCDefense, SensorFailureAttack, load_recovery  # noqa: E402
+from mdrc_rl.transforms.defense_factory import BLIND_QUIET, BLIND_WINDOW  # noqa: E402
 
 
 def _flat(td):
@@ -75,19 +80,22 @@ def timed(fn, states) -> float:
 
 
 def bench(scenario: str, decisions: int, repeats: int, steps: int, model_path: Path) -> list[dict]:
-    states, _policies, n_agents = record_states(scenario, decisions)
+    states, _policies, n_agents = record_states(scenario, decisions, road_flows=True)
     model = load_recovery(model_path)
     noisy = [GaussianNoiseAttack(3.5, seed=i)(td.clone()) for i, td in enumerate(states)]
     masked = [SensorFailureAttack(("W", "E"))(td.clone()) for td in states]
     k = model.noise_step(3.5)
     denoise = MDRCDefense(model, mode="denoise", noise_std=3.5, steps=steps)
     repaint = MDRCDefense(model, mode="inpaint", repaint_steps=10, resamples=2)
+    deployed = {k: v for k, v in DEPLOYED_MDRC.items() if k != "noise_std"}
+    default = MDRCDefense(model, noise_std=None, quiet=BLIND_QUIET, noise_window=BLIND_WINDOW, steps=steps, **deployed)
     methods = {
         "denoise": (lambda td: denoise._call(td), noisy),
         f"denoise floor ({steps} forwards)": (lambda td: floor(model, td, steps), noisy),
         "repaint": (lambda td: repaint._call(td), masked),
         "repaint floor (20 forwards)": (lambda td: floor(model, td, 20), masked),
         f"DDPM reference ({k} steps x 50 copies)": (lambda td: ddpm_reference(model, td, k), noisy[:2]),
+        "default (defense=mdrc)": (lambda td: default._call(td), noisy),
     }
     times = {name: [] for name in methods}
     for fn, data in methods.values():  # warm-up
@@ -106,6 +114,7 @@ def bench(scenario: str, decisions: int, repeats: int, steps: int, model_path: P
         r["speedup_vs_ddpm_reference"] = ref / r["ms"]
     rows[0]["over_floor"] = by["denoise"] / by[f"denoise floor ({steps} forwards)"]
     rows[2]["over_floor"] = by["repaint"] / by["repaint floor (20 forwards)"]
+    rows[5]["over_denoise"] = by["default (defense=mdrc)"] / by["denoise"]
     return rows
 
 
@@ -116,15 +125,17 @@ def markdown(rows, command, threads, peak_mib) -> str:
         f"Made by: `{command}`. Machine: {platform.machine()}, 2 vCPUs, torch threads {threads},",
         f"Python {platform.python_version()}. Median over passes; every method on the same recorded",
         "states, alternating within each pass. Targets on this CPU: jinan_1 denoise <= 5 ms and",
-        "RePaint <= 15 ms per step, >= 10x faster than the DDPM reference, <= 1.5x over the floor.",
+        "RePaint <= 15 ms per step, >= 10x faster than the DDPM reference, <= 1.5x over the floor; the",
+        "default defense (`defense=mdrc`) <= 3x the paper's oracle step (`denoise`, issue 26).",
         f"Peak resident memory of the whole benchmark process (SUMO recording included): {peak_mib:.0f} MiB.",
         "",
-        "| scenario | N | method | ms / step | speed-up vs DDPM reference | over floor |",
-        "|---|---|---|---|---|---|",
+        "| scenario | N | method | ms / step | speed-up vs DDPM reference | over floor | / denoise |",
+        "|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         over = f"{r['over_floor']:.2f}" if "over_floor" in r else ""
-        lines.append(f"| {r['scenario']} | {r['intersections']} | {r['method']} | {r['ms']:.2f} | {r['speedup_vs_ddpm_reference']:.1f} | {over} |")
+        ratio = f"{r['over_denoise']:.2f}" if "over_denoise" in r else ""
+        lines.append(f"| {r['scenario']} | {r['intersections']} | {r['method']} | {r['ms']:.2f} | {r['speedup_vs_ddpm_reference']:.1f} | {over} | {ratio} |")
     return "\n".join(lines) + "\n"
 
 
