@@ -12,7 +12,7 @@ failed) for RePaint. For each scenario, alternating within every pass:
 - ``DDPM reference``: what the public reference code does per step: k ancestral DDPM steps
   (every step from k, k = the same start step) on 50 repeated copies of every state;
 - ``default (defense=mdrc)``: the deployable defense (blind, trust radius, empty start, conservation,
-  stop-bar silence: ``DEPLOYED_MDRC``) on the same noisy states, whose recording counts road flows;
+  stop-bar silence), as ``defense=mdrc`` builds it, on the same noisy states, whose recording counts road flows;
   its ratio to ``denoise`` (the paper's oracle step) is issue 26's cost target (at most 3x).
 
 The peak resident memory of the process is reported at the end (it includes SUMO's, from
@@ -38,12 +38,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_attacks import record_states  # noqa: E402
 
 from mdrc_rl import keys  # noqa: E402
-from mdrc_rl.configs.groups import DEPLOYED_MDRC  # noqa: E402
+from mdrc_rl.configs import option_from_spec  # noqa: E402
 from mdrc_rl.diffusion import ddpm_step  # noqa: E402
 from mdrc_rl.diffusion.checkpoint import shipped_recovery  # noqa: E402
+from mdrc_rl.envs import DEFAULT_FEATURES  # noqa: E402
 from mdrc_rl.io import write_json_atomic, write_text_atomic  # noqa: E402
 from mdrc_rl.transforms import GaussianNoiseAttack, MDRCDefense, SensorFailureAttack, load_recovery  # noqa: E402
-from mdrc_rl.transforms.defense_factory import BLIND_QUIET, BLIND_WINDOW  # noqa: E402
+from mdrc_rl.transforms.defense_factory import make_defense, recovery_of  # noqa: E402
 
 
 def _flat(td):
@@ -87,8 +88,7 @@ def bench(scenario: str, decisions: int, repeats: int, steps: int, model_path: P
     k = model.noise_step(3.5)
     denoise = MDRCDefense(model, mode="denoise", noise_std=3.5, steps=steps)
     repaint = MDRCDefense(model, mode="inpaint", repaint_steps=10, resamples=2)
-    deployed = {k: v for k, v in DEPLOYED_MDRC.items() if k != "noise_std"}
-    default = MDRCDefense(model, noise_std=None, quiet=BLIND_QUIET, noise_window=BLIND_WINDOW, steps=steps, **deployed)
+    default = recovery_of(make_defense({**option_from_spec("defense", "mdrc"), "model": str(model_path), "steps": steps}, DEFAULT_FEATURES))
     methods = {
         "denoise": (lambda td: denoise._call(td), noisy),
         f"denoise floor ({steps} forwards)": (lambda td: floor(model, td, steps), noisy),

@@ -120,8 +120,8 @@ def resolve_option(group: str, cfg) -> dict:
     if "name" not in cfg:
         raise ValueError(f"a{'n' if group == 'attack' else ''} {group} config needs a 'name', got {cfg}")
     bases = {}  # config name -> its dataclass (an option that is a preset, as mdrc or uniform, stands for its class)
-    for make in _GROUPS[group].values():
-        bases.setdefault(make().name, make if isinstance(make, type) else type(make()))
+    for made in (make() for make in _GROUPS[group].values()):
+        bases.setdefault(made.name, type(made))
     if cfg["name"] not in bases:
         raise ValueError(f"unknown {group} {cfg['name']!r}; expected one of {sorted(bases)}")
     node = OmegaConf.structured(bases[cfg["name"]]())
