@@ -52,7 +52,7 @@ AGENT_TRUNCATED = (AGENTS, "truncated")
 #: Road flows (``road_flows=True``), a group with a leading dimension R (roads of the controlled
 #: intersections, ``mdrc_rl.envs.flows``): per interval ``entered``, ``left``, ``departed``,
 #: ``arrived``, ``teleported_in``, ``teleported_out``, the vehicles ``on`` each road at the
-#: decision, and the static ``upstream``, ``downstream`` and ``approach``; int64 (R,) each.
+#: decision, and the static ``upstream``, ``downstream``, ``approach``, ``feeders`` and ``lanes``; int64 (R,) each.
 ROADS = "roads"
 #: The entries of :data:`ROADS` the defense's conservation stages read (``mdrc_rl.transforms.conservation``).
 ROAD_ENTERED = (ROADS, "entered")
@@ -61,11 +61,16 @@ ROAD_ARRIVED = (ROADS, "arrived")
 ROAD_UPSTREAM = (ROADS, "upstream")
 ROAD_DOWNSTREAM = (ROADS, "downstream")
 ROAD_APPROACH = (ROADS, "approach")
+ROAD_FEEDERS = (ROADS, "feeders")
+ROAD_LANES = (ROADS, "lanes")
 #: The vehicles on each approach by the loops' balance, float (N, 4) (W, E, N, S): NaN where an
 #: approach has a road without an upstream loop (a border road). Written by ``RoadAnchor``.
 ROAD_COUNT = (AGENTS, "road_count")
 #: Of those, how many have been on the road for at least the anchor's ``age``, float (N, 4).
 ROAD_COUNT_OLD = (AGENTS, "road_count_old")
+#: Per approach, the vehicles per lane on the roads each of its movements feeds, summed over its movements, float
+#: (N, 4): what the ``pressure`` feature's subtracted mean queue can be at most. NaN where a fed road is suspect.
+ROAD_FED = (AGENTS, "road_fed")
 
 DONE = "done"
 TERMINATED = "terminated"

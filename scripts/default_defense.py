@@ -72,12 +72,12 @@ def main(argv=None) -> int:
     parser.add_argument("--store", default="docs/results/store")
     parser.add_argument("--render-only", action="store_true", help="write the page from the store alone")
     parser.add_argument("--cities", nargs="+", default=None, help="run these city labels only (jinan_1, hangzhou_1, grid4x4)")
-    parser.add_argument("--defenses", nargs="+", default=None, help="run these defense specs only (none, mdrc_paper, mdrc)")
+    parser.add_argument("--defenses", nargs="+", default=None, help="run these defense specs only (default: every column's)")
     parser.add_argument("--report", default=REPORT)
     args = parser.parse_args(argv)
     store = ResultStore(args.store)
     if not args.render_only:  # run what is missing, most telling first: every city's default, then the others
-        for spec in [s for s in ("mdrc", "none", "mdrc_paper") if args.defenses is None or s in args.defenses]:
+        for spec in args.defenses or sorted(DEFENSES.values(), key=lambda s: s != "mdrc"):
             for label, (scenario, controllers, attacks) in cities().items():
                 if args.cities is not None and not any(label.startswith(c) for c in args.cities):
                     continue

@@ -100,28 +100,46 @@ def test_the_cut_keeps_the_budget_and_the_median_change_on_any_proposal():
         assert bool((median[~unreachable] <= ctx.quiet_change.expand_as(median)[~unreachable] + 1e-5).all())
 
 
-def test_inside_the_conservation_bound_the_box_cuts_nothing():
-    defense = blind(conservation=2.0)
+@pytest.mark.parametrize("check, stat, options", [("conservation", "conservation_cut", {"conservation": 2.0}),
+                                                  ("floor", "floor_raised", {"conservation": 2.0, "floor": 3.0})])
+def test_inside_an_anchor_bound_its_projection_moves_nothing_the_clean_run_would_not(check, stat, options):
+    """The conservation box (upper) and the floor (lower): an attack kept inside either is not cut or raised by it."""
+    defense = blind(**options)
     attack = EvasionAttack(max_pressure(MockSignalEnv()), 3.0, defense=defense, method="hold")
-    assert "conservation" in attack.envelope.checks and "stuck_zero" in attack.envelope.checks
-    clean_defense = blind(conservation=2.0)
+    assert check in attack.envelope.checks and "stuck_zero" in attack.envelope.checks
+    clean_defense = blind(**options)
     env = TransformedEnv(MockSignalEnv(road_flows=True), clean_defense)
     env.rollout(STEPS, max_pressure(env.base_env))
 
-    def check(td):
-        assert bool(attack.last_inside["conservation"].all())
+    def inside(td):
+        assert bool(attack.last_inside[check].all())
 
-    run(attack, defense, road_flows=True, check=check)
-    assert defense.stats["conservation_cut"] <= clean_defense.stats["conservation_cut"]
-    # Tight loops: every approach's counted vehicles are cut to the limit (where the clean reading is under it).
+    run(attack, defense, road_flows=True, check=inside)
+    assert defense.stats[stat] <= clean_defense.stats[stat]
+
+
+def _tight(options):
+    attack = EvasionAttack(max_pressure(MockSignalEnv()), 3.0, defense=blind(**options), method="hold")
     td = MockSignalEnv(n_agents=3, road_flows=True).reset()
-    envelope = attack.envelope
-    ctx = envelope.prepare(td)
+    return attack.envelope, attack.envelope.prepare(td)
+
+
+def test_under_tight_loops_the_cut_uses_the_room_left_up_to_the_count():
+    envelope, ctx = _tight({"conservation": 2.0})
     ctx.road_limit = envelope._rows(ctx.clean).clamp(min=0).sum(-1) + 0.5
     ctx.road_count = ctx.road_limit - 0.9 * 2.0
     y = envelope.project(ctx, ctx.clean + 3.0)
     assert bool((envelope._rows(y).clamp(min=0).sum(-1) <= ctx.road_limit + 1e-3).all())
     assert bool((y != ctx.clean).any())  # the room left is used
+
+
+def test_under_a_tight_floor_a_deflation_is_scaled_back_to_it():
+    envelope, ctx = _tight({"conservation": 2.0, "floor": 3.0})
+    ctx.floor_limit = envelope._floor_sums(ctx.clean) - 0.5
+    ctx.floor_bound = ctx.floor_limit - 0.1 * 3.0
+    y = envelope.project(ctx, ctx.clean - 3.0)
+    assert bool((envelope._floor_sums(y) >= ctx.floor_limit - 1e-3).all())
+    assert bool((y != ctx.clean).any())
 
 
 def test_inside_the_consistency_threshold_the_check_flags_nothing_the_clean_reading_would_not():

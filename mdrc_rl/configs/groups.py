@@ -96,7 +96,7 @@ POISON_METHODS = ("drift", "lookahead")
 #: ``method`` of ``evade``: how it proposes a perturbation before the detectors' envelope cuts it.
 EVADE_METHODS = ("pgd", "query", "hold")
 #: ``checks`` of ``evade``: the defense's detectors it stays inside (``auto``: every one the defense has).
-EVADE_CHECKS = ("sanity", "trust", "consistency", "quiet", "conservation", "stuck_zero")
+EVADE_CHECKS = ("sanity", "trust", "consistency", "quiet", "conservation", "floor", "stuck_zero")
 #: ``mode`` of MDRC.
 RECOVERY_MODES = ("auto", "denoise", "inpaint", "both")
 #: ``when`` of MDRC.
@@ -451,7 +451,8 @@ class EvasionAttackConfig:
     Every proposal (``method``) is cut to the envelope of the defense's checks: within the trust radius and the
     sanity bounds, within ``margin`` x the consistency threshold of the attacker's own forecast, the blind noise
     estimate at most ``margin`` x the quiet level, each approach's vehicles within the loops' count plus
-    ``margin`` x the tolerance, and no channel made to read all zero."""
+    ``margin`` x the tolerance and above the loops' floor less ``margin`` x its tolerance, and no channel made to
+    read all zero."""
 
     name: str = "evade"
     scale: float = 4.0
@@ -588,6 +589,10 @@ class MDRCConfig:
     """Hardening: read the stop-bar loops (the env counts road flows): an approach, border ones included, reading 0
     everywhere for this many decisions while at least 8 vehicles crossed its stop bars is a failed sensor
     (inpainted); 0: off."""
+    floor: float = 0.0
+    """Hardening: read the loops (the env counts road flows): each anchored approach's recovered vehicles are raised
+    to at least what its loops say it has held for 60 s, less this tolerance (vehicles), within the trust box: the
+    lower anchor against a deflated approach (docs/hardening.md, "A lower anchor"); 0: off."""
     sampler: str = "ddim"
     """ddim (strided, the paper's) or ddpm (ancestral, every step: the slow sampler of the ablation)."""
     start_step: Any = None

@@ -21,7 +21,11 @@ The loops are emulated from SUMO's vehicle lists each simulated second (one subs
 it first appears on, or disappears from, the road), so they count without error; a real loop's
 miss rate is not modelled. The road relations (``upstream``, ``downstream``, ``approach``) say
 which intersection is at either end: ``-1`` where none is controlled (a border road, or one
-reached through an unsignalized junction), the roads a conservation check cannot close.
+reached through an unsignalized junction), the roads a conservation check cannot close. Two more
+say what feeds a road: ``feeders``, a bit mask of the upstream intersection's movement channels
+(bit ``c`` for channel ``c`` of :mod:`mdrc_rl.layout`) whose vehicles it receives, and ``lanes``,
+its number of lanes (the ``pressure`` feature subtracts the mean queue per lane of what a movement
+feeds: the loops bound it by the vehicles per lane there, :class:`~mdrc_rl.transforms.ConservationFloor`).
 
 Examples:
     >>> from mdrc_rl.envs.traffic_signal_env import TrafficSignalEnv
@@ -37,7 +41,7 @@ Examples:
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -45,8 +49,9 @@ from mdrc_rl.envs.topology import MovementTopology
 
 #: The per-interval counts of every road, in this order (the ``"roads"`` group's entries besides ``on``).
 COUNTS = ("entered", "left", "departed", "arrived", "teleported_in", "teleported_out")
-#: The static relations of every road: the controlled intersection at each end (-1: none) and the approach.
-RELATIONS = ("upstream", "downstream", "approach")
+#: The static relations of every road: the controlled intersection at each end (-1: none), the approach, the
+#: upstream intersection's channels that feed it (a bit mask, 0: none) and its lanes (0: not known).
+RELATIONS = ("upstream", "downstream", "approach", "feeders", "lanes")
 
 
 class RoadFlowSensors:
@@ -54,28 +59,36 @@ class RoadFlowSensors:
 
     Args:
         topologies: One :class:`MovementTopology` per controlled intersection, in env order.
+        edge_lanes: The lanes of every road a movement feeds (None: ``lanes`` reads 0).
 
     Attributes:
         edges: The roads' SUMO edge ids, sorted.
         upstream: (R,) int64, the intersection whose movements feed the road, -1 if none.
         downstream: (R,) int64, the intersection the road is an approach of, -1 if none.
         approach: (R,) int64, that approach (0-3: W, E, N, S), -1 if none.
+        feeders: (R,) int64, bit ``c`` set where channel ``c`` of the upstream intersection feeds the road.
+        lanes: (R,) int64, the road's lanes (0 where not known).
     """
 
-    def __init__(self, topologies: Sequence[MovementTopology]) -> None:
+    def __init__(self, topologies: Sequence[MovementTopology], edge_lanes: Mapping[str, Sequence[str]] | None = None) -> None:
         up: dict[str, int] = {}
         down: dict[str, tuple[int, int]] = {}
+        feeders: dict[str, int] = {}
         for i, topo in enumerate(topologies):
             for c, lanes in enumerate(topo.channel_in_lanes):
                 for edge in {lane.rsplit("_", 1)[0] for lane in lanes}:  # a SUMO lane id is <edge>_<index>
                     down[edge] = (i, c // 3)
-            for edges in topo.channel_out_edges:
+            for c, edges in enumerate(topo.channel_out_edges):
                 for edge in edges:
                     up[edge] = i
+                    feeders[edge] = feeders.get(edge, 0) | (1 << c)
         self.edges = tuple(sorted(set(up) | set(down)))
         self.upstream = np.array([up.get(e, -1) for e in self.edges], dtype=np.int64)
         self.downstream = np.array([down.get(e, (-1, -1))[0] for e in self.edges], dtype=np.int64)
         self.approach = np.array([down.get(e, (-1, -1))[1] for e in self.edges], dtype=np.int64)
+        self.feeders = np.array([feeders.get(e, 0) for e in self.edges], dtype=np.int64)
+        edge_lanes = edge_lanes or {}
+        self.lanes = np.array([len(edge_lanes.get(e, ())) for e in self.edges], dtype=np.int64)
         self._on: list[set[str]] = [set() for _ in self.edges]
         self._last: list[tuple[str, ...]] = [() for _ in self.edges]
         self._counts = np.zeros((len(COUNTS), len(self.edges)), dtype=np.int64)
@@ -135,4 +148,4 @@ class RoadFlowSensors:
 
     def relations(self) -> dict[str, np.ndarray]:
         """The static road relations, (R,) int64 each (copies)."""
-        return {"upstream": self.upstream.copy(), "downstream": self.downstream.copy(), "approach": self.approach.copy()}
+        return {name: getattr(self, name).copy() for name in RELATIONS}

@@ -231,7 +231,7 @@ class TrafficSignalEnv(EnvBase):
         self.positions = torch.tensor(np.array([np.mean(e, axis=0) for e in ends]), dtype=torch.float32)
         self.n_agents = len(topologies)
         self.sensors = MovementSensors(topologies, self.features, lane_lengths, edge_lanes)
-        self.flows = RoadFlowSensors(topologies) if self._road_flows else None
+        self.flows = RoadFlowSensors(topologies, edge_lanes) if self._road_flows else None
         self.valid = torch.tensor(np.stack([t.valid for t in topologies]), dtype=torch.bool)
         self._green = [[t.green_state(p) for p in self.phase_names] for t in topologies]
         self._incoming_edges = tuple(sorted({lane.rsplit("_", 1)[0] for lane in self.sensors.in_lanes}))

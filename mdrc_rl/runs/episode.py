@@ -202,6 +202,8 @@ def run_episode(
             out.update({k: stats[k] for k in ("silent_busy", "conservation_cut", "loop_tamper")})
         if getattr(recovery, "silent_window", 0):
             out["silent_crossing"] = stats["silent_crossing"]
+        if getattr(recovery, "floor", 0.0):
+            out["floor_raised"] = stats["floor_raised"]
     if changed is not None and changed.total:
         out["decisions_changed"] = changed.changed / changed.total
     return out
@@ -256,6 +258,8 @@ def defense_label(cfg: dict) -> str:
         label += f"_conserve{float(cfg['conservation']):g}"
     if cfg.get("silent_window"):
         label += f"_silent{int(cfg['silent_window'])}"
+    if cfg.get("floor"):
+        label += f"_floor{float(cfg['floor']):g}"
     if cfg.get("eta"):
         label += f"_eta{float(cfg['eta']):g}"
     if int(cfg.get("ensemble", 1)) > 1:

@@ -73,7 +73,8 @@ class MockSignalEnv(EnvBase):
         i, a = self._road_slots // len(APPROACHES), self._road_slots % len(APPROACHES)
         west, east = a == APPROACHES.index("W"), a == APPROACHES.index("E")
         up = torch.where(west & (i > 0), i - 1, torch.where(east & (i < self.n_agents - 1), i + 1, -1))
-        self._relations = {"upstream": up, "downstream": i, "approach": a}
+        none = torch.zeros_like(i)  # no road here is fed by a movement (the mock has no exit roads): feeders, lanes 0
+        self._relations = {"upstream": up, "downstream": i, "approach": a, "feeders": none, "lanes": none}
         self._make_spec()
 
     @property

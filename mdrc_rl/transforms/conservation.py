@@ -128,8 +128,8 @@ class RoadAnchor(StatefulStateTransform):
     """
 
     reads = (keys.OBSERVATION, keys.ROAD_ENTERED, keys.ROAD_LEFT, keys.ROAD_ARRIVED, keys.ROAD_UPSTREAM,
-             keys.ROAD_DOWNSTREAM, keys.ROAD_APPROACH)  # fmt: skip
-    writes = (keys.ROAD_COUNT, keys.ROAD_COUNT_OLD)
+             keys.ROAD_DOWNSTREAM, keys.ROAD_APPROACH, keys.ROAD_FEEDERS, keys.ROAD_LANES)  # fmt: skip
+    writes = (keys.ROAD_COUNT, keys.ROAD_COUNT_OLD, keys.ROAD_FED)
 
     def __init__(self, age: float = DEFAULT_AGE, decision_interval: float = 15.0) -> None:
         super().__init__()
@@ -169,7 +169,29 @@ class RoadAnchor(StatefulStateTransform):
                              "crossed": torch.cat([past[..., 1:, :], crossed.unsqueeze(-2)], -2),
                              "balance": balance.detach(), "suspect": suspect}  # fmt: skip
         count, count_old = self._per_approach(observation.shape[:-3], n_agents, now, old, up, down, approach, suspect)
-        return td.set(keys.ROAD_COUNT, count).set(keys.ROAD_COUNT_OLD, count_old)
+        td.set(keys.ROAD_COUNT, count).set(keys.ROAD_COUNT_OLD, count_old)
+        feeders, lanes = td.get(keys.ROAD_FEEDERS, None), td.get(keys.ROAD_LANES, None)
+        if feeders is not None and lanes is not None:
+            fed = self._fed(observation.shape[:-3], n_agents, now, suspect, up, _static(feeders), _static(lanes))
+            td.set(keys.ROAD_FED, fed)
+        return td
+
+    @staticmethod
+    def _fed(batch: torch.Size, n_agents: int, now, suspect, up, feeders, lanes) -> torch.Tensor:
+        """(…, N, 4): per approach, the vehicles per lane on what each of its channels feeds, summed (NaN: a suspect road)."""
+        bits = ((feeders.unsqueeze(-1) >> torch.arange(len(APPROACHES) * len(TURNS), device=feeders.device)) & 1).bool()
+        bits = bits & (up >= 0).unsqueeze(-1)
+        road, channel = bits.nonzero(as_tuple=True)
+        row = up[road] * len(APPROACHES) * len(TURNS) + channel
+        rows = n_agents * len(APPROACHES) * len(TURNS)
+        lead = now.shape[:-1]
+        vehicles = now.new_zeros((*lead, rows)).index_add_(-1, row, now[..., road])
+        per_lane = now.new_zeros(rows).index_add_(0, row, lanes[road].to(now.dtype))
+        tampered = now.new_zeros((*suspect.shape[:-1], rows)).index_add_(-1, row, suspect[..., road].to(now.dtype)) > 0
+        bound = torch.where(per_lane > 0, vehicles / per_lane.clamp(min=1.0), torch.zeros_like(vehicles))
+        bound = torch.where(tampered, torch.full_like(bound, float("nan")), bound)
+        fed = bound.reshape(*lead, n_agents, N_APPROACHES, len(TURNS)).sum(-1)
+        return fed.expand(*batch, -1, -1)
 
     @staticmethod
     def _per_approach(batch: torch.Size, n_agents: int, now, old, up, down, approach, suspect):
@@ -193,7 +215,7 @@ class RoadAnchor(StatefulStateTransform):
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         obs = observation_spec[keys.OBSERVATION]
         shape = (*obs.shape[:-2], N_APPROACHES)
-        for key in (keys.ROAD_COUNT, keys.ROAD_COUNT_OLD):
+        for key in (keys.ROAD_COUNT, keys.ROAD_COUNT_OLD, keys.ROAD_FED):
             observation_spec[key] = Unbounded(shape, dtype=torch.float32)
         return observation_spec
 

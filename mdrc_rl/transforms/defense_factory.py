@@ -85,7 +85,7 @@ _OPTIONS = (*(f.name for f in dataclasses.fields(MDRCConfig) if f.name not in ("
 #: (1st percentile; docs/results/blind.md).
 BLIND_QUIET, BLIND_WINDOW = 1.5, 4
 #: The defense options that read the loops of every road: on (non-zero), the env must count road flows.
-ROAD_FLOW_OPTIONS = ("conservation", "silent_window")
+ROAD_FLOW_OPTIONS = ("conservation", "silent_window", "floor")
 
 
 def needs_road_flows(defense: Mapping | None, attack: Mapping | None) -> bool:
@@ -134,7 +134,7 @@ def oracle_knowledge(defense: Mapping | str | None) -> list[str]:
 #: identity at MDRC's defaults (those records behave as these defaults), part of it otherwise.
 IDENTITY_OPTIONAL = ("quiet", "noise_window", "bound", "stuck_zero", "consistency", "trust_radius", "warm_start",
                      "sampler", "start_step", "inconsistent", "consistency_share", "conservation",
-                     "silent_window")  # fmt: skip
+                     "silent_window", "floor")  # fmt: skip
 #: Those options at their defaults: MDRC's (an ablation with another default, as ``mdrc_ddpm``'s
 #: sampler, keeps it in its identity), and the sanity check's.
 IDENTITY_DEFAULTS = {"sanity": True, **{k: getattr(MDRCConfig, k) for k in IDENTITY_OPTIONAL}}

@@ -14,7 +14,9 @@ The chain, in the order a decision passes it:
    RePaint of untrusted channels);
 4. :class:`~mdrc_rl.transforms.trust.TrustBox` (``trust_radius > 0``): the projection onto the
    box around what working sensors delivered;
-5. :class:`~mdrc_rl.transforms.conservation.ConservationBox` (``conservation > 0``): the
+5. :class:`~mdrc_rl.transforms.conservation_floor.ConservationFloor` (``floor > 0``): the
+   projection onto what the loops say each approach holds at least, and
+   :class:`~mdrc_rl.transforms.conservation.ConservationBox` (``conservation > 0``): the
    projection onto what the loops allow each approach to hold;
 6. :class:`~mdrc_rl.transforms.history.RecordRecovered`: what the controller gets enters the
    history.
@@ -53,6 +55,7 @@ from mdrc_rl.transforms.conservation import (
     SilentApproachCheck,
     SilentCrossingCheck,
 )
+from mdrc_rl.transforms.conservation_floor import ConservationFloor
 from mdrc_rl.transforms.history import WARM_STARTS, RecoveryHistory
 from mdrc_rl.transforms.recovery import MDRCRecovery
 from mdrc_rl.transforms.state_transform import StateTransform, state_and_next
@@ -63,7 +66,7 @@ _RECOVERY_OPTIONS = ("model", "mode", "noise_std", "steps", "repaint_steps", "re
                      "when", "quiet", "noise_window", "bound", "sampler", "start_step", "generator")  # fmt: skip
 #: Every count a stage keeps, in one dict (0 for a stage the chain does not have).
 _STATS = ("intersection_decisions", "denoised", "capped", "stuck_zero", "inconsistent", "trust_clamped", "silent_busy",
-          "conservation_cut", "loop_tamper", "silent_crossing")  # fmt: skip
+          "conservation_cut", "loop_tamper", "silent_crossing", "floor_raised")  # fmt: skip
 
 
 def _off_or_positive(name: str, value) -> float:
@@ -99,6 +102,9 @@ class MDRCDefense(Compose):
         silent_window: Read the env's road flows: an approach, border ones included, reading 0 everywhere
             for this many decisions while its stop-bar loops counted at least 8 vehicles over them is
             inpainted (:class:`~mdrc_rl.transforms.conservation.SilentCrossingCheck`). 0: off.
+        floor: Read the env's road flows: each anchored approach's counted vehicles are raised to at least
+            what its loops say it holds, less this many vehicles (the tolerance), capped at the trust box
+            (:class:`~mdrc_rl.transforms.conservation_floor.ConservationFloor`). 0: off.
         **recovery: The options of :class:`MDRCRecovery` (``noise_std``, ``steps``, ``seed``, ...).
 
     Raises:
@@ -108,8 +114,9 @@ class MDRCDefense(Compose):
 
     def __init__(self, model: DiffusionRecovery, *, stuck_zero: float = 0.0, consistency: float = 0.0,
                  inconsistent: str = "boxed", consistency_share: float = 0.0, trust_radius: float = 0.0,
-                 warm_start: str = "received", conservation: float = 0.0, silent_window: int = 0, **recovery) -> None:  # fmt: skip
-        conservation = _off_or_positive("conservation", conservation)
+                 warm_start: str = "received", conservation: float = 0.0, silent_window: int = 0, floor: float = 0.0,
+                 **recovery) -> None:  # fmt: skip
+        conservation, floor = _off_or_positive("conservation", conservation), _off_or_positive("floor", floor)
         if isinstance(silent_window, bool) or not isinstance(silent_window, int) or silent_window < 0:
             raise ValueError(f"silent_window must be a whole number of decisions >= 0 (0: off), got {silent_window!r}")
         stuck_zero, consistency = _off_or_positive("stuck_zero", stuck_zero), _off_or_positive("consistency", consistency)
@@ -126,6 +133,8 @@ class MDRCDefense(Compose):
         stages: list[StateTransform] = [history]
         if conservation:
             stages += [RoadAnchor(), SilentApproachCheck()]
+        elif floor:
+            stages.append(RoadAnchor())
         if silent_window:
             stages.append(SilentCrossingCheck(silent_window))
         if stuck_zero:
@@ -137,6 +146,8 @@ class MDRCDefense(Compose):
         stages.append(core)
         if trust_radius:
             stages.append(TrustBox(trust_radius))
+        if floor:
+            stages.append(ConservationFloor(tuple(model.features), floor, radius=trust_radius))
         if conservation:
             stages.append(ConservationBox(tuple(model.features), conservation))
         stages.append(history.recorder())
@@ -189,7 +200,12 @@ class MDRCDefense(Compose):
     @property
     def needs_road_flows(self) -> bool:
         """Whether the env must count road flows (``road_flows=True``) for this defense."""
-        return bool(self.conservation) or bool(self.silent_window)
+        return bool(self.conservation) or bool(self.silent_window) or bool(self.floor)
+
+    @property
+    def floor(self) -> float:
+        stage = self._stage(ConservationFloor)
+        return 0.0 if stage is None else stage.tolerance
 
     @property
     def silent_window(self) -> int:
@@ -261,6 +277,7 @@ class MDRCDefense(Compose):
         extra += "" if not self.trust_radius else f", trust_radius={self.trust_radius}"
         extra += "" if self.warm_start == "received" else f", warm_start={self.warm_start!r}"
         extra += "" if not self.conservation else f", conservation={self.conservation}"
+        extra += "" if not self.floor else f", floor={self.floor}"
         extra += "" if core.sampler == "ddim" else f", sampler={core.sampler!r}"
         extra += "" if core.start_step is None else f", start_step={core.start_step}"
         return f"MDRCDefense(mode={core.mode!r}, noise_std={core.noise_std}, steps={core.steps}, when={core.when!r}{blind}{extra})"

@@ -20,6 +20,10 @@ and cuts it, per intersection and decision, to one the chosen checks pass:
   :class:`~mdrc_rl.transforms.conservation.ConservationBox` sums) at most the loops' count plus
   ``margin * tolerance``, the perturbation of that approach scaled towards the clean reading
   (a bisection: the sum is convex along the segment), so the box cuts nothing.
+- ``floor``: each anchored approach's floor sum (``running`` plus ``pressure``, the
+  :class:`~mdrc_rl.transforms.conservation_floor.ConservationFloor`'s) at least the loops' floor
+  less ``margin * tolerance``, the perturbation of that approach scaled towards the clean reading
+  (the sum is linear along the segment: the scale is exact), so the floor raises nothing.
 - ``stuck_zero``: no channel made to read exactly 0 in every feature where its clean reading
   does not (the stuck-zero and silent-approach checks).
 
@@ -69,6 +73,7 @@ from mdrc_rl.transforms.conservation import (
     RoadAnchor,
     bound_elements,
 )
+from mdrc_rl.transforms.conservation_floor import ConservationFloor
 from mdrc_rl.transforms.mdrc import MDRCDefense
 from mdrc_rl.transforms.trust import ConsistencyCheck
 
@@ -106,6 +111,7 @@ def available_checks(defense) -> tuple[str, ...]:
         have["consistency"] = bool(chain.consistency)
         have["quiet"] = core.noise_std is None and core.start_step is None and core.quiet > 0
         have["conservation"] = bool(chain.conservation)
+        have["floor"] = bool(chain.floor)
         # the stuck-zero, silent-approach and stop-bar silence checks all look for a channel gone to exactly 0
         have["stuck_zero"] = bool(chain.stuck_zero) or bool(chain.conservation) or bool(chain.silent_window)
     return tuple(c for c in EVADE_CHECKS if have.get(c, False))
@@ -136,6 +142,10 @@ class EnvelopeContext:
     """(…, N, 4) the loops' count plus ``margin * tolerance`` (NaN: unanchored)."""
     road_count: torch.Tensor | None = None
     """(…, N, 4) the loops' count (NaN: unanchored)."""
+    floor_limit: torch.Tensor | None = None
+    """(…, N, 4) the floor less ``margin * tolerance`` (NaN: unanchored): what the attacker keeps each approach's sum above."""
+    floor_bound: torch.Tensor | None = None
+    """(…, N, 4) the defense's floor, its whole tolerance off (NaN: unanchored)."""
     td: TensorDictBase | None = None
     """The state (for the sanity check's flags)."""
 
@@ -172,6 +182,9 @@ class DetectorEnvelope:
         #: The conservation box's counted elements, among the model's features and among the observed ones.
         self._counted = [] if "conservation" not in self.checks else list(bound_elements(self.chain._stage(ConservationBox).features))
         self._counted_observed = self._counted if self.index is None else [self.index[i] for i in self._counted]
+        self._floor = None if "floor" not in self.checks else self.chain._stage(ConservationFloor)
+        floored = [] if self._floor is None else list(self._floor.elements)
+        self._floored_observed = floored if self.index is None else [self.index[i] for i in floored]
 
     # ------------------------------------------------------------------ per decision
     def _model_view(self, x: torch.Tensor) -> torch.Tensor:
@@ -230,11 +243,15 @@ class DetectorEnvelope:
                 room = torch.minimum(room, (kept.shape[-1] + 1) * target**2 - kept.sum(-1))  # kept: squares
             change = room.clamp(min=0).sqrt() * GAUSS_MEDIAN_ABS
             ctx.quiet_change = torch.where(room > 0, change, torch.full_like(change, float("nan")))
-        if "conservation" in self.checks:
+        if "conservation" in self.checks or "floor" in self.checks:
             anchor = self.chain._stage(RoadAnchor)
             counted = anchor(td.select(*anchor.in_keys, strict=False).clone())
-            ctx.road_count = counted.get(keys.ROAD_COUNT).to(clean.dtype)
-            ctx.road_limit = ctx.road_count + self.margin * self.chain.conservation
+            if "conservation" in self.checks:
+                ctx.road_count = counted.get(keys.ROAD_COUNT).to(clean.dtype)
+                ctx.road_limit = ctx.road_count + self.margin * self.chain.conservation
+            if "floor" in self.checks:
+                ctx.floor_bound = self._floor.bound(counted).to(clean.dtype)
+                ctx.floor_limit = ctx.floor_bound + (1.0 - self.margin) * self._floor.tolerance
         return ctx
 
     # ------------------------------------------------------------------ the cut
@@ -251,9 +268,9 @@ class DetectorEnvelope:
             exists = exists & free
         y = torch.where(exists, torch.minimum(torch.maximum(proposed, ctx.low), ctx.high), clean)
         y = self._sanity(ctx, y, clean)
-        y = self._conserve(ctx, y, clean)
+        y = self._lift(ctx, self._conserve(ctx, y, clean), clean)
         y = self._quiet(ctx, y, exists)[0]
-        y = self._conserve(ctx, y, clean)
+        y = self._lift(ctx, self._conserve(ctx, y, clean), clean)
         y = self._unstick(ctx, y, clean)
         passed = self.inside(ctx, y)
         others = torch.ones(y.shape[:-2], dtype=torch.bool, device=y.device)
@@ -305,6 +322,30 @@ class DetectorEnvelope:
             lo, hi = torch.where(fits, mid, lo), torch.where(fits, hi, mid)
         alpha = torch.where(over, lo, torch.ones_like(lo))
         return torch.where(counted, clean + per_channel(alpha) * (y - clean), y)
+
+    def _floor_sums(self, x: torch.Tensor) -> torch.Tensor:
+        """(…, N, 4): each approach's floor sum (the floor's counted elements), from a full reading."""
+        counted = x[..., self._floored_observed]
+        return counted.reshape(*x.shape[:-2], N_APPROACHES, len(TURNS) * counted.shape[-1]).sum(-1)
+
+    def _lift(self, ctx, y, clean):
+        """``y`` with each approach below the floor's limit scaled towards the clean reading until it is not."""
+        if "floor" not in self.checks:
+            return y
+        s_y, s_clean = self._floor_sums(y), self._floor_sums(clean)
+        limit = ctx.floor_limit
+        low = s_y < limit  # NaN (unanchored) compares False
+        if not bool(low.any()):
+            return y
+        drop = s_clean - s_y
+        # the clean reading meets the limit: the share of the perturbation that keeps it; else only no further drop
+        alpha = torch.where(s_clean >= limit, ((s_clean - limit) / drop.clamp(min=1e-9)).clamp(0.0, 1.0),
+                            torch.where(drop > 0, torch.zeros_like(drop), torch.ones_like(drop)))  # fmt: skip
+        alpha = torch.where(low, alpha, torch.ones_like(alpha))
+        per_channel = alpha.repeat_interleave(len(TURNS), dim=-1)[..., None]  # (…, N, 12, 1)
+        mask = torch.zeros(y.shape[-1], dtype=torch.bool, device=y.device)
+        mask[self._floored_observed] = True
+        return torch.where(mask, clean + per_channel * (y - clean), y)
 
     def _quiet(self, ctx, y, movable):
         """``y`` with the elements cheapest to hold held within the allowed change; and where that is out of reach.
@@ -375,6 +416,9 @@ class DetectorEnvelope:
             limit = ctx.road_count + self.chain.conservation + 1e-4
             over = lambda x: self._rows(x).clamp(min=0).sum(-1) > limit  # noqa: E731 - NaN (unanchored) compares False
             out["conservation"] = ~(over(y) & ~over(ctx.clean)).any(-1)
+        if "floor" in self.checks:
+            under = lambda x: self._floor_sums(x) < ctx.floor_bound - 1e-4  # noqa: E731 - NaN (unanchored) compares False
+            out["floor"] = ~(under(y) & ~under(ctx.clean)).any(-1)
         if "stuck_zero" in self.checks:
             zero = (ym == 0).all(-1) & ~(self._model_view(ctx.clean) == 0).all(-1)
             out["stuck_zero"] = ~zero.any(-1)
