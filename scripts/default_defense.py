@@ -25,8 +25,10 @@ from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.studies.attacks_report import describe
 
 GRID4X4 = "nets/RESCO/grid4x4/grid4x4.sumocfg"
-#: Column label -> defense spec.
-DEFENSES = {"undefended": "none", "paper MDRC (oracle)": "mdrc_paper", "default (`defense=mdrc`)": "mdrc"}
+#: Column label -> defense spec. ``mdrc:floor=0.0`` is the default as it was before the lower anchor (session 20's).
+DEFENSES = {"undefended": "none", "paper MDRC (oracle)": "mdrc_paper", "default without the floor": "mdrc:floor=0.0",
+            "default (`defense=mdrc`)": "mdrc"}
+FIGURE = "docs/results/figures/default_defense.png"
 #: The attacks and their issue-26 targets (worst ATT / clean over the controllers); None: reported only.
 ATTACKS = {
     "none": 1.01,
@@ -85,18 +87,21 @@ def main(argv=None) -> int:
                     for controller in controllers:
                         _cell(store, scenario, controller, attack, spec, run=True)
     with open(args.report, "w") as handle:
-        handle.write(render(store))
+        handle.write(render(store, FIGURE))
     return 0
 
 
-def render(store) -> str:
+def render(store, figure: str | None = None) -> str:
+    """The page from the store; with ``figure``, the worst ratios' chart is written there too."""
     lines = [
         "# The deployable default against issue 26's targets",
         "",
         "Made by: `python scripts/default_defense.py` (every episode is a record of `docs/results/store/`; `--render-only`",
         "writes this page from the store alone). **default**: `defense=mdrc`, blind MDRC (noise level estimated per",
-        "intersection), the empty warm start, the trust radius 4.0, the conservation box (2 vehicles) and the stop-bar",
-        "silence check (6 decisions): docs/hardening.md, \"The default: what a deployment runs\". **paper MDRC**:",
+        "intersection), the empty warm start, the trust radius 4.0, the conservation box (2 vehicles), the stop-bar",
+        "silence check (6 decisions) and the conservation floor (3 vehicles): docs/hardening.md, \"The default: what a",
+        "deployment runs\". **default without the floor**: the same, `floor=0.0` (the default before the lower anchor,",
+        "docs/hardening.md \"A lower anchor\"). **paper MDRC**:",
         "`defense=mdrc_paper`, told the attack's noise level and given a perfect fault detector (an oracle). Model: the",
         "shipped `jinan_2` in both. ATT (s, mean ± std over seeds 0, 1, 2) and / the controller's clean undefended ATT;",
         "every attack at l-inf 4.0 (Gaussian 3.5) and run against the defense of its column. **worse**: a defended cell",
@@ -108,8 +113,10 @@ def render(store) -> str:
         "",
         "## Against the targets (worst ATT / clean over the controllers)",
         "",
+        f"![worst ATT / clean per attack, city and column]({FIGURE.removeprefix('docs/results/')})",
+        "",
     ]
-    results, worst_rows = {}, []
+    results, worst_rows, worst = {}, [], {}
     for label, (scenario, controllers, attacks) in cities().items():
         for controller in controllers:
             clean = _cell(store, scenario, controller, "none", "none", run=False)
@@ -129,12 +136,15 @@ def render(store) -> str:
                     row.append("–")
                     continue
                 text = f"{max(ratios):.2f}×"
+                worst.setdefault((row[0], label), {})[column] = max(ratios)
                 target = ATTACKS.get(attack)
                 if column != "undefended" and target is not None:
                     text += " met" if max(ratios) <= target else " **missed**"
                 row.append(text)
             worst_rows.append(row)
     lines += [*markdown_table(["attack", "city", "target", *DEFENSES], worst_rows), ""]
+    if figure is not None and worst:
+        plot_worst(worst, figure)
     worse, compared = dict.fromkeys(DEFENSES, 0), dict.fromkeys(DEFENSES, 0)
     for label, (_scenario, controllers, attacks) in cities().items():
         for controller in controllers:
@@ -165,6 +175,31 @@ def render(store) -> str:
                  "Cells worse than undefended beyond the spreads (city, controller and attack; clean included): "
                  + "; ".join(f"{column}: {worse[column]} of {compared[column]}" for column in list(DEFENSES)[1:]) + ".\n")
     return "\n".join(lines)
+
+
+def plot_worst(worst: dict, path: str) -> None:
+    """Horizontal bars: each (attack, city) row's worst ATT / clean per column, on a log axis (1.0, 1.15 and 1.5 marked)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mdrc_rl.studies.figures import save_figure
+
+    rows = list(worst)
+    fig, ax = plt.subplots(figsize=(8, 0.32 * len(rows) * len(DEFENSES) / 2 + 1.5))
+    height = 0.8 / len(DEFENSES)
+    for k, column in enumerate(DEFENSES):
+        ys = [i + (k - (len(DEFENSES) - 1) / 2) * height for i in range(len(rows))]
+        ax.barh(ys, [worst[r].get(column, float("nan")) for r in rows], height=height, label=column.replace("`", ""))
+    for x in (1.0, 1.15, 1.5):
+        ax.axvline(x, color="grey", lw=0.6, ls="--")
+    ax.set_xscale("log")
+    ax.set_yticks(range(len(rows)), [f"{a} · {c}" for a, c in rows], fontsize=6)
+    ax.invert_yaxis()
+    ax.set_xlabel("worst ATT / clean over the two controllers (log)")
+    ax.legend(fontsize=7, loc="lower right")
+    save_figure(fig, path)
 
 
 def _spread(values) -> float:

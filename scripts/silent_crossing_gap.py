@@ -22,7 +22,8 @@ from mdrc_rl.runs.store import ResultStore
 from mdrc_rl.runs.tables import markdown_table
 
 CONSERVATION = "mdrc_paper:noise_std=estimate,warm_start=empty,trust_radius=4.0,conservation=2.0"
-DEFENSES = {"hardened + conservation 2": CONSERVATION, "+ silent 6": CONSERVATION + ",silent_window=6"}
+DEFENSES = {"hardened + conservation 2": CONSERVATION, "+ silent 6": CONSERVATION + ",silent_window=6",
+            "+ floor 3": CONSERVATION + ",silent_window=6,floor=3.0"}
 SCENARIOS, CONTROLLERS, SEEDS = ("jinan_1", "hangzhou_1"), ("advanced_mplight", "advanced_max_pressure"), (0, 1, 2)
 RECALLS = (1.0, 0.8, 0.6)
 REPORT = "docs/results/silent_crossing.md"
@@ -50,6 +51,8 @@ def main(argv=None) -> int:
         "approach only (one with loops at both ends). **+ silent 6**: the same with `silent_window=6`: an approach, border",
         "ones included, reading 0 everywhere for 6 decisions while 8 vehicles crossed its stop bars is taken as failed",
         "(defaults chosen on clean hours of jinan_2 and cologne8 only: `python scripts/silent_crossing_tuning.py`).",
+        "**+ floor 3**: the same with `floor=3.0`, the loops' lower anchor (docs/hardening.md, \"A lower anchor\"): a",
+        "missed failure's 0 on an anchored approach with old vehicles on it is raised towards what they must read.",
         "ATT (s, mean ± std over seeds 0, 1, 2); **gap**: ATT against the same column's perfect detector (target: within",
         "5% at recall 0.8). **flags**: approach channels the stop-bar check took as failed, per episode.",
         f"Machine: {platform.machine()}, Python {platform.python_version()}.",

@@ -607,10 +607,11 @@ class MDRCConfig:
 
 #: What ``defense=mdrc`` changes from the paper's MDRC (issue 26, docs/hardening.md, "The default: what a
 #: deployment runs"): blind (the noise level estimated, never the attack's), the empty warm start, every
-#: delivered element recovered to within the defended l-inf budget of its reading, and the two checks on the
-#: road loops (the conservation box and the stop-bar silence check), which need nothing a deployment lacks.
+#: delivered element recovered to within the defended l-inf budget of its reading, and the three uses of the
+#: road loops (the conservation box, the stop-bar silence check and the conservation floor, the lower anchor),
+#: which need nothing a deployment lacks.
 DEPLOYED_MDRC: dict[str, Any] = {"noise_std": "estimate", "warm_start": "empty", "trust_radius": 4.0,
-                                 "conservation": 2.0, "silent_window": 6}  # fmt: skip
+                                 "conservation": 2.0, "silent_window": 6, "floor": 3.0}  # fmt: skip
 
 
 def deployed_mdrc() -> MDRCConfig:
