@@ -42,7 +42,7 @@ from mdrc_rl.transforms.attacks.factory import as_config_dict
 from mdrc_rl.transforms.defense_factory import BLIND_QUIET, BLIND_WINDOW
 
 RADIUS, STEPS = 0.5, 5
-DEFENSE = "mdrc:floor=3.0"  # the deployable default (defense=mdrc) with the lower anchor
+DEFENSE = "mdrc"
 SEEDS = (0, 1, 2)
 #: (city, controller, attack): the cells where the default is worse than no defense, and the ones a fallback risks.
 CELLS = [(city, controller, attack) for city in ("jinan_1", "hangzhou_1") for controller in ("advanced_mplight", "advanced_max_pressure")

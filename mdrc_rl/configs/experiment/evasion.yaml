@@ -57,8 +57,8 @@ few_cells:
     attacks: ["evade:method=hold", "evade:method=query", evade]
     against: hardened
     scenarios: [jinan_1]
-  # The deployable default (defense=mdrc): + conservation 2 with the stop-bar silence check, whose all-zero rule the
-  # attack keeps to as it does the conservation's; seed 0, to see whether it is the column beside it.
+  # The deployable default (defense=mdrc): + conservation 2 with the stop-bar silence check (whose all-zero rule the
+  # attack keeps to as it does the conservation's) and the conservation floor, which the attack keeps above; seed 0.
   - label: "default (defense=mdrc)"
     defense: mdrc
     attacks: ["evade:method=hold", "evade:method=query", evade]
