@@ -195,6 +195,9 @@ def plot_worst(worst: dict, path: str) -> None:
     for x in (1.0, 1.15, 1.5):
         ax.axvline(x, color="grey", lw=0.6, ls="--")
     ax.set_xscale("log")
+    ticks = (1.0, 1.15, 1.5, 2.0, 3.0, 5.0, 8.0)
+    ax.set_xticks(ticks, [f"{t:g}×" for t in ticks], fontsize=7)
+    ax.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
     ax.set_yticks(range(len(rows)), [f"{a} · {c}" for a, c in rows], fontsize=6)
     ax.invert_yaxis()
     ax.set_xlabel("worst ATT / clean over the two controllers (log)")
