@@ -110,7 +110,8 @@ CASES = {
     "mdrc_hardened": lambda: MDRCDefense(tiny_model(), noise_std=None, steps=2, repaint_steps=2, resamples=1, quiet=0.5,
                                           consistency=2.0, trust_radius=4.0, warm_start="empty", stuck_zero=1.0),  # fmt: skip
     "mdrc_conservation": lambda: MDRCDefense(tiny_model(), noise_std=None, steps=2, repaint_steps=2, resamples=1, quiet=0.5,
-                                              trust_radius=4.0, warm_start="empty", conservation=2.0, silent_window=2),  # fmt: skip
+                                              trust_radius=4.0, warm_start="empty", conservation=2.0, silent_window=2,
+                                              floor=3.0),  # fmt: skip
     # RobustLight / DMBP / MDRC-DDPM as the defense factory builds them (DDPM, fixed depth, repeated copies)
     "robustlight": lambda: MDRCDefense(tiny_model(), noise_std=1.0, sampler="ddpm", start_step=3, ensemble=3,
                                         repaint_steps=100, resamples=1),  # fmt: skip

@@ -20,9 +20,11 @@ moving beyond the 167 m), and the set is convex: the projection never moves a st
 truth. An attacker who wants to deflate an approach now has to lower its loops' count too, at both
 ends of the road and consistently over time (docs/hardening.md, "A lower anchor").
 
-Under clean traffic the floor is far below the readings (measured on clean hours of jinan_2 and
-cologne8: the bound never exceeded the clean sum), and where the features count every vehicle
-(``count``) the floor is ``old`` itself.
+On clean hours of jinan_2 and cologne8 the floor with no tolerance exceeds the true sum by at most
+1.67 vehicles, so the default's 3 never raises a clean state there; under the phase-aware pattern's
+congestion on jinan_2, 4 of 8,160 approach-decisions are below it by up to 1 more
+(``scripts/floor_tolerance.py``). Where the features count every vehicle (``count``) the floor is
+``old`` itself.
 
 Examples:
     >>> import torch
