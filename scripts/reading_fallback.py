@@ -35,10 +35,9 @@ import mdrc_rl.runs.episode as episode
 from mdrc_rl import keys
 from mdrc_rl.configs import option_from_spec
 from mdrc_rl.diffusion.noise_level import robust_noise_level
-from mdrc_rl.runs.grid import mean_std, run_grid
-from mdrc_rl.runs.store import ResultStore
+from mdrc_rl.runs.grid import defense_identity, mean_std, run_grid
+from mdrc_rl.runs.store import ResultStore, config_key
 from mdrc_rl.runs.tables import markdown_table
-from mdrc_rl.transforms.attacks.factory import as_config_dict
 from mdrc_rl.transforms.defense_factory import BLIND_QUIET, BLIND_WINDOW
 
 RADIUS, STEPS = 0.5, 5
@@ -157,9 +156,11 @@ def _stored(store, city, controller, attack, defense) -> list[dict]:
 
 
 def _key(city, controller, attack, seed) -> str:
-    """A cell's key in the results file: the defense's label (its resolved options) included, so a changed default is run anew."""
-    defense = episode.defense_label(as_config_dict(option_from_spec("defense", DEFENSE)))
-    return f"{city}/{controller}/{attack}/{defense}/seed{seed}"
+    """A cell's key in the results file: the defense's fully resolved identity (every option, the model's sha256) and
+    the rule's settings are hashed in, so a changed default or rule is run anew."""
+    identity = {"defense": defense_identity(option_from_spec("defense", DEFENSE)), "radius": RADIUS, "steps": STEPS,
+                "quiet": BLIND_QUIET, "window": BLIND_WINDOW}  # fmt: skip
+    return f"{city}/{controller}/{attack}/{config_key(identity)[:16]}/seed{seed}"
 
 
 def _cell(results, base: float) -> str:

@@ -31,7 +31,10 @@ def test_the_reading_is_kept_where_the_readings_are_smooth_and_the_recovery_cann
     assert rule(td.clone())[keys.ACTION].tolist() == [0, 1, 1]  # the first decision: no earlier reading to judge by
     later = td.clone().set(keys.SIM_TIME, td[keys.SIM_TIME] + 15.0)
     assert rule(later.clone())[keys.ACTION].tolist() == [0, 0, 1]
-    noisy = later.clone().set(keys.SIM_TIME, later[keys.SIM_TIME] + 15.0)
-    noisy.set(keys.OBSERVATION_RECEIVED, reading + 3.0 * torch.randn(3, 12, 2, generator=torch.Generator().manual_seed(0)))
-    assert rule(noisy.clone())[keys.ACTION][1].item() == 1  # readings that jump are not ambiguous: the recovery decides
+    # Readings that jump: every element 3.0 up, which leaves the reading's decision where it was (a common offset)
+    # but takes the readings' own change over the quiet level: not ambiguous, the recovery decides.
+    jumped = later.clone().set(keys.SIM_TIME, later[keys.SIM_TIME] + 15.0).set(keys.OBSERVATION_RECEIVED, reading + 3.0)
+    on_reading = jumped.clone().set(keys.OBSERVATION, reading + 3.0)
+    assert rule.policy(on_reading)[keys.ACTION][1].item() == 0  # the reading still says phase 0 at intersection 1
+    assert rule(jumped.clone())[keys.ACTION].tolist() == [0, 1, 1]
     assert rule.decisions == 9 and rule.kept == 1

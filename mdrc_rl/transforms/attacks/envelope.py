@@ -324,9 +324,8 @@ class DetectorEnvelope:
         return torch.where(counted, clean + per_channel(alpha) * (y - clean), y)
 
     def _floor_sums(self, x: torch.Tensor) -> torch.Tensor:
-        """(…, N, 4): each approach's floor sum (the floor's counted elements), from a full reading."""
-        counted = x[..., self._floored_observed]
-        return counted.reshape(*x.shape[:-2], N_APPROACHES, len(TURNS) * counted.shape[-1]).sum(-1)
+        """(…, N, 4): each approach's floor sum, as the defense's floor sums it, from a full reading."""
+        return self._floor.rows(self._model_view(x)).sum(-1)
 
     def _lift(self, ctx, y, clean):
         """``y`` with each approach below the floor's limit scaled towards the clean reading until it is not."""
