@@ -155,6 +155,41 @@ def test_direct_calls_read_the_noise_window_but_never_change_it():
         MDRCDefense(tiny_model(), quiet=-1.0)
 
 
+def test_the_tail_test_sees_a_minority_of_elements_moved_far_that_the_median_passes():
+    """8 of 24 elements moved by 4 on every decision: under the median alone the intersection is quiet (left as
+    received); with ``quiet_tail`` its upper quantiles lift the level above ``quiet`` and it is denoised. Gaussian
+    noise gets the median's level either way; clean decisions are quiet either way."""
+    from mdrc_rl.diffusion.noise_level import quantile_noise_levels
+
+    model = tiny_model(scale=1.0)
+    hist = torch.zeros(3, model.history, 12, 2)
+    obs = torch.zeros(3, 12, 2)
+    obs[0, :4] = 4.0  # a minority moved far
+    obs[1] = 3.0 * torch.randn(12, 2, generator=torch.Generator().manual_seed(0))  # noise
+    valid = torch.ones(3, 12, dtype=torch.bool)
+    levels = {}
+    for tail in (0.0, 2.5):
+        core = MDRCDefense(model, noise_std=None, quiet=1.5, quiet_tail=tail).recovery
+        levels[tail] = core._noise_level(obs, hist, valid, valid, (3,), update=False)
+    median = robust_noise_level(obs, hist[:, -1], valid)
+    assert torch.equal(levels[0.0], median) and float(levels[0.0][0]) == 0.0
+    assert float(levels[2.5][0]) == pytest.approx(float(quantile_noise_levels(obs, hist[:, -1], valid)[0].max()))
+    assert float(levels[2.5][0]) > 2.5 and float(levels[2.5][2]) == 0.0
+    assert float(levels[2.5][1]) == pytest.approx(max(float(median[1]), float(quantile_noise_levels(obs, hist[:, -1], valid)[1].max())))
+    steps = {tail: model.start_steps(level, 1.5)[0] for tail, level in levels.items()}
+    assert int(steps[0.0][0]) == 0 and int(steps[2.5][0]) > 0 and int(steps[2.5][2]) == 0
+    with pytest.raises(ValueError, match="quiet_tail must be >= 0"):
+        MDRCDefense(model, noise_std=None, quiet_tail=-1.0)
+
+
+def test_the_tail_columns_are_pooled_over_the_window_like_the_median():
+    recovery = _env_run(MDRCDefense(tiny_model(), noise_std=None, steps=2, quiet=1.5, noise_window=3, quiet_tail=2.5),
+                        noisy=[0])  # fmt: skip
+    kept = recovery._episode["levels"]
+    assert kept.shape == (4, 2, 3) and "noise" not in recovery._episode
+    assert "quiet_tail=2.5" in repr(recovery)
+
+
 # ------------------------------------------------------------------ config and store
 def test_blind_defaults_resolve_from_the_noise_mode_and_leave_old_keys_alone():
     from mdrc_rl.runs.grid import defense_identity
@@ -173,6 +208,8 @@ def test_blind_defaults_resolve_from_the_noise_mode_and_leave_old_keys_alone():
     assert not {"quiet", "noise_window", "bound", "sanity"} & set(plain)
     assert defense_identity({"name": "mdrc", "bound": "observation"})["bound"] == "observation"
     assert defense_identity({"name": "mdrc", "quiet": 2.0})["quiet"] == 2.0
+    assert "quiet_tail" not in defense_identity({"name": "mdrc", "quiet_tail": 0.0})
+    assert defense_identity({"name": "mdrc", "quiet_tail": 2.5})["quiet_tail"] == 2.5
     with pytest.raises(ValueError, match="'kalman' has no blind mode"):
         make_defense({"name": "kalman", "model": "jinan_2", "noise_std": "estimate"}, FEATURES)
 

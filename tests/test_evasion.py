@@ -55,9 +55,10 @@ def run(attack, defense, road_flows=False, check=None):
     return steps
 
 
-@pytest.mark.parametrize("method", ["hold", "query", "pgd"])
-def test_inside_the_quiet_level_the_defense_passes_the_reading_on(method):
-    defense = blind()
+@pytest.mark.parametrize("method, tail", [("hold", 0.0), ("query", 0.0), ("pgd", 0.0), ("hold", 2.0), ("query", 2.0)])
+def test_inside_the_quiet_level_the_defense_passes_the_reading_on(method, tail):
+    """With ``quiet_tail`` the defense's own test covers the upper quantiles too, and the cut keeps inside them."""
+    defense = blind(quiet_tail=tail)
     attack = EvasionAttack(max_pressure(MockSignalEnv()), 3.0, defense=defense, method=method, steps=3, queries=8, seed=0)
     assert attack.envelope.checks == ("trust", "quiet")
     seen = []
@@ -98,6 +99,31 @@ def test_the_cut_keeps_the_budget_and_the_median_change_on_any_proposal():
         counted = ctx.trusted.unsqueeze(-1).expand(y.shape).flatten(-2)  # the estimate's elements: existing channels
         median = (y - ctx.reference).abs().flatten(-2).masked_fill(~counted, float("nan")).nanmedian(-1).values
         assert bool((median[~unreachable] <= ctx.quiet_change.expand_as(median)[~unreachable] + 1e-5).all())
+
+
+def test_the_cut_keeps_each_tested_quantile_within_its_allowance():
+    """With the defense's ``quiet_tail``: where reachable, the median, the 75th and the 90th percentile element of
+    the absolute changes (the lower ones, as the defense takes them) are within their allowances."""
+    defense = blind(quiet_tail=2.0)
+    envelope = DetectorEnvelope(defense, 3.0)
+    g = torch.Generator().manual_seed(1)
+    td = MockSignalEnv(n_agents=6).reset()
+    moved_free = 0
+    for _ in range(20):
+        ctx = envelope.prepare(td)
+        assert ctx.tail_change is not None and ctx.tail_change.shape == (6, 2)
+        ctx.reference = ctx.clean + 2.0 * torch.randn(ctx.clean.shape, generator=g)
+        ctx.quiet_change = torch.rand(6, generator=g)
+        ctx.tail_change = ctx.quiet_change[:, None] + torch.rand(6, 2, generator=g).cumsum(-1)
+        proposed = ctx.clean + 10.0 * torch.randn((5, *ctx.clean.shape), generator=g)
+        y, unreachable = envelope._quiet(ctx, proposed.clamp(ctx.low, ctx.high), torch.ones_like(proposed, dtype=torch.bool))
+        counted = ctx.trusted.unsqueeze(-1).expand(y.shape).flatten(-2)
+        change = (y - ctx.reference).abs().flatten(-2).masked_fill(~counted, float("nan"))
+        limits = torch.cat([ctx.quiet_change[:, None], ctx.tail_change], -1).expand(*change.shape[:-1], 3)
+        levels = torch.nanquantile(change, torch.tensor([0.5, 0.75, 0.9]), dim=-1, interpolation="lower").movedim(0, -1)
+        assert bool((levels[~unreachable] <= limits[~unreachable] + 1e-5).all())
+        moved_free += int((change > limits[..., -1:] + 1e-3).sum())
+    assert moved_free > 0  # the elements beyond the 90th percentile's still go free
 
 
 @pytest.mark.parametrize("check, stat, options", [("conservation", "conservation_cut", {"conservation": 2.0}),

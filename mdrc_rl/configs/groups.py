@@ -561,6 +561,10 @@ class MDRCConfig:
     received; auto: 1.5 when estimating, else 0."""
     noise_window: Any = "auto"
     """Blind: decisions pooled into each intersection's noise estimate; auto: 4 when estimating, else 1."""
+    quiet_tail: float = 0.0
+    """Blind: the 75th and 90th percentiles of the changes are tested too, pooled like the median: an intersection
+    where either estimates more than this (sensor units) is denoised at the largest estimate, whatever its median
+    says (docs/hardening.md, "A test with no half to hide in"); 0: off, the median alone."""
     bound: str = "training"
     """training: x_0 estimates bounded at 1.5 x the largest training value; observation: lifted to each
     element's received magnitude + 3 noise stds (a jam is not cut)."""

@@ -70,3 +70,44 @@ def robust_noise_level(
         keep = keep & valid.bool().unsqueeze(-1).expand(observation.shape).flatten(1)
     median = diff.masked_fill(~keep, float("nan")).nanmedian(-1).values
     return torch.nan_to_num(median / GAUSS_MEDIAN_ABS, nan=0.0, posinf=0.0, neginf=0.0)
+
+
+#: The upper quantiles of the changes a blind defense tests besides their median (``quiet_tail``).
+TAIL_QUANTILES = (0.75, 0.9)
+
+
+def quantile_noise_levels(
+    observation: torch.Tensor,
+    reference: torch.Tensor,
+    valid: torch.Tensor | None = None,
+    quantiles: tuple[float, ...] = TAIL_QUANTILES,
+) -> torch.Tensor:
+    """Per-sample noise stds (B, Q), one per quantile of the absolute change, finite by construction.
+
+    Over each sample's ``n`` existing channels and features, element ``k = floor(q (n - 1))`` of the sorted
+    absolute changes (the lower quantile, as torch's median is the lower one), divided by the Gaussian
+    ``|n|`` quantile at that element's expected position ``(k + 1) / (n + 1)``, so that with 24 elements or
+    12 every column estimates the std of Gaussian noise. A perturbation that moves a minority of the
+    elements far (under a median alone, half of them go free) lifts the upper columns.
+    Non-finite values are left out; a sample with nothing left gets 0.
+
+    Examples:
+        >>> g = torch.Generator().manual_seed(0)
+        >>> ref = torch.zeros(512, 12, 2)
+        >>> obs = ref + 2.0 * torch.randn(512, 12, 2, generator=g)
+        >>> [round(float(s), 1) for s in quantile_noise_levels(obs, ref).median(0).values]
+        [2.0, 2.0]
+        >>> obs = ref.clone(); obs[:, :4] = 4.0  # 8 of 24 elements moved by 4: the median sees nothing
+        >>> float(robust_noise_level(obs, ref)[0]), [round(float(s), 2) for s in quantile_noise_levels(obs, ref)[0]]
+        (0.0, [3.7, 2.85])
+    """
+    diff = (observation - reference).abs().flatten(1)
+    keep = torch.isfinite(diff)
+    if valid is not None:
+        keep = keep & valid.bool().unsqueeze(-1).expand(observation.shape).flatten(1)
+    q = torch.tensor(quantiles, dtype=torch.float64, device=diff.device)
+    levels = torch.nanquantile(diff.masked_fill(~keep, float("nan")), q.to(diff.dtype), dim=-1, interpolation="lower").T
+    n = keep.sum(-1, keepdim=True).to(torch.float64)  # (B, 1)
+    position = (torch.floor(q * (n - 1).clamp(min=0)) + 1) / (n + 1)  # (B, Q)
+    scale = (torch.special.erfinv(position) * 2**0.5).to(diff.dtype)
+    return torch.nan_to_num(levels / scale, nan=0.0, posinf=0.0, neginf=0.0)

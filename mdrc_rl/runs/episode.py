@@ -260,6 +260,8 @@ def defense_label(cfg: dict) -> str:
         label += f"_silent{int(cfg['silent_window'])}"
     if cfg.get("floor"):
         label += f"_floor{float(cfg['floor']):g}"
+    if cfg.get("quiet_tail"):
+        label += f"_tail{float(cfg['quiet_tail']):g}"
     if cfg.get("eta"):
         label += f"_eta{float(cfg['eta']):g}"
     if int(cfg.get("ensemble", 1)) > 1:

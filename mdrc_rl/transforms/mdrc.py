@@ -63,7 +63,7 @@ from mdrc_rl.transforms.trust import INCONSISTENT, ConsistencyCheck, StuckZeroCh
 
 #: The recovery's options, read through the defense (``defense.steps``).
 _RECOVERY_OPTIONS = ("model", "mode", "noise_std", "steps", "repaint_steps", "resamples", "eta", "repaint_eta", "ensemble",
-                     "when", "quiet", "noise_window", "bound", "sampler", "start_step", "generator")  # fmt: skip
+                     "when", "quiet", "noise_window", "quiet_tail", "bound", "sampler", "start_step", "generator")  # fmt: skip
 #: Every count a stage keeps, in one dict (0 for a stage the chain does not have).
 _STATS = ("intersection_decisions", "denoised", "capped", "stuck_zero", "inconsistent", "trust_clamped", "silent_busy",
           "conservation_cut", "loop_tamper", "silent_crossing", "floor_raised")  # fmt: skip
@@ -269,6 +269,7 @@ class MDRCDefense(Compose):
     def __repr__(self) -> str:
         core = self.recovery
         blind = "" if core.noise_std is not None else f", quiet={core.quiet}, noise_window={core.noise_window}"
+        blind += "" if core.noise_std is not None or not core.quiet_tail else f", quiet_tail={core.quiet_tail}"
         extra = "" if core.bound == "training" else f", bound={core.bound!r}"
         extra += "" if not self.stuck_zero else f", stuck_zero={self.stuck_zero}"
         extra += "" if not self.consistency else f", consistency={self.consistency}"

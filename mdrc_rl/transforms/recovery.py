@@ -50,6 +50,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Binary, Composite, Unbounded
 
 from mdrc_rl import keys
+from mdrc_rl.diffusion.noise_level import quantile_noise_levels
 from mdrc_rl.diffusion.recovery import BOUNDS, SAMPLERS, DiffusionRecovery
 from mdrc_rl.layout import N_CHANNELS
 from mdrc_rl.transforms.attacks.base import make_generator
@@ -81,6 +82,12 @@ class MDRCRecovery(StatefulStateTransform):
         noise_window: Blind operation: decisions (this one included) whose per-intersection
             estimates are pooled, as the root mean square, into the level used. Direct calls
             read the window an env run left, never change it.
+        quiet_tail: Blind operation: the upper quantiles of the changes are tested too
+            (:func:`~mdrc_rl.diffusion.noise_level.quantile_noise_levels`, the 75th and 90th,
+            pooled like the median): an intersection where either estimates more than this
+            (sensor units) is not left as received, whatever its median says, and is denoised at
+            the largest of its estimates. 0: off (the median alone: half the elements of an
+            intersection may move freely under the quiet level).
         bound: ``training`` or ``observation``: how the sampler bounds its x_0 estimates
             (:meth:`~mdrc_rl.diffusion.recovery.DiffusionRecovery.denoise`).
         sampler: ``ddim`` (strided, ``steps`` of stochasticity ``eta``; RePaint with
@@ -123,6 +130,7 @@ class MDRCRecovery(StatefulStateTransform):
         seed: int | None = 0,
         quiet: float = 0.0,
         noise_window: int = 1,
+        quiet_tail: float = 0.0,
         bound: str = "training",
         sampler: str = "ddim",
         start_step: int | None = None,
@@ -148,7 +156,10 @@ class MDRCRecovery(StatefulStateTransform):
             raise ValueError(f"noise_window must be a positive integer (decisions), got {noise_window!r}")
         if bound not in BOUNDS:
             raise ValueError(f"bound must be one of {BOUNDS}, got {bound!r}")
+        if not float(quiet_tail) >= 0:
+            raise ValueError(f"quiet_tail must be >= 0 (sensor units; 0: off), got {quiet_tail}")
         self.quiet, self.noise_window, self.bound = float(quiet), noise_window, bound
+        self.quiet_tail = float(quiet_tail)
         if sampler not in SAMPLERS:
             raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
         if start_step is not None and (isinstance(start_step, bool) or not isinstance(start_step, int) or start_step < 0):
@@ -171,8 +182,11 @@ class MDRCRecovery(StatefulStateTransform):
 
     def _noise_level(self, obs, hist, trusted, valid, lead, update: bool) -> torch.Tensor:
         """Per-intersection noise std (M,) of a blind step: this decision's robust estimate,
-        pooled (root mean square) with the last ``noise_window - 1`` decisions' of the episode."""
+        pooled (root mean square) with the last ``noise_window - 1`` decisions' of the episode;
+        with ``quiet_tail``, lifted where an upper quantile's pooled estimate exceeds it."""
         estimate = self.model.estimate_noise_std(obs, hist, trusted & valid)
+        if self.quiet_tail:
+            return self._tail_level(estimate, obs, hist, trusted & valid, lead, update)
         if self.noise_window == 1:
             return estimate
         kept = None if self._episode is None else self._episode.get("noise")
@@ -182,6 +196,22 @@ class MDRCRecovery(StatefulStateTransform):
         if update:
             self._episode = {"noise": squares[..., -(self.noise_window - 1):].detach()}
         return squares.mean(-1).sqrt().reshape(-1)
+
+    def _tail_level(self, median, obs, hist, counted, lead, update: bool) -> torch.Tensor:
+        """The level with the upper quantiles tested: each column pooled as the median is, the median's
+        level kept unless a tail column exceeds ``quiet_tail``, then the largest, above ``quiet``."""
+        estimate = torch.cat([median.unsqueeze(-1), quantile_noise_levels(obs, hist[:, -1], counted)], -1)  # (M, 1 + Q)
+        squares = estimate.reshape(*lead, 1, estimate.shape[-1]) ** 2
+        if self.noise_window > 1:
+            kept = None if self._episode is None else self._episode.get("levels")
+            if kept is not None and fits(kept.shape[:-2], lead):
+                squares = torch.cat([kept.expand(*lead, *kept.shape[-2:]), squares], dim=-2)
+            if update:
+                self._episode = {"levels": squares[..., -(self.noise_window - 1):, :].detach()}
+        pooled = squares.mean(-2).sqrt().reshape(-1, squares.shape[-1])
+        level, tail = pooled[:, 0], pooled[:, 1:].amax(-1)
+        lifted = torch.maximum(torch.maximum(level, tail), torch.full_like(level, self.quiet * (1 + 1e-6) + 1e-6))
+        return torch.where(tail > self.quiet_tail, lifted, level)
 
     # ------------------------------------------------------------------ recovery
     def recover(self, td: TensorDictBase, update: bool) -> TensorDictBase:
@@ -240,6 +270,7 @@ class MDRCRecovery(StatefulStateTransform):
 
     def __repr__(self) -> str:
         blind = "" if self.noise_std is not None else f", quiet={self.quiet}, noise_window={self.noise_window}"
+        blind += "" if self.noise_std is not None or not self.quiet_tail else f", quiet_tail={self.quiet_tail}"
         bound = "" if self.bound == "training" else f", bound={self.bound!r}"
         bound += "" if self.sampler == "ddim" else f", sampler={self.sampler!r}"
         bound += "" if self.start_step is None else f", start_step={self.start_step}"

@@ -15,7 +15,9 @@ and cuts it, per intersection and decision, to one the chosen checks pass:
   pooled over the defense's window with the estimates it kept) at most ``margin * quiet``, so the
   recovery starts at step 0 and passes the reading on. The median lets half the elements move
   freely: the others are held within the allowed change of the last recovered state, those it
-  costs the attacker least to hold chosen.
+  costs the attacker least to hold chosen. With the defense's ``quiet_tail`` the upper quantiles'
+  estimates stay at most ``margin * quiet_tail`` too: the next cheapest elements, up to each
+  quantile's, are held within its (larger) allowed change, and only the rest go free.
 - ``conservation``: each anchored approach's counted vehicles (the positive parts the
   :class:`~mdrc_rl.transforms.conservation.ConservationBox` sums) at most the loops' count plus
   ``margin * tolerance``, the perturbation of that approach scaled towards the clean reading
@@ -64,7 +66,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from mdrc_rl import keys
 from mdrc_rl.configs.groups import EVADE_CHECKS
-from mdrc_rl.diffusion.noise_level import GAUSS_MEDIAN_ABS
+from mdrc_rl.diffusion.noise_level import GAUSS_MEDIAN_ABS, TAIL_QUANTILES
 from mdrc_rl.layout import TURNS
 from mdrc_rl.transforms.attacks.base import valid_channels
 from mdrc_rl.transforms.conservation import (
@@ -134,6 +136,9 @@ class EnvelopeContext:
     """(…, N, 12, Fm) the last recovered state (model features): what the noise estimate measures from."""
     quiet_change: torch.Tensor | None = None
     """(…, N) the largest median absolute change that keeps the pooled estimate at ``margin * quiet``; NaN: unreachable."""
+    tail_change: torch.Tensor | None = None
+    """(…, N, Q) with the defense's ``quiet_tail``: the largest change of each upper quantile's element that keeps
+    its pooled estimate at ``margin * quiet_tail``; NaN: unreachable."""
     history: torch.Tensor | None = None
     """(…, N, H, 12, Fm) the defense's history (for :meth:`DetectorEnvelope.inside`)."""
     forecast: torch.Tensor | None = None
@@ -234,13 +239,18 @@ class DetectorEnvelope:
         if "quiet" in self.checks:
             core = self.chain.recovery
             ctx.reference = history[..., -1, :, :]
-            target = self.margin * core.quiet
-            kept = None if core._episode is None else core._episode.get("noise")
-            room = torch.full(lead, target**2, dtype=clean.dtype, device=clean.device)
-            if kept is not None and tuple(kept.shape[:-1]) == tuple(lead):
-                # Never more than the target this decision: a decision that used the window's slack would
-                # hold the pooled estimate above the level for the window's next decisions.
-                room = torch.minimum(room, (kept.shape[-1] + 1) * target**2 - kept.sum(-1))  # kept: squares
+            if not core.quiet_tail:
+                kept = None if core._episode is None else core._episode.get("noise")
+                room = self._quiet_room(self.margin * core.quiet, kept, lead, clean)
+            else:
+                kept = None if core._episode is None else core._episode.get("levels")  # (…, N, w - 1, 1 + Q) squares
+                room = self._quiet_room(self.margin * core.quiet, None if kept is None else kept[..., 0], lead, clean)
+                tail = torch.stack([self._quiet_room(self.margin * core.quiet_tail, None if kept is None else kept[..., 1 + j],
+                                                     lead, clean) for j in range(len(TAIL_QUANTILES))], -1)  # fmt: skip
+                n = ctx.trusted.expand(*lead, ctx.trusted.shape[-1]).sum(-1, keepdim=True).to(torch.float64) * ctx.reference.shape[-1]
+                position = (torch.floor(torch.tensor(TAIL_QUANTILES, dtype=torch.float64) * (n - 1).clamp(min=0)) + 1) / (n + 1)
+                scale = (torch.special.erfinv(position) * 2**0.5).to(clean.dtype)
+                ctx.tail_change = torch.where(tail > 0, tail.clamp(min=0).sqrt() * scale, torch.full_like(tail, float("nan")))
             change = room.clamp(min=0).sqrt() * GAUSS_MEDIAN_ABS
             ctx.quiet_change = torch.where(room > 0, change, torch.full_like(change, float("nan")))
         if "conservation" in self.checks or "floor" in self.checks:
@@ -253,6 +263,16 @@ class DetectorEnvelope:
                 ctx.floor_bound = self._floor.bound(counted).to(clean.dtype)
                 ctx.floor_limit = ctx.floor_bound + (1.0 - self.margin) * self._floor.tolerance
         return ctx
+
+    @staticmethod
+    def _quiet_room(target: float, kept: torch.Tensor | None, lead, like: torch.Tensor) -> torch.Tensor:
+        """(…, N) the square a pooled estimate may take this decision to stay at ``target``, given the window's kept squares."""
+        room = torch.full(lead, target**2, dtype=like.dtype, device=like.device)
+        if kept is not None and tuple(kept.shape[:-1]) == tuple(lead):
+            # Never more than the target this decision: a decision that used the window's slack would
+            # hold the pooled estimate above the level for the window's next decisions.
+            room = torch.minimum(room, (kept.shape[-1] + 1) * target**2 - kept.sum(-1))  # kept: squares
+        return room
 
     # ------------------------------------------------------------------ the cut
     @torch.no_grad()
@@ -349,7 +369,9 @@ class DetectorEnvelope:
     def _quiet(self, ctx, y, movable):
         """``y`` with the elements cheapest to hold held within the allowed change; and where that is out of reach.
 
-        Only ``movable`` elements move; the others count as they are."""
+        The median's allowance holds the cheapest half; with the defense's ``quiet_tail``, each upper quantile's
+        allowance holds the cheapest up to its element too (the others go free). Only ``movable`` elements move;
+        the others count as they are."""
         if "quiet" not in self.checks:
             return y, torch.zeros(y.shape[:-2], dtype=torch.bool, device=y.device)
         ym, ref = self._model_view(y), ctx.reference
@@ -371,6 +393,17 @@ class DetectorEnvelope:
         chosen = (rank < need.unsqueeze(-1)) & counts.flatten(-2)
         out = torch.where(chosen.reshape(ym.shape), held, ym)
         worst = torch.where(chosen, torch.nan_to_num(flat_cost, nan=0.0, posinf=float("inf")), torch.zeros_like(flat_cost)).amax(-1)
+        if ctx.tail_change is not None:  # the next ranks, up to each upper quantile's element, within its allowance
+            for j, q in enumerate(TAIL_QUANTILES):
+                need_q = torch.floor(q * (n - 1).clamp(min=0).to(torch.float64)).long() + 1
+                band = (rank >= need.unsqueeze(-1)) & (rank < need_q.unsqueeze(-1)) & counts.flatten(-2)
+                cap = ctx.tail_change[..., j].expand(n.shape)[..., None, None]
+                t_low, t_high = torch.maximum(ref - cap, low), torch.minimum(ref + cap, high)
+                t_held = torch.minimum(torch.maximum(ym, t_low), t_high)
+                t_cost = torch.where((t_low <= t_high) & torch.isfinite(cap), (ym - t_held).abs(), torch.full_like(ym, float("inf")))
+                out = torch.where(band.reshape(ym.shape), t_held, out)
+                worst = torch.maximum(worst, torch.where(band, t_cost.flatten(-2), torch.zeros_like(flat_cost)).amax(-1))
+                need = torch.maximum(need, need_q)
         unreachable = (n > 0) & ~torch.isfinite(worst)
         out = torch.where(unreachable[..., None, None], ym, out)
         return self._put_model(y, out), unreachable
