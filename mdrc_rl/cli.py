@@ -515,7 +515,13 @@ def _command_line(name: str) -> str:
 
 def run(found: Command, cfg) -> int:
     """Run a command on its config: print what it returns; a report's page is written to ``cfg.report``."""
-    out = found.run(cfg, _command_line(found.name))
+    if isinstance(found, Report) and "backend" in cfg:
+        from mdrc_rl.runs.runner import grid_settings
+
+        with grid_settings(cfg.backend, cfg.workers or None):
+            out = found.run(cfg, _command_line(found.name))
+    else:
+        out = found.run(cfg, _command_line(found.name))
     if isinstance(found, Report):
         from mdrc_rl.io import write_text_atomic
 

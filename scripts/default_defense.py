@@ -7,7 +7,7 @@ store (a cell there is not run again): on jinan_1 and hangzhou_1 with Advanced-M
 and on grid4x4 given by its files (a network neither the model nor the choice of the default saw; MPLight
 zero-shot from hangzhou_1), seeds 0-2. Every attack is run against the defense of its column (those that know the
 defense differentiate through it, query it or read its thresholds). Writes ``docs/results/default_defense.md``. Run:
-    python scripts/default_defense.py [--render-only] [--cities jinan_1 ...] [--defenses mdrc ...]
+    python scripts/default_defense.py [--render-only] [--cities jinan_1 ...] [--defenses mdrc ...] [--backend local|ray|inline]
 """
 
 from __future__ import annotations
@@ -19,15 +19,18 @@ import sys
 
 from mdrc_rl.configs import option_from_spec
 from mdrc_rl.runs.config import sumo_rl_file
-from mdrc_rl.runs.grid import mean_std, run_grid
+from mdrc_rl.runs.grid import CODE_VERSION, KIND, episode_config, episode_label, mean_std, run_grid
+from mdrc_rl.runs.runner import BACKENDS, Cell, run_cells
 from mdrc_rl.runs.store import ResultStore
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.studies.attacks_report import describe
 
 GRID4X4 = "nets/RESCO/grid4x4/grid4x4.sumocfg"
-#: Column label -> defense spec. ``mdrc:floor=0.0`` is the default as it was before the lower anchor (session 20's).
+#: Column label -> defense spec. ``mdrc:floor=0.0`` is the default as it was before the lower anchor (session 20's);
+#: ``mdrc:quiet_tail=2.5`` adds the upper quantiles' test to the quiet level (docs/hardening.md, "A test with no half
+#: to hide in"): the candidate for the next default.
 DEFENSES = {"undefended": "none", "paper MDRC (oracle)": "mdrc_paper", "default without the floor": "mdrc:floor=0.0",
-            "default (`defense=mdrc`)": "mdrc"}
+            "default (`defense=mdrc`)": "mdrc", "default + tail test": "mdrc:quiet_tail=2.5"}
 FIGURE = "docs/results/figures/default_defense.png"
 #: The attacks and their issue-26 targets (worst ATT / clean over the controllers); None: reported only.
 ATTACKS = {
@@ -63,6 +66,13 @@ def _controller(spec: str):
     return option_from_spec("controller", spec) if ":" in spec else spec
 
 
+def _cells(scenario, controller, attack, defense) -> list[Cell]:
+    attack_cfg = None if attack == "none" else option_from_spec("attack", attack)
+    defense_cfg = None if defense == "none" else option_from_spec("defense", defense)
+    configs = [episode_config(scenario, _controller(controller), seed, attack_cfg, defense_cfg) for seed in SEEDS]
+    return [Cell(KIND, cfg, episode_label(cfg), CODE_VERSION) for cfg in configs]
+
+
 def _cell(store, scenario, controller, attack, defense, run: bool) -> list[dict]:
     attack_cfg = None if attack == "none" else option_from_spec("attack", attack)
     defenses = {} if defense == "none" else {"defenses": [option_from_spec("defense", defense)]}
@@ -76,16 +86,20 @@ def main(argv=None) -> int:
     parser.add_argument("--cities", nargs="+", default=None, help="run these city labels only (jinan_1, hangzhou_1, grid4x4)")
     parser.add_argument("--defenses", nargs="+", default=None, help="run these defense specs only (default: every column's)")
     parser.add_argument("--report", default=REPORT)
+    parser.add_argument("--backend", default="local", choices=BACKENDS, help="where the missing episodes run (mdrc_rl.runs.runner)")
+    parser.add_argument("--workers", type=int, default=None, help="episodes at once (default: this machine's CPUs)")
     args = parser.parse_args(argv)
     store = ResultStore(args.store)
-    if not args.render_only:  # run what is missing, most telling first: every city's default, then the others
+    if not args.render_only:  # every missing episode, most telling first (every city's default, then the others), one grid
+        cells = []
         for spec in args.defenses or sorted(DEFENSES.values(), key=lambda s: s != "mdrc"):
             for label, (scenario, controllers, attacks) in cities().items():
                 if args.cities is not None and not any(label.startswith(c) for c in args.cities):
                     continue
                 for attack in attacks:
                     for controller in controllers:
-                        _cell(store, scenario, controller, attack, spec, run=True)
+                        cells += _cells(scenario, controller, attack, spec)
+        print(run_cells(store, cells, backend=args.backend, workers=args.workers).summary())
     with open(args.report, "w") as handle:
         handle.write(render(store, FIGURE))
     return 0

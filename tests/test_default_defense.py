@@ -87,5 +87,6 @@ def test_the_default_defense_page_renders_from_any_store(tmp_path):
     from mdrc_rl.runs.store import ResultStore
 
     page = load_script("default_defense").render(ResultStore(tmp_path / "empty"))
-    assert "| attack | city | target | undefended | paper MDRC (oracle) | default without the floor | default (`defense=mdrc`) |" in page
-    assert "default (`defense=mdrc`): 0 of 0" in page and "| clean | grid4x4 (by file) | ≤ 1.01× | – | – | – | – |" in page
+    assert ("| attack | city | target | undefended | paper MDRC (oracle) | default without the floor | default (`defense=mdrc`) "
+            "| default + tail test |") in page
+    assert "default (`defense=mdrc`): 0 of 0" in page and "| clean | grid4x4 (by file) | ≤ 1.01× | – | – | – | – | – |" in page

@@ -132,6 +132,11 @@ class ReportCommand:
     report: str = MISSING
     """The Markdown report written."""
     progress: bool = True
+    backend: str = "inline"
+    """Where the missing episodes run (mdrc_rl.runs.runner): inline (this process, one after another), local (worker
+    processes on this machine) or ray (a local Ray instance, or the cluster RAY_ADDRESS names)."""
+    workers: int = 0
+    """Episodes at once with local or ray (0: this machine's CPUs)."""
 
 
 @dataclass

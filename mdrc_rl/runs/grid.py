@@ -23,7 +23,6 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from omegaconf import OmegaConf
-from tqdm.auto import tqdm
 
 from mdrc_rl.configs import resolve_option
 from mdrc_rl.configs.checks import check_env, check_scenario
@@ -215,24 +214,37 @@ def run_grid(
     env: Mapping | None = None,
     progress: bool = True,
     run: bool = True,
+    backend: str | None = None,
+    workers: int | None = None,
 ) -> list[dict]:
     """Every episode of the grid from the store, running the missing ones (unless ``run=False``).
+
+    Args:
+        backend: Where the missing episodes run (:func:`~mdrc_rl.runs.runner.run_cells`): ``inline`` (this
+            process, one after another), ``local`` (``workers`` processes) or ``ray``; None: what
+            :func:`~mdrc_rl.runs.runner.grid_settings` set (``inline`` outside it).
+        workers: Episodes at once (default: the backend's).
 
     Returns:
         The results of the episodes present, each with its record's ``config`` under
         ``"config"``, in grid order.
+
+    Raises:
+        ValueError: an episode failed (after the runner's retries): its label and error.
     """
+    from mdrc_rl.runs.runner import Cell, current_settings, run_cells
+
     configs = [episode_config(s, c, seed, a, d, env) for s in scenarios for c in controllers
                for a in attacks for d in defenses for seed in seeds]  # fmt: skip
+    if run:
+        cells = [Cell(KIND, cfg, episode_label(cfg), CODE_VERSION) for cfg in configs]
+        settings = current_settings() if backend is None else {"backend": backend, "workers": workers}
+        report = run_cells(store, cells, backend=settings["backend"], workers=settings["workers"], progress=progress)
+        if report.failed:
+            raise ValueError("episodes failed: " + report.summary())
     results = []
-    bar = tqdm(configs, desc="grid", unit="episode", disable=not progress)
-    for cfg in bar:
-        label = episode_label(cfg)
+    for cfg in configs:
         result = store.get(KIND, cfg, CODE_VERSION)
-        if result is None and run:
-            bar.set_postfix_str(label)
-            result = run_config(cfg)
-            store.put(KIND, cfg, result, label, CODE_VERSION)
         if result is not None:
             results.append({**result, "config": cfg})
     return results

@@ -1,0 +1,410 @@
+"""One grid runner for every study: each cell a task on a backend, the store the only coordination.
+
+A *cell* is one record to make (:class:`Cell`: its kind, its fully resolved config, a label, the code
+version and the task that computes it, a ``"module:function"`` called with the config). :func:`run_cells`
+runs the cells a store lacks on a backend:
+
+- ``inline``: one after another in this process (what the studies did before; tests, debugging): a
+  cell's exception propagates with its traceback, no retries;
+- ``local``: worker processes on this machine (a ``spawn`` pool, a fresh process per cell: libsumo holds
+  one simulation per process), ``workers`` at a time;
+- ``ray``: one Ray task per cell (``max_calls=1``: a fresh worker process each), on the instance
+  ``ray.init`` finds (``RAY_ADDRESS`` or ``address=``: a cluster) or a local one started with ``workers`` CPUs.
+
+**Coordination is the store's.** A cell already stored is not scheduled. A cell is claimed
+(:class:`~mdrc_rl.runs.claims.ClaimBook`) before it is submitted and its claim renewed while it runs, so
+two drivers on one store never run a cell at once; a claim whose driver died (killed, or its lease
+expired) is taken again. **Results travel back to the driver** (the pool's pipe, Ray's object store),
+which writes each record atomically as it arrives and then releases the claim: workers need no access
+to the store's file system, which is what a Ray cluster without a shared disk has, and every record has
+one writer. Each record holds the worker's ``machine`` (:func:`machine_info`: CPU, Python, torch and its
+threads, SUMO): what its numbers depend on beyond the config.
+
+A cell that fails (an exception, or its worker process dying) is run again up to ``retries`` times, then
+reported by its label, config and error (:class:`GridReport`) without stopping the grid. One progress
+bar shows the cells done, running, failed and waiting on another driver, with the time left.
+
+Examples:
+    >>> import tempfile
+    >>> from mdrc_rl.runs.store import ResultStore
+    >>> store = ResultStore(tempfile.mkdtemp())
+    >>> cells = [Cell("example", {"x": x}, f"x{x}", task="mdrc_rl.runs.example_tasks:square") for x in (2, 3)]
+    >>> report = run_cells(store, cells, backend="inline", progress=False)
+    >>> [store.get("example", c.config)["y"] for c in cells], report.ran, report.failed
+    ([4, 9], 2, [])
+    >>> run_cells(store, cells, backend="inline", progress=False).skipped
+    2
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import importlib
+import os
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from typing import Any
+
+from tqdm.auto import tqdm
+
+from mdrc_rl.runs.claims import DEFAULT_LEASE_S, ClaimBook
+from mdrc_rl.runs.store import BASE_CODE_VERSION, ResultStore
+
+BACKENDS = ("inline", "local", "ray")
+RAY_MISSING = "backend='ray' needs Ray, the optional extra: pip install 'mdrc_rl[ray]'"
+#: How long the driver waits for a result before it renews its claims and looks at cells held elsewhere (s).
+POLL_S = 2.0
+#: What :func:`~mdrc_rl.runs.grid.run_grid` runs on when its caller names no backend (:func:`grid_settings`).
+_SETTINGS: dict[str, Any] = {"backend": "inline", "workers": None}
+
+
+@contextlib.contextmanager
+def grid_settings(backend: str, workers: int | None = None) -> Iterator[None]:
+    """Within the block, every :func:`~mdrc_rl.runs.grid.run_grid` that names no backend runs on this one: how
+    ``mdrc <report> backend=local workers=2`` reaches the grids of a study without each passing it on.
+
+    Examples:
+        >>> with grid_settings("local", 2):
+        ...     current_settings()
+        {'backend': 'local', 'workers': 2}
+        >>> current_settings()["backend"]
+        'inline'
+    """
+    _check(backend, workers, 0)
+    old = dict(_SETTINGS)
+    _SETTINGS.update(backend=backend, workers=workers)
+    try:
+        yield
+    finally:
+        _SETTINGS.clear()
+        _SETTINGS.update(old)
+
+
+def current_settings() -> dict[str, Any]:
+    """The backend and workers a grid that names none runs on."""
+    return dict(_SETTINGS)
+
+
+@dataclasses.dataclass(frozen=True)
+class Cell:
+    """One record to make.
+
+    Args:
+        kind: The store's kind (``episode``, ...).
+        config: The fully resolved config: the record's key, and what the task is called with.
+        label: The record's label (for people and file names).
+        code_version: The code version of the kind (``runs.grid.CODE_VERSION`` for episodes).
+        task: ``"module:function"``: ``function(config)`` returns the result (JSON-able).
+    """
+
+    kind: str
+    config: Mapping
+    label: str = ""
+    code_version: int = BASE_CODE_VERSION
+    task: str = "mdrc_rl.runs.grid:run_config"
+
+
+@dataclasses.dataclass
+class GridReport:
+    """What :func:`run_cells` did: cells found stored, run here, stored by another driver meanwhile, failed."""
+
+    skipped: int = 0
+    ran: int = 0
+    elsewhere: int = 0
+    failed: list[dict] = dataclasses.field(default_factory=list)
+    """One entry per cell given up: ``label``, ``config``, ``error`` (the last), ``attempts``."""
+    seconds: dict[str, float] = dataclasses.field(default_factory=dict)
+    """Label -> the task's own run time in its worker (s), for the cells run here."""
+
+    def summary(self) -> str:
+        """One line: the counts, and each failed cell's label and error."""
+        line = f"{self.ran} run, {self.skipped} already stored, {self.elsewhere} stored by another driver, {len(self.failed)} failed"
+        return line + "".join(f"\n  failed {f['label']} after {f['attempts']} attempts: {f['error']}" for f in self.failed)
+
+
+def call_task(task: str, config: Mapping, threads: int | None = None) -> dict:
+    """Run ``task`` on ``config`` (in a worker): ``{"result": ..., "seconds": ..., "pid": ...}``.
+
+    ``threads``: torch's intra-op threads for the task (set where the task's module imported torch; a task
+    that needs no torch does not pay for importing it)."""
+    import sys
+
+    if threads is not None:
+        os.environ["OMP_NUM_THREADS"] = str(int(threads))  # read by torch when it is first imported
+    module, _, name = task.partition(":")
+    function: Callable[[Mapping], Any] = getattr(importlib.import_module(module), name)
+    if threads is not None and "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(int(threads))
+    started = time.perf_counter()
+    result = function(config)
+    return {"result": result, "seconds": time.perf_counter() - started, "pid": os.getpid(), "machine": machine_info()}
+
+
+def machine_info() -> dict:
+    """What a record's numbers depend on beyond its config: the CPU, its count, Python, torch (and its threads
+    in this process), SUMO. Stored with each record the runner writes (``machine``), from the worker that ran it.
+
+    Examples:
+        >>> sorted(machine_info())
+        ['cpu', 'cpus', 'python', 'sumo', 'torch', 'torch_threads']
+    """
+    import platform
+    import sys
+    from importlib.metadata import PackageNotFoundError, version
+
+    def installed(name: str) -> str | None:
+        try:
+            return version(name)
+        except PackageNotFoundError:
+            return None
+
+    cpu = platform.machine()
+    try:
+        with open("/proc/cpuinfo") as handle:
+            cpu = next((line.split(":", 1)[1].strip() for line in handle if line.startswith("model name")), cpu)
+    except OSError:
+        pass
+    torch = sys.modules.get("torch")
+    return {"cpu": cpu, "cpus": os.cpu_count(), "python": platform.python_version(), "torch": installed("torch"),
+            "torch_threads": None if torch is None else torch.get_num_threads(), "sumo": installed("eclipse-sumo")}  # fmt: skip
+
+
+def _check(backend: str, workers: int | None, retries: int) -> int:
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if workers is None:
+        workers = 1 if backend == "inline" else max(1, os.cpu_count() or 1)
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
+        raise ValueError(f"retries must be a whole number >= 0, got {retries!r}")
+    if backend == "ray":
+        import importlib.util
+
+        if importlib.util.find_spec("ray") is None:
+            raise ValueError(RAY_MISSING)
+    return workers
+
+
+def run_cells(
+    store: ResultStore,
+    cells: Sequence[Cell],
+    backend: str = "local",
+    workers: int | None = None,
+    retries: int = 1,
+    threads: int | None = 1,
+    lease_s: float = DEFAULT_LEASE_S,
+    address: str | None = None,
+    progress: bool = True,
+) -> GridReport:
+    """Make every record of ``cells`` the store lacks, on ``backend`` (module docstring).
+
+    Args:
+        store: Where the records are read and written.
+        cells: The grid (a cell given twice runs once).
+        backend: ``inline``, ``local`` or ``ray``.
+        workers: Cells at once (default: this machine's CPUs; ``inline``: 1).
+        retries: Runs again of a failed cell before it is given up.
+        threads: torch threads per task (None: torch's default); ``inline`` leaves this process's alone.
+        lease_s: How long a claim holds without renewal (s).
+        address: ``ray``: the cluster's address (default: ``RAY_ADDRESS``, or a local instance).
+        progress: Show the progress bar.
+
+    Returns:
+        A :class:`GridReport`.
+
+    Raises:
+        ValueError: an unknown backend, a bad ``workers``/``retries``, or Ray missing.
+    """
+    workers = _check(backend, workers, retries)
+    book = ClaimBook(store, lease_s)
+    report = GridReport()
+    unique = list({(c.kind, _key(c)): c for c in cells}.values())
+    todo = []
+    for cell in unique:
+        if store.get(cell.kind, cell.config, cell.code_version) is not None:
+            report.skipped += 1
+        else:
+            todo.append(cell)
+    if not todo:
+        return report
+    runner = {"inline": _Inline, "local": _Local, "ray": _Ray}[backend](workers, threads, address)
+    try:
+        _drive(store, book, runner, todo, workers, retries, report, progress, backend)
+    finally:
+        runner.close()
+    return report
+
+
+def _key(cell: Cell) -> str:
+    from mdrc_rl.runs.store import config_key
+
+    return config_key(cell.config)
+
+
+def _drive(store, book, runner, todo, workers, retries, report, progress, backend) -> None:
+    waiting = list(todo)  # not yet submitted (or held by another driver)
+    attempts: dict[int, int] = {}
+    running: dict[Any, Cell] = {}
+    last_renew = time.time()
+    bar = tqdm(total=len(todo), desc=f"grid ({backend})", unit="cell", disable=not progress)
+    try:
+        while waiting or running:
+            held_elsewhere = 0
+            for cell in list(waiting):
+                if len(running) >= workers:
+                    break
+                if store.get(cell.kind, cell.config, cell.code_version) is not None:  # another driver stored it
+                    waiting.remove(cell)
+                    report.elsewhere += 1
+                    bar.update(1)
+                elif book.claim(cell.kind, cell.config):
+                    waiting.remove(cell)
+                    running[runner.submit(cell)] = cell
+                else:
+                    held_elsewhere += 1
+            bar.set_postfix_str(f"running {len(running)}, failed {len(report.failed)}, held elsewhere {held_elsewhere}")
+            if not running:  # everything left is in another driver's hands: wait for its records or dead claims
+                time.sleep(POLL_S)
+                continue
+            for handle, outcome in runner.wait(list(running), POLL_S):
+                cell = running.pop(handle)
+                ident = id(cell)
+                if outcome.get("error") is None:
+                    store.put(cell.kind, cell.config, outcome["result"], cell.label, cell.code_version, machine=outcome["machine"])
+                    report.ran += 1
+                    report.seconds[cell.label or _key(cell)[:16]] = outcome["seconds"]
+                    book.release(cell.kind, cell.config)
+                    bar.update(1)
+                    continue
+                attempts[ident] = attempts.get(ident, 0) + 1
+                if attempts[ident] <= retries:
+                    waiting.insert(0, cell)  # keeps its claim: taken again at once
+                else:
+                    report.failed.append({"label": cell.label, "config": dict(cell.config), "error": outcome["error"],
+                                          "attempts": attempts[ident]})  # fmt: skip
+                    book.release(cell.kind, cell.config)
+                    bar.update(1)
+            if time.time() - last_renew > book.lease_s / 3:
+                for cell in running.values():
+                    book.renew(cell.kind, cell.config)
+                last_renew = time.time()
+    finally:
+        for cell in running.values():
+            book.release(cell.kind, cell.config)
+        bar.close()
+
+
+# ------------------------------------------------------------------ backends
+def _die_with_driver(driver_pid: int) -> None:
+    """A local worker's initializer, light on imports (a task imports what it needs): on Linux the worker is
+    sent SIGKILL when the driver dies (a killed driver leaves no orphan running its cells); it exits at once if
+    the driver is gone already."""
+    import signal
+    import sys
+
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL, 0, 0, 0)  # 1: PR_SET_PDEATHSIG
+    if os.getppid() != driver_pid:
+        os._exit(1)
+
+
+class _Inline:
+    """In this process, one cell at a time (the result is ready when submitted)."""
+
+    def __init__(self, workers, threads, address) -> None:
+        self._done: dict[int, dict] = {}
+        self._next = 0
+
+    def submit(self, cell: Cell):
+        self._next += 1
+        self._done[self._next] = call_task(cell.task, cell.config, None)  # an error propagates: the traceback is wanted here
+        return self._next
+
+    def wait(self, handles, timeout):
+        return [(h, self._done.pop(h)) for h in handles]
+
+    def close(self) -> None:
+        pass
+
+
+class _Local:
+    """A ``spawn`` pool of worker processes, each used for one cell only; rebuilt if a worker dies."""
+
+    def __init__(self, workers, threads, address) -> None:
+        self.workers, self.threads = workers, threads
+        self.pool = self._pool()
+
+    def _pool(self):
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        context = multiprocessing.get_context("spawn")  # a fresh interpreter: no inherited libsumo state
+        return ProcessPoolExecutor(max_workers=self.workers, mp_context=context, max_tasks_per_child=1,
+                                   initializer=_die_with_driver, initargs=(os.getpid(),))  # fmt: skip
+
+    def submit(self, cell: Cell):
+        return self.pool.submit(call_task, cell.task, dict(cell.config), self.threads)
+
+    def wait(self, handles, timeout):
+        from concurrent.futures import FIRST_COMPLETED
+        from concurrent.futures import wait as wait_futures
+        from concurrent.futures.process import BrokenProcessPool
+
+        done, _ = wait_futures(handles, timeout=timeout, return_when=FIRST_COMPLETED)
+        out, broken = [], False
+        for future in done:
+            try:
+                out.append((future, future.result()))
+            except BrokenProcessPool as err:
+                broken = True
+                out.append((future, {"error": f"worker process died: {err}"}))
+            except Exception as err:  # noqa: BLE001 - the task's own error, reported with its cell
+                out.append((future, {"error": f"{type(err).__name__}: {err}"}))
+        if broken:  # every future of a broken pool fails; the next submissions need a new one
+            self.pool.shutdown(wait=False, cancel_futures=True)
+            self.pool = self._pool()
+        return out
+
+    def close(self) -> None:
+        self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+class _Ray:
+    """One Ray task per cell, ``max_calls=1`` (a fresh worker process each)."""
+
+    def __init__(self, workers, threads, address) -> None:
+        try:
+            import ray
+        except ImportError as err:
+            raise ValueError(RAY_MISSING) from err
+        self.ray = ray
+        self.started = not ray.is_initialized()
+        if self.started:
+            address = address or os.environ.get("RAY_ADDRESS")
+            kwargs = {"address": address} if address else {"num_cpus": workers}
+            ray.init(include_dashboard=False, log_to_driver=False, **kwargs)
+        env = {} if threads is None else {"env_vars": {"OMP_NUM_THREADS": str(threads)}}
+        self.remote = ray.remote(num_cpus=1, max_calls=1, runtime_env=env or None)(call_task)
+        self.threads = threads
+
+    def submit(self, cell: Cell):
+        return self.remote.remote(cell.task, dict(cell.config), self.threads)
+
+    def wait(self, handles, timeout):
+        done, _ = self.ray.wait(handles, num_returns=1, timeout=timeout)
+        out = []
+        for ref in done:
+            try:
+                out.append((ref, self.ray.get(ref)))
+            except Exception as err:  # noqa: BLE001 - a RayTaskError wraps the task's error; a dead worker too
+                cause = getattr(err, "cause", None) or err
+                out.append((ref, {"error": f"{type(cause).__name__}: {cause}"}))
+        return out
+
+    def close(self) -> None:
+        if self.started:
+            self.ray.shutdown()
