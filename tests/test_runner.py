@@ -39,12 +39,15 @@ def test_stored_cells_are_not_scheduled_and_a_cell_given_twice_runs_once(tmp_pat
     assert not list((tmp_path / "example" / ".claims").glob("*.json"))  # every claim released
 
 
-def test_local_runs_each_cell_in_its_own_worker_process(tmp_path):
+def test_local_runs_cells_in_worker_processes_kept_or_fresh(tmp_path):
     store = ResultStore(tmp_path)
     report = run_cells(store, cells(4, sleep=0.2), backend="local", workers=2, progress=False)
     assert report.ran == 4 and not report.failed and set(report.seconds) == {"x0", "x1", "x2", "x3"}
     pids = [store.get("example", c.config)["pid"] for c in cells(4, sleep=0.2)]
-    assert len(set(pids)) == 4 and os.getpid() not in pids
+    assert len(set(pids)) <= 2 and os.getpid() not in pids  # two workers, kept for the grid
+    fresh = ResultStore(tmp_path / "fresh")
+    run_cells(fresh, cells(4), backend="local", workers=2, cells_per_worker=1, progress=False)
+    assert len({fresh.get("example", c.config)["pid"] for c in cells(4)}) == 4  # a fresh process per cell
     machine = store.record("example", cells(1, sleep=0.2)[0].config)["machine"]  # the worker's, stored with its record
     assert machine["cpus"] == os.cpu_count() and machine["python"] and set(machine) >= {"cpu", "torch", "sumo"}
 
@@ -160,6 +163,14 @@ def test_a_driver_killed_mid_grid_resumes_to_the_records_of_an_uninterrupted_run
     assert not list(episodes.glob(".*.tmp"))  # no half-written record
 
 
+def test_inline_lets_a_cells_error_through_and_leaves_no_claim(tmp_path):
+    store = ResultStore(tmp_path)
+    bad = Cell("example", {"x": 1, "fail": 1, "attempts": str(tmp_path / "a")}, "x1", task=f"{TASKS}:flaky")
+    with pytest.raises(RuntimeError, match="failure on purpose"):
+        run_cells(store, [bad], backend="inline", progress=False)
+    assert not list((tmp_path / "example" / ".claims").glob("*.json"))
+
+
 def test_bad_settings_are_refused_before_anything_runs(tmp_path):
     store = ResultStore(tmp_path)
     with pytest.raises(ValueError, match="backend must be one of"):
@@ -168,6 +179,8 @@ def test_bad_settings_are_refused_before_anything_runs(tmp_path):
         run_cells(store, cells(1), backend="local", workers=0)
     with pytest.raises(ValueError, match="retries must be a whole number"):
         run_cells(store, cells(1), retries=-1)
+    with pytest.raises(ValueError, match="cells_per_worker must be a positive integer"):
+        run_cells(store, cells(1), cells_per_worker=0)
     assert not (tmp_path / "example").exists()
 
 

@@ -6,10 +6,14 @@ runs the cells a store lacks on a backend:
 
 - ``inline``: one after another in this process (what the studies did before; tests, debugging): a
   cell's exception propagates with its traceback, no retries;
-- ``local``: worker processes on this machine (a ``spawn`` pool, a fresh process per cell: libsumo holds
-  one simulation per process), ``workers`` at a time;
-- ``ray``: one Ray task per cell (``max_calls=1``: a fresh worker process each), on the instance
-  ``ray.init`` finds (``RAY_ADDRESS`` or ``address=``: a cluster) or a local one started with ``workers`` CPUs.
+- ``local``: ``workers`` worker processes on this machine (a ``spawn`` pool: libsumo holds one simulation
+  per process, so each process runs one cell at a time, one after another as the inline backend does);
+- ``ray``: one Ray task per cell (one CPU each), on the instance ``ray.init`` finds (``RAY_ADDRESS`` or
+  ``address=``: a cluster) or a local one started with ``workers`` CPUs.
+
+``cells_per_worker`` bounds how many cells a worker process runs before it is replaced (1: a fresh
+process per cell, which pays the imports and the scenario's first load every cell; None: kept for the
+grid).
 
 **Coordination is the store's.** A cell already stored is not scheduled. A cell is claimed
 (:class:`~mdrc_rl.runs.claims.ClaimBook`) before it is submitted and its claim renewed while it runs, so
@@ -196,6 +200,7 @@ def run_cells(
     threads: int | None = 1,
     lease_s: float = DEFAULT_LEASE_S,
     address: str | None = None,
+    cells_per_worker: int | None = None,
     progress: bool = True,
 ) -> GridReport:
     """Make every record of ``cells`` the store lacks, on ``backend`` (module docstring).
@@ -209,6 +214,7 @@ def run_cells(
         threads: torch threads per task (None: torch's default); ``inline`` leaves this process's alone.
         lease_s: How long a claim holds without renewal (s).
         address: ``ray``: the cluster's address (default: ``RAY_ADDRESS``, or a local instance).
+        cells_per_worker: ``local`` and ``ray``: cells a worker process runs before it is replaced (None: no bound).
         progress: Show the progress bar.
 
     Returns:
@@ -218,6 +224,9 @@ def run_cells(
         ValueError: an unknown backend, a bad ``workers``/``retries``, or Ray missing.
     """
     workers = _check(backend, workers, retries)
+    if cells_per_worker is not None and (isinstance(cells_per_worker, bool) or not isinstance(cells_per_worker, int)
+                                         or cells_per_worker < 1):  # fmt: skip
+        raise ValueError(f"cells_per_worker must be a positive integer or None, got {cells_per_worker!r}")
     book = ClaimBook(store, lease_s)
     report = GridReport()
     unique = list({(c.kind, _key(c)): c for c in cells}.values())
@@ -229,7 +238,7 @@ def run_cells(
             todo.append(cell)
     if not todo:
         return report
-    runner = {"inline": _Inline, "local": _Local, "ray": _Ray}[backend](workers, threads, address)
+    runner = {"inline": _Inline, "local": _Local, "ray": _Ray}[backend](workers, threads, address, cells_per_worker)
     try:
         _drive(store, book, runner, todo, workers, retries, report, progress, backend)
     finally:
@@ -261,7 +270,11 @@ def _drive(store, book, runner, todo, workers, retries, report, progress, backen
                     bar.update(1)
                 elif book.claim(cell.kind, cell.config):
                     waiting.remove(cell)
-                    running[runner.submit(cell)] = cell
+                    try:
+                        running[runner.submit(cell)] = cell
+                    except BaseException:  # inline: the cell's own error (or an interrupt) ends the grid; its claim goes
+                        book.release(cell.kind, cell.config)
+                        raise
                 else:
                     held_elsewhere += 1
             bar.set_postfix_str(f"running {len(running)}, failed {len(report.failed)}, held elsewhere {held_elsewhere}")
@@ -315,7 +328,7 @@ def _die_with_driver(driver_pid: int) -> None:
 class _Inline:
     """In this process, one cell at a time (the result is ready when submitted)."""
 
-    def __init__(self, workers, threads, address) -> None:
+    def __init__(self, workers, threads, address, cells_per_worker) -> None:
         self._done: dict[int, dict] = {}
         self._next = 0
 
@@ -332,10 +345,10 @@ class _Inline:
 
 
 class _Local:
-    """A ``spawn`` pool of worker processes, each used for one cell only; rebuilt if a worker dies."""
+    """A ``spawn`` pool of worker processes, each replaced after ``cells_per_worker`` cells; rebuilt if a worker dies."""
 
-    def __init__(self, workers, threads, address) -> None:
-        self.workers, self.threads = workers, threads
+    def __init__(self, workers, threads, address, cells_per_worker) -> None:
+        self.workers, self.threads, self.cells_per_worker = workers, threads, cells_per_worker
         self.pool = self._pool()
 
     def _pool(self):
@@ -343,7 +356,7 @@ class _Local:
         from concurrent.futures import ProcessPoolExecutor
 
         context = multiprocessing.get_context("spawn")  # a fresh interpreter: no inherited libsumo state
-        return ProcessPoolExecutor(max_workers=self.workers, mp_context=context, max_tasks_per_child=1,
+        return ProcessPoolExecutor(max_workers=self.workers, mp_context=context, max_tasks_per_child=self.cells_per_worker,
                                    initializer=_die_with_driver, initargs=(os.getpid(),))  # fmt: skip
 
     def submit(self, cell: Cell):
@@ -374,9 +387,9 @@ class _Local:
 
 
 class _Ray:
-    """One Ray task per cell, ``max_calls=1`` (a fresh worker process each)."""
+    """One Ray task per cell (``max_calls``: ``cells_per_worker``, 0 for no bound)."""
 
-    def __init__(self, workers, threads, address) -> None:
+    def __init__(self, workers, threads, address, cells_per_worker) -> None:
         try:
             import ray
         except ImportError as err:
@@ -388,7 +401,7 @@ class _Ray:
             kwargs = {"address": address} if address else {"num_cpus": workers}
             ray.init(include_dashboard=False, log_to_driver=False, **kwargs)
         env = {} if threads is None else {"env_vars": {"OMP_NUM_THREADS": str(threads)}}
-        self.remote = ray.remote(num_cpus=1, max_calls=1, runtime_env=env or None)(call_task)
+        self.remote = ray.remote(num_cpus=1, max_calls=cells_per_worker or 0, runtime_env=env or None)(call_task)
         self.threads = threads
 
     def submit(self, cell: Cell):
