@@ -26,11 +26,11 @@ from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.studies.attacks_report import describe
 
 GRID4X4 = "nets/RESCO/grid4x4/grid4x4.sumocfg"
-#: Column label -> defense spec. ``mdrc:floor=0.0`` is the default as it was before the lower anchor (session 20's);
-#: ``mdrc:quiet_tail=2.5`` adds the upper quantiles' test to the quiet level (docs/hardening.md, "A test with no half
-#: to hide in"): the candidate for the next default.
-DEFENSES = {"undefended": "none", "paper MDRC (oracle)": "mdrc_paper", "default without the floor": "mdrc:floor=0.0",
-            "default (`defense=mdrc`)": "mdrc", "default + tail test": "mdrc:quiet_tail=2.5"}
+#: Column label -> defense spec. ``mdrc:floor=0.0,quiet_tail=0.0`` is the default as it was before the lower anchor
+#: (session 20's), ``mdrc:quiet_tail=0.0`` as it was before the upper quantiles' test (docs/hardening.md, "A test with
+#: no half to hide in"; session 21's).
+DEFENSES = {"undefended": "none", "paper MDRC (oracle)": "mdrc_paper", "default without the floor": "mdrc:floor=0.0,quiet_tail=0.0",
+            "default before the tail test": "mdrc:quiet_tail=0.0", "default (`defense=mdrc`)": "mdrc"}
 FIGURE = "docs/results/figures/default_defense.png"
 #: The attacks and their issue-26 targets (worst ATT / clean over the controllers); None: reported only.
 ATTACKS = {
@@ -113,11 +113,11 @@ def render(store, figure: str | None = None) -> str:
         "Made by: `python scripts/default_defense.py` (every episode is a record of `docs/results/store/`; `--render-only`",
         "writes this page from the store alone). **default**: `defense=mdrc`, blind MDRC (noise level estimated per",
         "intersection), the empty warm start, the trust radius 4.0, the conservation box (2 vehicles), the stop-bar",
-        "silence check (6 decisions) and the conservation floor (3 vehicles): docs/hardening.md, \"The default: what a",
-        "deployment runs\". **default without the floor**: the same, `floor=0.0` (the default before the lower anchor,",
-        "docs/hardening.md \"A lower anchor\"). **default + tail test**: the default with `quiet_tail=2.5`, the blind",
-        "estimate's 75th and 90th percentiles tested beside its median (docs/hardening.md \"A test with no half to hide",
-        "in\"; `evade` knows it). **paper MDRC**:",
+        "silence check (6 decisions), the conservation floor (3 vehicles) and the tail test (`quiet_tail=2.5`: the blind",
+        "estimate's 75th and 90th percentiles tested beside its median; `evade` knows it): docs/hardening.md, \"The default:",
+        "what a deployment runs\". **default before the tail test**: the same, `quiet_tail=0.0` (docs/hardening.md \"A",
+        "test with no half to hide in\"). **default without the floor**: `floor=0.0,quiet_tail=0.0` (the default before",
+        "the lower anchor, docs/hardening.md \"A lower anchor\"). **paper MDRC**:",
         "`defense=mdrc_paper`, told the attack's noise level and given a perfect fault detector (an oracle). Model: the",
         "shipped `jinan_2` in both. ATT (s, mean ± std over seeds 0, 1, 2) and / the controller's clean undefended ATT;",
         "every attack at l-inf 4.0 (Gaussian 3.5) and run against the defense of its column. **worse**: a defended cell",

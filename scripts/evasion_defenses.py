@@ -86,7 +86,7 @@ def main(argv=None) -> int:
         "oracle, RobustLight, DMBP and Kalman denoise every decision at the attack's level, an oracle setting); blind",
         "MDRC (`mdrc_paper:noise_std=estimate`) has its quiet level, which the attack keeps the estimate under, so blind MDRC",
         "passes its reading on; **mdrc default** (`defense=mdrc`, the deployable defense) has it too, with the trust radius,",
-        "the conservation box, the stop-bar silence check and the conservation floor, each of which the attack is cut to. **denoised**: intersection-decisions the MDRC-family defense denoised. The query attack",
+        "the conservation box, the stop-bar silence check, the conservation floor and the tail test (the estimate's upper quantiles), each of which the attack is cut to. **denoised**: intersection-decisions the MDRC-family defense denoised. The query attack",
         "through RobustLight (50 DDPM copies from step 80) and DMBP (DDPM from step 80) was not run: hours an episode",
         "here. PGD through these defenses is `attack=pgd`'s (docs/results/hardening.md, docs/results/adaptive.md).",
         f"Defenses: {', '.join(f'**{label}** `{specs[label]}`' for label in labels)}.",

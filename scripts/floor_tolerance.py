@@ -50,7 +50,9 @@ def measure(city: str, controller: str, attack: str | None) -> dict:
         worst["beyond"] += int((((old - fed) - floor_sum) > TOLERANCE)[anchored].sum())
 
     # the default reads the loops (road flows on); the env observes queue too, which the model does not (passed through)
-    result = run_episode(city, controller, seed=0, attack=attack, defense="mdrc", features=FEATURES, on_step=on_step, progress=False)
+    # the default as it was when the tolerance was chosen (before the tail test: its numbers in docs/hardening.md)
+    result = run_episode(city, controller, seed=0, attack=attack, defense="mdrc:quiet_tail=0.0", features=FEATURES, on_step=on_step,
+                         progress=False)  # fmt: skip
     return {**worst, "att": result["att"]}
 
 

@@ -1,7 +1,7 @@
 """A fallback to the reading where the evidence is ambiguous, measured: does "never worse than no defense" hold?
 
 Issue 26 asks for a defense whose output cannot be worse than doing nothing: where the evidence is ambiguous, fall
-back to the reading. The rule measured here, on top of the deployable default (``defense=mdrc``), decision by
+back to the reading. The rule measured here, on top of the deployable default before the tail test (``mdrc:quiet_tail=0.0``), decision by
 decision and intersection by intersection:
 
 - the controller decides on the recovered state (``a_rec``) and on what arrived (``a_read``);
@@ -41,7 +41,8 @@ from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.transforms.defense_factory import BLIND_QUIET, BLIND_WINDOW
 
 RADIUS, STEPS = 0.5, 5
-DEFENSE = "mdrc"
+#: The default as it was when the rule was measured (before the tail test, docs/hardening.md "A test with no half to hide in").
+DEFENSE = "mdrc:quiet_tail=0.0"
 SEEDS = (0, 1, 2)
 #: (city, controller, attack): the cells where the default is worse than no defense, and the ones a fallback risks.
 CELLS = [(city, controller, attack) for city in ("jinan_1", "hangzhou_1") for controller in ("advanced_mplight", "advanced_max_pressure")
@@ -196,7 +197,8 @@ def main(argv=None) -> int:
         rows.append([city, controller, attack, _cell(none, base), _cell(default, base), rule])
     lines = ["# Falling back to the reading where the evidence is ambiguous", "",
              "Made by: `python scripts/reading_fallback.py` (the rule and why it is not a library option: its docstring and",
-             "docs/hardening.md, \"Falling back to the reading\"). **default**: `defense=mdrc`; **+ fallback**: the same with the",
+             "docs/hardening.md, \"Falling back to the reading\"). **default**: `defense=mdrc` as it was before the tail test",
+             "(`mdrc:quiet_tail=0.0`); **+ fallback**: the same with the",
              "controller's decision on what arrived kept where it differs from its decision on the recovery, the readings' own",
              f"change is under the quiet level ({BLIND_QUIET}, pooled over {BLIND_WINDOW} decisions) and a state within {RADIUS} of the",
              "recovered one (per element) makes the controller choose it. **kept**: the share of intersection-decisions where",

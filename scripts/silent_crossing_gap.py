@@ -23,7 +23,8 @@ from mdrc_rl.runs.tables import markdown_table
 
 CONSERVATION = "mdrc_paper:noise_std=estimate,warm_start=empty,trust_radius=4.0,conservation=2.0"
 DEFENSES = {"hardened + conservation 2": CONSERVATION, "+ silent 6": CONSERVATION + ",silent_window=6",
-            "+ floor 3": CONSERVATION + ",silent_window=6,floor=3.0"}
+            "+ floor 3": CONSERVATION + ",silent_window=6,floor=3.0",
+            "+ tail 2.5": CONSERVATION + ",silent_window=6,floor=3.0,quiet_tail=2.5"}
 SCENARIOS, CONTROLLERS, SEEDS = ("jinan_1", "hangzhou_1"), ("advanced_mplight", "advanced_max_pressure"), (0, 1, 2)
 RECALLS = (1.0, 0.8, 0.6)
 REPORT = "docs/results/silent_crossing.md"
@@ -53,6 +54,8 @@ def main(argv=None) -> int:
         "(defaults chosen on clean hours of jinan_2 and cologne8 only: `python scripts/silent_crossing_tuning.py`).",
         "**+ floor 3**: the same with `floor=3.0`, the loops' lower anchor (docs/hardening.md, \"A lower anchor\"): a",
         "missed failure's 0 on an anchored approach with old vehicles on it is raised towards what they must read.",
+        "**+ tail 2.5**: the same with `quiet_tail=2.5`, the blind estimate's upper quantiles tested too (docs/hardening.md,",
+        "\"A test with no half to hide in\"): the deployable default, `defense=mdrc`.",
         "ATT (s, mean ± std over seeds 0, 1, 2); **gap**: ATT against the same column's perfect detector (target: within",
         "5% at recall 0.8). **flags**: approach channels the stop-bar check took as failed, per episode.",
         f"Machine: {platform.machine()}, Python {platform.python_version()}.",

@@ -24,17 +24,19 @@ def test_the_default_resolves_to_the_deployable_defense():
     # blind, hardened, anchored: what docs/hardening.md chose, and nothing else changed from the paper's
     assert default == {**paper, **DEPLOYED_MDRC}
     assert default["noise_std"] == "estimate" and paper["noise_std"] == "from_attack"
-    assert (default["trust_radius"], default["warm_start"], default["conservation"], default["silent_window"], default["floor"]) == (
-        4.0, "empty", 2.0, 6, 3.0)
+    assert (default["trust_radius"], default["warm_start"], default["conservation"], default["silent_window"], default["floor"],
+            default["quiet_tail"]) == (4.0, "empty", 2.0, 6, 3.0, 2.5)
     assert default["model"] == "jinan_2"  # the cross-city model loses on held-out networks (docs/meta_learning.md)
     # the command line, a spec and a Python string name the same defense
     cfg = load_config("simulate", ["defense=mdrc"])
     assert resolve_option("defense", cfg.defense) == default
     assert load_config("simulate", ["defense=mdrc_paper"]).defense.noise_std == "from_attack"
-    assert defense_label(defense_identity("mdrc")) == "mdrc_jinan_2_estimate_trust4_conserve2_silent6_floor3_warmempty"
+    assert defense_label(defense_identity("mdrc")) == "mdrc_jinan_2_estimate_trust4_conserve2_silent6_floor3_tail2.5_warmempty"
+    # the default before the tail test keeps its records' key
+    assert defense_label(defense_identity("mdrc:quiet_tail=0.0")) == "mdrc_jinan_2_estimate_trust4_conserve2_silent6_floor3_warmempty"
     # one defense, one record, however it is named
     explicit = option_from_spec("defense", "mdrc_paper:noise_std=estimate,warm_start=empty,trust_radius=4.0,conservation=2.0,"
-                                                "silent_window=6,floor=3.0")
+                                                "silent_window=6,floor=3.0,quiet_tail=2.5")
     assert defense_identity("mdrc") == defense_identity(explicit) == defense_identity(cfg.defense)
 
 
@@ -87,6 +89,6 @@ def test_the_default_defense_page_renders_from_any_store(tmp_path):
     from mdrc_rl.runs.store import ResultStore
 
     page = load_script("default_defense").render(ResultStore(tmp_path / "empty"))
-    assert ("| attack | city | target | undefended | paper MDRC (oracle) | default without the floor | default (`defense=mdrc`) "
-            "| default + tail test |") in page
+    assert ("| attack | city | target | undefended | paper MDRC (oracle) | default without the floor | default before the tail test "
+            "| default (`defense=mdrc`) |") in page
     assert "default (`defense=mdrc`): 0 of 0" in page and "| clean | grid4x4 (by file) | ≤ 1.01× | – | – | – | – | – |" in page

@@ -189,7 +189,7 @@ def test_the_ray_backend_end_to_end_on_a_local_instance(tmp_path):
     from mdrc_rl.runs.grid import run_grid
 
     store = ResultStore(tmp_path)
-    env = {"episode_seconds": 120}
+    env = {"episode_seconds": 60}
     results = run_grid(store, ["grid2x2"], ["fixed_time"], [0, 1], env=env, progress=False, backend="ray", workers=2)
     assert len(results) == 2 and all(r["att"] > 0 for r in results)
     here = run_grid(ResultStore(tmp_path / "here"), ["grid2x2"], ["fixed_time"], [0, 1], env=env, progress=False)

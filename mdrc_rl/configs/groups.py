@@ -615,7 +615,7 @@ class MDRCConfig:
 #: road loops (the conservation box, the stop-bar silence check and the conservation floor, the lower anchor),
 #: which need nothing a deployment lacks.
 DEPLOYED_MDRC: dict[str, Any] = {"noise_std": "estimate", "warm_start": "empty", "trust_radius": 4.0,
-                                 "conservation": 2.0, "silent_window": 6, "floor": 3.0}  # fmt: skip
+                                 "conservation": 2.0, "silent_window": 6, "floor": 3.0, "quiet_tail": 2.5}  # fmt: skip
 
 
 def deployed_mdrc() -> MDRCConfig:
