@@ -176,7 +176,7 @@ class Migration:
 
 
 def records(root: Path) -> list[Path]:
-    return sorted(p for kind in sorted(root.iterdir()) if kind.is_dir() for p in kind.glob("*.json"))
+    return sorted(p for kind in sorted(root.iterdir()) if kind.is_dir() and not kind.name.startswith(".") for p in kind.glob("*.json"))
 
 
 def main(argv=None) -> int:

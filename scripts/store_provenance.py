@@ -24,7 +24,7 @@ from mdrc_rl.runs.store import BASE_CODE_VERSION, RecordWarning, read_record
 def provenance(root: Path, pattern: str = "*", kinds: list[str] | None = None) -> list[str]:
     """Lines: per kind of ``root``, how many records each (code version, commit) made, and how many are invalid."""
     lines = []
-    for folder in sorted(p for p in root.iterdir() if p.is_dir() and (kinds is None or p.name in kinds)):
+    for folder in sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".") and (kinds is None or p.name in kinds)):
         made, invalid = Counter(), 0
         for path in sorted(folder.glob(f"{pattern}.json")):
             data = read_record(path, folder.name)

@@ -36,7 +36,7 @@ def test_stored_cells_are_not_scheduled_and_a_cell_given_twice_runs_once(tmp_pat
     report = run_cells(store, [*grid, grid[1]], backend="inline", progress=False)
     assert (report.skipped, report.ran, report.failed) == (1, 2, [])
     assert [store.get("example", c.config)["y"] for c in grid] == [-1, 1, 4]  # the stored one was not run again
-    assert not list((tmp_path / "example" / ".claims").glob("*.json"))  # every claim released
+    assert not list((tmp_path / ".claims" / "example").glob("*.json"))  # every claim released
 
 
 def test_local_runs_cells_in_worker_processes_kept_or_fresh(tmp_path):
@@ -159,7 +159,8 @@ def test_a_driver_killed_mid_grid_resumes_to_the_records_of_an_uninterrupted_run
     assert resumed.returncode == 0 and failed == 0 and skipped >= stored and ran + skipped == 6
     records = {json.loads(p.read_text())["label"]: json.loads(p.read_text())["result"]["y"] for p in episodes.glob("*.json")}
     assert records == {f"x{x}": x * x for x in range(6)}
-    assert not list((episodes / ".claims").glob("*.json"))
+    assert not list((tmp_path / "store" / ".claims" / "example").glob("*.json"))
+    assert sorted(p.name for p in episodes.iterdir() if not p.name.endswith(".json")) == []  # the records' folder holds records
     assert not list(episodes.glob(".*.tmp"))  # no half-written record
 
 
@@ -168,7 +169,7 @@ def test_inline_lets_a_cells_error_through_and_leaves_no_claim(tmp_path):
     bad = Cell("example", {"x": 1, "fail": 1, "attempts": str(tmp_path / "a")}, "x1", task=f"{TASKS}:flaky")
     with pytest.raises(RuntimeError, match="failure on purpose"):
         run_cells(store, [bad], backend="inline", progress=False)
-    assert not list((tmp_path / "example" / ".claims").glob("*.json"))
+    assert not list((tmp_path / ".claims" / "example").glob("*.json"))
 
 
 def test_bad_settings_are_refused_before_anything_runs(tmp_path):

@@ -1,8 +1,8 @@
 """Claims on a store's cells: a cell in flight is run by one driver at a time, and a dead driver's cell is taken again.
 
-A claim is a small JSON file ``<root>/<kind>/.claims/<key>.json`` (who holds it: a token, the host, the
-pid; until when: ``expires``, seconds since the epoch). Every read-check-write of a claim happens under an
-exclusive ``flock`` on ``<root>/.claims.lock``, so two drivers on one machine, or on machines sharing the
+A claim is a small JSON file ``<root>/.claims/<kind>/<key>.json`` (who holds it: a token, the host, the
+pid; until when: ``expires``, seconds since the epoch), beside the records' folders, never in them. Every
+read-check-write of a claim happens under an exclusive ``flock`` on ``<root>/.claims/lock``, so two drivers on one machine, or on machines sharing the
 store's file system with working locks, never both take a cell. A claim is taken when there is none,
 when it has expired (a driver renews its claims while their cells run: :meth:`ClaimBook.renew`), or when
 its holder is a process of this host that no longer exists (a driver killed with ``kill -9``: its cells
@@ -70,12 +70,12 @@ class ClaimBook:
 
     def path(self, kind: str, config: Mapping) -> Path:
         """Where the claim of ``config``'s cell lies."""
-        return self.store.root / kind / ".claims" / f"{config_key(config)}.json"
+        return self.store.root / ".claims" / kind / f"{config_key(config)}.json"
 
     @contextlib.contextmanager
     def _locked(self) -> Iterator[None]:
-        self.store.root.mkdir(parents=True, exist_ok=True)
-        with open(self.store.root / ".claims.lock", "a+") as handle:
+        (self.store.root / ".claims").mkdir(parents=True, exist_ok=True)
+        with open(self.store.root / ".claims" / "lock", "a+") as handle:
             fcntl.flock(handle, fcntl.LOCK_EX)
             try:
                 yield
