@@ -19,7 +19,7 @@ import sys
 
 from mdrc_rl.configs import option_from_spec
 from mdrc_rl.runs.config import sumo_rl_file
-from mdrc_rl.runs.grid import CODE_VERSION, KIND, episode_config, episode_label, mean_std, run_grid
+from mdrc_rl.runs.grid import CODE_VERSION, KIND, episode_config, episode_label, mean_std
 from mdrc_rl.runs.runner import BACKENDS, Cell, run_cells
 from mdrc_rl.runs.store import ResultStore
 from mdrc_rl.runs.tables import markdown_table
@@ -73,10 +73,10 @@ def _cells(scenario, controller, attack, defense) -> list[Cell]:
     return [Cell(KIND, cfg, episode_label(cfg), CODE_VERSION) for cfg in configs]
 
 
-def _cell(store, scenario, controller, attack, defense, run: bool) -> list[dict]:
-    attack_cfg = None if attack == "none" else option_from_spec("attack", attack)
-    defenses = {} if defense == "none" else {"defenses": [option_from_spec("defense", defense)]}
-    return run_grid(store, [scenario], [_controller(controller)], list(SEEDS), attacks=[attack_cfg], progress=run, run=run, **defenses)
+def _stored(store, scenario, controller, attack, defense) -> list[dict]:
+    """The stored results of a cell's seeds, each with its config, in seed order."""
+    found = ((c, store.get(c.kind, c.config, c.code_version)) for c in _cells(scenario, controller, attack, defense))
+    return [{**result, "config": c.config} for c, result in found if result is not None]
 
 
 def main(argv=None) -> int:
@@ -135,11 +135,11 @@ def render(store, figure: str | None = None) -> str:
     results, worst_rows, worst = {}, [], {}
     for label, (scenario, controllers, attacks) in cities().items():
         for controller in controllers:
-            clean = _cell(store, scenario, controller, "none", "none", run=False)
+            clean = _stored(store, scenario, controller, "none", "none")
             base = statistics.fmean(r["att"] for r in clean) if len(clean) == len(SEEDS) else None
             for attack in attacks:
                 for column, spec in DEFENSES.items():
-                    got = _cell(store, scenario, controller, attack, spec, run=False)
+                    got = _stored(store, scenario, controller, attack, spec)
                     results[(label, controller, attack, column)] = (got, base)
     for label, (_scenario, controllers, attacks) in cities().items():
         for attack in attacks:

@@ -105,9 +105,25 @@ def quantile_noise_levels(
     keep = torch.isfinite(diff)
     if valid is not None:
         keep = keep & valid.bool().unsqueeze(-1).expand(observation.shape).flatten(1)
-    q = torch.tensor(quantiles, dtype=torch.float64, device=diff.device)
-    levels = torch.nanquantile(diff.masked_fill(~keep, float("nan")), q.to(diff.dtype), dim=-1, interpolation="lower").T
-    n = keep.sum(-1, keepdim=True).to(torch.float64)  # (B, 1)
-    position = (torch.floor(q * (n - 1).clamp(min=0)) + 1) / (n + 1)  # (B, Q)
-    scale = (torch.special.erfinv(position) * 2**0.5).to(diff.dtype)
-    return torch.nan_to_num(levels / scale, nan=0.0, posinf=0.0, neginf=0.0)
+    q = torch.tensor(quantiles, dtype=diff.dtype, device=diff.device)
+    levels = torch.nanquantile(diff.masked_fill(~keep, float("nan")), q, dim=-1, interpolation="lower").T
+    _, scale = quantile_positions(keep.sum(-1, keepdim=True), quantiles)
+    return torch.nan_to_num(levels / scale.to(diff.dtype), nan=0.0, posinf=0.0, neginf=0.0)
+
+
+def quantile_positions(n: torch.Tensor, quantiles: tuple[float, ...] = TAIL_QUANTILES) -> tuple[torch.Tensor, torch.Tensor]:
+    """For ``n`` (…, 1) elements: each quantile's element ``k = floor(q (n - 1))`` (…, Q) of the sorted changes, and the
+    Gaussian ``|n|`` quantile at its expected position ``(k + 1) / (n + 1)`` (…, Q, float64) that turns it into a std.
+
+    What :func:`quantile_noise_levels` divides by, and what an attacker who keeps each estimate under a level
+    holds the elements up to ``k`` to (``transforms/attacks/envelope.py``).
+
+    Examples:
+        >>> ranks, scale = quantile_positions(torch.tensor([[24]]))
+        >>> ranks.tolist(), [round(float(x), 3) for x in scale[0]]
+        ([[17, 20]], [1.08, 1.405])
+    """
+    q = torch.tensor(quantiles, dtype=torch.float64, device=n.device)
+    n = n.to(torch.float64)
+    ranks = torch.floor(q * (n - 1).clamp(min=0))
+    return ranks.long(), torch.special.erfinv((ranks + 1) / (n + 1)) * 2**0.5

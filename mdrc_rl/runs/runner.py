@@ -44,8 +44,11 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import importlib
 import os
+import platform
+import sys
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
@@ -53,7 +56,7 @@ from typing import Any
 from tqdm.auto import tqdm
 
 from mdrc_rl.runs.claims import DEFAULT_LEASE_S, ClaimBook
-from mdrc_rl.runs.store import BASE_CODE_VERSION, ResultStore
+from mdrc_rl.runs.store import BASE_CODE_VERSION, ResultStore, config_key
 
 BACKENDS = ("inline", "local", "ray")
 RAY_MISSING = "backend='ray' needs Ray, the optional extra: pip install 'mdrc_rl[ray]'"
@@ -132,8 +135,6 @@ def call_task(task: str, config: Mapping, threads: int | None = None) -> dict:
 
     ``threads``: torch's intra-op threads for the task (set where the task's module imported torch; a task
     that needs no torch does not pay for importing it)."""
-    import sys
-
     if threads is not None:
         os.environ["OMP_NUM_THREADS"] = str(int(threads))  # read by torch when it is first imported
     module, _, name = task.partition(":")
@@ -153,8 +154,13 @@ def machine_info() -> dict:
         >>> sorted(machine_info())
         ['cpu', 'cpus', 'python', 'sumo', 'torch', 'torch_threads']
     """
-    import platform
-    import sys
+    torch = sys.modules.get("torch")
+    return {**_static_machine(), "torch_threads": None if torch is None else torch.get_num_threads()}
+
+
+@functools.cache
+def _static_machine() -> dict:
+    """What does not change within a worker process: read once."""
     from importlib.metadata import PackageNotFoundError, version
 
     def installed(name: str) -> str | None:
@@ -169,9 +175,8 @@ def machine_info() -> dict:
             cpu = next((line.split(":", 1)[1].strip() for line in handle if line.startswith("model name")), cpu)
     except OSError:
         pass
-    torch = sys.modules.get("torch")
     return {"cpu": cpu, "cpus": os.cpu_count(), "python": platform.python_version(), "torch": installed("torch"),
-            "torch_threads": None if torch is None else torch.get_num_threads(), "sumo": installed("eclipse-sumo")}  # fmt: skip
+            "sumo": installed("eclipse-sumo")}
 
 
 def _check(backend: str, workers: int | None, retries: int) -> int:
@@ -247,8 +252,6 @@ def run_cells(
 
 
 def _key(cell: Cell) -> str:
-    from mdrc_rl.runs.store import config_key
-
     return config_key(cell.config)
 
 
@@ -315,7 +318,6 @@ def _die_with_driver(driver_pid: int) -> None:
     sent SIGKILL when the driver dies (a killed driver leaves no orphan running its cells); it exits at once if
     the driver is gone already."""
     import signal
-    import sys
 
     if sys.platform.startswith("linux"):
         import ctypes

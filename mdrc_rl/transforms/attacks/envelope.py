@@ -66,7 +66,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from mdrc_rl import keys
 from mdrc_rl.configs.groups import EVADE_CHECKS
-from mdrc_rl.diffusion.noise_level import GAUSS_MEDIAN_ABS, TAIL_QUANTILES
+from mdrc_rl.diffusion.noise_level import GAUSS_MEDIAN_ABS, TAIL_QUANTILES, quantile_positions
 from mdrc_rl.layout import TURNS
 from mdrc_rl.transforms.attacks.base import valid_channels
 from mdrc_rl.transforms.conservation import (
@@ -247,9 +247,8 @@ class DetectorEnvelope:
                 room = self._quiet_room(self.margin * core.quiet, None if kept is None else kept[..., 0], lead, clean)
                 tail = torch.stack([self._quiet_room(self.margin * core.quiet_tail, None if kept is None else kept[..., 1 + j],
                                                      lead, clean) for j in range(len(TAIL_QUANTILES))], -1)  # fmt: skip
-                n = ctx.trusted.expand(*lead, ctx.trusted.shape[-1]).sum(-1, keepdim=True).to(torch.float64) * ctx.reference.shape[-1]
-                position = (torch.floor(torch.tensor(TAIL_QUANTILES, dtype=torch.float64) * (n - 1).clamp(min=0)) + 1) / (n + 1)
-                scale = (torch.special.erfinv(position) * 2**0.5).to(clean.dtype)
+                n = ctx.trusted.expand(*lead, ctx.trusted.shape[-1]).sum(-1, keepdim=True) * ctx.reference.shape[-1]
+                scale = quantile_positions(n, TAIL_QUANTILES)[1].to(clean.dtype)
                 ctx.tail_change = torch.where(tail > 0, tail.clamp(min=0).sqrt() * scale, torch.full_like(tail, float("nan")))
             change = room.clamp(min=0).sqrt() * GAUSS_MEDIAN_ABS
             ctx.quiet_change = torch.where(room > 0, change, torch.full_like(change, float("nan")))
@@ -394,8 +393,9 @@ class DetectorEnvelope:
         out = torch.where(chosen.reshape(ym.shape), held, ym)
         worst = torch.where(chosen, torch.nan_to_num(flat_cost, nan=0.0, posinf=float("inf")), torch.zeros_like(flat_cost)).amax(-1)
         if ctx.tail_change is not None:  # the next ranks, up to each upper quantile's element, within its allowance
-            for j, q in enumerate(TAIL_QUANTILES):
-                need_q = torch.floor(q * (n - 1).clamp(min=0).to(torch.float64)).long() + 1
+            ranks = quantile_positions(n.unsqueeze(-1), TAIL_QUANTILES)[0]  # (…, Q): each tested quantile's element
+            for j in range(len(TAIL_QUANTILES)):
+                need_q = ranks[..., j] + 1
                 band = (rank >= need.unsqueeze(-1)) & (rank < need_q.unsqueeze(-1)) & counts.flatten(-2)
                 cap = ctx.tail_change[..., j].expand(n.shape)[..., None, None]
                 t_low, t_high = torch.maximum(ref - cap, low), torch.minimum(ref + cap, high)
