@@ -518,7 +518,7 @@ def run(found: Command, cfg) -> int:
     if isinstance(found, Report) and "backend" in cfg:
         from mdrc_rl.runs.runner import grid_settings
 
-        with grid_settings(cfg.backend, cfg.workers or None):
+        with grid_settings(cfg.backend, cfg.workers or None, cfg.memory_mb if cfg.memory_mb >= 0 else None):
             out = found.run(cfg, _command_line(found.name))
     else:
         out = found.run(cfg, _command_line(found.name))

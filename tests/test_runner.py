@@ -73,6 +73,19 @@ def test_a_worker_that_dies_is_replaced_and_its_cell_run_again(tmp_path):
     assert (tmp_path / "a7").read_text() == "2"
 
 
+def test_a_cell_beyond_its_memory_bound_fails_alone_and_the_others_run(tmp_path):
+    store = ResultStore(tmp_path)
+    small = Cell("example", {"x": 2, "mb": 8}, "small", task=f"{TASKS}:allocate")
+    large = Cell("example", {"x": 3, "mb": 1024}, "large", task=f"{TASKS}:allocate")
+    report = run_cells(store, [large, small], backend="local", workers=1, retries=0, memory_mb=512, progress=False)
+    assert store.get("example", small.config)["y"] == 4 and store.get("example", large.config) is None
+    assert [f["label"] for f in report.failed] == ["large"] and "MemoryError" in report.failed[0]["error"]
+    again = run_cells(store, [large], backend="local", workers=1, memory_mb=0, progress=False)  # 0: no bound
+    assert again.ran == 1 and store.get("example", large.config)["y"] == 9
+    with pytest.raises(ValueError, match="memory_mb must be a whole number"):
+        run_cells(store, [small], backend="local", memory_mb=-1, progress=False)
+
+
 def test_a_live_claim_holds_a_dead_or_expired_one_does_not(tmp_path):
     store = ResultStore(tmp_path)
     other = ClaimBook(store, lease_s=60)

@@ -132,11 +132,15 @@ class ReportCommand:
     report: str = MISSING
     """The Markdown report written."""
     progress: bool = True
-    backend: str = "inline"
-    """Where the missing episodes run (mdrc_rl.runs.runner): inline (this process, one after another), local (worker
-    processes on this machine) or ray (a local Ray instance, or the cluster RAY_ADDRESS names)."""
+    backend: str = "local"
+    """Where the missing episodes run (mdrc_rl.runs.runner): local (worker processes on this machine, one episode
+    each at a time), ray (a local Ray instance, or the cluster RAY_ADDRESS names) or inline (this process, one after
+    another: for debugging)."""
     workers: int = 0
     """Episodes at once with local or ray (0: this machine's CPUs)."""
+    memory_mb: int = -1
+    """Each worker's bound on private memory, MiB (-1: nine tenths of this machine's memory shared by the workers;
+    0: no bound): a cell beyond it fails alone and is reported."""
 
 
 @dataclass

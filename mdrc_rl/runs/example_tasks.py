@@ -43,3 +43,10 @@ def dies(config: Mapping) -> dict:
     if _attempt(config) <= int(config["fail"]):
         os._exit(3)
     return square(config)
+
+
+def allocate(config: Mapping) -> dict:
+    """Holds ``mb`` MiB of fresh memory for a moment, then is :func:`square` (a cell that needs memory)."""
+    block = bytearray(int(config["mb"]) * 2**20)
+    block[-1] = 1
+    return square(config)

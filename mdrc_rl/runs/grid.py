@@ -239,7 +239,7 @@ def run_grid(
     if run:
         cells = [Cell(KIND, cfg, episode_label(cfg), CODE_VERSION) for cfg in configs]
         settings = current_settings() if backend is None else {"backend": backend, "workers": workers}
-        report = run_cells(store, cells, backend=settings["backend"], workers=settings["workers"], progress=progress)
+        report = run_cells(store, cells, progress=progress, **settings)
         if report.failed:
             raise ValueError("episodes failed: " + report.summary())
     results = []

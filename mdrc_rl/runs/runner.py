@@ -63,24 +63,24 @@ RAY_MISSING = "backend='ray' needs Ray, the optional extra: pip install 'mdrc_rl
 #: How long the driver waits for a result before it renews its claims and looks at cells held elsewhere (s).
 POLL_S = 2.0
 #: What :func:`~mdrc_rl.runs.grid.run_grid` runs on when its caller names no backend (:func:`grid_settings`).
-_SETTINGS: dict[str, Any] = {"backend": "inline", "workers": None}
+_SETTINGS: dict[str, Any] = {"backend": "inline", "workers": None, "memory_mb": None}
 
 
 @contextlib.contextmanager
-def grid_settings(backend: str, workers: int | None = None) -> Iterator[None]:
+def grid_settings(backend: str, workers: int | None = None, memory_mb: int | None = None) -> Iterator[None]:
     """Within the block, every :func:`~mdrc_rl.runs.grid.run_grid` that names no backend runs on this one: how
     ``mdrc <report> backend=local workers=2`` reaches the grids of a study without each passing it on.
 
     Examples:
         >>> with grid_settings("local", 2):
         ...     current_settings()
-        {'backend': 'local', 'workers': 2}
+        {'backend': 'local', 'workers': 2, 'memory_mb': None}
         >>> current_settings()["backend"]
         'inline'
     """
     _check(backend, workers, 0)
     old = dict(_SETTINGS)
-    _SETTINGS.update(backend=backend, workers=workers)
+    _SETTINGS.update(backend=backend, workers=workers, memory_mb=memory_mb)
     try:
         yield
     finally:
@@ -89,7 +89,7 @@ def grid_settings(backend: str, workers: int | None = None) -> Iterator[None]:
 
 
 def current_settings() -> dict[str, Any]:
-    """The backend and workers a grid that names none runs on."""
+    """The backend, workers and memory bound a grid that names none runs on (keyword arguments of :func:`run_cells`)."""
     return dict(_SETTINGS)
 
 
@@ -130,11 +130,20 @@ class GridReport:
         return line + "".join(f"\n  failed {f['label']} after {f['attempts']} attempts: {f['error']}" for f in self.failed)
 
 
-def call_task(task: str, config: Mapping, threads: int | None = None) -> dict:
+def call_task(task: str, config: Mapping, threads: int | None = None, memory_mb: int | None = None) -> dict:
     """Run ``task`` on ``config`` (in a worker): ``{"result": ..., "seconds": ..., "pid": ...}``.
 
     ``threads``: torch's intra-op threads for the task (set where the task's module imported torch; a task
-    that needs no torch does not pay for importing it)."""
+    that needs no torch does not pay for importing it). ``memory_mb``: the worker's bound on private memory
+    (``RLIMIT_DATA``: heap and anonymous mappings, where tensors and SUMO's network live; shared libraries and
+    Ray's shared object store are not counted), set before the task runs; an allocation beyond it fails in the
+    task (``MemoryError``, or the worker dies), which the runner reports with the cell."""
+    if memory_mb is not None:
+        import resource
+
+        _, hard = resource.getrlimit(resource.RLIMIT_DATA)
+        limit = int(memory_mb) * 2**20
+        resource.setrlimit(resource.RLIMIT_DATA, (limit if hard == resource.RLIM_INFINITY else min(limit, hard), hard))
     if threads is not None:
         os.environ["OMP_NUM_THREADS"] = str(int(threads))  # read by torch when it is first imported
     module, _, name = task.partition(":")
@@ -179,6 +188,26 @@ def _static_machine() -> dict:
             "sumo": installed("eclipse-sumo")}
 
 
+def default_memory_mb(workers: int) -> int | None:
+    """The memory bound of a worker when none is given: nine tenths of this machine's memory shared by the workers
+    (None where the machine's memory cannot be read). A runaway cell then fails alone, not the machine.
+
+    Examples:
+        >>> default_memory_mb(2) is None or default_memory_mb(1) >= default_memory_mb(2)
+        True
+    """
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return None
+    return max(1, int(0.9 * total / 2**20 / max(1, workers)))
+
+
+def _bound(memory_mb: int | None, workers: int) -> int | None:
+    """The worker's memory bound of ``run_cells``' ``memory_mb`` (None: the default, 0: none)."""
+    return default_memory_mb(workers) if memory_mb is None else (memory_mb or None)
+
+
 def _check(backend: str, workers: int | None, retries: int) -> int:
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
@@ -206,6 +235,7 @@ def run_cells(
     lease_s: float = DEFAULT_LEASE_S,
     address: str | None = None,
     cells_per_worker: int | None = None,
+    memory_mb: int | None = None,
     progress: bool = True,
 ) -> GridReport:
     """Make every record of ``cells`` the store lacks, on ``backend`` (module docstring).
@@ -220,6 +250,10 @@ def run_cells(
         lease_s: How long a claim holds without renewal (s).
         address: ``ray``: the cluster's address (default: ``RAY_ADDRESS``, or a local instance).
         cells_per_worker: ``local`` and ``ray``: cells a worker process runs before it is replaced (None: no bound).
+        memory_mb: ``local`` and ``ray``: each worker's bound on private memory, MiB (:func:`call_task`; None:
+            :func:`default_memory_mb`, 0: no bound). ``ray`` also asks the scheduler for a bound given here
+            (``memory=``: a cluster places the task where that much is free), not for the default.
+            ``inline`` runs in this process and bounds nothing.
         progress: Show the progress bar.
 
     Returns:
@@ -232,6 +266,8 @@ def run_cells(
     if cells_per_worker is not None and (isinstance(cells_per_worker, bool) or not isinstance(cells_per_worker, int)
                                          or cells_per_worker < 1):  # fmt: skip
         raise ValueError(f"cells_per_worker must be a positive integer or None, got {cells_per_worker!r}")
+    if memory_mb is not None and (isinstance(memory_mb, bool) or not isinstance(memory_mb, int) or memory_mb < 0):
+        raise ValueError(f"memory_mb must be a whole number of MiB >= 0 (0: no bound) or None, got {memory_mb!r}")
     book = ClaimBook(store, lease_s)
     report = GridReport()
     unique = list({(c.kind, _key(c)): c for c in cells}.values())
@@ -243,7 +279,7 @@ def run_cells(
             todo.append(cell)
     if not todo:
         return report
-    runner = {"inline": _Inline, "local": _Local, "ray": _Ray}[backend](workers, threads, address, cells_per_worker)
+    runner = {"inline": _Inline, "local": _Local, "ray": _Ray}[backend](workers, threads, address, cells_per_worker, memory_mb)
     try:
         _drive(store, book, runner, todo, workers, retries, report, progress, backend)
     finally:
@@ -330,7 +366,7 @@ def _die_with_driver(driver_pid: int) -> None:
 class _Inline:
     """In this process, one cell at a time (the result is ready when submitted)."""
 
-    def __init__(self, workers, threads, address, cells_per_worker) -> None:
+    def __init__(self, workers, threads, address, cells_per_worker, memory_mb) -> None:
         self._done: dict[int, dict] = {}
         self._next = 0
 
@@ -349,8 +385,9 @@ class _Inline:
 class _Local:
     """A ``spawn`` pool of worker processes, each replaced after ``cells_per_worker`` cells; rebuilt if a worker dies."""
 
-    def __init__(self, workers, threads, address, cells_per_worker) -> None:
+    def __init__(self, workers, threads, address, cells_per_worker, memory_mb) -> None:
         self.workers, self.threads, self.cells_per_worker = workers, threads, cells_per_worker
+        self.memory_mb = _bound(memory_mb, workers)
         self.pool = self._pool()
 
     def _pool(self):
@@ -362,7 +399,7 @@ class _Local:
                                    initializer=_die_with_driver, initargs=(os.getpid(),))  # fmt: skip
 
     def submit(self, cell: Cell):
-        return self.pool.submit(call_task, cell.task, dict(cell.config), self.threads)
+        return self.pool.submit(call_task, cell.task, dict(cell.config), self.threads, self.memory_mb)
 
     def wait(self, handles, timeout):
         from concurrent.futures import FIRST_COMPLETED
@@ -391,7 +428,7 @@ class _Local:
 class _Ray:
     """One Ray task per cell (``max_calls``: ``cells_per_worker``, 0 for no bound)."""
 
-    def __init__(self, workers, threads, address, cells_per_worker) -> None:
+    def __init__(self, workers, threads, address, cells_per_worker, memory_mb) -> None:
         try:
             import ray
         except ImportError as err:
@@ -403,11 +440,12 @@ class _Ray:
             kwargs = {"address": address} if address else {"num_cpus": workers}
             ray.init(include_dashboard=False, log_to_driver=False, **kwargs)
         env = {} if threads is None else {"env_vars": {"OMP_NUM_THREADS": str(threads)}}
-        self.remote = ray.remote(num_cpus=1, max_calls=cells_per_worker or 0, runtime_env=env or None)(call_task)
-        self.threads = threads
+        memory = {"memory": memory_mb * 2**20} if memory_mb else {}
+        self.remote = ray.remote(num_cpus=1, max_calls=cells_per_worker or 0, runtime_env=env or None, **memory)(call_task)
+        self.threads, self.memory_mb = threads, _bound(memory_mb, workers)
 
     def submit(self, cell: Cell):
-        return self.remote.remote(cell.task, dict(cell.config), self.threads)
+        return self.remote.remote(cell.task, dict(cell.config), self.threads, self.memory_mb)
 
     def wait(self, handles, timeout):
         done, _ = self.ray.wait(handles, num_returns=1, timeout=timeout)

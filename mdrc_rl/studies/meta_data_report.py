@@ -40,7 +40,7 @@ from mdrc_rl.studies.meta_models import city_recording, meta_model, meta_model_o
 from mdrc_rl.studies.meta_report import fidelity_cell
 from mdrc_rl.studies.prose import phrase, prose
 from mdrc_rl.studies.recovery_report import run_fidelity
-from mdrc_rl.studies.render_only import require_records
+from mdrc_rl.studies.render_only import run_then_render
 
 
 def wide_buffers(cfg, sources, progress: bool, collect_missing: bool = True) -> list[tuple[dict, Path]]:
@@ -218,15 +218,6 @@ def _episode_text(episode) -> str:
     return phrase("meta_data_report", "episode", episode=", ".join(parts), seed=episode["seed"])
 
 
-def report(store: ResultStore, cfg, command: str) -> str:
-    """Run what is missing (unless ``render_only``), then render."""
-    model_store = ResultStore(cfg.model_store)
-    runs = run(cfg, store, model_store, compute=not cfg.render_only)
-    if cfg.render_only:
-        require_records(command, store, model_store)
-    return render(cfg, runs, command)
-
-
 @dataclass
 class MetaDataReportCommand(ReportCommand):
     """``mdrc meta-data-report``: light vs wide source data, shared vs per-city scaling, on held-out networks."""
@@ -261,4 +252,4 @@ class MetaDataReportCommand(ReportCommand):
     """Write the report from the store alone: run, train and collect nothing; refused when none of its records is there."""
 
 
-COMMAND = Report("meta-data-report", MetaDataReportCommand, with_store(report))
+COMMAND = Report("meta-data-report", MetaDataReportCommand, with_store(run_then_render(run, render)))

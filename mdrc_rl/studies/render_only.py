@@ -14,6 +14,7 @@ Examples:
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 
 from mdrc_rl.runs.store import ResultStore
 
@@ -46,3 +47,18 @@ def require_records(command: str, *stores: ResultStore, ignore: tuple[str, ...] 
             f"({'; '.join(lacking)}), so nothing was written; compute them with `{compute_command(command)}` "
             "or give store= a store that holds them"
         )
+
+
+def run_then_render(run: Callable, render: Callable[..., str]) -> Callable[[ResultStore, object, str], str]:
+    """A report over a result store and ``cfg.model_store``: ``run(cfg, store, model_store, compute=)`` (computing
+    nothing when ``cfg.render_only``, and then refused by :func:`require_records` if its records are absent), then
+    ``render(cfg, runs, command)``."""
+
+    def report(store: ResultStore, cfg, command: str) -> str:
+        model_store = ResultStore(cfg.model_store)
+        runs = run(cfg, store, model_store, compute=not cfg.render_only)
+        if cfg.render_only:
+            require_records(command, store, model_store)
+        return render(cfg, runs, command)
+
+    return report
