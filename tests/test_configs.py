@@ -30,6 +30,7 @@ def test_every_command_has_a_config_that_composes():
         "scenarios", "simulate", "compare", "baselines", "train_controller", "controllers_report",
         "defense_demo", "train_recovery", "attacks_report", "recovery_report", "any_city_report",
         "collect", "corpus", "meta_train", "finetune", "meta_report", "meta_data_report", "blind_report", "demo", "defenses_report",
+        "rq_index",
     }  # fmt: skip
     for name in command_names():
         cfg = load_config(name)
@@ -45,7 +46,8 @@ def test_an_experiment_sets_every_value_it_names():
                    "recovery": "recovery_report", "any_city": "any_city_report",
                    "meta": "meta_report", "meta_data": "meta_data_report",
                    "blind": "blind_report", "adaptive": "blind_report", "hardening": "blind_report",
-                   "reach": "blind_report", "conservation": "blind_report", "evasion": "blind_report", "defenses": "defenses_report"}[path.stem]  # fmt: skip
+                   "reach": "blind_report", "conservation": "blind_report", "evasion": "blind_report", "defenses": "defenses_report",
+                   "rq_index": "rq_index"}[path.stem]  # fmt: skip
         cfg = OmegaConf.to_container(load_config(command, [f"experiment={path.stem}"]), resolve=True)
         expected = OmegaConf.to_container(OmegaConf.create(yaml.safe_load(path.read_text())), resolve=True)  # ${sumo_rl:...}
         for key, value in expected.items():
@@ -64,7 +66,7 @@ def test_sumo_rl_files_resolve_to_the_installed_package():
 def test_configs_ship_inside_the_package_not_the_repo_root():
     assert not (REPO / "configs").exists(), "configs live in mdrc_rl/configs (package data), not the repo root"
     experiments = sorted(p.name for p in (PACKAGE / "configs" / "experiment").glob("*.yaml"))
-    assert experiments == ["adaptive.yaml", "any_city.yaml", "attacks.yaml", "baselines.yaml", "blind.yaml", "conservation.yaml", "controllers.yaml", "defenses.yaml", "evasion.yaml", "hardening.yaml", "meta.yaml", "meta_data.yaml", "reach.yaml", "recovery.yaml"]
+    assert experiments == ["adaptive.yaml", "any_city.yaml", "attacks.yaml", "baselines.yaml", "blind.yaml", "conservation.yaml", "controllers.yaml", "defenses.yaml", "evasion.yaml", "hardening.yaml", "meta.yaml", "meta_data.yaml", "reach.yaml", "recovery.yaml", "rq_index.yaml"]
     # Every non-Python file under mdrc_rl/configs is declared package data, so a wheel has it.
     patterns = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]["mdrc_rl"]
     for path in (PACKAGE / "configs").rglob("*"):

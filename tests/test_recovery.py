@@ -404,6 +404,43 @@ def test_fidelity_measures_the_error_along_the_phase_in_force():
     assert "observed_phase_bias" not in plain.summary()  # no phase bits, no phase-aligned error
 
 
+def test_models_train_as_one_grid_and_a_worker_process_trains_the_weights_this_process_does(tmp_path, monkeypatch):
+    """``train_models`` through the runner: two independent models at once on the local backend, each written by
+    the driver as an artefact with its worker's machine; their weights equal those trained inline."""
+    import json
+
+    from mdrc_rl.diffusion.checkpoint import read_recovery
+    from mdrc_rl.runs.runner import grid_settings
+    from mdrc_rl.runs.store import ResultStore
+    from mdrc_rl.studies import meta_models
+
+    data = mock_trajectories(tmp_path / "traj.pt", steps=12)
+    monkeypatch.setattr(meta_models, "city_recording", lambda store, city, seed, progress=True, collect=True: ({"city": city}, data))
+    settings = {"epochs": 1, "buffer_per_intersection": 12, **SMALL}
+
+    def jobs(store):
+        return [meta_models.target_job(store, city, 100, settings, progress=False) for city in ("hangzhou_1", "jinan_1")]
+
+    inline_store, local_store = ResultStore(tmp_path / "inline"), ResultStore(tmp_path / "local")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # what `mdrc` sets in its process, and the runner in each worker
+    try:
+        inline = meta_models.train_models(inline_store, jobs(inline_store), progress=False)
+    finally:
+        torch.set_num_threads(threads)
+    with grid_settings("local", 2):
+        local = meta_models.train_models(local_store, jobs(local_store), progress=False)
+        assert meta_models.train_models(local_store, jobs(local_store), train=False) == local  # stored: nothing runs
+    for a, b in zip(inline, local, strict=True):
+        sa, sb = read_recovery(a)["state_dict"], read_recovery(b)["state_dict"]
+        assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+        record = json.loads(b.with_suffix(".json").read_text())
+        assert record["machine"]["torch_threads"] == 1 and record["result"]["train_seconds"] > 0
+    assert local[0].name.startswith("target__hangzhou_1--") and local[1].name.startswith("target__jinan_1--")
+    with pytest.raises(ValueError, match="is not in the model store"):
+        meta_models.train_models(ResultStore(tmp_path / "empty"), jobs(ResultStore(tmp_path / "empty")), train=False)
+
+
 def test_a_target_model_is_named_after_its_city_and_keyed_without_the_name(tmp_path, monkeypatch):
     from mdrc_rl.diffusion.checkpoint import read_recovery
     from mdrc_rl.runs.store import ResultStore

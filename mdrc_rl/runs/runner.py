@@ -55,6 +55,7 @@ from typing import Any
 
 from tqdm.auto import tqdm
 
+from mdrc_rl.io import replace_atomic
 from mdrc_rl.runs.claims import DEFAULT_LEASE_S, ClaimBook
 from mdrc_rl.runs.store import BASE_CODE_VERSION, ResultStore, config_key
 
@@ -102,7 +103,14 @@ class Cell:
         config: The fully resolved config: the record's key, and what the task is called with.
         label: The record's label (for people and file names).
         code_version: The code version of the kind (``runs.grid.CODE_VERSION`` for episodes).
-        task: ``"module:function"``: ``function(config)`` returns the result (JSON-able).
+        task: ``"module:function"``: ``function(config)`` returns the result (JSON-able); with ``inputs``,
+            ``function(config, inputs)``.
+        inputs: What the task reads beyond its config that is no part of the record's key (where a model's
+            training data lies: the key names the data by its content). Paths in it must exist where the task
+            runs (this machine, or a cluster's shared disk).
+        artefact: The record is a store artefact (a trained model): the task returns ``{"artefact": bytes,
+            "summary": {...}}``, and the driver writes the bytes as the artefact's file and the summary as its
+            record (:meth:`~mdrc_rl.runs.store.ResultStore.put_artefact`); a cell is stored when its artefact is.
     """
 
     kind: str
@@ -110,6 +118,8 @@ class Cell:
     label: str = ""
     code_version: int = BASE_CODE_VERSION
     task: str = "mdrc_rl.runs.grid:run_config"
+    inputs: Mapping | None = None
+    artefact: bool = False
 
 
 @dataclasses.dataclass
@@ -130,7 +140,8 @@ class GridReport:
         return line + "".join(f"\n  failed {f['label']} after {f['attempts']} attempts: {f['error']}" for f in self.failed)
 
 
-def call_task(task: str, config: Mapping, threads: int | None = None, memory_mb: int | None = None) -> dict:
+def call_task(task: str, config: Mapping, threads: int | None = None, memory_mb: int | None = None,
+              inputs: Mapping | None = None) -> dict:  # fmt: skip
     """Run ``task`` on ``config`` (in a worker): ``{"result": ..., "seconds": ..., "pid": ...}``.
 
     ``threads``: torch's intra-op threads for the task (set where the task's module imported torch; a task
@@ -151,7 +162,7 @@ def call_task(task: str, config: Mapping, threads: int | None = None, memory_mb:
     if threads is not None and "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(int(threads))
     started = time.perf_counter()
-    result = function(config)
+    result = function(config) if inputs is None else function(config, inputs)
     return {"result": result, "seconds": time.perf_counter() - started, "pid": os.getpid(), "machine": machine_info()}
 
 
@@ -273,7 +284,7 @@ def run_cells(
     unique = list({(c.kind, _key(c)): c for c in cells}.values())
     todo = []
     for cell in unique:
-        if store.get(cell.kind, cell.config, cell.code_version) is not None:
+        if _stored(store, cell):
             report.skipped += 1
         else:
             todo.append(cell)
@@ -291,6 +302,23 @@ def _key(cell: Cell) -> str:
     return config_key(cell.config)
 
 
+def _stored(store: ResultStore, cell: Cell) -> bool:
+    if cell.artefact:
+        return store.artefact(cell.kind, cell.config, cell.code_version) is not None
+    return store.get(cell.kind, cell.config, cell.code_version) is not None
+
+
+def _write(store: ResultStore, cell: Cell, outcome: dict) -> None:
+    """A finished cell's record (and artefact), written atomically by the driver with the worker's machine."""
+    if cell.artefact:
+        data = outcome["result"]["artefact"]
+        store.put_artefact(cell.kind, cell.config, lambda path: replace_atomic(path, lambda handle: handle.write(data)),
+                           cell.label, outcome["result"].get("summary"), code_version=cell.code_version,
+                           machine=outcome["machine"])  # fmt: skip
+    else:
+        store.put(cell.kind, cell.config, outcome["result"], cell.label, cell.code_version, machine=outcome["machine"])
+
+
 def _drive(store, book, runner, todo, workers, retries, report, progress, backend) -> None:
     waiting = list(todo)  # not yet submitted (or held by another driver)
     attempts: dict[int, int] = {}
@@ -303,7 +331,7 @@ def _drive(store, book, runner, todo, workers, retries, report, progress, backen
             for cell in list(waiting):
                 if len(running) >= workers:
                     break
-                if store.get(cell.kind, cell.config, cell.code_version) is not None:  # another driver stored it
+                if _stored(store, cell):  # another driver stored it
                     waiting.remove(cell)
                     report.elsewhere += 1
                     bar.update(1)
@@ -324,7 +352,7 @@ def _drive(store, book, runner, todo, workers, retries, report, progress, backen
                 cell = running.pop(handle)
                 ident = id(cell)
                 if outcome.get("error") is None:
-                    store.put(cell.kind, cell.config, outcome["result"], cell.label, cell.code_version, machine=outcome["machine"])
+                    _write(store, cell, outcome)
                     report.ran += 1
                     report.seconds[cell.label or _key(cell)[:16]] = outcome["seconds"]
                     book.release(cell.kind, cell.config)
@@ -372,7 +400,7 @@ class _Inline:
 
     def submit(self, cell: Cell):
         self._next += 1
-        self._done[self._next] = call_task(cell.task, cell.config, None)  # an error propagates: the traceback is wanted here
+        self._done[self._next] = call_task(cell.task, cell.config, None, None, cell.inputs)  # an error propagates: its traceback is wanted
         return self._next
 
     def wait(self, handles, timeout):
@@ -399,7 +427,7 @@ class _Local:
                                    initializer=_die_with_driver, initargs=(os.getpid(),))  # fmt: skip
 
     def submit(self, cell: Cell):
-        return self.pool.submit(call_task, cell.task, dict(cell.config), self.threads, self.memory_mb)
+        return self.pool.submit(call_task, cell.task, dict(cell.config), self.threads, self.memory_mb, cell.inputs)
 
     def wait(self, handles, timeout):
         from concurrent.futures import FIRST_COMPLETED
@@ -445,7 +473,7 @@ class _Ray:
         self.threads, self.memory_mb = threads, _bound(memory_mb, workers)
 
     def submit(self, cell: Cell):
-        return self.remote.remote(cell.task, dict(cell.config), self.threads, self.memory_mb)
+        return self.remote.remote(cell.task, dict(cell.config), self.threads, self.memory_mb, cell.inputs)
 
     def wait(self, handles, timeout):
         done, _ = self.ray.wait(handles, num_returns=1, timeout=timeout)

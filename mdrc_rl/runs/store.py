@@ -418,8 +418,8 @@ class ResultStore:
         return path
 
     def put_artefact(self, kind: str, config: Mapping, write: Callable[[Path], Path], label: str = "", summary=None,
-                     folder: bool = False, code_version: int = BASE_CODE_VERSION) -> Path:  # fmt: skip
-        """Write an artefact with ``write(path)``, then its record; return its path.
+                     folder: bool = False, code_version: int = BASE_CODE_VERSION, **extra) -> Path:  # fmt: skip
+        """Write an artefact with ``write(path)``, then its record (with ``extra`` fields, as :meth:`put`); return its path.
 
         A file (``<label>--<key>.pt``): ``write`` writes it atomically. A folder
         (``folder=True``, ``<label>--<key>/``): ``write`` fills a fresh temporary folder,
@@ -443,7 +443,7 @@ class ResultStore:
             write(path)
         if old is not None and old != path:
             _remove(old)
-        self.put(kind, config, summary or {}, label, code_version, artefact_sha256=artefact_sha256(path))
+        self.put(kind, config, summary or {}, label, code_version, artefact_sha256=artefact_sha256(path), **extra)
         return path
 
 

@@ -19,6 +19,7 @@ measured side by side by ``benchmarks/bench_defenses.py`` and its table is inclu
 
 from __future__ import annotations
 
+import contextlib
 import json
 import platform
 import statistics
@@ -54,25 +55,24 @@ def city_models(cfg, city: str, model_store: ResultStore, train: bool = True) ->
     of ``target_variants`` / ``meta_variants``: the same training with those settings changed
     (the diffusion-step and meta-step sweeps).
     """
-    from mdrc_rl.studies.meta_models import meta_model, target_model
+    from mdrc_rl.studies.meta_models import meta_job, target_job, train_models
 
     progress = bool(cfg.progress)
-    jobs = {name: lambda s=dict(changes): target_model(model_store, city, int(cfg.data_seed),
-                                                      {"epochs": int(cfg.target_epochs), **s}, progress, train)
+    jobs = {name: lambda s=dict(changes): target_job(model_store, city, int(cfg.data_seed), {"epochs": int(cfg.target_epochs), **s},
+                                                    progress, train)
             for name, changes in {"target": {}, **cfg.target_variants}.items()}  # fmt: skip
     sources = list(cfg.meta_sources.get(city, []))
     if sources:
-        jobs |= {name: lambda s=dict(changes): meta_model(model_store, "reptile", sources, int(cfg.source_seed),
-                                                          {"meta_epochs": int(cfg.meta_epochs), **s}, progress, train)
+        jobs |= {name: lambda s=dict(changes): meta_job(model_store, "reptile", sources, int(cfg.source_seed),
+                                                        {"meta_epochs": int(cfg.meta_epochs), **s}, progress, train)
                  for name, changes in {"meta": {}, **cfg.meta_variants}.items()}  # fmt: skip
+    if train:  # every missing model as one grid on the runner
+        made = {name: job() for name, job in jobs.items()}
+        return {str(name): str(p) for name, p in zip(made, train_models(model_store, list(made.values()), True, progress), strict=True)}
     out = {}
-    for name, fit in jobs.items():
-        try:
-            out[str(name)] = str(fit())
-        except ValueError:
-            if train:
-                raise
-            # rendering only: a model not trained yet leaves its defenses out (the report says which)
+    for name, job in jobs.items():  # rendering only: a model not trained yet leaves its defenses out (the report says which)
+        with contextlib.suppress(ValueError):
+            out[str(name)] = str(train_models(model_store, [job()], False)[0])
     return out
 
 

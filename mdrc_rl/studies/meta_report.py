@@ -37,7 +37,7 @@ from mdrc_rl.scenarios.load import scenario_label
 from mdrc_rl.studies.any_city_report import controller_from_spec, controller_title
 from mdrc_rl.studies.attacks_report import describe
 from mdrc_rl.studies.figures import figures_dir, save_figure
-from mdrc_rl.studies.meta_models import few_shot_model, meta_model, target_model
+from mdrc_rl.studies.meta_models import few_shot_job, meta_job, target_job, train_models
 from mdrc_rl.studies.prose import phrase, prose
 from mdrc_rl.studies.recovery_report import blind_spec, run_fidelity
 from mdrc_rl.studies.render_only import require_records
@@ -47,16 +47,19 @@ def models(cfg, held: dict, model_store: ResultStore, progress: bool, train: boo
     """Label -> checkpoint of every model of one held-out city (trained when missing)."""
     target, sources = held["target"], list(held["sources"])
     meta_kwargs = {"meta_epochs": int(cfg.meta_epochs)}
+    first = {method: meta_job(model_store, method, sources, int(cfg.source_seed), meta_kwargs, progress, train)
+             for method in ("reptile", "pooled")}  # fmt: skip
+    first["target"] = target_job(model_store, target, int(cfg.data_seed), {"epochs": int(cfg.target_epochs)}, progress, train)
+    # the independent trainings as one grid, then the few-shot ones that start from them as another
     out = {"single-source": str(cfg.single_source)}
-    for method in ("reptile", "pooled"):
-        out[method] = str(meta_model(model_store, method, sources, int(cfg.source_seed), meta_kwargs, progress, train))
-    out["target"] = str(target_model(model_store, target, int(cfg.data_seed), {"epochs": int(cfg.target_epochs)}, progress, train))
+    out |= {label: str(p) for label, p in zip(first, train_models(model_store, list(first.values()), train, progress), strict=True)}
+    shots = {}
     for k in cfg.shots:
         shot = {"samples": int(k), "steps": int(cfg.fewshot_steps), "eval_seeds": list(cfg.seeds)}
         for base in ("reptile", "pooled", "scratch"):
             source = "scratch" if base == "scratch" else out[base]
-            out[f"few-shot {k} from {base}"] = str(few_shot_model(model_store, source, target, int(cfg.data_seed), shot,
-                                                                  progress, train))  # fmt: skip
+            shots[f"few-shot {k} from {base}"] = few_shot_job(model_store, source, target, int(cfg.data_seed), shot, progress, train)
+    out |= {label: str(p) for label, p in zip(shots, train_models(model_store, list(shots.values()), train, progress), strict=True)}
     return out
 
 
