@@ -43,6 +43,7 @@ Examples:
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import dataclasses
 import functools
 import importlib
@@ -64,7 +65,11 @@ RAY_MISSING = "backend='ray' needs Ray, the optional extra: pip install 'mdrc_rl
 #: How long the driver waits for a result before it renews its claims and looks at cells held elsewhere (s).
 POLL_S = 2.0
 #: What :func:`~mdrc_rl.runs.grid.run_grid` runs on when its caller names no backend (:func:`grid_settings`).
-_SETTINGS: dict[str, Any] = {"backend": "inline", "workers": None, "memory_mb": None}
+#: A context variable, so a block's settings hold for the code it calls (threads and asyncio tasks started elsewhere
+#: keep their own).
+_SETTINGS: contextvars.ContextVar[tuple[str, int | None, int | None]] = contextvars.ContextVar(
+    "mdrc_grid_settings", default=("inline", None, None)
+)
 
 
 @contextlib.contextmanager
@@ -80,18 +85,16 @@ def grid_settings(backend: str, workers: int | None = None, memory_mb: int | Non
         'inline'
     """
     _check(backend, workers, 0)
-    old = dict(_SETTINGS)
-    _SETTINGS.update(backend=backend, workers=workers, memory_mb=memory_mb)
+    token = _SETTINGS.set((backend, workers, memory_mb))
     try:
         yield
     finally:
-        _SETTINGS.clear()
-        _SETTINGS.update(old)
+        _SETTINGS.reset(token)
 
 
 def current_settings() -> dict[str, Any]:
     """The backend, workers and memory bound a grid that names none runs on (keyword arguments of :func:`run_cells`)."""
-    return dict(_SETTINGS)
+    return dict(zip(("backend", "workers", "memory_mb"), _SETTINGS.get(), strict=True))
 
 
 @dataclasses.dataclass(frozen=True)
