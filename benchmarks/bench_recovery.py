@@ -11,6 +11,9 @@ failed) for RePaint. For each scenario, alternating within every pass:
 - ``repaint floor``: the 20 bare forward passes RePaint makes;
 - ``DDPM reference``: what the public reference code does per step: k ancestral DDPM steps
   (every step from k, k = the same start step) on 50 repeated copies of every state;
+- ``denoise (onnxruntime)`` / ``repaint (onnxruntime)``: the same two defenses with the model's denoiser exported by
+  ``mdrc export --format onnx`` and run in onnxruntime (one intra-op thread, as torch here); ``/ torch`` is their
+  ratio to the torch rows;
 - ``default (defense=mdrc)``: the deployable defense (blind, trust radius, empty start, conservation,
   stop-bar silence), as ``defense=mdrc`` builds it, on the same noisy states, whose recording counts road flows;
   its ratio to ``denoise`` (the paper's oracle step) is issue 26's cost target (at most 3x).
@@ -29,6 +32,7 @@ import platform
 import resource
 import statistics
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -43,6 +47,7 @@ from mdrc_rl.diffusion import ddpm_step  # noqa: E402
 from mdrc_rl.diffusion.checkpoint import shipped_recovery  # noqa: E402
 from mdrc_rl.envs import DEFAULT_FEATURES  # noqa: E402
 from mdrc_rl.io import write_json_atomic, write_text_atomic  # noqa: E402
+from mdrc_rl.serving.onnx_export import export_onnx, load_onnx_recovery  # noqa: E402
 from mdrc_rl.transforms import GaussianNoiseAttack, MDRCDefense, SensorFailureAttack, load_recovery  # noqa: E402
 from mdrc_rl.transforms.defense_factory import make_defense, recovery_of  # noqa: E402
 
@@ -89,6 +94,11 @@ def bench(scenario: str, decisions: int, repeats: int, steps: int, model_path: P
     denoise = MDRCDefense(model, mode="denoise", noise_std=3.5, steps=steps)
     repaint = MDRCDefense(model, mode="inpaint", repaint_steps=10, resamples=2)
     default = recovery_of(make_defense({**option_from_spec("defense", "mdrc"), "model": str(model_path), "steps": steps}, DEFAULT_FEATURES))
+    with tempfile.TemporaryDirectory() as folder:
+        export_onnx(model_path, Path(folder) / "model")
+        onnx_model = load_onnx_recovery(Path(folder) / "model")  # the sessions hold the graphs: the files may go
+    onnx_denoise = MDRCDefense(onnx_model, mode="denoise", noise_std=3.5, steps=steps)
+    onnx_repaint = MDRCDefense(onnx_model, mode="inpaint", repaint_steps=10, resamples=2)
     methods = {
         "denoise": (lambda td: denoise._call(td), noisy),
         f"denoise floor ({steps} forwards)": (lambda td: floor(model, td, steps), noisy),
@@ -96,6 +106,8 @@ def bench(scenario: str, decisions: int, repeats: int, steps: int, model_path: P
         "repaint floor (20 forwards)": (lambda td: floor(model, td, 20), masked),
         f"DDPM reference ({k} steps x 50 copies)": (lambda td: ddpm_reference(model, td, k), noisy[:2]),
         "default (defense=mdrc)": (lambda td: default._call(td), noisy),
+        "denoise (onnxruntime)": (lambda td: onnx_denoise._call(td), noisy),
+        "repaint (onnxruntime)": (lambda td: onnx_repaint._call(td), masked),
     }
     times = {name: [] for name in methods}
     for fn, data in methods.values():  # warm-up
@@ -115,6 +127,8 @@ def bench(scenario: str, decisions: int, repeats: int, steps: int, model_path: P
     rows[0]["over_floor"] = by["denoise"] / by[f"denoise floor ({steps} forwards)"]
     rows[2]["over_floor"] = by["repaint"] / by["repaint floor (20 forwards)"]
     rows[5]["over_denoise"] = by["default (defense=mdrc)"] / by["denoise"]
+    rows[6]["over_torch"] = by["denoise (onnxruntime)"] / by["denoise"]
+    rows[7]["over_torch"] = by["repaint (onnxruntime)"] / by["repaint"]
     return rows
 
 
@@ -129,13 +143,13 @@ def markdown(rows, command, threads, peak_mib) -> str:
         "default defense (`defense=mdrc`) <= 3x the paper's oracle step (`denoise`, issue 26).",
         f"Peak resident memory of the whole benchmark process (SUMO recording included): {peak_mib:.0f} MiB.",
         "",
-        "| scenario | N | method | ms / step | speed-up vs DDPM reference | over floor | / denoise |",
-        "|---|---|---|---|---|---|---|",
+        "| scenario | N | method | ms / step | speed-up vs DDPM reference | over floor | / denoise | / torch |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        over = f"{r['over_floor']:.2f}" if "over_floor" in r else ""
-        ratio = f"{r['over_denoise']:.2f}" if "over_denoise" in r else ""
-        lines.append(f"| {r['scenario']} | {r['intersections']} | {r['method']} | {r['ms']:.2f} | {r['speedup_vs_ddpm_reference']:.1f} | {over} | {ratio} |")
+        over, ratio, torch_ratio = (f"{r[k]:.2f}" if k in r else "" for k in ("over_floor", "over_denoise", "over_torch"))
+        lines.append(f"| {r['scenario']} | {r['intersections']} | {r['method']} | {r['ms']:.2f} | {r['speedup_vs_ddpm_reference']:.1f} "
+                     f"| {over} | {ratio} | {torch_ratio} |")  # fmt: skip
     return "\n".join(lines) + "\n"
 
 

@@ -155,6 +155,18 @@ def _finetune(cfg, command_line: str) -> dict:
     return finetune(cfg)
 
 
+def _export(cfg, command_line: str) -> dict:
+    from pathlib import Path
+
+    from mdrc_rl.serving.onnx_export import FORMAT_NAMES, export_onnx
+
+    if cfg.format not in FORMAT_NAMES:
+        raise ValueError(f"format must be one of {list(FORMAT_NAMES)}, got {cfg.format!r}")
+    out = cfg.out if cfg.out is not None else Path("runs/export") / Path(str(cfg.model)).stem.split("--")[0]
+    meta = export_onnx(cfg.model, out)
+    return {k: meta[k] for k in ("folder", "model", "checkpoint_sha256", "opset", "max_abs_difference", "tolerance")}
+
+
 def _train_recovery(cfg, command_line: str) -> dict:
     from mdrc_rl.trainers.recovery_run import train_recovery
 
@@ -289,6 +301,7 @@ LIBRARY_COMMANDS: dict[str, Command] = {
         Command("train-recovery", command_configs.TrainRecoveryCommand, _train_recovery),
         Command("meta-train", command_configs.MetaTrainCommand, _meta_train),
         Command("finetune", command_configs.FinetuneCommand, _finetune),
+        Command("export", command_configs.ExportCommand, _export),
     )
 }
 

@@ -119,3 +119,12 @@ WINDOW_STATES = "states"
 WINDOW_PHASES = "phases"
 #: Which of the 12 channels exist at the window's intersection, bool (12,).
 WINDOW_VALID = "valid"
+
+# Real controller logs (:mod:`mdrc_rl.data`): one intersection, one row per time bin, batch (T,),
+# the "agents" group (T, 1) as in a rollout of a one-intersection env.
+#: The start of each bin, seconds since the log's first event, float64 (T,).
+BIN_START = "bin_start"
+#: Each NEMA phase's (1-8) state at the bin's start, int64 (N, 8): 0 red, 1 green, 2 yellow,
+#: 3 red clearance, -1 unknown (``mdrc_rl.data.binning.PhaseState``). A dual-ring controller
+#: times two phases at once, so this is not the one-hot :data:`PHASE`.
+SIGNAL_STATE = (AGENTS, "signal_state")

@@ -25,6 +25,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "mdrc_rl"
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("keys", "layout", "limits", "io", "phases", "checkpoint_checks"),
     ("configs",),
+    ("data",),
     ("scenarios",),
     ("envs", "testing"),
     ("diffusion",),
@@ -33,6 +34,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("runs",),
     ("collectors",),
     ("trainers",),
+    ("serving",),
     ("studies",),
     ("__init__", "cli"),
 )

@@ -49,6 +49,7 @@ OLD_FLAGS = {
     "collect": ["--scenarios", "--corpus", "--controller", "--epsilon", "--seeds", "--attack", "--workers", "--backend", "--root",
                 "--quiet"],
     "corpus": ["--out", "--networks", "--seed", "--duration", "--quiet"],
+    "export": ["--model", "--format", "--out"],
     "rq-index": ["--seeds", "--store", "--report", "--figures-dir", "--render-only", "--backend", "--workers", "--memory-mb",
                  "--quiet"],
 }  # fmt: skip

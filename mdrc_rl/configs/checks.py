@@ -32,7 +32,7 @@ from mdrc_rl.limits import (
 _OUTPUT_FILES = ("out", "report")
 _OUTPUT_DIRS = ("store", "figures_dir", "out_dir")
 #: Commands whose ``out`` is a folder, not a file.
-_OUT_IS_DIR = ("corpus",)
+_OUT_IS_DIR = ("corpus", "export")
 #: What ``mdrc corpus --probe`` may run on a city nobody trained on.
 PROBE_CONTROLLERS = ("none", "fixed_time", "max_pressure", "advanced_max_pressure")
 

@@ -298,6 +298,18 @@ class FinetuneCommand(_CityData, FewShotConfig):
     """Show progress bars (collecting target data)."""
 
 
+@dataclass
+class ExportCommand:
+    """``mdrc export``: the recovery model for edge runtimes (the denoiser as ONNX graphs, the sampler's settings as JSON)."""
+
+    model: str = "jinan_2"
+    """The model exported: a shipped name (jinan_2, all_networks, ...) or a checkpoint file."""
+    format: str = "onnx"
+    """The export format (onnx: condition.onnx, step.onnx and recovery.json in one folder)."""
+    out: Any = None
+    """The export's folder; None: runs/export/<model name>."""
+
+
 COMMANDS: dict[str, type] = {
     "scenarios": ScenariosCommand,
     "simulate": SimulateCommand,
@@ -308,4 +320,5 @@ COMMANDS: dict[str, type] = {
     "train_recovery": TrainRecoveryCommand,
     "meta_train": MetaTrainCommand,
     "finetune": FinetuneCommand,
+    "export": ExportCommand,
 }
