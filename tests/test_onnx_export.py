@@ -97,3 +97,22 @@ def test_mdrc_export_writes_the_folder_and_refuses_an_unknown_format(tmp_path, c
     assert main(["export", "--model", "jinan_2", f"out={tmp_path / 'j2'}"]) == 0
     printed = json.loads(capsys.readouterr().out)
     assert printed["folder"] == str(tmp_path / "j2") and printed["max_abs_difference"] <= TOLERANCE
+
+
+@pytest.mark.sumo
+def test_a_defense_takes_the_export_as_its_model_and_runs_the_closed_loop_torch_runs(exported):
+    """``defense.model=<export folder>``: the default defense with its denoiser in onnxruntime; a grid2x2 episode
+    under Gaussian noise gives the torch model's ATT (measured equal to the bit here; the noise the backends predict
+    differs by ~1e-6, which a chaotic simulation could amplify on a longer run), and the record is keyed by the
+    export's own content, never the torch checkpoint's."""
+    from mdrc_rl.runs.episode import run_episode
+    from mdrc_rl.runs.grid import defense_identity
+
+    out, _ = exported
+    runs = {model: run_episode("grid2x2", "advanced_max_pressure", 0, attack="gaussian:scale=3.5",
+                               defense=f"mdrc:model={model}", progress=False, episode_seconds=300)
+            for model in ("jinan_2", str(out))}  # fmt: skip
+    assert runs[str(out)]["att"] == runs["jinan_2"]["att"] and runs[str(out)]["denoised_share"] > 0
+    assert defense_identity(f"mdrc:model={out}")["checkpoint_sha256"] != defense_identity("mdrc:model=jinan_2")["checkpoint_sha256"]
+    with pytest.raises(ValueError, match="is an ONNX export already"):
+        export_onnx(out, out.parent / "again")

@@ -180,8 +180,10 @@ def load_recovery(path: str | Path, features: Sequence[str] | None = None) -> Di
     """Load a recovery model; with ``features``, refuse one trained on another layout.
 
     Args:
-        path: A checkpoint file, or the name of a shipped model (``"jinan_2"``,
-            ``"all_networks"``): what ``defense.model`` takes (:func:`recovery_path`).
+        path: A checkpoint file, the name of a shipped model (``"jinan_2"``,
+            ``"all_networks"``): what ``defense.model`` takes (:func:`recovery_path`), or the folder of an
+            ONNX export (``mdrc export --format onnx``): the same model, its denoiser run by onnxruntime
+            (:mod:`mdrc_rl.diffusion.onnx_backend`).
         features: The env's observed features; ``None``: not checked.
 
     Examples:
@@ -193,6 +195,16 @@ def load_recovery(path: str | Path, features: Sequence[str] | None = None) -> Di
             does not match.
     """
     path = recovery_path(str(path)) if isinstance(path, str) else path
+    from mdrc_rl.diffusion.onnx_backend import (  # it imports this module's model class
+        is_export,
+        load_onnx_recovery,
+    )
+
+    if is_export(path):  # an `mdrc export --format onnx` folder: the denoiser in onnxruntime
+        model = load_onnx_recovery(path)
+        if features is not None and list(features) != list(model.features):
+            raise ValueError(f"{path} was trained on features {list(model.features)}, but the env observes {list(features)}")
+        return model
     data = read_recovery(path)
     if features is not None and list(features) != list(data["features"]):
         raise ValueError(

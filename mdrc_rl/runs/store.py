@@ -199,8 +199,10 @@ def folder_sha256(path: str | Path) -> str:
 
 
 def checkpoint_sha256(path: str | Path) -> str:
-    """sha256 of a checkpoint file, for a config (``ValueError`` when it does not exist)."""
+    """sha256 of a checkpoint file (of an ONNX export folder: its files'), for a config (``ValueError`` when it does not exist)."""
     path = Path(path)
+    if path.is_dir() and (path / "recovery.json").is_file():  # an ONNX export: keyed by its files' content
+        return folder_sha256(path.resolve())
     if not path.is_file():
         raise ValueError(f"no checkpoint at {path}")
     return file_sha256(path.resolve())

@@ -13,8 +13,9 @@ the cumulative alphas), the data scaling, the x_0 bound, the noise-level constan
 checkpoint exported, and the largest difference from torch measured at export. The batch dimension is dynamic;
 the files are written into a fresh folder renamed into place, so an export appears whole or not at all.
 
-:func:`load_onnx_recovery` rebuilds a :class:`~mdrc_rl.diffusion.recovery.DiffusionRecovery` whose denoiser runs in
-onnxruntime (:class:`OnnxDenoiser`): the same samplers, RePaint and noise estimate, on either backend.
+The runtime side is :mod:`mdrc_rl.diffusion.onnx_backend` (:func:`load_onnx_recovery`, :class:`OnnxDenoiser`):
+a :class:`~mdrc_rl.diffusion.recovery.DiffusionRecovery` whose denoiser runs in onnxruntime, the same samplers,
+RePaint and noise estimate on either backend; any defense takes an export folder as its ``model``.
 
 Examples:
     >>> import tempfile
@@ -28,7 +29,6 @@ from __future__ import annotations
 
 import contextlib
 import io
-import json
 import logging
 import os
 import shutil
@@ -39,13 +39,21 @@ import torch
 from torch import nn
 
 from mdrc_rl.diffusion.checkpoint import load_recovery, recovery_path
+from mdrc_rl.diffusion.onnx_backend import (
+    FORMAT,
+    FORMAT_VERSION,
+    OnnxDenoiser,
+    is_export,
+    load_onnx_recovery,
+    read_export,
+)
 from mdrc_rl.diffusion.recovery import DiffusionRecovery
 from mdrc_rl.io import write_json_atomic
 
+__all__ = ["FORMAT_NAMES", "TOLERANCE", "OnnxDenoiser", "export_onnx", "load_onnx_recovery", "read_export"]
+
 #: What ``mdrc export --format`` takes.
 FORMAT_NAMES = ("onnx",)
-FORMAT = "mdrc_rl.onnx_recovery"
-FORMAT_VERSION = 1
 #: ONNX opset of the export (attention as plain MatMul/Softmax at 18).
 OPSET = 18
 #: The largest absolute difference allowed between onnxruntime and torch for the noise predicted from the same
@@ -103,6 +111,8 @@ def export_onnx(model: str | Path, out: str | Path, check_batches: tuple[int, ..
     from mdrc_rl.runs.store import checkpoint_sha256
 
     source = recovery_path(str(model)) if isinstance(model, str) else Path(model)
+    if is_export(source):
+        raise ValueError(f"{model} is an ONNX export already; export the checkpoint it was made from")
     recovery = load_recovery(source).eval()
     out = Path(out)
     if out.exists() and not (out / "recovery.json").is_file():
@@ -188,79 +198,3 @@ def _difference(recovery: DiffusionRecovery, folder: Path, batch: int) -> float:
         ref = recovery.denoiser.forward_conditioned(x_t, t, recovery.denoiser.condition(history, phase, valid))
     got = onnx_denoiser.forward_conditioned(x_t, t, onnx_denoiser.condition(history, phase, valid))
     return float((got - ref).abs().max())
-
-
-class OnnxDenoiser(nn.Module):
-    """The denoiser of an export run by onnxruntime, with :class:`~mdrc_rl.diffusion.ConditionalDenoiser`'s interface
-    to the samplers (``condition``, ``forward_conditioned``, the sizes); no gradients.
-
-    Args:
-        folder: An export of :func:`export_onnx`.
-        sizes: The denoiser's sizes (``recovery.json``'s ``denoiser``).
-        threads: onnxruntime's intra-op threads (1: what the torch path runs with in the studies).
-    """
-
-    def __init__(self, folder: str | Path, sizes: dict, threads: int = 1) -> None:
-        super().__init__()
-        try:
-            import onnxruntime
-        except ImportError as err:
-            raise ValueError("the ONNX backend needs onnxruntime: pip install 'mdrc_rl[export]'") from err
-        options = onnxruntime.SessionOptions()
-        options.intra_op_num_threads = int(threads)
-        options.inter_op_num_threads = 1
-        folder = Path(folder)
-        self._condition, self._step = (
-            onnxruntime.InferenceSession(str(folder / name), options, providers=["CPUExecutionProvider"])
-            for name in ("condition.onnx", "step.onnx")
-        )
-        self.n_features, self.history, self.n_phases = int(sizes["n_features"]), int(sizes["history"]), int(sizes["n_phases"])
-        self.sizes = dict(sizes)
-
-    def condition(self, history: torch.Tensor, phase: torch.Tensor, valid: torch.Tensor | None = None) -> dict:
-        if history.shape[1:] != (self.history, 12, self.n_features):
-            raise ValueError(f"expected history (B, {self.history}, 12, {self.n_features}), got {tuple(history.shape)}")
-        if valid is None:
-            valid = torch.ones(history.shape[0], 12)
-        feed = {"history": history, "phase": phase[..., :8], "valid": valid}
-        k, v, phase_embedding, valid_out = self._condition.run(None, {n: x.detach().float().contiguous().numpy() for n, x in feed.items()})
-        return {"k": k, "v": v, "phase": phase_embedding, "valid": valid_out}
-
-    def forward_conditioned(self, x_t: torch.Tensor, t: torch.Tensor, context: dict) -> torch.Tensor:
-        if x_t.shape[1:] != (12, self.n_features):
-            raise ValueError(f"expected x_t (B, 12, {self.n_features}), got {tuple(x_t.shape)}")
-        feed = {"x_t": x_t.detach().float().contiguous().numpy(), "t": t.detach().long().expand(x_t.shape[0]).contiguous().numpy(),
-                "k": context["k"], "v": context["v"], "phase_embedding": context["phase"], "valid": context["valid"]}  # fmt: skip
-        return torch.from_numpy(self._step.run(None, feed)[0])
-
-    def forward(self, x_t, t, history, phase, valid=None):
-        return self.forward_conditioned(x_t, t, self.condition(history, phase, valid))
-
-
-def read_export(folder: str | Path) -> dict:
-    """``recovery.json`` of an export, checked (``ValueError``: not an export, or another format version)."""
-    path = Path(folder) / "recovery.json"
-    try:
-        meta = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as err:
-        raise ValueError(f"{folder} is not an ONNX recovery export: {path} unreadable ({err})") from err
-    if meta.get("format") != FORMAT or meta.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{path}: format {meta.get('format')!r} v{meta.get('format_version')}, expected {FORMAT!r} v{FORMAT_VERSION}")
-    for name in ("condition.onnx", "step.onnx"):
-        if not (Path(folder) / name).is_file():
-            raise ValueError(f"{folder}: {name} is missing; export again with `mdrc export --format onnx`")
-    return meta
-
-
-def load_onnx_recovery(folder: str | Path, threads: int = 1) -> DiffusionRecovery:
-    """The recovery model of an export, its denoiser in onnxruntime (everything else is the torch code's)."""
-    meta = read_export(folder)
-    clip = meta["sample_clip"]
-    model = DiffusionRecovery(OnnxDenoiser(folder, meta["denoiser"], threads), features=meta["features"], schedule=meta["schedule"],
-                              diffusion_steps=meta["diffusion_steps"], feature_mean=torch.tensor(meta["feature_mean"]),
-                              scale=meta["scale"], clean_change_ms=meta["clean_change_ms"],
-                              sample_clip=float("inf") if clip is None else clip)  # fmt: skip
-    expected = torch.tensor(meta["alphas_cumprod"])
-    if not torch.allclose(model.schedule.alphas_cumprod.float(), expected, atol=1e-6):
-        raise ValueError(f"{folder}: the schedule {meta['schedule']!r} (T={meta['diffusion_steps']}) of this code differs from the export's")
-    return model.eval()
