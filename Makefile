@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e ".[test,ray,export]"
+	$(PY) -m pip install --quiet -e ".[test,ray,export,serve]"
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -155,6 +155,34 @@ def _finetune(cfg, command_line: str) -> dict:
     return finetune(cfg)
 
 
+def _serve(cfg, command_line: str) -> str:
+    from mdrc_rl.serving.app import check_binding, serve
+    from mdrc_rl.serving.pipeline import RecoveryPipeline
+    from mdrc_rl.serving.plan import SignalPlan
+
+    check_binding(cfg.host, cfg.token)  # before minutes of loading
+    env = _plain(cfg.env)
+    plan = None if cfg.plan is None else SignalPlan.from_file(cfg.plan)
+    pipeline = RecoveryPipeline(_plain(cfg.scenario), _plain(cfg.controller), _plain(cfg.defense), plan=plan,
+                                max_green=cfg.max_green, **env)  # fmt: skip
+    serve(pipeline, cfg.host, cfg.port, cfg.token, cfg.deadline_ms, cfg.max_body_kb)
+    return "stopped"
+
+
+def _field(cfg, command_line: str) -> dict:
+    import asyncio
+
+    from mdrc_rl.serving.field import run_field
+
+    attack = _plain(cfg.attack)
+    summary = asyncio.run(run_field(cfg.url.rstrip("/"), _plain(cfg.scenario), seed=cfg.seed, token=cfg.token,
+                                    road_flows=cfg.road_flows, rate_hz=cfg.rate_hz, timeout_ms=cfg.timeout_ms,
+                                    attack=None if attack.get("name", "none") == "none" else attack,
+                                    progress=bool(cfg.progress), **_plain(cfg.env)))  # fmt: skip
+    _write_metrics(cfg.out, summary)
+    return {k: v for k, v in summary.items() if k not in ("log", "metrics")}
+
+
 def _export(cfg, command_line: str) -> dict:
     from pathlib import Path
 
@@ -302,6 +330,8 @@ LIBRARY_COMMANDS: dict[str, Command] = {
         Command("meta-train", command_configs.MetaTrainCommand, _meta_train),
         Command("finetune", command_configs.FinetuneCommand, _finetune),
         Command("export", command_configs.ExportCommand, _export),
+        Command("serve", command_configs.ServeCommand, _serve),
+        Command("field", command_configs.FieldCommand, _field),
     )
 }
 

@@ -30,7 +30,7 @@ def test_every_command_has_a_config_that_composes():
         "scenarios", "simulate", "compare", "baselines", "train_controller", "controllers_report",
         "defense_demo", "train_recovery", "attacks_report", "recovery_report", "any_city_report",
         "collect", "corpus", "meta_train", "finetune", "meta_report", "meta_data_report", "blind_report", "demo", "defenses_report",
-        "rq_index", "export",
+        "rq_index", "export", "serve", "field",
     }  # fmt: skip
     for name in command_names():
         cfg = load_config(name)

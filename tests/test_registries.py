@@ -50,6 +50,8 @@ OLD_FLAGS = {
                 "--quiet"],
     "corpus": ["--out", "--networks", "--seed", "--duration", "--quiet"],
     "export": ["--model", "--format", "--out"],
+    "serve": ["--scenario", "--controller", "--host", "--port", "--token", "--deadline-ms", "--max-green", "--plan"],
+    "field": ["--scenario", "--url", "--seed", "--token", "--rate-hz", "--timeout-ms", "--out", "--quiet"],
     "rq-index": ["--seeds", "--store", "--report", "--figures-dir", "--render-only", "--backend", "--workers", "--memory-mb",
                  "--quiet"],
 }  # fmt: skip

@@ -299,6 +299,56 @@ class FinetuneCommand(_CityData, FewShotConfig):
 
 
 @dataclass
+class ServeCommand:
+    """``mdrc serve``: the recovery service (HTTP/JSON): readings in, a validated phase per intersection out."""
+
+    defaults: list[Any] = group_defaults(("scenario", "jinan_1"), ("controller", "advanced_max_pressure"), ("defense", "mdrc"))
+    scenario: ScenarioConfig = MISSING
+    """The city served: its layout, controller and signal plan come from its files."""
+    controller: ControllerConfig = MISSING
+    defense: Any = MISSING
+    """The defense group (``defense=mdrc``, the deployable default; ``defense.model=<ONNX export>`` runs it in onnxruntime)."""
+    env: EnvConfig = field(default_factory=EnvConfig)
+    host: str = "127.0.0.1"
+    """The address bound (anything but loopback needs a token)."""
+    port: int = 8765
+    token: str | None = None
+    """Required of every cycle request as 'Authorization: Bearer <token>' when given."""
+    deadline_ms: float = 200.0
+    """Longest a cycle may take before the safe fallback (the current phases) answers it."""
+    max_green: float | None = None
+    """The plan's longest green (s) when the plan comes from the scenario (None: no limit)."""
+    plan: str | None = None
+    """A plan file (the JSON of SignalPlan.to_json) instead of the scenario's plan."""
+    max_body_kb: int = 1024
+    """Largest request body (KiB)."""
+
+
+@dataclass
+class FieldCommand:
+    """``mdrc field``: SUMO as the field device of a recovery service (``mdrc serve``), over the network."""
+
+    defaults: list[Any] = group_defaults(("scenario", "jinan_1"), ("attack", "none"))
+    scenario: ScenarioConfig = MISSING
+    """The city simulated: the one the service serves."""
+    attack: Any = MISSING
+    """An attack applied on the field side, between the sensors and the network."""
+    env: EnvConfig = field(default_factory=EnvConfig)
+    url: str = "http://127.0.0.1:8765"
+    seed: int = 0
+    token: str | None = None
+    road_flows: bool = True
+    """Send the road loops (the default defense reads them)."""
+    rate_hz: float | None = None
+    """Cycles per wall-clock second (None: as fast as the service answers)."""
+    timeout_ms: float = 1000.0
+    """How long a cycle waits for its answer before the field keeps its phases (counted unavailable)."""
+    out: str | None = None
+    """Write the summary and the per-cycle log as JSON here."""
+    progress: bool = True
+
+
+@dataclass
 class ExportCommand:
     """``mdrc export``: the recovery model for edge runtimes (the denoiser as ONNX graphs, the sampler's settings as JSON)."""
 
@@ -321,4 +371,6 @@ COMMANDS: dict[str, type] = {
     "meta_train": MetaTrainCommand,
     "finetune": FinetuneCommand,
     "export": ExportCommand,
+    "serve": ServeCommand,
+    "field": FieldCommand,
 }

@@ -116,7 +116,7 @@ def run_episode(
     base_env = TrafficSignalEnv(scenario, seed=seed, features=features, **env_cfg)
     env = base_env
     try:
-        policy = _controller(controller_cfg, base_env)
+        policy = controller_policy(controller_cfg, base_env)
         defense_t = make_defense(defense_cfg, features, attack=attack_cfg, seed=seed)
         attack_t = make_attack(attack_cfg, policy=policy, seed=seed, defense=defense_t)
         timers = {}
@@ -217,7 +217,7 @@ def _checks_absurd(defense) -> bool:
     return check is not None and bool({"absurd", "over_capacity"} & set(check.checks))
 
 
-def _controller(cfg: dict, env):
+def controller_policy(cfg: dict, env):
     """The policy a controller config asks for: shipped, from a checkpoint file, or transferred."""
     from mdrc_rl.controllers.learned import load_controller
 

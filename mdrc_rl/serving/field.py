@@ -1,0 +1,143 @@
+"""``mdrc field``: SUMO as the field device of a recovery service, over the network.
+
+Each cycle the field sends its detector readings (:func:`~mdrc_rl.serving.pipeline.reading_from`: the
+observation, and the road loops when the service's defense reads them) to ``POST /cycle``, applies the phase the
+service returns, and simulates the next decision interval. It runs as fast as the service answers, or at a fixed
+rate (``rate_hz``: one cycle per 1/rate seconds of wall time, as a 1 Hz deployment would).
+
+What a real field does when its recovery server is gone, this one does too: a cycle with no usable answer within
+``timeout_ms`` (the server down, restarting, refusing, too slow) keeps the phases it shows (the controller's own
+plan holds them) and counts as **unavailable**; the connection is opened again on the next cycle. The log says
+per cycle how it went, and the summary gives decision availability (cycles answered with a decision), fallbacks
+by cause, refusals, latency percentiles and the episode's traffic metrics.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import statistics
+import time
+from collections import Counter
+
+import torch
+
+from mdrc_rl import keys
+from mdrc_rl.serving.pipeline import reading_from
+
+
+def percentile(values, q: float) -> float | None:
+    """The ``q``-th percentile (0-100, nearest rank) of ``values``; None when there are none.
+
+    Examples:
+        >>> percentile([1.0, 2.0, 3.0, 4.0], 50), percentile([1.0, 2.0, 3.0, 4.0], 99), percentile([], 50)
+        (2.0, 4.0, None)
+    """
+    ordered = sorted(values)
+    if not ordered:
+        return None
+    rank = max(1, int(-(-q * len(ordered) // 100)))
+    return ordered[min(rank, len(ordered)) - 1]
+
+
+async def run_field(url: str, scenario, seed: int = 0, token: str | None = None, road_flows: bool = True,
+                    rate_hz: float | None = None, timeout_ms: float = 1000.0, attack=None, progress: bool = False,
+                    on_cycle=None, **env) -> dict:  # fmt: skip
+    """Run one episode of ``scenario`` with its phases from the service at ``url``; the summary (module docstring).
+
+    Args:
+        url: The service's base URL (``http://127.0.0.1:8765``).
+        scenario: The city, as the service serves it.
+        seed: SUMO seed.
+        token: The service's token, when it has one.
+        road_flows: Send the road loops (the default defense reads them).
+        rate_hz: Cycles per wall-clock second (None: as fast as answered).
+        timeout_ms: How long a cycle waits for its answer before the field keeps its phases.
+        attack: An attack config or spec applied on the field side, between the sensors and the network.
+        on_cycle: Called with each cycle's log entry (a dict).
+        **env: Settings of the field's :class:`~mdrc_rl.envs.TrafficSignalEnv`.
+    """
+    import aiohttp
+    from tqdm.auto import tqdm
+
+    from mdrc_rl.envs import TrafficSignalEnv
+    from mdrc_rl.transforms import make_attack
+
+    base = TrafficSignalEnv(scenario, seed=seed, road_flows=road_flows, **env)
+    attack_t = make_attack(attack, seed=seed) if attack is not None else None
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    counts: Counter = Counter()
+    latency, log = [], []
+    timeout = aiohttp.ClientTimeout(total=timeout_ms / 1e3)
+    session = None
+    try:
+        td = base.reset()
+        phases = torch.zeros(base.n_agents, dtype=torch.long)
+        try:  # a new run for the service (an unreachable service is this run's first unavailable cycle)
+            session = aiohttp.ClientSession(timeout=timeout)
+            async with session.post(f"{url}/reset", headers=headers) as r:
+                if r.status != 200:
+                    raise ValueError(f"the service refused the reset: {r.status} {await r.text()}")
+        except (aiohttp.ClientError, asyncio.TimeoutError, ConnectionError):
+            await session.close()
+            session = None
+        now = 0.0
+        bar = tqdm(total=int(base.episode_seconds // base.decision_interval), disable=not progress, unit="cycle", desc="field")
+        while True:
+            started = time.perf_counter()
+            seen = attack_t(td.clone()) if attack_t is not None else td
+            entry = {"time": now}
+            try:
+                if session is None or session.closed:
+                    session = aiohttp.ClientSession(timeout=timeout)
+                async with session.post(f"{url}/cycle", json=reading_from(seen, now, road_flows), headers=headers) as r:
+                    body = await r.json()
+                    entry["status"] = r.status
+                if r.status == 200:
+                    phases = torch.tensor(body["phases"], dtype=torch.long)
+                    cause = body.get("fallback")
+                    counts["answered"] += 1
+                    counts[f"fallback_{cause}" if cause else "recovered"] += 1
+                    entry["fallback"] = cause
+                else:
+                    counts[f"refused_{body.get('reason', r.status)}"] += 1
+                    entry["error"] = body.get("error")
+            except (aiohttp.ClientError, asyncio.TimeoutError, ConnectionError, ValueError) as err:
+                counts["unavailable"] += 1
+                entry["error"] = f"{type(err).__name__}: {err}"
+                if session is not None:
+                    await session.close()
+                session = None
+            ms = 1e3 * (time.perf_counter() - started)
+            latency.append(ms)
+            entry["ms"], entry["phases"] = ms, phases.tolist()
+            log.append(entry)
+            if on_cycle is not None:
+                on_cycle(entry)
+            td = base.step(td.set(keys.ACTION, phases))["next"]
+            now += base.decision_interval
+            counts["cycles"] += 1
+            bar.update(1)
+            if bool(td.get(keys.DONE).all()):
+                break
+            if rate_hz:
+                await asyncio.sleep(max(0.0, 1.0 / rate_hz - (time.perf_counter() - started)))
+        bar.close()
+        metrics = base.episode_metrics()
+    finally:
+        if session is not None:
+            await session.close()
+        base.close()
+    cycles = counts["cycles"]
+    return {
+        "cycles": cycles,
+        "availability": counts["answered"] / cycles if cycles else 0.0,
+        "recovered": counts["recovered"],
+        "fallbacks": {k.removeprefix("fallback_"): v for k, v in counts.items() if k.startswith("fallback_")},
+        "refused": {k.removeprefix("refused_"): v for k, v in counts.items() if k.startswith("refused_")},
+        "unavailable": counts["unavailable"],
+        "latency_ms": {"p50": percentile(latency, 50), "p99": percentile(latency, 99), "max": max(latency, default=None),
+                       "mean": statistics.fmean(latency) if latency else None},  # fmt: skip
+        "att": metrics["att"],
+        "metrics": metrics,
+        "log": log,
+    }
