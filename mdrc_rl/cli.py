@@ -165,7 +165,7 @@ def _serve(cfg, command_line: str) -> str:
     plan = None if cfg.plan is None else SignalPlan.from_file(cfg.plan)
     pipeline = RecoveryPipeline(_plain(cfg.scenario), _plain(cfg.controller), _plain(cfg.defense), plan=plan,
                                 max_green=cfg.max_green, **env)  # fmt: skip
-    serve(pipeline, cfg.host, cfg.port, cfg.token, cfg.deadline_ms, cfg.max_body_kb)
+    serve(pipeline, cfg.host, cfg.port, cfg.token, cfg.deadline_ms, cfg.max_body_kb, cfg.faults)
     return "stopped"
 
 

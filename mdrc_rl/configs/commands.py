@@ -322,6 +322,8 @@ class ServeCommand:
     """A plan file (the JSON of SignalPlan.to_json) instead of the scenario's plan."""
     max_body_kb: int = 1024
     """Largest request body (KiB)."""
+    faults: bool = False
+    """Accept fault injection (POST /fault: a slow or crashing model), for soak tests; never in a deployment."""
 
 
 @dataclass

@@ -101,20 +101,25 @@ class RecoveryService:
     """
 
     def __init__(self, pipeline: RecoveryPipeline, deadline_ms: float = 200.0, token: str | None = None,
-                 max_body_kb: int = 1024) -> None:  # fmt: skip
+                 max_body_kb: int = 1024, faults: bool = False) -> None:  # fmt: skip
         if not deadline_ms > 0:
             raise ValueError(f"deadline_ms must be > 0, got {deadline_ms!r}")
+        self.faults = bool(faults)
+        self._fault = {"slow_ms": 0.0, "crash": 0}
         self.pipeline, self.deadline_s, self.token, self.max_body = pipeline, float(deadline_ms) / 1e3, token, int(max_body_kb) * 1024
         self.metrics = _Metrics()
         self._worker = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="mdrc-recovery")
         self._running: concurrent.futures.Future | None = None
         self._running_since = 0.0
         self._lock = asyncio.Lock()
+        self._shown = None
 
     def app(self) -> web.Application:
         app = web.Application(client_max_size=self.max_body, middlewares=[self._too_large])
         app.router.add_post("/cycle", self.cycle)
         app.router.add_post("/reset", self.reset)
+        if self.faults:
+            app.router.add_post("/fault", self.fault)
         app.router.add_get("/health", self.health)
         app.router.add_get("/ready", self.ready)
         app.router.add_get("/metrics", self.prometheus)
@@ -153,6 +158,28 @@ class RecoveryService:
             self.pipeline.restart()
         return web.json_response({"reset": True})
 
+    async def fault(self, request: web.Request) -> web.Response:
+        """Fault injection for soak tests (only when the service was started with ``faults``): ``{"slow_ms": x}``
+        makes every recovery sleep x ms first, ``{"crash": n}`` makes the next n recoveries raise."""
+        if (refused := self._unauthorized(request)) is not None:
+            return refused
+        try:
+            body = json.loads(await request.read())
+            self._fault["slow_ms"] = float(body.get("slow_ms", self._fault["slow_ms"]))
+            self._fault["crash"] = int(body.get("crash", self._fault["crash"]))
+        except (ValueError, TypeError, AttributeError) as err:
+            return self._refuse("malformed", f"a fault is {{'slow_ms': ms, 'crash': n}}: {err}", 400)
+        return web.json_response(self._fault)
+
+    def _recommend(self, checked: dict):
+        """The pipeline's recommendation, with the injected faults (soak tests) in front."""
+        if self._fault["slow_ms"] > 0:
+            time.sleep(self._fault["slow_ms"] / 1e3)
+        if self._fault["crash"] > 0:
+            self._fault["crash"] -= 1
+            raise RuntimeError("injected model crash (soak test fault)")
+        return self.pipeline.recommend(checked)
+
     async def cycle(self, request: web.Request) -> web.Response:
         received = time.perf_counter()
         if (refused := self._unauthorized(request)) is not None:
@@ -178,10 +205,12 @@ class RecoveryService:
 
     async def _answer(self, checked: dict) -> dict:
         now = checked["time"]
+        self._shown = checked.get("phases")
         if self._running is not None and not self._running.done():
             return self._fallback(now, "busy")
         loop = asyncio.get_running_loop()
-        self._running, self._running_since = self._worker.submit(self.pipeline.recommend, checked), time.monotonic()
+        recommend = self._recommend if self.faults else self.pipeline.recommend
+        self._running, self._running_since = self._worker.submit(recommend, checked), time.monotonic()
         try:
             recommended, out, ms = await asyncio.wait_for(asyncio.wrap_future(self._running, loop=loop), self.deadline_s)
         except TimeoutError:
@@ -198,7 +227,7 @@ class RecoveryService:
 
     def _fallback(self, now: float, cause: str, error: str | None = None) -> dict:
         self.metrics.fallbacks.labels(cause).inc()
-        body = _body(now, self.pipeline.hold(now), None, cause, None)
+        body = _body(now, self.pipeline.hold(now, self._shown), None, cause, None)
         if error is not None:
             body["error"] = error
         return body
@@ -234,8 +263,8 @@ def _body(now: float, decisions, recommended, fallback: str | None, ms: float | 
 
 
 def serve(pipeline: RecoveryPipeline, host: str = "127.0.0.1", port: int = 8765, token: str | None = None,
-          deadline_ms: float = 200.0, max_body_kb: int = 1024) -> None:  # fmt: skip
+          deadline_ms: float = 200.0, max_body_kb: int = 1024, faults: bool = False) -> None:  # fmt: skip
     """Run the service until interrupted (``ValueError``: a non-loopback address without a token)."""
     check_binding(host, token)
-    service = RecoveryService(pipeline, deadline_ms, token, max_body_kb)
+    service = RecoveryService(pipeline, deadline_ms, token, max_body_kb, faults)
     web.run_app(service.app(), host=host, port=int(port), print=lambda text: print(text, flush=True))

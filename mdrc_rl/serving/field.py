@@ -41,7 +41,7 @@ def percentile(values, q: float) -> float | None:
 
 async def run_field(url: str, scenario, seed: int = 0, token: str | None = None, road_flows: bool = True,
                     rate_hz: float | None = None, timeout_ms: float = 1000.0, attack=None, progress: bool = False,
-                    on_cycle=None, **env) -> dict:  # fmt: skip
+                    on_cycle=None, mutate=None, outage_hz: float | None = 1.0, **env) -> dict:  # fmt: skip
     """Run one episode of ``scenario`` with its phases from the service at ``url``; the summary (module docstring).
 
     Args:
@@ -54,6 +54,10 @@ async def run_field(url: str, scenario, seed: int = 0, token: str | None = None,
         timeout_ms: How long a cycle waits for its answer before the field keeps its phases.
         attack: An attack config or spec applied on the field side, between the sensors and the network.
         on_cycle: Called with each cycle's log entry (a dict).
+        mutate: ``mutate(reading, cycle) -> reading`` (a dict to send instead), or ``bytes`` (sent first as the raw
+            body, as a message garbled in transit; the reading itself is then sent again): the soak test's faults.
+        outage_hz: A cycle with no answer lasts at least 1/outage_hz s of wall time (a deployment's cycle is 1 s:
+            an accelerated run would otherwise count a server's restart in hundreds of cycles); None: no pause.
         **env: Settings of the field's :class:`~mdrc_rl.envs.TrafficSignalEnv`.
     """
     import aiohttp
@@ -86,10 +90,18 @@ async def run_field(url: str, scenario, seed: int = 0, token: str | None = None,
             started = time.perf_counter()
             seen = attack_t(td.clone()) if attack_t is not None else td
             entry = {"time": now}
+            reading = reading_from(seen, now, road_flows, phases=phases.tolist())
+            garbled = None
+            if mutate is not None:
+                changed = mutate(reading, counts["cycles"])
+                garbled, reading = (changed, reading) if isinstance(changed, bytes) else (None, changed)
             try:
                 if session is None or session.closed:
                     session = aiohttp.ClientSession(timeout=timeout)
-                async with session.post(f"{url}/cycle", json=reading_from(seen, now, road_flows), headers=headers) as r:
+                if garbled is not None:
+                    async with session.post(f"{url}/cycle", data=garbled, headers=headers) as r:
+                        counts[f"refused_{(await r.json()).get('reason', r.status)}"] += 1
+                async with session.post(f"{url}/cycle", json=reading, headers=headers) as r:
                     body = await r.json()
                     entry["status"] = r.status
                 if r.status == 200:
@@ -107,6 +119,8 @@ async def run_field(url: str, scenario, seed: int = 0, token: str | None = None,
                 if session is not None:
                     await session.close()
                 session = None
+                if outage_hz:
+                    await asyncio.sleep(max(0.0, 1.0 / outage_hz - (time.perf_counter() - started)))
             ms = 1e3 * (time.perf_counter() - started)
             latency.append(ms)
             entry["ms"], entry["phases"] = ms, phases.tolist()

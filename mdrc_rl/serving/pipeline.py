@@ -157,15 +157,16 @@ class RecoveryPipeline:
 
         A reading is ``{"time": s, "observation": (N, 12, F) numbers, "ids": [N signal ids] (optional, in the
         layout's order), "sensor_ok": (N, 12) booleans (optional), "roads": {entry: (R,) counts} (the defense reads
-        the road loops: every entry of :data:`ROAD_READINGS`)}``. Non-finite and negative sensor values are let
+        the road loops: every entry of :data:`ROAD_READINGS`), "phases": [the phase each signal shows] (optional:
+        where a new run, or a restarted service, takes the signals' state from)}``. Non-finite and negative sensor values are let
         through to the sanity check (it flags them as failed sensors); a time must be finite and later than the
         last cycle's (a duplicate or an out-of-order reading is refused).
         """
         if not isinstance(reading, Mapping):
             raise ValueError(f"a reading is a JSON object, got {type(reading).__name__}")
-        unknown = set(reading) - {"time", "observation", "ids", "sensor_ok", "roads"}
+        unknown = set(reading) - {"time", "observation", "ids", "sensor_ok", "roads", "phases"}
         if unknown:
-            raise ValueError(f"unknown fields {sorted(unknown)}; expected time, observation, ids, sensor_ok, roads")
+            raise ValueError(f"unknown fields {sorted(unknown)}; expected time, observation, ids, sensor_ok, roads, phases")
         now = reading.get("time")
         if isinstance(now, bool) or not isinstance(now, (int, float)) or not math.isfinite(now):
             raise ValueError(f"time must be a finite number of seconds, got {now!r}")
@@ -177,6 +178,12 @@ class RecoveryPipeline:
         n, f = len(self.ids), len(self.features)
         observation = _tensor(reading.get("observation"), (n, 12, f), "observation", torch.float32)
         out = {"time": float(now), "observation": observation}
+        if reading.get("phases") is not None:  # what the field shows: where a new run (or a restarted service) starts
+            shown = reading["phases"]
+            if not isinstance(shown, list) or len(shown) != n or not all(isinstance(p, int) and not isinstance(p, bool) for p in shown):
+                raise ValueError(f"phases must be the phase index each of the {n} signals shows, got {shown!r}")
+            # a phase out of the plan (an env's initial green of an unavailable phase) starts from the plan's first
+            out["phases"] = [p if p in row else row[0] for p, row in zip(shown, self.plan.phases, strict=True)]
         if reading.get("sensor_ok") is not None:
             ok = _tensor(reading["sensor_ok"], (n, 12), "sensor_ok", torch.float32)
             if not bool(((ok == 0) | (ok == 1)).all()):
@@ -223,25 +230,25 @@ class RecoveryPipeline:
 
     def decide(self, checked: dict, recommended: Sequence[int], out: TensorDictBase, ms: float) -> CycleResult:
         """The plan check of a recommendation, which becomes the phases sent (and what the next cycle is conditioned on)."""
-        decisions = self._guard(checked["time"]).decide(recommended, checked["time"])
+        decisions = self._guard(checked["time"], checked.get("phases")).decide(recommended, checked["time"])
         self._sent(decisions, checked["time"])
         mask = out.get(keys.SENSOR_MASK, None)
         return CycleResult(decisions, list(recommended), out.get(keys.OBSERVATION).clone(), checked["observation"],
                            None if mask is None else mask.clone(), ms)  # fmt: skip
 
-    def hold(self, now: float) -> list[Decision]:
+    def hold(self, now: float, shown: Sequence[int] | None = None) -> list[Decision]:
         """The safe fallback at ``now``: the current phases kept, through the plan check (so a phase held past its
         maximum green still moves on, and a clearance under way completes)."""
         if self._last_time is not None and now <= self._last_time:
             now = self._last_time  # a fallback never moves the clock back
-        guard = self._guard(now)
+        guard = self._guard(now, shown)
         decisions = guard.decide(guard.current(), now)
         self._sent(decisions, now)
         return decisions
 
-    def _guard(self, now: float) -> PlanGuard:
+    def _guard(self, now: float, shown: Sequence[int] | None = None) -> PlanGuard:
         if self.guard is None:
-            self.guard = PlanGuard(self.plan, start=now)
+            self.guard = PlanGuard(self.plan, start=now, phases=shown)
         return self.guard
 
     def _sent(self, decisions: Sequence[Decision], now: float) -> None:
@@ -251,7 +258,10 @@ class RecoveryPipeline:
     def _reading_td(self, checked: dict) -> TensorDictBase:
         td = self._template.clone()
         td.set(keys.OBSERVATION, checked["observation"])
-        phases = self.guard.current() if self.guard is not None else [row[0] for row in self.plan.phases]
+        if self.guard is not None:
+            phases = self.guard.current()
+        else:
+            phases = checked.get("phases") or [row[0] for row in self.plan.phases]
         td.set(keys.PHASE, torch.nn.functional.one_hot(torch.tensor(phases), 8).float())
         if "sensor_ok" in checked:
             td.set(keys.SENSOR_MASK, checked["sensor_ok"] & td.get(keys.VALID))
@@ -292,9 +302,13 @@ def _nulls_as_nan(value):
     return value
 
 
-def reading_from(td: TensorDictBase, now: float, road_flows: bool, ids: Sequence[str] | None = None) -> dict:
-    """The reading a field device sends for an env's TensorDict (the observation, and the road loops when asked)."""
+def reading_from(td: TensorDictBase, now: float, road_flows: bool, ids: Sequence[str] | None = None,
+                 phases: Sequence[int] | None = None) -> dict:  # fmt: skip
+    """The reading a field device sends for an env's TensorDict (the observation, the road loops when asked, the
+    phases it shows when given)."""
     out = {"time": float(now), "observation": td.get(keys.OBSERVATION).tolist()}
+    if phases is not None:
+        out["phases"] = [int(p) for p in phases]
     if ids is not None:
         out["ids"] = list(ids)
     if road_flows:
