@@ -229,3 +229,30 @@ def test_the_field_over_http_runs_the_closed_loop_run_episode_runs_and_survives_
     dead = asyncio.run(run_field(f"http://127.0.0.1:{port}", "grid2x2", seed=0, episode_seconds=120, timeout_ms=200))
     assert dead["cycles"] == 8 and dead["availability"] == 0.0 and dead["unavailable"] == 8
     assert all(e["phases"] == [0, 0, 0, 0] for e in dead["log"]) and dead["att"] > 0
+
+
+def test_fault_injection_exists_only_when_asked_and_a_new_run_starts_from_the_phases_shown(pipeline_factory):
+    pipe = pipeline_factory()
+    plain, faulty = RecoveryService(pipe), RecoveryService(pipe, deadline_ms=100, faults=True)
+
+    async def without(client):
+        return (await client.post("/fault", json={"crash": 1})).status
+
+    async def script(client):
+        shown = [row[-1] for row in pipe.plan.phases]
+        await client.post("/reset")
+        r = await client.post("/cycle", json={**_reading(pipe, 0.0), "phases": shown})
+        first = await r.json()
+        assert (await client.post("/fault", json={"crash": 1})).status == 200
+        crashed = await (await client.post("/cycle", json=_reading(pipe, 15.0))).json()
+        bad = await client.post("/fault", data=b"{")
+        return shown, first, crashed, bad.status
+
+    assert _run(plain, without) == 404
+    shown, first, crashed, bad = _run(faulty, script)
+    assert first["fallback"] is None and pipe.guard is not None
+    assert crashed["fallback"] == "error" and "injected model crash" in crashed["error"] and bad == 400
+    # the guard started from the phases the field showed (the plan's last, not its first): where it did not change
+    # phase it holds the one shown
+    assert all(p == s for c, p, s in zip(first["changed"], first["phases"], shown, strict=True) if not c)
+    assert any(s != row[0] for s, row in zip(shown, pipe.plan.phases, strict=True))
