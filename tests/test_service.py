@@ -256,3 +256,25 @@ def test_fault_injection_exists_only_when_asked_and_a_new_run_starts_from_the_ph
     # phase it holds the one shown
     assert all(p == s for c, p, s in zip(first["changed"], first["phases"], shown, strict=True) if not c)
     assert any(s != row[0] for s, row in zip(shown, pipe.plan.phases, strict=True))
+
+
+def test_a_seeded_run_under_failed_sensors_recovers_what_the_in_process_episode_recovers(pipeline_factory):
+    """The west and east sensors failed on the field side (a perfect detector's flags travel as ``sensor_ok``):
+    RePaint draws noise, so the run is the in-process episode's only when the service seeds the defense as
+    ``run_episode`` does, which ``POST /reset {"seed": s}`` (sent by the field) does; two runs agree too."""
+    from mdrc_rl.runs.episode import run_episode
+    from mdrc_rl.serving.field import run_field
+
+    reference = run_episode("grid2x2", "advanced_max_pressure", 1, attack="mask_50", defense="mdrc", progress=False,
+                            episode_seconds=300)  # fmt: skip
+    pipe = pipeline_factory()
+    service = RecoveryService(pipe, deadline_ms=5000)
+
+    async def script(client):
+        url = str(client.make_url("")).rstrip("/")
+        runs = [await run_field(url, "grid2x2", seed=1, attack="mask_50", episode_seconds=300, timeout_ms=10_000) for _ in range(2)]
+        bad = await client.post("/reset", json={"seed": -1})
+        return runs, bad.status
+
+    (a, b), bad = _run(service, script)
+    assert a["att"] == b["att"] == reference["att"] and a["recovered"] == 20 and bad == 400

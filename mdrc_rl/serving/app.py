@@ -16,7 +16,8 @@ Endpoints:
   defense or the controller failed; the message is in ``error``). An unusable reading is refused with a 4xx and
   ``{"error", "reason"}`` (``malformed``, ``invalid``, ``out_of_order``, ``too_large``, ``unauthorized``); the
   service stays up and nothing of its state changes.
-- ``POST /reset``: a new run (a field starting over: the signals' state and the defense's history forgotten).
+- ``POST /reset``: a new run (a field starting over: the signals' state and the defense's history forgotten;
+  ``{"seed": s}`` seeds the defense's draws as an in-process episode of seed s).
 - ``GET /health`` (the process answers), ``GET /ready`` (503 while a recovery has been running for more than ten
   deadlines), ``GET /metrics`` (Prometheus text: cycles, fallbacks by cause, rejected by reason, recovery and
   answer latency histograms).
@@ -149,14 +150,22 @@ class RecoveryService:
         return self._refuse("unauthorized", "missing or wrong token (Authorization: Bearer <token>)", 401)
 
     async def reset(self, request: web.Request) -> web.Response:
-        """A new run: the signals' state and the defense's history forgotten (a field device starting over)."""
+        """A new run: the signals' state and the defense's history forgotten (a field device starting over); a body
+        ``{"seed": s}`` also seeds the defense's draws for the run."""
         if (refused := self._unauthorized(request)) is not None:
             return refused
+        raw = await request.read()
+        try:
+            seed = json.loads(raw).get("seed") if raw.strip() else None
+        except (ValueError, AttributeError) as err:
+            return self._refuse("malformed", f"a reset's body is {{'seed': s}} or empty: {err}", 400)
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**31):
+            return self._refuse("invalid", f"seed must be an integer in [0, 2**31), got {seed!r}", 400)
         async with self._lock:
             if self._running is not None and not self._running.done():
                 await asyncio.wrap_future(self._running)  # the recovery in flight finishes on the old run's state
-            self.pipeline.restart()
-        return web.json_response({"reset": True})
+            self.pipeline.restart(seed)
+        return web.json_response({"reset": True, "seed": seed})
 
     async def fault(self, request: web.Request) -> web.Response:
         """Fault injection for soak tests (only when the service was started with ``faults``): ``{"slow_ms": x}``

@@ -52,7 +52,8 @@ async def run_field(url: str, scenario, seed: int = 0, token: str | None = None,
         road_flows: Send the road loops (the default defense reads them).
         rate_hz: Cycles per wall-clock second (None: as fast as answered).
         timeout_ms: How long a cycle waits for its answer before the field keeps its phases.
-        attack: An attack config or spec applied on the field side, between the sensors and the network.
+        attack: An attack config or spec (``"mask_50"``) applied on the field side, between the sensors and the
+            network; a failure attack's perfect detector flags travel as the reading's ``sensor_ok``.
         on_cycle: Called with each cycle's log entry (a dict).
         mutate: ``mutate(reading, cycle) -> reading`` (a dict to send instead), or ``bytes`` (sent first as the raw
             body, as a message garbled in transit; the reading itself is then sent again): the soak test's faults.
@@ -63,11 +64,14 @@ async def run_field(url: str, scenario, seed: int = 0, token: str | None = None,
     import aiohttp
     from tqdm.auto import tqdm
 
+    from mdrc_rl.configs import option_from_spec
     from mdrc_rl.envs import TrafficSignalEnv
     from mdrc_rl.transforms import make_attack
 
+    if isinstance(attack, str):
+        attack = option_from_spec("attack", attack)
+    attack_t = make_attack(attack, seed=seed) if attack is not None else None  # a bad attack fails before SUMO opens
     base = TrafficSignalEnv(scenario, seed=seed, road_flows=road_flows, **env)
-    attack_t = make_attack(attack, seed=seed) if attack is not None else None
     headers = {"Authorization": f"Bearer {token}"} if token else {}
     counts: Counter = Counter()
     latency, log = [], []
@@ -78,7 +82,7 @@ async def run_field(url: str, scenario, seed: int = 0, token: str | None = None,
         phases = torch.zeros(base.n_agents, dtype=torch.long)
         try:  # a new run for the service (an unreachable service is this run's first unavailable cycle)
             session = aiohttp.ClientSession(timeout=timeout)
-            async with session.post(f"{url}/reset", headers=headers) as r:
+            async with session.post(f"{url}/reset", json={"seed": int(seed)}, headers=headers) as r:
                 if r.status != 200:
                     raise ValueError(f"the service refused the reset: {r.status} {await r.text()}")
         except (aiohttp.ClientError, asyncio.TimeoutError, ConnectionError):

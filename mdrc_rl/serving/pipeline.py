@@ -109,8 +109,7 @@ class RecoveryPipeline:
         from mdrc_rl.envs import TrafficSignalEnv
         from mdrc_rl.runs.episode import controller_policy, episode_features
         from mdrc_rl.transforms.attacks.factory import as_config_dict
-        from mdrc_rl.transforms.defense_factory import make_defense, needs_road_flows
-        from mdrc_rl.transforms.sanity import AbsurdReadingClamp
+        from mdrc_rl.transforms.defense_factory import needs_road_flows
 
         defense_cfg = as_config_dict(option_from_spec("defense", defense) if isinstance(defense, str) else defense)
         controller_cfg = {"name": controller} if isinstance(controller, str) else dict(controller)
@@ -131,13 +130,7 @@ class RecoveryPipeline:
             raise ValueError(f"the plan names intersections {list(self.plan.ids)}, the scenario {list(self.ids)}")
         self._template = template
         self.defense_cfg, self.controller_cfg = defense_cfg, controller_cfg
-        defense_t = make_defense(defense_cfg, features, seed=seed)
-        self.defense = defense_t
-        stages = [] if defense_t is None else [defense_t]
-        check = None if defense_t is None else _sanity_check(defense_t)
-        if check is None or not {"absurd", "over_capacity"} & set(check.checks):
-            stages.append(AbsurdReadingClamp(features))  # as run_episode: nothing absurd reaches the controller
-        self.env = TransformedEnv(self._reading_env, Compose(*stages))
+        self._build(seed)
         self.guard: PlanGuard | None = None
         self._last_time: float | None = None
         self._td: TensorDictBase | None = None
@@ -146,10 +139,26 @@ class RecoveryPipeline:
     def started(self) -> bool:
         return self.guard is not None
 
-    def restart(self) -> None:
+    def restart(self, seed: int | None = None) -> None:
         """Forget the signals' state and the defense's history: the next reading starts a new run (its time may
-        begin again), as a field device starting over would."""
+        begin again), as a field device starting over would. With ``seed``, the defense is built again with that
+        seed for its draws (RePaint's noise, a randomized recovery), as ``run_episode`` builds one per episode: a
+        run on a seed then recovers what the in-process episode of that seed recovers."""
+        if seed is not None:
+            self._build(int(seed))
         self.guard, self._td, self._last_time = None, None, None
+
+    def _build(self, seed: int) -> None:
+        from mdrc_rl.transforms.defense_factory import make_defense
+        from mdrc_rl.transforms.sanity import AbsurdReadingClamp
+
+        defense_t = make_defense(self.defense_cfg, self.features, seed=seed)
+        stages = [] if defense_t is None else [defense_t]
+        check = None if defense_t is None else _sanity_check(defense_t)
+        if check is None or not {"absurd", "over_capacity"} & set(check.checks):
+            stages.append(AbsurdReadingClamp(self.features))  # as run_episode: nothing absurd reaches the controller
+        self.defense, self.seed = defense_t, seed
+        self.env = TransformedEnv(self._reading_env, Compose(*stages))
 
     # ------------------------------------------------------------------ input
     def check(self, reading: Mapping) -> dict:
@@ -185,7 +194,7 @@ class RecoveryPipeline:
             # a phase out of the plan (an env's initial green of an unavailable phase) starts from the plan's first
             out["phases"] = [p if p in row else row[0] for p, row in zip(shown, self.plan.phases, strict=True)]
         if reading.get("sensor_ok") is not None:
-            ok = _tensor(reading["sensor_ok"], (n, 12), "sensor_ok", torch.float32)
+            ok = _tensor(reading["sensor_ok"], (n, 12), "sensor_ok", torch.float32, booleans=True)
             if not bool(((ok == 0) | (ok == 1)).all()):
                 raise ValueError("sensor_ok must hold true/false (or 1/0) per channel")
             out["sensor_ok"] = ok.bool()
@@ -279,12 +288,13 @@ def _sanity_check(defense):
     return sanity_check_of(defense)
 
 
-def _tensor(value, shape: Sequence[int], name: str, dtype) -> torch.Tensor:
-    """``value`` (nested lists of numbers; ``null`` read as NaN) as a tensor of ``shape``, or ``ValueError``."""
+def _tensor(value, shape: Sequence[int], name: str, dtype, booleans: bool = False) -> torch.Tensor:
+    """``value`` (nested lists of numbers, or of true/false with ``booleans``; ``null`` read as NaN) as a tensor
+    of ``shape``, or ``ValueError``."""
     if value is None:
         raise ValueError(f"{name} is missing; expected shape {tuple(shape)}")
     try:
-        out = torch.tensor(_nulls_as_nan(value), dtype=dtype)
+        out = torch.tensor(_nulls_as_nan(value, booleans), dtype=dtype)
     except (TypeError, ValueError, RuntimeError, OverflowError) as err:
         raise ValueError(f"{name} must be numbers of shape {tuple(shape)}: {err}") from err
     if tuple(out.shape) != tuple(shape):
@@ -292,21 +302,24 @@ def _tensor(value, shape: Sequence[int], name: str, dtype) -> torch.Tensor:
     return out
 
 
-def _nulls_as_nan(value):
+def _nulls_as_nan(value, booleans: bool = False):
     if value is None:
         return math.nan
     if isinstance(value, (list, tuple)):
-        return [_nulls_as_nan(v) for v in value]
-    if isinstance(value, (str, bytes, dict, bool)):
+        return [_nulls_as_nan(v, booleans) for v in value]
+    if isinstance(value, (str, bytes, dict)) or (isinstance(value, bool) and not booleans):
         raise TypeError(f"{value!r} is not a number")
     return value
 
 
 def reading_from(td: TensorDictBase, now: float, road_flows: bool, ids: Sequence[str] | None = None,
                  phases: Sequence[int] | None = None) -> dict:  # fmt: skip
-    """The reading a field device sends for an env's TensorDict (the observation, the road loops when asked, the
-    phases it shows when given)."""
+    """The reading a field device sends for an env's TensorDict (the observation, the sensor-health flags when the
+    TensorDict has a sensor mask, the road loops when asked, the phases it shows when given)."""
     out = {"time": float(now), "observation": td.get(keys.OBSERVATION).tolist()}
+    mask = td.get(keys.SENSOR_MASK, None)
+    if mask is not None:  # a fault detector's verdict on the field side travels as the sensor-health flags
+        out["sensor_ok"] = mask.bool().tolist()
     if phases is not None:
         out["phases"] = [int(p) for p in phases]
     if ids is not None:
