@@ -166,7 +166,7 @@ def test_a_slow_or_failing_recovery_is_answered_by_the_fallback_within_the_deadl
     first, (late, seconds), busy, crashed, recovered, metrics = _run(service, script)
     assert first["fallback"] is None
     assert late["fallback"] == "deadline" and seconds < 0.5 and late["recommended"] is None
-    assert late["phases"] == first["phases"] or all(r in ("in_clearance", "max_green", None) for r in late["reasons"])
+    assert late["phases"] == first["phases"] and not any(late["changed"])  # held (the plan has no max green here)
     assert busy["fallback"] == "busy"
     assert crashed["fallback"] == "error" and "model crashed on purpose" in crashed["error"]
     assert recovered["fallback"] is None
