@@ -1,2 +1,8 @@
-"""Deployment: the recovery model for edge runtimes (ONNX export, :mod:`mdrc_rl.serving.onnx_export`) and the
-signal-plan check every recommended phase passes (:mod:`mdrc_rl.serving.plan`)."""
+"""Deployment: the recovery between the field's sensors and its signal controller, as a service.
+
+- :mod:`~mdrc_rl.serving.plan`: signal plans and the check every recommended phase passes (``PlanGuard``);
+- :mod:`~mdrc_rl.serving.pipeline`: one cycle in process (readings -> defense -> controller -> plan check);
+- :mod:`~mdrc_rl.serving.app`: ``mdrc serve``, the pipeline behind HTTP/JSON with deadlines, fallbacks and metrics;
+- :mod:`~mdrc_rl.serving.field`: ``mdrc field``, SUMO as the field device over the network;
+- :mod:`~mdrc_rl.serving.onnx_export`: ``mdrc export --format onnx``, the recovery model for edge runtimes.
+"""
