@@ -264,14 +264,15 @@ def _exit_if_orphaned() -> None:
         os._exit(1)
 
 
-def worker_pool(workers: int):
-    """A ``spawn`` process pool whose workers die with this process (see the module docstring)."""
+def worker_pool(workers: int, tasks_per_worker: int | None = None):
+    """A ``spawn`` process pool whose workers die with this process (see the module docstring); a worker is replaced
+    after ``tasks_per_worker`` tasks (None: kept)."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
     context = multiprocessing.get_context("spawn")  # a fresh interpreter: no inherited libsumo state
     return ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_die_with_parent,
-                               initargs=(os.getpid(),))  # fmt: skip
+                               initargs=(os.getpid(),), max_tasks_per_child=tasks_per_worker)  # fmt: skip
 
 
 def _collect_task(kwargs: dict) -> dict:
@@ -354,7 +355,9 @@ def _run_processes(tasks: list[dict], names: list[str], workers: int, progress: 
     from concurrent.futures import as_completed
 
     results, errors = {}, {}
-    with worker_pool(min(workers, len(tasks))) as pool:
+    # one process per city, as documented: a worker that finished its city before the other worker was up would
+    # otherwise take the next city too (seen under load: two cities, one pid)
+    with worker_pool(min(workers, len(tasks)), tasks_per_worker=1) as pool:
         futures = {pool.submit(_collect_task, t): n for t, n in zip(tasks, names, strict=True)}
         with tqdm(total=len(tasks), desc="cities", unit="city", disable=not progress, position=0) as bar:
             for future in as_completed(futures):
