@@ -149,12 +149,12 @@ class RecoveryPipeline:
         self.guard, self._td, self._last_time = None, None, None
 
     def _build(self, seed: int) -> None:
-        from mdrc_rl.transforms.defense_factory import make_defense
+        from mdrc_rl.transforms.defense_factory import make_defense, sanity_check_of
         from mdrc_rl.transforms.sanity import AbsurdReadingClamp
 
         defense_t = make_defense(self.defense_cfg, self.features, seed=seed)
         stages = [] if defense_t is None else [defense_t]
-        check = None if defense_t is None else _sanity_check(defense_t)
+        check = None if defense_t is None else sanity_check_of(defense_t)
         if check is None or not {"absurd", "over_capacity"} & set(check.checks):
             stages.append(AbsurdReadingClamp(self.features))  # as run_episode: nothing absurd reaches the controller
         self.defense, self.seed = defense_t, seed
@@ -280,12 +280,6 @@ class RecoveryPipeline:
         for key in ("done", "terminated", "truncated"):
             td.set(key, torch.zeros(1, dtype=torch.bool))
         return td
-
-
-def _sanity_check(defense):
-    from mdrc_rl.transforms.defense_factory import sanity_check_of
-
-    return sanity_check_of(defense)
 
 
 def _tensor(value, shape: Sequence[int], name: str, dtype, booleans: bool = False) -> torch.Tensor:
