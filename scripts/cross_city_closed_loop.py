@@ -28,6 +28,7 @@ import torch
 from mdrc_rl.configs import option_from_spec
 from mdrc_rl.io import write_text_atomic
 from mdrc_rl.runs.grid import run_grid
+from mdrc_rl.runs.intervals import mean_interval
 from mdrc_rl.runs.store import ResultStore
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.scenarios.load import scenario_label
@@ -55,14 +56,12 @@ def city_spec(city: str) -> str:
 
 
 def att_cell(results: list[dict], clean: float | None) -> str:
-    """'mean ± std s (ratio×)' over seeds."""
+    """'mean [95% t interval] (ratio×)' over seeds."""
     atts = [float(r["att"]) for r in results]
     if not atts:
         return "–"
-    mean = statistics.fmean(atts)
-    spread = statistics.stdev(atts) if len(atts) > 1 else 0.0
-    ratio = f" ({mean / clean:.2f}×)" if clean else ""
-    return f"{mean:.1f} ± {spread:.1f}{ratio}"
+    ratio = f" ({statistics.fmean(atts) / clean:.2f}×)" if clean else ""
+    return f"{mean_interval(atts)}{ratio}"
 
 
 def city_models(args, city: str, models: dict, model_store: ResultStore, run: bool) -> dict[str, str]:
@@ -233,7 +232,7 @@ def main(argv=None) -> int:
              f"Made by: `python scripts/cross_city_closed_loop.py {command}` (records of `{args.store}`).",
              f"Controller: {args.controller}" + (f" (zero-shot from {args.transfer_from} where a city has no checkpoint of "
                                                  "its own)" if args.transfer_from else "") + f"; seeds "
-             f"{', '.join(map(str, args.seeds))}; ATT mean ± std over seeds (s), and / the clean ATT. MDRC with the "
+             f"{', '.join(map(str, args.seeds))}; ATT mean over seeds [95% Student t interval] (s), and / the clean ATT. MDRC with the "
              "oracle noise level unless marked blind. `target`: the network's own model (its clean episode of seed "
              f"{args.data_seed}, {TARGET_EPOCHS} epochs); `few-shot K`: the model named adapted on K decisions of that "
              f"episode ({FEWSHOT_STEPS} steps)." + (f" Rescaled in each network from {args.rescale_samples} clean decisions "

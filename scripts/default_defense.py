@@ -19,7 +19,8 @@ import sys
 
 from mdrc_rl.configs import option_from_spec
 from mdrc_rl.runs.config import sumo_rl_file
-from mdrc_rl.runs.grid import CODE_VERSION, KIND, episode_config, episode_label, mean_std
+from mdrc_rl.runs.grid import CODE_VERSION, KIND, episode_config, episode_label
+from mdrc_rl.runs.intervals import by_seed, mean_interval, paired_by_seed
 from mdrc_rl.runs.runner import BACKENDS, Cell, run_cells
 from mdrc_rl.runs.store import ResultStore
 from mdrc_rl.runs.tables import markdown_table
@@ -119,9 +120,9 @@ def render(store, figure: str | None = None) -> str:
         "test with no half to hide in\"). **default without the floor**: `floor=0.0,quiet_tail=0.0` (the default before",
         "the lower anchor, docs/hardening.md \"A lower anchor\"). **paper MDRC**:",
         "`defense=mdrc_paper`, told the attack's noise level and given a perfect fault detector (an oracle). Model: the",
-        "shipped `jinan_2` in both. ATT (s, mean ± std over seeds 0, 1, 2) and / the controller's clean undefended ATT;",
+        "shipped `jinan_2` in both. ATT (s, mean over seeds 0, 1, 2 [95% Student t interval]) and / the controller's clean undefended ATT;",
         "every attack at l-inf 4.0 (Gaussian 3.5) and run against the defense of its column. **worse**: a defended cell",
-        "whose mean is above the undefended one by more than the two spreads. **changed**: the share of decisions the",
+        "whose difference from the undefended one, paired by seed, has its 95% t interval above zero. **changed**: the share of decisions the",
         "defense changed (the controller's action on what it saw against on what arrived). grid4x4 is given by its",
         "files (sumo-rl's RESCO grid4x4): a road network the model and the choice of the default never saw; its MPLight",
         "runs zero-shot from hangzhou_1. `–`: not run.",
@@ -174,21 +175,21 @@ def render(store, figure: str | None = None) -> str:
                         row.append("–")
                         continue
                     atts = [r["att"] for r in got]
-                    text = mean_std(atts) + (f" ({statistics.fmean(atts) / base:.3f}×)" if base else "")
+                    text = mean_interval(atts) + (f" ({statistics.fmean(atts) / base:.3f}×)" if base else "")
                     changed = [r["decisions_changed"] for r in got if r.get("decisions_changed") is not None]
                     if column != "undefended" and changed:
                         text += f", changed {100 * statistics.fmean(changed):.1f}%"
                     if column != "undefended" and len(none_got) == len(SEEDS):
                         compared[column] += 1
-                        none_atts = [r["att"] for r in none_got]
-                        if statistics.fmean(atts) - statistics.fmean(none_atts) > _spread(atts) + _spread(none_atts):
+                        diff = paired_by_seed(by_seed(got), by_seed(none_got))
+                        if diff is not None and diff.low > 0:
                             worse[column] += 1
                             text += " **worse**"
                     row.append(text)
                 rows.append(row)
             lines += [f"## {label}, {controller}", "", *markdown_table(["attack", *DEFENSES], rows), ""]
     lines.insert(lines.index("## Against the targets (worst ATT / clean over the controllers)") + 2,
-                 "Cells worse than undefended beyond the spreads (city, controller and attack; clean included): "
+                 "Cells worse than undefended beyond the paired interval (city, controller and attack; clean included): "
                  + "; ".join(f"{column}: {worse[column]} of {compared[column]}" for column in list(DEFENSES)[1:]) + ".\n")
     return "\n".join(lines)
 
@@ -219,10 +220,6 @@ def plot_worst(worst: dict, path: str) -> None:
     ax.set_xlabel("worst ATT / clean over the two controllers (log)")
     ax.legend(fontsize=7, loc="lower right")
     save_figure(fig, path)
-
-
-def _spread(values) -> float:
-    return statistics.stdev(values) if len(values) > 1 else 0.0
 
 
 if __name__ == "__main__":

@@ -20,7 +20,8 @@ import sys
 
 from mdrc_rl.cli import load_command_config as load_config
 from mdrc_rl.configs import option_from_spec
-from mdrc_rl.runs.grid import mean_std, run_grid
+from mdrc_rl.runs.grid import run_grid
+from mdrc_rl.runs.intervals import mean_interval
 from mdrc_rl.runs.store import ResultStore
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.studies.attacks_report import describe
@@ -70,17 +71,17 @@ def main(argv=None) -> int:
                     row.append("–")
                     continue
                 shares = [r.get("denoised_share") for r in got if r.get("denoised_share") is not None]
-                text = f"{mean_std(atts)} ({statistics.fmean(atts) / statistics.fmean(clean):.2f}×)"
+                text = f"{mean_interval(atts)} ({statistics.fmean(atts) / statistics.fmean(clean):.2f}×)"
                 if shares:
                     text += f", denoised {100 * statistics.mean(shares):.0f}%"
                 row.append(text)
             rows[controller].append(row)
-        rows[controller].insert(0, ["clean, undefended", mean_std(clean) if clean else "–", *[""] * (len(labels) - 1)])
+        rows[controller].insert(0, ["clean, undefended", mean_interval(clean) if clean else "–", *[""] * (len(labels) - 1)])
     lines = [
         "# Attacks on the detectors against the defenses of defenses.md",
         "",
         f"Made by: `python scripts/evasion_defenses.py` (every episode is a record of `docs/results/store/`). {CITY},",
-        f"ATT (s, mean ± std over seeds {', '.join(map(str, seeds))}) and / clean undefended; an l-inf budget of 4.0.",
+        f"ATT (s, mean over seeds {', '.join(map(str, seeds))} [95% Student t interval]) and / clean undefended; an l-inf budget of 4.0.",
         "Each `evade` attack is cut to the envelope of the checks of the defense of its column (docs/adaptive_attacks.md,",
         "`evade`). The defenses of docs/results/defenses.md have no check to hide under but the sanity bounds (MDRC",
         "oracle, RobustLight, DMBP and Kalman denoise every decision at the attack's level, an oracle setting); blind",

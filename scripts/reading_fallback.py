@@ -35,7 +35,8 @@ import mdrc_rl.runs.episode as episode
 from mdrc_rl import keys
 from mdrc_rl.configs import option_from_spec
 from mdrc_rl.diffusion.noise_level import robust_noise_level
-from mdrc_rl.runs.grid import defense_identity, mean_std, run_grid
+from mdrc_rl.runs.grid import defense_identity, run_grid
+from mdrc_rl.runs.intervals import mean_interval
 from mdrc_rl.runs.store import ResultStore, config_key
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.transforms.defense_factory import BLIND_QUIET, BLIND_WINDOW
@@ -167,7 +168,7 @@ def _key(city, controller, attack, seed) -> str:
 def _cell(results, base: float) -> str:
     if len(results) != len(SEEDS):
         return "–"
-    return f"{mean_std([r['att'] for r in results])} ({statistics.fmean(r['att'] for r in results) / base:.3f}×)"
+    return f"{mean_interval([r['att'] for r in results])} ({statistics.fmean(r['att'] for r in results) / base:.3f}×)"
 
 
 def main(argv=None) -> int:
@@ -202,7 +203,7 @@ def main(argv=None) -> int:
              "controller's decision on what arrived kept where it differs from its decision on the recovery, the readings' own",
              f"change is under the quiet level ({BLIND_QUIET}, pooled over {BLIND_WINDOW} decisions) and a state within {RADIUS} of the",
              "recovered one (per element) makes the controller choose it. **kept**: the share of intersection-decisions where",
-             "the reading's decision was kept. ATT (s, mean ± std over seeds 0, 1, 2) and / the controller's clean undefended ATT.",
+             "the reading's decision was kept. ATT (s, mean over seeds 0, 1, 2 [95% Student t interval]) and / the controller's clean undefended ATT.",
              f"Machine: {platform.machine()}, Python {platform.python_version()}.", "",
              *markdown_table(["city", "controller", "attack", "undefended", "default", "+ fallback"], rows), ""]  # fmt: skip
     with open(REPORT, "w") as handle:

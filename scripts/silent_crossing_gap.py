@@ -17,7 +17,8 @@ import statistics
 import sys
 
 from mdrc_rl.configs import option_from_spec, resolve_option
-from mdrc_rl.runs.grid import mean_std, run_grid
+from mdrc_rl.runs.grid import run_grid
+from mdrc_rl.runs.intervals import mean_interval
 from mdrc_rl.runs.store import ResultStore
 from mdrc_rl.runs.tables import markdown_table
 
@@ -56,7 +57,7 @@ def main(argv=None) -> int:
         "missed failure's 0 on an anchored approach with old vehicles on it is raised towards what they must read.",
         "**+ tail 2.5**: the same with `quiet_tail=2.5`, the blind estimate's upper quantiles tested too (docs/hardening.md,",
         "\"A test with no half to hide in\"): the deployable default, `defense=mdrc`.",
-        "ATT (s, mean ± std over seeds 0, 1, 2); **gap**: ATT against the same column's perfect detector (target: within",
+        "ATT (s, mean over seeds 0, 1, 2 [95% Student t interval]); **gap**: ATT against the same column's perfect detector (target: within",
         "5% at recall 0.8). **flags**: approach channels the stop-bar check took as failed, per episode.",
         f"Machine: {platform.machine()}, Python {platform.python_version()}.",
         "",
@@ -90,7 +91,7 @@ def main(argv=None) -> int:
 
 
 def _att(results) -> str:
-    return mean_std([r["att"] for r in results]) if len(results) == len(SEEDS) else "–"
+    return mean_interval([r["att"] for r in results]) if len(results) == len(SEEDS) else "–"
 
 
 if __name__ == "__main__":

@@ -22,6 +22,7 @@ import sys
 from pathlib import Path
 
 from mdrc_rl.io import write_text_atomic
+from mdrc_rl.runs.intervals import mean_interval
 from mdrc_rl.runs.stored_cells import CLEAN, UNDEFENDED, collect, mean_ratio, parse_defense
 from mdrc_rl.runs.tables import markdown_table
 
@@ -65,14 +66,13 @@ def render(cells, scenarios: list[str], attacks: list[str], defenses: list[str],
                 atts = [cells.get((scenario, attack, defense), {}).get(s) for s in seeds]
                 atts = [a for a in atts if a is not None]
                 if atts and clean:
-                    spread = statistics.stdev(atts) if len(atts) > 1 else 0.0
-                    detail.append([scenario, attack, defense, f"{statistics.fmean(atts):.1f} ± {spread:.1f}",
+                    detail.append([scenario, attack, defense, mean_interval(atts),
                                    f"{statistics.fmean(atts) / clean:.3f}", str(len(atts))])  # fmt: skip
             mean = mean_ratio(cells, scenario, attacks, defense, seeds)
             row.append("–" if mean is None else f"{mean:.3f}")
         summary.append(row)
     lines += markdown_table(["network", *columns], summary)
-    lines += ["", "## Every cell (ATT mean ± std over seeds)", ""]
+    lines += ["", "## Every cell (ATT mean over seeds [95% Student t interval])", ""]
     lines += markdown_table(["network", "attack", "defense", "ATT (s)", "/ clean", "seeds"], detail)
     return "\n".join(lines) + "\n"
 

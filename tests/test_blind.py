@@ -237,7 +237,7 @@ def test_the_blind_report_renders_oracle_and_blind_side_by_side_with_its_verdict
             extra = {} if label == "none" else {"denoised_share": 1.0, "capped_share": 0.5, "decisions_changed": 0.25}
             results.append({"att": value + seed, "controller": "advanced_max_pressure", **extra, "config": config})
     text = render(cfg, results, "mdrc blind-report", calib={"jinan_1": {"clean": [0.0, 0.0, 1.0]}})
-    assert "| Gaussian 3.5 | 330.5 ± 0.7 (1.100×) | 309.5 ± 0.7 (1.030×) | 312.5 ± 0.7 (1.040×) |" in text
+    assert "| Gaussian 3.5 | 330.5 [324.1, 336.9] (1.100×) | 309.5 [303.1, 315.9] (1.030×) | 312.5 [306.1, 318.9] (1.040×) |" in text
     assert "100% / 50% / 25.0%" in text
     assert "blind +1.0% against oracle (target at most +2%" in text and "met." in text
     assert "clean: blind +0.3% against clean ATT (target within 1%): met." in text

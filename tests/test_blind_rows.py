@@ -59,8 +59,8 @@ def test_the_recovery_report_puts_blind_beside_oracle_in_both_tables():
     assert "| attack | MDRC oracle | MDRC blind |" in text
     assert "| Gaussian 3.5 | 0.80 / 1.17 / 21.5 | 0.90 / 1.20 / 21.0 |" in text
     assert f"| attack | {AMP} no defense | {AMP} + MDRC oracle | {AMP} + MDRC blind |" in text
-    assert "| Gaussian 3.5 | 330.5 ± 0.7 (1.10×) | 309.5 ± 0.7 (1.03×) | 318.5 ± 0.7 (1.06×) |" in text
-    assert "| clean | 300.5 ± 0.7 (1.00×) | 300.5 ± 0.7 (1.00×) | 303.5 ± 0.7 (1.01×) |" in text
+    assert "| Gaussian 3.5 | 330.5 [324.1, 336.9] (1.10×) | 309.5 [303.1, 315.9] (1.03×) | 318.5 [312.1, 324.9] (1.06×) |" in text
+    assert "| clean | 300.5 [294.1, 306.9] (1.00×) | 300.5 [294.1, 306.9] (1.00×) | 303.5 [297.1, 309.9] (1.01×) |" in text
     assert "within 2% in 1 of 2 cells" in text and "jinan_1, advanced_max_pressure, Gaussian 3.5: +2.9%" in text
 
 
@@ -76,8 +76,8 @@ def test_the_any_city_report_has_an_mdrc_blind_column(tmp_path):
     text = render(info, [{"name": AMP}], [{"name": AMP}], [option_from_spec("attack", "uniform:scale=3.5")], [0, 1],
                   results, tmp_path / "figures", "mdrc any-city-report", "mdrc_paper")  # fmt: skip
     assert "| attack | undefended | + MDRC oracle | + MDRC blind |" in text
-    assert "| uniform 3.5 | 240.5 ± 0.7 (1.20×) | 220.5 ± 0.7 (1.10×) | 230.5 ± 0.7 (1.15×) |" in text
-    assert "| clean | 200.5 ± 0.7 (1.00×) | 200.5 ± 0.7 (1.00×) | 202.5 ± 0.7 (1.01×) |" in text
+    assert "| uniform 3.5 | 240.5 [234.1, 246.9] (1.20×) | 220.5 [214.1, 226.9] (1.10×) | 230.5 [224.1, 236.9] (1.15×) |" in text
+    assert "| clean | 200.5 [194.1, 206.9] (1.00×) | 200.5 [194.1, 206.9] (1.00×) | 202.5 [196.1, 208.9] (1.01×) |" in text
     assert "within 2% in 1 of 2 cells" in text and "jinan_1, advanced_max_pressure, uniform 3.5: +4.5%" in text
     assert (tmp_path / "figures" / "any_city_ratio.png").is_file()
 
@@ -94,8 +94,8 @@ def test_the_seed_check_pairs_blind_with_oracle_seed_by_seed():
     lines = seed_check_table(check, results + shifted, [{"name": AMP}], "mdrc_paper")
     assert "| controller | attack | undefended | MDRC oracle | MDRC blind | blind - oracle, per seed |" in lines
     row = next(line for line in lines if "Gaussian 3.5" in line)
-    assert "| 241.0 ± 1.0 | 221.0 ± 1.0 | 223.0 ± 2.6 |" in row
-    assert row.endswith("| +2.0 ± 1.7 (t = 2.0), median +1.0, 3 seeds |")
+    assert "| 241.0 [238.5, 243.5] | 221.0 [218.5, 223.5] | 223.0 [216.4, 229.6] |" in row
+    assert row.endswith("| +2.0 [-2.3, +6.3], median +1.0, 3 seeds |")
     assert seed_check_table({}, results, [{"name": AMP}], "mdrc_paper") == []
 
 
@@ -120,7 +120,7 @@ def test_the_meta_report_runs_only_reptile_blind_and_shows_it_beside_its_oracle_
                                           ((a, d, att, s) for a, d, att in cells for s in (0, 1))]}  # fmt: skip
     table = "\n".join(meta_report._closed_loop(cfg, run_, "hangzhou_1", [0, 1]))
     assert "| attack | undefended | single-source | reptile | reptile blind |" in table
-    assert "| Gaussian 3.5 | 330.5 ± 0.7 (1.10×) | 310.5 ± 0.7 (1.03×) | 312.5 ± 0.7 (1.04×) | 318.5 ± 0.7 (1.06×) |" in table
+    assert "| Gaussian 3.5 | 330.5 [324.1, 336.9] (1.10×) | 310.5 [304.1, 316.9] (1.03×) | 312.5 [306.1, 318.9] (1.04×) | 318.5 [312.1, 324.9] (1.06×) |" in table
     summary = "\n".join(meta_report._summary(cfg, {"hangzhou": {**run_, "held": {}}}, [0, 1]))
     assert "| hangzhou | 1.10× | 1.03× | 1.04× | 1.06× |" in summary
 

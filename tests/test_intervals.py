@@ -55,3 +55,28 @@ def test_pairing_by_seed_removes_what_both_columns_share():
         t_interval([1.0])
     with pytest.raises(ValueError, match="finite values"):
         t_interval([1.0, float("nan")])
+
+
+def test_mean_interval_is_the_mean_and_its_t_interval_in_brackets_the_one_form_of_every_table():
+    from mdrc_rl.runs.intervals import mean_interval
+
+    # three seeds: half-width t(0.975, 2) * s / sqrt(3) = 4.303 * 1 / 1.732 = 2.484
+    assert mean_interval([9.0, 10.0, 11.0]) == "10.0 [7.5, 12.5]"
+    assert mean_interval([5.0]) == "5.0"
+    with pytest.raises(ValueError, match="at least one value"):
+        mean_interval([])
+    with pytest.raises(ValueError, match="finite"):
+        mean_interval([float("nan")])
+
+
+def test_paired_by_seed_uses_only_the_seeds_both_columns_have():
+    from mdrc_rl.runs.intervals import by_seed, paired_by_seed
+
+    a = by_seed([{"seed": 0, "att": 11.0}, {"config": {"seed": 1}, "att": 13.0}, {"seed": 2, "att": 12.0}])
+    b = {0: 10.0, 1: 11.0, 5: 99.0}
+    d = paired_by_seed(a, b)  # seeds 0, 1: differences 1 and 2
+    assert (d.mean, d.seeds) == (1.5, 2)
+    assert d.low == pytest.approx(1.5 - 12.706 * 0.5) and d.high == pytest.approx(1.5 + 12.706 * 0.5)
+    assert paired_by_seed({0: 1.0}, b) is None
+    with pytest.raises(ValueError, match="two records of seed 0"):
+        by_seed([{"seed": 0, "att": 1.0}, {"seed": 0, "att": 2.0}])

@@ -27,7 +27,7 @@ def test_page_from_the_committed_records(script, tmp_path):
     page = out.read_text()
     # clean 105.3 s (seeds 0-1): undefended Gaussian 3.5 145.2 s, jinan_2 123.6 s (cross_city_dev_size.md)
     assert f"| {GRID} | 1.379 | 1.173 |" in page
-    assert f"| {GRID} | gaussian_3.5 | undefended | 145.2 ± 0.1 | 1.379 | 2 |" in page
+    assert f"| {GRID} | gaussian_3.5 | undefended | 145.2 [144.7, 145.6] | 1.379 | 2 |" in page
 
 
 def test_a_selection_that_matches_two_runs_is_refused(script):

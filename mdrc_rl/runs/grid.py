@@ -29,6 +29,7 @@ from mdrc_rl.configs.checks import check_env, check_scenario
 from mdrc_rl.configs.groups import ControllerConfig, EnvConfig, ScenarioConfig
 from mdrc_rl.envs.traffic_signal_env import UNMAPPABLE
 from mdrc_rl.runs.episode import defense_label, episode_features, run_episode
+from mdrc_rl.runs.intervals import mean_interval
 from mdrc_rl.runs.store import ResultStore, canonical, checkpoint_sha256, file_sha256
 from mdrc_rl.scenarios.load import scenario_label
 
@@ -250,29 +251,14 @@ def run_grid(
     return results
 
 
-def mean_std(values: Sequence[float]) -> str:
-    """``mean ± std`` (sample std; just the mean for one value).
-
-    Examples:
-        >>> mean_std([1.0, 2.0, 3.0])
-        '2.0 ± 1.0'
-        >>> mean_std([4.0])
-        '4.0'
-    """
-    mean = statistics.fmean(values)
-    if len(values) < 2:
-        return f"{mean:.1f}"
-    return f"{mean:.1f} ± {statistics.stdev(values):.1f}"
-
-
 def summarize(results: Sequence[dict], metrics: Sequence[str]) -> dict[tuple[str, str], dict]:
-    """Group results by (scenario, controller): per metric ``mean ± std`` and the seeds."""
+    """Group results by (scenario, controller): per metric ``mean [95% t interval]`` and the seeds."""
     groups: dict[tuple[str, str], list[dict]] = {}
     for r in results:
         groups.setdefault((r["scenario"], r["controller"]), []).append(r)
     out = {}
     for key, rows in groups.items():
-        out[key] = {m: mean_std([float(r[m]) for r in rows]) for m in metrics}
+        out[key] = {m: mean_interval([float(r[m]) for r in rows]) for m in metrics}
         out[key]["seeds"] = sorted(int(r["seed"]) for r in rows)
         out[key]["wall_seconds"] = statistics.fmean(float(r["wall_seconds"]) for r in rows)
     return out

@@ -13,7 +13,13 @@ Two defenses run on the same seeds meet the same traffic, so their difference is
 (:func:`paired_difference`): the interval of the mean of the per-seed differences, which removes the
 seed-to-seed variation both columns share.
 
+Every table of ``docs/results/`` prints a mean over seeds the same way, :func:`mean_interval`'s
+``mean [low, high]`` (the 95% t interval in brackets; no ``±``), and calls two cells different only when
+:func:`paired_by_seed`'s interval of their per-seed difference excludes zero.
+
 Examples:
+    >>> mean_interval([287.5, 288.1, 286.9]), mean_interval([288.0])
+    ('287.5 [286.0, 289.0]', '288.0')
     >>> lo, hi = t_interval([287.5, 288.1, 286.9])
     >>> round(lo, 2), round(hi, 2)
     (286.01, 288.99)
@@ -27,7 +33,7 @@ from __future__ import annotations
 import math
 import random
 import statistics
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import NamedTuple
 
 #: Two-sided 95% quantiles of Student's t by degrees of freedom (1-30); beyond, the normal's 1.96 is used.
@@ -93,3 +99,59 @@ def paired_difference(a: Sequence[float], b: Sequence[float]) -> PairedDifferenc
     diff = [x - y for x, y in zip(_values(a, "paired_difference"), _values(b, "paired_difference"), strict=True)]
     low, high = t_interval(diff)
     return PairedDifference(statistics.fmean(diff), low, high, len(diff))
+
+
+def mean_interval(values: Sequence[float], digits: int = 1) -> str:
+    """``mean [low, high]``: the mean of ``values`` and its 95% Student t interval; just the mean for one value.
+
+    The one form a mean over seeds takes in this project's tables (the interval, not a ``±`` whose meaning a
+    reader has to look up).
+
+    Examples:
+        >>> mean_interval([1.0, 2.0, 3.0]), mean_interval([0.5, 0.75], digits=3)
+        ('2.0 [-0.5, 4.5]', '0.625 [-0.963, 2.213]')
+
+    Raises:
+        ValueError: no values, or a non-finite one.
+    """
+    x = [float(v) for v in values]
+    if not x:
+        raise ValueError("mean_interval needs at least one value")
+    if len(x) == 1:
+        if not math.isfinite(x[0]):
+            raise ValueError(f"mean_interval needs finite values, got {x}")
+        return f"{x[0]:.{digits}f}"
+    low, high = t_interval(x)
+    return f"{statistics.fmean(x):.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
+
+
+def paired_by_seed(a: Mapping[int, float], b: Mapping[int, float]) -> PairedDifference | None:
+    """``a - b`` over the seeds both columns have (:func:`paired_difference`); None with fewer than 2 in common.
+
+    Examples:
+        >>> d = paired_by_seed({0: 310.0, 1: 320.0, 2: 331.0, 3: 1.0}, {0: 300.0, 1: 311.0, 2: 320.0})
+        >>> round(d.mean, 2), d.seeds, d.beyond_zero
+        (10.0, 3, True)
+        >>> paired_by_seed({0: 1.0}, {0: 2.0, 1: 3.0}) is None
+        True
+    """
+    common = sorted(set(a) & set(b))
+    if len(common) < 2:
+        return None
+    return paired_difference([a[s] for s in common], [b[s] for s in common])
+
+
+def by_seed(records: Sequence[Mapping], metric: str = "att") -> dict[int, float]:
+    """Seed -> ``metric`` of episode records (their ``seed``, else their config's); a seed given twice is an error.
+
+    Examples:
+        >>> by_seed([{"seed": 1, "att": 300.0}, {"seed": 0, "att": 290.0}])
+        {1: 300.0, 0: 290.0}
+    """
+    out: dict[int, float] = {}
+    for r in records:
+        seed = int(r["seed"] if "seed" in r else r["config"]["seed"])
+        if seed in out:
+            raise ValueError(f"two records of seed {seed} in one cell; a cell holds one episode per seed")
+        out[seed] = float(r[metric])
+    return out

@@ -24,7 +24,8 @@ from omegaconf import MISSING
 
 from mdrc_rl.configs import option_from_spec
 from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
-from mdrc_rl.runs.grid import mean_std, run_grid, scenario_spec
+from mdrc_rl.runs.grid import run_grid, scenario_spec
+from mdrc_rl.runs.intervals import mean_interval, paired_by_seed
 from mdrc_rl.runs.store import ResultStore, canonical, with_store
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.scenarios.load import scenario_label
@@ -119,20 +120,18 @@ def run_seed_check(store: ResultStore, check: dict, attack_controllers, defense_
                     defenses=defenses, env=env, progress=progress, run=compute)  # fmt: skip
 
 
-def paired_difference(a: dict[int, float], b: dict[int, float]) -> str:
-    """``b - a`` seed by seed over the seeds both have: mean ± std, its t against 0, and the median.
+def paired_cell(a: dict[int, float], b: dict[int, float]) -> str:
+    """``b - a`` seed by seed over the seeds both have: its mean, 95% t interval, the median and the seeds.
 
     Examples:
-        >>> paired_difference({0: 100.0, 1: 110.0, 2: 90.0}, {0: 101.0, 1: 113.0, 2: 92.0})
-        '+2.0 ± 1.0 (t = 3.5), median +2.0, 3 seeds'
+        >>> paired_cell({0: 100.0, 1: 110.0, 2: 90.0}, {0: 101.0, 1: 113.0, 2: 92.0})
+        '+2.0 [-0.5, +4.5], median +2.0, 3 seeds'
     """
-    seeds = sorted(set(a) & set(b))
-    d = [b[s] - a[s] for s in seeds]
-    if len(d) < 2:
+    d = paired_by_seed(b, a)
+    if d is None:
         return "–"
-    sd = statistics.stdev(d)
-    t = statistics.fmean(d) / (sd / len(d) ** 0.5) if sd > 0 else float("inf")
-    return f"{statistics.fmean(d):+.1f} ± {sd:.1f} (t = {t:.1f}), median {statistics.median(d):+.1f}, {len(d)} seeds"
+    median = statistics.median(b[s] - a[s] for s in set(a) & set(b))
+    return f"{d.mean:+.1f} [{d.low:+.1f}, {d.high:+.1f}], median {median:+.1f}, {d.seeds} seeds"
 
 
 def seed_check_table(check: dict, results, attack_controllers, defense_spec: str) -> list[str]:
@@ -153,8 +152,8 @@ def seed_check_table(check: dict, results, attack_controllers, defense_spec: str
         for a in check["attacks"]:
             attack = {"name": "none"} if a in ("none", None) else option_from_spec("attack", a)
             runs = {label: att.get((_plain(ctrl), canonical(attack), d), {}) for label, d in columns.items()}
-            cells = [mean_std(list(v.values())) if v else "–" for v in runs.values()]
-            pair = paired_difference(runs[labels[1]], runs[labels[2]]) if len(labels) == 3 else "–"
+            cells = [mean_interval(list(v.values())) if v else "–" for v in runs.values()]
+            pair = paired_cell(runs[labels[1]], runs[labels[2]]) if len(labels) == 3 else "–"
             table.append([controller_title(ctrl), describe(attack), *cells, pair])
     return [*lines, *markdown_table(["controller", "attack", *labels, "blind - oracle, per seed"], table), ""]
 
@@ -233,7 +232,7 @@ def render(cities_info, controllers, attack_controllers, attacks, seeds, results
         for c in cities_info:
             rows = groups.get((c["name"], canonical(ctrl), clean, none), [])
             wall = statistics.fmean(r["wall_seconds"] for r in rows) if rows else None
-            cells.append(f"{mean_std([r['att'] for r in rows])} ({wall:.1f} s/episode)" if rows else "–")
+            cells.append(f"{mean_interval([r['att'] for r in rows])} ({wall:.1f} s/episode)" if rows else "–")
         table.append([controller_title(ctrl), *cells])
     lines += markdown_table(["controller", *(c["name"] for c in cities_info)], table)
     lines += prose("any_city_report", "clean_att")
@@ -257,7 +256,7 @@ def render(cities_info, controllers, attack_controllers, attacks, seeds, results
                         continue
                     mean = statistics.fmean(r["att"] for r in rows)
                     atts[(c["name"], controller_title(ctrl), canonical(a), defense)] = [r["att"] for r in rows]
-                    cells.append(f"{mean_std([r['att'] for r in rows])} ({mean / base_att:.2f}×)")
+                    cells.append(f"{mean_interval([r['att'] for r in rows])} ({mean / base_att:.2f}×)")
                     if a["name"] != "none":
                         ratios.setdefault((c["name"], controller_title(ctrl), describe(a)), dict.fromkeys(columns))[label] = mean / base_att
                 table.append([describe(a), *cells])

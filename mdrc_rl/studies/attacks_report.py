@@ -19,7 +19,8 @@ from omegaconf import MISSING, OmegaConf
 
 from mdrc_rl.configs import option_from_spec
 from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
-from mdrc_rl.runs.grid import mean_std, run_grid
+from mdrc_rl.runs.grid import run_grid
+from mdrc_rl.runs.intervals import mean_interval
 from mdrc_rl.runs.store import ResultStore, canonical
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.scenarios.load import scenario_label
@@ -144,7 +145,7 @@ def render(scenarios, controllers, attacks, seeds, results, figures_dir, command
                 if not rows:
                     cells.append("–")
                     continue
-                cell = mean_std([r["att"] for r in rows])
+                cell = mean_interval([r["att"] for r in rows])
                 if key != clean_key:
                     cell += f" ({means[(scenario, c, key)] / means[(scenario, c, clean_key)]:.2f}×)"
                 if len(rows) < len(seeds):

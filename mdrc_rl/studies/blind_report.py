@@ -27,7 +27,8 @@ from omegaconf import MISSING
 from mdrc_rl.collectors.recordings import stored_recordings
 from mdrc_rl.configs import option_from_spec, resolve_option
 from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
-from mdrc_rl.runs.grid import mean_std, run_grid
+from mdrc_rl.runs.grid import run_grid
+from mdrc_rl.runs.intervals import by_seed, mean_interval, paired_by_seed
 from mdrc_rl.runs.store import ResultStore, canonical, with_store
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.studies.attacks_report import describe
@@ -270,7 +271,7 @@ def _cell(runs, base: float | None) -> str:
         return "–"
     att = [r["att"] for r in runs]
     ratio = f" ({statistics.fmean(att) / base:.3f}×)" if base else ""
-    return f"{mean_std(att)}{ratio}"
+    return f"{mean_interval(att)}{ratio}"
 
 
 def _shares(runs) -> str:
@@ -314,7 +315,7 @@ def render(cfg, results: list[dict], command: str, calib: dict, jams: dict | Non
             clean = groups.get((scenario, controller, none, none), [])
             base = statistics.fmean(r["att"] for r in clean) if clean else None
             labels = list(defenses)
-            lines += prose("blind_report", "cell", city=scenario, controller=controller, clean=mean_std([r["att"] for r in clean]) if clean else "–")
+            lines += prose("blind_report", "cell", city=scenario, controller=controller, clean=mean_interval([r["att"] for r in clean]) if clean else "–")
             table, share_rows = [], []
             for attack in [{"name": "none"}, *attacks]:
                 a = canonical(resolve_option("attack", attack))
@@ -405,12 +406,11 @@ def _targets(cfg, groups) -> list[str]:
                 bare = groups.get((scenario, controller, a, none))
                 for label, d in defenses.items():
                     runs = groups.get((scenario, controller, a, _plain(d)))
-                    if bare and runs:
+                    diff = paired_by_seed(by_seed(runs), by_seed(bare)) if bare and runs else None
+                    if diff is not None and diff.low > 0:
                         b, m = statistics.fmean(r["att"] for r in bare), statistics.fmean(r["att"] for r in runs)
-                        spread = max(statistics.pstdev([r["att"] for r in bare]), statistics.pstdev([r["att"] for r in runs]))
-                        if m - b > spread:
-                            worse.append(phrase("blind_report", "worse_cell", defense=label, attack=_title(_attack(spec)), city=scenario,
-                                                controller=controller, change=f"{m / b - 1:+.0%}"))  # fmt: skip
+                        worse.append(phrase("blind_report", "worse_cell", defense=label, attack=_title(_attack(spec)), city=scenario,
+                                            controller=controller, change=f"{m / b - 1:+.0%}"))  # fmt: skip
     lines.append("")
     if worse:
         lines += prose("blind_report", "worse", cells="; ".join(worse))
@@ -484,10 +484,11 @@ def _verdict(cfg, scenario: str, controller: str, title: str, row: dict, base: f
         return prose("blind_report", "verdict_clean", city=scenario, controller=controller, gap=f"{gap:+.1%}",
                      verdict=phrase("blind_report", "met" if ok else "missed"))  # fmt: skip
     gap = b / o - 1.0
-    spread = max(statistics.pstdev([r["att"] for r in oracle]), statistics.pstdev([r["att"] for r in blind])) / o
+    diff = paired_by_seed(by_seed(blind), by_seed(oracle))
+    interval = "–" if diff is None else f"[{diff.low / o:+.1%}, {diff.high / o:+.1%}]"
     verdict = phrase("blind_report", "met") if gap <= 0.02 else phrase("blind_report", "missed_by", by=f"{gap - 0.02:.1%}")
     return prose("blind_report", "verdict", city=scenario, controller=controller, attack=title, gap=f"{gap:+.1%}",
-                 spread=f"{spread:.1%}", verdict=verdict)  # fmt: skip
+                 interval=interval, verdict=verdict)  # fmt: skip
 
 
 def report(store: ResultStore, cfg, command: str) -> str:

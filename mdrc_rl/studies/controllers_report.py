@@ -20,7 +20,8 @@ from omegaconf import MISSING, OmegaConf
 
 from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
 from mdrc_rl.controllers import learned
-from mdrc_rl.runs.grid import mean_std, run_grid
+from mdrc_rl.runs.grid import run_grid
+from mdrc_rl.runs.intervals import mean_interval
 from mdrc_rl.runs.store import ResultStore
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.studies.figures import figures_dir
@@ -90,7 +91,7 @@ def render(
         for controller in (*reference, *[c for s, c, _ in runs if s == scenario]):
             if controller not in rows:
                 continue
-            cells = [mean_std([float(r[m]) for r in rows[controller]]) for m in METRICS]
+            cells = [mean_interval([float(r[m]) for r in rows[controller]]) for m in METRICS]
             ratio = statistics.fmean(r["att"] for r in rows[controller]) / amp_att
             rounds = wall = "-"
             path = learned.shipped_checkpoint(controller, scenario)

@@ -31,7 +31,8 @@ from omegaconf import MISSING
 
 from mdrc_rl.configs import option_from_spec
 from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
-from mdrc_rl.runs.grid import defense_identity, mean_std, run_grid
+from mdrc_rl.runs.grid import defense_identity, run_grid
+from mdrc_rl.runs.intervals import mean_interval, paired_by_seed
 from mdrc_rl.runs.store import ResultStore, canonical, with_store
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.studies.attacks_report import describe
@@ -121,12 +122,12 @@ def _plain(defense: dict) -> str:
 
 
 def _closed_cells(results: list[dict]) -> dict:
-    """(controller, attack canonical, defense canonical without sha) -> ATT of each seed."""
+    """(controller, attack canonical, defense canonical without sha) -> ATT of each seed (in seed order), and -> {seed: ATT}."""
     cells: dict = {}
     for r in results:
         c = r["config"]
-        cells.setdefault((r["controller"], canonical(c["attack"]), _plain(c["defense"])), []).append(float(r["att"]))
-    return cells
+        cells.setdefault((r["controller"], canonical(c["attack"]), _plain(c["defense"])), {})[int(r["seed"])] = float(r["att"])
+    return {key: [by[s] for s in sorted(by)] for key, by in cells.items()}, cells
 
 
 def mean_gain(pairs: list[tuple[float, float]]) -> float | None:
@@ -199,7 +200,7 @@ def render(cfg, runs: dict, command: str) -> str:
 
 
 def _closed_tables(cfg, city: str, r: dict, attacks: list[dict], ids: dict) -> list[str]:
-    cells = _closed_cells(r["closed"])
+    cells, seeded = _closed_cells(r["closed"])
     labels = [label for label in cfg.closed_loop if label in r["defenses"] or label in r.get("closed_only", {})]
     none_id = _plain(defense_identity(option_from_spec("defense", "none")))
     lines = []
@@ -216,19 +217,19 @@ def _closed_tables(cfg, city: str, r: dict, attacks: list[dict], ids: dict) -> l
                 att = cells.get((controller, canonical(a), ids[label]), [])
                 if len(att) == len(cfg.seeds):
                     values[label] = statistics.fmean(att)
-                row.append("–" if not att else mean_std(att) + (f" ({statistics.fmean(att) / base:.2f}×)" if base else "")
+                row.append("–" if not att else mean_interval(att) + (f" ({statistics.fmean(att) / base:.2f}×)" if base else "")
                            + ("" if len(att) == len(cfg.seeds) else f" (seeds: {len(att)})"))  # fmt: skip
             if PAPER in values and BLIND in values:
                 blind.append((describe(a), values[PAPER], values[BLIND]))
             if PAPER in values and "robustlight" in values:
-                m, b = (cells[(controller, canonical(a), ids[k])] for k in (PAPER, "robustlight"))
-                clear = abs(values[PAPER] - values["robustlight"]) > _spread(m) + _spread(b)
+                diff = paired_by_seed(*(seeded[(controller, canonical(a), ids[k])] for k in (PAPER, "robustlight")))
+                clear = diff is not None and diff.beyond_zero
                 gains["masks" if a["name"] == "sensor_failure" else "attacks"].append((values[PAPER], values["robustlight"], clear))
                 if values["robustlight"] < values[PAPER]:
                     row[labels.index("robustlight")] += " " + phrase("defenses_report", "robustlight_wins" if clear else "robustlight_wins_within_spread")
             table.append([describe(a), *row])
         lines += [*prose("defenses_report", "closed_loop", controller=controller, seeds=", ".join(map(str, cfg.seeds)),
-                         clean=mean_std(clean) if clean else "–"), *markdown_table(["attack", *labels], table), ""]  # fmt: skip
+                         clean=mean_interval(clean) if clean else "–"), *markdown_table(["attack", *labels], table), ""]  # fmt: skip
         for kind, pairs in gains.items():
             gain = mean_gain([(m, b) for m, b, _ in pairs])
             wins = sum(1 for m, b, clear in pairs if clear and m < b), sum(1 for m, b, clear in pairs if clear and b < m)
@@ -242,10 +243,6 @@ def _closed_tables(cfg, city: str, r: dict, attacks: list[dict], ids: dict) -> l
                            largest=f"{gap[1]:+.1f}", attack=gap[0])  # fmt: skip
         lines.append("")
     return lines + _summary(cfg, cells, attacks, ids, labels, none_id)
-
-
-def _spread(values: list[float]) -> float:
-    return statistics.stdev(values) if len(values) > 1 else 0.0
 
 
 def _summary(cfg, cells: dict, attacks: list[dict], ids: dict, labels: list[str], none_id: str) -> list[str]:

@@ -31,7 +31,8 @@ from omegaconf import MISSING
 
 from mdrc_rl.configs import option_from_spec
 from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
-from mdrc_rl.runs.grid import defense_identity, mean_std, run_grid
+from mdrc_rl.runs.grid import defense_identity, run_grid
+from mdrc_rl.runs.intervals import mean_interval
 from mdrc_rl.runs.store import ResultStore, canonical, checkpoint_sha256, with_store
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.scenarios.load import scenario_label
@@ -157,10 +158,10 @@ def _closed_loop(cfg, run_: dict) -> list[str]:
             cells = []
             for model in [None, *(run_["models"][m] for m in labels)]:
                 att = groups.get((controller, a, model))
-                cells.append(f"{mean_std(att)} ({statistics.fmean(att) / base:.2f}×)" if att else "–")
+                cells.append(f"{mean_interval(att)} ({statistics.fmean(att) / base:.2f}×)" if att else "–")
             table.append([describe(option_from_spec("attack", spec)), *cells])
         lines += [*prose("meta_data_report", "closed_loop", controller=controller, seeds=", ".join(map(str, cfg.seeds)),
-                         clean=mean_std(clean)), *markdown_table(["attack", "undefended", *labels], table), ""]  # fmt: skip
+                         clean=mean_interval(clean)), *markdown_table(["attack", "undefended", *labels], table), ""]  # fmt: skip
     return lines
 
 

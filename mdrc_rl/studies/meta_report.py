@@ -30,7 +30,8 @@ from omegaconf import MISSING
 
 from mdrc_rl.configs import option_from_spec
 from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
-from mdrc_rl.runs.grid import mean_std, run_grid
+from mdrc_rl.runs.grid import run_grid
+from mdrc_rl.runs.intervals import mean_interval
 from mdrc_rl.runs.store import ResultStore, canonical, with_store
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.scenarios.load import scenario_label
@@ -253,9 +254,9 @@ def _closed_loop(cfg, run_: dict, target: str, seeds) -> list[str]:
             cells = []
             for column in columns.values():
                 att = groups.get((controller, a, column))
-                cells.append(f"{mean_std(att)} ({statistics.fmean(att) / base:.2f}×)" if att else "–")
+                cells.append(f"{mean_interval(att)} ({statistics.fmean(att) / base:.2f}×)" if att else "–")
             table.append([describe(option_from_spec("attack", spec)), *cells])
-        lines += [*prose("meta_report", "closed_loop", controller=titles[controller], clean=mean_std(clean)),
+        lines += [*prose("meta_report", "closed_loop", controller=titles[controller], clean=mean_interval(clean)),
                   *markdown_table(["attack", *columns], table), ""]  # fmt: skip
     return lines
 

@@ -33,7 +33,8 @@ from mdrc_rl.collectors.recordings import recording, recording_config
 from mdrc_rl.configs import option_from_spec
 from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
 from mdrc_rl.runs.episode import Fidelity
-from mdrc_rl.runs.grid import defense_identity, mean_std, run_grid
+from mdrc_rl.runs.grid import defense_identity, run_grid
+from mdrc_rl.runs.intervals import mean_interval
 from mdrc_rl.runs.store import ResultStore, canonical, with_store
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.scenarios.load import scenario_label
@@ -253,7 +254,7 @@ def render(fidelity: dict, closed: list[dict], scenarios, attack_specs, closed_s
                     if not att or not clean:
                         cells.append("–")
                         continue
-                    cells.append(f"{mean_std(att)} ({statistics.fmean(att) / statistics.fmean(clean):.2f}×)" + ("" if len(att) == len(seeds) else f" [{len(att)} seed]"))
+                    cells.append(f"{mean_interval(att)} ({statistics.fmean(att) / statistics.fmean(clean):.2f}×)" + ("" if len(att) == len(seeds) else f" [{len(att)} seed]"))
             table.append(["clean" if a["name"] == "none" else describe(a), *cells])
         lines += [*prose("recovery_report", "scenario", scenario=scenario), *markdown_table(["attack", *header], table), ""]
     lines += blind_gaps(groups, scenarios, controllers, closed_attacks, closed_columns)

@@ -29,7 +29,7 @@ from omegaconf import MISSING, OmegaConf
 from mdrc_rl.configs import option_from_spec
 from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
 from mdrc_rl.runs.grid import CODE_VERSION, KIND, episode_config, episode_label
-from mdrc_rl.runs.intervals import paired_difference, t_interval
+from mdrc_rl.runs.intervals import mean_interval, paired_difference
 from mdrc_rl.runs.store import ResultStore, canonical, with_store
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.studies.attacks_report import describe
@@ -147,10 +147,7 @@ def interval_cell(values: Mapping[int, float], seeds: Sequence[int], clean: Mapp
     if not present:
         return "–"
     mean = statistics.fmean(present)
-    text = f"{mean:.1f}"
-    if len(present) > 1:
-        low, high = t_interval(present)
-        text += f" [{low:.1f}, {high:.1f}]"
+    text = mean_interval(present)
     base = [clean[s] for s in seeds if clean and s in clean]
     if base and len(present) == len(seeds):
         text += f" ({mean / statistics.fmean(base):.2f}×)"
