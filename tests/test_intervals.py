@@ -80,3 +80,16 @@ def test_paired_by_seed_uses_only_the_seeds_both_columns_have():
     assert paired_by_seed({0: 1.0}, b) is None
     with pytest.raises(ValueError, match="two records of seed 0"):
         by_seed([{"seed": 0, "att": 1.0}, {"seed": 0, "att": 2.0}])
+
+
+def test_a_study_whose_experiment_names_no_seeds_runs_five():
+    import dataclasses
+
+    from mdrc_rl.cli import study_command
+    from mdrc_rl.runs.intervals import DEFAULT_SEEDS
+
+    assert len(DEFAULT_SEEDS) >= 5
+    for name in ("defenses-report", "blind-report", "recovery-report", "meta-report", "any-city-report",
+                 "attacks-report", "baselines", "controllers-report", "meta-data-report"):  # fmt: skip
+        fields = {f.name: f for f in dataclasses.fields(study_command(name).config)}
+        assert fields["seeds"].default_factory() == list(DEFAULT_SEEDS), name

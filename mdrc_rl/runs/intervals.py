@@ -36,6 +36,9 @@ import statistics
 from collections.abc import Mapping, Sequence
 from typing import NamedTuple
 
+#: The seeds a study runs unless its experiment names others: five, so every interval has four degrees of freedom
+#: (the published experiments pin the seeds their pages were made with, most of them three, and say so).
+DEFAULT_SEEDS = (0, 1, 2, 3, 4)
 #: Two-sided 95% quantiles of Student's t by degrees of freedom (1-30); beyond, the normal's 1.96 is used.
 T_975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131,
          2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042)  # fmt: skip

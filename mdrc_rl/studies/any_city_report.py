@@ -25,7 +25,7 @@ from omegaconf import MISSING
 from mdrc_rl.configs import option_from_spec
 from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
 from mdrc_rl.runs.grid import run_grid, scenario_spec
-from mdrc_rl.runs.intervals import mean_interval, paired_by_seed
+from mdrc_rl.runs.intervals import DEFAULT_SEEDS, mean_interval, paired_by_seed
 from mdrc_rl.runs.store import ResultStore, canonical, with_store
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.scenarios.load import scenario_label
@@ -306,7 +306,7 @@ class AnyCityReportCommand(ReportCommand):
     attacks: list[str] = MISSING
     defense: str = MISSING
     """A defense spec of the defense group (``name:key=value,...``)."""
-    seeds: list[int] = MISSING
+    seeds: list[int] = field(default_factory=lambda: list(DEFAULT_SEEDS))
     seed_check: dict[str, Any] = field(default_factory=dict)
     """Optional {city, seeds, attacks}: one city's attack-controller cells on more seeds, undefended and with each
     closed-loop defense, with blind - oracle seed by seed (a section of its own); empty: none."""

@@ -11,7 +11,7 @@ from __future__ import annotations
 import platform
 import statistics
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +20,7 @@ from omegaconf import MISSING, OmegaConf
 from mdrc_rl.configs import option_from_spec
 from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
 from mdrc_rl.runs.grid import run_grid
-from mdrc_rl.runs.intervals import mean_interval
+from mdrc_rl.runs.intervals import DEFAULT_SEEDS, mean_interval
 from mdrc_rl.runs.store import ResultStore, canonical
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.scenarios.load import scenario_label
@@ -177,7 +177,7 @@ class AttacksReportCommand(ReportCommand):
     controllers: list[str] = MISSING
     attacks: list[str] = MISSING
     """Attack specs: an option of the attack group with changes, ``name:key=value,key=value``."""
-    seeds: list[int] = MISSING
+    seeds: list[int] = field(default_factory=lambda: list(DEFAULT_SEEDS))
     figures_dir: str | None = None
     """Where the figures are written; None: ``figures/`` beside ``report``."""
     report: str = "docs/results/attacks.md"

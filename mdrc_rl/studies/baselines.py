@@ -11,6 +11,7 @@ from omegaconf import MISSING, OmegaConf
 
 from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
 from mdrc_rl.runs.grid import run_grid, summarize
+from mdrc_rl.runs.intervals import DEFAULT_SEEDS
 from mdrc_rl.runs.store import ResultStore
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.scenarios.load import scenario_label
@@ -79,7 +80,7 @@ class BaselinesCommand(ReportCommand):
     defaults: list[Any] = group_defaults(("experiment", "baselines"))
     scenarios: list[str] = MISSING
     controllers: list[str] = MISSING
-    seeds: list[int] = MISSING
+    seeds: list[int] = field(default_factory=lambda: list(DEFAULT_SEEDS))
     large: list[str] = field(default_factory=list)
     """Scenarios run with ``seeds_large`` only (196 intersections, minutes per episode)."""
     seeds_large: list[int] = field(default_factory=lambda: [0])

@@ -28,7 +28,7 @@ from mdrc_rl.collectors.recordings import stored_recordings
 from mdrc_rl.configs import option_from_spec, resolve_option
 from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
 from mdrc_rl.runs.grid import run_grid
-from mdrc_rl.runs.intervals import by_seed, mean_interval, paired_by_seed
+from mdrc_rl.runs.intervals import DEFAULT_SEEDS, by_seed, mean_interval, paired_by_seed
 from mdrc_rl.runs.store import ResultStore, canonical, with_store
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.studies.attacks_report import describe
@@ -512,7 +512,7 @@ class BlindReportCommand(ReportCommand):
     defaults: list[Any] = group_defaults(("experiment", "blind"))
     scenarios: list[str] = MISSING
     controllers: list[str] = MISSING
-    seeds: list[int] = MISSING
+    seeds: list[int] = field(default_factory=lambda: list(DEFAULT_SEEDS))
     attacks: list[Any] = MISSING
     """Attack specs (or mappings) of the closed loop, run undefended and with every defense."""
     defenses: dict[str, Any] = MISSING

@@ -12,7 +12,7 @@ import json
 import platform
 import statistics
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +21,7 @@ from omegaconf import MISSING, OmegaConf
 from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
 from mdrc_rl.controllers import learned
 from mdrc_rl.runs.grid import run_grid
-from mdrc_rl.runs.intervals import mean_interval
+from mdrc_rl.runs.intervals import DEFAULT_SEEDS, mean_interval
 from mdrc_rl.runs.store import ResultStore
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.studies.figures import figures_dir
@@ -115,7 +115,7 @@ class ControllersReportCommand(ReportCommand):
     """``mdrc controllers-report``: evaluate the shipped controllers, learning curves as PNG."""
 
     defaults: list[Any] = group_defaults(("experiment", "controllers"))
-    seeds: list[int] = MISSING
+    seeds: list[int] = field(default_factory=lambda: list(DEFAULT_SEEDS))
     reference: list[str] = MISSING
     """Rule-based controllers evaluated beside the learned ones."""
     figures_dir: str | None = None

@@ -32,7 +32,7 @@ from omegaconf import MISSING
 from mdrc_rl.configs import option_from_spec
 from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
 from mdrc_rl.runs.grid import defense_identity, run_grid
-from mdrc_rl.runs.intervals import mean_interval, paired_by_seed
+from mdrc_rl.runs.intervals import DEFAULT_SEEDS, mean_interval, paired_by_seed
 from mdrc_rl.runs.store import ResultStore, canonical, with_store
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.studies.attacks_report import describe
@@ -289,7 +289,7 @@ class DefensesReportCommand(ReportCommand):
     """Label -> defense spec run in closed loop only, not in the fidelity replay: a defense that reads the road
     loops (the default ``mdrc``'s conservation and stop-bar checks), which a replayed recording does not hold."""
     controllers: list[str] = MISSING
-    seeds: list[int] = MISSING
+    seeds: list[int] = field(default_factory=lambda: list(DEFAULT_SEEDS))
     """Evaluation seeds (never a training seed: the per-city models learn from ``data_seed``)."""
     meta_sources: dict[str, list[str]] = field(default_factory=dict)
     """City -> source cities of its Reptile model (other networks); a city without: no ``{meta}`` defenses."""

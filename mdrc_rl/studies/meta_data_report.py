@@ -32,7 +32,7 @@ from omegaconf import MISSING
 from mdrc_rl.configs import option_from_spec
 from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
 from mdrc_rl.runs.grid import defense_identity, run_grid
-from mdrc_rl.runs.intervals import mean_interval
+from mdrc_rl.runs.intervals import DEFAULT_SEEDS, mean_interval
 from mdrc_rl.runs.store import ResultStore, canonical, checkpoint_sha256, with_store
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.scenarios.load import scenario_label
@@ -236,7 +236,7 @@ class MetaDataReportCommand(ReportCommand):
     attacks: list[str] = MISSING
     """Attack specs of the closed loop."""
     controllers: list[str] = MISSING
-    seeds: list[int] = MISSING
+    seeds: list[int] = field(default_factory=lambda: list(DEFAULT_SEEDS))
     """Evaluation seeds (never used for training data or the per-city rescaling)."""
     source_seed: int = 0
     data_seed: int = 100

@@ -31,7 +31,7 @@ from omegaconf import MISSING
 from mdrc_rl.configs import option_from_spec
 from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
 from mdrc_rl.runs.grid import run_grid
-from mdrc_rl.runs.intervals import mean_interval
+from mdrc_rl.runs.intervals import DEFAULT_SEEDS, mean_interval
 from mdrc_rl.runs.store import ResultStore, canonical, with_store
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.scenarios.load import scenario_label
@@ -305,7 +305,7 @@ class MetaReportCommand(ReportCommand):
     attacks: list[str] = MISSING
     """Attack specs of the closed loop."""
     controllers: list[str] = MISSING
-    seeds: list[int] = MISSING
+    seeds: list[int] = field(default_factory=lambda: list(DEFAULT_SEEDS))
     """Evaluation seeds (never used for training or few-shot data)."""
     closed_loop_models: list[str] = MISSING
     """Model labels run in closed loop (single-source, reptile, pooled, target, few-shot K from reptile|pooled|scratch)."""

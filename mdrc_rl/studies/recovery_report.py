@@ -21,7 +21,7 @@ from __future__ import annotations
 import platform
 import statistics
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from omegaconf import MISSING
@@ -34,7 +34,7 @@ from mdrc_rl.configs import option_from_spec
 from mdrc_rl.configs.commands import Report, ReportCommand, group_defaults
 from mdrc_rl.runs.episode import Fidelity
 from mdrc_rl.runs.grid import defense_identity, run_grid
-from mdrc_rl.runs.intervals import mean_interval
+from mdrc_rl.runs.intervals import DEFAULT_SEEDS, mean_interval
 from mdrc_rl.runs.store import ResultStore, canonical, with_store
 from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.scenarios.load import scenario_label
@@ -330,7 +330,7 @@ class RecoveryReportCommand(ReportCommand):
     closed_loop_defense: str = MISSING
     """The defense spec in front of the controllers in closed loop."""
     controllers: list[str] = MISSING
-    seeds: list[int] = MISSING
+    seeds: list[int] = field(default_factory=lambda: list(DEFAULT_SEEDS))
     recording_controller: str = "advanced_max_pressure"
     """Controller of the clean recorded episode the fidelity runs replay."""
     recording_seed: int = 0

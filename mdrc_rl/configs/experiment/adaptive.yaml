@@ -13,7 +13,7 @@ intro:
   - "remaining targets are missed\"); the hardened defense's own distance to each target: hardening.md."
 scenarios: [jinan_1, hangzhou_1]
 controllers: [advanced_mplight, advanced_max_pressure]
-seeds: [0, 1, 2]
+seeds: [0, 1, 2]  # the seeds of the published page; without this line a study runs DEFAULT_SEEDS, 0-4 (runs/intervals.py)
 attacks:
   - pgd
   - bias

@@ -22,7 +22,7 @@ attacks:
   - "minq:scale=3.5"
   - mask_50
 defense: mdrc_paper
-seeds: [0, 1, 2]
+seeds: [0, 1, 2]  # the seeds of the published page; without this line a study runs DEFAULT_SEEDS, 0-4 (runs/intervals.py)
 # ingolstadt7's seeds spread widely (one gridlock moves a mean by 50%): its attacked cells on ten seeds,
 # with blind - oracle seed by seed, to tell a real difference from chance.
 seed_check:

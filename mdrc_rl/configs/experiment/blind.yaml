@@ -3,7 +3,7 @@
 # beside the oracle rows of the same cells (docs/results/blind.md).
 scenarios: [jinan_1, hangzhou_1]
 controllers: [advanced_max_pressure, advanced_mplight]
-seeds: [0, 1, 2]
+seeds: [0, 1, 2]  # the seeds of the published page; without this line a study runs DEFAULT_SEEDS, 0-4 (runs/intervals.py)
 attacks:
   - "gaussian:scale=3.5"
   - "uniform:scale=3.5"

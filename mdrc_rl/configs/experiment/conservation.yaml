@@ -17,7 +17,7 @@ intro:
   - "untouched (what tampering with them costs is in docs/results/conservation.md)."
 scenarios: [jinan_1, hangzhou_1]
 controllers: [advanced_mplight, advanced_max_pressure]
-seeds: [0, 1, 2]
+seeds: [0, 1, 2]  # the seeds of the published page; without this line a study runs DEFAULT_SEEDS, 0-4 (runs/intervals.py)
 attacks:
   - mask_50
   - "gaussian:scale=3.5"

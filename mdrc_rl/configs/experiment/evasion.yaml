@@ -22,7 +22,7 @@ intro:
   - "**+ conservation 2**: the same with `conservation=2.0` (docs/hardening.md, \"The conservation anchor\")."
 scenarios: [jinan_1, hangzhou_1]
 controllers: [advanced_mplight, advanced_max_pressure]
-seeds: [0, 1, 2]
+seeds: [0, 1, 2]  # the seeds of the published page; without this line a study runs DEFAULT_SEEDS, 0-4 (runs/intervals.py)
 attacks:
   - "evade:method=hold"
   - "evade:method=query"

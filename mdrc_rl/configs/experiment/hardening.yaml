@@ -19,7 +19,7 @@ intro:
   - "options tried on a few cells only because of their cost. docs/hardening.md says what was chosen and why."
 scenarios: [jinan_1, hangzhou_1]
 controllers: [advanced_mplight, advanced_max_pressure]
-seeds: [0, 1, 2]
+seeds: [0, 1, 2]  # the seeds of the published page; without this line a study runs DEFAULT_SEEDS, 0-4 (runs/intervals.py)
 attacks:
   - pgd
   - bias

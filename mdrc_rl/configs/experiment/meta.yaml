@@ -29,7 +29,7 @@ attacks:
   - mask_50
 # The learned controller is the one shipped for each target (trained there); MDRC is what transfers.
 controllers: [advanced_max_pressure, advanced_mplight]
-seeds: [0, 1, 2]
+seeds: [0, 1, 2]  # the seeds of the published page; without this line a study runs DEFAULT_SEEDS, 0-4 (runs/intervals.py)
 closed_loop_models: [single-source, reptile, pooled, target, few-shot 100 from reptile, few-shot 100 from pooled]
 shots: [50, 100]
 # The study's models are committed beside its records: retraining is not bit-reproducible across machines

@@ -25,7 +25,7 @@ attacks:
   - "gaussian:scale=3.5"
   - mask_50
 controllers: [advanced_max_pressure]
-seeds: [0, 1, 2]
+seeds: [0, 1, 2]  # the seeds of the published page; without this line a study runs DEFAULT_SEEDS, 0-4 (runs/intervals.py)
 # The report's models are committed beside its records (as meta.yaml's): retraining is not bit-reproducible
 # across machines and every record is keyed by its model's sha256.
 model_store: docs/results/models

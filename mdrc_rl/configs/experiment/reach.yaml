@@ -14,7 +14,7 @@ intro:
   - "`mdrc_rl/diffusion/checkpoints/mdrc__jinan_2_T150.pt`). Oracle and blind, each with either model."
 scenarios: [jinan_1, hangzhou_1]
 controllers: [advanced_mplight, advanced_max_pressure]
-seeds: [0, 1, 2]
+seeds: [0, 1, 2]  # the seeds of the published page; without this line a study runs DEFAULT_SEEDS, 0-4 (runs/intervals.py)
 attacks:
   - "gaussian:scale=3.5"
   - "gaussian:scale=4.0"

@@ -3,7 +3,7 @@
 # with MDRC in front, oracle and blind (docs/results/recovery.md). Defenses are options of the defense group.
 scenarios: [jinan_1, hangzhou_1]
 controllers: [advanced_max_pressure, advanced_mplight]
-seeds: [0, 1, 2]
+seeds: [0, 1, 2]  # the seeds of the published page; without this line a study runs DEFAULT_SEEDS, 0-4 (runs/intervals.py)
 attacks:
   - "gaussian:scale=3.5"
   - "gaussian:scale=4.0"
