@@ -265,6 +265,10 @@ class DiffusionRecovery(nn.Module):
     ) -> torch.Tensor:
         """RePaint the untrusted channels (``trusted`` (B, 12) False) of (B, 12, F) observations.
 
+        ``trusted`` may also be (B, 12, F), one flag per feature: a source that measures some
+        features of a channel and not others (a real controller log counts vehicles but has no
+        ``pressure``) has the others inpainted beside the failed channels.
+
         ``differentiable``: as in :meth:`denoise` (gradients reach the unknown channels
         through the trusted ones they are conditioned on). ``sampler``: ``"ddim"``, ``steps``
         strided steps from T; ``"ddpm"``, every ancestral step from T (``steps`` and ``eta``
@@ -278,7 +282,10 @@ class DiffusionRecovery(nn.Module):
     def _inpaint(self, observation, trusted, history, phase, valid, steps, resamples, eta, ensemble, generator,
                  straight_through: bool, sampler: str = "ddim") -> torch.Tensor:  # fmt: skip
         z, hist = self.to_model(observation), self.to_model(history)
-        known = trusted.bool().unsqueeze(-1)
+        if trusted.shape not in (observation.shape[:2], observation.shape):
+            raise ValueError(f"trusted must be (B, 12) or (B, 12, F) like the observation {tuple(observation.shape)}, "
+                             f"got {tuple(trusted.shape)}")
+        known = trusted.bool() if trusted.dim() == 3 else trusted.bool().unsqueeze(-1)
         if valid is not None:
             vmask = valid.bool().unsqueeze(-1)
             hist = torch.where(vmask.unsqueeze(1), hist, 0.0)
@@ -296,7 +303,8 @@ class DiffusionRecovery(nn.Module):
         if ensemble > 1:
             out = out.view(ensemble, -1, *out.shape[1:]).mean(0)
         recovered = self._keep_missing_zero(self.from_model(out, straight_through), valid)
-        keep = trusted.bool().unsqueeze(-1) if valid is None else (trusted.bool() & valid.bool()).unsqueeze(-1)
+        keep = trusted.bool() if trusted.dim() == 3 else trusted.bool().unsqueeze(-1)
+        keep = keep if valid is None else keep & valid.bool().unsqueeze(-1)
         return torch.where(keep, observation, recovered)
 
     def _clip(self) -> float | None:
