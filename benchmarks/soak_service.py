@@ -26,6 +26,16 @@ against its seed's reference.
 Usage:
     python benchmarks/soak_service.py                     # 135 episodes: 32,400 cycles
     python benchmarks/soak_service.py --episodes 8 --out runs/soak/short.md --log runs/soak/short.jsonl
+    python benchmarks/soak_service.py --defense-model runs/export/jinan_2 --episodes 30 ...   # the ONNX backend
+    python benchmarks/soak_service.py --rate-hz 1 --episodes 2 --no-restart ...              # a 1 Hz loop, no faults
+    python benchmarks/soak_service.py --log-field udot_6387 ...                               # a real log as the field
+
+``--log-field``: the field is a real controller log (``mdrc_rl.serving.log_field``), replayed open loop into a
+service of one intersection (``grid1x1``, the default defense without the road loops a log lacks): one episode per
+hour of the log (12 for 6387), the same faults by episode number (the field-side attack is Gaussian noise of 3.5
+added to the readings), the answers checked against the plan and, where the log has phases, compared with the log's
+controller. Accelerated, a log's cycles follow each other within milliseconds (no simulation between them), so
+a stalled recovery answers many more cycles ``busy`` than with SUMO as the field.
 """
 
 from __future__ import annotations
@@ -45,6 +55,7 @@ import sys
 import threading
 import time
 import urllib.request
+from datetime import datetime, timedelta
 from pathlib import Path
 
 from mdrc_rl.io import write_json_atomic, write_text_atomic
@@ -68,15 +79,17 @@ def _free_port() -> int:
 class Server:
     """``mdrc serve`` in its own process, started, killed and started again."""
 
-    def __init__(self, port: int, log: Path) -> None:
-        self.port, self.log, self.proc = port, log, None
+    def __init__(self, port: int, log: Path, model: str | None = None, scenario: str = SCENARIO, extra: tuple = ()) -> None:
+        self.port, self.log, self.proc, self.model = port, log, None, model
+        self.scenario, self.extra = scenario, tuple(extra)
         self.url = f"http://127.0.0.1:{port}"
         self.restarted: float | None = None  # seconds the last restart took to be ready
 
     def start(self) -> float:
         started = time.perf_counter()
-        command = [str(Path(sys.executable).parent / "mdrc"), "serve", "--scenario", SCENARIO, "--controller", CONTROLLER,
-                   "--port", str(self.port), "--deadline-ms", "200", "faults=true"]  # fmt: skip
+        command = [str(Path(sys.executable).parent / "mdrc"), "serve", "--scenario", self.scenario, "--controller", CONTROLLER,
+                   "--port", str(self.port), "--deadline-ms", "200", "faults=true",
+                   *([f"defense.model={self.model}"] if self.model else []), *self.extra]  # fmt: skip
         self.proc = subprocess.Popen(command, stdout=open(self.log, "a"), stderr=subprocess.STDOUT, start_new_session=True)  # noqa: SIM115
         while time.perf_counter() - started < 300:
             if self.proc.poll() is not None:
@@ -107,8 +120,10 @@ def mutator(kind: str, rng: random.Random, server: Server, restart_at: int | Non
 
     def mutate(reading: dict, cycle: int):
         obs = reading["observation"]
-        if kind == "sensor_groups" and 60 <= cycle < 90:
-            for i in range(4):
+        if kind == "attack_on_log":  # the field-side Gaussian noise of 3.5 of a log's readings (SUMO's goes through run_field)
+            reading["observation"] = [[[v + rng.gauss(0.0, 3.5) for v in c] for c in o] for o in obs]
+        elif kind == "sensor_groups" and 60 <= cycle < 90:
+            for i in range(min(4, len(obs))):
                 for ch in range(6):  # W and E approaches
                     obs[i][ch] = [None] * len(obs[i][ch])
         elif kind == "nan_bursts" and cycle % 40 < 3 and cycle >= 40:
@@ -116,7 +131,7 @@ def mutator(kind: str, rng: random.Random, server: Server, restart_at: int | Non
             obs[i] = [[float("nan")] * len(c) for c in obs[i]]
         elif kind == "absurd_and_garbage":
             if 100 <= cycle < 110:
-                for i in (1, 5):
+                for i in sorted({1 % len(obs), 5 % len(obs)}):
                     obs[i] = [[v * 1e6 for v in c] for c in obs[i]]
             if cycle % 25 == 10:
                 whole = json.dumps(reading, allow_nan=True).encode()
@@ -155,7 +170,7 @@ def plan_violations(log: list[dict], plan) -> int:
     return bad
 
 
-def run_episode_over_http(server: Server, episode: int, restart_at: int | None) -> dict:
+def run_episode_over_http(server: Server, episode: int, restart_at: int | None, rate_hz: float | None = None) -> dict:
     from mdrc_rl.envs import TrafficSignalEnv
     from mdrc_rl.serving.plan import SignalPlan
 
@@ -166,7 +181,7 @@ def run_episode_over_http(server: Server, episode: int, restart_at: int | None) 
         mutate = mutator("none", random.Random(episode), server, restart_at)
     attack = {"name": "gaussian", "scale": 3.5} if kind == "attack" else None
     started = time.perf_counter()
-    summary = asyncio.run(run_field(server.url, SCENARIO, seed=seed, attack=attack, mutate=mutate, timeout_ms=1000))
+    summary = asyncio.run(run_field(server.url, SCENARIO, seed=seed, attack=attack, mutate=mutate, timeout_ms=1000, rate_hz=rate_hz))
     if getattr(server, "restarting", None) is not None:
         server.restarting.join()
         server.restarting = None
@@ -183,13 +198,55 @@ def run_episode_over_http(server: Server, episode: int, restart_at: int | None) 
             "wall_s": time.perf_counter() - started}  # fmt: skip
 
 
-def in_process(seed: int) -> float:
+#: ``--log-field``: the served city (one intersection), the defense without the road loops a log lacks, and the window.
+LOG_SCENARIO = "grid1x1"
+LOG_DEFENSE = ("defense.conservation=0", "defense.silent_window=0", "defense.floor=0")
+LOG_WINDOWS = {"udot_6387": (datetime(2023, 6, 14, 12), 12), "udot_7115": (0.0, 1)}  # start, hours (7115: its 31 min)
+
+
+def log_plan():
+    from mdrc_rl.envs import TrafficSignalEnv
+    from mdrc_rl.serving.plan import SignalPlan
+
+    env = TrafficSignalEnv(LOG_SCENARIO, seed=0)
+    try:
+        return SignalPlan.from_env(env)
+    finally:
+        env.close()
+
+
+def run_log_episode_over_http(server: Server, name: str, episode: int, restart_at: int | None, rate_hz: float | None) -> dict:
+    """Hour ``episode`` of the log replayed open loop (``mdrc_rl.serving.log_field``), with the fault of its number."""
+    from mdrc_rl.serving.log_field import log_steps, replay_log
+
+    start, hours = LOG_WINDOWS[name]
+    seconds = 3600 if hours > 1 else 1860
+    begin = start + timedelta(hours=episode) if isinstance(start, datetime) else start
+    kind = fault_of(episode)
+    steps = log_steps(name, begin, seconds)
+    mutate = mutator("attack_on_log" if kind == "attack" else kind, random.Random(episode), server, restart_at)
+    server.restarted = None
+    started = time.perf_counter()
+    summary = asyncio.run(replay_log(server.url, steps, mutate=mutate, timeout_ms=1000, rate_hz=rate_hz, seed=episode))
+    if getattr(server, "restarting", None) is not None:
+        server.restarting.join()
+        server.restarting = None
+    answered = [e["ms"] for e in summary["log"] if e.get("status") == 200]
+    return {"episode": episode, "fault": kind, "seed": episode, "cycles": summary["cycles"], "answered": len(answered),
+            "recovered": summary["recovered"], "fallbacks": summary["fallbacks"], "refused": summary["refused"],
+            "unavailable": summary["unavailable"], "out_of_plan": plan_violations(summary["log"], log_plan()),
+            "latency_ms": answered, "att": None, "agreement": summary["agreement"], "restart_s": server.restarted,
+            "wall_s": time.perf_counter() - started, "window": str(begin)}  # fmt: skip
+
+
+def in_process(seed: int, model: str | None = None) -> float:
     from mdrc_rl.runs.episode import run_episode
 
-    return run_episode(SCENARIO, CONTROLLER, seed, defense="mdrc", progress=False)["att"]
+    return run_episode(SCENARIO, CONTROLLER, seed, defense="mdrc" if model is None else f"mdrc:model={model}", progress=False)["att"]
 
 
-def report(rows: list[dict], refs: dict, command: str, seconds: float) -> tuple[str, dict]:
+def report(rows: list[dict], refs: dict, command: str, seconds: float, model: str | None = None,
+           rate_hz: float | None = None, log_field: str | None = None) -> tuple[str, dict]:  # fmt: skip
     cycles = sum(r["cycles"] for r in rows)
     answered = sum(r["answered"] for r in rows)
     latency = [ms for r in rows for ms in r["latency_ms"]]
@@ -204,16 +261,25 @@ def report(rows: list[dict], refs: dict, command: str, seconds: float) -> tuple[
             "availability": answered / cycles, "out_of_plan": sum(r["out_of_plan"] for r in rows),
             "latency_ms": {"p50": p50, "p99": p99, "max": worst}, "fallbacks": fallbacks, "refused": refused,
             "unavailable": sum(r["unavailable"] for r in rows), "restarts": [r["restart_s"] for r in rows if r["restart_s"]],
-            "in_process_att": refs, "machine": platform.machine()}  # fmt: skip
+            "in_process_att": refs, "machine": platform.machine(), "defense_model": model, "rate_hz": rate_hz,
+            "log_field": log_field}  # fmt: skip
     by_fault: dict[str, list[dict]] = {}
     for r in rows:
         by_fault.setdefault(r["fault"], []).append(r)
+    if log_field:
+        served = (f"server (`mdrc serve`, {LOG_SCENARIO}, Advanced-MaxPressure, `defense=mdrc` without the road loops a log lacks "
+                  f"(`{' '.join(LOG_DEFENSE)}`), deadline 200 ms) and field (the real log of UDOT signal {log_field.removeprefix('udot_')} "
+                  "replayed open loop, `mdrc_rl.serving.log_field`: one episode per hour of it, the answers validated, not applied; "
+                  "every feature the service reads is the step's detector count, as that module says)")
+    else:
+        served = ("server (`mdrc serve`, jinan_1, Advanced-MaxPressure, `defense=mdrc`" + (f" with `defense.model={model}`" if model else "")
+                  + ", deadline 200 ms) and field (SUMO, `mdrc_rl.serving.field`, "
+                  + (f"paced at {rate_hz:g} cycles per second" if rate_hz else "as fast as the service answers") + ")")
     lines = [
-        "# Deployment: the recovery service soaked with faults",
+        "# Deployment: the recovery service soaked with faults" + (f", a real log as the field ({log_field})" if log_field else ""),
         "",
         f"Made by: `{command}` ({seconds / 60:.0f} min). Machine: {platform.machine()}, 2 vCPUs, Python {platform.python_version()}; "
-        "server (`mdrc serve`, jinan_1, Advanced-MaxPressure, `defense=mdrc`, deadline 200 ms) and field (SUMO, "
-        "`mdrc_rl.serving.field`) are two processes on it, over loopback HTTP. What each fault is and how the outage "
+        + served + " are two processes on it, over loopback HTTP. What each fault is and how the outage "
         "is paced: the docstring of `benchmarks/soak_service.py`.",
         "",
         "| measure | value | target |",
@@ -230,6 +296,20 @@ def report(rows: list[dict], refs: dict, command: str, seconds: float) -> tuple[
         "Latency is the field's round trip of an answered cycle (the reading out, the phases back), garbled first "
         "sends included where they happened.",
         "",
+    ]
+    if log_field:
+        lines += ["## By fault (open loop: the share of answered steps whose phase is the one the log's controller showed, where "
+                  "the log has phases)", "", "| fault | episodes | agreement with the log's controller | fallbacks | refused | out of plan |",
+                  "|---|---|---|---|---|---|"]  # fmt: skip
+        for kind, group in by_fault.items():
+            agree = [r["agreement"] for r in group if r.get("agreement") is not None]
+            fb = sum(sum(r["fallbacks"].values()) for r in group)
+            rf = sum(sum(r["refused"].values()) for r in group)
+            lines.append(f"| {kind} | {len(group)} | {statistics.fmean(agree):.1%} | {fb} | {rf} | {sum(r['out_of_plan'] for r in group)} |"
+                         if agree else f"| {kind} | {len(group)} | – (no phases in the log) | {fb} | {rf} | {sum(r['out_of_plan'] for r in group)} |")  # fmt: skip
+        lines.append("")
+        return "\n".join(lines) + "\n", data
+    lines += [
         "## ATT by fault (s; the reference episodes against the same episodes in process)",
         "",
         "| fault | episodes | ATT mean | ATT of the same seeds without faults | fallbacks | refused | out of plan |",
@@ -253,11 +333,19 @@ def main(argv=None) -> int:
     parser.add_argument("--episodes", type=int, default=-(-PAPER_CYCLES // CYCLES_PER_EPISODE))
     parser.add_argument("--log", default="runs/soak/episodes.jsonl")
     parser.add_argument("--out", default="docs/results/deployment.md")
+    parser.add_argument("--defense-model", default=None, help="the default defense's model: a shipped name, a .pt or an ONNX export folder")
+    parser.add_argument("--rate-hz", type=float, default=None, help="cycles per second of wall time (default: as fast as answered)")
+    parser.add_argument("--no-restart", action="store_true", help="do not kill and restart the server in the middle")
+    parser.add_argument("--log-field", choices=sorted(LOG_WINDOWS), default=None,
+                        help="replay a real controller log as the field (open loop, one episode per hour) instead of SUMO")
     args = parser.parse_args(argv)
+    if args.log_field:
+        args.episodes = min(args.episodes, LOG_WINDOWS[args.log_field][1])
     log = Path(args.log)
     log.parent.mkdir(parents=True, exist_ok=True)
     done = {json.loads(line)["episode"]: json.loads(line) for line in log.read_text().splitlines() if line.strip()} if log.exists() else {}
-    server = Server(_free_port(), log.with_suffix(".server.log"))
+    server = Server(_free_port(), log.with_suffix(".server.log"), args.defense_model,
+                    *((LOG_SCENARIO, LOG_DEFENSE) if args.log_field else ()))  # fmt: skip
     started = time.perf_counter()
     server.start()
     middle = args.episodes // 2
@@ -265,17 +353,23 @@ def main(argv=None) -> int:
         for episode in range(args.episodes):
             if episode in done:
                 continue
-            row = run_episode_over_http(server, episode, restart_at=120 if episode == middle else None)
+            restart_at = 120 if episode == middle and not args.no_restart else None
+            if args.log_field:
+                row = run_log_episode_over_http(server, args.log_field, episode, restart_at, args.rate_hz)
+            else:
+                row = run_episode_over_http(server, episode, restart_at, args.rate_hz)
             with open(log, "a") as fh:  # one line per finished episode: a killed soak resumes after it
                 fh.write(json.dumps(row) + "\n")
             done[episode] = row
+            att = "open loop" if row["att"] is None else f"ATT {row['att']:.1f}"
             print(f"episode {episode} ({row['fault']}, seed {row['seed']}): {row['answered']}/{row['cycles']} answered, "
-                  f"ATT {row['att']:.1f}, {row['wall_s']:.0f} s", flush=True)  # fmt: skip
+                  f"{att}, {row['wall_s']:.0f} s", flush=True)  # fmt: skip
     finally:
         server.kill()
-    refs = {seed: in_process(seed) for seed in sorted({r["seed"] for r in done.values() if r["fault"] == "none"})}
+    refs = {} if args.log_field else {seed: in_process(seed, args.defense_model) for seed in sorted({r["seed"] for r in done.values() if r["fault"] == "none"})}
     command = "python benchmarks/soak_service.py" + ("" if argv is None and len(sys.argv) == 1 else " " + " ".join(argv or sys.argv[1:]))
-    text, data = report([done[e] for e in sorted(done)], refs, command, time.perf_counter() - started)
+    text, data = report([done[e] for e in sorted(done)], refs, command, time.perf_counter() - started, args.defense_model, args.rate_hz,
+                        args.log_field)  # fmt: skip
     write_text_atomic(args.out, text)
     write_json_atomic(Path(args.out).with_suffix(".json"), data)
     print(text)

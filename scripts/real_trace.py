@@ -19,6 +19,7 @@ from pathlib import Path
 import torch
 
 from mdrc_rl.collectors.buffers import load_training_data
+from mdrc_rl.data import layout_phases
 from mdrc_rl.diffusion.checkpoint import load_recovery, recovery_path
 from mdrc_rl.io import write_json_atomic, write_text_atomic
 from mdrc_rl.layout import CHANNEL_NAMES
@@ -58,8 +59,8 @@ def run_trace(name: str, recovery, sim: torch.Tensor, random_seeds: int) -> dict
     warm = 20
     phases = None
     if trace.past_phases is not None:
-        phases = torch.cat([rt.layout_phase(trace.past_phases[:: rt.STEP_S], trace.signal),
-                            rt.layout_phase(trace.evaluation_phases[:: rt.STEP_S], trace.signal)])  # fmt: skip
+        phases = torch.cat([layout_phases(trace.past_phases[:: rt.STEP_S], trace.signal),
+                            layout_phases(trace.evaluation_phases[:: rt.STEP_S], trace.signal)])  # fmt: skip
     scale = rt.matched_scale(sim, past, trace.valid)
     k = min(FEW_SHOT_K, past.shape[0])
     started = time.perf_counter()

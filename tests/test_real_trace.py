@@ -40,11 +40,11 @@ def test_the_kalman_filter_reads_a_failed_channel_from_a_working_one_that_moves_
 
 
 def test_the_green_nema_phases_mark_the_layout_phase_they_serve():
-    from mdrc_rl.data import SIGNAL_7115, PhaseState
+    from mdrc_rl.data import SIGNAL_7115, PhaseState, layout_phases
 
     states = torch.full((2, 8), int(PhaseState.RED))
     states[0, [1, 5]] = int(PhaseState.GREEN)  # NEMA 2 (NB through) and 6 (SB through)
-    one_hot = rt.layout_phase(states, SIGNAL_7115)
+    one_hot = layout_phases(states, SIGNAL_7115)
     assert one_hot[0].tolist() == [float(p == "NT_ST") for p in PHASES_8]
     assert one_hot[1].sum() == 0  # nothing green: no phase
 

@@ -35,6 +35,7 @@ NAMES = [
     "newyork_2",
     "cologne8",
     "grid2x2",
+    "grid1x1",
 ]
 COUNTS = {
     "jinan_1": 6295,
@@ -46,8 +47,9 @@ COUNTS = {
     "newyork_2": 10627,
     "cologne8": 2046,
     "grid2x2": 370,
+    "grid1x1": 190,
 }
-SIGNALIZED = {"jinan_1": 12, "hangzhou_1": 16, "newyork_1": 196, "cologne8": 8, "grid2x2": 4}
+SIGNALIZED = {"jinan_1": 12, "hangzhou_1": 16, "newyork_1": 196, "cologne8": 8, "grid2x2": 4, "grid1x1": 1}
 
 
 @pytest.fixture(scope="module")

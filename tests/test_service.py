@@ -278,3 +278,27 @@ def test_a_seeded_run_under_failed_sensors_recovers_what_the_in_process_episode_
 
     (a, b), bad = _run(service, script)
     assert a["att"] == b["att"] == reference["att"] and a["recovered"] == 20 and bad == 400
+
+
+def test_a_real_log_replayed_open_loop_is_answered_every_step_within_the_plan():
+    """UDOT 7115's first 10 minutes through the service of one intersection (grid1x1, the default defense without the
+    road loops a log lacks): every step answered, the answers inside the plan, compared with the log's own phases."""
+    from mdrc_rl.serving.log_field import log_steps, replay_log
+
+    pipe = RecoveryPipeline("grid1x1", "advanced_max_pressure", "mdrc:conservation=0,silent_window=0,floor=0")
+    service = RecoveryService(pipe, deadline_ms=5000)
+    steps = log_steps("udot_7115", 0.0, 600)
+
+    async def script(client):
+        return await replay_log(str(client.make_url("")).rstrip("/"), steps, timeout_ms=10_000)
+
+    summary = _run(service, script)
+    assert summary["cycles"] == 40 and summary["availability"] == 1.0 and summary["recovered"] == 40
+    assert 0.0 <= summary["agreement"] <= 1.0
+    allowed = {int(p) for p in pipe.plan.phases[0]}
+    assert all(e["phases"][0] in allowed for e in summary["log"])
+    # 6387's right-turn channels are measured by no detector: they travel as failed sensors
+    from mdrc_rl.serving.log_field import reading_of
+
+    six = log_steps("udot_6387", 0.0, 60)
+    assert reading_of(six, 0, 2)["sensor_ok"] == [six["valid"]] and not all(six["valid"])

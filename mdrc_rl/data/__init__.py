@@ -6,7 +6,8 @@ A bottom layer: pure Python, torch and tensordict, importing from mdrc_rl only `
 - :mod:`~mdrc_rl.data.events`: read a log CSV into a typed, time-sorted :class:`EventLog`.
 - :mod:`~mdrc_rl.data.movements`: which detectors make the 12 movement channels of a signal.
 - :mod:`~mdrc_rl.data.binning`: detector counts per bin and each NEMA phase's state.
-- :mod:`~mdrc_rl.data.observations`: the TensorDict of counts, valid mask and phase states.
+- :mod:`~mdrc_rl.data.observations`: the TensorDict of counts, valid mask and phase states, and the layout
+  phase a signal's green NEMA phases serve.
 - :mod:`~mdrc_rl.data.vendored`: the UDOT logs shipped in ``real/``, checked by sha256.
 
 Examples:
@@ -34,7 +35,7 @@ from mdrc_rl.data.movements import (
     MovementMap,
     movement_map,
 )
-from mdrc_rl.data.observations import has_phase_events, to_tensordict
+from mdrc_rl.data.observations import has_phase_events, layout_phases, to_tensordict
 from mdrc_rl.data.vendored import REAL_FILES, real_log_path
 
 __all__ = [
@@ -48,6 +49,7 @@ __all__ = [
     "bin_starts",
     "detector_counts",
     "has_phase_events",
+    "layout_phases",
     "movement_counts",
     "movement_map",
     "parse_timestamp",

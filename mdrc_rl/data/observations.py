@@ -23,9 +23,16 @@ import torch
 from tensordict import TensorDict
 
 from mdrc_rl import keys
-from mdrc_rl.data.binning import STATE_OF_CODE, bin_starts, movement_counts, phase_states
+from mdrc_rl.data.binning import (
+    STATE_OF_CODE,
+    PhaseState,
+    bin_starts,
+    movement_counts,
+    phase_states,
+)
 from mdrc_rl.data.events import EventLog
 from mdrc_rl.data.movements import MovementMap
+from mdrc_rl.layout import N_CHANNELS, PHASES_8, phase_channels
 
 
 def has_phase_events(log: EventLog) -> bool:
@@ -84,3 +91,24 @@ def to_tensordict(
         state = phase_states(log, start, seconds, bin_s, infer_initial=infer_initial)
         td[keys.SIGNAL_STATE] = state.unsqueeze(1)
     return td
+
+
+def layout_phases(states: torch.Tensor, signal: MovementMap) -> torch.Tensor:
+    """(T, 8) NEMA phase states -> (T, 8) one-hot of the layout phase whose channels best match those in green.
+
+    A channel is green when the NEMA phase serving it (``signal.phases``) is; the layout phase sharing most
+    channels with them is the one marked (none where no phase is green).
+    """
+    serving = torch.tensor(signal.phases)
+    out = torch.zeros(states.shape[0], len(PHASES_8))
+    members = [set(phase_channels(p)) for p in PHASES_8]
+    for t in range(states.shape[0]):
+        green = {
+            c
+            for c in range(N_CHANNELS)
+            if serving[c] > 0 and states[t, serving[c] - 1] == PhaseState.GREEN
+        }
+        overlap = [len(green & m) for m in members]
+        if max(overlap) > 0:
+            out[t, overlap.index(max(overlap))] = 1.0
+    return out

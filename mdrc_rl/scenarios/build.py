@@ -85,6 +85,13 @@ def _grid_sources() -> dict[str, bytes]:
     }
 
 
+def _single_sources() -> dict[str, bytes]:
+    return {
+        "synthetic/grid1x1_roadnet.json": json.dumps(grid_roadnet(1), sort_keys=True).encode(),
+        "synthetic/grid1x1_flow.json": json.dumps(grid_flow(1), sort_keys=True).encode(),
+    }
+
+
 def _newyork(keep_share: float | None) -> _Recipe:
     def build(
         sources: dict[str, bytes], out: Path, prefix: str, n_phases: int
@@ -112,6 +119,9 @@ _RECIPES = {
     "cologne8": _Recipe((), COLOGNE_FILES, _cologne_build, uses_n_phases=False),
     "grid2x2": _cityflow(
         "synthetic/grid2x2_roadnet.json", "synthetic/grid2x2_flow.json", _grid_sources
+    ),
+    "grid1x1": _cityflow(
+        "synthetic/grid1x1_roadnet.json", "synthetic/grid1x1_flow.json", _single_sources
     ),
 }
 

@@ -86,6 +86,10 @@ _REGISTRY = (
     ScenarioInfo(
         "grid2x2", 4, 370, "synthetic (mdrc_rl)", "Tiny 2x2 CityFlow-format grid for fast tests"
     ),
+    ScenarioInfo(
+        "grid1x1", 1, 190, "synthetic (mdrc_rl)",
+        "One signalized intersection of the grid2x2 kind: the layout a single controller's log is replayed into",
+    ),
 )
 _BY_NAME = {info.name: info for info in _REGISTRY}
 

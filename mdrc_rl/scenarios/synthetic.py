@@ -56,23 +56,24 @@ _PHASES = (
 )
 
 
-def _nodes() -> dict[tuple[int, int], bool]:
-    """Grid position -> virtual, for interior (1..2) and border (0 or 3) positions."""
-    nodes = {(x, y): False for x, y in product((1, 2), repeat=2)}
-    for k in (1, 2):
-        nodes.update({(0, k): True, (3, k): True, (k, 0): True, (k, 3): True})
+def _nodes(n: int = 2) -> dict[tuple[int, int], bool]:
+    """Grid position -> virtual, for interior (1..n) and border (0 or n + 1) positions."""
+    inner = range(1, n + 1)
+    nodes = {(x, y): False for x, y in product(inner, repeat=2)}
+    for k in inner:
+        nodes.update({(0, k): True, (n + 1, k): True, (k, 0): True, (k, n + 1): True})
     return nodes
 
 
-def _point(x: int, y: int) -> dict[str, float]:
-    return {"x": (x - 1.5) * SPACING, "y": (y - 1.5) * SPACING}
+def _point(x: int, y: int, n: int = 2) -> dict[str, float]:
+    return {"x": (x - (n + 1) / 2) * SPACING, "y": (y - (n + 1) / 2) * SPACING}
 
 
 def _road_id(x: int, y: int, heading: int) -> str:
     return f"road_{x}_{y}_{heading}"
 
 
-def _road_links(x: int, y: int) -> list[dict]:
+def _road_links(x: int, y: int, n: int = 2) -> list[dict]:
     links = []
     for heading in range(4):
         dx, dy = _STEP[heading]
@@ -96,7 +97,7 @@ def _road_links(x: int, y: int) -> list[dict]:
                         {
                             "startLaneIndex": lane,
                             "endLaneIndex": end,
-                            "points": [_point(x, y), _point(x, y)],
+                            "points": [_point(x, y, n), _point(x, y, n)],
                         }
                         for end in range(3)
                     ],
@@ -116,9 +117,9 @@ def _light_phases(links: list[dict]) -> list[dict]:
     return phases
 
 
-def grid_roadnet() -> dict:
-    """The CityFlow roadnet JSON (as a dict) of the 2x2 grid."""
-    nodes = _nodes()
+def grid_roadnet(n: int = 2) -> dict:
+    """The CityFlow roadnet JSON (as a dict) of the n x n grid (``grid2x2``; ``grid1x1``: one intersection)."""
+    nodes = _nodes(n)
     roads = []
     for (x, y), virtual in nodes.items():
         for heading, (dx, dy) in _STEP.items():
@@ -127,7 +128,7 @@ def grid_roadnet() -> dict:
                 roads.append(
                     {
                         "id": _road_id(x, y, heading),
-                        "points": [_point(x, y), _point(*target)],
+                        "points": [_point(x, y, n), _point(*target, n)],
                         "lanes": [{"width": 4, "maxSpeed": 11.111}] * 3,
                         "startIntersection": f"intersection_{x}_{y}",
                         "endIntersection": f"intersection_{target[0]}_{target[1]}",
@@ -136,11 +137,11 @@ def grid_roadnet() -> dict:
     intersections = []
     for (x, y), virtual in nodes.items():
         node_id = f"intersection_{x}_{y}"
-        links = [] if virtual else _road_links(x, y)
+        links = [] if virtual else _road_links(x, y, n)
         intersections.append(
             {
                 "id": node_id,
-                "point": _point(x, y),
+                "point": _point(x, y, n),
                 "width": 0 if virtual else 15,
                 "roads": [
                     r["id"]
@@ -158,21 +159,21 @@ def grid_roadnet() -> dict:
     return {"intersections": intersections, "roads": roads}
 
 
-def _straight_routes() -> list[list[str]]:
+def _straight_routes(n: int = 2) -> list[list[str]]:
     routes = []
-    for k in (1, 2):
-        routes.append([_road_id(x, k, 0) for x in (0, 1, 2)])  # eastbound on row k
-        routes.append([_road_id(x, k, 2) for x in (3, 2, 1)])  # westbound
-        routes.append([_road_id(k, y, 1) for y in (0, 1, 2)])  # northbound on column k
-        routes.append([_road_id(k, y, 3) for y in (3, 2, 1)])  # southbound
+    for k in range(1, n + 1):
+        routes.append([_road_id(x, k, 0) for x in range(0, n + 1)])  # eastbound on row k
+        routes.append([_road_id(x, k, 2) for x in range(n + 1, 0, -1)])  # westbound
+        routes.append([_road_id(k, y, 1) for y in range(0, n + 1)])  # northbound on column k
+        routes.append([_road_id(k, y, 3) for y in range(n + 1, 0, -1)])  # southbound
     return routes
 
 
-def _turning_routes() -> list[list[str]]:
+def _turning_routes(n: int = 2) -> list[list[str]]:
     """From every border road, left at the first intersection, then on to the border."""
-    nodes = _nodes()
+    nodes = _nodes(n)
     routes = []
-    for route in _straight_routes():
+    for route in _straight_routes(n):
         first = route[0]
         x, y, heading = (int(part) for part in first.split("_")[1:])
         dx, dy = _STEP[heading]
@@ -197,10 +198,10 @@ def _entry(vehicle: dict, route: list[str], start: float, end: float, interval: 
     }
 
 
-def grid_flow() -> list[dict]:
-    """The CityFlow flow JSON (as a list) of the 2x2 grid."""
-    flow = [_entry(CAR, r, 7 * j, 3599, 120) for j, r in enumerate(_straight_routes())]
-    flow += [_entry(CAR, r, 60 + 11 * j, 3599, 240) for j, r in enumerate(_turning_routes())]
-    singles = _straight_routes()
-    flow += [_entry(_BUS, singles[j % 8], 300 * j + 45, 300 * j + 45, 1.0) for j in range(10)]
+def grid_flow(n: int = 2) -> list[dict]:
+    """The CityFlow flow JSON (as a list) of the n x n grid."""
+    flow = [_entry(CAR, r, 7 * j, 3599, 120) for j, r in enumerate(_straight_routes(n))]
+    flow += [_entry(CAR, r, 60 + 11 * j, 3599, 240) for j, r in enumerate(_turning_routes(n))]
+    singles = _straight_routes(n)
+    flow += [_entry(_BUS, singles[j % len(singles)], 300 * j + 45, 300 * j + 45, 1.0) for j in range(10)]
     return flow

@@ -61,7 +61,6 @@ async def run_field(url: str, scenario, seed: int = 0, token: str | None = None,
             an accelerated run would otherwise count a server's restart in hundreds of cycles); None: no pause.
         **env: Settings of the field's :class:`~mdrc_rl.envs.TrafficSignalEnv`.
     """
-    import aiohttp
     from tqdm.auto import tqdm
 
     from mdrc_rl.configs import option_from_spec
@@ -72,22 +71,12 @@ async def run_field(url: str, scenario, seed: int = 0, token: str | None = None,
         attack = option_from_spec("attack", attack)
     attack_t = make_attack(attack, seed=seed) if attack is not None else None  # a bad attack fails before SUMO opens
     base = TrafficSignalEnv(scenario, seed=seed, road_flows=road_flows, **env)
-    headers = {"Authorization": f"Bearer {token}"} if token else {}
-    counts: Counter = Counter()
+    link = Link(url, token, timeout_ms, outage_hz)
     latency, log = [], []
-    timeout = aiohttp.ClientTimeout(total=timeout_ms / 1e3)
-    session = None
     try:
         td = base.reset()
         phases = torch.zeros(base.n_agents, dtype=torch.long)
-        try:  # a new run for the service (an unreachable service is this run's first unavailable cycle)
-            session = aiohttp.ClientSession(timeout=timeout)
-            async with session.post(f"{url}/reset", json={"seed": int(seed)}, headers=headers) as r:
-                if r.status != 200:
-                    raise ValueError(f"the service refused the reset: {r.status} {await r.text()}")
-        except (aiohttp.ClientError, asyncio.TimeoutError, ConnectionError):
-            await session.close()
-            session = None
+        await link.reset(seed)
         now = 0.0
         bar = tqdm(total=int(base.episode_seconds // base.decision_interval), disable=not progress, unit="cycle", desc="field")
         while True:
@@ -95,36 +84,9 @@ async def run_field(url: str, scenario, seed: int = 0, token: str | None = None,
             seen = attack_t(td.clone()) if attack_t is not None else td
             entry = {"time": now}
             reading = reading_from(seen, now, road_flows, phases=phases.tolist())
-            garbled = None
-            if mutate is not None:
-                changed = mutate(reading, counts["cycles"])
-                garbled, reading = (changed, reading) if isinstance(changed, bytes) else (None, changed)
-            try:
-                if session is None or session.closed:
-                    session = aiohttp.ClientSession(timeout=timeout)
-                if garbled is not None:
-                    async with session.post(f"{url}/cycle", data=garbled, headers=headers) as r:
-                        counts[f"refused_{(await r.json()).get('reason', r.status)}"] += 1
-                async with session.post(f"{url}/cycle", json=reading, headers=headers) as r:
-                    body = await r.json()
-                    entry["status"] = r.status
-                if r.status == 200:
-                    phases = torch.tensor(body["phases"], dtype=torch.long)
-                    cause = body.get("fallback")
-                    counts["answered"] += 1
-                    counts[f"fallback_{cause}" if cause else "recovered"] += 1
-                    entry["fallback"] = cause
-                else:
-                    counts[f"refused_{body.get('reason', r.status)}"] += 1
-                    entry["error"] = body.get("error")
-            except (aiohttp.ClientError, asyncio.TimeoutError, ConnectionError, ValueError) as err:
-                counts["unavailable"] += 1
-                entry["error"] = f"{type(err).__name__}: {err}"
-                if session is not None:
-                    await session.close()
-                session = None
-                if outage_hz:
-                    await asyncio.sleep(max(0.0, 1.0 / outage_hz - (time.perf_counter() - started)))
+            answer = await link.cycle(reading, mutate, entry, started)
+            if answer is not None:
+                phases = torch.tensor(answer, dtype=torch.long)
             ms = 1e3 * (time.perf_counter() - started)
             latency.append(ms)
             entry["ms"], entry["phases"] = ms, phases.tolist()
@@ -133,7 +95,6 @@ async def run_field(url: str, scenario, seed: int = 0, token: str | None = None,
                 on_cycle(entry)
             td = base.step(td.set(keys.ACTION, phases))["next"]
             now += base.decision_interval
-            counts["cycles"] += 1
             bar.update(1)
             if bool(td.get(keys.DONE).all()):
                 break
@@ -142,9 +103,13 @@ async def run_field(url: str, scenario, seed: int = 0, token: str | None = None,
         bar.close()
         metrics = base.episode_metrics()
     finally:
-        if session is not None:
-            await session.close()
+        await link.close()
         base.close()
+    return {**summary(link.counts, latency, log), "att": metrics["att"], "metrics": metrics}
+
+
+def summary(counts: Counter, latency: list[float], log: list[dict]) -> dict:
+    """A run's summary from its :class:`Link` counts, the latency of every cycle and the log."""
     cycles = counts["cycles"]
     return {
         "cycles": cycles,
@@ -155,7 +120,77 @@ async def run_field(url: str, scenario, seed: int = 0, token: str | None = None,
         "unavailable": counts["unavailable"],
         "latency_ms": {"p50": percentile(latency, 50), "p99": percentile(latency, 99), "max": max(latency, default=None),
                        "mean": statistics.fmean(latency) if latency else None},  # fmt: skip
-        "att": metrics["att"],
-        "metrics": metrics,
         "log": log,
     }
+
+
+class Link:
+    """The field's side of the service: one ``/cycle`` exchange at a time, the connection opened again after a failure.
+
+    ``counts`` gathers what happened: ``cycles``, ``answered``, ``recovered``, ``fallback_<cause>``,
+    ``refused_<reason>`` and ``unavailable``.
+    """
+
+    def __init__(self, url: str, token: str | None = None, timeout_ms: float = 1000.0, outage_hz: float | None = 1.0) -> None:
+        self.url, self.outage_hz = url, outage_hz
+        self.headers = {"Authorization": f"Bearer {token}"} if token else {}
+        self.timeout_ms = timeout_ms
+        self.counts: Counter = Counter()
+        self.session = None
+
+    def _open(self):
+        import aiohttp
+
+        if self.session is None or self.session.closed:
+            self.session = aiohttp.ClientSession(timeout=aiohttp.ClientTimeout(total=self.timeout_ms / 1e3))
+        return self.session
+
+    async def reset(self, seed: int) -> None:
+        """``POST /reset {seed}``: a new run (an unreachable service is the run's first unavailable cycle)."""
+        import aiohttp
+
+        try:
+            async with self._open().post(f"{self.url}/reset", json={"seed": int(seed)}, headers=self.headers) as r:
+                if r.status != 200:
+                    raise ValueError(f"the service refused the reset: {r.status} {await r.text()}")
+        except (aiohttp.ClientError, asyncio.TimeoutError, ConnectionError):
+            await self.close()
+
+    async def cycle(self, reading: dict, mutate, entry: dict, started: float) -> list[int] | None:
+        """Send one cycle's reading (through ``mutate``, as :func:`run_field` says); the phases answered, or None."""
+        import aiohttp
+
+        garbled = None
+        if mutate is not None:
+            changed = mutate(reading, self.counts["cycles"])
+            garbled, reading = (changed, reading) if isinstance(changed, bytes) else (None, changed)
+        self.counts["cycles"] += 1
+        try:
+            session = self._open()
+            if garbled is not None:
+                async with session.post(f"{self.url}/cycle", data=garbled, headers=self.headers) as r:
+                    self.counts[f"refused_{(await r.json()).get('reason', r.status)}"] += 1
+            async with session.post(f"{self.url}/cycle", json=reading, headers=self.headers) as r:
+                body = await r.json()
+                entry["status"] = r.status
+            if r.status == 200:
+                cause = body.get("fallback")
+                self.counts["answered"] += 1
+                self.counts[f"fallback_{cause}" if cause else "recovered"] += 1
+                entry["fallback"] = cause
+                entry["recommended"], entry["reasons"] = body.get("recommended"), body.get("reasons")
+                return list(body["phases"])
+            self.counts[f"refused_{body.get('reason', r.status)}"] += 1
+            entry["error"] = body.get("error")
+        except (aiohttp.ClientError, asyncio.TimeoutError, ConnectionError, ValueError) as err:
+            self.counts["unavailable"] += 1
+            entry["error"] = f"{type(err).__name__}: {err}"
+            await self.close()
+            if self.outage_hz:
+                await asyncio.sleep(max(0.0, 1.0 / self.outage_hz - (time.perf_counter() - started)))
+        return None
+
+    async def close(self) -> None:
+        if self.session is not None:
+            await self.session.close()
+        self.session = None

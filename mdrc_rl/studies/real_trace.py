@@ -36,13 +36,12 @@ from mdrc_rl import keys
 from mdrc_rl.data import (
     SIGNAL_6387,
     SIGNAL_7115,
-    PhaseState,
     read_event_log,
     real_log_path,
     to_tensordict,
 )
 from mdrc_rl.data.movements import MovementMap
-from mdrc_rl.layout import N_CHANNELS, PHASES_8, phase_channels
+from mdrc_rl.layout import N_CHANNELS
 
 #: Seconds of one step of every simulated city (the decision interval): the recovery model's time step.
 STEP_S = 15
@@ -93,27 +92,6 @@ def step_sums(counts: torch.Tensor, width: int) -> torch.Tensor:
     if counts.shape[0] % width:
         raise ValueError(f"{counts.shape[0]} bins are not a whole number of bins of {width}")
     return counts.reshape(-1, width, counts.shape[1]).sum(1)
-
-
-def layout_phase(states: torch.Tensor, signal: MovementMap) -> torch.Tensor:
-    """(T, 8) NEMA phase states -> (T, 8) one-hot of the layout phase whose channels best match those in green.
-
-    A channel is green when the NEMA phase serving it (``signal.phases``) is; the layout phase sharing most
-    channels with them is the one marked (none where no phase is green).
-    """
-    serving = torch.tensor(signal.phases)
-    out = torch.zeros(states.shape[0], len(PHASES_8))
-    members = [set(phase_channels(p)) for p in PHASES_8]
-    for t in range(states.shape[0]):
-        green = {
-            c
-            for c in range(N_CHANNELS)
-            if serving[c] > 0 and states[t, serving[c] - 1] == PhaseState.GREEN
-        }
-        overlap = [len(green & m) for m in members]
-        if max(overlap) > 0:
-            out[t, overlap.index(max(overlap))] = 1.0
-    return out
 
 
 def failed_channels(valid: Sequence[bool], kind: str, seed: int) -> torch.Tensor:

@@ -1,0 +1,51 @@
+"""A short soak in the suite: ``benchmarks/soak_service.py``'s server and faults on a real log replayed as the field.
+
+Three hours of UDOT 6387 (720 cycles, fast: the served city is one intersection) through ``mdrc serve`` in its own
+process: NaN bursts, absurd readings and garbled or truncated messages, a slow then crashing model, and the server
+killed and started again in the middle of a run (the garbage episode's, so that the crash is answered by the
+server that was told to crash). No wall-clock time is asserted.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("aiohttp")
+
+SOAK = Path(__file__).resolve().parents[1] / "benchmarks" / "soak_service.py"
+pytestmark = pytest.mark.sumo
+
+
+def _soak():
+    spec = importlib.util.spec_from_file_location("soak_service", SOAK)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_a_short_soak_answers_through_every_fault_and_a_restart_within_the_plan(tmp_path):
+    soak = _soak()
+    server = soak.Server(soak._free_port(), tmp_path / "server.log", None, soak.LOG_SCENARIO, soak.LOG_DEFENSE)
+    server.start()
+    try:
+        rows = {e: soak.run_log_episode_over_http(server, "udot_6387", e, restart_at=200 if e == 7 else None, rate_hz=None)
+                for e in (6, 7, 8)}  # fmt: skip
+    finally:
+        server.kill()
+    assert [rows[e]["fault"] for e in (6, 7, 8)] == ["nan_bursts", "absurd_and_garbage", "slow_and_crash"]
+    assert all(r["cycles"] == 240 and r["out_of_plan"] == 0 for r in rows.values())
+    # each fault answered, not dropped: the NaN and absurd readings recovered or held; garbage refused, then the reading answered
+    assert rows[6]["answered"] == 240 and rows[7]["refused"].get("malformed", 0) >= 8
+    # killed at cycle 200: the cycles meanwhile are unanswered, the field reconnects to the restarted server
+    assert rows[7]["restart_s"] is not None and 1 <= rows[7]["unavailable"] < 40
+    assert rows[7]["answered"] + rows[7]["unavailable"] == 240
+    # the slow model is answered by the deadline fallback (then busy while it runs), the crashing one by the error fallback
+    assert rows[8]["fallbacks"].get("deadline", 0) >= 1 and rows[8]["fallbacks"].get("error", 0) >= 1
+    assert rows[8]["answered"] == 240
+    text, data = soak.report([rows[e] for e in (6, 7, 8)], {}, "python benchmarks/soak_service.py --log-field udot_6387", 60.0,
+                             log_field="udot_6387")  # fmt: skip
+    assert data["cycles"] == 720 and data["out_of_plan"] == 0 and "a real log as the field (udot_6387)" in text
+    assert "| nan_bursts | 1 | – (no phases in the log) |" in text
