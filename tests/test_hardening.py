@@ -173,7 +173,7 @@ def test_the_report_renders_defenses_tried_on_a_few_cells_beside_their_reference
         extra = {} if d is None else {"denoised_share": 1.0, "capped_share": 1.0, "decisions_changed": 0.5}
         results.append({"att": value, "controller": "advanced_mplight", **extra, "config": config})
     text = render(cfg, results, "mdrc blind-report experiment=hardening", calib={})
-    assert f"## {item['label']}" in text and f"`{item['spec']}`. ATT / clean" in text
+    assert f"## {item['label']}" in text and f"`{item['spec']}`. ATT (s, mean over" in text
     assert "| jinan_1, advanced_mplight | clean | 300.0 (1.000×) | 300.0 (1.000×) | 318.0 (1.060×) | 100% / 100% / 50.0% |" in text
     assert "| jinan_1, advanced_mplight | constant bias 4.0 | – | 390.0 (1.300×) | 420.0 (1.400×) |" in text
     cfg.few_cells = [{"label": "x", "defense": "mdrc", "attacks": ["none"], "against": "no such column"}]

@@ -31,7 +31,9 @@ def test_a_short_soak_answers_through_every_fault_and_a_restart_within_the_plan(
     server = soak.Server(soak._free_port(), tmp_path / "server.log", None, soak.LOG_SCENARIO, soak.LOG_DEFENSE)
     server.start()
     try:
-        rows = {e: soak.run_log_episode_over_http(server, "udot_6387", e, restart_at=200 if e == 7 else None, rate_hz=None)
+        # paced at 50 cycles a second: a stalled recovery then spans some 20 cycles, not the rest of the episode
+        # (unpaced, a log's cycles follow each other within milliseconds and a 400 ms stall answers ~200 of them busy)
+        rows = {e: soak.run_log_episode_over_http(server, "udot_6387", e, restart_at=200 if e == 7 else None, rate_hz=50.0)
                 for e in (6, 7, 8)}  # fmt: skip
     finally:
         server.kill()

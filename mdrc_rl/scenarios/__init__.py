@@ -3,7 +3,7 @@
 Examples:
     >>> from mdrc_rl.scenarios import get_scenario, list_scenarios
     >>> len(list_scenarios())
-    9
+    10
     >>> get_scenario("hangzhou_1").n_intersections
     16
 """
