@@ -86,3 +86,11 @@ def test_the_7115_trace_has_its_windows_and_the_check_counts():
     assert total[[9, 10, 11]].tolist() == [97.0, 94.0, 58.0]
     with pytest.raises(ValueError, match="unknown trace"):
         rt.load_trace("udot_1")
+
+
+def test_the_development_window_ends_before_the_evaluation_windows_begin():
+    development, evaluation = rt.load_trace("udot_6387_development"), rt.load_trace("udot_6387")
+    assert development.past.shape == (7200, 12) and development.evaluation.shape == (3600, 12)
+    assert development.windows[1].endswith("14:00-15:00") and evaluation.windows[1].endswith("16:00-17:00")
+    # its evaluation hour is part of 6387's past window: the same counts
+    assert torch.equal(development.evaluation, evaluation.past[7200:10800])

@@ -71,8 +71,17 @@ def _window(log, signal: MovementMap, start, seconds: int):
 
 
 def load_trace(name: str) -> Trace:
-    """``udot_6387``: past 12:00-16:00, evaluation 16:00-17:00; ``udot_7115``: past 08:00-08:10, evaluation 08:10-08:31."""
-    if name == "udot_6387":
+    """``udot_6387``: past 12:00-16:00, evaluation 16:00-17:00; ``udot_7115``: past 08:00-08:10, evaluation 08:10-08:31.
+
+    ``udot_6387_development``: past 12:00-14:00, evaluation 14:00-15:00, before and disjoint from 6387's
+    evaluation window: where a setting of a method is chosen, so that no choice sees an evaluation window.
+    """
+    if name == "udot_6387_development":
+        log, signal = read_event_log(real_log_path("udot_6387")), SIGNAL_6387
+        past, valid, pp = _window(log, signal, datetime(2023, 6, 14, 12), 2 * 3600)
+        evaluation, _, ep = _window(log, signal, datetime(2023, 6, 14, 14), 3600)
+        windows = ("2023-06-14 12:00-14:00", "2023-06-14 14:00-15:00")
+    elif name == "udot_6387":
         log, signal = read_event_log(real_log_path(name)), SIGNAL_6387
         past, valid, pp = _window(log, signal, datetime(2023, 6, 14, 12), 4 * 3600)
         evaluation, _, ep = _window(log, signal, datetime(2023, 6, 14, 16), 3600)
@@ -83,7 +92,7 @@ def load_trace(name: str) -> Trace:
         evaluation, _, ep = _window(log, signal, 600.0, 1260)
         windows = ("2023-06-14 08:00:00-08:10:00", "2023-06-14 08:10:00-08:31:00")
     else:
-        raise ValueError(f"unknown trace {name!r}; expected 'udot_6387' or 'udot_7115'")
+        raise ValueError(f"unknown trace {name!r}; expected 'udot_6387', 'udot_6387_development' or 'udot_7115'")
     return Trace(name, signal, past, evaluation, valid, pp, ep, windows)
 
 
