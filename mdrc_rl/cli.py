@@ -174,6 +174,17 @@ def _field(cfg, command_line: str) -> dict:
 
     from mdrc_rl.serving.field import run_field
 
+    if cfg.log is not None:
+        from mdrc_rl.data import REAL_FILES
+        from mdrc_rl.serving.log_field import log_steps, replay_log
+
+        if cfg.log not in REAL_FILES or cfg.log.endswith("_detectors"):
+            raise ValueError(f"log must be one of the vendored logs ['udot_6387', 'udot_7115'], got {cfg.log!r}")
+        steps = log_steps(cfg.log, float(cfg.log_start), int(cfg.log_seconds))
+        summary = asyncio.run(replay_log(cfg.url.rstrip("/"), steps, token=cfg.token, rate_hz=cfg.rate_hz,
+                                         timeout_ms=cfg.timeout_ms, seed=cfg.seed, progress=bool(cfg.progress)))  # fmt: skip
+        _write_metrics(cfg.out, summary)
+        return {k: v for k, v in summary.items() if k != "log"}
     attack = _plain(cfg.attack)
     summary = asyncio.run(run_field(cfg.url.rstrip("/"), _plain(cfg.scenario), seed=cfg.seed, token=cfg.token,
                                     road_flows=cfg.road_flows, rate_hz=cfg.rate_hz, timeout_ms=cfg.timeout_ms,

@@ -302,3 +302,20 @@ def test_a_real_log_replayed_open_loop_is_answered_every_step_within_the_plan():
 
     six = log_steps("udot_6387", 0.0, 60)
     assert reading_of(six, 0, 2)["sensor_ok"] == [six["valid"]] and not all(six["valid"])
+
+
+def test_mdrc_field_replays_a_vendored_log_and_refuses_an_unknown_one(capsys, tmp_path):
+    import socket
+
+    from mdrc_rl.cli import main
+
+    assert main(["field", "log=udot_9999", "progress=false"]) == 2
+    assert "log must be one of the vendored logs" in capsys.readouterr().err
+    with socket.socket() as s:  # nothing listens: every step unavailable, the replay still runs to its end
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "replay.json"
+    assert main(["field", "log=udot_7115", "log_seconds=45", f"url=http://127.0.0.1:{port}", "timeout_ms=200",
+                 "progress=false", f"out={out}"]) == 0  # fmt: skip
+    summary = json.loads(out.read_text())
+    assert summary["cycles"] == 3 and summary["unavailable"] == 3 and summary["agreement"] is None

@@ -348,6 +348,14 @@ class FieldCommand:
     out: str | None = None
     """Write the summary and the per-cycle log as JSON here."""
     progress: bool = True
+    log: str | None = None
+    """Replay a vendored real controller log (``udot_6387``, ``udot_7115``) as the field instead of SUMO, open loop
+    (the answers validated, not applied; ``mdrc_rl.serving.log_field``), to a service of one intersection
+    (``mdrc serve --scenario grid1x1`` with the road-loop checks off: a log has no entry loops)."""
+    log_start: float = 0.0
+    """Seconds from the log's first event where the replay starts."""
+    log_seconds: int = 3600
+    """Seconds of the log replayed (a multiple of 15)."""
 
 
 @dataclass
