@@ -18,6 +18,7 @@ import statistics
 import sys
 
 from mdrc_rl.configs import option_from_spec
+from mdrc_rl.io import write_text_atomic
 from mdrc_rl.runs.config import sumo_rl_file
 from mdrc_rl.runs.grid import CODE_VERSION, KIND, episode_config, episode_label
 from mdrc_rl.runs.intervals import by_seed, mean_interval, paired_by_seed
@@ -31,7 +32,8 @@ GRID4X4 = "nets/RESCO/grid4x4/grid4x4.sumocfg"
 #: (session 20's), ``mdrc:quiet_tail=0.0`` as it was before the upper quantiles' test (docs/hardening.md, "A test with
 #: no half to hide in"; session 21's).
 DEFENSES = {"undefended": "none", "paper MDRC (oracle)": "mdrc_paper", "default without the floor": "mdrc:floor=0.0,quiet_tail=0.0",
-            "default before the tail test": "mdrc:quiet_tail=0.0", "default (`defense=mdrc`)": "mdrc"}
+            "default before the tail test": "mdrc:quiet_tail=0.0", "default (`defense=mdrc`)": "mdrc",
+            "default on the cross-city model": "mdrc:model=cross_city,repaint_eta=0.0,resamples=1"}
 FIGURE = "docs/results/figures/default_defense.png"
 #: The attacks and their issue-26 targets (worst ATT / clean over the controllers); None: reported only.
 ATTACKS = {
@@ -86,6 +88,7 @@ def main(argv=None) -> int:
     parser.add_argument("--render-only", action="store_true", help="write the page from the store alone")
     parser.add_argument("--cities", nargs="+", default=None, help="run these city labels only (jinan_1, hangzhou_1, grid4x4)")
     parser.add_argument("--defenses", nargs="+", default=None, help="run these defense specs only (default: every column's)")
+    parser.add_argument("--attacks", nargs="+", default=None, help="run these attack specs only (default: every row's)")
     parser.add_argument("--report", default=REPORT)
     parser.add_argument("--backend", default="local", choices=BACKENDS, help="where the missing episodes run (mdrc_rl.runs.runner)")
     parser.add_argument("--workers", type=int, default=None, help="episodes at once (default: this machine's CPUs)")
@@ -98,11 +101,12 @@ def main(argv=None) -> int:
                 if args.cities is not None and not any(label.startswith(c) for c in args.cities):
                     continue
                 for attack in attacks:
+                    if args.attacks is not None and attack not in args.attacks:
+                        continue
                     for controller in controllers:
                         cells += _cells(scenario, controller, attack, spec)
         print(run_cells(store, cells, backend=args.backend, workers=args.workers).summary())
-    with open(args.report, "w") as handle:
-        handle.write(render(store, FIGURE))
+    write_text_atomic(args.report, render(store, FIGURE))
     return 0
 
 
@@ -120,7 +124,10 @@ def render(store, figure: str | None = None) -> str:
         "test with no half to hide in\"). **default without the floor**: `floor=0.0,quiet_tail=0.0` (the default before",
         "the lower anchor, docs/hardening.md \"A lower anchor\"). **paper MDRC**:",
         "`defense=mdrc_paper`, told the attack's noise level and given a perfect fault detector (an oracle). Model: the",
-        "shipped `jinan_2` in both. ATT (s, mean over seeds 0, 1, 2 [95% Student t interval]) and / the controller's clean undefended ATT;",
+        "shipped `jinan_2` in all of these but **default on the cross-city model**: the default with the shipped `cross_city`",
+        "model (trained on 27 generated networks, none of these three) and its shipped sampler settings",
+        "(`repaint_eta=0.0,resamples=1`), run on grid4x4's rows and on jinan_1 and hangzhou_1 for clean, Gaussian, mask,",
+        "bias and the phase-aware pattern (`--defenses mdrc:model=cross_city,repaint_eta=0.0,resamples=1 --attacks ...`). ATT (s, mean over seeds 0, 1, 2 [95% Student t interval]) and / the controller's clean undefended ATT;",
         "every attack at l-inf 4.0 (Gaussian 3.5) and run against the defense of its column. **worse**: a defended cell",
         "whose difference from the undefended one, paired by seed, has its 95% t interval above zero. **changed**: the share of decisions the",
         "defense changed (the controller's action on what it saw against on what arrived). grid4x4 is given by its",
