@@ -26,6 +26,7 @@ against its seed's reference.
 Usage:
     python benchmarks/soak_service.py                     # 135 episodes: 32,400 cycles
     python benchmarks/soak_service.py --episodes 8 --out runs/soak/short.md --log runs/soak/short.jsonl
+    mdrc export --format onnx --model jinan_2 out=runs/export/jinan_2                      # first, for the ONNX backend:
     python benchmarks/soak_service.py --defense-model runs/export/jinan_2 --episodes 30 ...   # the ONNX backend
     python benchmarks/soak_service.py --rate-hz 1 --episodes 2 --no-restart ...              # a 1 Hz loop, no faults
     python benchmarks/soak_service.py --log-field udot_6387 ...                               # a real log as the field
@@ -43,6 +44,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import functools
 import json
 import os
 import platform
@@ -204,7 +206,9 @@ LOG_DEFENSE = ("defense.conservation=0", "defense.silent_window=0", "defense.flo
 LOG_WINDOWS = {"udot_6387": (datetime(2023, 6, 14, 12), 12), "udot_7115": (0.0, 1)}  # start, hours (7115: its 31 min)
 
 
+@functools.lru_cache(maxsize=1)
 def log_plan():
+    """The served one-intersection city's signal plan (built once: every log episode checks against it)."""
     from mdrc_rl.envs import TrafficSignalEnv
     from mdrc_rl.serving.plan import SignalPlan
 

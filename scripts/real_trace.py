@@ -98,9 +98,9 @@ def run_trace(name: str, recovery, sim: torch.Tensor, random_seeds: int, few_sho
     out = {"windows": trace.windows, "valid": int(trace.valid.sum()), "matched_scale": scale, "few_shot_k": k,
            "adapt_seconds": adapt_seconds, "past_step_mean": float(past[:, trace.valid].mean()),
            "past_step_p95": float(past[:, trace.valid].quantile(0.95)), "failures": []}  # fmt: skip
+    recent = None if phases is None else phases[-(warm + evaluation.shape[0]) :]  # the phases of the steps MDRC sees
     for label, kind, seed in failures:
         failed = rt.failed_channels(trace.valid, kind, seed)
-        recent = None if phases is None else phases[-(warm + evaluation.shape[0]) :]
         estimates = {
             "unrecovered / zero-fill": torch.zeros_like(evaluation),
             "hold": rt.hold(past, evaluation.shape[0]),
