@@ -14,7 +14,9 @@ scenario, alternating within every pass, on the same states:
 - ``oracle (paper MDRC)``: ``defense=mdrc_paper``, told the noise std (4.0): the step issue 26's cost
   target is a multiple of (bench_recovery's ``denoise``);
 - ``default (defense=mdrc)``: the deployable defense, :data:`~mdrc_rl.configs.groups.DEPLOYED_MDRC`
-  (the hardened defense, conservation 2 and the stop-bar silence check).
+  (the hardened defense, conservation 2, the stop-bar silence check, the floor, the tail test and the
+  randomized recovery), on its own model (``jinan_2_T150``; every other method runs ``--model``);
+- ``default before randomization``: the same with deterministic steps on ``--model`` (``mdrc:model=jinan_2,eta=0.0``).
 
 Each method runs as a stateful step (``_call``: the FIFO advances), as inside an env.
 
@@ -55,7 +57,9 @@ def methods() -> dict[str, dict]:
         "... randomized (eta 1)": {**blind, **HARDENED, "eta": 1.0},
         "... + conservation 2": {**blind, **HARDENED, "conservation": 2.0},
         "oracle (paper MDRC)": {"noise_std": 4.0},
-        "default (defense=mdrc)": {**blind, **{k: v for k, v in DEPLOYED_MDRC.items() if k != "noise_std"}},
+        "default before randomization": {**blind, **{k: v for k, v in DEPLOYED_MDRC.items() if k not in ("noise_std", "model")},
+                                         "eta": 0.0},  # fmt: skip
+        "default (defense=mdrc)": {**blind, **{k: v for k, v in DEPLOYED_MDRC.items() if k not in ("noise_std", "model")}},
     }
 
 
@@ -71,7 +75,9 @@ def bench(scenario: str, decisions: int, repeats: int, model_path: Path) -> list
     states, _policies, n_agents = record_states(scenario, decisions, road_flows=True)
     model = load_recovery(model_path)
     noisy = [GaussianNoiseAttack(4.0, seed=i)(td.clone()) for i, td in enumerate(states)]
-    recoveries = {name: MDRCDefense(model, **options) for name, options in methods().items()}
+    default_model = load_recovery(shipped_recovery(DEPLOYED_MDRC["model"]))  # the default's own model (jinan_2_T150)
+    recoveries = {name: MDRCDefense(default_model if name == "default (defense=mdrc)" else model, **options)
+                  for name, options in methods().items()}  # fmt: skip
     for recovery in recoveries.values():  # warm-up
         timed(recovery, noisy[:1])
     times = {name: [] for name in recoveries}

@@ -15,7 +15,8 @@ failed) for RePaint. For each scenario, alternating within every pass:
   ``mdrc export --format onnx`` and run in onnxruntime (one intra-op thread, as torch here); ``/ torch`` is their
   ratio to the torch rows;
 - ``default (defense=mdrc)``: the deployable defense (blind, trust radius, empty start, conservation,
-  stop-bar silence), as ``defense=mdrc`` builds it, on the same noisy states, whose recording counts road flows;
+  stop-bar silence, floor, tail test, randomized steps), as ``defense=mdrc`` builds it, on its own model
+  (``jinan_2_T150``, the same network as ``--model``'s) and the same noisy states, whose recording counts road flows;
   its ratio to ``denoise`` (the paper's oracle step) is issue 26's cost target (at most 3x).
 
 The peak resident memory of the process is reported at the end (it includes SUMO's, from
@@ -93,7 +94,7 @@ def bench(scenario: str, decisions: int, repeats: int, steps: int, model_path: P
     k = model.noise_step(3.5)
     denoise = MDRCDefense(model, mode="denoise", noise_std=3.5, steps=steps)
     repaint = MDRCDefense(model, mode="inpaint", repaint_steps=10, resamples=2)
-    default = recovery_of(make_defense({**option_from_spec("defense", "mdrc"), "model": str(model_path), "steps": steps}, DEFAULT_FEATURES))
+    default = recovery_of(make_defense({**option_from_spec("defense", "mdrc"), "steps": steps}, DEFAULT_FEATURES))  # its own model
     with tempfile.TemporaryDirectory() as folder:
         export_onnx(model_path, Path(folder) / "model")
         onnx_model = load_onnx_recovery(Path(folder) / "model")  # the sessions hold the graphs: the files may go

@@ -18,6 +18,7 @@ import statistics
 import sys
 
 from mdrc_rl.configs import option_from_spec
+from mdrc_rl.configs.groups import DEFAULT_BEFORE_RANDOMIZED
 from mdrc_rl.io import write_text_atomic
 from mdrc_rl.runs.config import sumo_rl_file
 from mdrc_rl.runs.grid import CODE_VERSION, KIND, episode_config, episode_label
@@ -28,13 +29,24 @@ from mdrc_rl.runs.tables import markdown_table
 from mdrc_rl.studies.attacks_report import describe
 
 GRID4X4 = "nets/RESCO/grid4x4/grid4x4.sumocfg"
-#: Column label -> defense spec. ``mdrc:floor=0.0,quiet_tail=0.0`` is the default as it was before the lower anchor
-#: (session 20's), ``mdrc:quiet_tail=0.0`` as it was before the upper quantiles' test (docs/hardening.md, "A test with
-#: no half to hide in"; session 21's).
-DEFENSES = {"undefended": "none", "paper MDRC (oracle)": "mdrc_paper", "default without the floor": "mdrc:floor=0.0,quiet_tail=0.0",
-            "default before the tail test": "mdrc:quiet_tail=0.0", "default (`defense=mdrc`)": "mdrc",
-            "default on the cross-city model": "mdrc:model=cross_city,repaint_eta=0.0,resamples=1"}
+#: Column label -> defense spec. ``mdrc:model=jinan_2,eta=0.0`` is the default as it was before the randomized recovery
+#: on the T = 150 model (session 24's, ``DEFAULT_BEFORE_RANDOMIZED``); with ``floor=0.0,quiet_tail=0.0`` as it was
+#: before the lower anchor (session 20's), with ``quiet_tail=0.0`` before the upper quantiles' test (docs/hardening.md,
+#: "A test with no half to hide in"; session 21's). Every spec names what it keeps from an older default, so that its
+#: records keep their keys.
+OLD = DEFAULT_BEFORE_RANDOMIZED
+DEFENSES = {"undefended": "none", "paper MDRC (oracle)": "mdrc_paper", "default without the floor": f"{OLD},floor=0.0,quiet_tail=0.0",
+            "default before the tail test": f"{OLD},quiet_tail=0.0", "default before randomization": OLD,
+            "default on the cross-city model": "mdrc:model=cross_city,eta=0.0,repaint_eta=0.0,resamples=1",
+            "randomized on jinan_2": "mdrc:model=jinan_2",
+            "default (`defense=mdrc`)": "mdrc"}
+#: The attacks that follow a gradient through the defense: against a randomized defense (``eta`` > 0) each averages it
+#: over this many draws of the defense's sampler noise (EOT), so that the defense's draws are not a free mask.
+GRADIENT_ATTACKS = ("pgd", "history_lookahead", "evade")
+EOT = 4
 FIGURE = "docs/results/figures/default_defense.png"
+#: The columns the figure draws (every column is in the tables).
+FIGURE_COLUMNS = ("undefended", "paper MDRC (oracle)", "default before randomization", "default (`defense=mdrc`)")
 #: The attacks and their issue-26 targets (worst ATT / clean over the controllers); None: reported only.
 ATTACKS = {
     "none": 1.01,
@@ -69,7 +81,20 @@ def _controller(spec: str):
     return option_from_spec("controller", spec) if ":" in spec else spec
 
 
+def attack_against(attack: str, defense: str) -> str:
+    """The row's attack as run against ``defense``: with EOT over :data:`EOT` draws where the defense is randomized.
+
+    Examples:
+        >>> attack_against("pgd", "mdrc"), attack_against("pgd", "mdrc:eta=0.0"), attack_against("evade:method=hold", "mdrc")
+        ('pgd:eot=4', 'pgd', 'evade:method=hold')
+    """
+    if attack not in GRADIENT_ATTACKS or defense == "none" or not option_from_spec("defense", defense).get("eta", 0.0):
+        return attack
+    return f"{attack}:eot={EOT}"
+
+
 def _cells(scenario, controller, attack, defense) -> list[Cell]:
+    attack = attack_against(attack, defense)
     attack_cfg = None if attack == "none" else option_from_spec("attack", attack)
     defense_cfg = None if defense == "none" else option_from_spec("defense", defense)
     configs = [episode_config(scenario, _controller(controller), seed, attack_cfg, defense_cfg) for seed in SEEDS]
@@ -118,16 +143,23 @@ def render(store, figure: str | None = None) -> str:
         "Made by: `python scripts/default_defense.py` (every episode is a record of `docs/results/store/`; `--render-only`",
         "writes this page from the store alone). **default**: `defense=mdrc`, blind MDRC (noise level estimated per",
         "intersection), the empty warm start, the trust radius 4.0, the conservation box (2 vehicles), the stop-bar",
-        "silence check (6 decisions), the conservation floor (3 vehicles) and the tail test (`quiet_tail=2.5`: the blind",
-        "estimate's 75th and 90th percentiles tested beside its median; `evade` knows it): docs/hardening.md, \"The default:",
-        "what a deployment runs\". **default before the tail test**: the same, `quiet_tail=0.0` (docs/hardening.md \"A",
-        "test with no half to hide in\"). **default without the floor**: `floor=0.0,quiet_tail=0.0` (the default before",
-        "the lower anchor, docs/hardening.md \"A lower anchor\"). **paper MDRC**:",
-        "`defense=mdrc_paper`, told the attack's noise level and given a perfect fault detector (an oracle). Model: the",
-        "shipped `jinan_2` in all of these but **default on the cross-city model**: the default with the shipped `cross_city`",
-        "model (trained on 27 generated networks, none of these three) and its shipped sampler settings",
-        "(`repaint_eta=0.0,resamples=1`), run on grid4x4's rows and on jinan_1 and hangzhou_1 for clean, Gaussian, mask,",
-        "bias and the phase-aware pattern (`--defenses mdrc:model=cross_city,repaint_eta=0.0,resamples=1 --attacks ...`). ATT (s, mean over seeds 0, 1, 2 [95% Student t interval]) and / the controller's clean undefended ATT;",
+        "silence check (6 decisions), the conservation floor (3 vehicles), the tail test (`quiet_tail=2.5`: the blind",
+        "estimate's 75th and 90th percentiles tested beside its median; `evade` knows it) and a randomized recovery",
+        "(`eta=1.0`: every DDIM step draws fresh noise) on the shipped `jinan_2_T150` model (the same data as `jinan_2`,",
+        "the schedule continued to T = 150): docs/hardening.md, \"The default: what a deployment runs\". **default before",
+        f"randomization**: `{OLD}`, the same on `jinan_2` with deterministic steps (the default until session 24).",
+        "**randomized on jinan_2**: `mdrc:model=jinan_2`, the randomized recovery on the T = 100 model (jinan_1's clean,",
+        "Gaussian, PGD and look-ahead rows only). **default before the tail test**: the default before randomization",
+        "with `quiet_tail=0.0` (docs/hardening.md \"A test with no half to hide in\"). **default without the floor**: with",
+        "`floor=0.0,quiet_tail=0.0` (docs/hardening.md \"A lower anchor\"). **paper MDRC**: `defense=mdrc_paper`, told",
+        "the attack's noise level and given a perfect fault detector (an oracle). **default on the cross-city model**: the",
+        "default before randomization with the shipped `cross_city` model (trained on 27 generated networks, none of",
+        "these three) and its shipped sampler settings (`repaint_eta=0.0,resamples=1`), run on grid4x4's rows and on",
+        "jinan_1 and hangzhou_1 for clean, Gaussian, mask, bias and the phase-aware pattern. Model: the shipped `jinan_2`",
+        "in every other column. Against a randomized column (`eta` > 0), every attack that follows a gradient through",
+        f"the defense (white-box PGD, the look-ahead, `evade` PGD) averages it over {EOT} draws of the defense's noise",
+        f"(EOT, `eot={EOT}`); against the others it runs as the row names it.",
+        "ATT (s, mean over seeds 0, 1, 2 [95% Student t interval]) and / the controller's clean undefended ATT;",
         "every attack at l-inf 4.0 (Gaussian 3.5) and run against the defense of its column. **worse**: a defended cell",
         "whose difference from the undefended one, paired by seed, has its 95% t interval above zero. **changed**: the share of decisions the",
         "defense changed (the controller's action on what it saw against on what arrived). grid4x4 is given by its",
@@ -160,7 +192,8 @@ def render(store, figure: str | None = None) -> str:
                     row.append("–")
                     continue
                 text = f"{max(ratios):.2f}×"
-                worst.setdefault((row[0], label), {})[column] = max(ratios)
+                if column in FIGURE_COLUMNS:
+                    worst.setdefault((row[0], label), {})[column] = max(ratios)
                 target = ATTACKS.get(attack)
                 if column != "undefended" and target is not None:
                     text += " met" if max(ratios) <= target else " **missed**"
@@ -195,10 +228,31 @@ def render(store, figure: str | None = None) -> str:
                     row.append(text)
                 rows.append(row)
             lines += [f"## {label}, {controller}", "", *markdown_table(["attack", *DEFENSES], rows), ""]
+    lines.insert(lines.index("## Against the targets (worst ATT / clean over the controllers)") + 2, _against_before(results))
     lines.insert(lines.index("## Against the targets (worst ATT / clean over the controllers)") + 2,
                  "Cells worse than undefended beyond the paired interval (city, controller and attack; clean included): "
                  + "; ".join(f"{column}: {worse[column]} of {compared[column]}" for column in list(DEFENSES)[1:]) + ".\n")
     return "\n".join(lines)
+
+
+def _against_before(results: dict) -> str:
+    """The default against the default before randomization, cell by cell, paired by seed: where it is lower or higher."""
+    verdicts = {"lower": [], "higher": [], "within": []}
+    for (label, controller, attack, column), (got, _base) in results.items():
+        if column != "default (`defense=mdrc`)":
+            continue
+        before, _ = results[(label, controller, attack, "default before randomization")]
+        if len(got) != len(SEEDS) or len(before) != len(SEEDS):
+            continue
+        diff = paired_by_seed(by_seed(got), by_seed(before))
+        verdict = "lower" if diff.high < 0 else "higher" if diff.low > 0 else "within"
+        name = describe(option_from_spec("attack", attack)) if attack != "none" else "clean"
+        verdicts[verdict].append(f"{name} on {label} / {controller.split(':')[0]} "
+                                 f"({100 * diff.mean / statistics.fmean(r['att'] for r in before):+.1f}%)")
+    higher = "; ".join(verdicts["higher"]) or "none"
+    return (f"The default against the default before randomization, cell by cell, paired by seed (95% t interval of the "
+            f"per-seed difference): lower in {len(verdicts['lower'])}, within in {len(verdicts['within'])}, higher in "
+            f"{len(verdicts['higher'])} ({higher}).\n")
 
 
 def plot_worst(worst: dict, path: str) -> None:
@@ -211,10 +265,10 @@ def plot_worst(worst: dict, path: str) -> None:
     from mdrc_rl.studies.figures import save_figure
 
     rows = list(worst)
-    fig, ax = plt.subplots(figsize=(8, 0.32 * len(rows) * len(DEFENSES) / 2 + 1.5))
-    height = 0.8 / len(DEFENSES)
-    for k, column in enumerate(DEFENSES):
-        ys = [i + (k - (len(DEFENSES) - 1) / 2) * height for i in range(len(rows))]
+    fig, ax = plt.subplots(figsize=(8, 0.32 * len(rows) * len(FIGURE_COLUMNS) / 2 + 1.5))
+    height = 0.8 / len(FIGURE_COLUMNS)
+    for k, column in enumerate(FIGURE_COLUMNS):
+        ys = [i + (k - (len(FIGURE_COLUMNS) - 1) / 2) * height for i in range(len(rows))]
         ax.barh(ys, [worst[r].get(column, float("nan")) for r in rows], height=height, label=column.replace("`", ""))
     for x in (1.0, 1.15, 1.5):
         ax.axvline(x, color="grey", lw=0.6, ls="--")

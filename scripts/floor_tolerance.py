@@ -17,6 +17,7 @@ import sys
 import torch
 
 from mdrc_rl import keys
+from mdrc_rl.configs.groups import DEFAULT_BEFORE_RANDOMIZED
 from mdrc_rl.runs.episode import run_episode
 
 FEATURES = ("pressure", "running", "queue")
@@ -51,7 +52,7 @@ def measure(city: str, controller: str, attack: str | None) -> dict:
 
     # the default reads the loops (road flows on); the env observes queue too, which the model does not (passed through)
     # the default as it was when the tolerance was chosen (before the tail test: its numbers in docs/hardening.md)
-    result = run_episode(city, controller, seed=0, attack=attack, defense="mdrc:quiet_tail=0.0", features=FEATURES, on_step=on_step,
+    result = run_episode(city, controller, seed=0, attack=attack, defense=f"{DEFAULT_BEFORE_RANDOMIZED},quiet_tail=0.0", features=FEATURES, on_step=on_step,
                          progress=False)  # fmt: skip
     return {**worst, "att": result["att"]}
 
@@ -68,7 +69,7 @@ def main(argv=None) -> int:
               flush=True)  # fmt: skip
     if args.sweep:
         for tolerance in (1.0, 3.0, 5.0):
-            result = run_episode("jinan_2", "advanced_mplight", seed=0, attack="evade:method=hold", defense=f"mdrc:floor={tolerance}",
+            result = run_episode("jinan_2", "advanced_mplight", seed=0, attack="evade:method=hold", defense=f"{DEFAULT_BEFORE_RANDOMIZED},floor={tolerance}",
                                  progress=False)  # fmt: skip
             print(f"jinan_2 advanced_mplight evade:method=hold, floor={tolerance:g}: ATT {result['att']:.1f} s", flush=True)
     return 0

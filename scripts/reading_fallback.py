@@ -1,7 +1,7 @@
 """A fallback to the reading where the evidence is ambiguous, measured: does "never worse than no defense" hold?
 
 Issue 26 asks for a defense whose output cannot be worse than doing nothing: where the evidence is ambiguous, fall
-back to the reading. The rule measured here, on top of the deployable default before the tail test (``mdrc:quiet_tail=0.0``), decision by
+back to the reading. The rule measured here, on top of the deployable default before the tail test (``mdrc:model=jinan_2,eta=0.0,quiet_tail=0.0``), decision by
 decision and intersection by intersection:
 
 - the controller decides on the recovered state (``a_rec``) and on what arrived (``a_read``);
@@ -34,6 +34,7 @@ import torch
 import mdrc_rl.runs.episode as episode
 from mdrc_rl import keys
 from mdrc_rl.configs import option_from_spec
+from mdrc_rl.configs.groups import DEFAULT_BEFORE_RANDOMIZED
 from mdrc_rl.diffusion.noise_level import robust_noise_level
 from mdrc_rl.runs.grid import defense_identity, run_grid
 from mdrc_rl.runs.intervals import mean_interval
@@ -43,7 +44,7 @@ from mdrc_rl.transforms.defense_factory import BLIND_QUIET, BLIND_WINDOW
 
 RADIUS, STEPS = 0.5, 5
 #: The default as it was when the rule was measured (before the tail test, docs/hardening.md "A test with no half to hide in").
-DEFENSE = "mdrc:quiet_tail=0.0"
+DEFENSE = f"{DEFAULT_BEFORE_RANDOMIZED},quiet_tail=0.0"  # session 21's default, its records' keys
 SEEDS = (0, 1, 2)
 #: (city, controller, attack): the cells where the default is worse than no defense, and the ones a fallback risks.
 CELLS = [(city, controller, attack) for city in ("jinan_1", "hangzhou_1") for controller in ("advanced_mplight", "advanced_max_pressure")
@@ -199,7 +200,7 @@ def main(argv=None) -> int:
     lines = ["# Falling back to the reading where the evidence is ambiguous", "",
              "Made by: `python scripts/reading_fallback.py` (the rule and why it is not a library option: its docstring and",
              "docs/hardening.md, \"Falling back to the reading\"). **default**: `defense=mdrc` as it was before the tail test",
-             "(`mdrc:quiet_tail=0.0`); **+ fallback**: the same with the",
+             "(`mdrc:model=jinan_2,eta=0.0,quiet_tail=0.0`); **+ fallback**: the same with the",
              "controller's decision on what arrived kept where it differs from its decision on the recovery, the readings' own",
              f"change is under the quiet level ({BLIND_QUIET}, pooled over {BLIND_WINDOW} decisions) and a state within {RADIUS} of the",
              "recovered one (per element) makes the controller choose it. **kept**: the share of intersection-decisions where",

@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 
 from mdrc_rl.configs import option_from_spec
+from mdrc_rl.configs.groups import DEFAULT_BEFORE_RANDOMIZED
 from mdrc_rl.io import write_json_atomic, write_text_atomic
 from mdrc_rl.runs.grid import CODE_VERSION, KIND, episode_config, episode_label
 from mdrc_rl.runs.intervals import t_interval
@@ -36,7 +37,7 @@ from mdrc_rl.runs.tables import markdown_table
 CELLS = (
     ("jinan_1", "advanced_max_pressure", "none", "none", 0),
     ("jinan_1", "advanced_max_pressure", "gaussian:scale=3.5", "mdrc_paper", 0),
-    ("jinan_1", "advanced_max_pressure", "gaussian:scale=3.5", "mdrc", 0),
+    ("jinan_1", "advanced_max_pressure", "gaussian:scale=3.5", DEFAULT_BEFORE_RANDOMIZED, 0),
     ("jinan_1", "advanced_mplight", "none", "none", 0),
     ("jinan_1", "advanced_mplight", "gaussian:scale=3.5", "mdrc_paper", 0),
     ("hangzhou_1", "advanced_colight", "uniform:scale=3.5", "mdrc_paper", 1),

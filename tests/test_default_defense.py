@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from mdrc_rl.configs import option_from_spec, resolve_option
-from mdrc_rl.configs.groups import DEPLOYED_MDRC, MDRCConfig
+from mdrc_rl.configs.groups import DEFAULT_BEFORE_RANDOMIZED, DEPLOYED_MDRC, MDRCConfig
 from mdrc_rl.runs.config import load_config
 from mdrc_rl.runs.episode import defense_label, run_episode
 from mdrc_rl.runs.grid import defense_identity, episode_config, run_config
@@ -25,18 +25,21 @@ def test_the_default_resolves_to_the_deployable_defense():
     assert default == {**paper, **DEPLOYED_MDRC}
     assert default["noise_std"] == "estimate" and paper["noise_std"] == "from_attack"
     assert (default["trust_radius"], default["warm_start"], default["conservation"], default["silent_window"], default["floor"],
-            default["quiet_tail"]) == (4.0, "empty", 2.0, 6, 3.0, 2.5)
-    assert default["model"] == "jinan_2"  # the cross-city model loses on held-out networks (docs/meta_learning.md)
+            default["quiet_tail"], default["eta"]) == (4.0, "empty", 2.0, 6, 3.0, 2.5, 1.0)
+    # JiNan's data with the schedule to T = 150: the cross-city model loses on held-out networks (docs/meta_learning.md)
+    assert default["model"] == "jinan_2_T150"
     # the command line, a spec and a Python string name the same defense
     cfg = load_config("simulate", ["defense=mdrc"])
     assert resolve_option("defense", cfg.defense) == default
     assert load_config("simulate", ["defense=mdrc_paper"]).defense.noise_std == "from_attack"
-    assert defense_label(defense_identity("mdrc")) == "mdrc_jinan_2_estimate_trust4_conserve2_silent6_floor3_tail2.5_warmempty"
-    # the default before the tail test keeps its records' key
-    assert defense_label(defense_identity("mdrc:quiet_tail=0.0")) == "mdrc_jinan_2_estimate_trust4_conserve2_silent6_floor3_warmempty"
+    assert defense_label(defense_identity("mdrc")) == "mdrc_jinan_2_T150_estimate_trust4_conserve2_silent6_floor3_tail2.5_eta1_warmempty"
+    # the defaults before the randomized recovery and before the tail test keep their records' keys
+    assert defense_label(defense_identity(DEFAULT_BEFORE_RANDOMIZED)) == "mdrc_jinan_2_estimate_trust4_conserve2_silent6_floor3_tail2.5_warmempty"
+    assert defense_label(defense_identity(f"{DEFAULT_BEFORE_RANDOMIZED},quiet_tail=0.0")) == (
+        "mdrc_jinan_2_estimate_trust4_conserve2_silent6_floor3_warmempty")
     # one defense, one record, however it is named
     explicit = option_from_spec("defense", "mdrc_paper:noise_std=estimate,warm_start=empty,trust_radius=4.0,conservation=2.0,"
-                                                "silent_window=6,floor=3.0,quiet_tail=2.5")
+                                                "silent_window=6,floor=3.0,quiet_tail=2.5,model=jinan_2_T150,eta=1.0")
     assert defense_identity("mdrc") == defense_identity(explicit) == defense_identity(cfg.defense)
 
 
@@ -90,5 +93,21 @@ def test_the_default_defense_page_renders_from_any_store(tmp_path):
 
     page = load_script("default_defense").render(ResultStore(tmp_path / "empty"))
     assert ("| attack | city | target | undefended | paper MDRC (oracle) | default without the floor | default before the tail test "
-            "| default (`defense=mdrc`) |") in page
-    assert "default (`defense=mdrc`): 0 of 0" in page and "| clean | grid4x4 (by file) | ≤ 1.01× | – | – | – | – | – |" in page
+            "| default before randomization | default on the cross-city model | randomized on jinan_2 | default (`defense=mdrc`) |") in page
+    assert "default (`defense=mdrc`): 0 of 0" in page
+    assert "| clean | grid4x4 (by file) | ≤ 1.01× | – | – | – | – | – | – | – | – |" in page
+
+
+def test_a_randomized_column_is_attacked_with_eot():
+    from repo_scripts import load_script
+
+    script = load_script("default_defense")
+    assert script.attack_against("pgd", "mdrc:eta=1.0") == f"pgd:eot={script.EOT}"
+    assert script.attack_against("history_lookahead", "mdrc:model=jinan_2_T150,eta=1.0") == f"history_lookahead:eot={script.EOT}"
+    assert script.attack_against("evade", "mdrc:eta=1.0") == f"evade:eot={script.EOT}"
+    # A deterministic defense, an attack that follows no gradient, no defense: the row's attack as it is.
+    assert script.attack_against("pgd", "mdrc:eta=0.0") == "pgd"
+    assert script.attack_against("evade:method=hold", "mdrc:eta=1.0") == "evade:method=hold"
+    assert script.attack_against("pgd", "none") == "pgd"
+    cell = script._cells("jinan_1", "advanced_mplight", "pgd", "mdrc:eta=1.0")[0]
+    assert cell.config["attack"]["eot"] == script.EOT

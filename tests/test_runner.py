@@ -132,17 +132,18 @@ DRIVER = textwrap.dedent("""
     from mdrc_rl.runs.runner import Cell, run_cells
     from mdrc_rl.runs.store import ResultStore
     root, backend, n, sleep, attempts = sys.argv[1], sys.argv[2], int(sys.argv[3]), float(sys.argv[4]), sys.argv[5]
+    lease = float(sys.argv[6]) if len(sys.argv) > 6 else 120.0
     grid = [Cell("example", {"x": x, "fail": 0, "sleep": sleep, "attempts": f"{attempts}/a{x}"}, f"x{x}",
                  task="mdrc_rl.runs.example_tasks:flaky") for x in range(n)]
-    report = run_cells(ResultStore(root), grid, backend=backend, workers=1, progress=False)
+    report = run_cells(ResultStore(root), grid, backend=backend, workers=1, progress=False, lease_s=lease)
     print(report.ran, report.skipped, report.elsewhere, len(report.failed))
 """)
 
 
-def _driver(tmp_path, backend: str, n: int, sleep: float) -> subprocess.Popen:
+def _driver(tmp_path, backend: str, n: int, sleep: float, lease: float = 120.0) -> subprocess.Popen:
     (tmp_path / "attempts").mkdir(exist_ok=True)
     return subprocess.Popen([sys.executable, "-c", DRIVER, str(tmp_path / "store"), backend, str(n), str(sleep),
-                             str(tmp_path / "attempts")], stdout=subprocess.PIPE, text=True)  # fmt: skip
+                             str(tmp_path / "attempts"), str(lease)], stdout=subprocess.PIPE, text=True)  # fmt: skip
 
 
 def test_two_drivers_on_one_store_never_run_a_cell_twice(tmp_path):
@@ -155,6 +156,15 @@ def test_two_drivers_on_one_store_never_run_a_cell_twice(tmp_path):
     store = ResultStore(tmp_path / "store")
     assert all(store.get("example", {"x": x, "fail": 0, "sleep": 0.3, "attempts": str(tmp_path / "attempts" / f"a{x}")})
                for x in range(6))  # fmt: skip
+
+
+def test_an_inline_cell_longer_than_the_lease_is_not_taken_by_the_other_driver(tmp_path):
+    # inline runs the cell inside the driver's loop: its claim is renewed from a thread while it runs
+    drivers = [_driver(tmp_path, "inline", 3, 1.2, lease=0.6) for _ in range(2)]
+    outs = [d.communicate(timeout=120)[0].split() for d in drivers]
+    assert all(d.returncode == 0 for d in drivers)
+    assert sum(int(o[0]) for o in outs) == 3
+    assert sorted(p.read_text() for p in (tmp_path / "attempts").glob("a*")) == ["1"] * 3  # each cell's task ran once
 
 
 def test_a_driver_killed_mid_grid_resumes_to_the_records_of_an_uninterrupted_run(tmp_path):

@@ -18,7 +18,7 @@ from typing import Any
 
 from omegaconf import MISSING
 
-from mdrc_rl.configs.groups import ControllerConfig, EnvConfig, ScenarioConfig
+from mdrc_rl.configs.groups import DEPLOYED_MDRC, ControllerConfig, EnvConfig, ScenarioConfig
 from mdrc_rl.configs.training import (
     ControllerTrainConfig,
     FewShotConfig,
@@ -362,8 +362,9 @@ class FieldCommand:
 class ExportCommand:
     """``mdrc export``: the recovery model for edge runtimes (the denoiser as ONNX graphs, the sampler's settings as JSON)."""
 
-    model: str = "jinan_2"
-    """The model exported: a shipped name (jinan_2, all_networks, ...) or a checkpoint file."""
+    model: str = DEPLOYED_MDRC["model"]
+    """The model exported: a shipped name (jinan_2, all_networks, ...) or a checkpoint file; by default the
+    deployable defense's own (jinan_2_T150)."""
     format: str = "onnx"
     """The export format (onnx: condition.onnx, step.onnx and recovery.json in one folder)."""
     out: Any = None

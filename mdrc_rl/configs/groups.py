@@ -613,9 +613,15 @@ class MDRCConfig:
 #: deployment runs"): blind (the noise level estimated, never the attack's), the empty warm start, every
 #: delivered element recovered to within the defended l-inf budget of its reading, and the three uses of the
 #: road loops (the conservation box, the stop-bar silence check and the conservation floor, the lower anchor),
-#: which need nothing a deployment lacks.
-DEPLOYED_MDRC: dict[str, Any] = {"noise_std": "estimate", "warm_start": "empty", "trust_radius": 4.0,
-                                 "conservation": 2.0, "silent_window": 6, "floor": 3.0, "quiet_tail": 2.5}  # fmt: skip
+#: which need nothing a deployment lacks; and a randomized recovery (``eta`` 1: every DDIM step draws fresh
+#: noise) on the T = 150 model, where the reading weighs 13% of the start point instead of 31%
+#: (docs/hardening.md, "Randomized on the T = 150 model"). ``mdrc:model=jinan_2,eta=0.0`` is the default as it
+#: was before those two (session 24's), whose records keep their keys.
+DEPLOYED_MDRC: dict[str, Any] = {"model": "jinan_2_T150", "noise_std": "estimate", "eta": 1.0, "warm_start": "empty",
+                                 "trust_radius": 4.0, "conservation": 2.0, "silent_window": 6, "floor": 3.0,
+                                 "quiet_tail": 2.5}  # fmt: skip
+#: The spec of the default as it was before the randomized recovery on the T = 150 model (session 24's default).
+DEFAULT_BEFORE_RANDOMIZED = "mdrc:model=jinan_2,eta=0.0"
 
 
 def deployed_mdrc() -> MDRCConfig:
@@ -623,8 +629,8 @@ def deployed_mdrc() -> MDRCConfig:
 
     Examples:
         >>> cfg = deployed_mdrc()
-        >>> cfg.name, cfg.noise_std, cfg.trust_radius, MDRCConfig().noise_std
-        ('mdrc', 'estimate', 4.0, 'from_attack')
+        >>> cfg.name, cfg.model, cfg.noise_std, cfg.eta, cfg.trust_radius, MDRCConfig().noise_std
+        ('mdrc', 'jinan_2_T150', 'estimate', 1.0, 4.0, 'from_attack')
     """
     return MDRCConfig(**DEPLOYED_MDRC)
 

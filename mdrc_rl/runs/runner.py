@@ -50,6 +50,7 @@ import importlib
 import os
 import platform
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
@@ -322,6 +323,27 @@ def _write(store: ResultStore, cell: Cell, outcome: dict) -> None:
         store.put(cell.kind, cell.config, outcome["result"], cell.label, cell.code_version, machine=outcome["machine"])
 
 
+def _submit_renewing(runner, book: ClaimBook, cell: Cell):
+    """``runner.submit(cell)``, the cell's claim renewed every third of a lease while it blocks.
+
+    The inline backend runs the cell inside ``submit``: without this, a cell longer than the lease would look
+    abandoned to another driver on the same store, which would run it too. The other backends return at once.
+    """
+    stop = threading.Event()
+
+    def beat() -> None:
+        while not stop.wait(book.lease_s / 3):
+            book.renew(cell.kind, cell.config)
+
+    heart = threading.Thread(target=beat, name="claim-renewal", daemon=True)
+    heart.start()
+    try:
+        return runner.submit(cell)
+    finally:
+        stop.set()
+        heart.join()
+
+
 def _drive(store, book, runner, todo, workers, retries, report, progress, backend) -> None:
     waiting = list(todo)  # not yet submitted (or held by another driver)
     attempts: dict[int, int] = {}
@@ -341,7 +363,7 @@ def _drive(store, book, runner, todo, workers, retries, report, progress, backen
                 elif book.claim(cell.kind, cell.config):
                     waiting.remove(cell)
                     try:
-                        running[runner.submit(cell)] = cell
+                        running[_submit_renewing(runner, book, cell)] = cell
                     except BaseException:  # inline: the cell's own error (or an interrupt) ends the grid; its claim goes
                         book.release(cell.kind, cell.config)
                         raise

@@ -59,8 +59,9 @@ few_cells:
     scenarios: [jinan_1]
   # The deployable default (defense=mdrc): + conservation 2 with the stop-bar silence check (whose all-zero rule the
   # attack keeps to as it does the conservation's) and the conservation floor, which the attack keeps above; seed 0.
-  - label: "default (defense=mdrc)"
-    defense: mdrc
+  # Until session 24's (the default before the randomized recovery on the T = 150 model: default_defense.md has today's).
+  - label: "default before randomization"
+    defense: "mdrc:model=jinan_2,eta=0.0"
     attacks: ["evade:method=hold", "evade:method=query", evade]
     against: hardened + conservation 2
     scenarios: [jinan_1, hangzhou_1]
