@@ -1,7 +1,8 @@
 """The deployable default (``defense=mdrc``) beside the paper's MDRC and no defense, against issue 26's targets.
 
-``defense=mdrc`` is blind MDRC with the trust radius, the empty warm start, the conservation box and the stop-bar
-silence check (``mdrc_rl.configs.groups.DEPLOYED_MDRC``, docs/hardening.md "The default: what a deployment runs");
+``defense=mdrc`` is blind MDRC with the trust radius, the empty warm start, the conservation box, the stop-bar
+silence check, the floor, the tail test and a randomized recovery on the T = 150 model
+(``mdrc_rl.configs.groups.DEPLOYED_MDRC``, docs/hardening.md "The default: what a deployment runs");
 ``defense=mdrc_paper`` is the paper's, told the attack's noise level (an oracle). Every episode goes through the
 store (a cell there is not run again): on jinan_1 and hangzhou_1 with Advanced-MPLight and Advanced-MaxPressure,
 and on grid4x4 given by its files (a network neither the model nor the choice of the default saw; MPLight
