@@ -167,7 +167,7 @@ def test_compare_takes_controller_specs_and_the_controller_group():
         (["compare", "--controllers", "fixed_time", "advanced_mplight:transfer=jinan_1"], "transfer"),
         (["compare", "controller.transfer_from=jinan_1"], "applies only to learned controllers"),
         (["compare", "defense=robustlight"], "trained on the target city only"),
-        (["compare", "defense=mdrc", "defense.start_step=150"], "beyond the model's T=100"),
+        (["compare", "defense=mdrc", "defense.start_step=151"], "beyond the model's T=150"),  # the default's model: jinan_2_T150
         (["compare", "controller=advanced_mplight", "controller.transfer_from=jinan_1"], "lists no advanced_mplight"),
         (["collect", "--scenarios", "grid2x2", "scenario.unmappable=skip"], "not both"),
         (["collect", "--scenarios", "grid2x2:unmappable=sometimes"], "unmappable"),

@@ -189,6 +189,21 @@ def run_fidelity(store: ResultStore, scenarios, attack_specs, defenses: Mapping[
     return out
 
 
+def _training_city(model: str) -> str | None:
+    """The scenario a shipped model was trained on, from its checkpoint's provenance (None: not shipped, or not said)."""
+    import torch
+
+    from mdrc_rl.diffusion.checkpoint import shipped_recovery
+
+    try:
+        path = shipped_recovery(model)
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except (OSError, ValueError, KeyError, RuntimeError):
+        return None
+    source = (checkpoint.get("extra") or {}).get("source") or {}
+    return source.get("scenario") if isinstance(source, dict) else None
+
+
 def trained_on(defense_spec: str, scenarios) -> list[str]:
     """Report lines: which city the defense's model learned from, and which rows are a transfer.
 
@@ -200,6 +215,7 @@ def trained_on(defense_spec: str, scenarios) -> list[str]:
 
     model = str(option_from_spec("defense", defense_spec).get("model", ""))
     known = {info.name for info in list_scenarios()}
+    model = model if model in known else (_training_city(model) or model)  # jinan_2_T150: its checkpoint says jinan_2
     if model not in known:
         return prose("recovery_report", "model", model=model)
     network = get_scenario(model).network
