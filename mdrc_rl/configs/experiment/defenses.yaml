@@ -45,11 +45,12 @@ meta_sources:
   hangzhou_1: [jinan_1, cologne8]
 # The deployable default (defense=mdrc: blind, trust radius, empty start, conservation, stop-bar silence) reads
 # the road loops, which the fidelity replay does not record: closed loop only.
-# `mdrc default` is the default as it was until session 24 (before the randomized recovery on the T = 150 model,
-# which docs/results/default_defense.md measures): its spec names what it keeps, so its records keep their keys.
+# `mdrc default` is defense=mdrc as it is (randomized on the T = 150 model); `default before randomization` is the
+# default as it was until session 24, whose spec names what it keeps, so its records keep their keys.
 closed_loop_only:
-  mdrc default: "mdrc:model=jinan_2,eta=0.0"
-closed_loop: [none, mdrc paper, mdrc blind, mdrc default, robustlight, dmbp, kalman]
+  mdrc default: mdrc
+  default before randomization: "mdrc:model=jinan_2,eta=0.0"
+closed_loop: [none, mdrc paper, mdrc blind, mdrc default, default before randomization, robustlight, dmbp, kalman]
 controllers: [advanced_max_pressure, advanced_colight]
 seeds: [0, 1, 2]  # the seeds of the published page; without this line a study runs DEFAULT_SEEDS, 0-4 (runs/intervals.py)
 # The report's models are committed beside its records (as meta.yaml's): retraining is not bit-reproducible
