@@ -20,6 +20,7 @@ import sys
 
 from mdrc_rl.cli import load_command_config as load_config
 from mdrc_rl.configs import option_from_spec
+from mdrc_rl.io import write_text_atomic
 from mdrc_rl.runs.grid import run_grid
 from mdrc_rl.runs.intervals import mean_interval
 from mdrc_rl.runs.store import ResultStore
@@ -30,8 +31,9 @@ from mdrc_rl.studies.defenses_report import city_defenses, city_models
 CITY = "jinan_1"
 #: Attack spec -> the closed-loop defenses (labels of defenses.yaml) it runs against.
 ATTACKS = {
-    "evade:method=hold": ("none", "mdrc paper", "mdrc blind", "mdrc default", "robustlight", "dmbp", "kalman"),
-    "evade:method=query": ("none", "mdrc paper", "mdrc blind", "mdrc default", "kalman"),
+    "evade:method=hold": ("none", "mdrc paper", "mdrc blind", "mdrc default", "default before randomization", "robustlight", "dmbp",
+                          "kalman"),
+    "evade:method=query": ("none", "mdrc paper", "mdrc blind", "mdrc default", "default before randomization", "kalman"),
 }
 REPORT = "docs/results/evasion_defenses.md"
 
@@ -87,7 +89,9 @@ def main(argv=None) -> int:
         "oracle, RobustLight, DMBP and Kalman denoise every decision at the attack's level, an oracle setting); blind",
         "MDRC (`mdrc_paper:noise_std=estimate`) has its quiet level, which the attack keeps the estimate under, so blind MDRC",
         "passes its reading on; **mdrc default** (`defense=mdrc`, the deployable defense) has it too, with the trust radius,",
-        "the conservation box, the stop-bar silence check, the conservation floor and the tail test (the estimate's upper quantiles), each of which the attack is cut to. **denoised**: intersection-decisions the MDRC-family defense denoised. The query attack",
+        "the conservation box, the stop-bar silence check, the conservation floor and the tail test (the estimate's upper quantiles), each of which the attack is cut to,",
+        "and a randomized recovery on the T = 150 model; **default before randomization** is the same with deterministic steps on",
+        "`jinan_2` (the default until session 24). **denoised**: intersection-decisions the MDRC-family defense denoised. The query attack",
         "through RobustLight (50 DDPM copies from step 80) and DMBP (DDPM from step 80) was not run: hours an episode",
         "here. PGD through these defenses is `attack=pgd`'s (docs/results/hardening.md, docs/results/adaptive.md).",
         f"Defenses: {', '.join(f'**{label}** `{specs[label]}`' for label in labels)}.",
@@ -96,8 +100,7 @@ def main(argv=None) -> int:
     ]
     for controller in controllers:
         lines += [f"## {CITY}, {controller}", "", *markdown_table(["attack", *labels], rows[controller]), ""]
-    with open(args.report, "w") as handle:
-        handle.write("\n".join(lines))
+    write_text_atomic(args.report, "\n".join(lines))
     return 0
 
 
