@@ -17,6 +17,9 @@ intro:
   - "defense runs before any attack), so an attack from the first decision shows as a change instead of"
   - "becoming the history. The first tables compare them with the unhardened columns; the last ones are"
   - "options tried on a few cells only because of their cost. docs/hardening.md says what was chosen and why."
+  - "The table \"the default (defense=mdrc)\" is the deployable default run against itself, with EOT over 4 of its"
+  - "draws where the attack follows a gradient (its undefended cell is the row without EOT); its cells are those of"
+  - "docs/results/default_defense.md, which has every row on three networks."
 scenarios: [jinan_1, hangzhou_1]
 controllers: [advanced_mplight, advanced_max_pressure]
 seeds: [0, 1, 2]  # the seeds of the published page; without this line a study runs DEFAULT_SEEDS, 0-4 (runs/intervals.py)
@@ -103,6 +106,14 @@ few_cells:
     against: "MDRC blind + empty start + trust 4"
     scenarios: [hangzhou_1]
     seeds: [0]
+  # The deployable default (defense=mdrc: blind, trust radius 4, empty start, the road loops' box, silence check and
+  # floor, the tail test, randomized on the T = 150 model), its cells those of docs/results/default_defense.md
+  # (scripts/default_defense.py): every attack that follows a gradient averages it over 4 of its draws (EOT 4).
+  - label: "the default (defense=mdrc)"
+    defense: mdrc
+    attacks: [none, "pgd:eot=4", bias, phase_aware, history_poison, "history_lookahead:eot=4", "evade:method=hold",
+              "evade:method=query", "evade:eot=4"]
+    against: "MDRC blind + empty start + trust 4"
 ratio_targets:
   pgd: 1.5
   bias: 1.15
