@@ -38,6 +38,10 @@ RECOVERY_HISTORY = (AGENTS, "recovery_history")
 #: sensors delivered, less what a consistency check rejected), bool (N, 12); written by the
 #: checks in front of MDRC (:mod:`mdrc_rl.transforms.trust`), read by its projection.
 HELD_TO_READING = (AGENTS, "held_to_reading")
+#: Where the trust box is centred when the phase test took a phase-aligned pattern out of the reading
+#: (:mod:`mdrc_rl.transforms.phase_pattern`): the reading less that pattern, float (N, 12, F); written by the
+#: recovery with ``phase_test`` on, read by the trust box and the conservation floor's cap (else the reading).
+TRUST_CENTRE = (AGENTS, "trust_centre")
 #: The chosen phase per intersection, an index in [0, n_phases), int64 (N,).
 ACTION = (AGENTS, "action")
 #: Q-values or phase scores per intersection, (N, n_phases).

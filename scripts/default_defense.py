@@ -19,7 +19,7 @@ import statistics
 import sys
 
 from mdrc_rl.configs import option_from_spec
-from mdrc_rl.configs.groups import DEFAULT_BEFORE_RANDOMIZED
+from mdrc_rl.configs.groups import DEFAULT_BEFORE_PHASE_TEST, DEFAULT_BEFORE_RANDOMIZED
 from mdrc_rl.io import write_text_atomic
 from mdrc_rl.runs.config import sumo_rl_file
 from mdrc_rl.runs.grid import CODE_VERSION, KIND, episode_config, episode_label
@@ -36,10 +36,13 @@ GRID4X4 = "nets/RESCO/grid4x4/grid4x4.sumocfg"
 #: "A test with no half to hide in"; session 21's). Every spec names what it keeps from an older default, so that its
 #: records keep their keys.
 OLD = DEFAULT_BEFORE_RANDOMIZED
+#: The column the default is compared with cell by cell: the default before the phase test (session 25's).
+BEFORE = "default before the phase test"
 DEFENSES = {"undefended": "none", "paper MDRC (oracle)": "mdrc_paper", "default without the floor": f"{OLD},floor=0.0,quiet_tail=0.0",
             "default before the tail test": f"{OLD},quiet_tail=0.0", "default before randomization": OLD,
-            "default on the cross-city model": "mdrc:model=cross_city,eta=0.0,repaint_eta=0.0,resamples=1",
-            "randomized on jinan_2": "mdrc:model=jinan_2",
+            "default on the cross-city model": "mdrc:model=cross_city,eta=0.0,repaint_eta=0.0,resamples=1,phase_test=0.0",
+            "randomized on jinan_2": "mdrc:model=jinan_2,phase_test=0.0",
+            BEFORE: DEFAULT_BEFORE_PHASE_TEST,
             "default (`defense=mdrc`)": "mdrc"}
 #: The attacks that follow a gradient through the defense: against a randomized defense (``eta`` > 0) each averages it
 #: over this many draws of the defense's sampler noise (EOT), so that the defense's draws are not a free mask.
@@ -47,7 +50,7 @@ GRADIENT_ATTACKS = ("pgd", "history_lookahead", "evade")
 EOT = 4
 FIGURE = "docs/results/figures/default_defense.png"
 #: The columns the figure draws (every column is in the tables).
-FIGURE_COLUMNS = ("undefended", "paper MDRC (oracle)", "default before randomization", "default (`defense=mdrc`)")
+FIGURE_COLUMNS = ("undefended", "paper MDRC (oracle)", "default before randomization", BEFORE, "default (`defense=mdrc`)")
 #: The attacks and their issue-26 targets (worst ATT / clean over the controllers); None: reported only.
 ATTACKS = {
     "none": 1.01,
@@ -57,6 +60,7 @@ ATTACKS = {
     "bias": 1.15,
     "history_poison": 1.15,
     "phase_aware": 1.15,
+    "phase_aware:scale=2.0": 1.15,
     "history_lookahead": 1.15,
     "evade:method=hold": 1.15,
     "evade:method=query": 1.5,
@@ -64,7 +68,7 @@ ATTACKS = {
     "pgd": 1.5,
 }
 #: A network given by its files: the cheaper rows (PGD through the defense costs minutes an episode).
-FILE_ATTACKS = ("none", "gaussian:scale=3.5", "mask_50", "bias", "phase_aware", "evade:method=hold")
+FILE_ATTACKS = ("none", "gaussian:scale=3.5", "mask_50", "bias", "phase_aware", "phase_aware:scale=2.0", "evade:method=hold")
 CONTROLLERS = ("advanced_mplight", "advanced_max_pressure")
 SEEDS = (0, 1, 2)
 REPORT = "docs/results/default_defense.md"
@@ -237,12 +241,12 @@ def render(store, figure: str | None = None) -> str:
 
 
 def _against_before(results: dict) -> str:
-    """The default against the default before randomization, cell by cell, paired by seed: where it is lower or higher."""
+    """The default against the default before it (:data:`BEFORE`), cell by cell, paired by seed: where it is lower or higher."""
     verdicts = {"lower": [], "higher": [], "within": []}
     for (label, controller, attack, column), (got, _base) in results.items():
         if column != "default (`defense=mdrc`)":
             continue
-        before, _ = results[(label, controller, attack, "default before randomization")]
+        before, _ = results[(label, controller, attack, BEFORE)]
         if len(got) != len(SEEDS) or len(before) != len(SEEDS):
             continue
         diff = paired_by_seed(by_seed(got), by_seed(before))
@@ -251,7 +255,7 @@ def _against_before(results: dict) -> str:
         verdicts[verdict].append(f"{name} on {label} / {controller.split(':')[0]} "
                                  f"({100 * diff.mean / statistics.fmean(r['att'] for r in before):+.1f}%)")
     higher = "; ".join(verdicts["higher"]) or "none"
-    return (f"The default against the default before randomization, cell by cell, paired by seed (95% t interval of the "
+    return (f"The default against the {BEFORE}, cell by cell, paired by seed (95% t interval of the "
             f"per-seed difference): lower in {len(verdicts['lower'])}, within in {len(verdicts['within'])}, higher in "
             f"{len(verdicts['higher'])} ({higher}).\n")
 

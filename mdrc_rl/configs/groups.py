@@ -565,6 +565,11 @@ class MDRCConfig:
     """Blind: the 75th and 90th percentiles of the changes are tested too, pooled like the median: an intersection
     where either estimates more than this (sensor units) is denoised at the largest estimate, whatever its median
     says (docs/hardening.md, "A test with no half to hide in"); 0: off, the median alone."""
+    phase_test: float = 0.0
+    """The phase test (mdrc_rl.transforms.phase_pattern): where what the recovery removed from an intersection's
+    reading fits a pattern along a phase of amplitude above this (sensor units), that pattern (capped at the trust
+    radius) is taken out of the reading, the recovery runs again on the rest and the trust box is centred there
+    (docs/hardening.md, "The phase test"); 0: off."""
     bound: str = "training"
     """training: x_0 estimates bounded at 1.5 x the largest training value; observation: lifted to each
     element's received magnitude + 3 noise stds (a jam is not cut)."""
@@ -615,13 +620,18 @@ class MDRCConfig:
 #: road loops (the conservation box, the stop-bar silence check and the conservation floor, the lower anchor),
 #: which need nothing a deployment lacks; and a randomized recovery (``eta`` 1: every DDIM step draws fresh
 #: noise) on the T = 150 model, where the reading weighs 13% of the start point instead of 31%
-#: (docs/hardening.md, "Randomized on the T = 150 model"). ``mdrc:model=jinan_2,eta=0.0`` is the default as it
-#: was before those two (session 24's), whose records keep their keys.
+#: (docs/hardening.md, "Randomized on the T = 150 model"), and the phase test: a pattern along a phase in what
+#: the recovery removed is taken out of the reading and the reading recovered again (docs/hardening.md, "The phase
+#: test"). ``mdrc:phase_test=0.0`` is the default before the phase test (session 25's) and
+#: ``mdrc:model=jinan_2,eta=0.0,phase_test=0.0`` the one before the randomized recovery (session 24's), whose records
+#: keep their keys.
 DEPLOYED_MDRC: dict[str, Any] = {"model": "jinan_2_T150", "noise_std": "estimate", "eta": 1.0, "warm_start": "empty",
                                  "trust_radius": 4.0, "conservation": 2.0, "silent_window": 6, "floor": 3.0,
-                                 "quiet_tail": 2.5}  # fmt: skip
+                                 "quiet_tail": 2.5, "phase_test": 2.0}  # fmt: skip
 #: The spec of the default as it was before the randomized recovery on the T = 150 model (session 24's default).
-DEFAULT_BEFORE_RANDOMIZED = "mdrc:model=jinan_2,eta=0.0"
+DEFAULT_BEFORE_RANDOMIZED = "mdrc:model=jinan_2,eta=0.0,phase_test=0.0"
+#: The spec of the default as it was before the phase test (session 25's default).
+DEFAULT_BEFORE_PHASE_TEST = "mdrc:phase_test=0.0"
 
 
 def deployed_mdrc() -> MDRCConfig:

@@ -129,7 +129,7 @@ class ConservationFloor(StatefulStateTransform):
         ValueError: a negative tolerance or radius, or features no floor can be read from.
     """
 
-    reads = (keys.OBSERVATION, keys.OBSERVATION_RECEIVED, keys.VALID, keys.ROAD_COUNT_OLD, keys.ROAD_FED)
+    reads = (keys.OBSERVATION, keys.OBSERVATION_RECEIVED, keys.TRUST_CENTRE, keys.VALID, keys.ROAD_COUNT_OLD, keys.ROAD_FED)
     writes = (keys.OBSERVATION,)
 
     def __init__(self, features, tolerance: float, radius: float = 0.0) -> None:
@@ -171,7 +171,8 @@ class ConservationFloor(StatefulStateTransform):
         rows = self.rows(out)
         cap = None
         if self.radius:
-            reading = td.get(keys.OBSERVATION_RECEIVED, None)
+            reading = td.get(keys.TRUST_CENTRE, None)  # the trust box's centre (the reading unless the phase test moved it)
+            reading = td.get(keys.OBSERVATION_RECEIVED, None) if reading is None else reading
             cap = None if reading is None else self.rows(reading.to(out.dtype)) + self.radius
         source = rows.detach() if self.differentiable else rows
         raised = raise_to_sum(source, bound.expand(rows.shape[:-1]), free.expand(rows.shape), None if cap is None else cap.expand(rows.shape))

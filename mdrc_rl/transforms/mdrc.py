@@ -11,7 +11,8 @@ The chain, in the order a decision passes it:
    :class:`~mdrc_rl.transforms.trust.ConsistencyCheck` (``consistency > 0``): what to trust,
    written to the sensor mask;
 3. :class:`~mdrc_rl.transforms.MDRCRecovery`: the diffusion recovery itself (DDIM denoising,
-   RePaint of untrusted channels);
+   RePaint of untrusted channels; with ``phase_test``, recovered again where what it removed
+   is a pattern along a phase, :mod:`~mdrc_rl.transforms.phase_pattern`);
 4. :class:`~mdrc_rl.transforms.trust.TrustBox` (``trust_radius > 0``): the projection onto the
    box around what working sensors delivered;
 5. :class:`~mdrc_rl.transforms.conservation_floor.ConservationFloor` (``floor > 0``): the
@@ -63,10 +64,10 @@ from mdrc_rl.transforms.trust import INCONSISTENT, ConsistencyCheck, StuckZeroCh
 
 #: The recovery's options, read through the defense (``defense.steps``).
 _RECOVERY_OPTIONS = ("model", "mode", "noise_std", "steps", "repaint_steps", "resamples", "eta", "repaint_eta", "ensemble",
-                     "when", "quiet", "noise_window", "quiet_tail", "bound", "sampler", "start_step", "generator")  # fmt: skip
+                     "when", "quiet", "noise_window", "quiet_tail", "bound", "sampler", "start_step", "phase_test", "generator")  # fmt: skip
 #: Every count a stage keeps, in one dict (0 for a stage the chain does not have).
 _STATS = ("intersection_decisions", "denoised", "capped", "stuck_zero", "inconsistent", "trust_clamped", "silent_busy",
-          "conservation_cut", "loop_tamper", "silent_crossing", "floor_raised")  # fmt: skip
+          "conservation_cut", "loop_tamper", "silent_crossing", "floor_raised", "phase_shifted")  # fmt: skip
 
 
 def _off_or_positive(name: str, value) -> float:
@@ -128,7 +129,7 @@ class MDRCDefense(Compose):
         share = consistency_share
         if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0 <= share <= 1:
             raise ValueError(f"consistency_share must be a share in [0, 1] (0: off), got {share!r}")
-        core = MDRCRecovery(model, **recovery)
+        core = MDRCRecovery(model, **{"phase_cap": trust_radius, **recovery})  # the phase test's pattern within the box
         history = RecoveryHistory(model.history, warm_start, features=tuple(model.features))
         stages: list[StateTransform] = [history]
         if conservation:
@@ -281,4 +282,5 @@ class MDRCDefense(Compose):
         extra += "" if not self.floor else f", floor={self.floor}"
         extra += "" if core.sampler == "ddim" else f", sampler={core.sampler!r}"
         extra += "" if core.start_step is None else f", start_step={core.start_step}"
+        extra += "" if not core.phase_test else f", phase_test={core.phase_test}"
         return f"MDRCDefense(mode={core.mode!r}, noise_std={core.noise_std}, steps={core.steps}, when={core.when!r}{blind}{extra})"

@@ -54,6 +54,7 @@ from mdrc_rl.diffusion.noise_level import quantile_noise_levels
 from mdrc_rl.diffusion.recovery import BOUNDS, SAMPLERS, DiffusionRecovery
 from mdrc_rl.layout import N_CHANNELS
 from mdrc_rl.transforms.attacks.base import make_generator
+from mdrc_rl.transforms.phase_pattern import phase_pattern_shift
 from mdrc_rl.transforms.state_transform import StatefulStateTransform, fits, sensed, valid_of
 
 MODES = ("auto", "denoise", "inpaint", "both")
@@ -97,6 +98,11 @@ class MDRCRecovery(StatefulStateTransform):
         start_step: A fixed start step k of the partial denoising for every intersection
             (clamped to T; e.g. RobustLight's depth rule); None: from the noise std (given
             or estimated). With it, ``noise_std`` only decides whether ``auto`` denoises.
+        phase_test: The phase test (:mod:`~mdrc_rl.transforms.phase_pattern`): an intersection where what
+            the recovery removed fits a pattern along a phase of amplitude above this (sensor units) has
+            that pattern (capped at ``phase_cap``) taken out of its reading and is recovered again from
+            what is left, which it writes as ``("agents", "trust_centre")`` for the trust box. 0: off.
+        phase_cap: The largest pattern amplitude taken out (the trust radius; 0: no cap).
 
     Examples:
         A DDPM variant of the recovery, 3 copies averaged, always from step 5:
@@ -134,6 +140,8 @@ class MDRCRecovery(StatefulStateTransform):
         bound: str = "training",
         sampler: str = "ddim",
         start_step: int | None = None,
+        phase_test: float = 0.0,
+        phase_cap: float = 0.0,
     ) -> None:
         super().__init__()
         if not isinstance(model, DiffusionRecovery):
@@ -165,6 +173,12 @@ class MDRCRecovery(StatefulStateTransform):
         if start_step is not None and (isinstance(start_step, bool) or not isinstance(start_step, int) or start_step < 0):
             raise ValueError(f"start_step must be None or an integer step >= 0, got {start_step!r}")
         self.sampler, self.start_step = sampler, start_step
+        for name, value in (("phase_test", phase_test), ("phase_cap", phase_cap)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not float(value) >= 0:
+                raise ValueError(f"{name} must be a number >= 0 (sensor units; 0: off), got {value!r}")
+        self.phase_test, self.phase_cap = float(phase_test), float(phase_cap)
+        if self.phase_test:
+            self.out_keys = [*self.out_keys, keys.TRUST_CENTRE]
         #: Direct calls run with gradients (BPDA through the clamps); off by default.
         self.differentiable = False
         #: The generator of differentiable direct calls' sampler noise (None: the defense's).
@@ -175,7 +189,7 @@ class MDRCRecovery(StatefulStateTransform):
         """Zero the counts of :attr:`stats` (kept across episodes until called)."""
         #: Inside an env: intersection-decisions recovered, denoised (start step > 0), and
         #: whose noise level was beyond the schedule's reach (started at T, capped).
-        self.stats = {"intersection_decisions": 0, "denoised": 0, "capped": 0}
+        self.stats = {"intersection_decisions": 0, "denoised": 0, "capped": 0, "phase_shifted": 0}
 
     def required_features(self) -> tuple[str, ...]:
         return tuple(self.model.features)
@@ -214,23 +228,8 @@ class MDRCRecovery(StatefulStateTransform):
         return torch.where(tail > self.quiet_tail, lifted, level)
 
     # ------------------------------------------------------------------ recovery
-    def recover(self, td: TensorDictBase, update: bool) -> TensorDictBase:
-        received, trusted = sensed(td)
-        batch = received.shape[:-2]  # (..., N)
-        valid = valid_of(td, trusted)
-        phase = td.get(keys.PHASE)
-        history = td.get(keys.RECOVERY_HISTORY, None)
-        if history is None:
-            raise KeyError(f"MDRCRecovery conditions on {keys.RECOVERY_HISTORY}: inside an env, use MDRCDefense "
-                           "(or put a RecoveryHistory in front and its recorder after the last stage)")  # fmt: skip
-        if not bool(history.isfinite().all()):
-            history = torch.where(history.isfinite(), history, torch.zeros_like(history))
-
-        flat = lambda x: x.reshape(-1, *x.shape[len(batch) :])  # noqa: E731 - (..., N, *) -> (M, *)
-        obs_f, hist_f, trusted_f, valid_f = flat(received), flat(history), flat(trusted), flat(valid)
-        phase_f = flat(phase)
-        grad = self.differentiable and not update  # an env step is never differentiable
-        generator = self.query_generator if grad and self.query_generator is not None else self.generator
+    def _recover_flat(self, obs_f, hist_f, trusted_f, valid_f, phase_f, batch, update: bool, grad: bool, generator):
+        """The recovery of (M, 12, F) readings: denoising at their level, RePaint of the untrusted channels."""
         untrusted = ~trusted_f & valid_f
         out = obs_f
         if self.mode in ("denoise", "both") or (self.mode == "auto" and self.noise_std != 0.0):
@@ -251,6 +250,37 @@ class MDRCRecovery(StatefulStateTransform):
         if self.when == "flagged":
             flagged = untrusted.any(-1).view(-1, 1, 1)
             out = torch.where(flagged, out, obs_f)
+        return out
+
+    def recover(self, td: TensorDictBase, update: bool) -> TensorDictBase:
+        received, trusted = sensed(td)
+        batch = received.shape[:-2]  # (..., N)
+        valid = valid_of(td, trusted)
+        phase = td.get(keys.PHASE)
+        history = td.get(keys.RECOVERY_HISTORY, None)
+        if history is None:
+            raise KeyError(f"MDRCRecovery conditions on {keys.RECOVERY_HISTORY}: inside an env, use MDRCDefense "
+                           "(or put a RecoveryHistory in front and its recorder after the last stage)")  # fmt: skip
+        if not bool(history.isfinite().all()):
+            history = torch.where(history.isfinite(), history, torch.zeros_like(history))
+
+        flat = lambda x: x.reshape(-1, *x.shape[len(batch) :])  # noqa: E731 - (..., N, *) -> (M, *)
+        obs_f, hist_f, trusted_f, valid_f = flat(received), flat(history), flat(trusted), flat(valid)
+        phase_f = flat(phase)
+        grad = self.differentiable and not update  # an env step is never differentiable
+        generator = self.query_generator if grad and self.query_generator is not None else self.generator
+        out = self._recover_flat(obs_f, hist_f, trusted_f, valid_f, phase_f, batch, update, grad, generator)
+        if self.phase_test:
+            counted = trusted_f & valid_f
+            shift = phase_pattern_shift(obs_f - out, counted, self.phase_test, self.phase_cap)
+            hit = (shift != 0).flatten(1).any(-1)
+            centre = obs_f - shift
+            if bool(hit.any()):
+                again = self._recover_flat(centre, hist_f, trusted_f, valid_f, phase_f, batch, False, grad, generator)
+                out = torch.where(hit.view(-1, 1, 1), again, out)
+            if update:
+                self.stats["phase_shifted"] += int(hit.sum())
+            td.set(keys.TRUST_CENTRE, centre.reshape(received.shape))
         recovered = out.reshape(received.shape)
         if not bool(recovered.isfinite().all()):  # never into the history, never to a controller
             recovered = torch.where(recovered.isfinite(), recovered, received)
@@ -263,6 +293,8 @@ class MDRCRecovery(StatefulStateTransform):
         obs = observation_spec[keys.OBSERVATION]
         n, c, f = obs.shape[-3:]
         observation_spec[keys.OBSERVATION_RECEIVED] = obs.clone()
+        if self.phase_test:
+            observation_spec[keys.TRUST_CENTRE] = obs.clone()
         observation_spec[keys.RECOVERY_HISTORY] = Unbounded((*obs.shape[:-3], n, self.model.history, c, f), dtype=obs.dtype)
         if keys.SENSOR_MASK not in observation_spec.keys(True, True):
             observation_spec[keys.SENSOR_MASK] = Binary(n=N_CHANNELS, shape=obs.shape[:-1], dtype=torch.bool)
@@ -274,4 +306,5 @@ class MDRCRecovery(StatefulStateTransform):
         bound = "" if self.bound == "training" else f", bound={self.bound!r}"
         bound += "" if self.sampler == "ddim" else f", sampler={self.sampler!r}"
         bound += "" if self.start_step is None else f", start_step={self.start_step}"
+        bound += "" if not self.phase_test else f", phase_test={self.phase_test}"
         return f"MDRCRecovery(mode={self.mode!r}, noise_std={self.noise_std}, steps={self.steps}, when={self.when!r}{blind}{bound})"

@@ -184,17 +184,19 @@ class ConsistencyCheck(StatefulStateTransform):
 class TrustBox(StatefulStateTransform):
     """Projects the recovered observation into ``[reading - radius, reading + radius]`` on the held channels.
 
-    The reading is ``("agents", "observation_received")`` (what the recovery received); the
-    held channels are ``("agents", "held_to_reading")``, or every trusted channel that exists.
-    For an attack whose l-inf budget is at most the radius the truth lies in the box, so the
-    projection never moves an element further from it (docs/hardening.md). Under an
-    attacker's differentiable queries the clamp is straight-through.
+    The reading is ``("agents", "observation_received")`` (what the recovery received), or
+    ``("agents", "trust_centre")`` where the recovery's phase test wrote one (the reading less a
+    phase-aligned pattern it took out); the held channels are ``("agents", "held_to_reading")``,
+    or every trusted channel that exists. For an attack whose l-inf budget is at most the radius
+    the truth lies in the box around the reading, so the projection never moves an element
+    further from it (docs/hardening.md); a centre the phase test moved gives that up by the
+    pattern it took out. Under an attacker's differentiable queries the clamp is straight-through.
 
     Args:
         radius: Sensor units, per element (> 0).
     """
 
-    reads = (keys.OBSERVATION, keys.OBSERVATION_RECEIVED, keys.SENSOR_MASK, keys.VALID, keys.HELD_TO_READING)
+    reads = (keys.OBSERVATION, keys.OBSERVATION_RECEIVED, keys.SENSOR_MASK, keys.VALID, keys.HELD_TO_READING, keys.TRUST_CENTRE)
     writes = (keys.OBSERVATION,)
 
     def __init__(self, radius: float) -> None:
@@ -205,7 +207,8 @@ class TrustBox(StatefulStateTransform):
         self.query_generator: torch.Generator | None = None
 
     def recover(self, td: TensorDictBase, update: bool) -> TensorDictBase:
-        out, reading = td.get(keys.OBSERVATION), td.get(keys.OBSERVATION_RECEIVED, None)
+        out, reading = td.get(keys.OBSERVATION), td.get(keys.TRUST_CENTRE, None)
+        reading = td.get(keys.OBSERVATION_RECEIVED, None) if reading is None else reading
         if reading is None:
             raise KeyError(f"TrustBox needs {keys.OBSERVATION_RECEIVED}: put it after the recovery")
         mask = td.get(keys.SENSOR_MASK, None)
