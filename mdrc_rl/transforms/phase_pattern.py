@@ -45,9 +45,13 @@ from mdrc_rl.phases import phase_matrix
 PATTERN_T = 6.0
 
 
+#: (8, 12) float64: +1 on the channels each phase of the 8-phase set serves, -1 elsewhere (built once: a step reads it).
+_SIGNS = 2.0 * phase_matrix(PHASES_8).to(torch.float64) - 1.0
+
+
 def phase_signs(dtype: torch.dtype = torch.float32, device=None) -> torch.Tensor:
     """(8, 12): +1 on the channels each phase of the 8-phase set serves, -1 elsewhere (the 4-phase set is its first 4)."""
-    return (2.0 * phase_matrix(PHASES_8).to(dtype=dtype, device=device) - 1.0)
+    return _SIGNS.to(dtype=dtype, device=device)
 
 
 def fit_phase_pattern(residual: torch.Tensor, counted: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
