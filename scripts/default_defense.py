@@ -61,6 +61,7 @@ ATTACKS = {
     "history_poison": 1.15,
     "phase_aware": 1.15,
     "phase_aware:scale=2.0": 1.15,
+    "phase_aware:pattern=avoid": 1.15,
     "history_lookahead": 1.15,
     "evade:method=hold": 1.15,
     "evade:method=query": 1.5,
