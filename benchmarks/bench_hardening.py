@@ -56,6 +56,7 @@ PATTERN_ROW = "default (defense=mdrc), phase-aware pattern 4.0"
 def methods() -> dict[str, dict]:
     """Method name -> MDRCDefense options (blind: the noise level is estimated)."""
     blind = {"noise_std": None, "quiet": BLIND_QUIET, "noise_window": BLIND_WINDOW}
+    default = {**blind, **{k: v for k, v in DEPLOYED_MDRC.items() if k not in ("noise_std", "model")}}
     return {
         "blind": blind,
         "blind + empty start + trust 4": {**blind, **HARDENED},
@@ -63,11 +64,9 @@ def methods() -> dict[str, dict]:
         "... randomized (eta 1)": {**blind, **HARDENED, "eta": 1.0},
         "... + conservation 2": {**blind, **HARDENED, "conservation": 2.0},
         "oracle (paper MDRC)": {"noise_std": 4.0},
-        "default before randomization": {**blind, **{k: v for k, v in DEPLOYED_MDRC.items() if k not in ("noise_std", "model")},
-                                         "eta": 0.0, "phase_test": 0.0},  # fmt: skip
-        "default before the phase test": {**blind, **{k: v for k, v in DEPLOYED_MDRC.items() if k not in ("noise_std", "model")},
-                                          "phase_test": 0.0},  # fmt: skip
-        "default (defense=mdrc)": {**blind, **{k: v for k, v in DEPLOYED_MDRC.items() if k not in ("noise_std", "model")}},
+        "default before randomization": {**default, "eta": 0.0, "phase_test": 0.0},
+        "default before the phase test": {**default, "phase_test": 0.0},
+        "default (defense=mdrc)": default,
     }
 
 

@@ -48,6 +48,7 @@ from mdrc_rl import keys
 from mdrc_rl.layout import TURNS
 from mdrc_rl.transforms.conservation import N_APPROACHES
 from mdrc_rl.transforms.state_transform import StatefulStateTransform, valid_of
+from mdrc_rl.transforms.trust import trust_centre
 
 #: The features a floor reads, tried in this order: ``count`` alone (it counts every vehicle), else ``running`` with
 #: ``queue`` (halting vehicles), else ``running`` with ``pressure`` (the queue less what the fed roads may hold).
@@ -171,8 +172,7 @@ class ConservationFloor(StatefulStateTransform):
         rows = self.rows(out)
         cap = None
         if self.radius:
-            reading = td.get(keys.TRUST_CENTRE, None)  # the trust box's centre (the reading unless the phase test moved it)
-            reading = td.get(keys.OBSERVATION_RECEIVED, None) if reading is None else reading
+            reading = trust_centre(td)  # the reading unless the phase test moved the box
             cap = None if reading is None else self.rows(reading.to(out.dtype)) + self.radius
         source = rows.detach() if self.differentiable else rows
         raised = raise_to_sum(source, bound.expand(rows.shape[:-1]), free.expand(rows.shape), None if cap is None else cap.expand(rows.shape))

@@ -181,6 +181,12 @@ class ConsistencyCheck(StatefulStateTransform):
         return f"ConsistencyCheck(threshold={self.threshold}{extra})"
 
 
+def trust_centre(td: TensorDictBase) -> torch.Tensor | None:
+    """Where the trust box is centred: the phase test's centre where the recovery wrote one, else the reading."""
+    centre = td.get(keys.TRUST_CENTRE, None)
+    return td.get(keys.OBSERVATION_RECEIVED, None) if centre is None else centre
+
+
 class TrustBox(StatefulStateTransform):
     """Projects the recovered observation into ``[reading - radius, reading + radius]`` on the held channels.
 
@@ -207,8 +213,7 @@ class TrustBox(StatefulStateTransform):
         self.query_generator: torch.Generator | None = None
 
     def recover(self, td: TensorDictBase, update: bool) -> TensorDictBase:
-        out, reading = td.get(keys.OBSERVATION), td.get(keys.TRUST_CENTRE, None)
-        reading = td.get(keys.OBSERVATION_RECEIVED, None) if reading is None else reading
+        out, reading = td.get(keys.OBSERVATION), trust_centre(td)
         if reading is None:
             raise KeyError(f"TrustBox needs {keys.OBSERVATION_RECEIVED}: put it after the recovery")
         mask = td.get(keys.SENSOR_MASK, None)
