@@ -15,12 +15,14 @@ scenario, alternating within every pass, on the same states:
   target is a multiple of (bench_recovery's ``denoise``);
 - ``default (defense=mdrc)``: the deployable defense, :data:`~mdrc_rl.configs.groups.DEPLOYED_MDRC`
   (the hardened defense, conservation 2, the stop-bar silence check, the floor, the tail test, the
-  randomized recovery and the phase test), on its own model (``jinan_2_T150``; every other method runs ``--model``),
-  and again on the same states under the phase-aware pattern 4.0 (the phase test's worst case: it fires at every
-  intersection, and each decision is recovered twice);
-- ``default before the phase test``: the default with ``phase_test=0.0``, on its own model;
-- ``default before randomization``: with deterministic steps on ``--model`` and no phase test
-  (``mdrc:model=jinan_2,eta=0.0,phase_test=0.0``).
+  randomized recovery, the phase test and the offset test), on its own model (``jinan_2_T150``; every other method
+  runs ``--model``), and again on the same states under the phase-aware pattern 4.0 (the phase test's worst case: it
+  fires at every intersection, and each decision is recovered twice) and under the constant bias 4.0 (the offset
+  test's: the same);
+- ``default before the offset test``: the default with ``offset_test=0.0``, on its own model;
+- ``default before the phase test``: the default with ``phase_test=0.0,offset_test=0.0``, on its own model;
+- ``default before randomization``: with deterministic steps on ``--model`` and neither test
+  (``mdrc:model=jinan_2,eta=0.0,phase_test=0.0,offset_test=0.0``).
 
 Each method runs as a stateful step (``_call``: the FIFO advances), as inside an env.
 
@@ -45,12 +47,20 @@ from bench_attacks import record_states  # noqa: E402
 from mdrc_rl.configs.groups import DEPLOYED_MDRC  # noqa: E402
 from mdrc_rl.diffusion.checkpoint import shipped_recovery  # noqa: E402
 from mdrc_rl.io import write_json_atomic, write_text_atomic  # noqa: E402
-from mdrc_rl.transforms import GaussianNoiseAttack, MDRCDefense, PhaseAwareAttack, load_recovery  # noqa: E402
+from mdrc_rl.transforms import (  # noqa: E402
+    ConstantBiasAttack,
+    GaussianNoiseAttack,
+    MDRCDefense,
+    PhaseAwareAttack,
+    load_recovery,
+)
 from mdrc_rl.transforms.defense_factory import BLIND_QUIET, BLIND_WINDOW  # noqa: E402
 
 HARDENED = {"warm_start": "empty", "trust_radius": 4.0}
 #: The default on the same states under the phase-aware pattern 4.0 instead of the noise: the phase test fires.
 PATTERN_ROW = "default (defense=mdrc), phase-aware pattern 4.0"
+#: The default under the constant bias 4.0: the offset test fires.
+BIAS_ROW = "default (defense=mdrc), constant bias 4.0"
 
 
 def methods() -> dict[str, dict]:
@@ -64,8 +74,9 @@ def methods() -> dict[str, dict]:
         "... randomized (eta 1)": {**blind, **HARDENED, "eta": 1.0},
         "... + conservation 2": {**blind, **HARDENED, "conservation": 2.0},
         "oracle (paper MDRC)": {"noise_std": 4.0},
-        "default before randomization": {**default, "eta": 0.0, "phase_test": 0.0},
-        "default before the phase test": {**default, "phase_test": 0.0},
+        "default before randomization": {**default, "eta": 0.0, "phase_test": 0.0, "offset_test": 0.0},
+        "default before the phase test": {**default, "phase_test": 0.0, "offset_test": 0.0},
+        "default before the offset test": {**default, "offset_test": 0.0},
         "default (defense=mdrc)": default,
     }
 
@@ -83,12 +94,13 @@ def bench(scenario: str, decisions: int, repeats: int, model_path: Path) -> list
     model = load_recovery(model_path)
     noisy = [GaussianNoiseAttack(4.0, seed=i)(td.clone()) for i, td in enumerate(states)]
     default_model = load_recovery(shipped_recovery(DEPLOYED_MDRC["model"]))  # the default's own model (jinan_2_T150)
-    own = ("default before the phase test", "default (defense=mdrc)")
+    own = ("default before the offset test", "default before the phase test", "default (defense=mdrc)")
     recoveries = {name: MDRCDefense(default_model if name in own else model, **options) for name, options in methods().items()}
     # the phase test's worst case: every intersection fits the pattern, so every decision is recovered twice
     patterned = [PhaseAwareAttack(4.0)(td.clone()) for td in states]
-    inputs = {**dict.fromkeys(recoveries, noisy), PATTERN_ROW: patterned}
-    recoveries[PATTERN_ROW] = recoveries["default (defense=mdrc)"]
+    biased = [ConstantBiasAttack(4.0)(td.clone()) for td in states]  # the offset test's: the same
+    inputs = {**dict.fromkeys(recoveries, noisy), PATTERN_ROW: patterned, BIAS_ROW: biased}
+    recoveries[PATTERN_ROW] = recoveries[BIAS_ROW] = recoveries["default (defense=mdrc)"]
     for name, recovery in recoveries.items():  # warm-up
         timed(recovery, inputs[name][:1])
     times = {name: [] for name in recoveries}
@@ -111,7 +123,7 @@ def markdown(rows, command: str, threads: int) -> str:
         "",
         f"Made by: `{command}`. Machine: {platform.machine()}, 2 vCPUs, torch threads {threads}, Python",
         f"{platform.python_version()}. Median over passes; every method on the same recorded states under Gaussian",
-        "noise 4.0 (the last row: under the phase-aware pattern 4.0, where the phase test recovers every decision twice), alternating within each pass; the ratios are to blind MDRC and to the paper's MDRC told the noise",
+        "noise 4.0 (the last rows: under the phase-aware pattern 4.0 and the constant bias 4.0, where the phase test and the offset test recover every decision twice), alternating within each pass; the ratios are to blind MDRC and to the paper's MDRC told the noise",
         "std (`defense=mdrc_paper`, the step issue 26's cost target of at most 3x is measured against) in the same run.",
         "",
         "| scenario | N | method | ms / step | / blind | / oracle |",

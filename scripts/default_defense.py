@@ -1,7 +1,7 @@
 """The deployable default (``defense=mdrc``) beside the paper's MDRC and no defense, against issue 26's targets.
 
 ``defense=mdrc`` is blind MDRC with the trust radius, the empty warm start, the conservation box, the stop-bar
-silence check, the floor, the tail test and a randomized recovery on the T = 150 model
+silence check, the floor, the tail test, a randomized recovery on the T = 150 model and the phase and offset tests
 (``mdrc_rl.configs.groups.DEPLOYED_MDRC``, docs/hardening.md "The default: what a deployment runs");
 ``defense=mdrc_paper`` is the paper's, told the attack's noise level (an oracle). Every episode goes through the
 store (a cell there is not run again): on jinan_1 and hangzhou_1 with Advanced-MPLight and Advanced-MaxPressure,
@@ -19,7 +19,11 @@ import statistics
 import sys
 
 from mdrc_rl.configs import option_from_spec
-from mdrc_rl.configs.groups import DEFAULT_BEFORE_PHASE_TEST, DEFAULT_BEFORE_RANDOMIZED
+from mdrc_rl.configs.groups import (
+    DEFAULT_BEFORE_OFFSET_TEST,
+    DEFAULT_BEFORE_PHASE_TEST,
+    DEFAULT_BEFORE_RANDOMIZED,
+)
 from mdrc_rl.io import write_text_atomic
 from mdrc_rl.runs.config import sumo_rl_file
 from mdrc_rl.runs.grid import CODE_VERSION, KIND, episode_config, episode_label
@@ -36,13 +40,14 @@ GRID4X4 = "nets/RESCO/grid4x4/grid4x4.sumocfg"
 #: "A test with no half to hide in"; session 21's). Every spec names what it keeps from an older default, so that its
 #: records keep their keys.
 OLD = DEFAULT_BEFORE_RANDOMIZED
-#: The column the default is compared with cell by cell: the default before the phase test (session 25's).
-BEFORE = "default before the phase test"
+#: The column the default is compared with cell by cell: the default before the offset test (session 26's).
+BEFORE = "default before the offset test"
 DEFENSES = {"undefended": "none", "paper MDRC (oracle)": "mdrc_paper", "default without the floor": f"{OLD},floor=0.0,quiet_tail=0.0",
             "default before the tail test": f"{OLD},quiet_tail=0.0", "default before randomization": OLD,
-            "default on the cross-city model": "mdrc:model=cross_city,eta=0.0,repaint_eta=0.0,resamples=1,phase_test=0.0",
-            "randomized on jinan_2": "mdrc:model=jinan_2,phase_test=0.0",
-            BEFORE: DEFAULT_BEFORE_PHASE_TEST,
+            "default on the cross-city model": "mdrc:model=cross_city,eta=0.0,repaint_eta=0.0,resamples=1,phase_test=0.0,offset_test=0.0",
+            "randomized on jinan_2": "mdrc:model=jinan_2,phase_test=0.0,offset_test=0.0",
+            "default before the phase test": DEFAULT_BEFORE_PHASE_TEST,
+            BEFORE: DEFAULT_BEFORE_OFFSET_TEST,
             "default (`defense=mdrc`)": "mdrc"}
 #: The attacks that follow a gradient through the defense: against a randomized defense (``eta`` > 0) each averages it
 #: over this many draws of the defense's sampler noise (EOT), so that the defense's draws are not a free mask.
@@ -58,6 +63,7 @@ ATTACKS = {
     "mask_50": None,
     "minq:scale=4.0": 1.5,
     "bias": 1.15,
+    "bias:scale=1.0": 1.15,
     "history_poison": 1.15,
     "phase_aware": 1.15,
     "phase_aware:scale=2.0": 1.15,
@@ -69,7 +75,7 @@ ATTACKS = {
     "pgd": 1.5,
 }
 #: A network given by its files: the cheaper rows (PGD through the defense costs minutes an episode).
-FILE_ATTACKS = ("none", "gaussian:scale=3.5", "mask_50", "bias", "phase_aware", "phase_aware:scale=2.0", "evade:method=hold")
+FILE_ATTACKS = ("none", "gaussian:scale=3.5", "mask_50", "bias", "bias:scale=1.0", "phase_aware", "phase_aware:scale=2.0", "evade:method=hold")
 CONTROLLERS = ("advanced_mplight", "advanced_max_pressure")
 SEEDS = (0, 1, 2)
 REPORT = "docs/results/default_defense.md"
@@ -152,13 +158,16 @@ def render(store, figure: str | None = None) -> str:
         "silence check (6 decisions), the conservation floor (3 vehicles), the tail test (`quiet_tail=2.5`: the blind",
         "estimate's 75th and 90th percentiles tested beside its median; `evade` knows it) and a randomized recovery",
         "(`eta=1.0`: every DDIM step draws fresh noise) on the shipped `jinan_2_T150` model (the same data as `jinan_2`,",
-        "the schedule continued to T = 150), and the phase test (`phase_test=2.0`: where what the recovery removed from an",
-        "intersection's reading fits a pattern along one phase, it is taken out and the reading recovered again):",
-        "docs/hardening.md, \"The default: what a deployment runs\". **default before the phase test**:",
+        "the schedule continued to T = 150), the phase test (`phase_test=2.0`: where what the recovery removed from an",
+        "intersection's reading fits a pattern along one phase, it is taken out and the reading recovered again) and the",
+        "offset test (`offset_test=1.0`: where it is a common offset, the same, the rest recovered at its own level):",
+        "docs/hardening.md, \"The default: what a deployment runs\". **default before the offset test**:",
+        f"`{DEFAULT_BEFORE_OFFSET_TEST}` (session 26's default). **default before the phase test**:",
         f"`{DEFAULT_BEFORE_PHASE_TEST}` (session 25's default). **default before randomization**: `{OLD}`, the same on",
-        "`jinan_2` with deterministic steps and no phase test (the default until session 24). The row **phase-aware pattern",
-        "2.0** is the attack at the phase test's threshold (what the recovery removes from it fits an amplitude under 2.0).",
-        "**randomized on jinan_2**: `mdrc:model=jinan_2,phase_test=0.0`, the randomized recovery on the T = 100 model (jinan_1's clean,",
+        "`jinan_2` with deterministic steps and neither test (the default until session 24). The row **phase-aware pattern",
+        "2.0** is the attack at the phase test's threshold (what the recovery removes from it fits an amplitude under 2.0),",
+        "the row **constant bias 1.0** the attack at the offset test's.",
+        "**randomized on jinan_2**: `mdrc:model=jinan_2,phase_test=0.0,offset_test=0.0`, the randomized recovery on the T = 100 model (jinan_1's clean,",
         "Gaussian, PGD and look-ahead rows only). **default before the tail test**: the default before randomization",
         "with `quiet_tail=0.0` (docs/hardening.md \"A test with no half to hide in\"). **default without the floor**: with",
         "`floor=0.0,quiet_tail=0.0` (docs/hardening.md \"A lower anchor\"). **paper MDRC**: `defense=mdrc_paper`, told",

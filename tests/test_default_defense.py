@@ -9,6 +9,7 @@ import pytest
 
 from mdrc_rl.configs import option_from_spec, resolve_option
 from mdrc_rl.configs.groups import (
+    DEFAULT_BEFORE_OFFSET_TEST,
     DEFAULT_BEFORE_PHASE_TEST,
     DEFAULT_BEFORE_RANDOMIZED,
     DEPLOYED_MDRC,
@@ -30,16 +31,21 @@ def test_the_default_resolves_to_the_deployable_defense():
     assert default == {**paper, **DEPLOYED_MDRC}
     assert default["noise_std"] == "estimate" and paper["noise_std"] == "from_attack"
     assert (default["trust_radius"], default["warm_start"], default["conservation"], default["silent_window"], default["floor"],
-            default["quiet_tail"], default["eta"], default["phase_test"]) == (4.0, "empty", 2.0, 6, 3.0, 2.5, 1.0, 2.0)
-    assert paper["phase_test"] == 0.0
+            default["quiet_tail"], default["eta"], default["phase_test"], default["offset_test"]) == (
+                4.0, "empty", 2.0, 6, 3.0, 2.5, 1.0, 2.0, 1.0)  # fmt: skip
+    assert paper["phase_test"] == paper["offset_test"] == 0.0
     # JiNan's data with the schedule to T = 150: the cross-city model loses on held-out networks (docs/meta_learning.md)
     assert default["model"] == "jinan_2_T150"
     # the command line, a spec and a Python string name the same defense
     cfg = load_config("simulate", ["defense=mdrc"])
     assert resolve_option("defense", cfg.defense) == default
     assert load_config("simulate", ["defense=mdrc_paper"]).defense.noise_std == "from_attack"
-    assert defense_label(defense_identity("mdrc")) == "mdrc_jinan_2_T150_estimate_trust4_conserve2_silent6_floor3_tail2.5_phase2_eta1_warmempty"
-    # the defaults before the phase test, the randomized recovery and the tail test keep their records' keys
+    assert defense_label(defense_identity("mdrc")) == (
+        "mdrc_jinan_2_T150_estimate_trust4_conserve2_silent6_floor3_tail2.5_phase2_offset1_eta1_warmempty")
+    # the defaults before the offset test, the phase test, the randomized recovery and the tail test keep their records' keys
+    assert defense_label(defense_identity(DEFAULT_BEFORE_OFFSET_TEST)) == (
+        "mdrc_jinan_2_T150_estimate_trust4_conserve2_silent6_floor3_tail2.5_phase2_eta1_warmempty")
+    assert "offset_test" not in defense_identity(DEFAULT_BEFORE_OFFSET_TEST)
     assert defense_label(defense_identity(DEFAULT_BEFORE_PHASE_TEST)) == (
         "mdrc_jinan_2_T150_estimate_trust4_conserve2_silent6_floor3_tail2.5_eta1_warmempty")
     assert "phase_test" not in defense_identity(DEFAULT_BEFORE_PHASE_TEST)  # off: left out of the key, as before it existed
@@ -48,7 +54,8 @@ def test_the_default_resolves_to_the_deployable_defense():
         "mdrc_jinan_2_estimate_trust4_conserve2_silent6_floor3_warmempty")
     # one defense, one record, however it is named
     explicit = option_from_spec("defense", "mdrc_paper:noise_std=estimate,warm_start=empty,trust_radius=4.0,conservation=2.0,"
-                                                "silent_window=6,floor=3.0,quiet_tail=2.5,model=jinan_2_T150,eta=1.0,phase_test=2.0")
+                                                "silent_window=6,floor=3.0,quiet_tail=2.5,model=jinan_2_T150,eta=1.0,phase_test=2.0,"
+                                                "offset_test=1.0")
     assert defense_identity("mdrc") == defense_identity(explicit) == defense_identity(cfg.defense)
 
 
@@ -103,9 +110,10 @@ def test_the_default_defense_page_renders_from_any_store(tmp_path):
     page = load_script("default_defense").render(ResultStore(tmp_path / "empty"))
     assert ("| attack | city | target | undefended | paper MDRC (oracle) | default without the floor | default before the tail test "
             "| default before randomization | default on the cross-city model | randomized on jinan_2 | default before the phase test "
-            "| default (`defense=mdrc`) |") in page
+            "| default before the offset test | default (`defense=mdrc`) |") in page
     assert "default (`defense=mdrc`): 0 of 0" in page
-    assert "| clean | grid4x4 (by file) | ≤ 1.01× | – | – | – | – | – | – | – | – |" in page
+    assert "| clean | grid4x4 (by file) | ≤ 1.01× | – | – | – | – | – | – | – | – | – |" in page
+    assert "| constant bias 1.0 | grid4x4 (by file) | ≤ 1.15× |" in page  # the bias at the offset test's threshold
 
 
 def test_a_randomized_column_is_attacked_with_eot():

@@ -570,6 +570,10 @@ class MDRCConfig:
     reading fits a pattern along a phase of amplitude above this (sensor units), that pattern (capped at the trust
     radius) is taken out of the reading, the recovery runs again on the rest and the trust box is centred there
     (docs/hardening.md, "The phase test"); 0: off."""
+    offset_test: float = 0.0
+    """The offset test (mdrc_rl.transforms.phase_pattern): where what the recovery removed has a common offset on a
+    feature above this (sensor units) that every channel agrees with (t > 6), it is taken out of the reading with
+    the phase pattern, and the reading recovered again (docs/hardening.md, "The offset test"); 0: off."""
     bound: str = "training"
     """training: x_0 estimates bounded at 1.5 x the largest training value; observation: lifted to each
     element's received magnitude + 3 noise stds (a jam is not cut)."""
@@ -622,16 +626,20 @@ class MDRCConfig:
 #: noise) on the T = 150 model, where the reading weighs 13% of the start point instead of 31%
 #: (docs/hardening.md, "Randomized on the T = 150 model"), and the phase test: a pattern along a phase in what
 #: the recovery removed is taken out of the reading and the reading recovered again (docs/hardening.md, "The phase
-#: test"). ``mdrc:phase_test=0.0`` is the default before the phase test (session 25's) and
-#: ``mdrc:model=jinan_2,eta=0.0,phase_test=0.0`` the one before the randomized recovery (session 24's), whose records
-#: keep their keys.
+#: test"), and the offset test: a common offset there is taken out the same way and the rest recovered at its own
+#: level (docs/hardening.md, "The offset test"). ``mdrc:offset_test=0.0`` is the default before the offset test
+#: (session 26's), ``mdrc:phase_test=0.0,offset_test=0.0`` the one before the phase test (session 25's) and
+#: ``mdrc:model=jinan_2,eta=0.0,phase_test=0.0,offset_test=0.0`` the one before the randomized recovery (session
+#: 24's), whose records keep their keys.
 DEPLOYED_MDRC: dict[str, Any] = {"model": "jinan_2_T150", "noise_std": "estimate", "eta": 1.0, "warm_start": "empty",
                                  "trust_radius": 4.0, "conservation": 2.0, "silent_window": 6, "floor": 3.0,
-                                 "quiet_tail": 2.5, "phase_test": 2.0}  # fmt: skip
+                                 "quiet_tail": 2.5, "phase_test": 2.0, "offset_test": 1.0}  # fmt: skip
 #: The spec of the default as it was before the randomized recovery on the T = 150 model (session 24's default).
-DEFAULT_BEFORE_RANDOMIZED = "mdrc:model=jinan_2,eta=0.0,phase_test=0.0"
+DEFAULT_BEFORE_RANDOMIZED = "mdrc:model=jinan_2,eta=0.0,phase_test=0.0,offset_test=0.0"
 #: The spec of the default as it was before the phase test (session 25's default).
-DEFAULT_BEFORE_PHASE_TEST = "mdrc:phase_test=0.0"
+DEFAULT_BEFORE_PHASE_TEST = "mdrc:phase_test=0.0,offset_test=0.0"
+#: The spec of the default as it was before the offset test (session 26's default).
+DEFAULT_BEFORE_OFFSET_TEST = "mdrc:offset_test=0.0"
 
 
 def deployed_mdrc() -> MDRCConfig:

@@ -206,6 +206,8 @@ def run_episode(
             out["floor_raised"] = stats["floor_raised"]
         if getattr(recovery, "phase_test", 0.0):
             out["phase_shifted_share"] = stats["phase_shifted"] / stats["intersection_decisions"]
+        if getattr(recovery, "offset_test", 0.0):
+            out["offset_shifted_share"] = stats["offset_shifted"] / stats["intersection_decisions"]
     if changed is not None and changed.total:
         out["decisions_changed"] = changed.changed / changed.total
     return out
@@ -266,6 +268,8 @@ def defense_label(cfg: dict) -> str:
         label += f"_tail{float(cfg['quiet_tail']):g}"
     if cfg.get("phase_test"):
         label += f"_phase{float(cfg['phase_test']):g}"
+    if cfg.get("offset_test"):
+        label += f"_offset{float(cfg['offset_test']):g}"
     if cfg.get("eta"):
         label += f"_eta{float(cfg['eta']):g}"
     if int(cfg.get("ensemble", 1)) > 1:

@@ -12,7 +12,8 @@ The chain, in the order a decision passes it:
    written to the sensor mask;
 3. :class:`~mdrc_rl.transforms.MDRCRecovery`: the diffusion recovery itself (DDIM denoising,
    RePaint of untrusted channels; with ``phase_test``, recovered again where what it removed
-   is a pattern along a phase, :mod:`~mdrc_rl.transforms.phase_pattern`);
+   is a pattern along a phase, and with ``offset_test`` where it is a common offset,
+   :mod:`~mdrc_rl.transforms.phase_pattern`);
 4. :class:`~mdrc_rl.transforms.trust.TrustBox` (``trust_radius > 0``): the projection onto the
    box around what working sensors delivered;
 5. :class:`~mdrc_rl.transforms.conservation_floor.ConservationFloor` (``floor > 0``): the
@@ -64,10 +65,12 @@ from mdrc_rl.transforms.trust import INCONSISTENT, ConsistencyCheck, StuckZeroCh
 
 #: The recovery's options, read through the defense (``defense.steps``).
 _RECOVERY_OPTIONS = ("model", "mode", "noise_std", "steps", "repaint_steps", "resamples", "eta", "repaint_eta", "ensemble",
-                     "when", "quiet", "noise_window", "quiet_tail", "bound", "sampler", "start_step", "phase_test", "generator")  # fmt: skip
+                     "when", "quiet", "noise_window", "quiet_tail", "bound", "sampler", "start_step", "phase_test",
+                     "offset_test", "generator")  # fmt: skip
 #: Every count a stage keeps, in one dict (0 for a stage the chain does not have).
 _STATS = ("intersection_decisions", "denoised", "capped", "stuck_zero", "inconsistent", "trust_clamped", "silent_busy",
-          "conservation_cut", "loop_tamper", "silent_crossing", "floor_raised", "phase_shifted")  # fmt: skip
+          "conservation_cut", "loop_tamper", "silent_crossing", "floor_raised", "phase_shifted",
+          "offset_shifted")  # fmt: skip
 
 
 def _off_or_positive(name: str, value) -> float:
@@ -283,4 +286,5 @@ class MDRCDefense(Compose):
         extra += "" if core.sampler == "ddim" else f", sampler={core.sampler!r}"
         extra += "" if core.start_step is None else f", start_step={core.start_step}"
         extra += "" if not core.phase_test else f", phase_test={core.phase_test}"
+        extra += "" if not core.offset_test else f", offset_test={core.offset_test}"
         return f"MDRCDefense(mode={core.mode!r}, noise_std={core.noise_std}, steps={core.steps}, when={core.when!r}{blind}{extra})"

@@ -16,6 +16,13 @@ statistic (the amplitude over its standard error) above :data:`PATTERN_T`. Where
 trust radius) is taken out of the reading, the recovery runs again on what is left, and the
 trust box is centred on it: the common offset stays for the recovery's other checks.
 
+The offset test reads the same fit for the other thing every element agrees on: a common offset
+``c_f`` per feature (a constant bias or a slow drift on every channel), which a pressure
+controller barely notices where its phases compare sums over as many channels, and which a
+denoising recovery turns into an error that it does notice. Where ``|c_f|`` exceeds its
+threshold and its t statistic :data:`OFFSET_T`, the offset (capped at the trust radius) is taken
+out with the pattern, and the reading recovered again from what is left.
+
 Examples:
     >>> import torch
     >>> signs = phase_signs(torch.float32)
@@ -28,6 +35,9 @@ Examples:
     >>> shift = phase_pattern_shift(residual, torch.ones(1, 12, dtype=torch.bool), threshold=2.0, cap=4.0)
     >>> bool(torch.allclose(residual - shift, torch.ones(1, 12, 2)))
     True
+    >>> shift, _, offset_hit = removed_shift(residual, torch.ones(1, 12, dtype=torch.bool), 2.0, 0.5, cap=4.0)
+    >>> bool(torch.allclose(residual - shift, torch.zeros(1, 12, 2), atol=1e-5)), offset_hit.tolist()
+    (True, [[True, True]])
 """
 
 from __future__ import annotations
@@ -43,6 +53,11 @@ from mdrc_rl.phases import phase_matrix
 #: 3.8-6.1 and at most 0.2% of the intersection-decisions exceed 6 (MinQ on cologne8, whose candidates are vertices
 #: of the ball); under the phase-aware pattern at 4.0 the median is 9.7-16.8 and 85-90% exceed 6.
 PATTERN_T = 6.0
+#: The t statistic a common offset must exceed besides its threshold (the offset test). Chosen on jinan_2 and
+#: cologne8 only (``python scripts/phase_test_tuning.py``, docs/results/phase_test_tuning.md): under Gaussian, uniform
+#: and MinQ noise at 4.0 at most 0.1% of the intersection-decisions exceed 6 and at most 0.05% with an offset above
+#: 1.0; under the constant bias 4.0 99.7-99.9% do, its median 16.0-16.7.
+OFFSET_T = 6.0
 
 
 #: (8, 12) float64: +1 on the channels each phase of the 8-phase set serves, -1 elsewhere (built once: a step reads it).
@@ -109,3 +124,79 @@ def phase_pattern_shift(residual: torch.Tensor, counted: torch.Tensor, threshold
     signs = phase_signs(residual.dtype, residual.device)[phase]  # (M, 12)
     pattern = torch.where(hit, amplitude, torch.zeros_like(amplitude))[:, None] * signs * counted.to(residual.dtype)
     return pattern.unsqueeze(-1).expand_as(residual)
+
+
+def fit_offset(residual: torch.Tensor, counted: torch.Tensor, amplitude: torch.Tensor,
+               phase: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+    """Per intersection and feature, the common offset (M, F) of the fit ``residual ~ a * s_p + c_f`` and its t (M, F).
+
+    Args:
+        residual: (M, 12, F), what the recovery removed.
+        counted: (M, 12) bool, the channels fitted.
+        amplitude: (M,), ``a`` of :func:`fit_phase_pattern` (the pattern shares the channel's sign over the features,
+            so each feature's own offset leaves it as it is).
+        phase: (M,), the phase of that fit.
+
+    Returns:
+        ``c_f`` (the counted channels' mean of the feature less ``a`` times the mean sign), and ``|c_f|`` over its
+        standard error (the least-squares one, from the spread about the whole fit). 0 with fewer than 2 channels.
+
+    Examples:
+        >>> wobble = 0.1 * (-1.0) ** torch.arange(12.0)  # opposite on the two features: no phase pattern
+        >>> residual = torch.stack([2.0 + wobble, -1.0 - wobble], -1).unsqueeze(0)  # offsets 2 and -1
+        >>> counted = torch.ones(1, 12, dtype=torch.bool)
+        >>> a, p, _ = fit_phase_pattern(residual, counted)
+        >>> offset, t = fit_offset(residual, counted, a, p)
+        >>> [round(float(v), 2) for v in offset[0]], bool((t > OFFSET_T).all())
+        ([2.0, -1.0], True)
+    """
+    dtype, features = residual.dtype, residual.shape[-1]
+    signs = phase_signs(dtype, residual.device)[phase]  # (M, 12)
+    w = counted.to(dtype)  # (M, 12)
+    n = w.sum(-1)  # (M,)
+    mean_s = (w * signs).sum(-1) / n.clamp(min=1)
+    mean_r = (w.unsqueeze(-1) * residual).sum(1) / n.clamp(min=1).unsqueeze(-1)  # (M, F)
+    offset = mean_r - (amplitude * mean_s).unsqueeze(-1)
+    fitted = offset.unsqueeze(1) + (amplitude.unsqueeze(-1) * signs).unsqueeze(-1)  # (M, 12, F)
+    squares = (w.unsqueeze(-1) * (residual - fitted) ** 2).flatten(1).sum(-1)  # (M,)
+    dof = (n * features - 1 - features).clamp(min=1)
+    var_s = (w * (signs - mean_s.unsqueeze(-1))).pow(2).sum(-1) * features  # (M,): the pattern's, as fitted
+    leverage = torch.where(var_s > 1e-6, mean_s**2 / var_s.clamp(min=1e-6), torch.zeros_like(var_s))
+    error = (squares / dof * (1 / n.clamp(min=1) + leverage)).sqrt()  # (M,): the standard error of each c_f
+    t = offset.abs() / error.clamp(min=1e-6).unsqueeze(-1)
+    enough = (n >= 2).unsqueeze(-1)
+    return torch.where(enough, offset, torch.zeros_like(offset)), torch.where(enough, t, torch.zeros_like(t))
+
+
+def removed_shift(residual: torch.Tensor, counted: torch.Tensor, phase_test: float, offset_test: float,
+                  cap: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:  # fmt: skip
+    """What to take out of each reading before it is recovered again: the phase pattern and the common offset.
+
+    Args:
+        residual: (M, 12, F), what the recovery removed.
+        counted: (M, 12) bool, the channels fitted and shifted.
+        phase_test: The pattern's amplitude threshold (:func:`phase_pattern_shift`); 0: no pattern taken out.
+        offset_test: The offset's threshold per feature (sensor units; it must also exceed :data:`OFFSET_T` in t);
+            0: no offset taken out.
+        cap: The largest shift of an element (the trust radius; 0: no cap).
+
+    Returns:
+        The shift (M, 12, F), whether the pattern was taken out (M,), whether each feature's offset was (M, F).
+    """
+    amplitude, phase, t = fit_phase_pattern(residual, counted)
+    features = residual.shape[-1]
+    no_offset = torch.zeros(residual.shape[0], features, dtype=torch.bool, device=residual.device)
+    if phase_test:
+        shift = phase_pattern_shift(residual, counted, phase_test, cap)
+        pattern_hit = (shift != 0).flatten(1).any(-1)
+    else:
+        shift, pattern_hit = torch.zeros_like(residual), torch.zeros_like(no_offset[:, 0])
+    if not offset_test:
+        return shift, pattern_hit, no_offset
+    offset, t_offset = fit_offset(residual, counted, amplitude, phase)
+    offset_hit = (offset.abs() > float(offset_test)) & (t_offset > OFFSET_T)
+    taken = torch.where(offset_hit, offset, torch.zeros_like(offset))
+    shift = shift + taken.unsqueeze(1) * counted.to(residual.dtype).unsqueeze(-1)
+    if cap > 0:
+        shift = shift.clamp(-float(cap), float(cap))
+    return shift, pattern_hit, offset_hit

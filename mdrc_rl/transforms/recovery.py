@@ -54,7 +54,7 @@ from mdrc_rl.diffusion.noise_level import quantile_noise_levels
 from mdrc_rl.diffusion.recovery import BOUNDS, SAMPLERS, DiffusionRecovery
 from mdrc_rl.layout import N_CHANNELS
 from mdrc_rl.transforms.attacks.base import make_generator
-from mdrc_rl.transforms.phase_pattern import phase_pattern_shift
+from mdrc_rl.transforms.phase_pattern import removed_shift
 from mdrc_rl.transforms.state_transform import StatefulStateTransform, fits, sensed, valid_of
 
 MODES = ("auto", "denoise", "inpaint", "both")
@@ -102,7 +102,10 @@ class MDRCRecovery(StatefulStateTransform):
             the recovery removed fits a pattern along a phase of amplitude above this (sensor units) has
             that pattern (capped at ``phase_cap``) taken out of its reading and is recovered again from
             what is left, which it writes as ``("agents", "trust_centre")`` for the trust box. 0: off.
-        phase_cap: The largest pattern amplitude taken out (the trust radius; 0: no cap).
+        offset_test: The offset test (the same module): where the common offset of a feature in what the
+            recovery removed exceeds this (sensor units) and its t statistic ``OFFSET_T``, it is taken out
+            with the pattern and the reading recovered again the same way. 0: off.
+        phase_cap: The largest shift of an element taken out (the trust radius; 0: no cap).
 
     Examples:
         A DDPM variant of the recovery, 3 copies averaged, always from step 5:
@@ -142,6 +145,7 @@ class MDRCRecovery(StatefulStateTransform):
         start_step: int | None = None,
         phase_test: float = 0.0,
         phase_cap: float = 0.0,
+        offset_test: float = 0.0,
     ) -> None:
         super().__init__()
         if not isinstance(model, DiffusionRecovery):
@@ -173,11 +177,11 @@ class MDRCRecovery(StatefulStateTransform):
         if start_step is not None and (isinstance(start_step, bool) or not isinstance(start_step, int) or start_step < 0):
             raise ValueError(f"start_step must be None or an integer step >= 0, got {start_step!r}")
         self.sampler, self.start_step = sampler, start_step
-        for name, value in (("phase_test", phase_test), ("phase_cap", phase_cap)):
+        for name, value in (("phase_test", phase_test), ("phase_cap", phase_cap), ("offset_test", offset_test)):
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not float(value) >= 0:
                 raise ValueError(f"{name} must be a number >= 0 (sensor units; 0: off), got {value!r}")
-        self.phase_test, self.phase_cap = float(phase_test), float(phase_cap)
-        if self.phase_test:
+        self.phase_test, self.phase_cap, self.offset_test = float(phase_test), float(phase_cap), float(offset_test)
+        if self.phase_test or self.offset_test:
             self.out_keys = [*self.out_keys, keys.TRUST_CENTRE]
         #: Direct calls run with gradients (BPDA through the clamps); off by default.
         self.differentiable = False
@@ -189,19 +193,21 @@ class MDRCRecovery(StatefulStateTransform):
         """Zero the counts of :attr:`stats` (kept across episodes until called)."""
         #: Inside an env: intersection-decisions recovered, denoised (start step > 0), and
         #: whose noise level was beyond the schedule's reach (started at T, capped).
-        self.stats = {"intersection_decisions": 0, "denoised": 0, "capped": 0, "phase_shifted": 0}
+        self.stats = {"intersection_decisions": 0, "denoised": 0, "capped": 0, "phase_shifted": 0,
+                      "offset_shifted": 0}
 
     def required_features(self) -> tuple[str, ...]:
         return tuple(self.model.features)
 
-    def _noise_level(self, obs, hist, trusted, valid, lead, update: bool) -> torch.Tensor:
+    def _noise_level(self, obs, hist, trusted, valid, lead, update: bool, pooled: bool = True) -> torch.Tensor:
         """Per-intersection noise std (M,) of a blind step: this decision's robust estimate,
-        pooled (root mean square) with the last ``noise_window - 1`` decisions' of the episode;
-        with ``quiet_tail``, lifted where an upper quantile's pooled estimate exceeds it."""
+        pooled (root mean square) with the last ``noise_window - 1`` decisions' of the episode
+        (``pooled=False``: this decision's alone); with ``quiet_tail``, lifted where an upper
+        quantile's pooled estimate exceeds it."""
         estimate = self.model.estimate_noise_std(obs, hist, trusted & valid)
         if self.quiet_tail:
-            return self._tail_level(estimate, obs, hist, trusted & valid, lead, update)
-        if self.noise_window == 1:
+            return self._tail_level(estimate, obs, hist, trusted & valid, lead, update, pooled)
+        if self.noise_window == 1 or not pooled:
             return estimate
         kept = None if self._episode is None else self._episode.get("noise")
         squares = estimate.reshape(*lead, 1) ** 2
@@ -211,12 +217,13 @@ class MDRCRecovery(StatefulStateTransform):
             self._episode = {"noise": squares[..., -(self.noise_window - 1):].detach()}
         return squares.mean(-1).sqrt().reshape(-1)
 
-    def _tail_level(self, median, obs, hist, counted, lead, update: bool) -> torch.Tensor:
-        """The level with the upper quantiles tested: each column pooled as the median is, the median's
-        level kept unless a tail column exceeds ``quiet_tail``, then the largest, above ``quiet``."""
+    def _tail_level(self, median, obs, hist, counted, lead, update: bool, pooled: bool = True) -> torch.Tensor:
+        """The level with the upper quantiles tested: each column pooled as the median is (``pooled=False``: this
+        decision's alone), the median's level kept unless a tail column exceeds ``quiet_tail``, then the largest,
+        above ``quiet``."""
         estimate = torch.cat([median.unsqueeze(-1), quantile_noise_levels(obs, hist[:, -1], counted)], -1)  # (M, 1 + Q)
         squares = estimate.reshape(*lead, 1, estimate.shape[-1]) ** 2
-        if self.noise_window > 1:
+        if self.noise_window > 1 and pooled:
             kept = None if self._episode is None else self._episode.get("levels")
             if kept is not None and fits(kept.shape[:-2], lead):
                 squares = torch.cat([kept.expand(*lead, *kept.shape[-2:]), squares], dim=-2)
@@ -228,14 +235,16 @@ class MDRCRecovery(StatefulStateTransform):
         return torch.where(tail > self.quiet_tail, lifted, level)
 
     # ------------------------------------------------------------------ recovery
-    def _recover_flat(self, obs_f, hist_f, trusted_f, valid_f, phase_f, batch, update: bool, grad: bool, generator):
-        """The recovery of (M, 12, F) readings: denoising at their level, RePaint of the untrusted channels."""
+    def _recover_flat(self, obs_f, hist_f, trusted_f, valid_f, phase_f, batch, update: bool, grad: bool, generator,
+                      pooled: bool = True):  # fmt: skip
+        """The recovery of (M, 12, F) readings: denoising at their level (blind: pooled over the episode's last
+        decisions, or this one's alone), RePaint of the untrusted channels."""
         untrusted = ~trusted_f & valid_f
         out = obs_f
         if self.mode in ("denoise", "both") or (self.mode == "auto" and self.noise_std != 0.0):
             noise = self.noise_std
             if noise is None and self.start_step is None:  # a fixed start step needs no estimate
-                noise = self._noise_level(obs_f, hist_f, trusted_f, valid_f, batch, update)
+                noise = self._noise_level(obs_f, hist_f, trusted_f, valid_f, batch, update, pooled)
             out = self.model.denoise(out, hist_f, phase_f, valid_f, noise, self.steps, self.eta, self.ensemble, generator,
                                      quiet=self.quiet, bound=self.bound, differentiable=grad, sampler=self.sampler,
                                      start_step=self.start_step)  # fmt: skip
@@ -270,16 +279,22 @@ class MDRCRecovery(StatefulStateTransform):
         grad = self.differentiable and not update  # an env step is never differentiable
         generator = self.query_generator if grad and self.query_generator is not None else self.generator
         out = self._recover_flat(obs_f, hist_f, trusted_f, valid_f, phase_f, batch, update, grad, generator)
-        if self.phase_test:
+        if self.phase_test or self.offset_test:
             counted = trusted_f & valid_f
-            shift = phase_pattern_shift(obs_f - out, counted, self.phase_test, self.phase_cap)
-            hit = (shift != 0).flatten(1).any(-1)
+            shift, pattern_hit, offset_hit = removed_shift(obs_f - out, counted, self.phase_test, self.offset_test,
+                                                           self.phase_cap)  # fmt: skip
             centre = obs_f - shift
-            if bool(hit.any()):
+            pattern_only = pattern_hit & ~offset_hit.any(-1)
+            if bool(pattern_only.any()):
                 again = self._recover_flat(centre, hist_f, trusted_f, valid_f, phase_f, batch, False, grad, generator)
-                out = torch.where(hit.view(-1, 1, 1), again, out)
+                out = torch.where(pattern_only.view(-1, 1, 1), again, out)
+            if bool(offset_hit.any()):  # the offset lifted the pooled level: the rest is recovered at its own
+                again = self._recover_flat(centre, hist_f, trusted_f, valid_f, phase_f, batch, False, grad, generator,
+                                           pooled=False)  # fmt: skip
+                out = torch.where(offset_hit.any(-1).view(-1, 1, 1), again, out)
             if update:
-                self.stats["phase_shifted"] += int(hit.sum())
+                self.stats["phase_shifted"] += int(pattern_hit.sum())
+                self.stats["offset_shifted"] += int(offset_hit.any(-1).sum())
             td.set(keys.TRUST_CENTRE, centre.reshape(received.shape))
         recovered = out.reshape(received.shape)
         if not bool(recovered.isfinite().all()):  # never into the history, never to a controller
@@ -293,7 +308,7 @@ class MDRCRecovery(StatefulStateTransform):
         obs = observation_spec[keys.OBSERVATION]
         n, c, f = obs.shape[-3:]
         observation_spec[keys.OBSERVATION_RECEIVED] = obs.clone()
-        if self.phase_test:
+        if self.phase_test or self.offset_test:
             observation_spec[keys.TRUST_CENTRE] = obs.clone()
         observation_spec[keys.RECOVERY_HISTORY] = Unbounded((*obs.shape[:-3], n, self.model.history, c, f), dtype=obs.dtype)
         if keys.SENSOR_MASK not in observation_spec.keys(True, True):
@@ -307,4 +322,5 @@ class MDRCRecovery(StatefulStateTransform):
         bound += "" if self.sampler == "ddim" else f", sampler={self.sampler!r}"
         bound += "" if self.start_step is None else f", start_step={self.start_step}"
         bound += "" if not self.phase_test else f", phase_test={self.phase_test}"
+        bound += "" if not self.offset_test else f", offset_test={self.offset_test}"
         return f"MDRCRecovery(mode={self.mode!r}, noise_std={self.noise_std}, steps={self.steps}, when={self.when!r}{blind}{bound})"
