@@ -18,7 +18,8 @@ scenario, alternating within every pass, on the same states:
   randomized recovery, the phase test and the offset test), on its own model (``jinan_2_T150``; every other method
   runs ``--model``), and again on the same states under the phase-aware pattern 4.0 (the phase test's worst case: it
   fires at every intersection, and each decision is recovered twice) and under the constant bias 4.0 (the offset
-  test's: the same);
+  test's: the same), and under the pattern with ``phase_level=own`` (the second recovery at the level of the
+  reading less the pattern, a candidate);
 - ``default before the offset test``: the default with ``offset_test=0.0``, on its own model;
 - ``default before the phase test``: the default with ``phase_test=0.0,offset_test=0.0``, on its own model;
 - ``default before randomization``: with deterministic steps on ``--model`` and neither test
@@ -61,6 +62,8 @@ HARDENED = {"warm_start": "empty", "trust_radius": 4.0}
 PATTERN_ROW = "default (defense=mdrc), phase-aware pattern 4.0"
 #: The default under the constant bias 4.0: the offset test fires.
 BIAS_ROW = "default (defense=mdrc), constant bias 4.0"
+#: A candidate under the phase-aware pattern: the phase test's second recovery at the shifted reading's own level.
+OWN_ROW = "default, phase test at its own level, phase-aware pattern 4.0"
 
 
 def methods() -> dict[str, dict]:
@@ -101,6 +104,8 @@ def bench(scenario: str, decisions: int, repeats: int, model_path: Path) -> list
     biased = [ConstantBiasAttack(4.0)(td.clone()) for td in states]  # the offset test's: the same
     inputs = {**dict.fromkeys(recoveries, noisy), PATTERN_ROW: patterned, BIAS_ROW: biased}
     recoveries[PATTERN_ROW] = recoveries[BIAS_ROW] = recoveries["default (defense=mdrc)"]
+    recoveries[OWN_ROW] = MDRCDefense(default_model, **{**methods()["default (defense=mdrc)"], "phase_level": "own"})
+    inputs[OWN_ROW] = patterned
     for name, recovery in recoveries.items():  # warm-up
         timed(recovery, inputs[name][:1])
     times = {name: [] for name in recoveries}

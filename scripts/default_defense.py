@@ -42,13 +42,17 @@ GRID4X4 = "nets/RESCO/grid4x4/grid4x4.sumocfg"
 OLD = DEFAULT_BEFORE_RANDOMIZED
 #: The column the default is compared with cell by cell: the default before the offset test (session 26's).
 BEFORE = "default before the offset test"
+#: A candidate measured beside the default on the rows that need no gradient through it: the phase test's second
+#: recovery at the shifted reading's own level (``phase_level=own``), as the offset test's is.
+OWN = "default, phase test at its own level"
 DEFENSES = {"undefended": "none", "paper MDRC (oracle)": "mdrc_paper", "default without the floor": f"{OLD},floor=0.0,quiet_tail=0.0",
             "default before the tail test": f"{OLD},quiet_tail=0.0", "default before randomization": OLD,
             "default on the cross-city model": "mdrc:model=cross_city,eta=0.0,repaint_eta=0.0,resamples=1,phase_test=0.0,offset_test=0.0",
             "randomized on jinan_2": "mdrc:model=jinan_2,phase_test=0.0,offset_test=0.0",
             "default before the phase test": DEFAULT_BEFORE_PHASE_TEST,
             BEFORE: DEFAULT_BEFORE_OFFSET_TEST,
-            "default (`defense=mdrc`)": "mdrc"}
+            "default (`defense=mdrc`)": "mdrc",
+            OWN: "mdrc:phase_level=own"}
 #: The attacks that follow a gradient through the defense: against a randomized defense (``eta`` > 0) each averages it
 #: over this many draws of the defense's sampler noise (EOT), so that the defense's draws are not a free mask.
 GRADIENT_ATTACKS = ("pgd", "history_lookahead", "evade")
@@ -166,7 +170,10 @@ def render(store, figure: str | None = None) -> str:
         f"`{DEFAULT_BEFORE_PHASE_TEST}` (session 25's default). **default before randomization**: `{OLD}`, the same on",
         "`jinan_2` with deterministic steps and neither test (the default until session 24). The row **phase-aware pattern",
         "2.0** is the attack at the phase test's threshold (what the recovery removes from it fits an amplitude under 2.0),",
-        "the row **constant bias 1.0** the attack at the offset test's.",
+        "the row **constant bias 1.0** the attack at the offset test's. **default, phase test at its own level**:",
+        "`mdrc:phase_level=own`, the default with the phase test's second recovery at the level of the reading less the",
+        "pattern, this decision alone (as the offset test's is), not pooled with the decisions the pattern lifted: a",
+        "candidate, run on the rows that follow no gradient through the defense.",
         "**randomized on jinan_2**: `mdrc:model=jinan_2,phase_test=0.0,offset_test=0.0`, the randomized recovery on the T = 100 model (jinan_1's clean,",
         "Gaussian, PGD and look-ahead rows only). **default before the tail test**: the default before randomization",
         "with `quiet_tail=0.0` (docs/hardening.md \"A test with no half to hide in\"). **default without the floor**: with",

@@ -96,3 +96,34 @@ def test_in_closed_loop_the_phase_aware_pattern_is_taken_out(grid2x2):
     assert runs["mdrc"]["observed_phase_bias"] < 0.6 * runs["mdrc:phase_test=0.0"]["observed_phase_bias"]
     clean = run_episode("grid2x2", "advanced_max_pressure", 0, defense="mdrc", progress=False, **env)
     assert clean["phase_shifted_share"] == 0.0  # clean traffic passes on as received: nothing removed, nothing fitted
+
+
+def test_the_second_recovery_runs_at_the_pooled_level_or_at_its_own(monkeypatch):
+    from mdrc_rl.configs.groups import PHASE_LEVELS
+    from mdrc_rl.transforms.recovery import PHASE_LEVELS as RECOVERY_PHASE_LEVELS
+
+    assert PHASE_LEVELS == RECOVERY_PHASE_LEVELS == ("pooled", "own")
+    model = tiny_model()
+    td = MockSignalEnv(n_agents=3).reset()
+    clean = td["agents", "observation"].clone()
+    served = phase_signs()[td["agents", "phase"].argmax(-1)]
+    td["agents", "observation"] = clean + 4.0 * served.unsqueeze(-1) * td["agents", "valid"].unsqueeze(-1).to(clean.dtype)
+    levels = []
+
+    def perfect(observation, history, phase, valid, noise, *args, **kwargs):
+        levels.append(torch.as_tensor(noise).clone())
+        return clean.reshape(observation.shape)
+
+    monkeypatch.setattr(model, "denoise", perfect)
+    for level in PHASE_LEVELS:
+        levels.clear()
+        defense = MDRCDefense(model, noise_std=None, quiet=1.5, noise_window=4, phase_test=2.0, phase_level=level)
+        recovery = next(stage for stage in defense if isinstance(stage, MDRCRecovery))
+        recovery._episode = {"noise": torch.full((3, 3), 100.0)}  # the last decisions were estimated at level 10
+        defense(td.clone())
+        assert len(levels) == 2 and bool((levels[0] > 8.0).all())
+        pooled = bool((levels[1] > 8.0).all())
+        assert pooled == (level == "pooled")  # own: the reading less the pattern, this decision alone
+    assert "phase_level='own'" in repr(recovery) and "phase_level='own'" in repr(defense)
+    with pytest.raises(ValueError, match="phase_level must be one of"):
+        MDRCRecovery(model, phase_test=2.0, phase_level="fresh")

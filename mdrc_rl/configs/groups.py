@@ -105,6 +105,8 @@ RECOVERY_WHEN = ("always", "flagged")
 BOUNDS = ("training", "observation")
 #: ``sampler`` of MDRC: strided DDIM (Song et al. 2021) or ancestral DDPM over every step (Ho et al. 2020).
 SAMPLERS = ("ddim", "ddpm")
+#: ``phase_level`` of MDRC: the blind level of the phase test's second recovery.
+PHASE_LEVELS = ("pooled", "own")
 #: ``warm_start`` of MDRC: the history at an episode's first decision is H copies of what was received, or an
 #: empty network (all zeros: every bundled scenario starts with no vehicle).
 WARM_STARTS = ("received", "empty")
@@ -574,6 +576,9 @@ class MDRCConfig:
     """The offset test (mdrc_rl.transforms.phase_pattern): where what the recovery removed has a common offset on a
     feature above this (sensor units) that every channel agrees with (t > 6), it is taken out of the reading with
     the phase pattern, and the reading recovered again (docs/hardening.md, "The offset test"); 0: off."""
+    phase_level: str = "pooled"
+    """The blind level of the phase test's second recovery: pooled (with the episode's last decisions, as the first
+    recovery's) or own (the reading less the pattern, this decision alone, as the offset test's)."""
     bound: str = "training"
     """training: x_0 estimates bounded at 1.5 x the largest training value; observation: lifted to each
     element's received magnitude + 3 noise stds (a jam is not cut)."""
@@ -615,7 +620,8 @@ class MDRCConfig:
     or a list of the physical checks besides the finite one (negative, over_capacity, absurd)."""
 
     choices: ClassVar[dict[str, tuple]] = {"mode": RECOVERY_MODES, "when": RECOVERY_WHEN, "bound": BOUNDS,
-                                           "inconsistent": INCONSISTENT, "warm_start": WARM_STARTS, "sampler": SAMPLERS}  # fmt: skip
+                                           "inconsistent": INCONSISTENT, "warm_start": WARM_STARTS, "sampler": SAMPLERS,
+                                           "phase_level": PHASE_LEVELS}  # fmt: skip
 
 
 #: What ``defense=mdrc`` changes from the paper's MDRC (issue 26, docs/hardening.md, "The default: what a

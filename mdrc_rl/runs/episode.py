@@ -270,6 +270,8 @@ def defense_label(cfg: dict) -> str:
         label += f"_phase{float(cfg['phase_test']):g}"
     if cfg.get("offset_test"):
         label += f"_offset{float(cfg['offset_test']):g}"
+    if cfg.get("phase_level", "pooled") != "pooled":
+        label += f"_phase{cfg['phase_level']}"
     if cfg.get("eta"):
         label += f"_eta{float(cfg['eta']):g}"
     if int(cfg.get("ensemble", 1)) > 1:

@@ -66,7 +66,7 @@ from mdrc_rl.transforms.trust import INCONSISTENT, ConsistencyCheck, StuckZeroCh
 #: The recovery's options, read through the defense (``defense.steps``).
 _RECOVERY_OPTIONS = ("model", "mode", "noise_std", "steps", "repaint_steps", "resamples", "eta", "repaint_eta", "ensemble",
                      "when", "quiet", "noise_window", "quiet_tail", "bound", "sampler", "start_step", "phase_test",
-                     "offset_test", "generator")  # fmt: skip
+                     "offset_test", "phase_level", "generator")  # fmt: skip
 #: Every count a stage keeps, in one dict (0 for a stage the chain does not have).
 _STATS = ("intersection_decisions", "denoised", "capped", "stuck_zero", "inconsistent", "trust_clamped", "silent_busy",
           "conservation_cut", "loop_tamper", "silent_crossing", "floor_raised", "phase_shifted",
@@ -287,4 +287,5 @@ class MDRCDefense(Compose):
         extra += "" if core.start_step is None else f", start_step={core.start_step}"
         extra += "" if not core.phase_test else f", phase_test={core.phase_test}"
         extra += "" if not core.offset_test else f", offset_test={core.offset_test}"
+        extra += "" if core.phase_level == "pooled" else f", phase_level={core.phase_level!r}"
         return f"MDRCDefense(mode={core.mode!r}, noise_std={core.noise_std}, steps={core.steps}, when={core.when!r}{blind}{extra})"

@@ -58,6 +58,8 @@ from mdrc_rl.transforms.phase_pattern import removed_shift
 from mdrc_rl.transforms.state_transform import StatefulStateTransform, fits, sensed, valid_of
 
 MODES = ("auto", "denoise", "inpaint", "both")
+#: The levels the phase test's second recovery can run at (``phase_level``).
+PHASE_LEVELS = ("pooled", "own")
 WHEN = ("always", "flagged")
 
 
@@ -106,6 +108,9 @@ class MDRCRecovery(StatefulStateTransform):
             recovery removed exceeds this (sensor units) and its t statistic ``OFFSET_T``, it is taken out
             with the pattern and the reading recovered again the same way. 0: off.
         phase_cap: The largest shift of an element taken out (the trust radius; 0: no cap).
+        phase_level: The blind level the phase test's second recovery runs at: ``pooled`` (with the episode's
+            last decisions, as the first recovery's) or ``own`` (the shifted reading's, this decision alone, as
+            the offset test's always is).
 
     Examples:
         A DDPM variant of the recovery, 3 copies averaged, always from step 5:
@@ -146,6 +151,7 @@ class MDRCRecovery(StatefulStateTransform):
         phase_test: float = 0.0,
         phase_cap: float = 0.0,
         offset_test: float = 0.0,
+        phase_level: str = "pooled",
     ) -> None:
         super().__init__()
         if not isinstance(model, DiffusionRecovery):
@@ -181,6 +187,9 @@ class MDRCRecovery(StatefulStateTransform):
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not float(value) >= 0:
                 raise ValueError(f"{name} must be a number >= 0 (sensor units; 0: off), got {value!r}")
         self.phase_test, self.phase_cap, self.offset_test = float(phase_test), float(phase_cap), float(offset_test)
+        if phase_level not in PHASE_LEVELS:
+            raise ValueError(f"phase_level must be one of {PHASE_LEVELS}, got {phase_level!r}")
+        self.phase_level = phase_level
         if self.phase_test or self.offset_test:
             self.out_keys = [*self.out_keys, keys.TRUST_CENTRE]
         #: Direct calls run with gradients (BPDA through the clamps); off by default.
@@ -286,7 +295,8 @@ class MDRCRecovery(StatefulStateTransform):
             centre = obs_f - shift
             pattern_only = pattern_hit & ~offset_hit.any(-1)
             if bool(pattern_only.any()):
-                again = self._recover_flat(centre, hist_f, trusted_f, valid_f, phase_f, batch, False, grad, generator)
+                again = self._recover_flat(centre, hist_f, trusted_f, valid_f, phase_f, batch, False, grad, generator,
+                                           pooled=self.phase_level == "pooled")  # fmt: skip
                 out = torch.where(pattern_only.view(-1, 1, 1), again, out)
             if bool(offset_hit.any()):  # the offset lifted the pooled level: the rest is recovered at its own
                 again = self._recover_flat(centre, hist_f, trusted_f, valid_f, phase_f, batch, False, grad, generator,
@@ -323,4 +333,5 @@ class MDRCRecovery(StatefulStateTransform):
         bound += "" if self.start_step is None else f", start_step={self.start_step}"
         bound += "" if not self.phase_test else f", phase_test={self.phase_test}"
         bound += "" if not self.offset_test else f", offset_test={self.offset_test}"
+        bound += "" if self.phase_level == "pooled" else f", phase_level={self.phase_level!r}"
         return f"MDRCRecovery(mode={self.mode!r}, noise_std={self.noise_std}, steps={self.steps}, when={self.when!r}{blind}{bound})"
