@@ -117,7 +117,12 @@ def phase_pattern_shift(residual: torch.Tensor, counted: torch.Tensor, threshold
         >>> bool((phase_pattern_shift(residual, torch.ones(3, 12, dtype=torch.bool), 2.0, 4.0) == 0).all())
         True
     """
-    amplitude, phase, t = fit_phase_pattern(residual, counted)
+    return _pattern_of_fit(residual, counted, fit_phase_pattern(residual, counted), threshold, cap)
+
+
+def _pattern_of_fit(residual, counted, fit, threshold: float, cap: float) -> torch.Tensor:
+    """:func:`phase_pattern_shift` from a fit already made (``fit``: what :func:`fit_phase_pattern` returned)."""
+    amplitude, phase, t = fit
     hit = (amplitude.abs() > float(threshold)) & (t > PATTERN_T)
     if cap > 0:
         amplitude = amplitude.clamp(-float(cap), float(cap))
@@ -183,11 +188,12 @@ def removed_shift(residual: torch.Tensor, counted: torch.Tensor, phase_test: flo
     Returns:
         The shift (M, 12, F), whether the pattern was taken out (M,), whether each feature's offset was (M, F).
     """
-    amplitude, phase, t = fit_phase_pattern(residual, counted)
+    fit = fit_phase_pattern(residual, counted)  # once: the pattern and the offset read the same fit
+    amplitude, phase, _ = fit
     features = residual.shape[-1]
     no_offset = torch.zeros(residual.shape[0], features, dtype=torch.bool, device=residual.device)
     if phase_test:
-        shift = phase_pattern_shift(residual, counted, phase_test, cap)
+        shift = _pattern_of_fit(residual, counted, fit, phase_test, cap)
         pattern_hit = (shift != 0).flatten(1).any(-1)
     else:
         shift, pattern_hit = torch.zeros_like(residual), torch.zeros_like(no_offset[:, 0])
