@@ -163,5 +163,5 @@ def test_every_defense_option_is_registered_and_old_records_keep_their_identity(
                                  "consistency": 0.0, "trust_radius": 0.0, "warm_start": "received", "sampler": "ddim",
                                  "start_step": None, "inconsistent": "boxed", "consistency_share": 0.0, "conservation": 0.0,
                                  "silent_window": 0, "floor": 0.0, "quiet_tail": 0.0, "phase_test": 0.0,
-                                 "offset_test": 0.0, "phase_level": "pooled"}  # fmt: skip
+                                 "offset_test": 0.0, "phase_level": "pooled", "conservation_spread": False}  # fmt: skip
     assert DEFENSES["robustlight"].per_city and not DEFENSES["mdrc"].per_city and not DEFENSES["hold"].needs_model

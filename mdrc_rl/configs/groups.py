@@ -603,6 +603,10 @@ class MDRCConfig:
     """Hardening: read the loops at both ends of every road (the env counts road flows): an approach reading 0
     while its loops count busy traffic is inpainted, and the recovered vehicles of each approach are cut to the
     loops' count plus this tolerance (vehicles); roads without an upstream loop are left alone; 0: off."""
+    conservation_spread: bool = False
+    """With conservation: where the box cut every anchored approach of an intersection, its border approaches (no
+    upstream loop) are lowered by the least of those cuts, so that a reading lifted everywhere is not left lifted
+    only where no loop sees it (docs/hardening.md, "The box spread to the border"); false: the anchored ones alone."""
     silent_window: int = 0
     """Hardening: read the stop-bar loops (the env counts road flows): an approach, border ones included, reading 0
     everywhere for this many decisions while at least 8 vehicles crossed its stop bars is a failed sensor

@@ -200,6 +200,8 @@ def run_episode(
             out["trust_clamped"] = stats["trust_clamped"]
         if getattr(recovery, "conservation", 0.0):
             out.update({k: stats[k] for k in ("silent_busy", "conservation_cut", "loop_tamper")})
+            if getattr(recovery, "conservation_spread", False):
+                out["box_spread"] = stats["box_spread"]
         if getattr(recovery, "silent_window", 0):
             out["silent_crossing"] = stats["silent_crossing"]
         if getattr(recovery, "floor", 0.0):
@@ -260,6 +262,8 @@ def defense_label(cfg: dict) -> str:
         label += f"_trust{float(cfg['trust_radius']):g}"
     if cfg.get("conservation"):
         label += f"_conserve{float(cfg['conservation']):g}"
+    if cfg.get("conservation") and cfg.get("conservation_spread"):
+        label += "_spread"
     if cfg.get("silent_window"):
         label += f"_silent{int(cfg['silent_window'])}"
     if cfg.get("floor"):

@@ -356,24 +356,81 @@ def project_positive_sum(values: torch.Tensor, limit: torch.Tensor) -> torch.Ten
     return torch.where(over.unsqueeze(-1), projected, values)
 
 
+def spread_to_border(rows: torch.Tensor, cut: torch.Tensor, limit: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The box's cut (:func:`project_positive_sum`) spread to the unanchored approaches of each intersection.
+
+    Where every anchored approach (finite ``limit``) of an intersection with a positive counted
+    element was lowered, each unanchored approach's positive elements are lowered by the least of
+    those amounts (and cut at 0). An intersection with no such anchored approach is left alone.
+
+    Args:
+        rows: (..., N, 4, K) an approach's counted elements, as read.
+        cut: The same, after the projection.
+        limit: (..., N, 4) the loops' bound (NaN: unanchored).
+
+    Returns:
+        The cut with the spread, and (..., N, 4) which approaches the spread lowered.
+
+    Examples:
+        >>> rows = torch.tensor([[[2.0, 0.0], [2.0, 0.0], [2.0, -1.0], [1.5, 0.5]]])
+        >>> limit = torch.tensor([[1.0, 1.0, 0.5, float("nan")]])
+        >>> cut, spread = spread_to_border(rows, project_positive_sum(rows, limit), limit)
+        >>> cut[0, 3].tolist(), spread.tolist()
+        ([0.5, 0.0], [[False, False, False, True]])
+    """
+    lowered = (rows - cut).amax(-1)  # each approach's common amount (0: inside its bound)
+    anchored = limit.isfinite()
+    counting = anchored & (rows.clamp(min=0.0).sum(-1) > 0)
+    every = ((lowered > 0) | ~counting).all(-1) & counting.any(-1)  # (..., N)
+    least = torch.where(counting, lowered, torch.full_like(lowered, float("inf"))).amin(-1)
+    amount = torch.where(every, least, torch.zeros_like(least)).unsqueeze(-1).expand_as(lowered)
+    spread = ~anchored & (amount > 0) & (rows > 0).any(-1)
+    lowered_rows = torch.where(rows > 0, (rows - amount.unsqueeze(-1)).clamp(min=0.0), rows)
+    return torch.where(spread.unsqueeze(-1), lowered_rows, cut), spread
+
+
 class ConservationBox(StatefulStateTransform):
     """Projects each anchored approach's counted vehicles onto at most the loops' count plus ``tolerance``.
+
+    The projection lowers an approach's positive counted elements by one common amount. With
+    ``spread``, where every anchored approach of an intersection that counts any vehicle was cut,
+    the smallest of their amounts is taken from its unanchored approaches too (border roads, whose
+    count no loop bounds): a reading lifted at every approach is lifted at the ones no loop sees
+    as well, and cutting the anchored ones alone would turn a common offset, which leaves the
+    comparison between approaches as it was, into a difference between them (docs/hardening.md,
+    "The box spread to the border"). An approach is never lowered by more than the least any
+    anchored approach of its intersection was: an attacker who lifts the anchored approaches to
+    lower the border ones could lower those directly.
 
     Args:
         features: The observation's feature names (which elements count vehicles: :func:`bound_elements`).
         tolerance: Vehicles (>= 0): the loops' count may be this far below the truth.
+        spread: Spread the cut to the unanchored approaches of an intersection whose anchored ones were all cut.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> obs = torch.ones(1, 12, 1) * 2.0  # one intersection, every channel counts 2 vehicles
+        >>> count = torch.tensor([[3.0, 3.0, 3.0, float("nan")]])  # its last approach is a border road
+        >>> td = TensorDict({keys.OBSERVATION: obs, keys.ROAD_COUNT: count}, [])
+        >>> box = ConservationBox(("count",), 0.0, spread=True)
+        >>> box.recover(td, update=True).get(keys.OBSERVATION)[0, :, 0].tolist()
+        [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]
+        >>> box.stats["box_spread"]
+        1
     """
 
     reads = (keys.OBSERVATION, keys.ROAD_COUNT)
     writes = (keys.OBSERVATION,)
 
-    def __init__(self, features, tolerance: float) -> None:
+    def __init__(self, features, tolerance: float, spread: bool = False) -> None:
         super().__init__()
         if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float)) or not tolerance >= 0:
             raise ValueError(f"tolerance must be a number of vehicles >= 0, got {tolerance!r}")
-        self.features, self.tolerance = tuple(features), float(tolerance)
+        if not isinstance(spread, bool):
+            raise TypeError(f"spread must be a bool, got {spread!r}")
+        self.features, self.tolerance, self.spread = tuple(features), float(tolerance), spread
         self.elements = bound_elements(self.features)
-        self.stats = {"conservation_cut": 0}
+        self.stats = {"conservation_cut": 0, "box_spread": 0}
         self.differentiable = False
         self.query_generator: torch.Generator | None = None
 
@@ -384,7 +441,12 @@ class ConservationBox(StatefulStateTransform):
         counted = out.index_select(-1, index)  # (..., N, 12, E)
         rows = counted.reshape(*out.shape[:-2], N_APPROACHES, len(TURNS) * len(self.elements))
         limit = (count + self.tolerance).to(out.dtype)
-        cut = project_positive_sum(rows.detach() if self.differentiable else rows, limit).reshape(counted.shape)
+        cut = project_positive_sum(rows.detach() if self.differentiable else rows, limit)
+        if self.spread:
+            cut, spread = spread_to_border(rows.detach() if self.differentiable else rows, cut, limit)
+            if update:
+                self.stats["box_spread"] += int(spread.sum())
+        cut = cut.reshape(counted.shape)
         if self.differentiable and not update:  # straight-through, like every clamp an attacker differentiates
             cut = counted + (cut - counted).detach()
         if update:
@@ -394,6 +456,7 @@ class ConservationBox(StatefulStateTransform):
         return td.set(keys.OBSERVATION, bounded)
 
     def __repr__(self) -> str:
-        return f"ConservationBox(tolerance={self.tolerance}, elements={[self.features[i] for i in self.elements]})"
+        spread = ", spread=True" if self.spread else ""
+        return f"ConservationBox(tolerance={self.tolerance}, elements={[self.features[i] for i in self.elements]}{spread})"
 
 

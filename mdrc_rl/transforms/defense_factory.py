@@ -135,7 +135,7 @@ def oracle_knowledge(defense: Mapping | str | None) -> list[str]:
 IDENTITY_OPTIONAL = ("quiet", "noise_window", "bound", "stuck_zero", "consistency", "trust_radius", "warm_start",
                      "sampler", "start_step", "inconsistent", "consistency_share", "conservation",
                      "silent_window", "floor", "quiet_tail", "phase_test",
-                     "offset_test", "phase_level")  # fmt: skip
+                     "offset_test", "phase_level", "conservation_spread")  # fmt: skip
 #: Those options at their defaults: MDRC's (an ablation with another default, as ``mdrc_ddpm``'s
 #: sampler, keeps it in its identity), and the sanity check's.
 IDENTITY_DEFAULTS = {"sanity": True, **{k: getattr(MDRCConfig, k) for k in IDENTITY_OPTIONAL}}

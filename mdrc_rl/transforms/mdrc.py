@@ -70,7 +70,7 @@ _RECOVERY_OPTIONS = ("model", "mode", "noise_std", "steps", "repaint_steps", "re
 #: Every count a stage keeps, in one dict (0 for a stage the chain does not have).
 _STATS = ("intersection_decisions", "denoised", "capped", "stuck_zero", "inconsistent", "trust_clamped", "silent_busy",
           "conservation_cut", "loop_tamper", "silent_crossing", "floor_raised", "phase_shifted",
-          "offset_shifted")  # fmt: skip
+          "offset_shifted", "box_spread")  # fmt: skip
 
 
 def _off_or_positive(name: str, value) -> float:
@@ -103,6 +103,9 @@ class MDRCDefense(Compose):
             everywhere while its loops count busy traffic is inpainted, and the recovered
             vehicles of each approach are cut to the loops' count plus this many (the loops'
             error allowed). 0: off.
+        conservation_spread: With ``conservation``: where every anchored approach of an intersection was cut,
+            its border approaches (no upstream loop) are lowered by the least of those cuts
+            (:func:`~mdrc_rl.transforms.conservation.spread_to_border`).
         silent_window: Read the env's road flows: an approach, border ones included, reading 0 everywhere
             for this many decisions while its stop-bar loops counted at least 8 vehicles over them is
             inpainted (:class:`~mdrc_rl.transforms.conservation.SilentCrossingCheck`). 0: off.
@@ -119,8 +122,10 @@ class MDRCDefense(Compose):
     def __init__(self, model: DiffusionRecovery, *, stuck_zero: float = 0.0, consistency: float = 0.0,
                  inconsistent: str = "boxed", consistency_share: float = 0.0, trust_radius: float = 0.0,
                  warm_start: str = "received", conservation: float = 0.0, silent_window: int = 0, floor: float = 0.0,
-                 **recovery) -> None:  # fmt: skip
+                 conservation_spread: bool = False, **recovery) -> None:  # fmt: skip
         conservation, floor = _off_or_positive("conservation", conservation), _off_or_positive("floor", floor)
+        if not isinstance(conservation_spread, bool):
+            raise TypeError(f"conservation_spread must be a bool, got {conservation_spread!r}")
         if isinstance(silent_window, bool) or not isinstance(silent_window, int) or silent_window < 0:
             raise ValueError(f"silent_window must be a whole number of decisions >= 0 (0: off), got {silent_window!r}")
         stuck_zero, consistency = _off_or_positive("stuck_zero", stuck_zero), _off_or_positive("consistency", consistency)
@@ -153,7 +158,7 @@ class MDRCDefense(Compose):
         if floor:
             stages.append(ConservationFloor(tuple(model.features), floor, radius=trust_radius))
         if conservation:
-            stages.append(ConservationBox(tuple(model.features), conservation))
+            stages.append(ConservationBox(tuple(model.features), conservation, spread=conservation_spread))
         stages.append(history.recorder())
         super().__init__(*stages)
         self.inconsistent, self.consistency_share = inconsistent, float(share)
@@ -200,6 +205,11 @@ class MDRCDefense(Compose):
     def conservation(self) -> float:
         stage = self._stage(ConservationBox)
         return 0.0 if stage is None else stage.tolerance
+
+    @property
+    def conservation_spread(self) -> bool:
+        stage = self._stage(ConservationBox)
+        return False if stage is None else stage.spread
 
     @property
     def needs_road_flows(self) -> bool:
@@ -282,6 +292,7 @@ class MDRCDefense(Compose):
         extra += "" if not self.trust_radius else f", trust_radius={self.trust_radius}"
         extra += "" if self.warm_start == "received" else f", warm_start={self.warm_start!r}"
         extra += "" if not self.conservation else f", conservation={self.conservation}"
+        extra += "" if not self.conservation_spread else ", conservation_spread=True"
         extra += "" if not self.floor else f", floor={self.floor}"
         extra += "" if core.sampler == "ddim" else f", sampler={core.sampler!r}"
         extra += "" if core.start_step is None else f", start_step={core.start_step}"
