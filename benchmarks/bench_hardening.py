@@ -15,15 +15,16 @@ scenario, alternating within every pass, on the same states:
   target is a multiple of (bench_recovery's ``denoise``);
 - ``default (defense=mdrc)``: the deployable defense, :data:`~mdrc_rl.configs.groups.DEPLOYED_MDRC`
   (the hardened defense, conservation 2, the stop-bar silence check, the floor, the tail test, the
-  randomized recovery, the phase test and the offset test), on its own model (``jinan_2_T150``; every other method
-  runs ``--model``), and again on the same states under the phase-aware pattern 4.0 (the phase test's worst case: it
-  fires at every intersection, and each decision is recovered twice) and under the constant bias 4.0 (the offset
-  test's: the same), and under the pattern with ``phase_level=own`` (the second recovery at the level of the
-  reading less the pattern, a candidate);
-- ``default before the offset test``: the default with ``offset_test=0.0``, on its own model;
-- ``default before the phase test``: the default with ``phase_test=0.0,offset_test=0.0``, on its own model;
+  randomized recovery, the phase test and the offset test at the shifted reading's own level, the box spread), on its
+  own model (``jinan_2_T150``; every other method runs ``--model``), and again on the same states under the
+  phase-aware pattern 4.0 (the phase test's worst case: it fires at every intersection, and each decision is
+  recovered twice) and under the constant bias 4.0 (the offset test's: the same);
+- ``default before the own level``: the default with ``phase_level=pooled,conservation_spread=false`` (session 27's),
+  on its own model, under the noise and again under the phase-aware pattern;
+- ``default before the offset test``: that with ``offset_test=0.0`` too, on its own model;
+- ``default before the phase test``: that with ``phase_test=0.0,offset_test=0.0``, on its own model;
 - ``default before randomization``: with deterministic steps on ``--model`` and neither test
-  (``mdrc:model=jinan_2,eta=0.0,phase_test=0.0,offset_test=0.0``).
+  (``mdrc_rl.configs.groups.DEFAULT_BEFORE_RANDOMIZED``).
 
 Each method runs as a stateful step (``_call``: the FIFO advances), as inside an env.
 
@@ -62,8 +63,10 @@ HARDENED = {"warm_start": "empty", "trust_radius": 4.0}
 PATTERN_ROW = "default (defense=mdrc), phase-aware pattern 4.0"
 #: The default under the constant bias 4.0: the offset test fires.
 BIAS_ROW = "default (defense=mdrc), constant bias 4.0"
-#: A candidate under the phase-aware pattern: the phase test's second recovery at the shifted reading's own level.
-OWN_ROW = "default, phase test at its own level, phase-aware pattern 4.0"
+#: The default before the own level (session 27's) under the phase-aware pattern: its second recovery pooled.
+OWN_ROW = "default before the own level, phase-aware pattern 4.0"
+#: What the defaults before session 28's had of its two changes.
+POOLED = {"phase_level": "pooled", "conservation_spread": False}
 
 
 def methods() -> dict[str, dict]:
@@ -77,9 +80,10 @@ def methods() -> dict[str, dict]:
         "... randomized (eta 1)": {**blind, **HARDENED, "eta": 1.0},
         "... + conservation 2": {**blind, **HARDENED, "conservation": 2.0},
         "oracle (paper MDRC)": {"noise_std": 4.0},
-        "default before randomization": {**default, "eta": 0.0, "phase_test": 0.0, "offset_test": 0.0},
-        "default before the phase test": {**default, "phase_test": 0.0, "offset_test": 0.0},
-        "default before the offset test": {**default, "offset_test": 0.0},
+        "default before randomization": {**default, **POOLED, "eta": 0.0, "phase_test": 0.0, "offset_test": 0.0},
+        "default before the phase test": {**default, **POOLED, "phase_test": 0.0, "offset_test": 0.0},
+        "default before the offset test": {**default, **POOLED, "offset_test": 0.0},
+        "default before the own level": {**default, **POOLED},
         "default (defense=mdrc)": default,
     }
 
@@ -97,14 +101,14 @@ def bench(scenario: str, decisions: int, repeats: int, model_path: Path) -> list
     model = load_recovery(model_path)
     noisy = [GaussianNoiseAttack(4.0, seed=i)(td.clone()) for i, td in enumerate(states)]
     default_model = load_recovery(shipped_recovery(DEPLOYED_MDRC["model"]))  # the default's own model (jinan_2_T150)
-    own = ("default before the offset test", "default before the phase test", "default (defense=mdrc)")
+    own = ("default before the own level", "default before the offset test", "default before the phase test", "default (defense=mdrc)")
     recoveries = {name: MDRCDefense(default_model if name in own else model, **options) for name, options in methods().items()}
     # the phase test's worst case: every intersection fits the pattern, so every decision is recovered twice
     patterned = [PhaseAwareAttack(4.0)(td.clone()) for td in states]
     biased = [ConstantBiasAttack(4.0)(td.clone()) for td in states]  # the offset test's: the same
     inputs = {**dict.fromkeys(recoveries, noisy), PATTERN_ROW: patterned, BIAS_ROW: biased}
     recoveries[PATTERN_ROW] = recoveries[BIAS_ROW] = recoveries["default (defense=mdrc)"]
-    recoveries[OWN_ROW] = MDRCDefense(default_model, **{**methods()["default (defense=mdrc)"], "phase_level": "own"})
+    recoveries[OWN_ROW] = MDRCDefense(default_model, **methods()["default before the own level"])
     inputs[OWN_ROW] = patterned
     for name, recovery in recoveries.items():  # warm-up
         timed(recovery, inputs[name][:1])

@@ -1,7 +1,8 @@
 """The deployable default (``defense=mdrc``) beside the paper's MDRC and no defense, against issue 26's targets.
 
 ``defense=mdrc`` is blind MDRC with the trust radius, the empty warm start, the conservation box, the stop-bar
-silence check, the floor, the tail test, a randomized recovery on the T = 150 model and the phase and offset tests
+silence check, the floor, the tail test, a randomized recovery on the T = 150 model, the phase and offset tests
+(both second recoveries at the shifted reading's own level) and the box spread to the border approaches
 (``mdrc_rl.configs.groups.DEPLOYED_MDRC``, docs/hardening.md "The default: what a deployment runs");
 ``defense=mdrc_paper`` is the paper's, told the attack's noise level (an oracle). Every episode goes through the
 store (a cell there is not run again): on jinan_1 and hangzhou_1 with Advanced-MPLight and Advanced-MaxPressure,
@@ -21,6 +22,7 @@ import sys
 from mdrc_rl.configs import option_from_spec
 from mdrc_rl.configs.groups import (
     DEFAULT_BEFORE_OFFSET_TEST,
+    DEFAULT_BEFORE_OWN_LEVEL,
     DEFAULT_BEFORE_PHASE_TEST,
     DEFAULT_BEFORE_RANDOMIZED,
 )
@@ -40,19 +42,22 @@ GRID4X4 = "nets/RESCO/grid4x4/grid4x4.sumocfg"
 #: "A test with no half to hide in"; session 21's). Every spec names what it keeps from an older default, so that its
 #: records keep their keys.
 OLD = DEFAULT_BEFORE_RANDOMIZED
-#: The column the default is compared with cell by cell: the default before the offset test (session 26's).
-BEFORE = "default before the offset test"
-#: A candidate measured beside the default on the rows that need no gradient through it: the phase test's second
-#: recovery at the shifted reading's own level (``phase_level=own``), as the offset test's is.
-OWN = "default, phase test at its own level"
+#: The column the default is compared with cell by cell: the default before the phase test's own level and the box
+#: spread (session 27's).
+BEFORE = "default before the own level"
+#: The default without the box spread: the phase test's own level alone (session 27's candidate, whose records are
+#: ``mdrc:phase_level=own`` on session 27's default).
+OWN = "default without the box spread"
 DEFENSES = {"undefended": "none", "paper MDRC (oracle)": "mdrc_paper", "default without the floor": f"{OLD},floor=0.0,quiet_tail=0.0",
             "default before the tail test": f"{OLD},quiet_tail=0.0", "default before randomization": OLD,
-            "default on the cross-city model": "mdrc:model=cross_city,eta=0.0,repaint_eta=0.0,resamples=1,phase_test=0.0,offset_test=0.0",
-            "randomized on jinan_2": "mdrc:model=jinan_2,phase_test=0.0,offset_test=0.0",
+            "default on the cross-city model": "mdrc:model=cross_city,eta=0.0,repaint_eta=0.0,resamples=1,phase_test=0.0,offset_test=0.0"
+                                               ",phase_level=pooled,conservation_spread=false",
+            "randomized on jinan_2": "mdrc:model=jinan_2,phase_test=0.0,offset_test=0.0,phase_level=pooled,conservation_spread=false",
             "default before the phase test": DEFAULT_BEFORE_PHASE_TEST,
-            BEFORE: DEFAULT_BEFORE_OFFSET_TEST,
-            "default (`defense=mdrc`)": "mdrc",
-            OWN: "mdrc:phase_level=own"}
+            "default before the offset test": DEFAULT_BEFORE_OFFSET_TEST,
+            BEFORE: DEFAULT_BEFORE_OWN_LEVEL,
+            OWN: "mdrc:conservation_spread=false",
+            "default (`defense=mdrc`)": "mdrc"}
 #: The attacks that follow a gradient through the defense: against a randomized defense (``eta`` > 0) each averages it
 #: over this many draws of the defense's sampler noise (EOT), so that the defense's draws are not a free mask.
 GRADIENT_ATTACKS = ("pgd", "history_lookahead", "evade")
@@ -164,17 +169,20 @@ def render(store, figure: str | None = None) -> str:
         "(`eta=1.0`: every DDIM step draws fresh noise) on the shipped `jinan_2_T150` model (the same data as `jinan_2`,",
         "the schedule continued to T = 150), the phase test (`phase_test=2.0`: where what the recovery removed from an",
         "intersection's reading fits a pattern along one phase, it is taken out and the reading recovered again) and the",
-        "offset test (`offset_test=1.0`: where it is a common offset, the same, the rest recovered at its own level):",
-        "docs/hardening.md, \"The default: what a deployment runs\". **default before the offset test**:",
-        f"`{DEFAULT_BEFORE_OFFSET_TEST}` (session 26's default). **default before the phase test**:",
+        "offset test (`offset_test=1.0`: where it is a common offset, the same), both second recoveries at the level of",
+        "the reading less what was taken out, this decision alone (`phase_level=own`), and the conservation box's cut",
+        "spread to the border approaches (`conservation_spread=true`: where the box cut every anchored approach of an",
+        "intersection, the approaches no loop bounds lose the least of those cuts too):",
+        "docs/hardening.md, \"The default: what a deployment runs\". **default before the own level**:",
+        f"`{DEFAULT_BEFORE_OWN_LEVEL}` (session 27's default: the phase test's second recovery pooled with the decisions",
+        "the pattern lifted, the box on the anchored approaches alone). **default without the box spread**:",
+        "`mdrc:conservation_spread=false` (the phase test at its own level alone; session 27's candidate).",
+        f"**default before the offset test**: `{DEFAULT_BEFORE_OFFSET_TEST}` (session 26's default). **default before the phase test**:",
         f"`{DEFAULT_BEFORE_PHASE_TEST}` (session 25's default). **default before randomization**: `{OLD}`, the same on",
         "`jinan_2` with deterministic steps and neither test (the default until session 24). The row **phase-aware pattern",
         "2.0** is the attack at the phase test's threshold (what the recovery removes from it fits an amplitude under 2.0),",
-        "the row **constant bias 1.0** the attack at the offset test's. **default, phase test at its own level**:",
-        "`mdrc:phase_level=own`, the default with the phase test's second recovery at the level of the reading less the",
-        "pattern, this decision alone (as the offset test's is), not pooled with the decisions the pattern lifted: a",
-        "candidate, run on the rows that follow no gradient through the defense.",
-        "**randomized on jinan_2**: `mdrc:model=jinan_2,phase_test=0.0,offset_test=0.0`, the randomized recovery on the T = 100 model (jinan_1's clean,",
+        "the row **constant bias 1.0** the attack at the offset test's.",
+        "**randomized on jinan_2**: `mdrc:model=jinan_2,phase_test=0.0,offset_test=0.0,phase_level=pooled,conservation_spread=false`, the randomized recovery on the T = 100 model (jinan_1's clean,",
         "Gaussian, PGD and look-ahead rows only). **default before the tail test**: the default before randomization",
         "with `quiet_tail=0.0` (docs/hardening.md \"A test with no half to hide in\"). **default without the floor**: with",
         "`floor=0.0,quiet_tail=0.0` (docs/hardening.md \"A lower anchor\"). **paper MDRC**: `defense=mdrc_paper`, told",

@@ -90,7 +90,7 @@ def main(argv=None) -> int:
         "MDRC (`mdrc_paper:noise_std=estimate`) has its quiet level, which the attack keeps the estimate under, so blind MDRC",
         "passes its reading on; **mdrc default** (the deployable defense, `defense=mdrc`) has it too, with the trust radius,",
         "the conservation box, the stop-bar silence check, the conservation floor and the tail test (the estimate's upper quantiles), each of which the attack is cut to,",
-        "a randomized recovery on the T = 150 model, without the phase and offset tests (`mdrc:phase_test=0.0,offset_test=0.0`, as in defenses.md;",
+        "a randomized recovery on the T = 150 model, without the phase and offset tests (`mdrc:phase_test=0.0,offset_test=0.0,phase_level=pooled,conservation_spread=false`, as in defenses.md;",
         "`docs/results/default_defense.md` has `evade` through today's default); **default before randomization** is the same",
         "with deterministic steps on `jinan_2` (the default until session 24). **denoised**: intersection-decisions the MDRC-family defense denoised. The query attack",
         "through RobustLight (50 DDPM copies from step 80) and DMBP (DDPM from step 80) was not run: hours an episode",

@@ -1,7 +1,7 @@
 """The phase and offset tests' thresholds: their amplitudes and t statistics under noise and under what they are for.
 
 On jinan_2 and cologne8 only (source cities; never an evaluation network), Advanced-MaxPressure, seed 0, through
-the default with both tests off (``mdrc:phase_test=0.0,offset_test=0.0``): at every intersection-decision the recovery's own
+the default with both tests off (``DEFENSE``, session 25's default): at every intersection-decision the recovery's own
 residual (what it removed from the reading) is fitted as the phase test fits it
 (:func:`mdrc_rl.transforms.phase_pattern.fit_phase_pattern`), and the quantiles of ``|a|`` and of its t statistic are
 written to ``docs/results/phase_test_tuning.md``: under Gaussian, uniform and MinQ noise at 4.0 (what the test must
@@ -33,7 +33,7 @@ ATTACKS = {"Gaussian 4.0": "gaussian:scale=4.0", "uniform 4.0": "uniform:scale=4
 #: Run for the offset test only (the phase test's tables keep the attacks it was chosen on).
 OFFSET_ATTACKS = {"clean": "none", "constant bias 4.0": "bias", "drift 4.0": "history_poison", "constant bias 1.0": "bias:scale=1.0",
                   "constant bias 0.5": "bias:scale=0.5"}  # fmt: skip
-DEFENSE = "mdrc:phase_test=0.0,offset_test=0.0"
+DEFENSE = "mdrc:phase_test=0.0,offset_test=0.0,phase_level=pooled,conservation_spread=false"
 CONTROLLER = "advanced_max_pressure"
 QUANTILES = (0.5, 0.9, 0.99, 0.999)
 REPORT = "docs/results/phase_test_tuning.md"

@@ -38,11 +38,11 @@ def test_simulate_runs_the_defense_group(tmp_path, capsys):
     assert main(["simulate", "--scenario", "grid2x2", "attack=mask_50", "defense=mdrc", "env.episode_seconds=60",
                  "--quiet", "--out", str(out)]) == 0  # fmt: skip
     result = json.loads(out.read_text())
-    assert result["defense"] == "mdrc_jinan_2_T150_estimate_trust4_conserve2_silent6_floor3_tail2.5_phase2_offset1_eta1_warmempty" and result["attack"] == "sensor_failure_WE"
+    assert result["defense"] == "mdrc_jinan_2_T150_estimate_trust4_conserve2_spread_silent6_floor3_tail2.5_phase2_offset1_phaseown_eta1_warmempty" and result["attack"] == "sensor_failure_WE"
     assert result["defense_seconds_per_decision"] > 0
     header, row = capsys.readouterr().out.splitlines()[:2]  # the table says what the ATT was measured under
     assert header.split()[:5] == ["scenario", "controller", "attack", "defense", "seed"]
-    assert row.split()[:5] == ["grid2x2", "advanced_max_pressure", "sensor_failure_WE", "mdrc_jinan_2_T150_estimate_trust4_conserve2_silent6_floor3_tail2.5_phase2_offset1_eta1_warmempty", "0"]
+    assert row.split()[:5] == ["grid2x2", "advanced_max_pressure", "sensor_failure_WE", "mdrc_jinan_2_T150_estimate_trust4_conserve2_spread_silent6_floor3_tail2.5_phase2_offset1_phaseown_eta1_warmempty", "0"]
 
 
 def test_compare_table_has_a_row_per_controller_with_its_attack(capsys):

@@ -10,6 +10,7 @@ import pytest
 from mdrc_rl.configs import option_from_spec, resolve_option
 from mdrc_rl.configs.groups import (
     DEFAULT_BEFORE_OFFSET_TEST,
+    DEFAULT_BEFORE_OWN_LEVEL,
     DEFAULT_BEFORE_PHASE_TEST,
     DEFAULT_BEFORE_RANDOMIZED,
     DEPLOYED_MDRC,
@@ -41,8 +42,11 @@ def test_the_default_resolves_to_the_deployable_defense():
     assert resolve_option("defense", cfg.defense) == default
     assert load_config("simulate", ["defense=mdrc_paper"]).defense.noise_std == "from_attack"
     assert defense_label(defense_identity("mdrc")) == (
+        "mdrc_jinan_2_T150_estimate_trust4_conserve2_spread_silent6_floor3_tail2.5_phase2_offset1_phaseown_eta1_warmempty")
+    # the defaults before the own level and the box spread, before the offset test, the phase test, the randomized recovery and the tail test keep their records' keys
+    assert defense_label(defense_identity(DEFAULT_BEFORE_OWN_LEVEL)) == (
         "mdrc_jinan_2_T150_estimate_trust4_conserve2_silent6_floor3_tail2.5_phase2_offset1_eta1_warmempty")
-    # the defaults before the offset test, the phase test, the randomized recovery and the tail test keep their records' keys
+    assert not {"phase_level", "conservation_spread"} & set(defense_identity(DEFAULT_BEFORE_OWN_LEVEL))
     assert defense_label(defense_identity(DEFAULT_BEFORE_OFFSET_TEST)) == (
         "mdrc_jinan_2_T150_estimate_trust4_conserve2_silent6_floor3_tail2.5_phase2_eta1_warmempty")
     assert "offset_test" not in defense_identity(DEFAULT_BEFORE_OFFSET_TEST)
@@ -55,7 +59,7 @@ def test_the_default_resolves_to_the_deployable_defense():
     # one defense, one record, however it is named
     explicit = option_from_spec("defense", "mdrc_paper:noise_std=estimate,warm_start=empty,trust_radius=4.0,conservation=2.0,"
                                                 "silent_window=6,floor=3.0,quiet_tail=2.5,model=jinan_2_T150,eta=1.0,phase_test=2.0,"
-                                                "offset_test=1.0")
+                                                "offset_test=1.0,phase_level=own,conservation_spread=true")
     assert defense_identity("mdrc") == defense_identity(explicit) == defense_identity(cfg.defense)
 
 
@@ -110,7 +114,8 @@ def test_the_default_defense_page_renders_from_any_store(tmp_path):
     page = load_script("default_defense").render(ResultStore(tmp_path / "empty"))
     assert ("| attack | city | target | undefended | paper MDRC (oracle) | default without the floor | default before the tail test "
             "| default before randomization | default on the cross-city model | randomized on jinan_2 | default before the phase test "
-            "| default before the offset test | default (`defense=mdrc`) |") in page
+            "| default before the offset test | default before the own level | default without the box spread "
+            "| default (`defense=mdrc`) |") in page
     assert "default (`defense=mdrc`): 0 of 0" in page
     assert "| clean | grid4x4 (by file) | ≤ 1.01× | – | – | – | – | – | – | – | – | – |" in page
     assert "| constant bias 1.0 | grid4x4 (by file) | ≤ 1.15× |" in page  # the bias at the offset test's threshold

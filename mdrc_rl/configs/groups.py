@@ -637,19 +637,27 @@ class MDRCConfig:
 #: (docs/hardening.md, "Randomized on the T = 150 model"), and the phase test: a pattern along a phase in what
 #: the recovery removed is taken out of the reading and the reading recovered again (docs/hardening.md, "The phase
 #: test"), and the offset test: a common offset there is taken out the same way and the rest recovered at its own
-#: level (docs/hardening.md, "The offset test"). ``mdrc:offset_test=0.0`` is the default before the offset test
-#: (session 26's), ``mdrc:phase_test=0.0,offset_test=0.0`` the one before the phase test (session 25's) and
-#: ``mdrc:model=jinan_2,eta=0.0,phase_test=0.0,offset_test=0.0`` the one before the randomized recovery (session
-#: 24's), whose records keep their keys.
+#: level (docs/hardening.md, "The offset test"), the phase test's second recovery at its own level too, and the
+#: conservation box's cut spread to the border approaches of an intersection whose anchored ones were all cut
+#: (docs/hardening.md, "The phase test at its own level, and the box spread to the border"). Every older default
+#: is a spec that names what it keeps, so that its records keep their keys: :data:`DEFAULT_BEFORE_OWN_LEVEL`
+#: (session 27's), :data:`DEFAULT_BEFORE_OFFSET_TEST` (session 26's), :data:`DEFAULT_BEFORE_PHASE_TEST` (session
+#: 25's) and :data:`DEFAULT_BEFORE_RANDOMIZED` (session 24's).
 DEPLOYED_MDRC: dict[str, Any] = {"model": "jinan_2_T150", "noise_std": "estimate", "eta": 1.0, "warm_start": "empty",
                                  "trust_radius": 4.0, "conservation": 2.0, "silent_window": 6, "floor": 3.0,
-                                 "quiet_tail": 2.5, "phase_test": 2.0, "offset_test": 1.0}  # fmt: skip
+                                 "quiet_tail": 2.5, "phase_test": 2.0, "offset_test": 1.0, "phase_level": "own",
+                                 "conservation_spread": True}  # fmt: skip
+#: What the older defaults had of the two changes of session 28 (the phase test's second recovery pooled, the
+#: box cut on the anchored approaches alone).
+_BEFORE_OWN_LEVEL = "phase_level=pooled,conservation_spread=false"
 #: The spec of the default as it was before the randomized recovery on the T = 150 model (session 24's default).
-DEFAULT_BEFORE_RANDOMIZED = "mdrc:model=jinan_2,eta=0.0,phase_test=0.0,offset_test=0.0"
+DEFAULT_BEFORE_RANDOMIZED = f"mdrc:model=jinan_2,eta=0.0,phase_test=0.0,offset_test=0.0,{_BEFORE_OWN_LEVEL}"
 #: The spec of the default as it was before the phase test (session 25's default).
-DEFAULT_BEFORE_PHASE_TEST = "mdrc:phase_test=0.0,offset_test=0.0"
+DEFAULT_BEFORE_PHASE_TEST = f"mdrc:phase_test=0.0,offset_test=0.0,{_BEFORE_OWN_LEVEL}"
 #: The spec of the default as it was before the offset test (session 26's default).
-DEFAULT_BEFORE_OFFSET_TEST = "mdrc:offset_test=0.0"
+DEFAULT_BEFORE_OFFSET_TEST = f"mdrc:offset_test=0.0,{_BEFORE_OWN_LEVEL}"
+#: The spec of the default as it was before the phase test's own level and the box spread (session 27's default).
+DEFAULT_BEFORE_OWN_LEVEL = f"mdrc:{_BEFORE_OWN_LEVEL}"
 
 
 def deployed_mdrc() -> MDRCConfig:

@@ -51,8 +51,8 @@ meta_sources:
 # `default before randomization` the default until session 24. Each spec names what it keeps, so its records keep
 # their keys.
 closed_loop_only:
-  mdrc default: "mdrc:phase_test=0.0,offset_test=0.0"
-  default before randomization: "mdrc:model=jinan_2,eta=0.0,phase_test=0.0,offset_test=0.0"
+  mdrc default: "mdrc:phase_test=0.0,offset_test=0.0,phase_level=pooled,conservation_spread=false"
+  default before randomization: "mdrc:model=jinan_2,eta=0.0,phase_test=0.0,offset_test=0.0,phase_level=pooled,conservation_spread=false"
 closed_loop: [none, mdrc paper, mdrc blind, mdrc default, default before randomization, robustlight, dmbp, kalman]
 controllers: [advanced_max_pressure, advanced_colight]
 seeds: [0, 1, 2]  # the seeds of the published page; without this line a study runs DEFAULT_SEEDS, 0-4 (runs/intervals.py)

@@ -61,7 +61,7 @@ few_cells:
   # attack keeps to as it does the conservation's) and the conservation floor, which the attack keeps above; seed 0.
   # Until session 24's (the default before the randomized recovery on the T = 150 model: default_defense.md has today's).
   - label: "default before randomization"
-    defense: "mdrc:model=jinan_2,eta=0.0,phase_test=0.0,offset_test=0.0"
+    defense: "mdrc:model=jinan_2,eta=0.0,phase_test=0.0,offset_test=0.0,phase_level=pooled,conservation_spread=false"
     attacks: ["evade:method=hold", "evade:method=query", evade]
     against: hardened + conservation 2
     scenarios: [jinan_1, hangzhou_1]
