@@ -10,7 +10,12 @@ from mdrc_rl import keys
 from mdrc_rl.controllers import make_controller
 from mdrc_rl.envs import TrafficSignalEnv
 from mdrc_rl.runs.episode import defense_label, run_episode
-from mdrc_rl.transforms.conservation import ConservationBox, RoadAnchor, project_positive_sum, spread_to_border
+from mdrc_rl.transforms.conservation import (
+    ConservationBox,
+    RoadAnchor,
+    project_positive_sum,
+    spread_to_border,
+)
 from mdrc_rl.transforms.defense_factory import make_defense, recovery_of
 
 FEATURES = ("pressure", "running")
