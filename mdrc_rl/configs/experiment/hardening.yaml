@@ -107,7 +107,8 @@ few_cells:
     scenarios: [hangzhou_1]
     seeds: [0]
   # The deployable default (defense=mdrc: blind, trust radius 4, empty start, the road loops' box, silence check and
-  # floor, the tail test, randomized on the T = 150 model, the phase and offset tests), its cells those of
+  # floor, the tail test, randomized on the T = 150 model, the phase and offset tests at their own level, the box
+  # spread to the border), its cells those of
   # docs/results/default_defense.md
   # (scripts/default_defense.py): every attack that follows a gradient averages it over 4 of its draws (EOT 4).
   - label: "the default (defense=mdrc)"
