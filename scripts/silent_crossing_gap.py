@@ -30,7 +30,9 @@ DEFENSES = {"hardened + conservation 2": CONSERVATION, "+ silent 6": CONSERVATIO
             "+ randomized, T150": CONSERVATION + ",silent_window=6,floor=3.0,quiet_tail=2.5,model=jinan_2_T150,eta=1.0",
             "+ phase test 2": CONSERVATION + ",silent_window=6,floor=3.0,quiet_tail=2.5,model=jinan_2_T150,eta=1.0,phase_test=2.0",
             "+ offset test 1": CONSERVATION + ",silent_window=6,floor=3.0,quiet_tail=2.5,model=jinan_2_T150,eta=1.0,phase_test=2.0,"
-                                              "offset_test=1.0"}  # fmt: skip
+                                              "offset_test=1.0",
+            "+ own level, box spread": CONSERVATION + ",silent_window=6,floor=3.0,quiet_tail=2.5,model=jinan_2_T150,eta=1.0,"
+                                                      "phase_test=2.0,offset_test=1.0,phase_level=own,conservation_spread=true"}  # fmt: skip
 SCENARIOS, CONTROLLERS, SEEDS = ("jinan_1", "hangzhou_1"), ("advanced_mplight", "advanced_max_pressure"), (0, 1, 2)
 RECALLS = (1.0, 0.8, 0.6)
 REPORT = "docs/results/silent_crossing.md"
@@ -64,7 +66,9 @@ def main(argv=None) -> int:
         "\"A test with no half to hide in\"): the deployable default until session 24. **+ randomized, T150**: the same with",
         "`model=jinan_2_T150,eta=1.0` (randomized DDIM steps on the T = 150 model): the default until session 25. **+ phase",
         "test 2**: the same with `phase_test=2.0` (docs/hardening.md, \"The phase test\"): the default until session 26. **+ offset",
-        "test 1**: the same with `offset_test=1.0` (docs/hardening.md, \"The offset test\"): the deployable default, `defense=mdrc`.",
+        "test 1**: the same with `offset_test=1.0` (docs/hardening.md, \"The offset test\"): the default until session 27. **+ own",
+        "level, box spread**: the same with `phase_level=own,conservation_spread=true` (docs/hardening.md, \"The phase test at",
+        "its own level, and the box spread to the border\"): the deployable default, `defense=mdrc`.",
         "ATT (s, mean over seeds 0, 1, 2 [95% Student t interval]); **gap**: ATT against the same column's perfect detector (target: within",
         "5% at recall 0.8). **flags**: approach channels the stop-bar check took as failed, per episode.",
         f"Machine: {platform.machine()}, Python {platform.python_version()}.",
