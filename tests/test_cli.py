@@ -105,7 +105,8 @@ def test_defense_demo_smoke(tmp_path):
     assert "| clean |" in text and "| Gaussian 3.5 |" in text and "| Gaussian 3.5 + MDRC |" in text
     assert (out / "demo_recovery.png").stat().st_size > 1000
     assert len(json.loads((out / "demo.json").read_text())) == 3
-    assert len(list((tmp_path / "store" / "episode").glob("*.json"))) == 3
+    records = [json.loads(p.read_text()) for p in (tmp_path / "store" / "episode").glob("*.json")]
+    assert len(records) == 3 and all(r["machine"]["torch"] and r["machine"]["sumo"] for r in records)  # as the runner's
 
 
 def test_installed_mdrc_runs_outside_the_repo(tmp_path):

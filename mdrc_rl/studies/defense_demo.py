@@ -88,6 +88,7 @@ def run_demo(cfg, command: str = "mdrc defense-demo") -> str:
 
     from mdrc_rl.diffusion.checkpoint import recovery_path
     from mdrc_rl.runs.grid import CODE_VERSION, episode_config, episode_label, run_config
+    from mdrc_rl.runs.runner import machine_info
     from mdrc_rl.runs.store import ResultStore
     from mdrc_rl.trainers.recovery_run import train_recovery
 
@@ -107,7 +108,7 @@ def run_demo(cfg, command: str = "mdrc defense-demo") -> str:
                               (f"{describe_attack(attack)} + {defense['name'].upper()}", attack, defense, recorder)):  # fmt: skip
         config = episode_config(c["scenario"], controller, seed, a, d, c["env"])
         result = run_config(config, progress=progress, on_step=hook)
-        store.put("episode", config, result, episode_label(config), CODE_VERSION)
+        store.put("episode", config, result, episode_label(config), CODE_VERSION, machine=machine_info())  # as the runner's records
         runs.append((label, result))
 
     traces = recorder.stacked()
