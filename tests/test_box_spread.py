@@ -117,3 +117,22 @@ def test_in_closed_loop_the_spread_fires_under_a_small_bias_and_never_on_clean_t
     assert on["box_spread"] > 0 and on["conservation_cut"] > 0
     clean = run_episode("grid2x2", "advanced_max_pressure", 0, defense="mdrc:conservation_spread=true", progress=False, **env)
     assert clean["box_spread"] == 0
+
+
+def test_no_approach_is_lowered_by_more_than_the_least_anchored_cut_nor_pushed_up():
+    """The bound that keeps the spread from being a door, on random readings and loops: a border approach loses at most
+    what every anchored approach of its intersection lost, never goes up, and no anchored approach moves at all."""
+    gen = torch.Generator().manual_seed(0)
+    rows = torch.randn(200, 5, 4, 6, generator=gen) * 3.0  # 200 decisions, 5 intersections, 4 approaches, 6 elements
+    limit = torch.rand(200, 5, 4, generator=gen) * 10.0
+    limit[torch.rand(200, 5, 4, generator=gen) < 0.3] = NAN  # about a third on border roads
+    plain = project_positive_sum(rows, limit)
+    cut, spread = spread_to_border(rows, plain, limit)
+    anchored = limit.isfinite()
+    assert torch.equal(cut[anchored], plain[anchored]) and not bool(spread[anchored].any())
+    lost = (rows - cut).amax(-1)  # per approach, the most any element lost
+    least = torch.where(anchored & ((rows - plain).amax(-1) > 0), (rows - plain).amax(-1), torch.full_like(lost, float("inf")))
+    least = least.amin(-1, keepdim=True).expand_as(lost)
+    assert bool((cut <= rows + 1e-6).all())
+    assert bool((lost[~anchored] <= least[~anchored] + 1e-6).all())
+    assert bool(spread.any()) and bool((cut[~anchored & ~spread] == rows[~anchored & ~spread]).all())
