@@ -48,6 +48,9 @@ BEFORE = "default before the own level"
 #: The default without the box spread: the phase test's own level alone (session 27's candidate, whose records are
 #: ``mdrc:phase_level=own`` on session 27's default).
 OWN = "default without the box spread"
+#: A candidate measured on a few rows: the default with a lower quiet level (``quiet=1.0``; ``evade`` knows it and walks
+#: along it as it walks along the default's 1.5).
+QUIET = "candidate: quiet level 1.0"
 DEFENSES = {"undefended": "none", "paper MDRC (oracle)": "mdrc_paper", "default without the floor": f"{OLD},floor=0.0,quiet_tail=0.0",
             "default before the tail test": f"{OLD},quiet_tail=0.0", "default before randomization": OLD,
             "default on the cross-city model": "mdrc:model=cross_city,eta=0.0,repaint_eta=0.0,resamples=1,phase_test=0.0,offset_test=0.0"
@@ -57,7 +60,8 @@ DEFENSES = {"undefended": "none", "paper MDRC (oracle)": "mdrc_paper", "default 
             "default before the offset test": DEFAULT_BEFORE_OFFSET_TEST,
             BEFORE: DEFAULT_BEFORE_OWN_LEVEL,
             OWN: "mdrc:conservation_spread=false",
-            "default (`defense=mdrc`)": "mdrc"}
+            "default (`defense=mdrc`)": "mdrc",
+            QUIET: "mdrc:quiet=1.0"}
 #: The attacks that follow a gradient through the defense: against a randomized defense (``eta`` > 0) each averages it
 #: over this many draws of the defense's sampler noise (EOT), so that the defense's draws are not a free mask.
 GRADIENT_ATTACKS = ("pgd", "history_lookahead", "evade")
@@ -177,6 +181,8 @@ def render(store, figure: str | None = None) -> str:
         f"`{DEFAULT_BEFORE_OWN_LEVEL}` (session 27's default: the phase test's second recovery pooled with the decisions",
         "the pattern lifted, the box on the anchored approaches alone). **default without the box spread**:",
         "`mdrc:conservation_spread=false` (the phase test at its own level alone; session 27's candidate).",
+        "**candidate: quiet level 1.0**: `mdrc:quiet=1.0`, the default with the blind estimate's quiet level at 1.0 instead",
+        "of 1.5 (`evade` reads it, as it reads every threshold), run on the clean, Gaussian, bias 1.0 and `evade` hold rows only.",
         f"**default before the offset test**: `{DEFAULT_BEFORE_OFFSET_TEST}` (session 26's default). **default before the phase test**:",
         f"`{DEFAULT_BEFORE_PHASE_TEST}` (session 25's default). **default before randomization**: `{OLD}`, the same on",
         "`jinan_2` with deterministic steps and neither test (the default until session 24). The row **phase-aware pattern",

@@ -115,7 +115,7 @@ def test_the_default_defense_page_renders_from_any_store(tmp_path):
     assert ("| attack | city | target | undefended | paper MDRC (oracle) | default without the floor | default before the tail test "
             "| default before randomization | default on the cross-city model | randomized on jinan_2 | default before the phase test "
             "| default before the offset test | default before the own level | default without the box spread "
-            "| default (`defense=mdrc`) |") in page
+            "| default (`defense=mdrc`) | candidate: quiet level 1.0 |") in page
     assert "default (`defense=mdrc`): 0 of 0" in page
     assert "| clean | grid4x4 (by file) | ≤ 1.01× | – | – | – | – | – | – | – | – | – |" in page
     assert "| constant bias 1.0 | grid4x4 (by file) | ≤ 1.15× |" in page  # the bias at the offset test's threshold
