@@ -64,7 +64,7 @@ PATTERN_ROW = "default (defense=mdrc), phase-aware pattern 4.0"
 #: The default under the constant bias 4.0: the offset test fires.
 BIAS_ROW = "default (defense=mdrc), constant bias 4.0"
 #: The default before the own level (session 27's) under the phase-aware pattern: its second recovery pooled.
-OWN_ROW = "default before the own level, phase-aware pattern 4.0"
+BEFORE_OWN_ROW = "default before the own level, phase-aware pattern 4.0"
 #: What the defaults before session 28's had of its two changes.
 POOLED = {"phase_level": "pooled", "conservation_spread": False}
 
@@ -108,8 +108,8 @@ def bench(scenario: str, decisions: int, repeats: int, model_path: Path) -> list
     biased = [ConstantBiasAttack(4.0)(td.clone()) for td in states]  # the offset test's: the same
     inputs = {**dict.fromkeys(recoveries, noisy), PATTERN_ROW: patterned, BIAS_ROW: biased}
     recoveries[PATTERN_ROW] = recoveries[BIAS_ROW] = recoveries["default (defense=mdrc)"]
-    recoveries[OWN_ROW] = MDRCDefense(default_model, **methods()["default before the own level"])
-    inputs[OWN_ROW] = patterned
+    recoveries[BEFORE_OWN_ROW] = MDRCDefense(default_model, **methods()["default before the own level"])
+    inputs[BEFORE_OWN_ROW] = patterned
     for name, recovery in recoveries.items():  # warm-up
         timed(recovery, inputs[name][:1])
     times = {name: [] for name in recoveries}

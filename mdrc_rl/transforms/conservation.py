@@ -441,9 +441,10 @@ class ConservationBox(StatefulStateTransform):
         counted = out.index_select(-1, index)  # (..., N, 12, E)
         rows = counted.reshape(*out.shape[:-2], N_APPROACHES, len(TURNS) * len(self.elements))
         limit = (count + self.tolerance).to(out.dtype)
-        cut = project_positive_sum(rows.detach() if self.differentiable else rows, limit)
+        read = rows.detach() if self.differentiable else rows
+        cut = project_positive_sum(read, limit)
         if self.spread:
-            cut, spread = spread_to_border(rows.detach() if self.differentiable else rows, cut, limit)
+            cut, spread = spread_to_border(read, cut, limit)
             if update:
                 self.stats["box_spread"] += int(spread.sum())
         cut = cut.reshape(counted.shape)
