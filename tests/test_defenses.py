@@ -156,6 +156,23 @@ def test_defenses_report_renders_from_what_the_store_has(tmp_path):
     assert mean_gain([(95.0, 100.0)]) == pytest.approx(5.0)
 
 
+def test_the_default_is_set_against_the_paper_and_no_defense_paired_by_seed():
+    from mdrc_rl.runs.intervals import paired_by_seed
+    from mdrc_rl.studies.defenses_report import _default_line
+
+    def pair(a, b):
+        return paired_by_seed(dict(enumerate(a)), dict(enumerate(b)))
+
+    paper, default, none = [300.0, 310.0, 320.0], [306.0, 317.0, 327.0], [301.0, 309.0, 321.0]
+    cells = [("Gaussian 3.5", 310.0, 316.6666, pair(default, paper), pair(default, none)),  # behind the paper, worse than none
+             ("MinQ 4.0", 330.0, 300.0, pair([300.0, 301.0, 299.0], [330.0, 331.0, 329.0]), None)]  # fmt: skip
+    (line,) = [x for x in _default_line(cells, "jinan_1", "advanced_max_pressure") if x]
+    assert "from -9.1% (MinQ 4.0) to +2.2% (Gaussian 3.5) over 2 cells" in line
+    assert "higher beyond the paired-by-seed 95% t interval in 1, lower in 1" in line
+    assert "worse than no defense beyond it in 1 of 2 (Gaussian 3.5)" in line
+    assert _default_line([], "jinan_1", "advanced_max_pressure") == []
+
+
 def test_the_store_keys_every_setting_of_a_defense_and_its_model():
     base = defense_identity(option_from_spec("defense", f"robustlight:model={MODEL}"))
     assert base["repeats"] == 50 and base["depth"] == "rule" and len(base["checkpoint_sha256"]) == 64

@@ -45,6 +45,8 @@ from mdrc_rl.studies.render_only import require_records
 BLIND = "mdrc blind"
 #: The label of the paper's MDRC (oracle noise level, perfect detector: ``mdrc_paper``) in the experiment.
 PAPER = "mdrc paper"
+#: The deployable default's column (``defense=mdrc``): set against the paper's oracle MDRC and against no defense.
+DEFAULT = "mdrc default"
 #: The paper's headline: mean ATT lowered vs RobustLight under attacks / under sensor masks (%).
 PAPER_GAIN = {"attacks": 6.77, "masks": 12.75}
 
@@ -207,6 +209,7 @@ def _closed_tables(cfg, city: str, r: dict, attacks: list[dict], ids: dict) -> l
     for controller in cfg.controllers:
         gains: dict[str, list] = {"attacks": [], "masks": []}
         blind: list[tuple[str, float, float]] = []
+        deployed: list[tuple[str, float, float, Any, Any]] = []
         clean = cells.get((controller, canonical(option_from_spec("attack", "none")), none_id), [])
         base = statistics.fmean(clean) if clean else None
         table = []
@@ -221,6 +224,10 @@ def _closed_tables(cfg, city: str, r: dict, attacks: list[dict], ids: dict) -> l
                            + ("" if len(att) == len(cfg.seeds) else f" (seeds: {len(att)})"))  # fmt: skip
             if PAPER in values and BLIND in values:
                 blind.append((describe(a), values[PAPER], values[BLIND]))
+            if PAPER in values and DEFAULT in values and "none" in values:
+                paired = [paired_by_seed(seeded[(controller, canonical(a), ids[DEFAULT])], seeded[(controller, canonical(a), ids[k])])
+                          for k in (PAPER, "none")]  # fmt: skip
+                deployed.append((describe(a), values[PAPER], values[DEFAULT], *paired))
             if PAPER in values and "robustlight" in values:
                 diff = paired_by_seed(*(seeded[(controller, canonical(a), ids[k])] for k in (PAPER, "robustlight")))
                 clear = diff is not None and diff.beyond_zero
@@ -241,8 +248,36 @@ def _closed_tables(cfg, city: str, r: dict, attacks: list[dict], ids: dict) -> l
             within = sum(1 for _, o, b in blind if abs(b - o) <= 0.02 * o)
             lines += prose("defenses_report", "blind", blind=BLIND, city=city, controller=controller, within=within, cells=len(blind),
                            largest=f"{gap[1]:+.1f}", attack=gap[0])  # fmt: skip
+        lines += _default_line(deployed, city, controller)
         lines.append("")
     return lines + _summary(cfg, cells, attacks, ids, labels, none_id)
+
+
+def default_range(cells: list[tuple[str, float, float]]) -> tuple[tuple[str, float], tuple[str, float]] | None:
+    """The cells where the default is furthest below and furthest above the paper's MDRC: ``(label, %)`` each.
+
+    ``cells`` are (label, paper ATT, default ATT); positive: the default's ATT is higher. Examples:
+        >>> default_range([("a", 100.0, 103.0), ("b", 100.0, 96.0), ("c", 200.0, 201.0)]), default_range([])
+        ((('b', -4.0), ('a', 3.0)), None)
+    """
+    if not cells:
+        return None
+    gaps = [(label, 100.0 * (default - paper) / paper) for label, paper, default in cells]
+    return min(gaps, key=lambda g: g[1]), max(gaps, key=lambda g: g[1])
+
+
+def _default_line(deployed: list, city: str, controller: str) -> list[str]:
+    """The deployable default against the paper's oracle MDRC and against no defense, cell by cell, paired by seed."""
+    span = default_range([(label, paper, default) for label, paper, default, _, _ in deployed])
+    if span is None:
+        return []
+    (low_attack, low), (high_attack, high) = span
+    above = sum(1 for *_, p, _ in deployed if p is not None and p.beyond_zero and p.mean > 0)
+    below = sum(1 for *_, p, _ in deployed if p is not None and p.beyond_zero and p.mean < 0)
+    worse = [label for label, *_, n in deployed if n is not None and n.beyond_zero and n.mean > 0]
+    return prose("defenses_report", "default", default=DEFAULT, city=city, controller=controller, low=f"{low:+.1f}",
+                 low_attack=low_attack, high=f"{high:+.1f}", high_attack=high_attack, cells=len(deployed), above=above,
+                 below=below, worse=len(worse), worse_cells=f" ({', '.join(worse)})" if worse else "")  # fmt: skip
 
 
 def _summary(cfg, cells: dict, attacks: list[dict], ids: dict, labels: list[str], none_id: str) -> list[str]:

@@ -45,13 +45,13 @@ meta_sources:
   hangzhou_1: [jinan_1, cologne8]
 # The deployable default (defense=mdrc: blind, trust radius, empty start, conservation, stop-bar silence) reads
 # the road loops, which the fidelity replay does not record: closed loop only.
-# `mdrc default` is defense=mdrc without its phase and offset tests (session 25's default: in the Gaussian, MinQ and
-# mask cells of docs/results/default_defense.md the phase test fired at <= 0.03% of the intersection-decisions, moving
-# no ATT > 0.2%; the offset test at <= 0.04%, none under the masks, moving no ATT > 0.2%);
-# `default before randomization` the default until session 24. Each spec names what it keeps, so its records keep
-# their keys.
+# `mdrc default` is defense=mdrc as it is today (session 28's: the phase and offset tests, the phase test's second
+# recovery at its own level, the box spread to the border); `default before randomization` the default until
+# session 24. Each spec names what it keeps, so its records keep their keys (session 25's default, this page's column
+# until session 29, is "mdrc:phase_test=0.0,offset_test=0.0,phase_level=pooled,conservation_spread=false": its records
+# stay in the store).
 closed_loop_only:
-  mdrc default: "mdrc:phase_test=0.0,offset_test=0.0,phase_level=pooled,conservation_spread=false"
+  mdrc default: mdrc
   default before randomization: "mdrc:model=jinan_2,eta=0.0,phase_test=0.0,offset_test=0.0,phase_level=pooled,conservation_spread=false"
 closed_loop: [none, mdrc paper, mdrc blind, mdrc default, default before randomization, robustlight, dmbp, kalman]
 controllers: [advanced_max_pressure, advanced_colight]
