@@ -249,8 +249,42 @@ def in_process(seed: int, model: str | None = None) -> float:
     return run_episode(SCENARIO, CONTROLLER, seed, defense="mdrc" if model is None else f"mdrc:model={model}", progress=False)["att"]
 
 
+def served_label(model: str | None = None, log_field: bool = False) -> str:
+    """The served defense's label (``runs.episode.defense_label``): which default a soak measured, in its log and report."""
+    from mdrc_rl.configs import option_from_spec
+    from mdrc_rl.runs.episode import defense_label
+    from mdrc_rl.runs.grid import defense_identity
+
+    options = [*([f"model={model}"] if model else []), *([o.removeprefix("defense.") for o in LOG_DEFENSE] if log_field else [])]
+    return defense_label(defense_identity(option_from_spec("defense", "mdrc" + (":" + ",".join(options) if options else ""))))
+
+
+def read_log(log: Path, label: str) -> dict[int, dict]:
+    """The finished episodes of a soak's log, by number; a log another defense wrote is refused (a resumed soak measures one)."""
+    if not log.exists():
+        return {}
+    done = {}
+    lines = log.read_text().splitlines()
+    for n, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError as error:
+            if n == len(lines):  # the episode being written when the soak was killed: dropped, it runs again
+                write_text_atomic(log, "".join(f"{kept}\n" for kept in lines[:-1]))
+                print(f"{log}:{n}: a line cut short (the soak was killed while writing it) dropped; that episode runs again")
+                break
+            raise ValueError(f"{log}:{n} is not a JSON line ({error}); move the log aside to start the soak afresh") from None
+        if row.get("defense") != label:
+            raise ValueError(f"{log}:{n} was written serving {row.get('defense', 'an unlabelled defense')!r}, this soak serves "
+                             f"{label!r}: give another --log, or move that one aside")  # fmt: skip
+        done[int(row["episode"])] = row
+    return done
+
+
 def report(rows: list[dict], refs: dict, command: str, seconds: float, model: str | None = None,
-           rate_hz: float | None = None, log_field: str | None = None) -> tuple[str, dict]:  # fmt: skip
+           rate_hz: float | None = None, log_field: str | None = None, label: str | None = None) -> tuple[str, dict]:  # fmt: skip
     cycles = sum(r["cycles"] for r in rows)
     answered = sum(r["answered"] for r in rows)
     latency = [ms for r in rows for ms in r["latency_ms"]]
@@ -266,7 +300,7 @@ def report(rows: list[dict], refs: dict, command: str, seconds: float, model: st
             "latency_ms": {"p50": p50, "p99": p99, "max": worst}, "fallbacks": fallbacks, "refused": refused,
             "unavailable": sum(r["unavailable"] for r in rows), "restarts": [r["restart_s"] for r in rows if r["restart_s"]],
             "in_process_att": refs, "machine": platform.machine(), "defense_model": model, "rate_hz": rate_hz,
-            "log_field": log_field}  # fmt: skip
+            "log_field": log_field, "defense": label}  # fmt: skip
     by_fault: dict[str, list[dict]] = {}
     for r in rows:
         by_fault.setdefault(r["fault"], []).append(r)
@@ -284,7 +318,7 @@ def report(rows: list[dict], refs: dict, command: str, seconds: float, model: st
         "",
         f"Made by: `{command}` ({seconds / 60:.0f} min). Machine: {platform.machine()}, 2 vCPUs, Python {platform.python_version()}; "
         + served + " are two processes on it, over loopback HTTP. What each fault is and how the outage "
-        "is paced: the docstring of `benchmarks/soak_service.py`.",
+        "is paced: the docstring of `benchmarks/soak_service.py`." + (f" The defense served: `{label}`." if label else ""),
         "",
         "| measure | value | target |",
         "|---|---|---|",
@@ -347,7 +381,8 @@ def main(argv=None) -> int:
         args.episodes = min(args.episodes, LOG_WINDOWS[args.log_field][1])
     log = Path(args.log)
     log.parent.mkdir(parents=True, exist_ok=True)
-    done = {json.loads(line)["episode"]: json.loads(line) for line in log.read_text().splitlines() if line.strip()} if log.exists() else {}
+    label = served_label(args.defense_model, bool(args.log_field))
+    done = read_log(log, label)
     server = Server(_free_port(), log.with_suffix(".server.log"), args.defense_model,
                     *((LOG_SCENARIO, LOG_DEFENSE) if args.log_field else ()))  # fmt: skip
     started = time.perf_counter()
@@ -362,6 +397,7 @@ def main(argv=None) -> int:
                 row = run_log_episode_over_http(server, args.log_field, episode, restart_at, args.rate_hz)
             else:
                 row = run_episode_over_http(server, episode, restart_at, args.rate_hz)
+            row["defense"] = label
             with open(log, "a") as fh:  # one line per finished episode: a killed soak resumes after it
                 fh.write(json.dumps(row) + "\n")
             done[episode] = row
@@ -373,7 +409,7 @@ def main(argv=None) -> int:
     refs = {} if args.log_field else {seed: in_process(seed, args.defense_model) for seed in sorted({r["seed"] for r in done.values() if r["fault"] == "none"})}
     command = "python benchmarks/soak_service.py" + ("" if argv is None and len(sys.argv) == 1 else " " + " ".join(argv or sys.argv[1:]))
     text, data = report([done[e] for e in sorted(done)], refs, command, time.perf_counter() - started, args.defense_model, args.rate_hz,
-                        args.log_field)  # fmt: skip
+                        args.log_field, label)  # fmt: skip
     write_text_atomic(args.out, text)
     write_json_atomic(Path(args.out).with_suffix(".json"), data)
     print(text)

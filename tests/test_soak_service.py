@@ -9,6 +9,7 @@ server that was told to crash). No wall-clock time is asserted.
 from __future__ import annotations
 
 import importlib.util
+import json
 from pathlib import Path
 
 import pytest
@@ -51,3 +52,23 @@ def test_a_short_soak_answers_through_every_fault_and_a_restart_within_the_plan(
                              log_field="udot_6387")  # fmt: skip
     assert data["cycles"] == 720 and data["out_of_plan"] == 0 and "a real log as the field (udot_6387)" in text
     assert "| nan_bursts | 1 | – (no phases in the log) |" in text
+
+
+def test_a_soak_resumes_only_a_log_of_the_defense_it_serves(tmp_path):
+    soak = _soak()
+    label = soak.served_label()
+    assert label.startswith("mdrc_jinan_2_T150_estimate_trust4_conserve2")  # today's default, its loops included
+    assert "conserve" not in soak.served_label(log_field=True)  # a log has no entry loops
+    log = tmp_path / "episodes.jsonl"
+    log.write_text(json.dumps({"episode": 0, "defense": label}) + "\n\n" + json.dumps({"episode": 1, "defense": label}) + "\n")
+    assert sorted(soak.read_log(log, label)) == [0, 1]
+    assert soak.read_log(tmp_path / "none.jsonl", label) == {}
+    log.write_text(json.dumps({"episode": 0}) + "\n")  # a log of before the label: which defense wrote it is unknown
+    with pytest.raises(ValueError, match="was written serving 'an unlabelled defense'"):
+        soak.read_log(log, label)
+    whole = json.dumps({"episode": 0, "defense": label})
+    log.write_text(whole + '\n{"episode": 1, "def')  # killed while writing episode 1: it is dropped, the rest kept
+    assert sorted(soak.read_log(log, label)) == [0] and log.read_text() == whole + "\n"
+    log.write_text('{"episode": 0, "def\n' + whole + "\n")  # a broken line before others is no kill: refused
+    with pytest.raises(ValueError, match="is not a JSON line"):
+        soak.read_log(log, label)
