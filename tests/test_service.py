@@ -258,6 +258,27 @@ def test_fault_injection_exists_only_when_asked_and_a_new_run_starts_from_the_ph
     assert any(s != row[0] for s, row in zip(shown, pipe.plan.phases, strict=True))
 
 
+def test_a_reset_while_a_failing_recovery_is_in_flight_starts_the_new_run(pipeline_factory):
+    """A slow recovery that then crashes, still running past its cycle's deadline when the field resets (the soak's
+    slow-and-crash episode ending): the reset waits for it and starts the new run; its crash is not the reset's."""
+    pipe = pipeline_factory()
+    service = RecoveryService(pipe, deadline_ms=50, faults=True)
+
+    async def script(client):
+        await client.post("/reset")
+        await client.post("/fault", json={"slow_ms": 300, "crash": 1})
+        late = await (await client.post("/cycle", json=_reading(pipe, 0.0))).json()  # answered at the deadline
+        await client.post("/fault", json={"slow_ms": 0})
+        reset = await client.post("/reset", json={"seed": 3})  # the crashing recovery is still in flight
+        after = await (await client.post("/cycle", json=_reading(pipe, 0.0))).json()
+        return late, reset.status, await reset.json(), after
+
+    late, status, reset, after = _run(service, script)
+    assert late["fallback"] == "deadline"
+    assert status == 200 and reset == {"reset": True, "seed": 3}
+    assert after["fallback"] is None
+
+
 def test_a_seeded_run_under_failed_sensors_recovers_what_the_in_process_episode_recovers(pipeline_factory):
     """The west and east sensors failed on the field side (a perfect detector's flags travel as ``sensor_ok``):
     RePaint draws noise, so the run is the in-process episode's only when the service seeds the defense as

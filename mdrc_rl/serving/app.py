@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import contextlib
 import hmac
 import ipaddress
 import json
@@ -163,7 +164,10 @@ class RecoveryService:
             return self._refuse("invalid", f"seed must be an integer in [0, 2**31), got {seed!r}", 400)
         async with self._lock:
             if self._running is not None and not self._running.done():
-                await asyncio.wrap_future(self._running)  # the recovery in flight finishes on the old run's state
+                # the recovery in flight finishes on the old run's state; its failure is the old run's (answered to
+                # its cycle as the error fallback, or past that cycle's deadline), never the new run's refusal
+                with contextlib.suppress(Exception):
+                    await asyncio.wrap_future(self._running)
             self.pipeline.restart(seed)
         return web.json_response({"reset": True, "seed": seed})
 
