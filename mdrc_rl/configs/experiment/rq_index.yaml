@@ -16,7 +16,8 @@ defended:
 defended_columns:
   undefended: none
   paper MDRC (oracle): mdrc_paper
-  default MDRC (blind): "mdrc:model=jinan_2,eta=0.0,phase_test=0.0,offset_test=0.0,phase_level=pooled,conservation_spread=false"  # the default until session 24 (its records keep their keys)
+  default MDRC (blind): mdrc  # today's default since session 29; until then the default until session 24,
+  # "mdrc:model=jinan_2,eta=0.0,phase_test=0.0,offset_test=0.0,phase_level=pooled,conservation_spread=false" (its records stay)
   RobustLight (oracle): "robustlight:model={target}"
 # RQ3: held-out networks of meta.yaml; {<model>}: that study's model of the held-out city.
 transfer:
