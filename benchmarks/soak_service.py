@@ -246,7 +246,13 @@ def run_log_episode_over_http(server: Server, name: str, episode: int, restart_a
 def in_process(seed: int, model: str | None = None) -> float:
     from mdrc_rl.runs.episode import run_episode
 
-    return run_episode(SCENARIO, CONTROLLER, seed, defense="mdrc" if model is None else f"mdrc:model={model}", progress=False)["att"]
+    return run_episode(SCENARIO, CONTROLLER, seed, defense=served_spec(model), progress=False)["att"]
+
+
+def served_spec(model: str | None = None, log_field: bool = False) -> str:
+    """The served defense as a spec: the default, with ``--defense-model``'s model and a log's missing loops."""
+    options = [*([f"model={model}"] if model else []), *([o.removeprefix("defense.") for o in LOG_DEFENSE] if log_field else [])]
+    return "mdrc" + (":" + ",".join(options) if options else "")
 
 
 def served_label(model: str | None = None, log_field: bool = False) -> str:
@@ -255,8 +261,7 @@ def served_label(model: str | None = None, log_field: bool = False) -> str:
     from mdrc_rl.runs.episode import defense_label
     from mdrc_rl.runs.grid import defense_identity
 
-    options = [*([f"model={model}"] if model else []), *([o.removeprefix("defense.") for o in LOG_DEFENSE] if log_field else [])]
-    return defense_label(defense_identity(option_from_spec("defense", "mdrc" + (":" + ",".join(options) if options else ""))))
+    return defense_label(defense_identity(option_from_spec("defense", served_spec(model, log_field))))
 
 
 def read_log(log: Path, label: str) -> dict[int, dict]:
