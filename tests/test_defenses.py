@@ -167,7 +167,7 @@ def test_the_default_is_set_against_the_paper_and_no_defense_paired_by_seed():
     cells = [("Gaussian 3.5", 310.0, 316.6666, pair(default, paper), pair(default, none)),  # behind the paper, worse than none
              ("MinQ 4.0", 330.0, 300.0, pair([300.0, 301.0, 299.0], [330.0, 331.0, 329.0]), None)]  # fmt: skip
     (line,) = [x for x in _default_line(cells, "jinan_1", "advanced_max_pressure") if x]
-    assert "from -9.1% (MinQ 4.0) to +2.2% (Gaussian 3.5) over 2 cells" in line
+    assert "per attack: Gaussian +2.2%, MinQ -9.1% over 2 cells" in line
     assert "higher beyond the paired-by-seed 95% t interval in 1, lower in 1" in line
     assert "worse than no defense beyond it in 1 of 2 (Gaussian 3.5)" in line
     assert _default_line([], "jinan_1", "advanced_max_pressure") == []

@@ -253,31 +253,32 @@ def _closed_tables(cfg, city: str, r: dict, attacks: list[dict], ids: dict) -> l
     return lines + _summary(cfg, cells, attacks, ids, labels, none_id)
 
 
-def default_range(cells: list[tuple[str, float, float]]) -> tuple[tuple[str, float], tuple[str, float]] | None:
-    """The cells where the default is furthest below and furthest above the paper's MDRC: ``(label, %)`` each.
+def ranges_by_family(cells: list[tuple[str, float, float]]) -> dict[str, tuple[float, float]]:
+    """The default's relative ATT difference to the paper's MDRC (%), least and largest, per attack family.
 
-    ``cells`` are (label, paper ATT, default ATT); positive: the default's ATT is higher. Examples:
-        >>> default_range([("a", 100.0, 103.0), ("b", 100.0, 96.0), ("c", 200.0, 201.0)]), default_range([])
-        ((('b', -4.0), ('a', 3.0)), None)
+    ``cells`` are (attack label, paper ATT, default ATT); an attack's family is its label's first word; positive: the
+    default's ATT is higher. Examples:
+        >>> ranges_by_family([("Gaussian 3.5", 100.0, 103.0), ("Gaussian 4.0", 100.0, 101.0), ("MinQ 4.0", 200.0, 190.0)])
+        {'Gaussian': (1.0, 3.0), 'MinQ': (-5.0, -5.0)}
     """
-    if not cells:
-        return None
-    gaps = [(label, 100.0 * (default - paper) / paper) for label, paper, default in cells]
-    return min(gaps, key=lambda g: g[1]), max(gaps, key=lambda g: g[1])
+    gaps: dict[str, list[float]] = {}
+    for label, paper, default in cells:
+        gaps.setdefault(label.split()[0], []).append(100.0 * (default - paper) / paper)
+    return {family: (min(values), max(values)) for family, values in gaps.items()}
 
 
 def _default_line(deployed: list, city: str, controller: str) -> list[str]:
     """The deployable default against the paper's oracle MDRC and against no defense, cell by cell, paired by seed."""
-    span = default_range([(label, paper, default) for label, paper, default, _, _ in deployed])
-    if span is None:
+    if not deployed:
         return []
-    (low_attack, low), (high_attack, high) = span
+    spans = ranges_by_family([(label, paper, default) for label, paper, default, _, _ in deployed])
+    ranges = ", ".join(f"{family} {low:+.1f}%" + ("" if high == low else f" to {high:+.1f}%") for family, (low, high) in spans.items())
     above = sum(1 for *_, p, _ in deployed if p is not None and p.beyond_zero and p.mean > 0)
     below = sum(1 for *_, p, _ in deployed if p is not None and p.beyond_zero and p.mean < 0)
     worse = [label for label, *_, n in deployed if n is not None and n.beyond_zero and n.mean > 0]
-    return prose("defenses_report", "default", default=DEFAULT, city=city, controller=controller, low=f"{low:+.1f}",
-                 low_attack=low_attack, high=f"{high:+.1f}", high_attack=high_attack, cells=len(deployed), above=above,
-                 below=below, worse=len(worse), worse_cells=f" ({', '.join(worse)})" if worse else "")  # fmt: skip
+    return prose("defenses_report", "default", default=DEFAULT, city=city, controller=controller, ranges=ranges,
+                 cells=len(deployed), above=above, below=below, worse=len(worse),
+                 worse_cells=f" ({', '.join(worse)})" if worse else "")  # fmt: skip
 
 
 def _summary(cfg, cells: dict, attacks: list[dict], ids: dict, labels: list[str], none_id: str) -> list[str]:
